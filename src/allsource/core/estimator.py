@@ -1,0 +1,494 @@
+"""The plug-and-play estimator: sensor plugins + timeline + iSAM2.
+
+Measurements come in arrival order. Each non-IMU reading gets a state at its
+time of validity (inserted between two states if it is late, paper III-C);
+a filler state is made when no reading came for `state_interval_s`. Factors
+are collected and committed to iSAM2 once per output interval (paper III-D),
+each update yielding a Solution. Sensors can be added and removed while it
+runs. Bad readings are rejected with a counted reason, never applied.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from ..measurement import Measurement
+from ..rig import Rig, SensorConfig
+from ..sensors.base import SensorPlugin, StateKeys
+from ..sensors.registry import SensorRegistry, default_registry
+from .factor_book import FactorBook, FactorHandle
+from .process_models import ConstantVelocityModel
+from .timeline import SegmentChain, Timeline
+
+log = logging.getLogger(__name__)
+
+_X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose
+_V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity
+_B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
+_AUX = "z"                           # plugin-owned variables (sensor biases, landmarks)
+
+
+@dataclass
+class Solution:
+    """The navigation solution of one periodic update."""
+    t_update: float          # arrival-clock time of the update
+    t: float                 # time of the state reported (the latest one solved)
+    index: int
+    pose: gtsam.Pose3
+    velocity: np.ndarray
+    position_cov: np.ndarray  # 3x3, navigation frame
+    wall_s: float            # time the update took
+
+
+@dataclass
+class UpdateRecord:
+    """What one update handed to iSAM2 (kept when record=True, for the bench)."""
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    removed: list[int]
+
+
+@dataclass
+class _BiasChain:
+    plugin: SensorPlugin
+    chain: SegmentChain = field(default_factory=SegmentChain)
+    by_state: dict[int, int] = field(default_factory=dict)  # state index -> key
+    prior: FactorHandle | None = None
+
+
+_AWAITING = None  # a motion segment whose factors are not built yet
+
+
+class Estimator:
+    def __init__(self, rig: Rig, registry: SensorRegistry | None = None, record: bool = False):
+        self.rig = rig
+        self.cfg = rig.estimator
+        self.registry = registry or default_registry()
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        p.setFactorization(self.cfg.factorization)
+        self.isam = gtsam.ISAM2(p)
+        self.isam_params = p
+        self.book = FactorBook()
+        self.timeline = Timeline(self.cfg.state_merge_s)
+        self.rejections: Counter[tuple[str, str]] = Counter()
+        self.solutions: list[Solution] = []
+        self.records: list[UpdateRecord] | None = [] if record else None
+
+        self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
+        self.active: set[str] = set()
+        self.imu_model = None
+        self.imu_id: str | None = None
+        for sc in rig.sensors:
+            self._make_plugin(sc)
+
+        self.cv_model = ConstantVelocityModel(
+            self.cfg.cv_accel_sigma, math.radians(self.cfg.cv_rot_sigma_deg),
+            None if self.imu_model is None else (self.imu_model.noise.accel_bias_rw,
+                                                 self.imu_model.noise.gyro_bias_rw))
+        self._segments: dict[tuple[int, int], list[FactorHandle] | None] = {}
+        self._pending_values: dict[int, object] = {}
+        self._committed: set[int] = set()
+        self._bias_chains: dict[str, _BiasChain] = {}
+        self._n_states = 0
+        self._by_index: dict[int, StateKeys] = {}
+        self._n_aux = 0
+        self.clock = rig.initial.t
+        self._next_tick = rig.initial.t + 1.0 / self.cfg.output_rate_hz
+        self._filler_cursor = rig.initial.t
+        self._create_first_state()
+
+    # ------------------------------------------------------------------ sensors
+    def _make_plugin(self, sc: SensorConfig) -> SensorPlugin:
+        cls = self.registry.get(sc.type)
+        plugin = cls(sc, self.rig)
+        mm = plugin.motion_model()
+        if mm is not None:
+            if self.imu_model is not None:
+                raise ValueError(f"sensor {sc.id!r}: only one motion source (IMU) is supported, "
+                                 f"{self.imu_id!r} is already one")
+            self.imu_model, self.imu_id = mm, sc.id
+        self.plugins[sc.id] = plugin
+        if sc.enabled:
+            self.active.add(sc.id)
+        return plugin
+
+    def add_sensor(self, config: SensorConfig) -> None:
+        """Plug a sensor in while running (or re-activate a known one)."""
+        if config.id in self.plugins:
+            self.plugins[config.id].config = config
+            self.active.add(config.id)
+            return
+        try:
+            self.registry.get(config.type)
+        except KeyError:
+            raise ValueError(f"unknown sensor type {config.type!r}") from None
+        plugin = self._make_plugin(config.model_copy(update={"enabled": True}))
+        if plugin.motion_model() is not None and self._n_states > 0 and self.timeline.first.bias is None:
+            raise ValueError("an IMU cannot be plugged in after start: declare it in the rig "
+                             "with enabled: false and add it later")
+        self.active.add(config.id)
+
+    def remove_sensor(self, sensor_id: str) -> None:
+        """Unplug a sensor; its past factors stay, new readings are rejected."""
+        if sensor_id not in self.plugins:
+            raise KeyError(f"unknown sensor {sensor_id!r}")
+        self.active.discard(sensor_id)
+
+    def set_active(self, ids) -> None:
+        ids = set(ids)
+        unknown = ids - set(self.plugins)
+        if unknown:
+            raise KeyError(f"unknown sensors {sorted(unknown)}")
+        self.active = ids
+
+    @property
+    def max_latency(self) -> float:
+        return max((self.plugins[s].config.latency_s for s in self.active), default=0.0)
+
+    # ------------------------------------------------------------------ states
+    def _new_state_keys(self, t: float) -> StateKeys:
+        i = self._n_states
+        self._n_states += 1
+        s = StateKeys(i, t, _X(i), _V(i), _B(i) if self.imu_model is not None else None)
+        self._by_index[i] = s
+        return s
+
+    def _create_first_state(self) -> None:
+        ini = self.rig.initial
+        s = self._new_state_keys(ini.t)
+        self.timeline.add(s)
+        r = np.radians(ini.rpy_deg)
+        pose = gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(ini.position, float))
+        vel = np.asarray(ini.velocity, float)
+        pn = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, math.radians(ini.rotation_sigma_deg)),
+                                                    np.full(3, ini.position_sigma_m)])
+        self.book.add(gtsam.PriorFactorPose3(s.pose, pose, pn), "prior")
+        self.book.add(gtsam.PriorFactorVector(s.vel, vel, gtsam.noiseModel.Isotropic.Sigma(
+            3, ini.velocity_sigma_mps)), "prior")
+        self._pending_values[s.pose] = pose
+        self._pending_values[s.vel] = vel
+        if s.bias is not None:
+            b0 = self.imu_model.bias0
+            self.book.add(gtsam.PriorFactorConstantBias(s.bias, b0, gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[np.full(3, ini.accel_bias_sigma), np.full(3, ini.gyro_bias_sigma)])), "prior")
+            self._pending_values[s.bias] = b0
+
+    def state_at(self, t: float) -> StateKeys:
+        """The state at time t, creating or inserting one if needed."""
+        s = self.timeline.find(t)
+        if s is not None:
+            return s
+        first = self.timeline.first
+        if t < first.t:
+            raise _Reject("before the first state")
+        s = self._new_state_keys(t)
+        prev, nxt = self.timeline.neighbours(t)
+        if nxt is not None:  # late reading: split the segment prev -> nxt (paper III-C)
+            old = self._segments.pop((prev.index, nxt.index))
+            if old is not _AWAITING:
+                for h in old:
+                    self.book.remove(h)
+                if self.imu_model is not None:
+                    self.imu_model.forget(prev.t, nxt.t)
+            self._segments[(s.index, nxt.index)] = _AWAITING
+        self._segments[(prev.index, s.index)] = _AWAITING
+        self.timeline.add(s)
+        return s
+
+    def _state_ready(self, s: StateKeys) -> bool:
+        return s.pose in self._committed or s.pose in self._pending_values
+
+    def _estimate(self, s: StateKeys):
+        """Current pose, velocity and IMU bias of a ready state."""
+        if s.pose in self._committed:
+            pose = self.isam.calculateEstimatePose3(s.pose)
+            vel = self.isam.calculateEstimateVector(s.vel)
+            bias = (self.isam.calculateEstimateConstantBias(s.bias) if s.bias is not None else None)
+        else:
+            pose, vel = self._pending_values[s.pose], self._pending_values[s.vel]
+            bias = self._pending_values.get(s.bias) if s.bias is not None else None
+        return pose, vel, bias
+
+    def _build_segments(self, horizon: float) -> None:
+        """Build the awaiting process-model segments whose data is complete."""
+        awaiting = sorted((k for k, v in self._segments.items() if v is _AWAITING),
+                          key=lambda k: self._state_by_index(k[0]).t)
+        for ia, ib in awaiting:
+            a, b = self._state_by_index(ia), self._state_by_index(ib)
+            if not self._state_ready(a):
+                continue
+            model = self._model_for(a, b, horizon)
+            if model is None:
+                continue
+            self._segments[(ia, ib)] = [self.book.add(f, "motion") for f in model.factors(a, b)]
+            if not self._state_ready(b):
+                pose, vel, bias = self._estimate(a)
+                p, v = model.predict(pose, vel, bias if bias is not None else gtsam.imuBias.ConstantBias(),
+                                     a.t, b.t)
+                self._pending_values[b.pose] = p
+                self._pending_values[b.vel] = np.asarray(v)
+                if b.bias is not None:
+                    self._pending_values[b.bias] = bias
+
+    def _model_for(self, a: StateKeys, b: StateKeys, horizon: float):
+        imu = self.imu_model
+        if imu is None:
+            return self.cv_model
+        if imu.bridges(a.t, b.t):
+            return imu
+        # no IMU data for this span: wait while it may still arrive, then bridge by constant velocity
+        if self.imu_id not in self.active or b.t <= horizon:
+            return self.cv_model
+        return None
+
+    def _state_by_index(self, i: int) -> StateKeys:
+        return self._by_index[i]
+
+    def _make_fillers(self, horizon: float) -> None:
+        """A state every state_interval_s where no reading made one, decided only
+        once no reading for that span can still arrive (so the states made do
+        not depend on the arrival order)."""
+        dt = self.cfg.state_interval_s
+        eps = 1e-9
+        while True:
+            a = self.timeline.find(self._filler_cursor) or self.timeline.neighbours(self._filler_cursor)[0]
+            nxt = self.timeline.after(a)
+            if nxt is not None and nxt.t - a.t <= dt + eps:
+                if nxt.t > horizon:
+                    return
+                self._filler_cursor = nxt.t
+                continue
+            if a.t + dt > horizon:
+                return
+            self.state_at(a.t + dt)
+            self._filler_cursor = a.t + dt
+
+    # ------------------------------------------------------------------ bias blocks
+    def bias_key(self, plugin: SensorPlugin, s: StateKeys) -> int:
+        bc = self._bias_chains.get(plugin.id)
+        if bc is None:
+            bc = self._bias_chains[plugin.id] = _BiasChain(plugin)
+        key = bc.by_state.get(s.index)
+        if key is not None:
+            return key
+        spec = plugin.bias_block()
+        key = self.new_key()
+        bc.by_state[s.index] = key
+        prev, nxt, replaced = bc.chain.insert(s.t, (s.t, key))
+        if replaced is not None:
+            self.book.remove(replaced)
+        if prev is not None:
+            bc.chain.segments[(prev, (s.t, key))] = self.book.add(spec.between(prev[1], key, s.t - prev[0]), "bias")
+        if nxt is not None:
+            bc.chain.segments[((s.t, key), nxt)] = self.book.add(spec.between(key, nxt[1], nxt[0] - s.t), "bias")
+        if prev is None:  # the prior sits on the earliest block, whatever the arrival order
+            if bc.prior is not None:
+                self.book.remove(bc.prior)
+            bc.prior = self.book.add(spec.prior(key), "bias")
+        self._pending_values[key] = spec.initial
+        return key
+
+    def new_key(self) -> int:
+        self._n_aux += 1
+        return gtsam.symbol(_AUX, self._n_aux)
+
+    # ------------------------------------------------------------------ input
+    def process(self, m: Measurement) -> list[Solution]:
+        """Take one measurement (in arrival order); returns the solutions of
+        the periodic updates that became due before it."""
+        sols: list[Solution] = []
+        if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
+            self._reject(m, "non-finite time")
+            return sols
+        if m.t_arrival < self.clock - 1e-9:
+            self._reject(m, "arrival time going backwards")
+            return sols
+        while m.t_arrival > self._next_tick:
+            sols.append(self._tick(self._next_tick))
+            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        self.clock = max(self.clock, m.t_arrival)
+        try:
+            self._accept(m)
+        except _Reject as r:
+            self._reject(m, str(r))
+        except Exception as e:  # a plugin bug must not take the estimator down
+            log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
+            self._reject(m, f"plugin error: {type(e).__name__}: {e}")
+        return sols
+
+    def _accept(self, m: Measurement) -> None:
+        plugin = self.plugins.get(m.sensor_id)
+        if plugin is None:
+            raise _Reject("unknown sensor")
+        if m.sensor_id not in self.active:
+            raise _Reject("sensor not active")
+        if m.t_valid > m.t_arrival + 1e-9:
+            raise _Reject("valid after its arrival")
+        v = np.asarray(m.value)
+        if v.ndim != 1 or (plugin.value_size is not None and v.size != plugin.value_size):
+            raise _Reject(f"wrong value size {v.size} (expected {plugin.value_size})")
+        if not np.all(np.isfinite(v)):
+            raise _Reject("non-finite value")
+        if m.covariance is not None:
+            c = np.asarray(m.covariance)
+            if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
+                raise _Reject("bad covariance size or value")
+            C = c.reshape(v.size, v.size)
+            if not np.allclose(C, C.T) or np.any(np.linalg.eigvalsh(C) <= 0):
+                raise _Reject("covariance not symmetric positive definite")
+        if m.t_valid < self.clock - self.cfg.max_delay_s:
+            raise _Reject("older than max_delay_s")
+        if m.t_valid < self.timeline.first.t - self.cfg.state_merge_s:
+            raise _Reject("before the first state")
+        reason = plugin.check(m)
+        if reason:
+            raise _Reject(reason)
+        if plugin.motion_model() is not None:
+            try:
+                plugin.ingest(m)
+            except ValueError as e:
+                raise _Reject(str(e)) from None
+            return
+        ctx = _Context(self, plugin)
+        states = [self.state_at(t) for t in plugin.times(m)]
+        for f in plugin.factors(m, ctx):
+            self.book.add(f, plugin.config.type)
+        del states
+
+    def _reject(self, m: Measurement, reason: str) -> None:
+        k = (m.sensor_id, reason)
+        self.rejections[k] += 1
+        if self.rejections[k] <= 3:
+            log.warning("rejected %s reading at t=%.3f: %s", m.sensor_id, m.t_valid, reason)
+
+    # ------------------------------------------------------------------ updates
+    def _tick(self, t_update: float) -> Solution | None:
+        t0 = time.perf_counter()
+        horizon = t_update - self.max_latency
+        self._make_fillers(horizon)
+        self._build_segments(horizon)
+        self._commit()
+        sol = self._solution(t_update, time.perf_counter() - t0)
+        if sol is not None:
+            self.solutions.append(sol)
+        return sol
+
+    def _commit(self, extra_iterations: int = 0) -> None:
+        ready = lambda k: k in self._committed or k in self._pending_values  # noqa: E731
+        handles = self.book.take_ready(ready)
+        removed = self.book.take_removals()
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for h in handles:
+            graph.add(h.factor)
+            for k in h.keys:
+                if k not in self._committed and not values.exists(k):
+                    _insert(values, k, self._pending_values.pop(k))
+        if graph.size() or removed:
+            res = self.isam.update(graph, values, removed)
+            self.book.committed(handles, res.getNewFactorsIndices())
+            self._committed.update(values.keys())
+            if self.records is not None:
+                self.records.append(UpdateRecord(graph, values, removed))
+        for _ in range(extra_iterations):
+            self.isam.update()
+            if self.records is not None:
+                self.records.append(UpdateRecord(gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
+
+    def _latest_solved(self) -> StateKeys | None:
+        for s in reversed(list(self.timeline)):
+            if s.pose in self._committed:
+                return s
+        return None
+
+    def _solution(self, t_update: float, wall: float) -> Solution | None:
+        s = self._latest_solved()
+        if s is None:
+            return None
+        pose = self.isam.calculateEstimatePose3(s.pose)
+        vel = self.isam.calculateEstimateVector(s.vel)
+        R = pose.rotation().matrix()
+        cov = self.isam.marginalCovariance(s.pose)[3:, 3:]
+        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), R @ cov @ R.T,
+                        wall + 0.0)
+
+    def finish(self, iterations: int = 5) -> list[Solution]:
+        """Flush everything still pending (as if no more readings will come) and
+        iterate iSAM2 to convergence; returns the last solutions."""
+        sols = []
+        horizon_end = self.clock + self.max_latency + self.cfg.state_interval_s
+        while self._next_tick <= horizon_end + 1e-9:
+            sols.append(self._tick(self._next_tick))
+            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        # the final states may lack IMU data past the end: no fillers beyond the clock
+        self._build_segments(self.clock)
+        self._commit(extra_iterations=iterations)
+        return [s for s in sols if s is not None]
+
+    # ------------------------------------------------------------------ results
+    def trajectory(self):
+        """Smoothed estimate of every solved state: (t, Pose3, velocity), by time."""
+        est = self.isam.calculateEstimate()
+        out = []
+        for s in self.timeline:
+            if est.exists(s.pose):
+                out.append((s.t, est.atPose3(s.pose), est.atVector(s.vel)))
+        return out
+
+    def position_covariance(self, s: StateKeys) -> np.ndarray:
+        pose = self.isam.calculateEstimatePose3(s.pose)
+        R = pose.rotation().matrix()
+        return R @ self.isam.marginalCovariance(s.pose)[3:, 3:] @ R.T
+
+    def factor_count(self, tag: str | None = None) -> int:
+        return self.book.count(tag)
+
+    def run(self, measurements, progress=None) -> list[Solution]:
+        """Process a whole stream (already in arrival order) and finish."""
+        for m in measurements:
+            self.process(m)
+            if progress is not None:
+                progress()
+        self.finish()
+        return self.solutions
+
+
+class _Reject(Exception):
+    pass
+
+
+class _Context:
+    """The FactorContext a plugin sees while it turns one reading into factors."""
+
+    def __init__(self, est: Estimator, plugin: SensorPlugin):
+        self._est = est
+        self._plugin = plugin
+        self.rig = est.rig
+
+    def state(self, t: float) -> StateKeys:
+        return self._est.state_at(t)
+
+    def bias_key(self, sensor_id: str, state: StateKeys) -> int:
+        return self._est.bias_key(self._est.plugins[sensor_id], state)
+
+    def new_key(self) -> int:
+        return self._est.new_key()
+
+    def insert_value(self, key: int, value) -> None:
+        self._est._pending_values[key] = value
+
+
+def _insert(values: gtsam.Values, key: int, v) -> None:
+    if isinstance(v, (float, int)):
+        values.insert(key, float(v))
+    else:
+        values.insert(key, v)

@@ -1,0 +1,82 @@
+"""Accuracy and consistency metrics (pure algorithms, no I/O).
+
+The paper reports 3D position RMS, median and 90th-percentile error; we add
+orientation error, per-axis 3-sigma coverage (fraction of time the error lies
+inside the estimated 3-sigma bound) and NEES with its chi-square interval.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+from scipy.stats import chi2
+
+
+@dataclass
+class Reference:
+    """A ground-truth trajectory, interpolated at any time inside it."""
+    t: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+
+    def __post_init__(self):
+        self._slerp = Slerp(self.t, Rotation.from_matrix(self.R))
+
+    def position(self, ts) -> np.ndarray:
+        ts = np.asarray(ts)
+        return np.column_stack([np.interp(ts, self.t, self.p[:, i]) for i in range(3)])
+
+    def rotation(self, ts) -> np.ndarray:
+        return self._slerp(np.clip(ts, self.t[0], self.t[-1])).as_matrix()
+
+    @staticmethod
+    def from_truth(truth) -> "Reference":
+        return Reference(truth.t, truth.p, truth.R)
+
+
+@dataclass
+class ErrorStats:
+    n: int
+    rms_m: float
+    median_m: float
+    p90_m: float
+    max_m: float
+    rot_rms_deg: float | None = None
+    coverage_3sigma: tuple[float, float, float] | None = None  # east, north, up
+    nees_mean: float | None = None
+    nees_bounds: tuple[float, float] | None = None  # 95 % interval of the mean
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def position_errors(t, p, ref: Reference) -> np.ndarray:
+    return np.asarray(p) - ref.position(t)
+
+
+def error_stats(t, p, ref: Reference, R=None, cov=None) -> ErrorStats:
+    """Errors of positions p (N,3) at times t against the reference; R (N,3,3)
+    adds orientation error, cov (N,3,3) adds coverage and NEES."""
+    t = np.asarray(t)
+    inside = (t >= ref.t[0]) & (t <= ref.t[-1])
+    t, p = t[inside], np.asarray(p)[inside]
+    e = position_errors(t, p, ref)
+    d = np.linalg.norm(e, axis=1)
+    st = ErrorStats(len(d), float(np.sqrt(np.mean(d ** 2))), float(np.median(d)),
+                    float(np.percentile(d, 90)), float(d.max()))
+    if R is not None:
+        Rr = ref.rotation(t)
+        dR = np.einsum("nji,njk->nik", Rr, np.asarray(R)[inside])
+        ang = np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1))
+        st.rot_rms_deg = float(np.sqrt(np.mean(ang ** 2)))
+    if cov is not None:
+        C = np.asarray(cov)[inside]
+        sig = np.sqrt(np.einsum("nii->ni", C))
+        st.coverage_3sigma = tuple(float(x) for x in np.mean(np.abs(e) <= 3 * sig, axis=0))
+        nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
+        st.nees_mean = float(nees.mean())
+        n = len(nees)
+        st.nees_bounds = (float(chi2.ppf(0.025, 3 * n) / n), float(chi2.ppf(0.975, 3 * n) / n))
+    return st

@@ -1,0 +1,43 @@
+"""Yaw (heading) of a pose: a compass reading. No GTSAM factor measures yaw
+alone (MagFactor needs a field model and a bias), so this is a CustomFactor."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def wrap_angle(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def yaw_error(pose: gtsam.Pose3, yaw_meas: float, R_bs: np.ndarray, jacobians=None) -> np.ndarray:
+    """e = yaw(R_nb R_bs) - yaw_meas, wrapped to (-pi, pi].
+
+    yaw is atan2 of the sensor x axis in the navigation frame (ENU: from east,
+    counter-clockwise). Right perturbation R Exp(w) moves the sensor x axis c
+    by dc = -R [R_bs e1]x w.
+    """
+    R = pose.rotation().matrix()
+    xs = R_bs[:, 0]
+    c = R @ xs
+    e = wrap_angle(np.arctan2(c[1], c[0]) - yaw_meas)
+    if jacobians is not None:
+        n2 = c[0] ** 2 + c[1] ** 2
+        dyaw_dc = np.array([-c[1], c[0], 0.0]) / max(n2, 1e-12)
+        dc_dw = -R @ _skew(xs)
+        jacobians[0] = np.hstack([dyaw_dc @ dc_dw, np.zeros(3)]).reshape(1, 6)
+    return np.array([float(e)])
+
+
+def yaw_factor(pose_key: int, yaw_meas: float, noise, R_bs: np.ndarray | None = None) -> gtsam.CustomFactor:
+    R_bs = np.eye(3) if R_bs is None else np.asarray(R_bs)
+
+    def err(this, values, jac):
+        return yaw_error(values.atPose3(this.keys()[0]), yaw_meas, R_bs, jac)
+
+    return gtsam.CustomFactor(noise, [pose_key], err)

@@ -1,0 +1,186 @@
+"""The rig file: which sensors a vehicle carries and how the estimator runs.
+
+YAML validated with pydantic. Conventions: the navigation frame is a local
+ENU tangent plane at `origin`; the body frame is the IMU frame (x forward,
+y left, z up); a sensor's `extrinsic` is the pose of the sensor in the body
+frame (body -> sensor). Sensor-type-specific noise parameters live under
+`noise` and are validated by that type's plugin (see sensors/).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+RIG_VERSION = 1
+
+
+class RigError(ValueError):
+    """A rig file that cannot be used; the message names the field and the reason."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Extrinsic(_Strict):
+    """Pose of the sensor in the body frame: translation (m) and roll-pitch-yaw (deg)."""
+    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def pose3(self):
+        import gtsam
+        r = np.radians(self.rpy_deg)
+        return gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(self.translation, dtype=float))
+
+
+RobustKind = Literal["huber", "cauchy", "tukey", "dcs", "geman_mcclure", "welsch", "fair",
+                     "truncated_ls"]
+
+
+class RobustLoss(_Strict):
+    """An m-estimator wrapped around the sensor's Gaussian noise (threshold in sigmas)."""
+    kind: RobustKind
+    threshold: float = Field(1.345, gt=0)
+
+
+class Cost(_Strict):
+    power_w: float = Field(1.0, ge=0)
+    compute: float = Field(1.0, ge=0)
+
+
+class SensorConfig(_Strict):
+    id: str = Field(min_length=1)
+    type: str = Field(min_length=1)
+    rate_hz: float = Field(gt=0)
+    latency_s: float = Field(0.0, ge=0, description="upper bound of the arrival delay")
+    noise: dict = Field(default_factory=dict)
+    robust: RobustLoss | None = None
+    extrinsic: Extrinsic = Field(default_factory=Extrinsic)
+    cost: Cost = Field(default_factory=Cost)
+    enabled: bool = True
+    params: dict = Field(default_factory=dict, description="type-specific, non-noise settings")
+
+
+class Origin(_Strict):
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=180)
+    alt_m: float = 0.0
+
+
+class InitialState(_Strict):
+    """Prior on the first state (the paper assumes the initial pose known)."""
+    t: float = 0.0
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_sigma_m: float = Field(0.5, gt=0)
+    rotation_sigma_deg: float = Field(1.0, gt=0)
+    velocity_sigma_mps: float = Field(0.2, gt=0)
+    accel_bias_sigma: float = Field(0.1, gt=0)
+    gyro_bias_sigma: float = Field(0.005, gt=0)
+
+
+class EstimatorConfig(_Strict):
+    output_rate_hz: float = Field(1.0, gt=0)
+    state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
+    state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")
+    max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
+    relinearize_threshold: float = Field(0.1, gt=0)
+    relinearize_skip: int = Field(10, ge=1)
+    factorization: Literal["CHOLESKY", "QR"] = Field(
+        "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
+    # constant-velocity process model (used when the rig has no IMU)
+    cv_accel_sigma: float = Field(0.5, gt=0, description="white-acceleration density, m/s^2/sqrt(Hz)")
+    cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")
+
+
+class Rig(_Strict):
+    version: int = RIG_VERSION
+    name: str = "rig"
+    origin: Origin | None = None
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    initial: InitialState = Field(default_factory=InitialState)
+    sensors: list[SensorConfig] = Field(default_factory=list)
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, v: int) -> int:
+        if v != RIG_VERSION:
+            raise ValueError(f"rig version {v} not supported (this reader reads {RIG_VERSION})")
+        return v
+
+    @model_validator(mode="after")
+    def _unique_ids(self) -> "Rig":
+        seen: set[str] = set()
+        for s in self.sensors:
+            if s.id in seen:
+                raise ValueError(f"sensor id {s.id!r} appears twice")
+            seen.add(s.id)
+        return self
+
+    def sensor(self, sensor_id: str) -> SensorConfig:
+        for s in self.sensors:
+            if s.id == sensor_id:
+                return s
+        raise KeyError(sensor_id)
+
+    def with_sensors(self, ids) -> "Rig":
+        """A copy with only the given sensors (in rig order)."""
+        ids = set(ids)
+        unknown = ids - {s.id for s in self.sensors}
+        if unknown:
+            raise RigError(f"unknown sensor ids {sorted(unknown)}")
+        return self.model_copy(update={"sensors": [s for s in self.sensors if s.id in ids]})
+
+
+def _format_errors(e: ValidationError, source: str) -> str:
+    lines = []
+    for err in e.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {err['msg']}")
+    return f"invalid rig {source}:\n" + "\n".join(lines)
+
+
+def parse_rig(data: dict, source: str = "<dict>") -> Rig:
+    if not isinstance(data, dict):
+        raise RigError(f"invalid rig {source}: the top level must be a mapping")
+    try:
+        rig = Rig.model_validate(data)
+    except ValidationError as e:
+        raise RigError(_format_errors(e, source)) from None
+    # type-specific validation by the plugins (noise parameters, value sizes)
+    from .sensors.registry import default_registry
+    reg = default_registry()
+    for i, s in enumerate(rig.sensors):
+        try:
+            reg.get(s.type)
+        except KeyError:
+            raise RigError(f"invalid rig {source}:\n  sensors.{i}.type: unknown sensor type "
+                           f"{s.type!r} (known: {', '.join(reg.names())})") from None
+        try:
+            reg.get(s.type).validate_noise(s.noise)
+        except ValidationError as e:
+            raise RigError(_format_errors(e, source).replace("\n  ", f"\n  sensors.{i}.noise.")) from None
+    return rig
+
+
+def load_rig(path: str | Path) -> Rig:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise RigError(f"rig file not found: {path}") from None
+    except yaml.YAMLError as e:
+        raise RigError(f"invalid rig {path}: not YAML ({e})") from None
+    return parse_rig(data, str(path))
+
+
+def dump_rig(rig: Rig, path: str | Path) -> Path:
+    path = Path(path)
+    path.write_text(yaml.safe_dump(rig.model_dump(mode="json"), sort_keys=False))
+    return path

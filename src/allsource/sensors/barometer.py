@@ -1,0 +1,55 @@
+"""Barometer. Value: [pressure_pa]. GTSAM's BarometricFactor with the
+barometer's own bias block (metres of height), carried only on states with
+barometer readings and linked by a random walk (paper III-B)."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from pydantic import Field
+
+from .base import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+
+
+class BaroNoise(NoiseParams):
+    sigma_m: float = Field(0.5, gt=0, description="height noise, m")
+    bias_prior_m: float = Field(5.0, gt=0, description="sigma of the initial height bias, m")
+    bias_rw: float = Field(0.01, gt=0, description="bias random walk, m/sqrt(s)")
+
+
+class BarometerSensor(SensorPlugin):
+    type_name = "barometer"
+    info = SensorInfo("unary", "global", ("altitude",), 1)
+    Noise = BaroNoise
+    value_size = 1
+
+    def __init__(self, config, rig):
+        super().__init__(config, rig)
+        # BarometricFactor compares pose z with the height above sea level;
+        # our navigation frame's z is height above the origin
+        self._alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
+        self._conv = gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1))
+
+    def check(self, m):
+        if not 1e3 < m.value[0] < 2e5:
+            return f"pressure {m.value[0]:.1f} Pa out of range"
+        return None
+
+    def bias_block(self):
+        n = self.noise
+        return BiasBlock(
+            initial=0.0,
+            prior=lambda k: gtsam.PriorFactorDouble(k, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, n.bias_prior_m)),
+            between=lambda a, b, dt: gtsam.BetweenFactorDouble(
+                a, b, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, n.bias_rw * np.sqrt(max(dt, 1e-6)))))
+
+    def factors(self, m, ctx):
+        s = ctx.state(m.t_valid)
+        kb = ctx.bias_key(self.id, s)
+        h = self._conv.heightOut(m.value[0] / 1000.0) - self._alt0
+        return [gtsam.BarometricFactor(s.pose, kb, self._conv.baroOut(h), self.noise_model([self.noise.sigma_m], m))]
+
+
+def height_to_pressure_pa(h_asl: float) -> float:
+    """The standard atmosphere GTSAM's BarometricFactor inverts (for simulators)."""
+    return 1000.0 * gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1)).baroOut(h_asl)

@@ -1,0 +1,138 @@
+"""The sensor plugin interface: the heart of plug-and-play.
+
+A plugin turns one Measurement plus the keys of the state(s) at its time(s)
+into GTSAM factors. The core never names a concrete sensor: it only talks to
+this interface (and to an optional motion model a plugin may provide, as the
+IMU does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Literal, Protocol
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from ..noise.robust import apply_robust
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..measurement import Measurement
+    from ..rig import Rig, SensorConfig
+
+FactorClass = Literal["motion", "unary", "binary", "extrinsic"]
+InfoType = Literal["global", "differential"]
+
+
+@dataclass(frozen=True)
+class SensorInfo:
+    """Static properties (paper Fig. 2), used by the selection heuristic."""
+    factor_class: FactorClass
+    information: InfoType
+    observes: tuple[str, ...]  # e.g. ("position",), ("yaw",), ("speed",)
+    dof: int                   # degrees of freedom of the state it constrains
+
+
+@dataclass(frozen=True)
+class StateKeys:
+    """Keys of one navigation state. `bias` is the IMU bias (None without IMU)."""
+    index: int
+    t: float
+    pose: int
+    vel: int
+    bias: int | None
+
+
+@dataclass(frozen=True)
+class BiasBlock:
+    """A sensor-specific bias carried only on states with that sensor's readings.
+
+    `initial` is the value inserted for a new block (a float or a vector);
+    `prior` makes the first block determined; `between(k_a, k_b, dt)` returns
+    the factor that links consecutive blocks (random walk or clock model).
+    """
+    initial: Any
+    prior: Callable[[int], gtsam.NonlinearFactor]
+    between: Callable[[int, int, float], gtsam.NonlinearFactor]
+
+
+class FactorContext(Protocol):
+    """What the estimator offers a plugin while it builds factors."""
+
+    rig: "Rig"
+
+    def state(self, t: float) -> StateKeys:
+        """Keys of the state at time t, created (or inserted) if needed."""
+
+    def bias_key(self, sensor_id: str, state: StateKeys) -> int:
+        """Key of this sensor's bias block on `state`, created if needed."""
+
+    def new_key(self) -> int:
+        """A fresh key for a variable the plugin owns (e.g. a landmark)."""
+
+    def insert_value(self, key: int, value: Any) -> None:
+        """Initial value for a variable the plugin created with new_key()."""
+
+
+class NoiseParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SensorPlugin:
+    """Base class of a sensor type. Subclasses set the class attributes and
+    implement `factors` (and, for a motion source, `motion_model`)."""
+
+    type_name: ClassVar[str]
+    info: ClassVar[SensorInfo]
+    Noise: ClassVar[type[NoiseParams]] = NoiseParams
+    value_size: ClassVar[int | None] = None  # None: variable length, checked by `check`
+
+    def __init__(self, config: "SensorConfig", rig: "Rig"):
+        self.config = config
+        self.rig = rig
+        self.noise = self.validate_noise(config.noise)
+
+    @property
+    def id(self) -> str:
+        return self.config.id
+
+    @classmethod
+    def validate_noise(cls, noise: dict) -> NoiseParams:
+        return cls.Noise.model_validate(noise or {})
+
+    # --- per measurement -------------------------------------------------
+    def check(self, m: "Measurement") -> str | None:
+        """Type-specific validation; return a reason to reject, or None."""
+        return None
+
+    def times(self, m: "Measurement") -> tuple[float, ...]:
+        """Times of the states this reading touches (unary: its own time)."""
+        return (m.t_valid,)
+
+    def factors(self, m: "Measurement", ctx: FactorContext) -> list[gtsam.NonlinearFactor]:
+        raise NotImplementedError
+
+    # --- optional hooks ----------------------------------------------------
+    def motion_model(self):
+        """A process model this sensor provides (the IMU); None for others."""
+        return None
+
+    def bias_block(self) -> BiasBlock | None:
+        """This sensor's own bias block, if it has one."""
+        return None
+
+    def ingest(self, m: "Measurement") -> None:
+        """Feed a reading to the motion model (motion sources only)."""
+        raise NotImplementedError
+
+    # --- helpers for subclasses -----------------------------------------------
+    def noise_model(self, sigmas, m: "Measurement | None" = None) -> gtsam.noiseModel.Base:
+        """Gaussian noise from the reading's covariance if it has one, else from
+        `sigmas`; wrapped in the rig's robust loss when one is configured."""
+        cov = None if m is None else m.covariance_matrix()
+        if cov is not None:
+            base = gtsam.noiseModel.Gaussian.Covariance(cov)
+        else:
+            base = gtsam.noiseModel.Diagonal.Sigmas(np.atleast_1d(np.asarray(sigmas, dtype=float)))
+        return apply_robust(base, self.config.robust)
