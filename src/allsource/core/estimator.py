@@ -486,6 +486,33 @@ class _Context:
     def insert_value(self, key: int, value) -> None:
         self._est._pending_values[key] = value
 
+    def estimate(self, state: StateKeys):
+        """(pose, velocity) of a state that is already solved or initialised, else None."""
+        if not self._est._state_ready(state):
+            return None
+        pose, vel, _ = self._est._estimate(state)
+        return pose, vel
+
+    def value(self, key: int):
+        """Current value of a plugin-owned variable (its estimate once solved)."""
+        est = self._est
+        if key in est._committed:
+            return _value_of(est.isam, key)
+        return est._pending_values.get(key)
+
+
+def _value_of(isam: gtsam.ISAM2, key: int):
+    """The estimate of one variable whatever its type."""
+    v = gtsam.Values()
+    est = isam.calculateEstimate()
+    for getter in ("atPose3", "atPoint3", "atVector", "atDouble", "atConstantBias", "atOrientedPlane3"):
+        try:
+            return getattr(est, getter)(key)
+        except RuntimeError:
+            continue
+    del v
+    raise KeyError(key)
+
 
 def _insert(values: gtsam.Values, key: int, v) -> None:
     if isinstance(v, (float, int)):

@@ -74,6 +74,12 @@ class FactorContext(Protocol):
     def insert_value(self, key: int, value: Any) -> None:
         """Initial value for a variable the plugin created with new_key()."""
 
+    def estimate(self, state: StateKeys):
+        """(Pose3, velocity) of a state already solved or initialised, else None."""
+
+    def value(self, key: int) -> Any:
+        """Current value of a plugin-owned variable."""
+
 
 class NoiseParams(BaseModel):
     model_config = ConfigDict(extra="forbid")

@@ -145,3 +145,17 @@ def _odometer(truth, cfg, sim, rig, rng):
         R, _, v = truth.at(ti)
         vals.append([scale * (R_bs[:, 0] @ (R.T @ v)) + rng.normal(0, n.sigma_mps)])
     return _emit(cfg, sim, rng, t, vals)
+
+
+def _load_more_models() -> None:
+    """Models of further sensor types live in their own modules; importing them registers them."""
+    import importlib
+    for mod in ("allsource.sim.aiding_models", "allsource.sim.camera_models"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name != mod:
+                raise
+
+
+_load_more_models()
