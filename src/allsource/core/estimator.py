@@ -503,15 +503,13 @@ class _Context:
 
 def _value_of(isam: gtsam.ISAM2, key: int):
     """The estimate of one variable whatever its type."""
-    v = gtsam.Values()
-    est = isam.calculateEstimate()
-    for getter in ("atPose3", "atPoint3", "atVector", "atDouble", "atConstantBias", "atOrientedPlane3"):
+    for getter in ("calculateEstimatePose3", "calculateEstimatePoint3", "calculateEstimateVector",
+                   "calculateEstimateDouble", "calculateEstimateConstantBias"):
         try:
-            return getattr(est, getter)(key)
+            return getattr(isam, getter)(key)
         except RuntimeError:
             continue
-    del v
-    raise KeyError(key)
+    return isam.calculateEstimate().atOrientedPlane3(key)
 
 
 def _insert(values: gtsam.Values, key: int, v) -> None:

@@ -1,0 +1,52 @@
+"""Shared test fixtures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """../shared/data, or a skip with the reason when it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data folder {SHARED_DATA} is absent")
+    return SHARED_DATA
+
+
+@pytest.fixture
+def gtsam_data() -> Path:
+    if not GTSAM_DATA.is_dir():
+        pytest.skip(f"the gtsam wheel has no Data/ folder at {GTSAM_DATA}")
+    return GTSAM_DATA
+
+
+def numerical_jacobians(f, args, eps=1e-6):
+    """Central differences of f(*args) -> vector, w.r.t. each argument on its
+    manifold: Pose3 / Rot3 by retract (GTSAM's right perturbation), vectors
+    and floats additively."""
+    out = []
+    for i, a in enumerate(args):
+        if hasattr(a, "retract"):
+            dim = len(a.localCoordinates(a))
+            plus = lambda d: a.retract(d)  # noqa: E731
+        else:
+            a = np.atleast_1d(np.asarray(a, float))
+            dim = a.size
+            scalar = np.ndim(args[i]) == 0
+            plus = (lambda d: float(a[0] + d[0])) if scalar else (lambda d: a + d)  # noqa: E731
+        cols = []
+        for j in range(dim):
+            d = np.zeros(dim); d[j] = eps
+            fp = f(*[plus(d) if k == i else x for k, x in enumerate(args)])
+            fm = f(*[plus(-d) if k == i else x for k, x in enumerate(args)])
+            cols.append((np.asarray(fp) - np.asarray(fm)) / (2 * eps))
+        out.append(np.column_stack(cols))
+    return out
