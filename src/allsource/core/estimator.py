@@ -104,6 +104,7 @@ class Estimator:
         self.clock = rig.initial.t
         self._next_tick = rig.initial.t + 1.0 / self.cfg.output_rate_hz
         self._filler_cursor = rig.initial.t
+        self._last_valid = rig.initial.t
         self._create_first_state()
 
     # ------------------------------------------------------------------ sensors
@@ -318,6 +319,7 @@ class Estimator:
         self.clock = max(self.clock, m.t_arrival)
         try:
             self._accept(m)
+            self._last_valid = max(self._last_valid, m.t_valid)
         except _Reject as r:
             self._reject(m, str(r))
         except Exception as e:  # a plugin bug must not take the estimator down
@@ -371,9 +373,10 @@ class Estimator:
             log.warning("rejected %s reading at t=%.3f: %s", m.sensor_id, m.t_valid, reason)
 
     # ------------------------------------------------------------------ updates
-    def _tick(self, t_update: float) -> Solution | None:
+    def _tick(self, t_update: float, horizon: float | None = None) -> Solution | None:
         t0 = time.perf_counter()
-        horizon = t_update - self.max_latency
+        if horizon is None:
+            horizon = t_update - self.max_latency
         self._make_fillers(horizon)
         self._build_segments(horizon)
         self._commit()
@@ -422,22 +425,29 @@ class Estimator:
                         wall + 0.0)
 
     def finish(self, iterations: int = 5) -> list[Solution]:
-        """Flush everything still pending (as if no more readings will come) and
-        iterate iSAM2 to convergence; returns the last solutions."""
-        sols = []
-        horizon_end = self.clock + self.max_latency + self.cfg.state_interval_s
-        while self._next_tick <= horizon_end + 1e-9:
-            sols.append(self._tick(self._next_tick))
-            self._next_tick += 1.0 / self.cfg.output_rate_hz
-        # the final states may lack IMU data past the end: no fillers beyond the clock
-        self._build_segments(self.clock)
+        """No more readings will come: make the remaining states up to the last
+        time of validity seen, commit everything and iterate iSAM2."""
+        end = self._last_valid
+        sol = self._tick(max(self._next_tick, self.clock), horizon=end)
         self._commit(extra_iterations=iterations)
-        return [s for s in sols if s is not None]
+        return [sol] if sol is not None else []
 
     # ------------------------------------------------------------------ results
-    def trajectory(self):
-        """Smoothed estimate of every solved state: (t, Pose3, velocity), by time."""
-        est = self.isam.calculateEstimate()
+    def batch_estimate(self, max_iterations: int = 100) -> gtsam.Values:
+        """Converged batch (Levenberg-Marquardt) solution of the graph iSAM2 holds,
+        started from iSAM2's estimate: the full-SLAM optimum, independent of the
+        order and timing of the incremental updates."""
+        graph = self.isam.getFactorsUnsafe()
+        p = gtsam.LevenbergMarquardtParams()
+        p.setRelativeErrorTol(1e-14)
+        p.setAbsoluteErrorTol(1e-14)
+        p.setMaxIterations(max_iterations)
+        return gtsam.LevenbergMarquardtOptimizer(graph, self.isam.calculateEstimate(), p).optimize()
+
+    def trajectory(self, batch: bool = False):
+        """Smoothed estimate of every solved state: (t, Pose3, velocity), by time.
+        batch=True returns the converged batch solution instead of iSAM2's."""
+        est = self.batch_estimate() if batch else self.isam.calculateEstimate()
         out = []
         for s in self.timeline:
             if est.exists(s.pose):

@@ -1,0 +1,173 @@
+"""Command-line interface. Thin: every command is a call into the library."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(help="allsource: plug-and-play factor-graph navigation on GTSAM", no_args_is_help=True)
+console = Console()
+
+
+def _fail(msg: str) -> None:
+    console.print(f"[red]error:[/red] {msg}")
+    raise typer.Exit(2)
+
+
+def _sensor_list(s: Optional[str]):
+    return None if not s else [x.strip() for x in s.split(",") if x.strip()]
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every rejection reason")):
+    logging.basicConfig(level=logging.INFO if verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name or a YAML file"),
+             out: Path = typer.Option(Path("out/sim"), help="output folder"),
+             sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids to keep"),
+             seed: Optional[int] = typer.Option(None, help="override the scenario's seed")):
+    """Simulate a scenario: writes measurements.parquet, rig.yaml and truth.tum."""
+    from .rig import RigError
+    from .sim.scenario import load_scenario, simulate as sim
+    try:
+        sc = load_scenario(scenario)
+        if seed is not None:
+            sc = sc.model_copy(update={"seed": seed})
+        res = sim(sc, _sensor_list(sensors))
+    except (RigError, ValueError) as e:
+        _fail(str(e))
+    paths = res.write(out)
+    console.print(f"simulated {sc.name}: {res.truth.duration:.0f} s, {res.truth.distance() / 1000:.2f} km, "
+                  f"{len(res.measurements)} readings")
+    for k, p in paths.items():
+        console.print(f"  {k}: {p}")
+
+
+@app.command()
+def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argument(..., help="measurement log"),
+        out: Path = typer.Option(Path("out/run"), help="output folder")):
+    """Run the estimator on a log: writes estimate.tum (smoothed) and solutions.txt (per update)."""
+    from .evaluation.trajectory_io import write_solutions, write_tum
+    from .measurement import LogFormatError, read_log, sort_by_arrival
+    from .rig import RigError, load_rig
+    from .runner import run as run_estimator
+    try:
+        r = load_rig(rig)
+        ms = sort_by_arrival(read_log(log))
+    except (RigError, LogFormatError, FileNotFoundError) as e:
+        _fail(str(e))
+    res = run_estimator(r, ms, progress=True)
+    out.mkdir(parents=True, exist_ok=True)
+    ts, ps, Rs = res.smoothed()
+    write_tum(out / "estimate.tum", ts, ps, Rs)
+    write_solutions(out / "solutions.txt", res.solutions)
+    rt = (ms[-1].t_arrival - ms[0].t_arrival) / res.wall_s if ms else 0.0
+    console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s "
+                  f"(real-time factor {rt:.1f}); wrote {out}/estimate.tum, {out}/solutions.txt")
+    if res.rejections:
+        console.print(f"rejected: {json.dumps(res.rejections)}")
+
+
+@app.command("eval")
+def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per update) or a TUM file"),
+             truth: Path = typer.Argument(..., help="ground truth, TUM"),
+             out: Optional[Path] = typer.Option(None, help="folder for the error plot")):
+    """Errors of an estimate against ground truth (same frame, associated by time)."""
+    from .evaluation.metrics import Reference, error_stats, position_errors
+    from .evaluation.plots import plot_error_bounds
+    from .evaluation.report import stats_table
+    from .evaluation.trajectory_io import read_solutions, read_tum
+    ref = Reference(*read_tum(truth))
+    try:
+        t, p, R, C = read_solutions(estimate)
+    except ValueError:
+        t, p, R = read_tum(estimate)
+        C = None
+    st = error_stats(t, p, ref, R, C)
+    console.print(stats_table({estimate.name: st}))
+    if out is not None and C is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        plot_error_bounds(out / "position_error.png", t, position_errors(t, p, ref), C, estimate.name)
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
+         sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)")):
+    """Simulate, run and evaluate the built-in demo scenario; prints a table, writes plots."""
+    from .evaluation.metrics import Reference
+    from .evaluation.report import evaluate_run, stats_table, write_plots
+    from .evaluation.trajectory_io import write_solutions, write_tum
+    from .runner import run as run_estimator
+    from .sim.scenario import load_scenario, simulate as sim
+    sc = load_scenario("demo")
+    res = sim(sc, _sensor_list(sensors))
+    res.write(out)
+    ids = [s.id for s in res.rig.sensors]
+    console.print(f"demo: {res.truth.duration:.0f} s, {res.truth.distance() / 1000:.2f} km, sensors {', '.join(ids)}, "
+                  f"{len(res.measurements)} readings")
+    run_res = run_estimator(res.rig, res.measurements, progress=True)
+    ref = Reference.from_truth(res.truth)
+    stats = evaluate_run(run_res, ref)
+    console.print(stats_table(stats, f"demo ({', '.join(ids)})"))
+    rt = res.truth.duration / run_res.wall_s
+    console.print(f"run time {run_res.wall_s:.1f} s, real-time factor {rt:.1f}, "
+                  f"update p50 {1e3 * float(_pct(run_res.update_walls, 50)):.1f} ms")
+    ts, ps, Rs = run_res.smoothed()
+    write_tum(out / "estimate.tum", ts, ps, Rs)
+    write_solutions(out / "solutions.txt", run_res.solutions)
+    for p in write_plots(out, run_res, ref, "demo"):
+        console.print(f"  plot: {p}")
+    (out / "metrics.json").write_text(json.dumps({k: v.as_dict() for k, v in stats.items()}, indent=2))
+
+
+def _pct(a, q):
+    import numpy as np
+    return np.percentile(a, q) if len(a) else float("nan")
+
+
+@app.command()
+def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
+          scenario: str = typer.Option("demo", help="scenario to run"),
+          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
+          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)")):
+    """Measure the estimator: update latency p50/p99, run time, real-time factor, peak memory,
+    overhead over plain GTSAM, delayed/in-order ratio. Writes JSON."""
+    from .bench import run_bench
+    report = run_bench(scenario, _sensor_list(sensors))
+    if real:
+        try:
+            from .bench_real import run_real_bench
+        except ImportError as e:
+            _fail(f"real-data benchmark not available: {e}")
+        report["real"] = run_real_bench()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    console.print_json(json.dumps(report))
+    console.print(f"wrote {out}")
+
+
+def _mount_optional() -> None:
+    """Sub-commands that live with their modules."""
+    import importlib
+    for name, mod in [("dataset", "allsource.datasets.cli"), ("experiment", "allsource.experiments.cli")]:
+        try:
+            sub = importlib.import_module(mod).app
+        except ModuleNotFoundError as e:
+            if e.name is not None and mod.startswith(e.name):
+                continue  # that part of the library is not there
+            logging.getLogger(__name__).warning("'allsource %s' unavailable: %s", name, e)
+            continue
+        app.add_typer(sub, name=name)
+
+
+_mount_optional()
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,67 @@
+"""Run an estimator over a measurement stream and collect what it produced."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core.estimator import Estimator, Solution
+from .measurement import Measurement
+from .rig import Rig
+
+
+@dataclass
+class RunResult:
+    solutions: list[Solution]
+    trajectory: list            # (t, Pose3, velocity) for every state, smoothed
+    rejections: dict
+    wall_s: float
+    n_measurements: int
+    estimator: Estimator = field(repr=False)
+
+    @property
+    def update_walls(self) -> np.ndarray:
+        return np.array([s.wall_s for s in self.solutions])
+
+    def online(self):
+        """Arrays (t, p, R, cov) of the per-update solutions."""
+        s = self.solutions
+        return (np.array([x.t for x in s]), np.array([x.pose.translation() for x in s]),
+                np.array([x.pose.rotation().matrix() for x in s]), np.array([x.position_cov for x in s]))
+
+    def smoothed(self):
+        tr = self.trajectory
+        return (np.array([x[0] for x in tr]), np.array([x[1].translation() for x in tr]),
+                np.array([x[1].rotation().matrix() for x in tr]))
+
+
+def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
+        record: bool = False, schedule=None) -> RunResult:
+    """Process the stream in arrival order. `schedule` is an optional list of
+    (t_arrival, callable(estimator)) events, e.g. unplugging a sensor."""
+    est = Estimator(rig, record=record)
+    events = sorted(schedule or [], key=lambda e: e[0])
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from rich.progress import Progress
+        bar = Progress(transient=True)
+        bar.start()
+        task = bar.add_task("estimating", total=len(measurements))
+    try:
+        for i, m in enumerate(measurements):
+            while events and events[0][0] <= m.t_arrival:
+                events.pop(0)[1](est)
+            est.process(m)
+            if bar is not None and i % 2000 == 0:
+                bar.update(task, completed=i)
+        est.finish()
+    finally:
+        if bar is not None:
+            bar.stop()
+    wall = time.perf_counter() - t0
+    return RunResult([s for s in est.solutions if s is not None], est.trajectory(),
+                     {f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}, wall,
+                     len(measurements), est)
