@@ -1,0 +1,51 @@
+"""Converters from real data sets into the measurement log, the rig and a
+ground-truth trajectory. Each module has a `load_<name>(...)` taking paths
+(defaulting to the gtsam wheel's Data/ and ../shared/data); `convert(name,
+out_dir)` writes measurements.parquet, rig.yaml and truth.tum."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import Dataset, GroundTruth, write_dataset
+from .paths import DatasetNotFound, gtsam_data_dir, shared_data_dir
+
+
+def _loaders():
+    from .comma2k19 import load_comma2k19
+    from .euroc import load_euroc
+    from .kitti import load_kitti
+    from .plaza import load_plaza
+    return {
+        "kitti00": (load_kitti, {}, "KITTI 00: IMU 100 Hz + GPS (every 10th fix), gtsam example protocol"),
+        "euroc_v101": (load_euroc, {}, "EuRoC V1_01_easy 30 s: IMU 200 Hz + monocular feature tracks 20 Hz"),
+        "plaza1": (load_plaza, {"which": 1}, "Plaza 1: wheel odometry 5 Hz + ranges to 4 beacons"),
+        "plaza2": (load_plaza, {"which": 2}, "Plaza 2: wheel odometry 10 Hz + ranges to 4 beacons"),
+        "comma2k19": (load_comma2k19, {}, "comma2k19 example: IMU, magnetometer, CAN speed, u-blox fixes"),
+    }
+
+
+def names() -> list[str]:
+    return list(_loaders())
+
+
+def describe() -> dict[str, str]:
+    return {k: v[2] for k, v in _loaders().items()}
+
+
+def load(name: str, **kwargs) -> Dataset:
+    try:
+        fn, defaults, _ = _loaders()[name]
+    except KeyError:
+        raise KeyError(f"unknown data set {name!r} (known: {', '.join(names())})") from None
+    return fn(**{**defaults, **kwargs})
+
+
+def convert(name: str, out_dir: str | Path, **kwargs) -> dict[str, Path]:
+    """Convert a data set into out_dir: measurements.parquet, rig.yaml, truth.tum."""
+    ds = load(name, **kwargs)
+    return write_dataset(ds, out_dir)
+
+
+__all__ = ["Dataset", "GroundTruth", "DatasetNotFound", "convert", "load", "names", "describe",
+           "write_dataset", "gtsam_data_dir", "shared_data_dir"]

@@ -1,0 +1,63 @@
+"""What every converter returns, and writing it to disk."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..measurement import Measurement, sort_by_arrival, write_log
+from ..rig import Rig, dump_rig
+
+
+@dataclass
+class GroundTruth:
+    """Reference trajectory: times (N,), positions (N,3), rotations (N,3,3).
+
+    `frame` says what it is the pose of and in which frame; `same_frame` is
+    True when it is expressed in the rig's navigation frame (no alignment is
+    needed to compare), False when an SE(3) alignment must be estimated."""
+    t: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    frame: str = ""
+    same_frame: bool = False
+
+    def __iter__(self):
+        return iter((self.t, self.p, self.R))
+
+
+@dataclass
+class Dataset:
+    """A converted data set. Unpacks as (rig, measurements, truth)."""
+    name: str
+    rig: Rig
+    measurements: list[Measurement]
+    truth: GroundTruth
+    notes: list[str] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    def __iter__(self):
+        return iter((self.rig, self.measurements, self.truth))
+
+    @property
+    def duration_s(self) -> float:
+        ts = [m.t_valid for m in self.measurements]
+        return float(max(ts) - min(ts)) if ts else 0.0
+
+    def sensor_ids(self) -> list[str]:
+        return [s.id for s in self.rig.sensors if s.enabled]
+
+
+def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
+    """measurements.parquet, rig.yaml, truth.tum in out_dir."""
+    from ..evaluation.trajectory_io import write_tum
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "measurements": write_log(out / "measurements.parquet", sort_by_arrival(ds.measurements)),
+        "rig": dump_rig(ds.rig, out / "rig.yaml"),
+        "truth": write_tum(out / "truth.tum", *ds.truth),
+    }
+    return paths
