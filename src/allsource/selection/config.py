@@ -1,0 +1,46 @@
+"""Settings of the selection (window, tree width, requirement, scaling)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .budget import Budget
+
+
+class IndexScaling(BaseModel):
+    """Units of the observability index.
+
+    sigma_min of an information matrix over rotations (rad), positions (m) and
+    velocities (m/s) depends on the units. We express every error in metres:
+    a rotation error of 1 rad counts as `rot_m_per_rad` metres (1 rad of
+    heading at 10 m/s displaces the vehicle 100 m in 10 s, half the default
+    window), a velocity error of 1 m/s as `vel_s` metres (the displacement it
+    causes in that time). `none` leaves SI units as they are.
+    """
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["metres", "none"] = "metres"
+    rot_m_per_rad: float = Field(100.0, gt=0)
+    vel_s: float = Field(10.0, gt=0)
+
+    def describe(self) -> str:
+        if self.mode == "none":
+            return "SI units (rad, m, m/s), unscaled"
+        return (f"errors in metres: rotation x {self.rot_m_per_rad:g} m/rad, "
+                f"velocity x {self.vel_s:g} s")
+
+
+class SelectionConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    window_s: float = Field(20.0, gt=0, description="length of the replayed window")
+    max_nodes: int = Field(3, ge=1, description="K: nodes kept per tree level")
+    branching: int = Field(3, ge=1, description="children per node (ternary: 3)")
+    drift_requirement_mps: float | None = Field(
+        10.0 / 600.0, gt=0, description="predicted drift rate must be below this (None: no requirement)")
+    budget: Budget = Field(default_factory=Budget)
+    grid_dt: float = Field(1.0, gt=0, description="spacing of the common state grid for the index")
+    grid_variables: Literal["pose_velocity", "pose"] = "pose_velocity"
+    scaling: IndexScaling = Field(default_factory=IndexScaling)
+    workers: int = Field(2, ge=1)
+    executor: Literal["process", "serial", "ray"] = "process"

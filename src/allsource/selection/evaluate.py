@@ -1,0 +1,121 @@
+"""Judge one candidate subset on a buffered window (paper IV-B.2, IV-B.3).
+
+A fresh Estimator with only the candidate's sensors replays the window. Two
+figures come out:
+- predicted drift rate: slope of a line fitted to the 3-sigma bound of the
+  3D position (3 sqrt(trace P) of each periodic solution) over the window;
+- observability index: the smallest singular value of the information
+  matrix on variables every candidate shares. Subsets create states at
+  different times (one per reading), so before replaying we create a state
+  at each time of a common grid (window start + k * grid_dt) in every
+  candidate's estimator; the index is computed on the joint marginal
+  information (iSAM2 jointMarginalInformation: the Schur complement, i.e.
+  everything else marginalised) of those grid states' pose and velocity,
+  scaled to metres (config.IndexScaling). Identical variables, identical
+  units: the figures compare.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.estimator import Estimator
+from .config import SelectionConfig
+from .drift import fit_drift, three_sigma_bound
+
+
+@dataclass
+class NodeEval:
+    sensors: tuple[str, ...]
+    drift_mps: float = math.nan
+    bound0_m: float = math.nan        # fitted 3-sigma bound at the window start
+    index: float = math.nan           # sigma_min of the scaled marginal information
+    n_grid: int = 0
+    n_states: int = 0
+    n_rejected: int = 0
+    wall_s: float = 0.0
+    error: str | None = None
+    bound_t: list = field(default_factory=list)
+    bound_m: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and math.isfinite(self.index) and math.isfinite(self.drift_mps)
+
+
+def window_of(measurements, sensors, t0: float, window_s: float) -> list:
+    """The readings of `sensors` valid inside [t0, t0 + window_s], in arrival order."""
+    keep = set(sensors)
+    t1 = t0 + window_s + 1e-9
+    return [m for m in measurements if m.sensor_id in keep and t0 - 1e-9 <= m.t_valid <= t1]
+
+
+def grid_times(t0: float, window_s: float, dt: float) -> np.ndarray:
+    n = int(math.floor(window_s / dt + 1e-9))
+    return t0 + dt * np.arange(n + 1)
+
+
+def _scale_vector(cfg: SelectionConfig, n_grid: int) -> np.ndarray:
+    sc = cfg.scaling
+    rot, vel = (1.0, 1.0) if sc.mode == "none" else (sc.rot_m_per_rad, sc.vel_s)
+    per = [rot] * 3 + [1.0] * 3
+    if cfg.grid_variables == "pose_velocity":
+        per += [vel] * 3
+    return np.tile(per, n_grid)
+
+
+def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
+    """sigma_min of the scaled joint marginal information of the grid states."""
+    states = [est.timeline.find(float(g)) for g in grid]
+    states = [s for s in states if s is not None and s.pose in est._committed]
+    if not states:
+        raise RuntimeError("no grid state was solved")
+    keys = []
+    for s in states:
+        keys.append(s.pose)
+        if cfg.grid_variables == "pose_velocity":
+            keys.append(s.vel)
+    info = est.isam.jointMarginalInformation(keys).fullMatrix()
+    d = _scale_vector(cfg, len(states))
+    info = info / np.outer(d, d)   # information in metres: S^-1 I S^-1
+    sv = np.linalg.svd(0.5 * (info + info.T), compute_uv=False)
+    return float(sv[-1]), len(states)
+
+
+def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = None,
+                    t0: float | None = None, registry=None) -> NodeEval:
+    """Replay the window with only `sensors` and return drift rate and index.
+    The rig's `initial` is the prior at the window start (t0 defaults to it)."""
+    cfg = cfg or SelectionConfig()
+    sensors = tuple(sensors)
+    out = NodeEval(sensors)
+    w0 = time.perf_counter()
+    try:
+        t0 = rig.initial.t if t0 is None else t0
+        sub = rig.with_sensors(sensors)
+        sub = sub.model_copy(update={"sensors": [s.model_copy(update={"enabled": True})
+                                                 for s in sub.sensors]})
+        est = Estimator(sub, registry=registry)
+        grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
+        for g in grid[1:]:
+            est.state_at(float(g))
+        for m in window_of(measurements, sensors, t0, cfg.window_s):
+            est.process(m)
+        est.finish()
+        sols = [s for s in est.solutions if s is not None]
+        t = np.array([s.t for s in sols])
+        b = three_sigma_bound([s.position_cov for s in sols])
+        fit = fit_drift(t, b)
+        out.drift_mps, out.bound0_m = fit.slope_mps, fit.intercept_m
+        out.bound_t, out.bound_m = t.tolist(), b.tolist()
+        out.index, out.n_grid = observability_index(est, grid, cfg)
+        out.n_states = len(est.timeline)
+        out.n_rejected = sum(est.rejections.values())
+    except Exception as e:  # one failing candidate must not sink the selection
+        out.error = f"{type(e).__name__}: {e}"
+    out.wall_s = time.perf_counter() - w0
+    return out

@@ -1,0 +1,66 @@
+"""Evaluate many candidates at once: serially, on a local process pool
+(default; the window is handed to the workers once, by fork), or on Ray
+(optional extra `allsource[ray]`, only when asked for and installed)."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+from .config import SelectionConfig
+from .evaluate import NodeEval, evaluate_subset
+
+_JOB: dict = {}
+
+
+def _init(rig, measurements, cfg, t0):
+    _JOB.update(rig=rig, measurements=measurements, cfg=cfg, t0=t0)
+
+
+def _one(sensors) -> NodeEval:
+    return evaluate_subset(_JOB["rig"], _JOB["measurements"], sensors, _JOB["cfg"], _JOB["t0"])
+
+
+def evaluate_many(rig, measurements, subsets, cfg: SelectionConfig | None = None,
+                  t0: float | None = None, executor: str | None = None,
+                  workers: int | None = None) -> list[NodeEval]:
+    """NodeEvals in the order of `subsets`."""
+    cfg = cfg or SelectionConfig()
+    executor = executor or cfg.executor
+    workers = workers or cfg.workers
+    subsets = [tuple(s) for s in subsets]
+    t0 = rig.initial.t if t0 is None else t0
+    if t0 is not None:
+        t1 = t0 + cfg.window_s + 1e-9
+        measurements = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t1]
+    if executor == "serial" or workers <= 1 or len(subsets) <= 1:
+        return [evaluate_subset(rig, measurements, s, cfg, t0) for s in subsets]
+    if executor == "process":
+        # fork hands the window to each worker without pickling it per task
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        with ProcessPoolExecutor(min(workers, len(subsets)), mp_context=ctx, initializer=_init,
+                                 initargs=(rig, measurements, cfg, t0)) as ex:
+            return list(ex.map(_one, subsets))
+    if executor == "ray":
+        return _ray_many(rig, measurements, subsets, cfg, t0)
+    raise ValueError(f"unknown executor {executor!r} (serial, process, ray)")
+
+
+def _ray_many(rig, measurements, subsets, cfg, t0) -> list[NodeEval]:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("executor 'ray' asked for but ray is not installed "
+                           "(pip install 'allsource[ray]')") from None
+    if not ray.is_initialized():
+        ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True,
+                 log_to_driver=False)
+    job = ray.put((rig, measurements, cfg, t0))
+
+    @ray.remote
+    def run(job, sensors):
+        r, ms, c, t = job
+        return evaluate_subset(r, ms, sensors, c, t)
+
+    return ray.get([run.remote(job, s) for s in subsets])

@@ -1,0 +1,131 @@
+"""Heuristic sensor ranking (paper IV-A.1).
+
+Order, high to low:
+  tier 0  the motion source (IMU): it provides the process model;
+  tier 1  absolute position sensors (global, observing position, >= 3 dof)
+          whose signal is there (readings in at least `signal_min` of the
+          expected slots of the window), e.g. GNSS fixes;
+  tier 2  the rest, by score = dof x quality x signal, where dof and the
+          kind of information come from the plugin's SensorInfo, signal is the
+          fraction of expected readings present in the window (opportunistic
+          sensors score low) and quality is a dynamic figure in (0, 1] (e.g.
+          camera track length) from an optional hook.
+Ties go to the higher rate, then the id. A sensor's `params: {rank: N}` in the
+rig pins it at position N (1 = first) whatever the heuristic says.
+
+Quality hooks: a plugin class may define
+    @classmethod
+    def selection_quality(cls, config, measurements, window_s) -> float | None
+or one can be registered here with @quality_hook("type"). None or no hook
+means quality 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..sensors.registry import SensorRegistry, default_registry
+
+QualityFn = Callable[[object, list, float], "float | None"]
+_QUALITY: dict[str, QualityFn] = {}
+
+
+def quality_hook(type_name: str):
+    """Register a dynamic-quality function for a sensor type."""
+    def deco(fn: QualityFn) -> QualityFn:
+        _QUALITY[type_name] = fn
+        return fn
+    return deco
+
+
+@dataclass(frozen=True)
+class RankedSensor:
+    id: str
+    type: str
+    tier: int
+    score: float
+    dof: int
+    signal: float
+    quality: float
+    pinned: int | None = None
+
+    def describe(self) -> str:
+        why = {0: "motion source", 1: "absolute, signal present", 2: "by dof x quality x signal"}[self.tier]
+        pin = f", pinned at {self.pinned}" if self.pinned else ""
+        return (f"{self.id} ({self.type}): tier {self.tier} [{why}], dof {self.dof}, "
+                f"quality {self.quality:.2f}, signal {self.signal:.2f}, score {self.score:.2f}{pin}")
+
+
+def _signal(cfg, ms: list, window_s: float) -> float:
+    """Fraction of the expected reading times that have a reading (capped at 1)."""
+    if window_s <= 0:
+        return 1.0
+    times = {round(m.t_valid, 6) for m in ms}
+    expected = max(1.0, cfg.rate_hz * window_s)
+    return float(min(1.0, len(times) / expected))
+
+
+def _quality(cls, cfg, ms: list, window_s: float) -> float:
+    fn = getattr(cls, "selection_quality", None)
+    q = None
+    if fn is not None:
+        q = fn(cfg, ms, window_s)
+    elif cfg.type in _QUALITY:
+        q = _QUALITY[cfg.type](cfg, ms, window_s)
+    if q is None or not np.isfinite(q):
+        return 1.0
+    return float(np.clip(q, 1e-3, 1.0))
+
+
+def score_sensors(rig, measurements=None, window_s: float | None = None,
+                  available=None, registry: SensorRegistry | None = None,
+                  signal_min: float = 0.8) -> list[RankedSensor]:
+    """Rank the rig's sensors (or the `available` ones); `measurements` is the
+    buffered window the signal and quality figures are taken from (None: the
+    static properties only)."""
+    reg = registry or default_registry()
+    ids = [s.id for s in rig.sensors] if available is None else list(available)
+    by_sensor: dict[str, list] = {i: [] for i in ids}
+    if measurements is not None:
+        for m in measurements:
+            if m.sensor_id in by_sensor:
+                by_sensor[m.sensor_id].append(m)
+        if window_s is None:
+            ts = [m.t_valid for m in measurements]
+            window_s = (max(ts) - min(ts)) if ts else 0.0
+    out = []
+    for i in ids:
+        cfg = rig.sensor(i)
+        cls = reg.get(cfg.type)
+        info = cls.info
+        if measurements is None:
+            sig, q = 1.0, 1.0
+        else:
+            sig = _signal(cfg, by_sensor[i], window_s)
+            q = _quality(cls, cfg, by_sensor[i], window_s)
+        if info.factor_class == "motion":
+            tier = 0
+        elif (info.information == "global" and "position" in info.observes and info.dof >= 3
+              and sig >= signal_min):
+            tier = 1
+        else:
+            tier = 2
+        pinned = cfg.params.get("rank") if isinstance(cfg.params, dict) else None
+        if pinned is not None and (not isinstance(pinned, int) or isinstance(pinned, bool) or pinned < 1):
+            raise ValueError(f"sensor {i!r}: params.rank must be a positive integer, got {pinned!r}")
+        out.append(RankedSensor(i, cfg.type, tier, info.dof * q * sig, info.dof, sig, q, pinned))
+    free = sorted((r for r in out if r.pinned is None),
+                  key=lambda r: (r.tier, -r.score, -rig.sensor(r.id).rate_hz, r.id))
+    pinned = sorted((r for r in out if r.pinned is not None), key=lambda r: (r.pinned, r.id))
+    order = list(free)
+    for r in pinned:
+        order.insert(min(r.pinned - 1, len(order)), r)
+    return order
+
+
+def rank_sensors(rig, measurements=None, window_s=None, available=None, registry=None) -> list[str]:
+    """Sensor ids, highest ranked first."""
+    return [r.id for r in score_sensors(rig, measurements, window_s, available, registry)]

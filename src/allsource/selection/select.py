@@ -1,0 +1,113 @@
+"""The selection itself (paper Fig. 3): rank, expand the tree, keep the nodes
+within budget, judge them on the window, pick the argmax observability index
+among those whose predicted drift rate meets the requirement (or among all
+within budget when none does)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from .budget import Budget, subset_cost, within_budget
+from .config import SelectionConfig
+from .evaluate import NodeEval
+from .parallel import evaluate_many
+from .ranking import RankedSensor, score_sensors
+from .tree import Node, expand_tree, tree_nodes
+
+
+@dataclass
+class Selection:
+    config: SelectionConfig
+    ranking: list[RankedSensor]
+    levels: list[list[Node]]
+    evals: dict[frozenset, NodeEval]
+    within: list[tuple[str, ...]]
+    meeting: list[tuple[str, ...]]
+    chosen: tuple[str, ...]
+    reason: str
+    t0: float
+    timing: dict = field(default_factory=dict)
+
+    @property
+    def index_note(self) -> str:
+        c = self.config
+        what = "pose+velocity" if c.grid_variables == "pose_velocity" else "pose"
+        return (f"index = sigma_min of the joint marginal information of the {what} of states on a "
+                f"common grid (every {c.grid_dt:g} s over [{self.t0:g}, {self.t0 + c.window_s:g}] s), "
+                f"{c.scaling.describe()}")
+
+    def eval_of(self, node_or_sensors) -> NodeEval | None:
+        s = node_or_sensors.sensors if isinstance(node_or_sensors, Node) else node_or_sensors
+        return self.evals.get(frozenset(s))
+
+    def max_index_nodes(self) -> dict[int, tuple[str, ...]]:
+        """Per level, the node with the largest index (of those evaluated)."""
+        out = {}
+        for lv in self.levels:
+            ev = [(self.evals[n.key].index, n.sensors) for n in lv
+                  if n.key in self.evals and self.evals[n.key].ok]
+            if ev:
+                out[lv[0].level] = max(ev)[1]
+        return out
+
+    def summary(self) -> str:
+        req = self.config.drift_requirement_mps
+        lines = ["ranking: " + " > ".join(r.id for r in self.ranking),
+                 f"budget: {self.config.budget.describe()}; requirement: "
+                 + (f"drift < {req:.4f} m/s" if req else "none"),
+                 self.index_note,
+                 f"chosen: {{{', '.join(self.chosen)}}} ({self.reason})"]
+        return "\n".join(lines)
+
+
+def choose(evals: list[NodeEval], requirement: float | None) -> tuple[tuple[str, ...], str, list]:
+    ok = [e for e in evals if e.ok]
+    if not ok:
+        return (), "no candidate could be evaluated", []
+    meeting = [e for e in ok if requirement is None or e.drift_mps < requirement]
+    pool, why = (meeting, "max index among nodes meeting the drift requirement") if meeting else \
+        (ok, "no node meets the drift requirement: max index within budget")
+    best = max(pool, key=lambda e: (e.index, -len(e.sensors)))
+    return best.sensors, why, [e.sensors for e in meeting]
+
+
+def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, available=None,
+                   t0: float | None = None, evaluate_all: bool = False,
+                   budget: Budget | None = None) -> Selection:
+    """Run the whole selection on the buffered window starting at t0 (the rig's
+    initial time by default; the rig's `initial` must be the prior there).
+    `available`: sensor ids to choose from (default: the whole rig).
+    `evaluate_all`: also judge the tree nodes outside the budget (for reports)."""
+    cfg = cfg or SelectionConfig()
+    if budget is not None:
+        cfg = cfg.model_copy(update={"budget": budget})
+    t0 = rig.initial.t if t0 is None else t0
+    timing = {}
+    w = time.perf_counter()
+    win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
+    ranking = score_sensors(rig, win, cfg.window_s, available)
+    levels = expand_tree([r.id for r in ranking], cfg.max_nodes, cfg.branching)
+    timing["rank_tree_s"] = time.perf_counter() - w
+    nodes = tree_nodes(levels)
+    within = [n.sensors for n in nodes if within_budget(rig, n.sensors, cfg.budget)]
+    todo = [n.sensors for n in nodes] if evaluate_all else within
+    w = time.perf_counter()
+    evals = evaluate_many(rig, win, todo, cfg, t0)
+    timing["evaluate_s"] = time.perf_counter() - w
+    timing["n_evaluated"] = len(todo)
+    by = {frozenset(e.sensors): e for e in evals}
+    chosen, why, meeting = choose([by[frozenset(s)] for s in within], cfg.drift_requirement_mps)
+    if not within:
+        why = f"no tree node fits the budget ({cfg.budget.describe()})"
+    timing["total_s"] = timing["rank_tree_s"] + timing["evaluate_s"]
+    return Selection(cfg, ranking, levels, by, within, meeting, chosen, why, t0, timing)
+
+
+def describe_cost(rig, sensors) -> str:
+    c = subset_cost(rig, sensors)
+    return f"{c.n} sensors, {c.power_w:g} W, compute {c.compute:g}"
+
+
+__all__ = ["Selection", "choose", "describe_cost", "select_sensors"]
