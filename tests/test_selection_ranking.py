@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from allsource.measurement import Measurement
-from allsource.rig import Rig, SensorConfig
+from allsource.rig import Rig, RigError, SensorConfig
+from allsource.selection.config import SelectionConfig
 from allsource.selection.ranking import rank_sensors, score_sensors
 from allsource.sensors.base import SensorInfo, SensorPlugin
 from allsource.sensors.imu import ImuSensor
@@ -102,9 +103,14 @@ def test_gnss_high_only_with_signal():
 
 def test_rig_pin_overrides_heuristic():
     rig = _paper_rig()
-    rig.sensors[-1].params["rank"] = 2          # the magnetometer pinned right after the IMU
-    got = rank_sensors(rig, _paper_window(), 20.0, registry=_registry())
+    rig.selection["pins"] = {"mag": 2}   # the rig's selection block: magnetometer right after the IMU
+    cfg = SelectionConfig.from_rig(rig)
+    got = rank_sensors(rig, _paper_window(), 20.0, registry=_registry(), pins=cfg.pins)
     assert got[:3] == ["imu", "mag", "cam_front"]
-    rig.sensors[-1].params["rank"] = "high"
-    with pytest.raises(ValueError, match="params.rank must be a positive integer"):
-        rank_sensors(rig, _paper_window(), 20.0, registry=_registry())
+    with pytest.raises(ValueError, match="pinned rank must be a positive integer"):
+        rank_sensors(rig, _paper_window(), 20.0, registry=_registry(), pins={"mag": 0})
+    with pytest.raises(ValueError, match="unknown sensors"):
+        rank_sensors(rig, _paper_window(), 20.0, registry=_registry(), pins={"sonar": 1})
+    rig.selection["max_nodes"] = "three"
+    with pytest.raises(RigError, match="selection.max_nodes"):
+        SelectionConfig.from_rig(rig)

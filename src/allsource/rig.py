@@ -106,6 +106,9 @@ class Rig(_Strict):
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     initial: InitialState = Field(default_factory=InitialState)
     sensors: list[SensorConfig] = Field(default_factory=list)
+    selection: dict = Field(default_factory=dict, description=(
+        "optional sensor-selection settings (window_s, max_nodes, drift_requirement_mps, budget, "
+        "pins: {sensor id: rank position}, ...), validated by allsource.selection.config"))
 
     @field_validator("version")
     @classmethod

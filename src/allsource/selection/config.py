@@ -32,6 +32,8 @@ class IndexScaling(BaseModel):
 
 
 class SelectionConfig(BaseModel):
+    """Everything the selection needs besides the rig and the window. A rig
+    file can carry it as an optional top-level `selection:` block."""
     model_config = ConfigDict(extra="forbid")
     window_s: float = Field(20.0, gt=0, description="length of the replayed window")
     max_nodes: int = Field(3, ge=1, description="K: nodes kept per tree level")
@@ -44,3 +46,17 @@ class SelectionConfig(BaseModel):
     scaling: IndexScaling = Field(default_factory=IndexScaling)
     workers: int = Field(2, ge=1)
     executor: Literal["process", "serial", "ray"] = "process"
+    pins: dict[str, int] = Field(default_factory=dict,
+                                 description="sensor id -> fixed rank position (1 = first), over the heuristic")
+
+    @classmethod
+    def from_rig(cls, rig, **overrides) -> "SelectionConfig":
+        """The rig's optional `selection:` block, with keyword overrides on top."""
+        from pydantic import ValidationError
+        from ..rig import RigError
+        data = {**(getattr(rig, "selection", None) or {}), **overrides}
+        try:
+            return cls.model_validate(data)
+        except ValidationError as e:
+            lines = [f"  selection.{'.'.join(map(str, er['loc']))}: {er['msg']}" for er in e.errors()]
+            raise RigError(f"invalid rig {rig.name}:\n" + "\n".join(lines)) from None

@@ -10,8 +10,9 @@ Order, high to low:
           fraction of expected readings present in the window (opportunistic
           sensors score low) and quality is a dynamic figure in (0, 1] (e.g.
           camera track length) from an optional hook.
-Ties go to the higher rate, then the id. A sensor's `params: {rank: N}` in the
-rig pins it at position N (1 = first) whatever the heuristic says.
+Ties go to the higher rate, then the id. `pins` ({sensor id: N}, from the
+rig's `selection: {pins: ...}` block) puts a sensor at position N (1 = first)
+whatever the heuristic says.
 
 Quality hooks: a plugin class may define
     @classmethod
@@ -82,7 +83,7 @@ def _quality(cls, cfg, ms: list, window_s: float) -> float:
 
 def score_sensors(rig, measurements=None, window_s: float | None = None,
                   available=None, registry: SensorRegistry | None = None,
-                  signal_min: float = 0.8) -> list[RankedSensor]:
+                  signal_min: float = 0.8, pins: dict | None = None) -> list[RankedSensor]:
     """Rank the rig's sensors (or the `available` ones); `measurements` is the
     buffered window the signal and quality figures are taken from (None: the
     static properties only)."""
@@ -96,6 +97,9 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
         if window_s is None:
             ts = [m.t_valid for m in measurements]
             window_s = (max(ts) - min(ts)) if ts else 0.0
+    unknown = set(pins or {}) - {s.id for s in rig.sensors}
+    if unknown:
+        raise ValueError(f"pinned ranks for unknown sensors {sorted(unknown)}")
     out = []
     for i in ids:
         cfg = rig.sensor(i)
@@ -113,9 +117,9 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
             tier = 1
         else:
             tier = 2
-        pinned = cfg.params.get("rank") if isinstance(cfg.params, dict) else None
+        pinned = (pins or {}).get(i)
         if pinned is not None and (not isinstance(pinned, int) or isinstance(pinned, bool) or pinned < 1):
-            raise ValueError(f"sensor {i!r}: params.rank must be a positive integer, got {pinned!r}")
+            raise ValueError(f"sensor {i!r}: its pinned rank must be a positive integer, got {pinned!r}")
         out.append(RankedSensor(i, cfg.type, tier, info.dof * q * sig, info.dof, sig, q, pinned))
     free = sorted((r for r in out if r.pinned is None),
                   key=lambda r: (r.tier, -r.score, -rig.sensor(r.id).rate_hz, r.id))
@@ -126,6 +130,7 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
     return order
 
 
-def rank_sensors(rig, measurements=None, window_s=None, available=None, registry=None) -> list[str]:
+def rank_sensors(rig, measurements=None, window_s=None, available=None, registry=None,
+                 pins=None) -> list[str]:
     """Sensor ids, highest ranked first."""
-    return [r.id for r in score_sensors(rig, measurements, window_s, available, registry)]
+    return [r.id for r in score_sensors(rig, measurements, window_s, available, registry, pins=pins)]

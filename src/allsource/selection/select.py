@@ -87,7 +87,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     timing = {}
     w = time.perf_counter()
     win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
-    ranking = score_sensors(rig, win, cfg.window_s, available)
+    ranking = score_sensors(rig, win, cfg.window_s, available, pins=cfg.pins)
     levels = expand_tree([r.id for r in ranking], cfg.max_nodes, cfg.branching)
     timing["rank_tree_s"] = time.perf_counter() - w
     nodes = tree_nodes(levels)
