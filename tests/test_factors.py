@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from allsource.factors.heading import yaw_error, yaw_factor
-from allsource.factors.motion import constant_velocity_factors, cv_translation_error
+from allsource.factors.motion import constant_velocity_factor, cv_error
 from allsource.factors.speed import speed_error
 from conftest import numerical_jacobians
 
@@ -51,14 +51,14 @@ def test_speed_jacobian(trial):
 def test_constant_velocity_jacobian(trial):
     pi, pj, vi, vj = _pose(), _pose(), RNG.normal(0, 3, 3), RNG.normal(0, 3, 3)
     H = [None] * 4
-    cv_translation_error(0.7, pi, vi, pj, vj, H)
-    Hn = numerical_jacobians(lambda a, b, c, d: cv_translation_error(0.7, a, b, c, d), [pi, vi, pj, vj])
+    cv_error(0.7, pi, vi, pj, vj, H)
+    Hn = numerical_jacobians(lambda a, b, c, d: cv_error(0.7, a, b, c, d), [pi, vi, pj, vj])
     for a, b in zip(H, Hn):
         np.testing.assert_allclose(a, b, atol=1e-6)
 
 
 def test_constant_velocity_zero_error_on_straight_motion():
-    fs = constant_velocity_factors(1, 2, 3, 4, 0.5, 0.5, 0.1)
+    fs = [constant_velocity_factor(1, 2, 3, 4, 0.5, 0.5, 0.1)]
     v = gtsam.Values()
     v.insert(1, gtsam.Pose3()); v.insert(2, np.array([2.0, 0, 0]))
     v.insert(3, gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0, 0]))); v.insert(4, np.array([2.0, 0, 0]))

@@ -379,6 +379,10 @@ class Estimator:
             horizon = t_update - self.max_latency
         self._make_fillers(horizon)
         self._build_segments(horizon)
+        for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
+            hook = getattr(self.plugins[sid], "before_update", None)
+            if hook is not None:
+                hook(_Context(self, self.plugins[sid]), horizon)
         self._commit()
         sol = self._solution(t_update, time.perf_counter() - t0)
         if sol is not None:
@@ -459,6 +463,11 @@ class Estimator:
         R = pose.rotation().matrix()
         return R @ self.isam.marginalCovariance(s.pose)[3:, 3:] @ R.T
 
+    def bias_keys(self, sensor_id: str) -> dict[float, int]:
+        """State time -> key of this sensor's own bias block."""
+        bc = self._bias_chains.get(sensor_id)
+        return {} if bc is None else {self._by_index[i].t: k for i, k in bc.by_state.items()}
+
     def factor_count(self, tag: str | None = None) -> int:
         return self.book.count(tag)
 
@@ -509,6 +518,20 @@ class _Context:
         if key in est._committed:
             return _value_of(est.isam, key)
         return est._pending_values.get(key)
+
+    def add_factor(self, factor) -> FactorHandle:
+        """Add a factor outside factors() (from before_update); the handle allows removing it."""
+        return self._est.book.add(factor, self._plugin.config.type)
+
+    def remove_factor(self, handle: FactorHandle) -> None:
+        """Remove a factor this plugin added (pending: dropped; committed: removed from iSAM2)."""
+        self._est.book.remove(handle)
+
+    def marginal_covariance(self, key: int):
+        """iSAM2's marginal covariance of a committed variable, else None."""
+        if key not in self._est._committed:
+            return None
+        return self._est.isam.marginalCovariance(key)
 
 
 def _value_of(isam: gtsam.ISAM2, key: int):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from ..factors.motion import constant_velocity_factors
+from ..factors.motion import constant_velocity_factor
 from ..sensors.base import StateKeys
 
 
@@ -130,8 +130,8 @@ class ConstantVelocityModel:
 
     def factors(self, a: StateKeys, b: StateKeys) -> list:
         dt = b.t - a.t
-        fs = constant_velocity_factors(a.pose, a.vel, b.pose, b.vel, dt,
-                                       self.accel_density, self.rot_density)
+        fs = [constant_velocity_factor(a.pose, a.vel, b.pose, b.vel, dt,
+                                       self.accel_density, self.rot_density)]
         if a.bias is not None and b.bias is not None:
             ra, rg = self.bias_rw or (1e-3, 1e-4)
             s = np.sqrt(max(dt, 1e-6))

@@ -1,0 +1,103 @@
+"""System tests on the simulated demo city drive (seed 7, 400 s, ~2.8 km)."""
+
+import numpy as np
+import pytest
+
+from allsource.evaluation.metrics import Reference, error_stats, position_errors
+from allsource.measurement import Measurement, sort_by_arrival
+from allsource.runner import run
+from allsource.sim.scenario import load_scenario, simulate
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return load_scenario("demo")
+
+
+@pytest.fixture(scope="module")
+def imu_gps(demo):
+    sim = simulate(demo, ["imu", "gps"])
+    return sim, run(sim.rig, sim.measurements)
+
+
+def test_imu_gps_accuracy_and_consistency(imu_gps):
+    sim, res = imu_gps
+    t, p, R, C = res.online()
+    st = error_stats(t, p, Reference.from_truth(sim.truth), R, C)
+    # measured: RMS 1.40 m, coverage 99.75/100/99.75 %, mean NEES 3.48
+    assert st.n >= 395
+    assert st.rms_m < 3.0
+    assert min(st.coverage_3sigma) >= 0.95
+    # 3-dof NEES averages 3 when consistent; successive updates are correlated, so the
+    # chi-square interval of independent samples is too tight: accept a factor-2 band
+    assert 1.5 < st.nees_mean < 6.0
+    assert not res.rejections
+
+
+def test_imu_alone_drifts_inside_its_bound(demo):
+    sim = simulate(demo, ["imu"])
+    res = run(sim.rig, sim.measurements)
+    t, p, R, C = res.online()
+    ref = Reference.from_truth(sim.truth)
+    err = np.linalg.norm(position_errors(t, p, ref), axis=1)
+    st = error_stats(t, p, ref, R, C)
+    # measured: at most 7.9 m in the first 20 s, 6.1 km at the end; coverage 100 % on each axis
+    assert err[-1] > 100 * max(err[:20].max(), 0.1)
+    assert np.all(np.diff(np.sqrt(np.einsum("nii->n", C))) > -1e-6)  # the bound only grows
+    assert min(st.coverage_3sigma) >= 0.95
+
+
+def test_gps_unplugged_for_60s_then_back(demo):
+    sim = simulate(demo, ["imu", "gps"])
+    gps_cfg = sim.rig.sensor("gps")
+    events = [(150.0, lambda e: e.remove_sensor("gps")), (210.0, lambda e: e.add_sensor(gps_cfg))]
+    res = run(sim.rig, sim.measurements, schedule=events)
+    t, p, R, C = res.online()
+    err = np.linalg.norm(position_errors(t, p, Reference.from_truth(sim.truth)), axis=1)
+    # 60 fixes dropped while it was out, each counted
+    assert res.rejections == {"gps: sensor not active": 60}
+    gap = (t > 152) & (t < 210)
+    back = t >= 220  # within 10 s of its return
+    # measured: max 13.8 m during the outage, 2.7 m at the first update after the return, max 2.7 m from 220 s on
+    assert err[gap].max() > err[back].max()
+    assert err[back].max() < 3.0
+
+
+def test_bad_input_is_counted_and_the_run_goes_on(demo):
+    sim = simulate(demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 60})}),
+                   ["imu", "gps", "baro"])
+    bad = [Measurement.make("gps", 10.5, [np.nan, 0, 0]),
+           Measurement.make("gps", 11.5, [1.0, 2.0]),
+           Measurement.make("lidar_9", 12.5, [1.0]),
+           Measurement.make("imu", 13.005, [0, 0, 9.8, 0, 0, 0], t_arrival=13.0151),
+           Measurement.make("baro", 14.5, [5.0]),
+           Measurement.make("gps", 15.5, [0, 0, 0], covariance=-np.eye(3))]
+    stream = sort_by_arrival(list(sim.measurements) + bad)
+    # a reading whose arrival time goes backwards
+    stream.insert(len(stream) // 2, Measurement.make("gps", 1.0, [0, 0, 0]))
+    res = run(sim.rig, stream)
+    assert res.rejections == {
+        "gps: non-finite value": 1,
+        "gps: wrong value size 2 (expected 3)": 1,
+        "lidar_9: unknown sensor": 1,
+        "imu: IMU sample at 13.005000 s is not after the previous one (13.010000 s)": 1,
+        "baro: pressure 5.0 Pa out of range": 1,
+        "gps: covariance not symmetric positive definite": 1,
+        "gps: arrival time going backwards": 1,
+    }
+    t, p, R, C = res.online()
+    st = error_stats(t, p, Reference.from_truth(sim.truth))
+    assert st.n >= 58 and st.rms_m < 3.0  # measured 1.6 m
+
+
+def test_sensor_plugged_in_while_running(demo):
+    sc = demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 80})})
+    sim = simulate(sc, ["imu", "gps", "baro"])
+    rig = sim.rig.with_sensors(["imu", "gps"])
+    baro = sim.rig.sensor("baro")
+    res = run(rig, sim.measurements, schedule=[(40.0, lambda e: e.add_sensor(baro))])
+    est = res.estimator
+    n_baro = est.factor_count("barometer")
+    # readings before 40 s are rejected as unknown, after it each makes a factor
+    assert res.rejections == {"baro: unknown sensor": 200}
+    assert 195 <= n_baro <= 201
