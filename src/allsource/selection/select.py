@@ -29,6 +29,7 @@ class Selection:
     reason: str
     t0: float
     timing: dict = field(default_factory=dict)
+    excluded: list[str] = field(default_factory=list)   # unaffordable even beside the root
 
     @property
     def index_note(self) -> str:
@@ -58,18 +59,30 @@ class Selection:
                  f"budget: {self.config.budget.describe()}; requirement: "
                  + (f"drift < {req:.4f} m/s" if req else "none"),
                  self.index_note,
+                 *([f"left out (over budget even beside {self.ranking[0].id}): {', '.join(self.excluded)}"]
+                   if self.excluded else []),
                  f"chosen: {{{', '.join(self.chosen)}}} ({self.reason})"]
         return "\n".join(lines)
 
 
-def choose(evals: list[NodeEval], requirement: float | None) -> tuple[tuple[str, ...], str, list]:
+def choose(evals: list[NodeEval], requirement: float | None,
+           index_rtol: float = 1e-3) -> tuple[tuple[str, ...], str, list]:
+    """Argmax index among the nodes meeting the requirement (all nodes when
+    none does). sigma_min is a worst-direction figure: a sensor that does not
+    touch the worst direction changes it only by linearisation noise
+    (~1e-5 relative), so indices within `index_rtol` of the best are a tie,
+    broken by the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
     if not ok:
         return (), "no candidate could be evaluated", []
     meeting = [e for e in ok if requirement is None or e.drift_mps < requirement]
     pool, why = (meeting, "max index among nodes meeting the drift requirement") if meeting else \
         (ok, "no node meets the drift requirement: max index within budget")
-    best = max(pool, key=lambda e: (e.index, -len(e.sensors)))
+    top = max(e.index for e in pool)
+    tied = [e for e in pool if e.index >= top * (1 - index_rtol)]
+    best = min(tied, key=lambda e: (e.drift_mps, len(e.sensors)))
+    if len(tied) > 1:
+        why += f"; {len(tied)} within {index_rtol:g} of it, lowest drift taken"
     return best.sensors, why, [e.sensors for e in meeting]
 
 
@@ -88,7 +101,12 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     w = time.perf_counter()
     win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
     ranking = score_sensors(rig, win, cfg.window_s, available, pins=cfg.pins)
-    levels = expand_tree([r.id for r in ranking], cfg.max_nodes, cfg.branching)
+    # a sensor that does not fit the budget even beside the root alone can be in
+    # no candidate: leave it out of the tree so it does not crowd out affordable ones
+    ids = [r.id for r in ranking]
+    ids = ids[:1] + [s for s in ids[1:] if within_budget(rig, (ids[0], s), cfg.budget)]
+    excluded = [r.id for r in ranking if r.id not in ids]
+    levels = expand_tree(ids, cfg.max_nodes, cfg.branching)
     timing["rank_tree_s"] = time.perf_counter() - w
     nodes = tree_nodes(levels)
     within = [n.sensors for n in nodes if within_budget(rig, n.sensors, cfg.budget)]
@@ -102,7 +120,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     if not within:
         why = f"no tree node fits the budget ({cfg.budget.describe()})"
     timing["total_s"] = timing["rank_tree_s"] + timing["evaluate_s"]
-    return Selection(cfg, ranking, levels, by, within, meeting, chosen, why, t0, timing)
+    return Selection(cfg, ranking, levels, by, within, meeting, chosen, why, t0, timing, excluded)
 
 
 def describe_cost(rig, sensors) -> str:
