@@ -80,6 +80,17 @@ class FactorContext(Protocol):
     def value(self, key: int) -> Any:
         """Current value of a plugin-owned variable."""
 
+    # for plugins with a before_update(ctx, horizon) hook (called at each
+    # periodic update, before the commit; cameras use it)
+    def add_factor(self, factor: gtsam.NonlinearFactor) -> Any:
+        """Add a factor now; returns a handle for remove_factor."""
+
+    def remove_factor(self, handle: Any) -> None:
+        """Remove a factor added with add_factor (also once committed)."""
+
+    def marginal_covariance(self, key: int) -> np.ndarray | None:
+        """Marginal covariance of a committed variable, else None."""
+
 
 class NoiseParams(BaseModel):
     model_config = ConfigDict(extra="forbid")

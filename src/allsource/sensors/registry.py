@@ -18,6 +18,16 @@ _BUILTINS = {
     "barometer": "allsource.sensors.barometer:BarometerSensor",
     "compass": "allsource.sensors.compass:CompassSensor",
     "odometer": "allsource.sensors.odometer:OdometerSensor",
+    "pseudorange": "allsource.sensors.pseudorange:PseudorangeSensor",
+    "delta_range": "allsource.sensors.pseudorange:DeltaRangeSensor",
+    "tdoa": "allsource.sensors.tdoa:TdoaSensor",
+    "lidar2d": "allsource.sensors.lidar2d:Lidar2dSensor",
+    "planes": "allsource.sensors.planes:PlanesSensor",
+    "magnetometer": "allsource.sensors.magnetometer:MagnetometerSensor",
+    "ranging": "allsource.sensors.ranging:RangingSensor",
+    "inclinometer": "allsource.sensors.inclinometer:InclinometerSensor",
+    "camera": "allsource.sensors.camera:CameraSensor",
+    "stereo_camera": "allsource.sensors.camera:StereoCameraSensor",
 }
 
 ENTRY_POINT_GROUP = "allsource.sensors"

@@ -1,0 +1,45 @@
+# Three 4 Hz monocular cameras (front, left, right) on the city car, with the
+# 100 Hz IMU: the camera part of the paper's Scenario 1 (Fig. 8). Camera frame:
+# z optical axis, x right, y down; extrinsic = camera pose in the body frame
+# (x forward, y left, z up). Selection caps stage-1 features at 100 per camera.
+name: cameras
+seed: 11
+route:
+  duration_s: 180
+  block_m: 180
+  cruise_mps: 11
+  stop_probability: 0.5
+origin: {lat_deg: 40.3487, lon_deg: -74.6590, alt_m: 30.0}
+estimator:
+  output_rate_hz: 1.0
+  state_interval_s: 1.0
+  relinearize_skip: 1
+initial:
+  position_sigma_m: 0.5
+  rotation_sigma_deg: 0.1
+  velocity_sigma_mps: 0.05
+  accel_bias_sigma: 0.02
+  gyro_bias_sigma: 5.0e-5
+sensors:
+  - id: imu
+    type: imu
+    rate_hz: 100
+    noise: {accel_noise_density: 0.005, gyro_noise_density: 1.0e-4, accel_bias_rw: 1.0e-4, gyro_bias_rw: 1.0e-6}
+  - &cam
+    id: cam_front
+    type: camera
+    rate_hz: 4
+    noise: {sigma: 1.0}
+    extrinsic: {translation: [1.5, 0.0, 1.3], rpy_deg: [-90, 0, -90]}
+    params: &camparams
+      units: pixels
+      intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
+      image_size: [640, 480]
+      selection: {enabled: true, max_stage1: 100, min_mature: 30}
+    cost: {power_w: 2.0, compute: 5.0}
+  - <<: *cam
+    id: cam_left
+    extrinsic: {translation: [0.5, 0.8, 1.3], rpy_deg: [-90, 0, 0]}
+  - <<: *cam
+    id: cam_right
+    extrinsic: {translation: [0.5, -0.8, 1.3], rpy_deg: [-90, 0, 180]}

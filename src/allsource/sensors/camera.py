@@ -1,0 +1,148 @@
+"""Mono and stereo cameras that deliver feature tracks (paper III-B.5, IV-C).
+
+Each tracked feature of a frame is one Measurement; all features of a frame
+share t_valid. Values:
+  camera         [track_id, u, v]
+  stereo_camera  [track_id, uL, uR, v]   (rectified pair, right camera
+                                           `baseline_m` along the left x axis)
+Coordinates are pixels or normalised image coordinates (params.units); the
+camera frame has z along the optical axis, x right, y down, and the rig's
+`extrinsic` is the pose of the (left) camera in the body frame.
+
+A reading only records the observation (factors() returns nothing); at each
+periodic update, before the commit, `before_update` decides the complete
+frames (measurement selection, vision/selection.py) and brings the factors
+up to date (3-stage maturity, vision/maturity.py). See docs/cameras.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from ..noise.robust import apply_robust
+from ..vision.maturity import CameraModel, MaturityEngine, MaturityParams
+from ..vision.selection import SelectionParams, select
+from ..vision.tracks import TrackStore
+from .base import NoiseParams, SensorInfo, SensorPlugin
+
+
+class CameraNoise(NoiseParams):
+    sigma: float = Field(1.0, gt=0, description="feature position noise, in params.units (px or normalised)")
+
+
+class Intrinsics(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float = 0.0
+    cy: float = 0.0
+    s: float = 0.0
+
+
+class CameraParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    units: Literal["pixels", "normalized"] = "pixels"
+    intrinsics: Intrinsics | None = Field(None, description="required for pixels; identity for normalized")
+    image_size: tuple[int, int] | None = Field(None, description="(width, height) px; readings outside are rejected")
+    baseline_m: float | None = Field(None, gt=0, description="stereo only")
+    maturity: MaturityParams = Field(default_factory=MaturityParams)
+    selection: SelectionParams = Field(default_factory=SelectionParams)
+
+
+@dataclass
+class FrameRecord:
+    """What the selection did with one frame (for Fig. 8)."""
+    t: float
+    available: int
+    selected: int
+    stage1: int
+    mature: int
+    length_threshold: int | None
+
+
+class CameraSensor(SensorPlugin):
+    type_name = "camera"
+    info = SensorInfo("extrinsic", "differential", ("pose",), 6)
+    Noise = CameraNoise
+    value_size = 3
+    _stereo = False
+
+    def __init__(self, config, rig):
+        super().__init__(config, rig)
+        try:
+            self.params = CameraParams.model_validate(config.params or {})
+        except ValidationError as e:
+            raise ValueError(f"camera {config.id!r}: invalid params: {e}") from None
+        p = self.params
+        if p.units == "pixels" and p.intrinsics is None:
+            raise ValueError(f"camera {config.id!r}: pixel units need params.intrinsics")
+        if self._stereo and p.baseline_m is None:
+            raise ValueError(f"stereo camera {config.id!r}: params.baseline_m is required")
+        k = p.intrinsics if p.units == "pixels" else Intrinsics(fx=1.0, fy=1.0)
+        robust = None
+        if config.robust is not None:
+            robust = lambda base: apply_robust(base, config.robust)  # noqa: E731
+        self.model = CameraModel(gtsam.Cal3_S2(k.fx, k.fy, k.s, k.cx, k.cy), config.extrinsic.pose3(),
+                                 self.noise.sigma, p.baseline_m if self._stereo else None, robust)
+        self.engine = MaturityEngine(self.model, p.maturity)
+        self.tracks = TrackStore()
+        self.frame_log: list[FrameRecord] = []
+
+    @classmethod
+    def validate_noise(cls, noise):
+        return cls.Noise.model_validate(noise or {})
+
+    # ------------------------------------------------------------------ readings
+    def check(self, m):
+        v = m.value
+        if v[0] != np.round(v[0]) or v[0] < 0:
+            return "track id must be a non-negative integer"
+        if self.params.image_size is not None and self.params.units == "pixels":
+            w, h = self.params.image_size
+            us = v[1:3] if self._stereo else v[1:2]
+            vv = v[3] if self._stereo else v[2]
+            tol = 5 * self.noise.sigma  # noise may push a feature at the border just outside
+            if np.any(us < -tol) or np.any(us > w + tol) or vv < -tol or vv > h + tol:
+                return "feature outside the image"
+        return self.tracks.check(int(v[0]), m.t_valid)
+
+    def factors(self, m, ctx):
+        s = ctx.state(m.t_valid)
+        self.tracks.add(int(m.value[0]), s, m.value[1:])
+        return []
+
+    # ------------------------------------------------------------------ per update
+    def before_update(self, ctx, horizon: float) -> None:
+        """Decide the complete frames, then update the factors of the tracks."""
+        touched: dict[int, object] = {}
+        for frame, ended in self.tracks.decide_until(horizon):
+            for tr in ended:
+                touched[id(tr)] = tr
+            trs = frame.tracks
+            stages = [tr.stage for tr in trs]
+            lengths = [tr.length for tr in trs]
+            keep, fs = select(stages, lengths, self.params.selection)
+            for tr, k in zip(trs, keep):
+                tr.obs[-1 if tr.obs[-1].state.t == frame.t else self._index(tr, frame.t)].used = bool(k)
+                touched[id(tr)] = tr
+            self.frame_log.append(FrameRecord(frame.t, fs.available, fs.selected,
+                                              fs.available - fs.mature, fs.mature, fs.length_threshold))
+        self.engine.update(list(touched.values()), ctx)
+
+    @staticmethod
+    def _index(tr, t):
+        for i in range(len(tr.obs) - 1, -1, -1):
+            if tr.obs[i].state.t == t:
+                return i
+        raise KeyError(t)
+
+
+class StereoCameraSensor(CameraSensor):
+    type_name = "stereo_camera"
+    value_size = 4
+    _stereo = True

@@ -1,0 +1,287 @@
+"""The 3-stage representation of a tracked feature (paper III-B.5).
+
+Stage 1: no landmark variable. The used observations of the track form one
+  GTSAM smart factor (SmartProjectionPoseFactorCal3_S2 with the camera's
+  body_P_sensor; for stereo the rig variant with the left and right
+  cameras), which triangulates internally and constrains only the poses.
+  A smart factor cannot be changed once iSAM2 holds it, so when the track
+  grows the old one is removed and a new one with all used observations is
+  added (at most once per periodic update).
+Stage 2: once the track is well triangulated (enough observations, parallax,
+  small reprojection error, sensible depth), the smart factor is removed, a
+  landmark variable is created at the triangulated point and every used
+  observation becomes a GenericProjectionFactorCal3_S2 (GenericStereoFactor3D
+  for stereo). Later observations are single projection factors.
+Stage 3: once the landmark's uncertainty (largest standard deviation; by
+  default given the current poses, optionally iSAM2's marginal) is small, later observations use the point as a fixed quantity:
+  a projection factor on the pose alone (factors/fixed_projection.py), so
+  they add no landmark fill-in. The landmark variable and its earlier
+  factors stay as they were.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..factors.fixed_projection import fixed_projection_factor, fixed_stereo_factor
+from .tracks import Track
+
+
+class MaturityParams(BaseModel):
+    """Thresholds of the stage changes (rig: sensor `params.maturity`)."""
+    model_config = ConfigDict(extra="forbid")
+    stage2_min_observations: int = Field(4, ge=2, description="used observations before triangulating")
+    stage2_min_parallax_deg: float = Field(2.0, ge=0, description="largest angle between the rays")
+    stage2_max_reprojection: float = Field(2.0, gt=0, description="RMS reprojection error, in noise sigmas")
+    max_distance_m: float = Field(80.0, gt=0, description="farther landmarks stay stage 1")
+    min_depth_m: float = Field(0.2, gt=0)
+    landmark_prior_sigma_m: float = Field(50.0, gt=0, description="loose prior keeping a new landmark determined")
+    stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
+    stage3_min_observations: int = Field(6, ge=2)
+    stage3_uncertainty: Literal["relative", "marginal"] = Field(
+        "marginal", description="relative: covariance of the point given the current poses (its own "
+        "triangulation quality); marginal: iSAM2's marginal, which also carries the drift of the poses")
+    smart_linearization: Literal["HESSIAN", "JACOBIAN_SVD", "JACOBIAN_Q"] = Field(
+        "JACOBIAN_SVD", description="JACOBIAN_*: QR elimination cannot take rank-deficient Hessian blocks")
+    outlier_sigmas: float = Field(10.0, gt=0, description="smart-factor outlier rejection, in sigmas")
+    stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
+
+
+@dataclass
+class CameraModel:
+    """Intrinsics, extrinsic and noise of one (mono or stereo) camera."""
+    K: gtsam.Cal3_S2
+    body_P_cam: gtsam.Pose3
+    sigma: float                       # measurement noise, in the measurement's units
+    baseline: float | None = None      # stereo: right camera along the left camera's x axis
+    robust: object | None = None       # callable(base noise) -> noise, the rig's robust loss
+
+    @property
+    def stereo(self) -> bool:
+        return self.baseline is not None
+
+    @property
+    def k5(self) -> np.ndarray:
+        return np.asarray(self.K.vector(), float)  # fx, fy, s, cx, cy
+
+    def noise(self, dim: int):
+        base = gtsam.noiseModel.Isotropic.Sigma(dim, self.sigma)
+        return self.robust(base) if self.robust is not None else base
+
+    def camera_poses(self, body: gtsam.Pose3) -> list[gtsam.Pose3]:
+        left = body.compose(self.body_P_cam)
+        if not self.stereo:
+            return [left]
+        return [left, left.compose(gtsam.Pose3(gtsam.Rot3(), np.array([self.baseline, 0.0, 0.0])))]
+
+    def split(self, z: np.ndarray) -> list[np.ndarray]:
+        """Per physical camera (u, v) of one observation."""
+        if not self.stereo:
+            return [np.asarray(z[:2], float)]
+        return [np.array([z[0], z[2]]), np.array([z[1], z[2]])]
+
+
+class MaturityEngine:
+    """Turns the used observations of the tracks of one camera into factors
+    and moves tracks through the stages."""
+
+    def __init__(self, cam: CameraModel, params: MaturityParams):
+        self.cam = cam
+        self.p = params
+        sp = gtsam.SmartProjectionParams(getattr(gtsam.LinearizationMode, params.smart_linearization),
+                                         gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+        sp.setLandmarkDistanceThreshold(params.max_distance_m)
+        sp.setDynamicOutlierRejectionThreshold(params.outlier_sigmas * cam.sigma)
+        self._smart_params = sp
+        if cam.stereo:
+            rig = gtsam.CameraSetPinholePoseCal3_S2()
+            for P in cam.camera_poses(gtsam.Pose3()):
+                rig.push_back(gtsam.PinholePoseCal3_S2(P, cam.K))
+            self._rig = rig
+            self._Ks = gtsam.Cal3_S2Stereo(*cam.k5, cam.baseline)
+        self.stage_counts = {1: 0, 2: 0, 3: 0}  # transitions into each stage
+        self.rejected_triangulations = 0
+
+    # ------------------------------------------------------------------ factors
+    def smart_factor(self, track: Track):
+        used = track.used()
+        if self.cam.stereo:
+            f = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(
+                gtsam.noiseModel.Isotropic.Sigma(2, self.cam.sigma), self._rig, self._smart_params)
+            for o in used:
+                left, right = self.cam.split(o.z)
+                f.add(left, o.state.pose, 0)
+                f.add(right, o.state.pose, 1)
+            return f
+        f = gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, self.cam.sigma),
+                                                   self.cam.K, self.cam.body_P_cam, self._smart_params)
+        for o in used:
+            f.add(o.z[:2], o.state.pose)
+        return f
+
+    def projection_factor(self, o, landmark_key: int):
+        c = self.cam
+        if c.stereo:
+            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(*o.z[:3]), c.noise(3), o.state.pose,
+                                               landmark_key, self._Ks, False, False, c.body_P_cam)
+        return gtsam.GenericProjectionFactorCal3_S2(o.z[:2], c.noise(2), o.state.pose, landmark_key,
+                                                    c.K, False, False, c.body_P_cam)
+
+    def fixed_factor(self, o, point):
+        c = self.cam
+        if c.stereo:
+            return fixed_stereo_factor(o.state.pose, point, o.z[:3], c.k5, c.baseline, c.body_P_cam, c.noise(3))
+        return fixed_projection_factor(o.state.pose, point, o.z[:2], c.k5, c.body_P_cam, c.noise(2))
+
+    # ------------------------------------------------------------------ triangulation
+    def triangulate(self, track: Track, ctx) -> np.ndarray | None:
+        """The landmark if the track is well triangulated, else None."""
+        used = track.used()
+        p = self.p
+        if len(used) < p.stage2_min_observations:
+            return None
+        poses, zs = [], []
+        for o in used:
+            est = ctx.estimate(o.state)
+            if est is None:
+                return None
+            for P, z in zip(self.cam.camera_poses(est[0]), self.cam.split(o.z)):
+                poses.append(P)
+                zs.append(z)
+        # bearing rays in the navigation frame: parallax from the widest pair with the first
+        K_inv = np.linalg.inv(self.cam.K.K())
+        rays = []
+        for P, z in zip(poses, zs):
+            r = P.rotation().matrix() @ (K_inv @ np.array([z[0], z[1], 1.0]))
+            rays.append(r / np.linalg.norm(r))
+        rays = np.array(rays)
+        cosang = np.clip(rays @ rays[0], -1.0, 1.0)
+        if np.degrees(np.arccos(cosang.min())) < p.stage2_min_parallax_deg and not self.cam.stereo:
+            return None
+        try:
+            pt = gtsam.triangulatePoint3(poses, self.cam.K, zs, 1e-9, True)
+        except RuntimeError:
+            self.rejected_triangulations += 1
+            return None
+        pt = np.asarray(pt, float)
+        errs = []
+        for P, z in zip(poses, zs):
+            pc = P.transformTo(pt)
+            if pc[2] < p.min_depth_m or np.linalg.norm(pc) > p.max_distance_m:
+                self.rejected_triangulations += 1
+                return None
+            uv = self.cam.K.K() @ (pc / pc[2])
+            errs.append(uv[:2] - z)
+        rms = np.sqrt(np.mean(np.sum(np.square(errs), axis=1)))
+        if rms > p.stage2_max_reprojection * self.cam.sigma:
+            self.rejected_triangulations += 1
+            return None
+        return pt
+
+    def _stage3_ready(self, tr: Track, ctx) -> bool:
+        thr2 = self.p.stage3_max_sigma_m ** 2
+        rel = self.relative_covariance(tr, ctx)
+        # given the poses the point is known at least as well as its marginal: a cheap pre-check
+        if rel is None or np.max(np.linalg.eigvalsh(rel)) >= thr2:
+            return False
+        if self.p.stage3_uncertainty == "relative":
+            return True
+        cov = ctx.marginal_covariance(tr.landmark)
+        return cov is not None and np.max(np.linalg.eigvalsh(cov)) < thr2
+
+    def relative_covariance(self, tr: Track, ctx) -> np.ndarray | None:
+        """Covariance of the landmark from its in-graph observations with the
+        poses held at their estimates (the triangulation's own uncertainty)."""
+        pt = ctx.value(tr.landmark)
+        if pt is None:
+            return None
+        pt = np.asarray(pt, float)
+        fx, fy, sk = self.cam.k5[:3]
+        info = np.eye(3) / self.p.landmark_prior_sigma_m ** 2
+        for o in tr.obs:
+            if not o.in_graph:
+                continue
+            est = ctx.estimate(o.state)
+            if est is None:
+                return None
+            for P in self.cam.camera_poses(est[0]):
+                Rc = P.rotation().matrix()
+                x, y, z = Rc.T @ (pt - P.translation())
+                if z <= 0:
+                    return None
+                d = np.array([[fx / z, sk / z, -(fx * x + sk * y) / z ** 2], [0, fy / z, -fy * y / z ** 2]])
+                J = d @ Rc.T
+                info += J.T @ J / self.cam.sigma ** 2
+        return np.linalg.inv(info)
+
+    # ------------------------------------------------------------------ per update
+    def update(self, tracks: list[Track], ctx) -> None:
+        """Bring the graph up to date with the tracks' used observations."""
+        for tr in tracks:
+            if tr.stage == 1:
+                self._stage1(tr, ctx)
+            elif tr.stage == 2:
+                self._stage2(tr, ctx)
+            else:
+                self._stage3(tr, ctx)
+
+    def _stage1(self, tr: Track, ctx) -> None:
+        n_used = sum(1 for o in tr.obs if o.used)
+        if n_used == tr.smart_size:
+            return
+        if self.p.stages >= 2:
+            pt = self.triangulate(tr, ctx)
+            if pt is not None:
+                self._promote(tr, pt, ctx)
+                return
+        if n_used < 2 and not self.cam.stereo:
+            return  # one ray says nothing about the poses
+        if tr.smart is not None:
+            ctx.remove_factor(tr.smart)
+        tr.smart = ctx.add_factor(self.smart_factor(tr))
+        tr.smart_size = n_used
+
+    def _promote(self, tr: Track, pt: np.ndarray, ctx) -> None:
+        if tr.smart is not None:
+            ctx.remove_factor(tr.smart)
+            tr.smart = None
+        key = ctx.new_key()
+        ctx.insert_value(key, gtsam.Point3(pt))
+        ctx.add_factor(gtsam.PriorFactorPoint3(key, gtsam.Point3(pt), gtsam.noiseModel.Isotropic.Sigma(
+            3, self.p.landmark_prior_sigma_m)))
+        tr.landmark = key
+        tr.stage = 2
+        self.stage_counts[2] += 1
+        for o in tr.used():
+            ctx.add_factor(self.projection_factor(o, key))
+            o.in_graph = True
+
+    def _new_used(self, tr: Track):
+        return [o for o in tr.obs if o.used and not o.in_graph]
+
+    def _stage2(self, tr: Track, ctx) -> None:
+        new = self._new_used(tr)
+        if not new:
+            return
+        n_in = sum(o.in_graph for o in tr.obs)
+        if self.p.stages >= 3 and n_in >= self.p.stage3_min_observations and n_in >= tr.next_check:
+            tr.next_check = n_in + 4  # the check is not free: at most every 4 new observations
+            if self._stage3_ready(tr, ctx):
+                tr.point = np.asarray(ctx.value(tr.landmark), float)
+                tr.stage = 3
+                self.stage_counts[3] += 1
+                self._stage3(tr, ctx)
+                return
+        for o in new:
+            ctx.add_factor(self.projection_factor(o, tr.landmark))
+            o.in_graph = True
+
+    def _stage3(self, tr: Track, ctx) -> None:
+        for o in self._new_used(tr):
+            ctx.add_factor(self.fixed_factor(o, tr.point))
+            o.in_graph = True
