@@ -1,4 +1,4 @@
-"""System tests on the simulated demo city drive (seed 7, 400 s, ~2.8 km)."""
+"""System tests on the simulated demo city drive (seed 1, 400 s, ~3.0 km)."""
 
 import numpy as np
 import pytest
@@ -24,7 +24,7 @@ def test_imu_gps_accuracy_and_consistency(imu_gps):
     sim, res = imu_gps
     t, p, R, C = res.online()
     st = error_stats(t, p, Reference.from_truth(sim.truth), R, C)
-    # measured: RMS 1.40 m, coverage 99.75/100/99.75 %, mean NEES 3.48
+    # measured: RMS 1.29 m, coverage 100/100/100 %, mean NEES 2.71
     assert st.n >= 395
     assert st.rms_m < 3.0
     assert min(st.coverage_3sigma) >= 0.95
@@ -41,7 +41,7 @@ def test_imu_alone_drifts_inside_its_bound(demo):
     ref = Reference.from_truth(sim.truth)
     err = np.linalg.norm(position_errors(t, p, ref), axis=1)
     st = error_stats(t, p, ref, R, C)
-    # measured: at most 7.9 m in the first 20 s, 6.1 km at the end; coverage 100 % on each axis
+    # measured: at most 7.7 m in the first 20 s, 4.4 km at the end; coverage 100 % on each axis
     assert err[-1] > 100 * max(err[:20].max(), 0.1)
     assert np.all(np.diff(np.sqrt(np.einsum("nii->n", C))) > -1e-6)  # the bound only grows
     assert min(st.coverage_3sigma) >= 0.95
@@ -58,7 +58,7 @@ def test_gps_unplugged_for_60s_then_back(demo):
     assert res.rejections == {"gps: sensor not active": 60}
     gap = (t > 152) & (t < 210)
     back = t >= 220  # within 10 s of its return
-    # measured: max 13.8 m during the outage, 2.7 m at the first update after the return, max 2.7 m from 220 s on
+    # measured: max 12.0 m during the outage, 3.2 m at the first update after the return, max 2.4 m from 220 s on
     assert err[gap].max() > err[back].max()
     assert err[back].max() < 3.0
 
@@ -87,7 +87,7 @@ def test_bad_input_is_counted_and_the_run_goes_on(demo):
     }
     t, p, R, C = res.online()
     st = error_stats(t, p, Reference.from_truth(sim.truth))
-    assert st.n >= 58 and st.rms_m < 3.0  # measured 1.6 m
+    assert st.n >= 58 and st.rms_m < 3.0  # measured 1.34 m, as without the bad readings
 
 
 def test_sensor_plugged_in_while_running(demo):

@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 
 app = typer.Typer(help="allsource: plug-and-play factor-graph navigation on GTSAM", no_args_is_help=True)
-console = Console()
+console = Console(width=max(Console().width, 110))
 
 
 def _fail(msg: str) -> None:

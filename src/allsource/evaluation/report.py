@@ -20,11 +20,11 @@ def evaluate_run(result, ref: Reference) -> dict[str, ErrorStats]:
 def stats_table(stats: dict[str, ErrorStats], title: str = "accuracy"):
     from rich.table import Table
     tab = Table(title=title)
-    for col in ["solution", "n", "RMS (m)", "median (m)", "p90 (m)", "max (m)", "rot RMS (deg)",
-                "3σ cover E/N/U", "NEES (3 dof)"]:
+    for col in ["solution", "n", "RMS m", "median m", "p90 m", "max m", "rot RMS °",
+                "3σ cover E/N/U", "NEES"]:
         tab.add_column(col, justify="right")
     for name, s in stats.items():
-        cov = "-" if s.coverage_3sigma is None else "/".join(f"{x:.0%}" for x in s.coverage_3sigma)
+        cov = "-" if s.coverage_3sigma is None else "/".join(f"{100 * x:.0f}" for x in s.coverage_3sigma) + " %"
         nees = "-" if s.nees_mean is None else f"{s.nees_mean:.2f}"
         rot = "-" if s.rot_rms_deg is None else f"{s.rot_rms_deg:.2f}"
         tab.add_row(name, str(s.n), f"{s.rms_m:.2f}", f"{s.median_m:.2f}", f"{s.p90_m:.2f}",

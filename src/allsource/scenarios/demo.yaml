@@ -1,7 +1,7 @@
 # The built-in demo: a car in a city grid, 400 s, ~3 km, stops at intersections.
 # IMU + GPS + barometer + compass + odometer, at the rates of the paper's scenarios.
 name: demo
-seed: 7
+seed: 1
 route:
   duration_s: 400
   block_m: 180

@@ -32,6 +32,7 @@ class CityRoute(BaseModel):
     hill_amplitude_m: float = Field(3.0, ge=0)
     hill_wavelength_m: float = Field(700.0, gt=0)
     start_heading_deg: float = 0.0
+    roam_m: float = Field(600.0, gt=0, description="beyond this distance from the start, prefer turns back")
     start_stopped: bool = True
     rate_hz: float = Field(100.0, gt=0, description="truth/IMU rate")
     gravity: float = 9.81
@@ -75,7 +76,10 @@ class Truth:
 
 
 def _route_polyline(cfg: CityRoute, length: float, rng: np.random.Generator):
-    """Intersections visited along the grid, turning left/right/straight at random."""
+    """Intersections visited along the grid: straight, left or right at random,
+    never the same turn at two intersections in a row (no U-turn around one block), and
+    heading back towards the start once more than `roam_m` away, so the drive
+    tours a neighbourhood instead of leaving in a straight line."""
     heading = np.radians(cfg.start_heading_deg)
     pts = [np.zeros(2)]
     turns = []  # turn at pts[i] for i>=1: -1 right, 0 straight, +1 left
@@ -84,16 +88,16 @@ def _route_polyline(cfg: CityRoute, length: float, rng: np.random.Generator):
     while total < length + 2 * cfg.block_m:
         pts.append(pts[-1] + cfg.block_m * np.array([np.cos(heading), np.sin(heading)]))
         total += cfg.block_m
-        r = rng.random()
-        # avoid turning the same way twice in a row (no tight loops around one block)
-        if r < 0.35 and last_turn != 1:
-            turn = 1
-        elif r < 0.7 and last_turn != -1:
-            turn = -1
-        else:
-            turn = 0
+        options = [t for t in (0, 1, -1) if t == 0 or t != last_turn]
+        weights = np.array([0.4 if t == 0 else 0.3 for t in options])
+        if np.linalg.norm(pts[-1]) > cfg.roam_m:
+            nxt = [np.linalg.norm(pts[-1] + cfg.block_m * np.array([np.cos(heading + t * np.pi / 2),
+                                                                    np.sin(heading + t * np.pi / 2)]))
+                   for t in options]
+            weights = weights * np.where(np.array(nxt) < np.linalg.norm(pts[-1]), 4.0, 1.0)
+        turn = int(rng.choice(options, p=weights / weights.sum()))
         turns.append(turn)
-        last_turn = turn if turn else last_turn
+        last_turn = turn
         heading += turn * np.pi / 2
     return np.array(pts), turns
 
