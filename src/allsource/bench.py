@@ -37,8 +37,10 @@ def _batch(res):
 
 
 def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_s: float = 2.0,
-              seed: int = 1) -> dict:
+              seed: int = 1, duration_s: float | None = None) -> dict:
     sc = load_scenario(scenario)
+    if duration_s is not None:
+        sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration_s})})
     sim = simulate(sc, sensors)
     duration = sim.truth.duration
 

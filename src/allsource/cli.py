@@ -32,7 +32,8 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every
 def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name or a YAML file"),
              out: Path = typer.Option(Path("out/sim"), help="output folder"),
              sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids to keep"),
-             seed: Optional[int] = typer.Option(None, help="override the scenario's seed")):
+             seed: Optional[int] = typer.Option(None, help="override the scenario's seed"),
+             duration: Optional[float] = typer.Option(None, help="override the route's duration, s")):
     """Simulate a scenario: writes measurements.parquet, rig.yaml and truth.tum."""
     from .rig import RigError
     from .sim.scenario import load_scenario, simulate as sim
@@ -40,6 +41,8 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
         sc = load_scenario(scenario)
         if seed is not None:
             sc = sc.model_copy(update={"seed": seed})
+        if duration is not None:
+            sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration})})
         res = sim(sc, _sensor_list(sensors))
     except (RigError, ValueError) as e:
         _fail(str(e))
@@ -136,11 +139,12 @@ def _pct(a, q):
 def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
           scenario: str = typer.Option("demo", help="scenario to run"),
           sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
+          duration: Optional[float] = typer.Option(None, help="shorten the scenario to this many seconds"),
           real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)")):
     """Measure the estimator: update latency p50/p99, run time, real-time factor, peak memory,
     overhead over plain GTSAM, delayed/in-order ratio. Writes JSON."""
     from .bench import run_bench
-    report = run_bench(scenario, _sensor_list(sensors))
+    report = run_bench(scenario, _sensor_list(sensors), duration_s=duration)
     if real:
         try:
             from .bench_real import run_real_bench

@@ -1,0 +1,48 @@
+"""The command line, end to end on short runs."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from allsource.cli import app
+
+runner = CliRunner()
+
+
+def test_simulate_run_eval(tmp_path):
+    r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "40",
+                            "--sensors", "imu,gps,baro"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "sim" / "measurements.parquet").exists()
+    r = runner.invoke(app, ["run", str(tmp_path / "sim" / "rig.yaml"), str(tmp_path / "sim" / "measurements.parquet"),
+                            "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    est = np.loadtxt(tmp_path / "run" / "estimate.tum")
+    assert est.shape[1] == 8 and len(est) > 200  # a state per barometer reading (5 Hz)
+    r = runner.invoke(app, ["eval", str(tmp_path / "run" / "solutions.txt"), str(tmp_path / "sim" / "truth.tum"),
+                            "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
+
+
+def test_bad_inputs_give_clear_errors(tmp_path):
+    bad = tmp_path / "rig.yaml"
+    bad.write_text("sensors:\n  - {id: g, type: gps, rate_hz: -1}\n")
+    log = tmp_path / "log.csv"
+    log.write_text("sensor_id,t_valid,t_arrival,value\ng,1,1,0 0 0\n")
+    r = runner.invoke(app, ["run", str(bad), str(log)])
+    assert r.exit_code == 2 and "sensors.0.rate_hz" in r.output
+    r = runner.invoke(app, ["simulate", "no_such_scenario", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "no scenario" in r.output
+
+
+def test_bench_tiny(tmp_path):
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "20", "--sensors", "imu,gps"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    for k in ["update_latency_ms", "run_time_s", "real_time_factor", "peak_rss_mb", "overhead_ratio"]:
+        assert k in rep
+    assert rep["overhead_ratio"] > 1.0  # our run includes the bare GTSAM work
+    assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
