@@ -1,0 +1,116 @@
+"""GNSS pseudo-range and pseudo-range rate (delta-range / Doppler) on a pose
+and a two-state receiver clock, and the clock model between two epochs.
+
+Why custom: GTSAM's PseudorangeFactor(Arm) takes a scalar clock-bias key and
+its DopplerFactor(Arm) recovers the drift as a finite difference of two
+scalar biases. Our receiver clock is one bias block per state holding
+[bias (m), drift (m/s)] (c * dt and c * d(dt)/dt), linked by the standard
+two-state clock model, which a scalar block cannot carry. The measurement
+model is GTSAM's (range plus c * clock bias, lever arm rotated into the
+navigation frame; the test checks the residual against PseudorangeFactorArm),
+with the clock in metres so the problem stays well scaled.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from .heading import _skew
+
+
+def antenna_position(pose: gtsam.Pose3, arm: np.ndarray):
+    """p + R arm and its Jacobian w.r.t. the pose's [rotation, translation] (right perturbation)."""
+    R = pose.rotation().matrix()
+    pa = pose.translation() + R @ arm
+    J = np.hstack([-R @ _skew(arm), R])
+    return pa, J
+
+
+def pseudorange_error(pose: gtsam.Pose3, clock: np.ndarray, sat: np.ndarray, rho: float,
+                      arm: np.ndarray, jacobians=None) -> np.ndarray:
+    """e = |sat - (p + R arm)| + clock[0] - rho (m)."""
+    pa, Jp = antenna_position(pose, arm)
+    d = sat - pa
+    r = np.linalg.norm(d)
+    e = r + clock[0] - rho
+    if jacobians is not None:
+        u = d / r
+        jacobians[0] = (-u @ Jp).reshape(1, 6)
+        jacobians[1] = np.array([[1.0, 0.0]])
+    return np.array([e])
+
+
+def range_rate_error(pose: gtsam.Pose3, vel: np.ndarray, clock: np.ndarray, sat: np.ndarray,
+                     sat_vel: np.ndarray, rate: float, arm: np.ndarray, omega: np.ndarray | None = None,
+                     jacobians=None) -> np.ndarray:
+    """e = u . (v_sat - v_ant) + clock[1] - rate, u the unit line of sight
+    receiver -> satellite, v_ant = v + R (omega x arm) with omega the body
+    angular rate when the reading supplies it (as GTSAM's DopplerFactorArm
+    takes it), else v."""
+    pa, Jp = antenna_position(pose, arm)
+    d = sat - pa
+    r = np.linalg.norm(d)
+    u = d / r
+    R = pose.rotation().matrix()
+    a = np.zeros(3) if omega is None else np.cross(omega, arm)
+    dv = sat_vel - vel - R @ a
+    e = u @ dv + clock[1] - rate
+    if jacobians is not None:
+        # du/dpa = -(I - u u^T) / r ; d(R a)/dw = -R [a]x
+        de_dpa = -(dv - u * (u @ dv)) / r
+        J0 = de_dpa @ Jp
+        J0[:3] += u @ R @ _skew(a)
+        jacobians[0] = J0.reshape(1, 6)
+        jacobians[1] = (-u).reshape(1, 3)
+        jacobians[2] = np.array([[0.0, 1.0]])
+    return np.array([e])
+
+
+def clock_between_error(dt: float, ci: np.ndarray, cj: np.ndarray, jacobians=None) -> np.ndarray:
+    """Two-state clock: e = [b_j - b_i - d_i dt, d_j - d_i]."""
+    e = np.array([cj[0] - ci[0] - ci[1] * dt, cj[1] - ci[1]])
+    if jacobians is not None:
+        jacobians[0] = np.array([[-1.0, -dt], [0.0, -1.0]])
+        jacobians[1] = np.eye(2)
+    return e
+
+
+def clock_noise(dt: float, bias_rw: float, drift_rw: float) -> gtsam.noiseModel.Base:
+    """Process noise of the two-state clock over dt: white frequency noise
+    (bias_rw, m/sqrt(s)) and random-walk frequency noise (drift_rw, m/s/sqrt(s))."""
+    dt = max(dt, 1e-6)
+    qb, qd = bias_rw ** 2, drift_rw ** 2
+    Q = np.array([[qb * dt + qd * dt ** 3 / 3, qd * dt ** 2 / 2], [qd * dt ** 2 / 2, qd * dt]])
+    return gtsam.noiseModel.Gaussian.Covariance(Q)
+
+
+def pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, noise) -> gtsam.CustomFactor:
+    sat, arm = np.asarray(sat, float), np.asarray(arm, float)
+
+    def err(this, values, jac):
+        k = this.keys()
+        return pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, jac)
+
+    return gtsam.CustomFactor(noise, [pose_key, clock_key], err)
+
+
+def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, sat, sat_vel, arm,
+                      noise, omega=None) -> gtsam.CustomFactor:
+    sat, sat_vel, arm = (np.asarray(x, float) for x in (sat, sat_vel, arm))
+    omega = None if omega is None else np.asarray(omega, float)
+
+    def err(this, values, jac):
+        k = this.keys()
+        return range_rate_error(values.atPose3(k[0]), values.atVector(k[1]), values.atVector(k[2]),
+                                sat, sat_vel, rate, arm, omega, jac)
+
+    return gtsam.CustomFactor(noise, [pose_key, vel_key, clock_key], err)
+
+
+def clock_between_factor(ki: int, kj: int, dt: float, bias_rw: float, drift_rw: float) -> gtsam.CustomFactor:
+    def err(this, values, jac):
+        k = this.keys()
+        return clock_between_error(dt, values.atVector(k[0]), values.atVector(k[1]), jac)
+
+    return gtsam.CustomFactor(clock_noise(dt, bias_rw, drift_rw), [ki, kj], err)

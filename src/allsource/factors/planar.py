@@ -1,0 +1,64 @@
+"""Relative pose in the ground plane between two states (a 2D lidar's scan
+matching): x, y and yaw only, SE(2) inside SE(3).
+
+Why custom and not BetweenFactorPose3 with loose z/roll/pitch sigmas: the
+Pose3 relative translation is expressed in the tilted body frame, so on a
+slope its x/y parts depend on pitch and roll and the factor would leak
+information into them. Here the error depends on the poses only through the
+horizontal position of the sensor and the yaw of its x axis, so its
+information has no component along altitude, roll or pitch (checked in
+tests/test_sensors_more.py).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from .heading import _skew, wrap_angle
+
+
+def _planar(pose: gtsam.Pose3, T_bs_R: np.ndarray, T_bs_t: np.ndarray):
+    """Sensor (x, y), yaw of its x axis, and their 3x6 Jacobian w.r.t. the pose."""
+    R = pose.rotation().matrix()
+    ps = pose.translation() + R @ T_bs_t
+    xs = T_bs_R[:, 0]
+    c = R @ xs
+    yaw = np.arctan2(c[1], c[0])
+    n2 = max(c[0] ** 2 + c[1] ** 2, 1e-12)
+    dyaw = np.hstack([np.array([-c[1], c[0], 0.0]) / n2 @ (-R @ _skew(xs)), np.zeros(3)])
+    Jxy = np.hstack([-R @ _skew(T_bs_t), R])[:2]
+    return ps[:2], yaw, Jxy, dyaw
+
+
+def planar_between_error(pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, meas: np.ndarray,
+                         R_bs: np.ndarray, t_bs: np.ndarray, jacobians=None) -> np.ndarray:
+    """e = [Rot2(yaw_i)^T (xy_j - xy_i) - meas[:2], wrap(yaw_j - yaw_i - meas[2])]."""
+    xy_i, yaw_i, Jxy_i, dyaw_i = _planar(pose_i, R_bs, t_bs)
+    xy_j, yaw_j, Jxy_j, dyaw_j = _planar(pose_j, R_bs, t_bs)
+    c, s = np.cos(yaw_i), np.sin(yaw_i)
+    C = np.array([[c, s], [-s, c]])
+    dC = np.array([[-s, c], [-c, -s]])
+    d = xy_j - xy_i
+    e = np.r_[C @ d - meas[:2], wrap_angle(yaw_j - yaw_i - meas[2])]
+    if jacobians is not None:
+        Ji = np.zeros((3, 6))
+        Ji[:2] = np.outer(dC @ d, dyaw_i) - C @ Jxy_i
+        Ji[2] = -dyaw_i
+        Jj = np.zeros((3, 6))
+        Jj[:2] = C @ Jxy_j
+        Jj[2] = dyaw_j
+        jacobians[0], jacobians[1] = Ji, Jj
+    return e
+
+
+def planar_between_factor(key_i: int, key_j: int, meas, noise, body_T_sensor: gtsam.Pose3 | None = None):
+    meas = np.asarray(meas, float)
+    T = body_T_sensor or gtsam.Pose3()
+    R_bs, t_bs = T.rotation().matrix(), np.asarray(T.translation(), float)
+
+    def err(this, values, jac):
+        k = this.keys()
+        return planar_between_error(values.atPose3(k[0]), values.atPose3(k[1]), meas, R_bs, t_bs, jac)
+
+    return gtsam.CustomFactor(noise, [key_i, key_j], err)

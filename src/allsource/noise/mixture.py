@@ -1,0 +1,78 @@
+"""Gaussian-mixture position factor, re-weighted by EM (paper III-B.6).
+
+A map-matching magnetometer reports up to 20 candidate positions (signal
+peaks), at most one of them true. Each peak k is a Gaussian N(mu_k, S) on
+the sensor position; a "none is true" hypothesis with weight `null_weight`
+and a broad density (a Gaussian of sigma `null_sigma` evaluated at its
+centre) absorbs readings that match no peak.
+
+EM: every time iSAM2 linearises the factor (the E-step at the current
+estimate) the responsibilities
+    w_k = pi_k N(p; mu_k, S) / (pi_0 u_0 + sum_j pi_j N(p; mu_j, S))
+are recomputed, and the factor is the weighted least-squares M-step
+    sum_k w_k |L (p - mu_k)|^2,   L^T L = S^-1,
+i.e. the stacked residual [sqrt(w_k) L (p - mu_k)]_k. The weights are held
+constant in the Jacobian (that is what makes it EM, and what the Jacobian
+test checks). Repeated re-linearisation moves the estimate to the peak
+consistent with the other sensors.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from ..factors.gnss import antenna_position
+
+
+def responsibilities(p: np.ndarray, means: np.ndarray, L: np.ndarray, prior: np.ndarray,
+                     null_weight: float, null_sigma: float) -> np.ndarray:
+    """Posterior weight of each peak at position p (the null hypothesis takes the rest)."""
+    r = (means - p) @ L.T                      # (K, 3) whitened offsets
+    logdet = np.sum(np.log(np.abs(np.diag(L))))  # log |S^-1/2|
+    logn = -0.5 * np.sum(r ** 2, axis=1) + logdet - 1.5 * np.log(2 * np.pi) + np.log(prior)
+    terms = list(logn)
+    if null_weight > 0:
+        terms.append(np.log(null_weight) - 3 * np.log(null_sigma) - 1.5 * np.log(2 * np.pi))
+    terms = np.asarray(terms)
+    m = terms.max()
+    w = np.exp(terms - m)
+    w /= w.sum()
+    return w[:len(means)]
+
+
+def mixture_error(pose: gtsam.Pose3, means: np.ndarray, L: np.ndarray, arm: np.ndarray,
+                  weights: np.ndarray, jacobians=None) -> np.ndarray:
+    """Stacked [sqrt(w_k) L (p_s - mu_k)] for the sensor position p_s = p + R arm."""
+    pa, Jp = antenna_position(pose, arm)
+    sw = np.sqrt(weights)[:, None]
+    e = (sw * ((pa - means) @ L.T)).reshape(-1)
+    if jacobians is not None:
+        LJ = L @ Jp
+        jacobians[0] = np.vstack([s * LJ for s in sw[:, 0]])
+    return e
+
+
+class MixturePositionFactor:
+    """Builds the CustomFactor and keeps the last weights (for inspection and tests)."""
+
+    def __init__(self, pose_key: int, means, cov: np.ndarray, noise_unit: gtsam.noiseModel.Base,
+                 arm=None, prior=None, null_weight: float = 0.05, null_sigma: float = 100.0):
+        self.means = np.asarray(means, float).reshape(-1, 3)
+        K = len(self.means)
+        if K == 0:
+            raise ValueError("a mixture needs at least one component")
+        self.L = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, float)))  # L^T L = S^-1
+        self.arm = np.zeros(3) if arm is None else np.asarray(arm, float)
+        p = np.full(K, 1.0 / K) if prior is None else np.asarray(prior, float)
+        self.prior = (1.0 - null_weight) * p / p.sum()
+        self.null_weight = float(null_weight)
+        self.null_sigma = float(null_sigma)
+        self.weights = np.full(K, 1.0 / K)
+        self.factor = gtsam.CustomFactor(noise_unit, [pose_key], self._err)
+
+    def _err(self, this, values, jac):
+        pose = values.atPose3(this.keys()[0])
+        pa, _ = antenna_position(pose, self.arm)
+        self.weights = responsibilities(pa, self.means, self.L, self.prior, self.null_weight, self.null_sigma)
+        return mixture_error(pose, self.means, self.L, self.arm, self.weights, jac)

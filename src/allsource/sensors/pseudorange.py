@@ -1,0 +1,195 @@
+"""GNSS pseudo-range and delta-range (pseudo-range rate, Doppler).
+
+Pseudo-range, type "pseudorange". One reading per satellite:
+    value = [rho_m, sat_e, sat_n, sat_u]
+the pseudo-range (m, satellite clock, ionosphere and troposphere already
+corrected) and the satellite position in the navigation frame at transmit
+time (m; the source applies the Earth-rotation correction when it converts
+from ECEF). The receiver clock is this sensor's bias block, one per state
+with a reading: [bias_m, drift_mps] (c * clock offset, c * clock rate),
+chained by the two-state clock model (white frequency noise `clock_bias_rw`,
+random-walk frequency noise `clock_drift_rw`).
+
+Delta-range, type "delta_range". One reading per satellite:
+    value = [range_rate_mps, sat_e, sat_n, sat_u, sat_ve, sat_vn, sat_vu (, w_x, w_y, w_z)]
+the pseudo-range rate (m/s, = -wavelength * Doppler), the satellite
+position and velocity, and optionally the body angular rate (rad/s, from
+the IMU, as GTSAM's DopplerFactorArm takes it) for the lever-arm velocity
+w x arm; without it that term is neglected (0.2 m/s for a 0.5 m arm in a
+0.4 rad/s turn: give the rate, or inflate sigma_mps). It shares the receiver clock drift with the
+pseudo-range sensor named by `params: {clock: <sensor id>}` in the rig: its
+factors sit on that sensor's clock blocks (created on the delta-range's
+states too). Without `params.clock`, or when the named sensor is not in the
+rig, it keeps a clock block of its own (with its own clock noise settings)
+and says so in the log.
+
+Both wrap their noise in the rig's robust loss (multipath and NLOS outliers).
+A reading's `covariance`, when given, must be len(value)^2 long; only its
+[0, 0] entry (the range or rate variance) is used, the satellite data being
+taken as exact.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+from pydantic import Field
+
+from ..factors.gnss import clock_between_factor, pseudorange_factor, range_rate_factor
+from .base import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+
+log = logging.getLogger(__name__)
+
+_MIN_SAT_RANGE_M = 1e5  # a "satellite" closer than this is a corrupted record
+
+
+class ClockNoise(NoiseParams):
+    clock_bias_prior_m: float = Field(1e4, gt=0, description="sigma of the initial clock bias, m")
+    clock_drift_prior_mps: float = Field(10.0, gt=0, description="sigma of the initial clock drift, m/s")
+    clock_bias_rw: float = Field(0.1, gt=0, description="white frequency noise, m/sqrt(s)")
+    clock_drift_rw: float = Field(0.01, gt=0, description="random-walk frequency noise, m/s/sqrt(s)")
+
+
+def clock_block(n: ClockNoise) -> BiasBlock:
+    return BiasBlock(
+        initial=np.zeros(2),
+        prior=lambda k: gtsam.PriorFactorVector(
+            k, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(np.array([n.clock_bias_prior_m,
+                                                                         n.clock_drift_prior_mps]))),
+        between=lambda a, b, dt: clock_between_factor(a, b, dt, n.clock_bias_rw, n.clock_drift_rw))
+
+
+def _sigma_from(m, default: float) -> float:
+    """The reading's own sigma (covariance [0, 0]) or the rig's."""
+    c = m.covariance_matrix()
+    return float(np.sqrt(c[0, 0])) if c is not None else default
+
+
+class _ClockUser:
+    """Warm start of new clock blocks, so a robust loss does not take a clock
+    offset of kilometres for an outlier. A component still at the block's
+    initial 0 is predicted from the last block this plugin saw, else taken
+    from this reading (bias for a pseudo-range, drift for a range rate). The
+    clock factors are linear: this moves the starting point, not the answer."""
+
+    def _init_clock(self):
+        self._last: tuple[float, int] | None = None
+
+    def _warm_start(self, ctx, key: int, t: float, own: dict[int, float]) -> None:
+        v = ctx.value(key)
+        if v is None:
+            return
+        v = np.array(v, float).reshape(-1)
+        pred = [None, None]
+        if self._last is not None:
+            tl, kl = self._last
+            c = ctx.value(kl)
+            if c is not None:
+                c = np.asarray(c, float).reshape(-1)
+                if c[0] != 0.0 and c[1] != 0.0:
+                    pred[0] = c[0] + c[1] * (t - tl)
+                if c[1] != 0.0:
+                    pred[1] = c[1]
+        changed = False
+        for i in (0, 1):
+            if v[i] == 0.0:
+                g = pred[i] if pred[i] is not None else own.get(i)
+                if g is not None:
+                    v[i], changed = g, True
+        if changed:
+            ctx.insert_value(key, v)
+        if self._last is None or t >= self._last[0]:
+            self._last = (t, key)
+
+
+class PseudorangeNoise(ClockNoise):
+    sigma_m: float = Field(3.0, gt=0, description="pseudo-range noise, m")
+
+
+class PseudorangeSensor(SensorPlugin, _ClockUser):
+    type_name = "pseudorange"
+    info = SensorInfo("unary", "global", ("position",), 3)
+    Noise = PseudorangeNoise
+    value_size = 4
+
+    def __init__(self, config, rig):
+        super().__init__(config, rig)
+        self._arm = np.asarray(config.extrinsic.translation, float)
+        self._init_clock()
+
+    def check(self, m):
+        if np.linalg.norm(m.value[1:4]) < _MIN_SAT_RANGE_M:
+            return "satellite position closer than 100 km to the origin"
+        if not 0.0 < m.value[0] < 1e9:
+            return f"pseudo-range {m.value[0]:.1f} m out of range"
+        return None
+
+    def bias_block(self):
+        return clock_block(self.noise)
+
+    def factors(self, m, ctx):
+        s = ctx.state(m.t_valid)
+        kc = ctx.bias_key(self.id, s)
+        rho, sat = float(m.value[0]), m.value[1:4]
+        est = ctx.estimate(s)
+        p = est[0].transformFrom(self._arm) if est else np.asarray(self.rig.initial.position, float)
+        self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
+        noise = self.noise_model([_sigma_from(m, self.noise.sigma_m)])
+        return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, noise)]
+
+
+class DeltaRangeNoise(ClockNoise):
+    sigma_mps: float = Field(0.05, gt=0, description="range-rate noise, m/s")
+
+
+class DeltaRangeSensor(SensorPlugin, _ClockUser):
+    type_name = "delta_range"
+    info = SensorInfo("unary", "differential", ("speed",), 1)
+    Noise = DeltaRangeNoise
+    value_size = None  # 7, or 10 with the angular rate
+
+    def __init__(self, config, rig):
+        super().__init__(config, rig)
+        self._arm = np.asarray(config.extrinsic.translation, float)
+        self._init_clock()
+        clock = (config.params or {}).get("clock")
+        self.clock_id = self.id
+        if clock is not None:
+            ids = {s.id: s.type for s in rig.sensors}
+            if not isinstance(clock, str):
+                raise ValueError(f"sensor {self.id!r}: params.clock must be a sensor id, got {clock!r}")
+            if clock not in ids:
+                log.warning("sensor %r: clock sensor %r is not in the rig; using a clock of its own",
+                            self.id, clock)
+            elif ids[clock] != "pseudorange":
+                raise ValueError(f"sensor {self.id!r}: params.clock {clock!r} is a {ids[clock]!r} "
+                                 "sensor, not a pseudorange one")
+            else:
+                self.clock_id = clock
+
+    def check(self, m):
+        if m.value.size not in (7, 10):
+            return f"wrong value size {m.value.size} (expected 7, or 10 with the angular rate)"
+        if np.linalg.norm(m.value[1:4]) < _MIN_SAT_RANGE_M:
+            return "satellite position closer than 100 km to the origin"
+        if abs(m.value[0]) > 2e4:
+            return f"range rate {m.value[0]:.1f} m/s out of range"
+        return None
+
+    def bias_block(self):
+        return clock_block(self.noise)  # used only when it keeps its own clock
+
+    def factors(self, m, ctx):
+        s = ctx.state(m.t_valid)
+        kc = ctx.bias_key(self.clock_id, s)
+        rate, sat, sat_v = float(m.value[0]), m.value[1:4], m.value[4:7]
+        est = ctx.estimate(s)
+        p, v = ((est[0].transformFrom(self._arm), np.asarray(est[1]))
+                if est else (np.asarray(self.rig.initial.position, float), np.asarray(self.rig.initial.velocity, float)))
+        u = (sat - p) / np.linalg.norm(sat - p)
+        self._warm_start(ctx, kc, s.t, {1: rate - float(u @ (sat_v - v))})
+        noise = self.noise_model([_sigma_from(m, self.noise.sigma_mps)])
+        omega = m.value[7:10] if m.value.size == 10 else None
+        return [range_rate_factor(s.pose, s.vel, kc, rate, sat, sat_v, self._arm, noise, omega)]
