@@ -26,16 +26,19 @@ def test_selection_with_count_budget(demo):
     sel = select_sensors(demo.rig, demo.measurements, cfg, evaluate_all=True)
     assert [r.id for r in sel.ranking][:2] == ["imu", "gps"]
     assert len(sel.chosen) <= 3 and sel.chosen[0] == "imu" and "gps" in sel.chosen
-    assert all(len(s) <= 3 for s in sel.within) and len(sel.within) == 7   # levels 1-3
+    # located: the level-3 nodes (every smaller node has a superset that fits)
+    assert [len(s) for s in sel.candidates] == [3, 3, 3]
+    allc = select_sensors(demo.rig, demo.measurements, cfg.model_copy(update={"locate": "all"}))
+    assert len(allc.candidates) == 7 and allc.chosen == sel.chosen   # levels 1-3
     # the chosen node meets the requirement and has the largest index of those that do
     ch = sel.eval_of(sel.chosen)
     assert ch.drift_mps < 0.15 and sel.reason.startswith("max index among nodes meeting")
     assert ch.index >= (1 - 1e-3) * max(sel.evals[frozenset(s)].index for s in sel.meeting)
-    # information only grows along the tree: every node's index >= its parents' (1e-3 relative: linearisation points differ)
+    # information only grows along the tree: every node's index >= its parents' (1 %: linearisation points and round-off differ)
     for lv in sel.levels[1:]:
         for n in lv:
             for p in n.parents:
-                assert sel.eval_of(n).index >= sel.evals[frozenset(p)].index * (1 - 1e-3)
+                assert sel.eval_of(n).index >= sel.evals[frozenset(p)].index * (1 - 1e-2)
     # IMU alone drifts fastest; GPS stops the drift (measured 1.25 vs 0.17 m/s)
     assert sel.eval_of(("imu",)).drift_mps > 1.0 > 0.3 > sel.eval_of(("imu", "gps")).drift_mps
     assert "common grid" in sel.index_note and "m/rad" in sel.index_note
@@ -54,7 +57,7 @@ def test_power_budget_excludes_gps(demo):
     assert "gps" not in sel.chosen and sel.chosen[0] == "imu"
     assert sel.reason.startswith("no node meets")      # without GNSS nothing keeps 1 cm/s
     # odometer adds nothing to the worst (cross-track) direction: a tie on the
-    # index (within 1e-3), broken by drift (0.72 with it vs 1.08 m/s without)
+    # index (within 1 %), broken by drift (0.72 with it vs 1.08 m/s without)
     assert set(sel.chosen) == {"imu", "baro", "compass", "odom"}, sel.reason
     # nothing fits at all: an empty answer with the reason, not a crash
     sel = select_sensors(demo.rig, demo.measurements, SelectionConfig(budget=Budget(power_w=0.5)))

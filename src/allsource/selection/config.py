@@ -44,6 +44,13 @@ class SelectionConfig(BaseModel):
     grid_dt: float = Field(1.0, gt=0, description="spacing of the common state grid for the index")
     grid_variables: Literal["pose_velocity", "pose"] = "pose_velocity"
     scaling: IndexScaling = Field(default_factory=IndexScaling)
+    replay_factorization: Literal["CHOLESKY", "QR", "rig"] = Field(
+        "CHOLESKY", description="iSAM2 factorization of the short replays: Cholesky is ~2x faster than QR "
+        "with the same figures over 20 s (falls back to QR if it fails); 'rig' keeps the rig's")
+    locate: Literal["maximal", "all"] = Field(
+        "maximal", description="maximal: only within-budget nodes with no within-budget superset in the "
+        "tree (information only grows with sensors, so a superset that fits dominates; for a sensor-count "
+        "budget k these are the level-k nodes, as in the paper); all: every node within budget")
     workers: int = Field(2, ge=1)
     executor: Literal["process", "serial", "ray"] = "process"
     pins: dict[str, int] = Field(default_factory=dict,

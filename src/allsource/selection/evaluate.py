@@ -91,14 +91,25 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
     """Replay the window with only `sensors` and return drift rate and index.
     The rig's `initial` is the prior at the window start (t0 defaults to it)."""
     cfg = cfg or SelectionConfig()
-    sensors = tuple(sensors)
-    out = NodeEval(sensors)
     w0 = time.perf_counter()
+    fact = cfg.replay_factorization
+    out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry,
+                    None if fact == "rig" else fact)
+    if out.error is not None and fact == "CHOLESKY":   # indeterminant system: QR copes
+        out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry, "QR")
+    out.wall_s = time.perf_counter() - w0
+    return out
+
+
+def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> NodeEval:
+    out = NodeEval(sensors)
     try:
         t0 = rig.initial.t if t0 is None else t0
         sub = rig.with_sensors(sensors)
-        sub = sub.model_copy(update={"sensors": [s.model_copy(update={"enabled": True})
-                                                 for s in sub.sensors]})
+        upd = {"sensors": [s.model_copy(update={"enabled": True}) for s in sub.sensors]}
+        if factorization is not None:
+            upd["estimator"] = sub.estimator.model_copy(update={"factorization": factorization})
+        sub = sub.model_copy(update=upd)
         est = Estimator(sub, registry=registry)
         grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
         for g in grid[1:]:
@@ -117,5 +128,4 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
         out.n_rejected = sum(est.rejections.values())
     except Exception as e:  # one failing candidate must not sink the selection
         out.error = f"{type(e).__name__}: {e}"
-    out.wall_s = time.perf_counter() - w0
     return out

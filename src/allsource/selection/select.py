@@ -23,7 +23,7 @@ class Selection:
     ranking: list[RankedSensor]
     levels: list[list[Node]]
     evals: dict[frozenset, NodeEval]
-    within: list[tuple[str, ...]]
+    candidates: list[tuple[str, ...]]   # located nodes (within budget, see config.locate)
     meeting: list[tuple[str, ...]]
     chosen: tuple[str, ...]
     reason: str
@@ -66,11 +66,11 @@ class Selection:
 
 
 def choose(evals: list[NodeEval], requirement: float | None,
-           index_rtol: float = 1e-3) -> tuple[tuple[str, ...], str, list]:
+           index_rtol: float = 1e-2) -> tuple[tuple[str, ...], str, list]:
     """Argmax index among the nodes meeting the requirement (all nodes when
     none does). sigma_min is a worst-direction figure: a sensor that does not
     touch the worst direction changes it only by linearisation noise
-    (~1e-5 relative), so indices within `index_rtol` of the best are a tie,
+    and round-off (measured up to 0.5 % between Cholesky and QR), so indices within `index_rtol` of the best are a tie,
     broken by the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
     if not ok:
@@ -110,6 +110,9 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     timing["rank_tree_s"] = time.perf_counter() - w
     nodes = tree_nodes(levels)
     within = [n.sensors for n in nodes if within_budget(rig, n.sensors, cfg.budget)]
+    if cfg.locate == "maximal":
+        keys = [frozenset(s) for s in within]
+        within = [s for s, k in zip(within, keys) if not any(k < o for o in keys)]
     todo = [n.sensors for n in nodes] if evaluate_all else within
     w = time.perf_counter()
     evals = evaluate_many(rig, win, todo, cfg, t0)
