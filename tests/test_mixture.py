@@ -1,0 +1,59 @@
+"""The Gaussian-mixture (EM) position factor of noise/mixture.py."""
+
+import gtsam
+import numpy as np
+
+from allsource.noise.mixture import MixturePositionFactor, responsibilities
+
+L3 = np.eye(3) / 3.0  # 3 m peaks
+
+
+def test_responsibilities_pick_the_peak_and_fall_back_to_null():
+    means = np.array([[0.0, 0, 0], [100.0, 0, 0], [0, 150.0, 0]])
+    prior = np.full(3, 0.95 / 3)
+    w = responsibilities(np.array([1.0, -1.0, 0.5]), means, L3, prior, 0.05, 100.0)
+    assert w[0] > 0.999 and w[1:].sum() < 1e-6
+    # far from every peak: the no-peak hypothesis takes (almost) all the weight
+    w = responsibilities(np.array([50.0, 70.0, 0.0]), means, L3, prior, 0.05, 100.0)
+    assert w.sum() < 1e-6
+    # without a null hypothesis the weights sum to one
+    w = responsibilities(np.array([50.0, 70.0, 0.0]), means, L3, np.full(3, 1 / 3), 0.0, 100.0)
+    assert abs(w.sum() - 1) < 1e-12
+
+
+def _solve(prior_mean, prior_sigma, peaks, init):
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(gtsam.Rot3(), prior_mean),
+                                 gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), prior_sigma])))
+    mix = MixturePositionFactor(1, peaks, np.eye(3) * 9.0, gtsam.noiseModel.Unit.Create(3 * len(peaks)))
+    g.add(mix.factor)
+    v = gtsam.Values(); v.insert(1, gtsam.Pose3(gtsam.Rot3(), init))
+    p = gtsam.LevenbergMarquardtParams(); p.setMaxIterations(50)
+    out = gtsam.LevenbergMarquardtOptimizer(g, v, p).optimize()
+    return out.atPose3(1).translation(), mix.weights
+
+
+def test_em_converges_to_the_peak_consistent_with_the_prior():
+    rng = np.random.default_rng(4)
+    truth = np.array([30.0, -20.0, 1.0])
+    peaks = truth + rng.uniform(-200, 200, (20, 3)) * [1, 1, 0.02]
+    far = np.linalg.norm(peaks[:, :2] - truth[:2], axis=1) > 20
+    peaks[~far, 0] += 40.0                                   # false peaks at least 20 m away
+    peaks[7] = truth + [1.5, -1.0, 0.3]                      # the true peak
+    prior_mean = truth + [8.0, 6.0, 0.0]                      # dead reckoning, 10 m off
+    p, w = _solve(prior_mean, np.array([10.0, 10.0, 2.0]), peaks, prior_mean)
+    assert np.argmax(w) == 7 and w[7] > 0.99
+    # the answer is the prior-and-peak fusion: sigma 10 vs 3 horizontally
+    k = 10.0 ** 2 / (10.0 ** 2 + 3.0 ** 2)
+    expect_xy = prior_mean[:2] + k * (peaks[7][:2] - prior_mean[:2])
+    np.testing.assert_allclose(p[:2], expect_xy, atol=0.05)  # measured within 1e-3 m
+    assert np.linalg.norm(p - truth) < 3.0
+
+
+def test_em_is_local_two_close_peaks():
+    """Two peaks 30 m apart: EM settles on the one the other information supports."""
+    peaks = np.array([[0.0, 0, 0], [30.0, 0, 0]])
+    for prior_x, expect in ((3.0, 0), (27.0, 1)):
+        p, w = _solve(np.array([prior_x, 0, 0]), np.array([5.0, 5.0, 5.0]), peaks, np.array([prior_x, 0, 0]))
+        assert np.argmax(w) == expect and w[expect] > 0.99
+        assert abs(p[0] - peaks[expect][0]) < 3.0
