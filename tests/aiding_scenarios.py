@@ -20,13 +20,15 @@ def scenario(sensors: list[dict], duration_s: float = 90.0, seed: int = 11) -> S
         "initial": demo.initial.model_dump(), "sensors": [imu, *sensors]})
 
 
-def run(sc: Scenario, ids: list[str], measurements=None):
-    """Estimate with the sensors `ids`; returns (estimator, errors) where errors
-    holds per-solution position error (N,3), rotation error rotvecs in the
-    navigation frame (N,3) and velocity error (N,3) of the online solutions."""
-    res = simulate(sc, ids)
-    ms = res.measurements if measurements is None else [m for m in measurements if m.sensor_id in set(ids)]
-    est = Estimator(res.rig)
+def run(sc, ids: list[str], measurements=None):
+    """Estimate with the sensors `ids` of a Scenario (simulated here) or of a
+    SimResult (simulated once by the caller); returns (estimator, errors)
+    where errors holds the online solutions' position error (N,3), rotation
+    error as a navigation-frame rotation vector (N,3) and velocity error (N,3)."""
+    res = sc if hasattr(sc, "measurements") else simulate(sc)
+    keep = set(ids)
+    ms = [m for m in (res.measurements if measurements is None else measurements) if m.sensor_id in keep]
+    est = Estimator(res.rig.with_sensors(ids))
     sols = [s for s in est.run(ms) if s is not None]
     ref = Reference.from_truth(res.truth)
     t = np.array([s.t for s in sols])

@@ -1,0 +1,337 @@
+"""The aiding sensors of the paper's Fig. 2 beyond the first five, end to end
+on short simulated drives (demo IMU, 90 s, fixed seeds), plus robust losses
+for every sensor type and bad-input handling.
+
+Measured values quoted in the comments come from these exact seeds."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from aiding_scenarios import rms, run, scenario
+from allsource.core.estimator import Estimator
+from allsource.measurement import Measurement
+from allsource.noise.robust import robust_names
+from allsource.rig import parse_rig
+from allsource.sensors.barometer import height_to_pressure_pa
+from allsource.sensors.base import StateKeys
+from allsource.sensors.registry import default_registry
+from allsource.sim.aiding_models import add_position_outliers
+from allsource.sim.scenario import simulate
+
+AIDING = {
+    "pr": {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0},
+           "extrinsic": {"translation": [0.5, 0.0, 1.2]}},
+    "dr": {"id": "dr", "type": "delta_range", "rate_hz": 1, "noise": {"sigma_mps": 0.05},
+           "params": {"clock": "pr"}},
+    "tdoa": {"id": "tdoa", "type": "tdoa", "rate_hz": 1, "noise": {"sigma_m": 1.0}},
+    "rng": {"id": "rng", "type": "ranging", "rate_hz": 1, "noise": {"sigma_m": 0.5}},
+    "lidar": {"id": "lidar", "type": "lidar2d", "rate_hz": 1},
+    "planes": {"id": "planes", "type": "planes", "rate_hz": 1},
+    "mag": {"id": "mag", "type": "magnetometer", "rate_hz": 1},
+    "incl": {"id": "incl", "type": "inclinometer", "rate_hz": 1},
+    "odom": {"id": "odom", "type": "odometer", "rate_hz": 1, "noise": {"sigma_mps": 0.1}},
+}
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """One 90 s drive with every aiding sensor, and its IMU-only errors."""
+    res = simulate(scenario(list(AIDING.values()), duration_s=90.0, seed=11))
+    _, imu_only = run(res, ["imu"])
+    return res, imu_only
+
+
+def _horiz(e):
+    return rms(e["pos"][:, :2])
+
+
+# (sensor, what it observes, metric, measured IMU-only -> with the sensor, max ratio allowed)
+CASES = [
+    ("pr", "3D position", lambda e: rms(e["pos"]), "60.8 -> 2.5 m", 0.2),
+    ("dr", "velocity", lambda e: rms(e["vel"]), "1.77 -> 0.04 m/s", 0.2),
+    ("tdoa", "horizontal position", _horiz, "55.5 -> 0.70 m", 0.2),
+    ("rng", "horizontal position", _horiz, "55.5 -> 0.28 m", 0.2),
+    ("lidar", "horizontal position", _horiz, "55.5 -> 1.5 m", 0.2),
+    ("planes", "horizontal position", _horiz, "55.5 -> 0.66 m", 0.2),
+    ("planes", "yaw", lambda e: rms(e["rot"][:, 2]), "0.21 -> 0.05 deg", 0.5),
+    ("mag", "3D position", lambda e: rms(e["pos"]), "60.8 -> 1.9 m", 0.2),
+    ("incl", "roll and pitch", lambda e: rms(e["rot"][:, :2]), "0.184 -> 0.043 deg", 0.5),
+]
+
+
+@pytest.mark.parametrize("sid,what,metric,measured,ratio", CASES, ids=[f"{c[0]}-{c[1]}" for c in CASES])
+def test_adding_the_sensor_to_imu_lowers_the_error_it_observes(drive, sid, what, metric, measured, ratio, caplog):
+    res, imu_only = drive
+    with caplog.at_level(logging.ERROR):
+        est, e = run(res, ["imu", sid])
+    assert not [k for k in est.rejections if k[0] == sid], est.rejections
+    base, with_it = metric(imu_only), metric(e)
+    assert with_it < ratio * base, f"{what}: IMU only {base:.3f}, with {sid} {with_it:.3f} (measured {measured})"
+
+
+def test_gps_outliers_robust_loss(drive):
+    """5 % of GPS fixes moved 50-500 m: Cauchy keeps RMS within 1.5x the
+    clean RMS (measured 1.52 vs 1.49 m); without a robust loss it is far
+    worse (measured 21.1 m)."""
+    gps = {"id": "gps", "type": "gps", "rate_hz": 1, "noise": {"sigma_h": 2.0, "sigma_v": 2.0},
+           "extrinsic": {"translation": [0.5, 0.0, 1.2]}}
+    res = simulate(scenario([gps], duration_s=90.0, seed=11))
+    bad, n_bad = add_position_outliers(res.measurements, "gps", 0.05, 50.0, 500.0, np.random.default_rng(5))
+    assert n_bad == 4  # of 91 fixes
+    _, clean = run(res, ["imu", "gps"])
+    _, plain = run(res, ["imu", "gps"], bad)
+    robust = simulate(scenario([{**gps, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
+                               duration_s=90.0, seed=11))
+    _, rob = run(robust, ["imu", "gps"], bad)
+    r_clean, r_plain, r_rob = rms(clean["pos"]), rms(plain["pos"]), rms(rob["pos"])
+    assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
+    assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 14x
+
+
+def test_magnetometer_converges_to_the_true_peak(drive):
+    """IMU + odometer + magnetometer (20 peaks, 19 false within +-200 m):
+    RMS 1.15 m measured (<= 5 m required); never captured by a false peak
+    (max error measured 2.9 m; a false peak is tens of metres away)."""
+    res, _ = drive
+    _, e = run(res, ["imu", "odom", "mag"])
+    d = np.linalg.norm(e["pos"], axis=1)
+    assert rms(e["pos"]) <= 5.0
+    assert d.max() < 10.0
+    m = next(m for m in res.measurements if m.sensor_id == "mag")
+    assert m.value.size == 60
+
+
+def test_pseudorange_four_satellites():
+    """Exactly the 4 highest satellites, sigma 2 m: RMS 3.88 m measured (<= 5 m)."""
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 2.0},
+          "sim": {"truth": {"satellites": 4}}}
+    res = simulate(scenario([pr], duration_s=90.0, seed=11))
+    per_epoch = {}
+    for m in res.measurements:
+        if m.sensor_id == "pr":
+            per_epoch[m.t_valid] = per_epoch.get(m.t_valid, 0) + 1
+    assert set(per_epoch.values()) == {4}
+    _, e = run(res, ["imu", "pr"])
+    assert rms(e["pos"]) <= 5.0
+
+
+def test_pseudorange_single_satellite_still_helps(drive):
+    """One satellite (number 17, elevation 41 deg, as in the paper's Scenario 2):
+    3D RMS 60.8 -> 22.2 m, along its line of sight 27.7 -> 6.3 m (measured)."""
+    res0, imu_only = drive
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0},
+          "sim": {"truth": {"satellites": [17]}}}
+    res = simulate(scenario([pr], duration_s=90.0, seed=11))
+    ms = [m for m in res.measurements if m.sensor_id == "pr"]
+    assert len({m.t_valid for m in ms}) == len(ms)  # one reading per epoch
+    _, e = run(res, ["imu", "pr"])
+    assert rms(e["pos"]) < 0.6 * rms(imu_only["pos"])
+    u = ms[0].value[1:4] / np.linalg.norm(ms[0].value[1:4])
+    assert rms(e["pos"] @ u) < 0.4 * rms(imu_only["pos"] @ u)
+
+
+def test_delta_range_shares_the_pseudorange_clock(drive):
+    """With params.clock the delta-range factors sit on the pseudo-range's
+    clock blocks (no clock chain of its own), and together they beat either."""
+    res, _ = drive
+    est, e = run(res, ["imu", "pr", "dr"])
+    assert set(est._bias_chains) == {"pr"}
+    _, e_pr = run(res, ["imu", "pr"])
+    assert rms(e["vel"]) < 0.5 * rms(e_pr["vel"])  # measured 0.038 vs 0.26 m/s
+
+
+# ------------------------------------------------------------------ lidar 2D
+def _euler_jacobian(pose: gtsam.Pose3) -> np.ndarray:
+    """d(x, y, z, yaw, pitch, roll) / d(body tangent [w, t]), numerically."""
+    def f(p):
+        ypr = p.rotation().ypr()
+        return np.r_[p.translation(), ypr]
+    J = np.zeros((6, 6))
+    for k in range(6):
+        d = np.zeros(6); d[k] = 1e-6
+        J[:, k] = (f(pose.retract(d)) - f(pose.retract(-d))) / 2e-6
+    return J
+
+
+def test_lidar2d_leaves_altitude_roll_pitch_covariance_alone():
+    """Two poses on a slope: the first known, the second with a prior
+    independent in (x, y, z, yaw, pitch, roll). Adding the lidar factor
+    shrinks x, y and yaw and leaves z, pitch, roll exactly as they were."""
+    from allsource.factors.planar import planar_between_factor
+    pi = gtsam.Pose3(gtsam.Rot3.Ypr(0.4, 0.05, -0.03), np.array([0.0, 0.0, 0.0]))
+    pj = gtsam.Pose3(gtsam.Rot3.Ypr(0.55, 0.08, 0.04), np.array([9.0, 4.0, 0.6]))
+    D = np.diag(np.square([2.0, 2.0, 1.0, 0.05, 0.02, 0.02]))  # x y z yaw pitch roll
+    G = _euler_jacobian(pj)
+    Gi = np.linalg.inv(G)
+
+    def marginals(with_lidar):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose3(1, pi, gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+        g.add(gtsam.PriorFactorPose3(2, pj, gtsam.noiseModel.Gaussian.Covariance(Gi @ D @ Gi.T)))
+        if with_lidar:
+            xy_i, xy_j = pi.translation()[:2], pj.translation()[:2]
+            c, s = math.cos(0.4), math.sin(0.4)
+            meas = np.r_[np.array([[c, s], [-s, c]]) @ (xy_j - xy_i), 0.15]
+            g.add(planar_between_factor(1, 2, meas, gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, 0.002]))))
+        v = gtsam.Values(); v.insert(1, pi); v.insert(2, pj)
+        S = gtsam.Marginals(g, v).marginalCovariance(2)
+        return G @ S @ G.T
+
+    before, after = marginals(False), marginals(True)
+    np.testing.assert_allclose(np.diag(before), np.diag(D), rtol=1e-6)
+    for k in (2, 4, 5):  # z, pitch, roll
+        assert abs(after[k, k] / before[k, k] - 1) < 1e-6
+    for k in (0, 1, 3):  # x, y, yaw: much better
+        assert after[k, k] < 0.01 * before[k, k]
+
+
+def test_lidar2d_in_the_estimator_does_not_shrink_altitude(drive):
+    """End to end (IMU + barometer-free): the altitude covariance of the last
+    state with the lidar is within 5 % of IMU only (measured ratio 0.99).
+    Horizontal covariance shrinks (measured 40x)."""
+    res, _ = drive
+    est0, _ = run(res, ["imu"])
+    est1, _ = run(res, ["imu", "lidar"])
+    c0, c1 = est0.solutions[-1].position_cov, est1.solutions[-1].position_cov
+    assert c1[2, 2] > 0.95 * c0[2, 2]
+    assert np.trace(c1[:2, :2]) < 0.1 * np.trace(c0[:2, :2])
+
+
+# ------------------------------------------------------------------ robust losses, every type
+class FakeCtx:
+    """A FactorContext over a plain gtsam.Values: every state at the origin,
+    level, at rest (so a chosen reading has a chosen residual)."""
+
+    def __init__(self, plugins, rig):
+        self.rig, self.plugins = rig, plugins
+        self.values = gtsam.Values()
+        self.py: dict[int, object] = {}
+        self.states: dict[float, StateKeys] = {}
+        self.bias: dict[tuple, int] = {}
+        self.n = 0
+
+    def state(self, t):
+        if t not in self.states:
+            i = len(self.states)
+            s = StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i), None)
+            self.states[t] = s
+            self.insert_value(s.pose, gtsam.Pose3())
+            self.insert_value(s.vel, np.zeros(3))
+        return self.states[t]
+
+    def bias_key(self, sid, s):
+        k = self.bias.get((sid, s.index))
+        if k is None:
+            k = self.bias[(sid, s.index)] = self.new_key()
+            self.insert_value(k, self.plugins[sid].bias_block().initial)
+        return k
+
+    def new_key(self):
+        self.n += 1
+        return gtsam.symbol("z", self.n)
+
+    def insert_value(self, key, v):
+        self.py[key] = v
+        v = float(v) if isinstance(v, (int, float)) else v
+        if self.values.exists(key):
+            self.values.update(key, v)
+        else:
+            self.values.insert(key, v)
+
+    def estimate(self, s):
+        return gtsam.Pose3(), np.zeros(3)
+
+    def value(self, key):
+        return self.py.get(key)
+
+
+def _bad_readings(sid, alt0):
+    """Readings with a residual of 10 sigma or more at a level pose at rest at the origin."""
+    M = Measurement.make
+    up = np.array([0.0, 0.0, 2e7])
+    return {
+        "gps": [M(sid, 1.0, [100.0, 0.0, 0.0])],
+        "barometer": [M(sid, 1.0, [height_to_pressure_pa(alt0 + 100.0)])],
+        "compass": [M(sid, 1.0, [1.0])],
+        "odometer": [M(sid, 1.0, [10.0])],
+        "pseudorange": [M(sid, 1.0, np.r_[2e7 + 500.0, up])],
+        "delta_range": [M(sid, 1.0, np.r_[50.0, up, 0.0, 0.0, 0.0])],
+        "tdoa": [M(sid, 1.0, [50.0, 100.0, 0, 0, -100.0, 0, 0])],
+        "ranging": [M(sid, 1.0, [150.0, 100.0, 0.0, 0.0])],
+        "lidar2d": [M(sid, 2.0, [1.0, 5.0, 0.0, 0.0])],
+        "planes": [M(sid, 1.0, [3, 1.0, 0, 0, 5.0]), M(sid, 2.0, [3, 1.0, 0, 0, 6.0])],
+        "magnetometer": [M(sid, 1.0, [30.0, 0.0, 0.0])],
+        "inclinometer": [M(sid, 1.0, [0.2, 0.0])],
+    }
+
+
+TYPES = ["gps", "barometer", "compass", "odometer", "pseudorange", "delta_range", "tdoa", "ranging",
+         "lidar2d", "planes", "magnetometer", "inclinometer"]
+
+
+def _factor_error(type_name, robust):
+    sensor = {"id": "s", "type": type_name, "rate_hz": 1.0}
+    if type_name == "magnetometer":
+        sensor["noise"] = {"null_weight": 0.0}  # a plain Gaussian on the one peak
+    if robust is not None:
+        sensor["robust"] = {"kind": robust, "threshold": 1.0}
+    rig = parse_rig({"origin": {"lat_deg": 40.0, "lon_deg": -74.0, "alt_m": 30.0}, "sensors": [sensor]})
+    plugin = default_registry().get(type_name)(rig.sensors[0], rig)
+    ctx = FakeCtx({"s": plugin}, rig)
+    factors = []
+    for m in _bad_readings("s", 30.0)[type_name]:
+        assert plugin.check(m) is None
+        for t in plugin.times(m):
+            ctx.state(t)
+        factors = plugin.factors(m, ctx)  # the last reading's factors
+    for (sid, _), k in ctx.bias.items():  # clocks back to zero: keep the residual
+        if type_name in ("pseudorange", "delta_range"):
+            ctx.values.update(k, np.zeros(2))
+    measured = [f for f in factors if not isinstance(f, gtsam.PriorFactorPoint3)]
+    assert measured
+    return measured, sum(f.error(ctx.values) for f in measured)
+
+
+@pytest.mark.parametrize("type_name", TYPES)
+def test_every_robust_kind_applies_to_every_sensor_type(type_name):
+    _, plain = _factor_error(type_name, None)
+    assert plain > 40.0  # 0.5 * (10 sigma)^2 at least
+    for kind in robust_names():
+        factors, err = _factor_error(type_name, kind)
+        for f in factors:
+            assert isinstance(f.noiseModel(), gtsam.noiseModel.Robust), (type_name, kind)
+        assert err < 0.5 * plain, (type_name, kind, err, plain)
+
+
+# ------------------------------------------------------------------ bad input
+def test_bad_readings_are_rejected_with_a_reason(drive, caplog):
+    res, _ = drive
+    est = Estimator(res.rig.with_sensors(["imu", "pr", "dr", "lidar", "planes", "mag", "incl", "tdoa"]))
+    M = Measurement.make
+    bad = [M("pr", 0.5, [2e7, 1.0, 2.0, 3.0]),               # satellite at the origin
+           M("dr", 0.5, np.zeros(8)),                         # wrong size
+           M("lidar", 0.5, [0.7, 1.0, 0.0, 0.0]),             # t_prev after t_valid
+           M("planes", 0.5, [1.5, 1.0, 0.0, 0.0, 3.0]),        # non-integer id
+           M("planes", 0.5, [1, 2.0, 0.0, 0.0, 3.0]),          # normal not unit
+           M("mag", 0.5, np.zeros(61)),                        # not 3D peaks
+           M("mag", 0.5, np.zeros(63)),                        # 21 peaks
+           M("incl", 0.5, [0.0, 2.0]),                         # pitch beyond 90 deg
+           M("tdoa", 0.5, [500.0, 0, 0, 0, 10.0, 0, 0])]      # more than the baseline
+    with caplog.at_level(logging.ERROR):
+        for m in bad:
+            est.process(m)
+    assert sum(est.rejections.values()) == len(bad)
+    assert all("plugin error" not in r for _, r in est.rejections)
+
+
+def test_delta_range_clock_must_name_a_pseudorange_sensor():
+    rig = parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1},
+                                 {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]})
+    with pytest.raises(ValueError, match="not a pseudorange"):
+        Estimator(rig)
