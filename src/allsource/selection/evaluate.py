@@ -82,8 +82,10 @@ def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[flo
     info = est.isam.jointMarginalInformation(keys).fullMatrix()
     d = _scale_vector(cfg, len(states))
     info = info / np.outer(d, d)   # information in metres: S^-1 I S^-1
-    sv = np.linalg.svd(0.5 * (info + info.T), compute_uv=False)
-    return float(sv[-1]), len(states)
+    # symmetric positive semi-definite: the singular values are the eigenvalues
+    # (eigvalsh is ~20x faster than svd here once gtsam's threads are up)
+    ev = np.linalg.eigvalsh(0.5 * (info + info.T))
+    return float(max(ev[0], 0.0)), len(states)
 
 
 def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = None,

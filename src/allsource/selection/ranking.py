@@ -4,13 +4,15 @@ Order, high to low:
   tier 0  the motion source (IMU): it provides the process model;
   tier 1  absolute position sensors (global, observing position, >= 3 dof)
           whose signal is there (readings in at least `signal_min` of the
-          expected slots of the window), e.g. GNSS fixes;
+          expected slots of the window) and unambiguous (quality >= 0.5),
+          e.g. GNSS fixes;
   tier 2  the rest, by score = dof x quality x signal, where dof and the
           kind of information come from the plugin's SensorInfo, signal is the
           fraction of expected readings present in the window (opportunistic
           sensors score low) and quality is a dynamic figure in (0, 1] (e.g.
           camera track length) from an optional hook.
-Ties go to the higher rate, then the id. `pins` ({sensor id: N}, from the
+Scores within 0.05 of each other are a tie (two side cameras are alike), broken
+by the higher rate, then the id. `pins` ({sensor id: N}, from the
 rig's `selection: {pins: ...}` block) puts a sensor at position N (1 = first)
 whatever the heuristic says.
 
@@ -113,7 +115,7 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
         if info.factor_class == "motion":
             tier = 0
         elif (info.information == "global" and "position" in info.observes and info.dof >= 3
-              and sig >= signal_min):
+              and sig >= signal_min and q >= 0.5):
             tier = 1
         else:
             tier = 2
@@ -122,7 +124,7 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
             raise ValueError(f"sensor {i!r}: its pinned rank must be a positive integer, got {pinned!r}")
         out.append(RankedSensor(i, cfg.type, tier, info.dof * q * sig, info.dof, sig, q, pinned))
     free = sorted((r for r in out if r.pinned is None),
-                  key=lambda r: (r.tier, -r.score, -rig.sensor(r.id).rate_hz, r.id))
+                  key=lambda r: (r.tier, -round(r.score / 0.05), -rig.sensor(r.id).rate_hz, r.id))
     pinned = sorted((r for r in out if r.pinned is not None), key=lambda r: (r.pinned, r.id))
     order = list(free)
     for r in pinned:
@@ -134,3 +136,39 @@ def rank_sensors(rig, measurements=None, window_s=None, available=None, registry
                  pins=None) -> list[str]:
     """Sensor ids, highest ranked first."""
     return [r.id for r in score_sensors(rig, measurements, window_s, available, registry, pins=pins)]
+
+
+# ---------------------------------------------------------------- built-in quality hooks
+# For plugin types that do not define selection_quality themselves. They read
+# the documented value layouts of those types.
+
+CAMERA_REF_FEATURE_FRAMES = 1000.0   # e.g. 100 features per frame tracked 10 frames
+
+
+def camera_quality(cfg, ms, window_s):
+    """sqrt(features per frame x observation-weighted mean track length in
+    frames / 1000): many long tracks are the valuable ones (paper IV-C), with
+    diminishing returns. Values are [track_id, ...], one reading per feature
+    and frame."""
+    if not ms:
+        return None
+    frames = len({round(m.t_valid, 6) for m in ms})
+    counts: dict[int, int] = {}
+    for m in ms:
+        k = int(m.value[0])
+        counts[k] = counts.get(k, 0) + 1
+    L = np.fromiter(counts.values(), float)
+    weighted_len = float((L * L).sum() / L.sum())
+    return float(np.sqrt((len(ms) / frames) * weighted_len / CAMERA_REF_FEATURE_FRAMES))
+
+
+def magnetometer_quality(cfg, ms, window_s):
+    """1 / number of candidate peaks per fix (one of K is true: an ambiguous fix)."""
+    if not ms:
+        return None
+    return 1.0 / float(np.mean([max(1, m.value.size // 3) for m in ms]))
+
+
+quality_hook("camera")(camera_quality)
+quality_hook("stereo_camera")(camera_quality)
+quality_hook("magnetometer")(magnetometer_quality)
