@@ -97,7 +97,7 @@ def test_gps_outliers_robust_loss(drive):
 def test_magnetometer_converges_to_the_true_peak(drive):
     """IMU + odometer + magnetometer (20 peaks, 19 false within +-200 m):
     RMS 1.15 m measured (<= 5 m required); never captured by a false peak
-    (max error measured 2.9 m; a false peak is tens of metres away)."""
+    (max error measured 2.0 m; a false peak is tens of metres away)."""
     res, _ = drive
     _, e = run(res, ["imu", "odom", "mag"])
     d = np.linalg.norm(e["pos"], axis=1)
@@ -191,16 +191,17 @@ def test_lidar2d_leaves_altitude_roll_pitch_covariance_alone():
         assert after[k, k] < 0.01 * before[k, k]
 
 
-def test_lidar2d_in_the_estimator_does_not_shrink_altitude(drive):
-    """End to end (IMU + barometer-free): the altitude covariance of the last
-    state with the lidar is within 5 % of IMU only (measured ratio 0.99).
-    Horizontal covariance shrinks (measured 40x)."""
+def test_lidar2d_in_the_estimator_barely_touches_altitude(drive):
+    """End to end the lidar factor still carries no altitude information, but
+    through the IMU (horizontal velocity <-> tilt <-> vertical channel) the
+    last state's altitude variance moves a little: measured ratio 0.96 with
+    IMU + lidar over IMU only, while the horizontal variance drops 8000x."""
     res, _ = drive
     est0, _ = run(res, ["imu"])
     est1, _ = run(res, ["imu", "lidar"])
     c0, c1 = est0.solutions[-1].position_cov, est1.solutions[-1].position_cov
-    assert c1[2, 2] > 0.95 * c0[2, 2]
-    assert np.trace(c1[:2, :2]) < 0.1 * np.trace(c0[:2, :2])
+    assert c1[2, 2] > 0.9 * c0[2, 2]
+    assert np.trace(c1[:2, :2]) < 1e-2 * np.trace(c0[:2, :2])
 
 
 # ------------------------------------------------------------------ robust losses, every type
