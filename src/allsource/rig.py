@@ -90,7 +90,12 @@ class EstimatorConfig(_Strict):
     state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
     state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")
     max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
-    relinearize_threshold: float = Field(0.1, gt=0)
+    # iSAM2 relinearizes a variable when its update exceeds these (per component);
+    # translation and velocity enter the factors almost linearly, rotation does not
+    relinearize_rotation_rad: float = Field(0.02, gt=0)
+    relinearize_translation_m: float = Field(1.0, gt=0)
+    relinearize_velocity_mps: float = Field(0.2, gt=0)
+    relinearize_other: float = Field(0.25, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
     relinearize_skip: int = Field(10, ge=1)
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")

@@ -32,7 +32,9 @@ log = logging.getLogger(__name__)
 _X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose
 _V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity
 _B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
-_AUX = "z"                           # plugin-owned variables (sensor biases, landmarks)
+# plugin-owned variables (sensor biases, landmarks) get a symbol character per
+# dimension, so iSAM2 can hold one relinearization threshold vector per character
+_AUX_CHARS = {1: "h", 2: "k", 3: "l", 4: "m", 5: "n", 6: "o", 7: "q", 8: "r", 9: "s"}
 
 
 @dataclass
@@ -72,9 +74,10 @@ class Estimator:
         self.cfg = rig.estimator
         self.registry = registry or default_registry()
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.setRelinearizeThreshold(self._thresholds())
         p.relinearizeSkip = self.cfg.relinearize_skip
         p.setFactorization(self.cfg.factorization)
+        p.enablePartialRelinearizationCheck = True
         self.isam = gtsam.ISAM2(p)
         self.isam_params = p
         self.book = FactorBook()
@@ -106,6 +109,16 @@ class Estimator:
         self._filler_cursor = rig.initial.t
         self._last_valid = rig.initial.t
         self._create_first_state()
+
+    def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
+        c = self.cfg
+        m = gtsam.ISAM2ThresholdMap()
+        m.insert(("x", np.r_[np.full(3, c.relinearize_rotation_rad), np.full(3, c.relinearize_translation_m)]))
+        m.insert(("v", np.full(3, c.relinearize_velocity_mps)))
+        m.insert(("b", np.r_[np.full(3, 0.1 * c.relinearize_other), np.full(3, 0.01 * c.relinearize_other)]))
+        for dim, ch in _AUX_CHARS.items():
+            m.insert((ch, np.full(dim, c.relinearize_other)))
+        return m
 
     # ------------------------------------------------------------------ sensors
     def _make_plugin(self, sc: SensorConfig) -> SensorPlugin:
@@ -282,7 +295,7 @@ class Estimator:
         if key is not None:
             return key
         spec = plugin.bias_block()
-        key = self.new_key()
+        key = self.new_key(int(np.size(spec.initial)) if not hasattr(spec.initial, "dim") else spec.initial.dim())
         bc.by_state[s.index] = key
         prev, nxt, replaced = bc.chain.insert(s.t, (s.t, key))
         if replaced is not None:
@@ -298,9 +311,12 @@ class Estimator:
         self._pending_values[key] = spec.initial
         return key
 
-    def new_key(self) -> int:
+    def new_key(self, dim: int = 3) -> int:
+        """A fresh key for a plugin-owned variable of tangent dimension `dim`."""
+        if dim not in _AUX_CHARS:
+            raise ValueError(f"plugin variables of dimension {dim} are not supported (1..9)")
         self._n_aux += 1
-        return gtsam.symbol(_AUX, self._n_aux)
+        return gtsam.symbol(_AUX_CHARS[dim], self._n_aux)
 
     # ------------------------------------------------------------------ input
     def process(self, m: Measurement) -> list[Solution]:
@@ -499,8 +515,8 @@ class _Context:
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         return self._est.bias_key(self._est.plugins[sensor_id], state)
 
-    def new_key(self) -> int:
-        return self._est.new_key()
+    def new_key(self, dim: int = 3) -> int:
+        return self._est.new_key(dim)
 
     def insert_value(self, key: int, value) -> None:
         self._est._pending_values[key] = value

@@ -68,8 +68,9 @@ class FactorContext(Protocol):
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         """Key of this sensor's bias block on `state`, created if needed."""
 
-    def new_key(self) -> int:
-        """A fresh key for a variable the plugin owns (e.g. a landmark)."""
+    def new_key(self, dim: int = 3) -> int:
+        """A fresh key for a variable the plugin owns (e.g. a landmark), of
+        tangent dimension `dim` (3 for a Point3 or an OrientedPlane3)."""
 
     def insert_value(self, key: int, value: Any) -> None:
         """Initial value for a variable the plugin created with new_key()."""
