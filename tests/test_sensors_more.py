@@ -21,7 +21,6 @@ from allsource.rig import parse_rig
 from allsource.sensors.barometer import height_to_pressure_pa
 from allsource.sensors.base import StateKeys
 from allsource.sensors.registry import default_registry
-from allsource.sim.aiding_models import add_position_outliers
 from allsource.sim.scenario import simulate
 
 AIDING = {
@@ -75,23 +74,45 @@ def test_adding_the_sensor_to_imu_lowers_the_error_it_observes(drive, sid, what,
     assert with_it < ratio * base, f"{what}: IMU only {base:.3f}, with {sid} {with_it:.3f} (measured {measured})"
 
 
-def test_gps_outliers_robust_loss(drive):
-    """5 % of GPS fixes moved 50-500 m: Cauchy keeps RMS within 1.5x the
-    clean RMS (measured 1.52 vs 1.49 m); without a robust loss it is far
-    worse (measured 21.1 m)."""
+def test_gps_outliers_robust_loss():
+    """5 % of the GPS fixes (5 of 91, simulator option outlier_rate) moved
+    50-500 m: with a Cauchy loss the RMS stays within 1.5x the clean-data RMS
+    (measured 1.39 vs 1.49 m); without a robust loss it is far worse
+    (measured 23.9 m)."""
     gps = {"id": "gps", "type": "gps", "rate_hz": 1, "noise": {"sigma_h": 2.0, "sigma_v": 2.0},
            "extrinsic": {"translation": [0.5, 0.0, 1.2]}}
-    res = simulate(scenario([gps], duration_s=90.0, seed=11))
-    bad, n_bad = add_position_outliers(res.measurements, "gps", 0.05, 50.0, 500.0, np.random.default_rng(5))
-    assert n_bad == 4  # of 91 fixes
-    _, clean = run(res, ["imu", "gps"])
-    _, plain = run(res, ["imu", "gps"], bad)
-    robust = simulate(scenario([{**gps, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
+    out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
+    clean = simulate(scenario([gps], duration_s=90.0, seed=11))
+    bad = simulate(scenario([{**gps, "sim": out}], duration_s=90.0, seed=11))
+    robust = simulate(scenario([{**gps, "sim": out, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
                                duration_s=90.0, seed=11))
-    _, rob = run(robust, ["imu", "gps"], bad)
-    r_clean, r_plain, r_rob = rms(clean["pos"]), rms(plain["pos"]), rms(rob["pos"])
+    g0 = [m for m in clean.measurements if m.sensor_id == "gps"]
+    g1 = [m for m in bad.measurements if m.sensor_id == "gps"]
+    moved = [np.linalg.norm(a.value - b.value) for a, b in zip(g0, g1)]
+    moved = [d for d in moved if d > 0]
+    assert len(g0) == 91 and len(moved) == 5 and 50 <= min(moved) and max(moved) <= 500
+    r_clean = rms(run(clean, ["imu", "gps"])[1]["pos"])
+    r_plain = rms(run(bad, ["imu", "gps"])[1]["pos"])
+    r_rob = rms(run(robust, ["imu", "gps"])[1]["pos"])
     assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
-    assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 14x
+    assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 16x
+
+
+def test_pseudorange_nlos_outliers_robust_loss():
+    """5 % of the pseudo-ranges delayed 50-500 m (NLOS): Cauchy keeps the RMS
+    near the clean one (measured 2.82 vs 2.52 m), plain least squares does
+    not (measured 38.1 m)."""
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
+    out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
+    clean = simulate(scenario([pr], duration_s=90.0, seed=11))
+    bad = simulate(scenario([{**pr, "sim": out}], duration_s=90.0, seed=11))
+    robust = simulate(scenario([{**pr, "sim": out, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
+                               duration_s=90.0, seed=11))
+    r_clean = rms(run(clean, ["imu", "pr"])[1]["pos"])
+    r_plain = rms(run(bad, ["imu", "pr"])[1]["pos"])
+    r_rob = rms(run(robust, ["imu", "pr"])[1]["pos"])
+    assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
+    assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 15x
 
 
 def test_magnetometer_converges_to_the_true_peak(drive):

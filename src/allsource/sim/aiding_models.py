@@ -18,7 +18,8 @@ Stand-ins, documented because they are simplifications:
   the route, so both models see the same clock).
   sim.truth: satellites (int: the N highest visible at each epoch, default
   8; or a list of satellite numbers 0..23), elevation_mask_deg (10),
-  outlier_rate / outlier_m [lo, hi] (positive NLOS delays on the range).
+  outlier_rate / outlier_m [lo, hi] (that fraction of the readings, exactly,
+  gets a positive NLOS delay lo..hi on the range).
 - TDOA and ranging: beacons at sim.truth.beacons (default four at the
   corners of a 1 km square around the origin, 20 m up), within
   sim.truth.max_range_m (5 km); TDOA pairs every beacon with the first.
@@ -33,6 +34,11 @@ Stand-ins, documented because they are simplifications:
   noise, the others uniform within +-spread_m (200) horizontally and
   +-spread_v_m (5) vertically around it, in random order.
 - Inclinometer: the true roll and pitch of the sensor frame plus noise.
+- GPS (the model of sim/sensor_models.py, wrapped here): sim.truth
+  outlier_rate / outlier_m [lo, hi] moves that fraction of fixes (exactly,
+  rounded) lo..hi
+  metres in a random direction (multipath); without outlier_rate the
+  readings are exactly those of the plain model.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ import gtsam
 import numpy as np
 
 from ..measurement import Measurement
-from .sensor_models import _emit, _noise, sample_times, sensor_model
+from .sensor_models import _MODELS, _emit, _noise, sample_times, sensor_model
 
 # ------------------------------------------------------------------ GNSS constellation
 EARTH_RADIUS_M = 6_371_000.0
@@ -141,12 +147,23 @@ def _clock_sensor(cfg, rig):
 
 
 # ------------------------------------------------------------------ helpers
+def _pick(n: int, rate: float, rng) -> np.ndarray:
+    """Exactly round(rate * n) of n readings, at random."""
+    hit = np.zeros(n, bool)
+    k = int(round(rate * n))
+    if k:
+        hit[rng.choice(n, size=min(k, n), replace=False)] = True
+    return hit
+
+
 def _outliers(n: int, sim, rng, positive=True) -> np.ndarray:
     """Offsets for a scalar measurement: outlier_rate of them in outlier_m [lo, hi]."""
     rate = float(sim.truth.get("outlier_rate", 0.0))
-    lo, hi = sim.truth.get("outlier_m", (50.0, 500.0))
     out = np.zeros(n)
-    hit = rng.random(n) < rate
+    if rate <= 0 or n == 0:
+        return out
+    lo, hi = sim.truth.get("outlier_m", (50.0, 500.0))
+    hit = _pick(n, rate, rng)
     mag = rng.uniform(lo, hi, n)
     sign = np.ones(n) if positive else rng.choice([-1.0, 1.0], n)
     out[hit] = (mag * sign)[hit]
@@ -155,19 +172,19 @@ def _outliers(n: int, sim, rng, positive=True) -> np.ndarray:
 
 def add_position_outliers(measurements: list[Measurement], sensor_id: str, rate: float,
                           lo: float, hi: float, rng: np.random.Generator) -> tuple[list[Measurement], int]:
-    """Replace a fraction `rate` of a position sensor's readings (value[:3]) by
-    outliers lo..hi metres away in a random direction (e.g. GPS multipath).
-    Returns the new list and the number corrupted."""
-    out, n = [], 0
-    for m in measurements:
-        if m.sensor_id == sensor_id and rng.random() < rate:
-            d = rng.normal(size=3)
-            v = m.value.copy()
-            v[:3] += d / np.linalg.norm(d) * rng.uniform(lo, hi)
-            m = Measurement(m.sensor_id, m.t_valid, m.t_arrival, v, m.covariance)
-            n += 1
-        out.append(m)
-    return out, n
+    """Move round(rate * n) of a position sensor's n readings (value[:3]) lo..hi
+    metres in a random direction (e.g. GPS multipath). Returns the new list
+    and the number corrupted."""
+    idx = [i for i, m in enumerate(measurements) if m.sensor_id == sensor_id]
+    hit = _pick(len(idx), rate, rng)
+    out = list(measurements)
+    for i in np.asarray(idx)[hit]:
+        m = out[i]
+        d = rng.normal(size=3)
+        v = m.value.copy()
+        v[:3] += d / np.linalg.norm(d) * rng.uniform(lo, hi)
+        out[i] = Measurement(m.sensor_id, m.t_valid, m.t_arrival, v, m.covariance)
+    return out, int(hit.sum())
 
 
 def _sensor_pose(truth, cfg, t):
@@ -375,3 +392,17 @@ def _inclinometer(truth, cfg, sim, rig, rng):
         vals.append([ypr[2] + rng.normal(0, math.radians(n.sigma_deg)),
                      ypr[1] + rng.normal(0, math.radians(n.sigma_deg))])
     return _emit(cfg, sim, rng, ts, np.asarray(vals).reshape(-1, 2))
+
+
+# ------------------------------------------------------------------ GPS outliers
+_plain_gps = _MODELS["gps"]
+
+
+@sensor_model("gps")
+def _gps_with_outliers(truth, cfg, sim, rig, rng):
+    ms = _plain_gps(truth, cfg, sim, rig, rng)
+    rate = float(sim.truth.get("outlier_rate", 0.0))
+    if rate > 0:
+        lo, hi = sim.truth.get("outlier_m", (50.0, 500.0))
+        ms, _ = add_position_outliers(ms, cfg.id, rate, float(lo), float(hi), rng)
+    return ms
