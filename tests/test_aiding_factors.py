@@ -147,3 +147,22 @@ def test_whitened_wrapper_matches_inner_factor():
                                          gtsam.noiseModel.Unit.Create(3))
     wrapped = with_robust(inner, [6, 3], rob)
     assert wrapped.error(v) < inner.error(v)  # a large residual is down-weighted
+
+
+def test_sagnac_correction_matches_the_closed_form():
+    """Rotating the satellite by w_E tau changes the range by w_E/c (x_s y_r - y_s x_r)
+    to first order (tens of metres), and the ENU conversion keeps ranges."""
+    import pymap3d
+    from allsource.rig import Origin
+    from allsource.sensors.gnss_frames import C_LIGHT, OMEGA_E, ecef_to_nav, pseudorange_value, sagnac_corrected
+    origin = Origin(lat_deg=40.3487, lon_deg=-74.659, alt_m=30.0)
+    rx = np.array(pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m))
+    sat = np.array([-1.2e7, -1.9e7, 1.4e7])
+    corr, _ = sagnac_corrected(sat, rx)
+    d_range = np.linalg.norm(corr - rx) - np.linalg.norm(sat - rx)
+    closed = OMEGA_E / C_LIGHT * (sat[0] * rx[1] - sat[1] * rx[0])
+    assert abs(closed) > 5.0                       # a correction that matters (measured 19.7 m)
+    assert abs(d_range - closed) < 1e-3
+    v = pseudorange_value(2.2e7, sat, rx, origin)
+    assert abs(np.linalg.norm(v[1:4]) - np.linalg.norm(corr - rx)) < 1e-3  # receiver at the ENU origin
+    np.testing.assert_allclose(ecef_to_nav(rx, origin), 0, atol=1e-6)
