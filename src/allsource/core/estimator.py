@@ -35,6 +35,7 @@ _B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
 # plugin-owned variables (sensor biases, landmarks) get a symbol character per
 # dimension, so iSAM2 can hold one relinearization threshold vector per character
 _AUX_CHARS = {1: "h", 2: "k", 3: "l", 4: "m", 5: "n", 6: "o", 7: "q", 8: "r", 9: "s"}
+_DIM_OF = {c: d for d, c in _AUX_CHARS.items()}
 
 
 @dataclass
@@ -519,6 +520,10 @@ class _Context:
         return self._est.new_key(dim)
 
     def insert_value(self, key: int, value) -> None:
+        dim = value.dim() if hasattr(value, "dim") else int(np.size(value))
+        ch = chr(gtsam.Symbol(key).chr())
+        if _AUX_CHARS.get(dim) != ch:
+            raise ValueError(f"value of dimension {dim} for a key made with new_key(dim={_DIM_OF.get(ch)})")
         self._est._pending_values[key] = value
 
     def estimate(self, state: StateKeys):
