@@ -72,6 +72,7 @@ class PlanesSensor(SensorPlugin):
         key = self._landmarks.get(pid)
         if key is not None:
             return [self._factor(s, z_body, gauss, key)]
+        self._forget_old(m.t_valid)
         waiting = self._waiting.setdefault(pid, [])
         waiting.append((s, z_body, gauss))
         for st, zb, _ in waiting:
@@ -82,3 +83,10 @@ class PlanesSensor(SensorPlugin):
                 del self._waiting[pid]
                 return [self._factor(a, b, g, key) for a, b, g in waiting]
         return []
+
+    def _forget_old(self, t: float) -> None:
+        """Drop held-back observations of planes not seen again for max_delay_s
+        (a plane seen once carries no information; this bounds the memory)."""
+        horizon = t - self.rig.estimator.max_delay_s
+        for pid in [p for p, w in self._waiting.items() if w[-1][0].t < horizon]:
+            del self._waiting[pid]
