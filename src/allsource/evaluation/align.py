@@ -242,3 +242,26 @@ def interpolate_positions(t_query, t, p, v=None) -> np.ndarray:
     h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
     h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
     return h00 * p[k] + h10 * h * v[k] + h01 * p[k + 1] + h11 * h * v[k + 1]
+
+
+def ate_interpolated(t_est, p_est, t_ref, p_ref, align: AlignKind = "se3",
+                     max_gap: float = 0.5) -> tuple[AteResult, Alignment]:
+    """ATE with the reference interpolated (linearly) at the estimate's times
+    instead of nearest-stamp association: for a reference sampled more
+    sparsely than the vehicle's motion allows (20 Hz at 30 m/s is 1.5 m per
+    sample). Estimate times outside the reference or in a reference gap over
+    max_gap seconds are left out."""
+    t_est = np.asarray(t_est, float)
+    t_ref = np.asarray(t_ref, float)
+    p_ref = np.asarray(p_ref, float)
+    k = np.searchsorted(t_ref, t_est)
+    ok = (k > 0) & (k < len(t_ref))
+    kk = np.clip(k, 1, len(t_ref) - 1)
+    ok &= (t_ref[kk] - t_ref[kk - 1]) <= max_gap
+    ok |= np.isin(t_est, t_ref)
+    if ok.sum() < 3:
+        raise EvaluationError(f"only {int(ok.sum())} estimate times inside the reference "
+                              f"(estimate {_span(t_est)}, reference {_span(t_ref)})")
+    ref = np.column_stack([np.interp(t_est[ok], t_ref, p_ref[:, i]) for i in range(3)])
+    res, al, _ = ate(t_est[ok], np.asarray(p_est, float)[ok], t_est[ok], ref, align, max_diff=0.0)
+    return res, al
