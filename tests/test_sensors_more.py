@@ -54,7 +54,7 @@ def _horiz(e):
 CASES = [
     ("pr", "3D position", lambda e: rms(e["pos"]), "60.8 -> 2.5 m", 0.2),
     ("dr", "velocity", lambda e: rms(e["vel"]), "1.77 -> 0.04 m/s", 0.2),
-    ("tdoa", "horizontal position", _horiz, "55.5 -> 0.70 m", 0.2),
+    ("tdoa", "horizontal position", _horiz, "55.5 -> 0.59 m", 0.2),
     ("rng", "horizontal position", _horiz, "55.5 -> 0.28 m", 0.2),
     ("lidar", "horizontal position", _horiz, "55.5 -> 1.5 m", 0.2),
     ("planes", "horizontal position", _horiz, "55.5 -> 0.66 m", 0.2),
@@ -100,7 +100,7 @@ def test_gps_outliers_robust_loss():
 
 def test_pseudorange_nlos_outliers_robust_loss():
     """5 % of the pseudo-ranges delayed 50-500 m (NLOS): Cauchy keeps the RMS
-    near the clean one (measured 2.82 vs 2.52 m), plain least squares does
+    near the clean one (measured 2.89 vs 2.52 m), plain least squares does
     not (measured 38.1 m)."""
     pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
     out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}

@@ -10,12 +10,15 @@ Stand-ins, documented because they are simplifications:
   local ENU frame of the origin (latitude from the rig's origin, 45 deg
   without one). The Earth does not rotate under it, so there is no Sagnac
   term to correct: a real source must apply it when it converts ECEF
-  satellite positions (see docs/sensors.md). No ionosphere/troposphere,
+  satellite positions (sensors/gnss_frames.py). No ionosphere/troposphere,
   no satellite clock error (taken as corrected). The receiver clock is a
-  two-state random process (bias, drift) with the clock sensor's noise
-  figures, shared by the pseudo-range sensor and every delta-range sensor
-  whose `params.clock` names it (it is seeded by the clock sensor id and
-  the route, so both models see the same clock).
+  two-state random process (bias, drift) started from the clock sensor's
+  priors (clock_bias_prior_m, clock_drift_prior_mps) and driven by its
+  noise figures; it is shared by the pseudo-range sensor and every
+  delta-range sensor whose `params.clock` names it (seeded by the clock
+  sensor id and the route, so both models see the same clock). A
+  delta-range sensor with a lever arm also reports the true body angular
+  rate (for w x arm).
   sim.truth: satellites (int: the N highest visible at each epoch, default
   8; or a list of satellite numbers 0..23), elevation_mask_deg (10),
   outlier_rate / outlier_m [lo, hi] (that fraction of the readings, exactly,
@@ -105,13 +108,13 @@ def _pick_satellites(sat_pos, p, choice, mask_deg) -> list[int]:
 class ClockTruth:
     """A realisation of the two-state clock on a 0.1 s grid: bias (m), drift (m/s)."""
 
-    def __init__(self, t0, t1, bias_rw, drift_rw, seed):
+    def __init__(self, t0, t1, bias_rw, drift_rw, bias0_sigma, drift0_sigma, seed):
         rng = np.random.default_rng(seed)
         dt = 0.1
         self.t = np.arange(t0 - dt, t1 + 2 * dt, dt)
         n = len(self.t)
-        d = rng.normal(0.0, 1.0) + np.concatenate([[0.0], np.cumsum(rng.normal(0, drift_rw * math.sqrt(dt), n - 1))])
-        b = rng.normal(0.0, 300.0) + np.concatenate([[0.0], np.cumsum(d[:-1] * dt)]) \
+        d = rng.normal(0.0, drift0_sigma) + np.concatenate([[0.0], np.cumsum(rng.normal(0, drift_rw * math.sqrt(dt), n - 1))])
+        b = rng.normal(0.0, bias0_sigma) + np.concatenate([[0.0], np.cumsum(d[:-1] * dt)]) \
             + np.concatenate([[0.0], np.cumsum(rng.normal(0, bias_rw * math.sqrt(dt), n - 1))])
         self.b, self.d = b, d
 
@@ -123,15 +126,17 @@ class ClockTruth:
 
 
 @lru_cache(maxsize=16)
-def _clock_cached(clock_id, t0, t1, bias_rw, drift_rw, route_seed) -> ClockTruth:
-    return ClockTruth(t0, t1, bias_rw, drift_rw, [zlib.crc32(clock_id.encode()), route_seed])
+def _clock_cached(clock_id, t0, t1, bias_rw, drift_rw, b0, d0, route_seed) -> ClockTruth:
+    return ClockTruth(t0, t1, bias_rw, drift_rw, b0, d0, [zlib.crc32(clock_id.encode()), route_seed])
 
 
 def clock_truth(truth, clock_cfg) -> ClockTruth:
+    """The receiver clock, drawn from the clock sensor's own priors and noise
+    (so the estimator's clock model is the true one)."""
     n = _noise(clock_cfg)
     route_seed = zlib.crc32(np.ascontiguousarray(truth.p[::100]).tobytes())
     return _clock_cached(clock_cfg.id, float(truth.t[0]), float(truth.t[-1]), n.clock_bias_rw,
-                         n.clock_drift_rw, route_seed)
+                         n.clock_drift_rw, n.clock_bias_prior_m, n.clock_drift_prior_mps, route_seed)
 
 
 def _clock_sensor(cfg, rig):
