@@ -1,0 +1,343 @@
+"""ROS 1 (.bag) and ROS 2 (.db3 / .mcap) bags -> Measurements, with `rosbags`.
+
+A mapping file (YAML) says which topic feeds which sensor of the rig:
+
+    origin: {lat_deg: 37.72, lon_deg: -122.47, alt_m: 0}   # NavSatFix -> ENU (default: first fix)
+    time: header            # t_valid from the message header (default) or `bag` (receive time)
+    topics:
+      /imu/data:  {sensor: imu, type: imu}
+      /gps/fix:   {sensor: gps, type: gps}
+      /mag:       {sensor: compass, type: compass, declination_deg: 13.5}
+      /pressure:  {sensor: baro, type: barometer}
+      /sonar:     {sensor: r1, type: ranging, beacon: [10.0, 0.0, 2.0]}
+      /odom:      {sensor: wheel, type: odometer}     # or lidar2d (planar relative pose), gps (position)
+      /cmd_twist: {sensor: speed, type: odometer}
+      /amcl_pose: {sensor: amcl, type: gps}           # or compass (its yaw), lidar2d
+
+Messages and what each sensor type takes from them (body frame = the
+message's frame, REP-103 forward-left-up):
+- sensor_msgs/Imu -> imu [ax ay az gx gy gz];
+- sensor_msgs/NavSatFix -> gps [e n u] (pymap3d, at `origin`); fixes with
+  status < 0 (no fix) or NaN are rejected and counted; a known
+  position_covariance (type > 0) becomes the reading's covariance;
+- sensor_msgs/MagneticField -> compass [yaw] assuming a level sensor:
+  yaw = 90 deg - declination - atan2(By, Bx);
+- sensor_msgs/FluidPressure -> barometer [pressure Pa];
+- sensor_msgs/Range -> ranging [range, beacon x y z] (beacon from the mapping);
+  readings outside [min_range, max_range] are rejected and counted;
+- nav_msgs/Odometry, geometry_msgs/TwistStamped -> odometer [twist.linear.x];
+- nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped -> gps [x y z]
+  (the pose covariance's position block), compass [yaw], or lidar2d
+  [t_prev, dx, dy, dyaw] between consecutive messages.
+
+Times: t_valid is the header stamp (or the bag's receive time with
+`time: bag`); t_arrival is the receive time when both are on one clock
+(within `same_clock_s`, and not before the stamp), else t_valid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from ..measurement import Measurement, sort_by_arrival
+
+MSG_TYPES = {
+    "sensor_msgs/msg/Imu", "sensor_msgs/msg/NavSatFix", "sensor_msgs/msg/MagneticField",
+    "sensor_msgs/msg/FluidPressure", "sensor_msgs/msg/Range", "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/TwistStamped", "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+}
+
+# which sensor types each message can feed
+_ACCEPTS = {
+    "sensor_msgs/msg/Imu": {"imu"},
+    "sensor_msgs/msg/NavSatFix": {"gps"},
+    "sensor_msgs/msg/MagneticField": {"compass"},
+    "sensor_msgs/msg/FluidPressure": {"barometer"},
+    "sensor_msgs/msg/Range": {"ranging"},
+    "nav_msgs/msg/Odometry": {"odometer", "gps", "compass", "lidar2d"},
+    "geometry_msgs/msg/TwistStamped": {"odometer"},
+    "geometry_msgs/msg/PoseStamped": {"gps", "compass", "lidar2d"},
+    "geometry_msgs/msg/PoseWithCovarianceStamped": {"gps", "compass", "lidar2d"},
+}
+
+
+class BagError(ValueError):
+    """A bag or mapping that cannot be converted; the message says why."""
+
+
+class TopicMap(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sensor: str = Field(min_length=1)
+    type: Literal["imu", "gps", "compass", "barometer", "ranging", "odometer", "lidar2d"]
+    beacon: tuple[float, float, float] | None = None
+    declination_deg: float = 0.0
+
+
+class Origin(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=180)
+    alt_m: float = 0.0
+
+
+class BagMapping(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    origin: Origin | None = None
+    time: Literal["header", "bag"] = "header"
+    same_clock_s: float = Field(10.0, gt=0)
+    topics: dict[str, TopicMap]
+
+
+def load_mapping(src: str | Path | dict) -> BagMapping:
+    """A mapping from a YAML file, a YAML string or a dict."""
+    if isinstance(src, dict):
+        data = src
+    else:
+        is_text = isinstance(src, str) and ("\n" in src or ":" in src.split("/")[0])
+        if is_text:
+            text = src
+        else:
+            if not Path(src).exists():
+                raise BagError(f"mapping file not found: {src}")
+            text = Path(src).read_text()
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise BagError(f"mapping is not YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise BagError("mapping: the top level must be a mapping with a `topics` key")
+    try:
+        return BagMapping.model_validate(data)
+    except ValidationError as e:
+        lines = [f"  {'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors()]
+        raise BagError("invalid bag mapping:\n" + "\n".join(lines)) from None
+
+
+@dataclass
+class BagResult:
+    measurements: list[Measurement]
+    counts: Counter = field(default_factory=Counter)       # sensor id -> readings made
+    rejections: Counter = field(default_factory=Counter)   # (topic, reason) -> count
+    topics: dict[str, str] = field(default_factory=dict)   # topic -> message type in the bag
+    origin: Origin | None = None
+    arrival_clock: dict[str, str] = field(default_factory=dict)  # topic -> "bag" | "stamp"
+
+
+def _stamp(msg) -> float | None:
+    h = getattr(msg, "header", None)
+    if h is None:
+        return None
+    return float(h.stamp.sec) + 1e-9 * float(h.stamp.nanosec)
+
+
+def _yaw(q) -> float:
+    x, y, z, w = q.x, q.y, q.z, q.w
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _pose_of(msg, msgtype: str):
+    """(position, orientation quaternion msg, 6x6 covariance or None)."""
+    if msgtype == "geometry_msgs/msg/PoseStamped":
+        return msg.pose.position, msg.pose.orientation, None
+    if msgtype in ("geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry"):
+        return msg.pose.pose.position, msg.pose.pose.orientation, np.asarray(msg.pose.covariance, float).reshape(6, 6)
+    raise BagError(f"{msgtype} has no pose")
+
+
+class _Converter:
+    def __init__(self, mapping: BagMapping):
+        self.map = mapping
+        self.origin = mapping.origin
+        self.prev_pose: dict[str, tuple[float, float, float, float]] = {}
+
+    def __call__(self, topic: str, msgtype: str, msg, t: float, tm: TopicMap):
+        """(value, covariance) or a rejection reason string."""
+        kind = tm.type
+        if msgtype == "sensor_msgs/msg/Imu":
+            a, g = msg.linear_acceleration, msg.angular_velocity
+            return [a.x, a.y, a.z, g.x, g.y, g.z], None
+        if msgtype == "sensor_msgs/msg/NavSatFix":
+            if msg.status.status < 0:
+                return "no fix (status < 0)"
+            lla = (msg.latitude, msg.longitude, msg.altitude)
+            if not all(math.isfinite(v) for v in lla):
+                return "non-finite fix"
+            import pymap3d as pm
+            if self.origin is None:
+                self.origin = Origin(lat_deg=lla[0], lon_deg=lla[1], alt_m=lla[2])
+            o = self.origin
+            enu = pm.geodetic2enu(*lla, o.lat_deg, o.lon_deg, o.alt_m)
+            cov = None
+            if msg.position_covariance_type > 0:
+                cov = np.asarray(msg.position_covariance, float).reshape(3, 3)
+            return list(enu), cov
+        if msgtype == "sensor_msgs/msg/MagneticField":
+            f = msg.magnetic_field
+            if math.hypot(f.x, f.y) <= 0:
+                return "no horizontal field"
+            yaw = math.radians(90.0 - tm.declination_deg) - math.atan2(f.y, f.x)
+            return [math.atan2(math.sin(yaw), math.cos(yaw))], None
+        if msgtype == "sensor_msgs/msg/FluidPressure":
+            return [msg.fluid_pressure], None
+        if msgtype == "sensor_msgs/msg/Range":
+            r = float(msg.range)
+            if not (msg.min_range <= r <= msg.max_range) or not math.isfinite(r):
+                return "range outside [min_range, max_range]"
+            if tm.beacon is None:
+                return "ranging needs `beacon: [x, y, z]` in the mapping"
+            cov = None
+            return [r, *tm.beacon], cov
+        if kind == "odometer":
+            tw = msg.twist.twist if msgtype == "nav_msgs/msg/Odometry" else msg.twist
+            cov = None
+            if msgtype == "nav_msgs/msg/Odometry":
+                c = float(np.asarray(msg.twist.covariance, float)[0])
+                cov = np.array([[c]]) if c > 0 else None
+            return [tw.linear.x], cov
+        pos, q, cov6 = _pose_of(msg, msgtype)
+        if kind == "gps":
+            cov = None
+            if cov6 is not None and np.all(np.linalg.eigvalsh(cov6[:3, :3]) > 0):
+                cov = cov6[:3, :3]
+            return [pos.x, pos.y, pos.z], cov
+        if kind == "compass":
+            cov = None
+            if cov6 is not None and cov6[5, 5] > 0:
+                cov = np.array([[cov6[5, 5]]])
+            return [_yaw(q)], cov
+        if kind == "lidar2d":
+            cur = (t, pos.x, pos.y, _yaw(q))
+            prev = self.prev_pose.get(topic)
+            self.prev_pose[topic] = cur
+            if prev is None:
+                return "first pose (no relative pose yet)"
+            if not cur[0] > prev[0]:
+                return "pose stamp not after the previous one"
+            c, s = math.cos(prev[3]), math.sin(prev[3])
+            dx, dy = cur[1] - prev[1], cur[2] - prev[2]
+            dyaw = math.atan2(math.sin(cur[3] - prev[3]), math.cos(cur[3] - prev[3]))
+            return [prev[0], c * dx + s * dy, -s * dx + c * dy, dyaw], None
+        return f"{msgtype} cannot feed a {kind} sensor"
+
+
+def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -> BagResult:
+    """Convert the mapped topics of a ROS 1 or ROS 2 bag into Measurements
+    (sorted by arrival). Unmapped topics are ignored; mapped topics missing
+    from the bag, or of a message type the sensor cannot take, are errors."""
+    from rosbags.highlevel import AnyReader
+
+    m = mapping if isinstance(mapping, BagMapping) else load_mapping(mapping)
+    paths = [Path(p) for p in (path if isinstance(path, list) else [path])]
+    for p in paths:
+        if not p.exists():
+            raise BagError(f"bag not found: {p}")
+    res = BagResult([])
+    conv = _Converter(m)
+    try:
+        reader_cm = AnyReader(paths)
+        reader = reader_cm.__enter__()
+    except Exception as e:  # rosbags raises its own types for unreadable files
+        raise BagError(f"cannot open {', '.join(map(str, paths))}: {type(e).__name__}: {e}") from None
+    try:
+        in_bag = {c.topic: c.msgtype for c in reader.connections}
+        res.topics = dict(in_bag)
+        missing = [t for t in m.topics if t not in in_bag]
+        if missing:
+            raise BagError(f"topics {missing} not in the bag (it has {sorted(in_bag)})")
+        for topic, tm in m.topics.items():
+            mt = in_bag[topic]
+            if mt not in _ACCEPTS:
+                raise BagError(f"{topic}: message type {mt} is not supported "
+                               f"(supported: {', '.join(sorted(MSG_TYPES))})")
+            if tm.type not in _ACCEPTS[mt]:
+                raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
+                               f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
+        conns = [c for c in reader.connections if c.topic in m.topics]
+        for conn, t_bag_ns, raw in reader.messages(connections=conns):
+            topic = conn.topic
+            tm = m.topics[topic]
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as e:
+                res.rejections[(topic, f"undecodable: {type(e).__name__}")] += 1
+                continue
+            t_bag = t_bag_ns * 1e-9
+            stamp = _stamp(msg)
+            t_valid = t_bag if (m.time == "bag" or stamp is None or stamp == 0.0) else stamp
+            same_clock = 0.0 <= t_bag - t_valid <= m.same_clock_s
+            t_arr = t_bag if same_clock else t_valid
+            res.arrival_clock.setdefault(topic, "bag" if same_clock else "stamp")
+            out = conv(topic, conn.msgtype, msg, t_valid, tm)
+            if isinstance(out, str):
+                res.rejections[(topic, out)] += 1
+                continue
+            value, cov = out
+            v = np.asarray(value, float)
+            if not np.all(np.isfinite(v)):
+                res.rejections[(topic, "non-finite value")] += 1
+                continue
+            res.measurements.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr,
+                                                     covariance=cov))
+            res.counts[tm.sensor] += 1
+    finally:
+        reader_cm.__exit__(None, None, None)
+    res.measurements = sort_by_arrival(res.measurements)
+    res.origin = conv.origin
+    return res
+
+
+def read_poses(path: str | Path, topic: str, use_bag_time: bool = False):
+    """A pose topic (PoseStamped, PoseWithCovarianceStamped, Odometry) as a
+    trajectory (t, p (N,3), R (N,3,3)), e.g. a ground-truth topic."""
+    from rosbags.highlevel import AnyReader
+    from scipy.spatial.transform import Rotation
+    p = Path(path)
+    if not p.exists():
+        raise BagError(f"bag not found: {p}")
+    ts, ps, qs = [], [], []
+    with AnyReader([p]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise BagError(f"topic {topic!r} not in {p} (it has {sorted({c.topic for c in reader.connections})})")
+        for conn, t_bag_ns, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            pos, q, _ = _pose_of(msg, conn.msgtype)
+            st = _stamp(msg)
+            ts.append(t_bag_ns * 1e-9 if use_bag_time or not st else st)
+            ps.append((pos.x, pos.y, pos.z))
+            qs.append((q.x, q.y, q.z, q.w))
+    t = np.asarray(ts)
+    order = np.argsort(t, kind="stable")
+    return t[order], np.asarray(ps)[order], Rotation.from_quat(np.asarray(qs)[order]).as_matrix()
+
+
+def rig_for(result: BagResult, mapping: BagMapping | dict | str | Path, name: str = "rosbag"):
+    """A starting rig for the converted sensors: type-default noise, the rate
+    measured from the readings, the origin of the fixes."""
+    from ..rig import parse_rig
+    m = mapping if isinstance(mapping, BagMapping) else load_mapping(mapping)
+    by_sensor: dict[str, list[float]] = {}
+    for meas in result.measurements:
+        by_sensor.setdefault(meas.sensor_id, []).append(meas.t_valid)
+    sensors, seen = [], set()
+    for tm in m.topics.values():
+        if tm.sensor in seen:
+            continue
+        seen.add(tm.sensor)
+        ts = np.asarray(by_sensor.get(tm.sensor, []))
+        rate = (len(ts) - 1) / float(ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 1.0
+        sensors.append({"id": tm.sensor, "type": tm.type, "rate_hz": rate})
+    t0 = min((x.t_valid for x in result.measurements), default=0.0)
+    data = {"name": name, "initial": {"t": t0}, "sensors": sensors}
+    if result.origin is not None:
+        data["origin"] = result.origin.model_dump()
+    return parse_rig(data, name)
