@@ -254,7 +254,7 @@ class FakeCtx:
             self.insert_value(k, self.plugins[sid].bias_block().initial)
         return k
 
-    def new_key(self):
+    def new_key(self, dim=3):
         self.n += 1
         return gtsam.symbol("z", self.n)
 
