@@ -51,6 +51,10 @@ class SelectionConfig(BaseModel):
         "maximal", description="maximal: only within-budget nodes with no within-budget superset in the "
         "tree (information only grows with sensors, so a superset that fits dominates; for a sensor-count "
         "budget k these are the level-k nodes, as in the paper); all: every node within budget")
+    replay_params: dict[str, dict] = Field(default_factory=dict, description=(
+        "sensor type -> params patch (deep-merged) for the short replays only, e.g. "
+        "{camera: {selection: {max_stage1: 40, min_mature: 15}}} caps the features a camera uses "
+        "per frame so the candidates' graphs build faster; the live estimator keeps the rig's"))
     workers: int = Field(2, ge=1)
     executor: Literal["process", "serial", "ray"] = "process"
     pins: dict[str, int] = Field(default_factory=dict,

@@ -103,12 +103,23 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
     return out
 
 
+def _merge(base: dict, patch: dict | None) -> dict:
+    if not patch:
+        return base
+    out = dict(base)
+    for k, v in patch.items():
+        out[k] = _merge(out.get(k) or {}, v) if isinstance(v, dict) else v
+    return out
+
+
 def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> NodeEval:
     out = NodeEval(sensors)
     try:
         t0 = rig.initial.t if t0 is None else t0
         sub = rig.with_sensors(sensors)
-        upd = {"sensors": [s.model_copy(update={"enabled": True}) for s in sub.sensors]}
+        upd = {"sensors": [s.model_copy(update={"enabled": True,
+                                                "params": _merge(s.params, cfg.replay_params.get(s.type))})
+                           for s in sub.sensors]}
         if factorization is not None:
             upd["estimator"] = sub.estimator.model_copy(update={"factorization": factorization})
         sub = sub.model_copy(update=upd)

@@ -1,0 +1,160 @@
+"""The paper's Scenario 1 (section V-A): initial selection among 7 sensors.
+
+Builds the scenario (scenarios/scenario1.yaml), runs the selection on the
+first window with every tree node evaluated (the whole Fig. 6), replays the
+full run of every node (and, for the regret table, of every subset the
+exhaustive oracle considers), and writes the tree table, the regret table, a
+PNG of the tree and a JSON of every figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..evaluation.metrics import Reference
+from ..selection.baselines import all_subsets, greedy, oracle_window
+from ..selection.budget import Budget
+from ..selection.config import SelectionConfig
+from ..selection.replay import full_runs
+from ..selection.select import choose, select_sensors
+from ..sim.scenario import Scenario, load_scenario, simulate
+from .report import draw_tree, format_regret, format_tree, label, tree_rows
+
+SHORT = {"imu": "IMU", "cam_front": "Cam.F", "cam_left": "Cam.L", "cam_right": "Cam.R",
+         "lidar2d": "Lidar2D", "compass": "Compass", "mag": "Mag."}
+
+
+# the candidates' 20 s graphs use at most 40 stage-1 / 15 mature features per camera
+# frame (the live estimator keeps the rig's 100 / 30): about half the build time,
+# indices within ~5-10 % of the uncapped ones on this scenario
+REPLAY_PARAMS = {"camera": {"selection": {"enabled": True, "max_stage1": 40, "min_mature": 15}}}
+
+
+def build_scenario1(duration_s: float | None = None, seed: int | None = None) -> Scenario:
+    sc = load_scenario("scenario1")
+    if duration_s is not None:
+        sc.route.duration_s = float(duration_s)
+    if seed is not None:
+        sc.seed = int(seed)
+    return sc
+
+
+def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None = None,
+                  requirement_mps: float = 0.075, workers: int = 2, oracle: str = "full",
+                  seed: int | None = None, echo=print) -> dict:
+    """oracle: 'full' (window and full run of every subset), 'window' (window
+    only, regret against the tree nodes), 'none'."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = build_scenario1(duration_s, seed)
+    w = time.perf_counter()
+    res = simulate(sc)
+    echo(f"simulated {sc.name}: {res.truth.t[-1] - res.truth.t[0]:.0f} s, "
+         f"{np.linalg.norm(np.diff(res.truth.p, axis=0), axis=1).sum() / 1000:.2f} km, "
+         f"{len(res.measurements)} readings ({time.perf_counter() - w:.1f} s)")
+    cfg = SelectionConfig(drift_requirement_mps=requirement_mps, workers=workers,
+                          replay_params=REPLAY_PARAMS)
+    ids = [s.id for s in res.rig.sensors]
+
+    # 1. the whole tree on the first window (Fig. 6), timed
+    sel = select_sensors(res.rig, res.measurements, cfg, evaluate_all=True)
+    tree_time = sel.timing["total_s"]
+    echo(sel.summary())
+    echo(f"whole tree ({sel.timing['n_evaluated']} nodes) on the first {cfg.window_s:g} s: "
+         f"{tree_time:.2f} s wall with {workers} workers")
+
+    # 2. the selection per budget k (located nodes only, as the system would run it), timed
+    per_k = []
+    for k in range(1, len(ids) + 1):
+        s = select_sensors(res.rig, res.measurements, cfg, budget=Budget(max_sensors=k))
+        per_k.append({"k": k, "chosen": list(s.chosen), "reason": s.reason,
+                      "candidates": [list(c) for c in s.candidates],
+                      "meeting": [list(c) for c in s.meeting], "wall_s": s.timing["total_s"]})
+        echo(f"  k={k}: {label(s.chosen, SHORT)} from {len(s.candidates)} candidates "
+             f"({s.timing['total_s']:.2f} s) - {s.reason}")
+
+    # 3. baselines on the window
+    orc_w = oracle_window(res.rig, res.measurements, cfg) if oracle != "none" else None
+    gr = greedy(res.rig, res.measurements, cfg)
+
+    # 4. full runs: every tree node, and every oracle subset
+    ref = Reference.from_truth(res.truth)
+    tree_sets = [n.sensors for lv in sel.levels for n in lv]
+    subsets = list(tree_sets)
+    if oracle == "full":
+        subsets += [s for s in all_subsets(ids[0], ids[1:], Budget(), res.rig)
+                    if frozenset(s) not in {frozenset(t) for t in tree_sets}]
+    w = time.perf_counter()
+    runs = {frozenset(r.sensors): r for r in full_runs(res.rig, res.measurements, subsets, ref, workers)}
+    full_time = time.perf_counter() - w
+    echo(f"full runs of {len(subsets)} subsets: {full_time:.0f} s wall")
+
+    rows = tree_rows(sel, runs)
+    table = format_tree(rows, SHORT)
+    echo(table)
+
+    # 5. regret per budget k: chosen node's full-run RMS over the best k-subset's
+    regret = []
+    for pk in per_k:
+        k = pk["k"]
+        pool = [r for key, r in runs.items() if len(key) == k and r.stats is not None]
+        if not pool or frozenset(pk["chosen"]) not in runs:
+            continue
+        best = min(pool, key=lambda r: r.rms)
+        ch = runs[frozenset(pk["chosen"])]
+        regret.append({"k": k, "chosen": pk["chosen"], "chosen_rms": ch.rms, "best": list(best.sensors),
+                       "best_rms": best.rms, "regret": ch.rms / best.rms, "n_pool": len(pool)})
+    echo("regret (full-run RMS of the chosen node / best k-subset"
+         + (" of all subsets, exhaustive)" if oracle == "full" else " among the tree nodes)"))
+    echo(format_regret(regret, SHORT))
+
+    # 6. checks the issue asks for
+    levels = sorted({r["level"] for r in rows})
+    best_idx_rms = [next(r["rms_m"] for r in rows if r["level"] == lv and r["max_index"]) for lv in levels]
+    level_min_rms = [min(r["rms_m"] for r in rows if r["level"] == lv) for lv in levels]
+    wins = sum(1 for lv, b, m in zip(levels, best_idx_rms, level_min_rms) if b <= m + 1e-9)
+    med_regret = float(np.median([r["regret"] for r in regret])) if regret else math.nan
+    falls = all(b >= a - 1e-9 for a, b in zip(level_min_rms[1:], level_min_rms[:-1]))
+    checks = {
+        "rms_of_max_index_node_per_level": best_idx_rms,
+        "lowest_rms_per_level": level_min_rms,
+        "lowest_rms_falls_with_level": falls,
+        "max_index_node_is_best_of_level": f"{wins} of {len(levels)}",
+        "median_regret": med_regret,
+        "tree_selection_wall_s": tree_time,
+        "selection_wall_s_per_budget": {pk["k"]: pk["wall_s"] for pk in per_k},
+        "oracle_window_wall_s": orc_w.wall_s if orc_w else None,
+        "oracle_window_n": len(orc_w.evals) if orc_w else None,
+        "greedy_wall_s": gr.wall_s, "greedy_n_evaluated": gr.n_evaluated,
+    }
+    echo(f"max-index node has the lowest full-run RMS of its level in {wins} of {len(levels)} levels; "
+         f"median regret {med_regret:.3f}; lowest RMS per level falls with the level: {falls}")
+    echo(f"selection time: whole tree {tree_time:.2f} s; per budget "
+         + ", ".join(f"k={pk['k']} {pk['wall_s']:.2f} s" for pk in per_k)
+         + (f"; exhaustive oracle on the window ({len(orc_w.evals)} subsets) {orc_w.wall_s:.2f} s" if orc_w else "")
+         + f"; greedy ({gr.n_evaluated} evaluations) {gr.wall_s:.2f} s")
+    if orc_w is not None:
+        ch, why, _ = choose(orc_w.evals, cfg.drift_requirement_mps)
+        echo(f"oracle on the window, no budget: {label(ch, SHORT)}")
+    echo(f"greedy order: " + " -> ".join(label(e.sensors, SHORT) for e in gr.steps))
+
+    png = draw_tree(rows, out / "scenario1_tree.png", SHORT,
+                    f"Scenario 1: ternary tree, index and drift from the first {cfg.window_s:g} s, "
+                    f"error over {res.truth.t[-1]:.0f} s")
+    result = {"scenario": sc.name, "duration_s": float(res.truth.t[-1]), "index_note": sel.index_note,
+              "ranking": [r.describe() for r in sel.ranking], "tree": rows, "per_budget": per_k,
+              "regret": regret, "checks": checks, "full_runs_wall_s": full_time,
+              "greedy": [list(e.sensors) for e in gr.steps],
+              "oracle_window": [{"sensors": list(e.sensors), "index": e.index, "drift_mps": e.drift_mps}
+                                for e in (orc_w.evals if orc_w else [])],
+              "all_full_runs": [{"sensors": list(r.sensors), "rms_m": r.rms, "error": r.error}
+                                for r in runs.values()]}
+    (out / "scenario1.json").write_text(json.dumps(result, indent=1, default=float))
+    (out / "scenario1_tree.txt").write_text(table + "\n\n" + format_regret(regret, SHORT) + "\n")
+    echo(f"wrote {png}, {out / 'scenario1.json'}, {out / 'scenario1_tree.txt'}")
+    return result
