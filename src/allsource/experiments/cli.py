@@ -1,0 +1,52 @@
+"""`allsource experiment ...`: the paper's two experiments (a typer sub-app;
+the main CLI mounts it). Thin: every command is one library call."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(help="The paper's experiments on the simulator (section V).", no_args_is_help=True)
+
+
+def _quiet():
+    # switched-off sensors' readings are rejected by the live estimator by design
+    logging.getLogger("allsource.core.estimator").setLevel(logging.ERROR)
+
+
+@app.command("scenario1")
+def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output folder"),
+              duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 420)"),
+              requirement: float = typer.Option(0.075, help="drift-rate requirement, m/s"),
+              oracle: str = typer.Option("full", help="full | window | none"),
+              workers: int = typer.Option(2, min=1),
+              seed: Optional[int] = typer.Option(None)):
+    """Initial selection among 7 sensors: the tree (Fig. 6), regret, PNG."""
+    _quiet()
+    if oracle not in ("full", "window", "none"):
+        raise typer.BadParameter("oracle must be full, window or none")
+    from .scenario1 import run_scenario1
+    run_scenario1(out, duration, requirement, workers, oracle, seed, echo=typer.echo)
+
+
+@app.command("scenario2")
+def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output folder"),
+              duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 426)"),
+              budgets: str = typer.Option("8,9", help="comma-separated sensor limits, one live run each"),
+              workers: int = typer.Option(2, min=1),
+              seed: Optional[int] = typer.Option(None)):
+    """Plug-and-play: re-selection at every availability change (Fig. 9)."""
+    _quiet()
+    try:
+        ks = tuple(int(x) for x in budgets.split(",") if x.strip())
+    except ValueError:
+        raise typer.BadParameter(f"budgets must be integers, got {budgets!r}") from None
+    from .scenario2 import run_scenario2
+    run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,149 @@
+"""EuRoC V1_01_easy, first 30 s: IMU + monocular feature tracks (the gtsam
+wheel's Data/eqvio_processed_30s.csv), ATE against the Vicon ground truth
+(../shared/data/euroc_v101/V101_gt.txt) after SE(3) alignment.
+
+    python -m allsource.experiments.euroc_vio
+
+The minimal reader here (`read_eqvio`) stands in until a datasets/euroc.py
+converter exists: IMU rows -> `imu` readings [ax ay az gx gy gz], feature rows
+-> `cam0` readings [track_id, u, v] in normalised coordinates; the camera
+extrinsic (T_ci: camera pose in the IMU frame) and the noise come from the
+file's `meta` rows; times are relative to the first row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from ..measurement import Measurement, sort_by_arrival
+from ..rig import parse_rig
+
+# ADIS16448 figures from the EuRoC sensor sheet, inflated x2 for unmodelled effects
+_IMU_NOISE = {"accel_noise_density": 4.0e-3, "gyro_noise_density": 3.4e-4,
+              "accel_bias_rw": 6.0e-3, "gyro_bias_rw": 4.0e-5}
+
+
+def default_paths() -> tuple[Path, Path]:
+    from ..datasets.paths import gtsam_data_dir, shared_data_dir
+    return (gtsam_data_dir() / "eqvio_processed_30s.csv",
+            shared_data_dir() / "euroc_v101" / "V101_gt.txt")
+
+
+def read_ground_truth(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TUM file: t x y z qx qy qz qw -> (t, p (N,3), R (N,3,3))."""
+    a = np.loadtxt(path, comments="#")
+    if a.ndim != 2 or a.shape[1] != 8:
+        raise ValueError(f"{path}: expected 8 columns (TUM), got shape {a.shape}")
+    R = np.array([gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]).matrix() for q in a[:, 4:8]])
+    return a[:, 0], a[:, 1:4], R
+
+
+def read_eqvio(path) -> tuple[dict, list[Measurement], float]:
+    """(meta, measurements with times relative to t0, t0 absolute)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"EuRoC feature file not found: {path}")
+    meta: dict[str, str] = {}
+    rows = []
+    with open(path, newline="") as f:
+        r = csv.DictReader(f)
+        for row in r:
+            kind = row["row_type"]
+            if kind == "meta":
+                meta[row["key"]] = row["value"]
+            elif kind in ("imu", "vision_feature"):
+                rows.append(row)
+    if meta.get("measurement_space", "normalized") != "normalized":
+        raise ValueError(f"{path}: only normalised feature coordinates are supported")
+    t0 = float(meta.get("t0_abs", rows[0]["t_abs"]))
+    ms = []
+    for row in rows:
+        t = float(row["t_abs"]) - t0
+        if row["row_type"] == "imu":
+            v = [float(row[k]) for k in ("ax", "ay", "az", "gx", "gy", "gz")]
+            ms.append(Measurement.make("imu", t, v))
+        else:
+            ms.append(Measurement.make("cam0", t, [int(row["landmark_id"]), float(row["u_norm"]),
+                                                   float(row["v_norm"])]))
+    return meta, sort_by_arrival(ms), t0
+
+
+def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None,
+             selection: dict | None = None):
+    q = [float(meta[f"T_ci_q{c}"]) for c in "wxyz"]
+    ypr = gtsam.Rot3.Quaternion(*q).ypr()
+    sigma = math.sqrt(float(meta.get("eqf.measurement_noise_variance_norm", 2e-5)))
+    r = gtsam.Rot3(R0).ypr()
+    rig = {
+        "name": "euroc_v101_eqvio",
+        "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5, "relinearize_skip": 1,
+                      "max_delay_s": 5.0},
+        "initial": {"t": t0_rel, "position": [float(x) for x in p0],
+                    "rpy_deg": [math.degrees(r[2]), math.degrees(r[1]), math.degrees(r[0])],
+                    "velocity": [float(x) for x in v0], "position_sigma_m": 0.01,
+                    "rotation_sigma_deg": 0.5, "velocity_sigma_mps": 0.05,
+                    "accel_bias_sigma": 0.2, "gyro_bias_sigma": 0.1},
+        "sensors": [
+            {"id": "imu", "type": "imu", "rate_hz": 200, "noise": dict(_IMU_NOISE)},
+            {"id": "cam0", "type": "camera", "rate_hz": 20, "noise": {"sigma": sigma},
+             "robust": {"kind": "huber", "threshold": 2.0},
+             "extrinsic": {"translation": [float(meta[f"T_ci_t{c}"]) for c in "xyz"],
+                           "rpy_deg": [math.degrees(ypr[2]), math.degrees(ypr[1]), math.degrees(ypr[0])]},
+             "params": {"units": "normalized", "maturity": maturity or {}, "selection": selection or {}}},
+        ],
+    }
+    return parse_rig(rig, "EuRoC eqvio")
+
+
+def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None, selection=None) -> dict:
+    from ..core.estimator import Estimator
+    from ..evaluation.align import ate
+    fc, gp = default_paths()
+    features_csv = Path(features_csv or fc)
+    gt_path = Path(gt_path or gp)
+    meta, ms, t0 = read_eqvio(features_csv)
+    tg, pg, Rg = read_ground_truth(gt_path)
+    tg = tg - t0
+    # the known initial state (paper: initial pose known): ground truth at the first reading
+    k = int(np.argmin(np.abs(tg - ms[0].t_valid)))
+    v0 = (pg[min(k + 2, len(tg) - 1)] - pg[max(k - 2, 0)]) / (tg[min(k + 2, len(tg) - 1)] - tg[max(k - 2, 0)])
+    # the first state at the first reading itself: a state microseconds from it would make an
+    # IMU segment too short to be well conditioned (the ground truth starts 3 us before)
+    t_start = ms[0].t_valid
+    rig = make_rig(meta, t_start, pg[k], Rg[k], v0, maturity, selection).with_sensors(sensors)
+    keep = set(sensors)
+    ms = [m for m in ms if m.sensor_id in keep]
+    est = Estimator(rig)
+    sols = [s for s in est.run(ms) if s is not None]
+    tr = est.trajectory()
+    t_est = np.array([x[0] for x in tr])
+    p_est = np.array([x[1].translation() for x in tr])
+    res, _, _ = ate(t_est, p_est, tg, pg, align="se3", max_diff=0.006)
+    rt, _, _ = ate([s.t for s in sols], [s.pose.translation() for s in sols], tg, pg, align="se3",
+                   max_diff=0.006)
+    cam = est.plugins.get("cam0")
+    return {"ate_smoothed_rms_m": res.rms_m, "ate_smoothed_max_m": res.max_m, "n_pairs": res.n,
+            "ate_realtime_rms_m": rt.rms_m, "alignment": res.alignment,
+            "stages": dict(cam.engine.stage_counts) if cam is not None else None,
+            "rejections": {f"{a}: {b}": n for (a, b), n in est.rejections.items()},
+            "duration_s": float(t_est[-1] - t_est[0])}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--features", default=None)
+    ap.add_argument("--gt", default=None)
+    ap.add_argument("--imu-only", action="store_true")
+    a = ap.parse_args(argv)
+    print(json.dumps(run(a.features, a.gt, ("imu",) if a.imu_only else ("imu", "cam0")), indent=2))
+
+
+if __name__ == "__main__":
+    main()
