@@ -48,5 +48,13 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 
 
+@app.command("speedup")
+def speedup(workers: int = typer.Option(2, min=1)):
+    """Parallel evaluation: the Scenario-1 tree serially vs on a process pool (and Ray)."""
+    _quiet()
+    from .scenario1 import parallel_speedup
+    parallel_speedup(workers=workers, echo=typer.echo)
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

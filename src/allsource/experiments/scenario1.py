@@ -158,3 +158,26 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     (out / "scenario1_tree.txt").write_text(table + "\n\n" + format_regret(regret, SHORT) + "\n")
     echo(f"wrote {png}, {out / 'scenario1.json'}, {out / 'scenario1_tree.txt'}")
     return result
+
+
+def parallel_speedup(duration_s: float = 25.0, workers: int = 2, echo=print) -> dict:
+    """Wall time of the whole Scenario-1 tree on the first window, serial
+    versus a local process pool (and Ray when installed)."""
+    sc = build_scenario1(duration_s)
+    res = simulate(sc)
+    cfg = SelectionConfig(workers=workers, replay_params=REPLAY_PARAMS)
+    out = {}
+    for ex in ("serial", "process", "ray"):
+        if ex == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                echo("ray: not installed (pip install 'allsource[ray]'), skipped")
+                continue
+        c = cfg.model_copy(update={"executor": ex})
+        s = select_sensors(res.rig, res.measurements, c, evaluate_all=True)
+        out[ex] = s.timing["evaluate_s"]
+        echo(f"{ex:>8}: {s.timing['n_evaluated']} nodes in {out[ex]:.2f} s wall")
+    if "process" in out:
+        echo(f"speed-up of the process pool ({workers} workers): {out['serial'] / out['process']:.2f}x")
+    return out

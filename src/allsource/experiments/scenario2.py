@@ -82,8 +82,13 @@ def draw_timeline(sc: Scenario, runs: list[dict], path, short=SHORT) -> Path:
         for y, sid in enumerate(ids):
             for a, b in sc.schedule.get(sid, [(0.0, end)]):
                 ax.barh(y, b - a, left=a, height=0.8, color="0.85", edgecolor="none")
-            # selected spans: from each re-selection to the next
+            # before the initial selection every available sensor is used (light blue)
             rs = live.reselections
+            t_first = rs[0].t if rs else end
+            for a, b in sc.schedule.get(sid, [(0.0, end)]):
+                if a < t_first:
+                    ax.barh(y, min(b, t_first) - a, left=a, height=0.45, color="lightsteelblue")
+            # selected spans: from each re-selection to the next
             for i, rsel in enumerate(rs):
                 t1 = rs[i + 1].t if i + 1 < len(rs) else end
                 if sid in rsel.chosen:
@@ -93,7 +98,7 @@ def draw_timeline(sc: Scenario, runs: list[dict], path, short=SHORT) -> Path:
         ax.set_yticks(range(len(ids)), [f"{i + 1}: {short.get(s, s)}" for i, s in enumerate(ids)], fontsize=8)
         ax.invert_yaxis()
         ax.set_title(f"at most {r['max_sensors']} sensors: RMS {r['stats'].rms_m:.2f} m "
-                     f"(grey: available, blue: selected, red: re-selection)", fontsize=9)
+                     f"(grey: available, blue: selected, light: before the first selection, red: re-selection)", fontsize=9)
     ax = axes[-1]
     for r in runs:
         ax.plot(r["t"], r["err"], lw=0.9, label=f"at most {r['max_sensors']}")
