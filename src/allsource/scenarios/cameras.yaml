@@ -13,7 +13,11 @@ origin: {lat_deg: 40.3487, lon_deg: -74.6590, alt_m: 30.0}
 estimator:
   output_rate_hz: 1.0
   state_interval_s: 1.0
-  relinearize_skip: 1
+  relinearize_skip: 1   # vision needs tight relinearization: translation enters projections nonlinearly
+  relinearize_translation_m: 0.1
+  relinearize_rotation_rad: 0.01
+  relinearize_velocity_mps: 0.1
+  relinearize_other: 0.1
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 0.1
@@ -37,6 +41,8 @@ sensors:
       image_size: [640, 480]
       selection: {enabled: true, max_stage1: 100, min_mature: 30}
     cost: {power_w: 2.0, compute: 5.0}
+    sim:
+      truth: {landmarks_per_m: 5.0, tracks_moving: 90, tracks_stopped: 260}
   - <<: *cam
     id: cam_left
     extrinsic: {translation: [0.5, 0.8, 1.3], rpy_deg: [-90, 0, 0]}

@@ -43,12 +43,19 @@ class MaturityParams(BaseModel):
     landmark_prior_sigma_m: float = Field(50.0, gt=0, description="loose prior keeping a new landmark determined")
     stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
     stage3_min_observations: int = Field(6, ge=2)
+    stage3_checks_per_update: int = Field(10, ge=0, description="marginal-covariance checks per camera and "
+                                          "update at most (each costs a partial Bayes-tree solve)")
     stage3_uncertainty: Literal["relative", "marginal"] = Field(
         "marginal", description="relative: covariance of the point given the current poses (its own "
         "triangulation quality); marginal: iSAM2's marginal, which also carries the drift of the poses")
     smart_linearization: Literal["HESSIAN", "JACOBIAN_SVD", "JACOBIAN_Q"] = Field(
         "JACOBIAN_SVD", description="JACOBIAN_*: QR elimination cannot take rank-deficient Hessian blocks")
-    outlier_sigmas: float = Field(10.0, gt=0, description="smart-factor outlier rejection, in sigmas")
+    smart_degeneracy: Literal["ZERO_ON_DEGENERACY", "HANDLE_INFINITY"] = Field(
+        "HANDLE_INFINITY", description="HANDLE_INFINITY: a track without parallax (standing still, "
+        "pure rotation) still constrains the rotation, as a point at infinity")
+    outlier_sigmas: float | None = Field(
+        10.0, gt=0, description="smart-factor outlier rejection, in sigmas (None: off; a poor initial "
+        "guess, e.g. an unknown gyro bias, makes every track look like an outlier)")
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
 
 
@@ -94,9 +101,10 @@ class MaturityEngine:
         self.cam = cam
         self.p = params
         sp = gtsam.SmartProjectionParams(getattr(gtsam.LinearizationMode, params.smart_linearization),
-                                         gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+                                         getattr(gtsam.DegeneracyMode, params.smart_degeneracy))
         sp.setLandmarkDistanceThreshold(params.max_distance_m)
-        sp.setDynamicOutlierRejectionThreshold(params.outlier_sigmas * cam.sigma)
+        if params.outlier_sigmas is not None:
+            sp.setDynamicOutlierRejectionThreshold(params.outlier_sigmas * cam.sigma)
         self._smart_params = sp
         if cam.stereo:
             rig = gtsam.CameraSetPinholePoseCal3_S2()
@@ -191,6 +199,10 @@ class MaturityEngine:
             return False
         if self.p.stage3_uncertainty == "relative":
             return True
+        if self._checks_left <= 0:
+            tr.next_check -= 4  # not checked: try again at the next update
+            return False
+        self._checks_left -= 1
         cov = ctx.marginal_covariance(tr.landmark)
         return cov is not None and np.max(np.linalg.eigvalsh(cov)) < thr2
 
@@ -222,6 +234,8 @@ class MaturityEngine:
     # ------------------------------------------------------------------ per update
     def update(self, tracks: list[Track], ctx) -> None:
         """Bring the graph up to date with the tracks' used observations."""
+        ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
+        self._checks_left = self.p.stage3_checks_per_update
         for tr in tracks:
             if tr.stage == 1:
                 self._stage1(tr, ctx)
@@ -285,3 +299,20 @@ class MaturityEngine:
         for o in self._new_used(tr):
             ctx.add_factor(self.fixed_factor(o, tr.point))
             o.in_graph = True
+
+
+class _CachedEstimates:
+    """A FactorContext whose estimate() is looked up once per state."""
+
+    def __init__(self, ctx):
+        self._ctx = ctx
+        self._cache: dict[int, object] = {}
+
+    def estimate(self, state):
+        e = self._cache.get(state.index)
+        if e is None:
+            e = self._cache[state.index] = self._ctx.estimate(state)
+        return e
+
+    def __getattr__(self, name):
+        return getattr(self._ctx, name)
