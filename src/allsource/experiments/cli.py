@@ -22,7 +22,7 @@ def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output fold
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 420)"),
               requirement: float = typer.Option(0.075, help="drift-rate requirement, m/s"),
               oracle: str = typer.Option("full", help="full | window | none"),
-              workers: int = typer.Option(2, min=1),
+              workers: int = typer.Option(3, min=1, help="processes for the candidates (full runs use at most 2)"),
               seed: Optional[int] = typer.Option(None)):
     """Initial selection among 7 sensors: the tree (Fig. 6), regret, PNG."""
     _quiet()
@@ -36,7 +36,7 @@ def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output fold
 def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output folder"),
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 426)"),
               budgets: str = typer.Option("8,9", help="comma-separated sensor limits, one live run each"),
-              workers: int = typer.Option(2, min=1),
+              workers: int = typer.Option(3, min=1, help="processes for the candidates (full runs use at most 2)"),
               seed: Optional[int] = typer.Option(None)):
     """Plug-and-play: re-selection at every availability change (Fig. 9)."""
     _quiet()
@@ -49,7 +49,7 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
 
 
 @app.command("speedup")
-def speedup(workers: int = typer.Option(2, min=1)):
+def speedup(workers: int = typer.Option(3, min=1, help="processes for the candidates")):
     """Parallel evaluation: the Scenario-1 tree serially vs on a process pool (and Ray)."""
     _quiet()
     from .scenario1 import parallel_speedup

@@ -45,7 +45,7 @@ def build_scenario1(duration_s: float | None = None, seed: int | None = None) ->
 
 
 def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None = None,
-                  requirement_mps: float = 0.075, workers: int = 2, oracle: str = "full",
+                  requirement_mps: float = 0.075, workers: int = 3, oracle: str = "full",
                   seed: int | None = None, echo=print) -> dict:
     """oracle: 'full' (window and full run of every subset), 'window' (window
     only, regret against the tree nodes), 'none'."""
@@ -90,7 +90,7 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
         subsets += [s for s in all_subsets(ids[0], ids[1:], Budget(), res.rig)
                     if frozenset(s) not in {frozenset(t) for t in tree_sets}]
     w = time.perf_counter()
-    runs = {frozenset(r.sensors): r for r in full_runs(res.rig, res.measurements, subsets, ref, workers)}
+    runs = {frozenset(r.sensors): r for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2))}
     full_time = time.perf_counter() - w
     echo(f"full runs of {len(subsets)} subsets: {full_time:.0f} s wall")
 
@@ -160,7 +160,7 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     return result
 
 
-def parallel_speedup(duration_s: float = 25.0, workers: int = 2, echo=print) -> dict:
+def parallel_speedup(duration_s: float = 25.0, workers: int = 3, echo=print) -> dict:
     """Wall time of the whole Scenario-1 tree on the first window, serial
     versus a local process pool (and Ray when installed)."""
     sc = build_scenario1(duration_s)

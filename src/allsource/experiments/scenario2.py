@@ -117,7 +117,7 @@ def draw_timeline(sc: Scenario, runs: list[dict], path, short=SHORT) -> Path:
 
 
 def run_scenario2(out: str | Path = "runs/scenario2", duration_s: float | None = None,
-                  budgets=(8, 9), requirement_mps: float | None = 10.0 / 600.0, workers: int = 2,
+                  budgets=(8, 9), requirement_mps: float | None = 10.0 / 600.0, workers: int = 3,
                   seed: int | None = None, echo=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -55,7 +55,9 @@ class SelectionConfig(BaseModel):
         "sensor type -> params patch (deep-merged) for the short replays only, e.g. "
         "{camera: {selection: {max_stage1: 40, min_mature: 15}}} caps the features a camera uses "
         "per frame so the candidates' graphs build faster; the live estimator keeps the rig's"))
-    workers: int = Field(2, ge=1)
+    workers: int = Field(3, ge=1, description=(
+        "processes; 3 = one per candidate of a ternary level, so a level's candidates share the "
+        "cores at once instead of running in two rounds on a 2-core machine"))
     executor: Literal["process", "serial", "ray"] = "process"
     pins: dict[str, int] = Field(default_factory=dict,
                                  description="sensor id -> fixed rank position (1 = first), over the heuristic")
