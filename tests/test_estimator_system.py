@@ -101,3 +101,21 @@ def test_sensor_plugged_in_while_running(demo):
     # readings before 40 s are rejected as unknown, after it each makes a factor
     assert res.rejections == {"baro: unknown sensor": 200}
     assert 195 <= n_baro <= 201
+
+
+def test_advance_runs_updates_when_sensors_fall_silent(demo):
+    from allsource.core.estimator import Estimator
+    sc = demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 20})})
+    sim = simulate(sc, ["imu", "gps"])
+    est = Estimator(sim.rig)
+    for m in sim.measurements:
+        if m.t_arrival <= 10.0:
+            est.process(m)
+    n = len(est.solutions)
+    sols = est.advance(15.0)  # nothing arrives from 10 s to 15 s: updates at 10, 11, ..., 15 s
+    assert len(sols) == 6 and len(est.solutions) == n + 6
+    # with no IMU data the filler states are bridged by constant velocity: the
+    # solution keeps coming, its uncertainty growing
+    assert [round(s.t, 6) for s in sols] == [10.0, 11.0, 12.0, 13.0, 14.0, 15.0]
+    var = [np.trace(s.position_cov) for s in sols]
+    assert all(b > a for a, b in zip(var, var[1:]))

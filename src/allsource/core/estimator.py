@@ -344,6 +344,16 @@ class Estimator:
             self._reject(m, f"plugin error: {type(e).__name__}: {e}")
         return sols
 
+    def advance(self, t: float) -> list[Solution]:
+        """Move the arrival clock to t without a reading (a live loop calls this
+        at the output rate, so updates happen even when sensors fall silent)."""
+        sols = []
+        while t >= self._next_tick:
+            sols.append(self._tick(self._next_tick))
+            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        self.clock = max(self.clock, t)
+        return [s for s in sols if s is not None]
+
     def _accept(self, m: Measurement) -> None:
         plugin = self.plugins.get(m.sensor_id)
         if plugin is None:
