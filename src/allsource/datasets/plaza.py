@@ -24,12 +24,15 @@ towards zero, so it is made loose (45 deg/sqrt(s)): the odometry sets the
 yaw; roll and pitch are held level by a zero roll/pitch pseudo-measurement
 (`level`, type `inclinometer`, 1 deg): the plaza is flat and the data are 2D.
 
-Ranges (type `ranging`: [range_m, beacon_x, beacon_y, beacon_z]) read a few
-metres long (median +2.8 m on Plaza 1). `range_bias_m` is subtracted from
-every range: "calibrate" (the default) takes the median excess over the
-first `calib_ranges` ranges against the ground truth, a one-off calibration
-of the radios, as the data README describes; a number uses that number;
-0 uses the raw ranges. Dataset.extra["t_calib_end"] is the end of the
+Ranges (type `ranging`: [range_m, beacon_x, beacon_y, beacon_z]) read long,
+and in proportion to the distance: on Plaza 1 range = 1.069 * true + 0.03 m
+(least squares over all ranges; the excess is +0.6 m below 10 m and +3.5 m
+beyond 40 m, with 0.6-0.8 m scatter), so a constant bias is the wrong model.
+`range_calibration`: "fit" (the default) fits range = scale * true + offset
+over the first `calib_ranges` ranges against the ground truth (a one-off
+calibration of the radios, as the data README suggests) and corrects every
+range as (range - offset) / scale; a (scale, offset) pair uses those; None
+uses the raw ranges. Dataset.extra["t_calib_end"] is the end of the
 calibration segment, so errors can be reported after it as well.
 """
 
@@ -102,7 +105,8 @@ def _epochs(t_ranges: np.ndarray, t0: float, t1: float, max_interval: float) -> 
 
 
 def load_plaza(which: int = 1, gtsam_dir: str | Path | None = None,
-               range_bias_m: float | Literal["calibrate"] = "calibrate", calib_ranges: int = 400,
+               range_calibration: Literal["fit"] | tuple[float, float] | None = "fit",
+               calib_ranges: int = 400,
                robust: str | None = None, range_sigma_m: float = 1.0,
                odo_interval_s: float = 1.0, duration_s: float | None = None,
                sensors: tuple[str, ...] = ("odometry", "ranges"), **_ignored) -> Dataset:
@@ -124,26 +128,31 @@ def load_plaza(which: int = 1, gtsam_dir: str | Path | None = None,
     sel = (td[:, 0] > t0) & (td[:, 0] <= t1)
     td = td[sel]
 
-    # range bias
+    # range calibration (affine)
     def true_range(rows):
         px, py = np.interp(rows[:, 0], gt[:, 0], gt[:, 1]), np.interp(rows[:, 0], gt[:, 0], gt[:, 2])
         b = np.array([beacons[int(k)] for k in rows[:, 2]])
         return np.hypot(px - b[:, 0], py - b[:, 1])
 
     n_cal = min(calib_ranges, len(td))
-    if range_bias_m == "calibrate":
+    if range_calibration == "fit":
         if n_cal < 10:
-            raise ValueError(f"Plaza{which}: only {n_cal} ranges to calibrate the range bias")
-        bias = float(np.median(td[:n_cal, 3] - true_range(td[:n_cal])))
+            raise ValueError(f"Plaza{which}: only {n_cal} ranges to calibrate the ranges")
+        A = np.column_stack([true_range(td[:n_cal]), np.ones(n_cal)])
+        scale, offset = (float(x) for x in np.linalg.lstsq(A, td[:n_cal, 3], rcond=None)[0])
+    elif range_calibration is None:
+        scale, offset = 1.0, 0.0
     else:
-        bias = float(range_bias_m)
-    t_calib_end = float(td[n_cal - 1, 0]) if range_bias_m == "calibrate" and n_cal else t0
+        scale, offset = (float(x) for x in range_calibration)
+    if not scale > 0:
+        raise ValueError(f"Plaza{which}: range scale {scale} must be positive")
+    t_calib_end = float(td[n_cal - 1, 0]) if range_calibration == "fit" and n_cal else t0
 
     ms: list[Measurement] = []
     if "ranges" in sensors:
         for r in td:
             bx, by = beacons[int(r[2])]
-            ms.append(Measurement.make("ranges", r[0], [max(r[3] - bias, 0.0), bx, by, 0.0]))
+            ms.append(Measurement.make("ranges", r[0], [max((r[3] - offset) / scale, 0.0), bx, by, 0.0]))
     if "odometry" in sensors:
         ep = _epochs(td[:, 0] if "ranges" in sensors else np.empty(0), t0, t1, odo_interval_s)
         rel = compose_odometry(dr, ep)
@@ -185,8 +194,8 @@ def load_plaza(which: int = 1, gtsam_dir: str | Path | None = None,
                         frame="robot in the beacons' frame (x, y, yaw of its forward axis)",
                         same_frame=True)
     return Dataset(f"plaza{which}", rig, ms, truth, notes=[
-        f"range bias {bias:+.2f} m subtracted" + (f" (median over the first {n_cal} ranges)"
-                                                   if range_bias_m == "calibrate" else ""),
+        f"ranges corrected as (r - {offset:.3f}) / {scale:.4f}"
+        + (f" (fit over the first {n_cal} ranges)" if range_calibration == "fit" else ""),
         "odometry composed between range epochs (lidar2d relative pose)",
         *(["ground-truth theta + pi taken as the forward heading"] if flip else []),
-    ], extra={"range_bias_m": bias, "t_calib_end": t_calib_end, "flip": bool(flip)})
+    ], extra={"range_scale": scale, "range_offset_m": offset, "t_calib_end": t_calib_end, "flip": bool(flip)})

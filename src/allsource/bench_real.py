@@ -1,0 +1,261 @@
+"""`allsource bench --real`: every available real data set, one table.
+
+Each case converts a data set (datasets/), runs the estimator over it in
+arrival order (runner.run), and evaluates the smoothed trajectory the way evo
+does (evaluation/align.py): the reference interpolated at the estimate's
+state times, SE(3) (Umeyama, no scale) alignment when the reference lives in
+another frame, else none; the alignment used is in the table. Writes
+docs/benchmarks.md with the command that produced it. Cases whose data are
+absent are listed as skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CaseResult:
+    case: str
+    dataset: str
+    sensors: list[str]
+    duration_s: float
+    alignment: str
+    ate_rms_m: float
+    ate_median_m: float
+    ate_p90_m: float
+    online_rms_m: float | None
+    rpe: str
+    run_s: float
+    rtf: float
+    states: int
+    rejections: dict
+    extra: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def _flat(p, dims: int):
+    p = np.asarray(p, float).copy()
+    if dims == 2:
+        p[:, 2] = 0.0
+    return p
+
+
+def evaluate_run(res, truth, align: str, dims: int = 3, rpe_delta_m: float | None = None):
+    """(ATE of the smoothed trajectory, ATE of the per-update solutions or None,
+    RPE string) for a runner.RunResult against a datasets GroundTruth."""
+    from .evaluation.align import EvaluationError, ate_interpolated, rpe_per_distance
+    t, p, _ = res.smoothed()
+    a, al = ate_interpolated(t, _flat(p, dims), truth.t, _flat(truth.p, dims), align)
+    online = None
+    if res.solutions:
+        to, po, _, _ = res.online()
+        try:
+            online = ate_interpolated(to, _flat(po, dims), truth.t, _flat(truth.p, dims), align)[0].rms_m
+        except EvaluationError:
+            online = None
+    rpe = ""
+    if rpe_delta_m:
+        inside = (t >= truth.t[0]) & (t <= truth.t[-1])
+        ref = np.column_stack([np.interp(t[inside], truth.t, truth.p[:, i]) for i in range(3)])
+        try:
+            r = rpe_per_distance(al.apply(_flat(p[inside], dims)), _flat(ref, dims), rpe_delta_m)
+            rpe = f"{r.rms_m:.2f} m / {rpe_delta_m:g} m ({r.rms_percent:.1f} %, n={r.n})"
+        except EvaluationError as e:
+            rpe = f"n/a ({e})"
+    return a, online, rpe
+
+
+def _case(case: str, name: str, load_kw: dict, align: str, dims: int = 3, rpe_delta_m=None,
+          post=None) -> CaseResult:
+    from . import datasets
+    from .runner import run
+    ds = datasets.load(name, **load_kw)
+    res = run(ds.rig, ds.measurements)
+    a, online, rpe = evaluate_run(res, ds.truth, align, dims, rpe_delta_m)
+    dur = ds.duration_s
+    cr = CaseResult(case, name, ds.sensor_ids(), round(dur, 1),
+                    a.alignment + (" (horizontal)" if dims == 2 else ""), a.rms_m, a.median_m, a.p90_m,
+                    online, rpe, res.wall_s, dur / res.wall_s if res.wall_s > 0 else float("inf"),
+                    len(res.trajectory), dict(res.rejections), notes=list(ds.notes))
+    if post is not None:
+        post(cr, ds, res)
+    return cr
+
+
+# ---------------------------------------------------------------- per data set extras
+def _kitti_heldout(cr: CaseResult, ds, res) -> None:
+    """Error at the held-out GPS fixes (same frame as the estimate: no alignment),
+    the estimate interpolated at their times (cubic Hermite with the velocities)."""
+    from .evaluation.align import interpolate_positions
+    tr = res.trajectory
+    t = np.array([x[0] for x in tr])
+    p = np.array([x[1].translation() for x in tr])
+    v = np.array([x[2] for x in tr])
+    th, ph = ds.extra["heldout"]
+    m = (th >= t[0]) & (th <= t[-1])
+    e = np.linalg.norm(interpolate_positions(th[m], t, p, v) - ph[m], axis=1)
+    cr.extra["heldout_fixes"] = {"n": int(m.sum()), "rms_m": float(np.sqrt(np.mean(e ** 2))),
+                                 "median_m": float(np.median(e)), "p90_m": float(np.percentile(e, 90)),
+                                 "max_m": float(e.max())}
+    cr.extra["runs_to_end"] = bool(t[-1] >= ds.truth.t[-1] - 2.0)
+
+
+def _comma_fixes(cr: CaseResult, ds, res) -> None:
+    """The u-blox fixes alone against the same reference, same alignment kind."""
+    from .evaluation.align import ate_interpolated
+    tf, pf = ds.extra["fixes"]
+    kind = "se3" if cr.alignment.startswith("SE3") else "none"
+    a, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, kind)
+    cr.extra["gnss_fixes_alone"] = {"n": a.n, "rms_m": a.rms_m, "median_m": a.median_m, "p90_m": a.p90_m,
+                                    "alignment": a.alignment}
+
+
+def gtsam_kitti_example(gps_skip: int = 10, first_gps_pose: int = 1) -> dict:
+    """Run gtsam's own examples/IMUKittiExampleGPS.py (from the installed
+    wheel) on the same data and report how it ends."""
+    import gtsam
+    try:
+        from gtsam.examples import IMUKittiExampleGPS as ex
+    except ImportError as e:
+        return {"status": f"not available: {e}"}
+    cal, imu, gps = None, None, None
+    t0 = time.perf_counter()
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            cal, imu, gps = ex.loadKittiData()
+            nm = gtsam.noiseModel
+            ex.optimize(gps, imu, nm.Diagonal.Precisions(np.asarray([0, 0, 0, 1, 1, 1], float)),
+                        nm.Diagonal.Sigmas(np.ones(3) * 1000.0),
+                        nm.Diagonal.Sigmas(np.asarray([0.1] * 3 + [5.00e-05] * 3)),
+                        nm.Diagonal.Precisions(np.asarray([0, 0, 0] + [1.0 / 0.07] * 3)),
+                        cal, first_gps_pose, gps_skip)
+        status = "ran to the end"
+    except Exception as e:  # the example's failure is what we report
+        import re
+        msg = " ".join(str(e).split())
+        sym = re.search(r"\(Symbol: (\w+)\)", msg)
+        status = f"{type(e).__name__}: {msg.split(' Thrown')[0].split(' variable')[0].strip()}" + (
+            f" at {sym.group(1)}" if sym else "")
+    from importlib.metadata import version
+    return {"status": status, "wall_s": time.perf_counter() - t0, "gtsam": version("gtsam")}
+
+
+# ---------------------------------------------------------------- the cases
+def cases(quick: bool = False):
+    """(case label, data set, loader kwargs, alignment, dims, rpe delta m, post)."""
+    q = {"duration_s": 120.0} if quick else {}
+    return [
+        ("KITTI 00 IMU+GPS (1 fix in 10)", "kitti00", dict(q), "se3", 3, 100.0, _kitti_heldout),
+        ("Plaza 1 odometry+ranges", "plaza1", dict(q), "none", 2, 10.0, None),
+        ("Plaza 1 odometry+ranges, Huber", "plaza1", {**q, "robust": "huber"}, "none", 2, 10.0, None),
+        ("Plaza 2 odometry+ranges", "plaza2", dict(q), "none", 2, 10.0, None),
+        ("comma2k19 IMU+GNSS+speed+compass", "comma2k19", {}, "se3", 3, 100.0, _comma_fixes),
+        ("comma2k19 IMU+GNSS+speed+compass (no alignment)", "comma2k19", {}, "none", 3, 100.0, _comma_fixes),
+        ("EuRoC V1_01 IMU+camera (30 s)", "euroc_v101", {"duration_s": 10.0} if quick else {}, "se3", 3, 1.0, None),
+    ]
+
+
+def run_real_bench(out_md: str | Path | None = "docs/benchmarks.md", only: list[str] | None = None,
+                   quick: bool = False, command: str | None = None, kitti_example: bool = True) -> dict:
+    """Run every available case; write the markdown table; return a JSON-able dict."""
+    from .datasets.paths import DatasetNotFound
+    results, skipped = [], []
+    for label, name, kw, align, dims, delta, post in cases(quick):
+        if only and name not in only and label not in only:
+            continue
+        try:
+            results.append(_case(label, name, kw, align, dims, delta, post))
+            log.info("%s: ATE %.3f m in %.1f s", label, results[-1].ate_rms_m, results[-1].run_s)
+        except (DatasetNotFound, FileNotFoundError) as e:
+            skipped.append({"case": label, "reason": str(e)})
+        except Exception as e:  # one broken case must not hide the others
+            log.exception("case %s failed", label)
+            skipped.append({"case": label, "reason": f"failed: {type(e).__name__}: {e}"})
+    example = gtsam_kitti_example() if kitti_example and (not only or "kitti00" in only) else None
+    report = {"command": command or _command(), "platform": platform.platform(),
+              "python": sys.version.split()[0], "cases": [asdict(r) for r in results],
+              "skipped": skipped, "gtsam_kitti_example": example}
+    if out_md:
+        p = Path(out_md)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(markdown(report))
+    return report
+
+
+def _command() -> str:
+    return "allsource bench --real"
+
+
+def _f(x, nd=3):
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def markdown(report: dict) -> str:
+    lines = ["# Real-data benchmarks", "",
+             f"Produced by `{report['command']}` on {report['platform']}, Python {report['python']}",
+             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}). Run times are wall-clock on a",
+             "shared machine; the real-time factor is data duration / run time.", "",
+             "ATE: position error of the smoothed trajectory (every state), the reference",
+             "interpolated at the state times; `online` is the RMS of the per-update solutions.", "",
+             "| case | sensors | duration s | alignment | ATE RMS m | median m | p90 m | online RMS m "
+             "| relative error | run s | RTF |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in report["cases"]:
+        lines.append(f"| {c['case']} | {', '.join(c['sensors'])} | {c['duration_s']:.0f} | {c['alignment']} "
+                     f"| {_f(c['ate_rms_m'])} | {_f(c['ate_median_m'])} | {_f(c['ate_p90_m'])} "
+                     f"| {_f(c['online_rms_m'])} | {c['rpe']} | {c['run_s']:.1f} | {c['rtf']:.1f} |")
+    lines.append("")
+    for c in report["cases"]:
+        ex = c.get("extra") or {}
+        if "heldout_fixes" in ex:
+            h = ex["heldout_fixes"]
+            lines.append(f"- {c['case']}: error at the {h['n']} held-out GPS fixes (no alignment): RMS "
+                         f"{h['rms_m']:.3f} m, median {h['median_m']:.3f} m, p90 {h['p90_m']:.3f} m, max "
+                         f"{h['max_m']:.3f} m; runs to the end: {ex.get('runs_to_end')}.")
+        if "gnss_fixes_alone" in ex:
+            g = ex["gnss_fixes_alone"]
+            lines.append(f"- {c['case']}: the u-blox fixes alone, same reference and alignment kind: "
+                         f"RMS {g['rms_m']:.3f} m, median {g['median_m']:.3f} m, p90 {g['p90_m']:.3f} m "
+                         f"(fused: {c['ate_rms_m']:.3f} m).")
+        if c.get("rejections"):
+            lines.append(f"- {c['case']}: rejected readings {json.dumps(c['rejections'])}.")
+        for n in c.get("notes", []):
+            lines.append(f"- {c['case']}: {n}.")
+    ex = report.get("gtsam_kitti_example")
+    if ex:
+        lines += ["", f"gtsam {ex.get('gtsam', '')} `examples/IMUKittiExampleGPS.py` on the same data, "
+                      f"same protocol: {ex['status']}."]
+    if report["skipped"]:
+        lines += ["", "Skipped:"] + [f"- {s['case']}: {s['reason']}" for s in report["skipped"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(description="real-data benchmark table -> docs/benchmarks.md")
+    ap.add_argument("--out", default="docs/benchmarks.md")
+    ap.add_argument("--only", nargs="*", default=None, help="data set names (kitti00 plaza1 ...)")
+    ap.add_argument("--quick", action="store_true", help="prefixes only (a smoke run)")
+    a = ap.parse_args(argv)
+    cmd = "python -m allsource.bench_real" + (" --quick" if a.quick else "") + (
+        f" --only {' '.join(a.only)}" if a.only else "")
+    rep = run_real_bench(a.out, a.only, a.quick, cmd)
+    print(json.dumps(rep, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
