@@ -148,8 +148,8 @@ def gtsam_kitti_example(gps_skip: int = 10, first_gps_pose: int = 1) -> dict:
         import re
         msg = " ".join(str(e).split())
         sym = re.search(r"\(Symbol: (\w+)\)", msg)
-        status = f"{type(e).__name__}: {msg.split(' Thrown')[0].split(' variable')[0].strip()}" + (
-            f" at {sym.group(1)}" if sym else "")
+        status = f"{type(e).__name__}: {msg.split(' while working')[0].strip()}" + (
+            f" near {sym.group(1)}" if sym else "")
     from importlib.metadata import version
     return {"status": status, "wall_s": time.perf_counter() - t0, "gtsam": version("gtsam")}
 

@@ -128,6 +128,9 @@ def load_kitti(gtsam_dir: str | Path | None = None, shared_dir: str | Path | Non
     used = (idx % gps_skip == 0) & (idx > first_gps) & (gps[:, 0] <= t_end + 1e-9)
     held = (idx % gps_skip != 0) & (idx > first_gps) & (gps[:, 0] <= t_end + 1e-9)
 
+    if not used.any():
+        raise ValueError(f"KITTI: no GPS fix is used within duration_s={duration_s} "
+                         f"(the first used fix is epoch {gps_skip * (first_gps // gps_skip + 1)})")
     # the yaw of the first two used fixes starts the heading; the accelerometer the tilt
     i1 = int(np.nonzero(used)[0][0])
     d = gps[i1, 1:3] - gps[first_gps, 1:3]
