@@ -357,3 +357,72 @@ def test_delta_range_clock_must_name_a_pseudorange_sensor():
                                  {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]})
     with pytest.raises(ValueError, match="not a pseudorange"):
         Estimator(rig)
+
+
+# ------------------------------------------------------------------ simulator options
+def test_simulator_latency_dropout_and_valid_readings_for_every_new_type():
+    """Every new type honours latency (uniform in [0, latency_s]) and dropout
+    windows, and every reading it makes passes its plugin's own check."""
+    sensors = []
+    for d in AIDING.values():
+        if d["type"] == "odometer":
+            continue
+        sensors.append({**d, "latency_s": 0.3, "sim": {"latency": "uniform", "dropouts": [[20.0, 30.0]]}})
+    res = simulate(scenario(sensors, duration_s=40.0, seed=3))
+    reg = default_registry()
+    plugins = {s.id: reg.get(s.type)(s, res.rig) for s in res.rig.sensors}
+    seen = set()
+    for m in res.measurements:
+        if m.sensor_id == "imu":
+            continue
+        seen.add(m.sensor_id)
+        assert not 20.0 <= m.t_valid < 30.0, m
+        assert 0.0 <= m.t_arrival - m.t_valid <= 0.3 + 1e-12
+        assert np.all(np.isfinite(m.value))
+        assert plugins[m.sensor_id].check(m) is None, (m.sensor_id, plugins[m.sensor_id].check(m))
+        if m.sensor_id == "lidar":  # no scan pair across the dropout
+            assert not (m.value[0] < 20.0 and m.t_valid >= 30.0)
+    assert seen == {d["id"] for d in sensors}
+
+
+def test_plugins_put_their_factors_on_the_right_keys():
+    rig = parse_rig({"sensors": [
+        {"id": "pr", "type": "pseudorange", "rate_hz": 1},
+        {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "pr"}},
+        {"id": "lidar", "type": "lidar2d", "rate_hz": 1},
+        {"id": "planes", "type": "planes", "rate_hz": 1},
+        {"id": "rng", "type": "ranging", "rate_hz": 1},
+        {"id": "mag", "type": "magnetometer", "rate_hz": 1},
+        {"id": "incl", "type": "inclinometer", "rate_hz": 1}]})
+    reg = default_registry()
+    P = {s.id: reg.get(s.type)(s, rig) for s in rig.sensors}
+    ctx = FakeCtx(P, rig)
+    M = Measurement.make
+    up = np.array([0.0, 0.0, 2e7])
+    s1, s2 = ctx.state(1.0), ctx.state(2.0)
+
+    (f,) = P["pr"].factors(M("pr", 1.0, np.r_[2e7, up]), ctx)
+    k_clock = ctx.bias[("pr", s1.index)]
+    assert list(f.keys()) == [s1.pose, k_clock]
+    assert np.allclose(ctx.py[k_clock], [0.0, 0.0])  # warm start: bias = rho - range = 0 here
+    (f,) = P["dr"].factors(M("dr", 1.0, np.r_[0.0, up, 0, 0, 0]), ctx)
+    assert list(f.keys()) == [s1.pose, s1.vel, k_clock]   # the pseudo-range's clock block
+    assert ("dr", s1.index) not in ctx.bias
+
+    (f,) = P["lidar"].factors(M("lidar", 2.0, [1.0, 1.0, 0.0, 0.0]), ctx)
+    assert list(f.keys()) == [s1.pose, s2.pose]
+
+    (f1,) = P["planes"].factors(M("planes", 1.0, [7, 1.0, 0, 0, 4.0]), ctx)
+    (f2,) = P["planes"].factors(M("planes", 2.0, [7, 1.0, 0, 0, 3.0]), ctx)
+    assert f1.keys()[0] == s1.pose and f2.keys()[0] == s2.pose and f1.keys()[1] == f2.keys()[1]
+
+    a = P["rng"].factors(M("rng", 1.0, [10.0, 5.0, 5.0, 0.0]), ctx)
+    b = P["rng"].factors(M("rng", 2.0, [11.0, 5.0, 5.0, 0.0]), ctx)
+    assert [type(x).__name__ for x in a] == ["PriorFactorPoint3", "RangeFactor3D"]
+    assert [type(x).__name__ for x in b] == ["RangeFactor3D"]           # one beacon, one prior
+    assert list(b[0].keys()) == [s2.pose, a[0].keys()[0]]
+
+    (f,) = P["mag"].factors(M("mag", 1.0, np.arange(12.0)), ctx)
+    assert list(f.keys()) == [s1.pose] and f.dim() == 12
+    (f,) = P["incl"].factors(M("incl", 2.0, [0.01, -0.02]), ctx)
+    assert list(f.keys()) == [s2.pose] and f.dim() == 2
