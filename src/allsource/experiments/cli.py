@@ -48,6 +48,15 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 
 
+@app.command("scenario2-timing")
+def scenario2_timing(max_sensors: int = typer.Option(8, min=1), oracle: bool = typer.Option(True),
+                     workers: int = typer.Option(3, min=1)):
+    """Time Scenario 2's initial selection: tree versus exhaustive oracle."""
+    _quiet()
+    from .scenario2 import time_initial_selection
+    time_initial_selection(max_sensors, oracle=oracle, workers=workers, echo=typer.echo)
+
+
 @app.command("speedup")
 def speedup(workers: int = typer.Option(3, min=1, help="processes for the candidates")):
     """Parallel evaluation: the Scenario-1 tree serially vs on a process pool (and Ray)."""

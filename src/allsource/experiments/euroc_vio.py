@@ -75,6 +75,21 @@ def read_eqvio(path) -> tuple[dict, list[Measurement], float]:
     return meta, sort_by_arrival(ms), t0
 
 
+def static_gyro_bias(ms: list[Measurement], max_s: float = 2.0, gyro_std: float = 0.1,
+                     accel_std: float = 0.5) -> np.ndarray | None:
+    """Mean gyro reading over the initial standstill (IMU alone decides: gyro
+    and accelerometer-norm spread below the thresholds), or None if the
+    recording does not start still (loose thresholds: rotor vibration on a
+    grounded drone reads 0.06 rad/s and 0.26 m/s^2 rms). EuRoC V1_01 sits still ~4 s with a
+    0.08 rad/s z gyro bias, which drifts 0.3 rad before the first parallax."""
+    imu = np.array([m.value for m in ms if m.sensor_id == "imu" and m.t_valid <= ms[0].t_valid + max_s])
+    if len(imu) < 20:
+        return None
+    if np.max(np.std(imu[:, 3:], axis=0)) > gyro_std or np.std(np.linalg.norm(imu[:, :3], axis=1)) > accel_std:
+        return None
+    return imu[:, 3:].mean(axis=0)
+
+
 def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None,
              selection: dict | None = None):
     q = [float(meta[f"T_ci_q{c}"]) for c in "wxyz"]
@@ -83,8 +98,10 @@ def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None
     r = gtsam.Rot3(R0).ypr()
     rig = {
         "name": "euroc_v101_eqvio",
+        # tight relinearization: a room-sized scene, projections are far from linear in translation
         "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5, "relinearize_skip": 1,
-                      "max_delay_s": 5.0},
+                      "relinearize_translation_m": 0.02, "relinearize_rotation_rad": 0.005,
+                      "relinearize_velocity_mps": 0.05, "relinearize_other": 0.02, "max_delay_s": 5.0},
         "initial": {"t": t0_rel, "position": [float(x) for x in p0],
                     "rpy_deg": [math.degrees(r[2]), math.degrees(r[1]), math.degrees(r[0])],
                     "velocity": [float(x) for x in v0], "position_sigma_m": 0.01,
@@ -102,13 +119,19 @@ def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None
     return parse_rig(rig, "EuRoC eqvio")
 
 
-def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None, selection=None) -> dict:
+def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None, selection=None,
+        static_init: bool = True, frame_step: int = 1) -> dict:
+    """frame_step > 1 keeps every n-th camera frame (a faster run)."""
     from ..core.estimator import Estimator
     from ..evaluation.align import ate
     fc, gp = default_paths()
     features_csv = Path(features_csv or fc)
     gt_path = Path(gt_path or gp)
     meta, ms, t0 = read_eqvio(features_csv)
+    bg = static_gyro_bias(ms) if static_init else None
+    if bg is not None:  # a calibrated front end: gyro readings with the standstill bias removed
+        ms = [Measurement(m.sensor_id, m.t_valid, m.t_arrival, np.r_[m.value[:3], m.value[3:] - bg])
+              if m.sensor_id == "imu" else m for m in ms]
     tg, pg, Rg = read_ground_truth(gt_path)
     tg = tg - t0
     # the known initial state (paper: initial pose known): ground truth at the first reading
@@ -120,6 +143,10 @@ def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None,
     rig = make_rig(meta, t_start, pg[k], Rg[k], v0, maturity, selection).with_sensors(sensors)
     keep = set(sensors)
     ms = [m for m in ms if m.sensor_id in keep]
+    if frame_step > 1:
+        frames = sorted({m.t_valid for m in ms if m.sensor_id == "cam0"})
+        kept = set(frames[::frame_step])
+        ms = [m for m in ms if m.sensor_id != "cam0" or m.t_valid in kept]
     est = Estimator(rig)
     sols = [s for s in est.run(ms) if s is not None]
     tr = est.trajectory()
@@ -133,7 +160,8 @@ def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None,
             "ate_realtime_rms_m": rt.rms_m, "alignment": res.alignment,
             "stages": dict(cam.engine.stage_counts) if cam is not None else None,
             "rejections": {f"{a}: {b}": n for (a, b), n in est.rejections.items()},
-            "duration_s": float(t_est[-1] - t_est[0])}
+            "duration_s": float(t_est[-1] - t_est[0]),
+            "static_gyro_bias": None if bg is None else [float(x) for x in bg]}
 
 
 def main(argv=None) -> None:

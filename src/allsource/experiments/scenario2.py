@@ -176,3 +176,25 @@ def run_scenario2(out: str | Path = "runs/scenario2", duration_s: float | None =
     (out / "scenario2.json").write_text(json.dumps(result, indent=1, default=float))
     echo(f"wrote {png}, {out / 'scenario2.json'}")
     return result
+
+
+def time_initial_selection(max_sensors: int = 8, duration_s: float = 30.0, oracle: bool = True,
+                           workers: int = 3, echo=print) -> dict:
+    """Wall time of the initial selection (first window, sensors online at the
+    start) by the tree and by the exhaustive oracle, on Scenario 2."""
+    from ..selection.baselines import oracle_window
+    from ..selection.select import select_sensors
+    sc = build_scenario2(duration_s)
+    res = simulate(sc)
+    avail = [s.id for s in sc.sensors if any(a <= 0.0 < b for a, b in sc.schedule.get(s.id, [(0, 1e9)]))]
+    cfg = SelectionConfig(workers=workers, replay_params=REPLAY_PARAMS, budget=Budget(max_sensors=max_sensors))
+    sel = select_sensors(res.rig, res.measurements, cfg, available=avail)
+    out = {"tree_s": sel.timing["total_s"], "tree_n": sel.timing["n_evaluated"], "tree_chosen": sel.chosen}
+    echo(f"Scenario 2 initial selection, {len(avail)} sensors online, at most {max_sensors}: "
+         f"tree {out['tree_s']:.2f} s ({out['tree_n']} candidates) -> {label(sel.chosen, SHORT)}")
+    if oracle:
+        orc = oracle_window(res.rig, res.measurements, cfg, available=avail)
+        out.update(oracle_s=orc.wall_s, oracle_n=len(orc.evals), oracle_chosen=orc.chosen)
+        echo(f"  exhaustive oracle on the same window: {orc.wall_s:.2f} s ({len(orc.evals)} subsets) "
+             f"-> {label(orc.chosen, SHORT)}")
+    return out
