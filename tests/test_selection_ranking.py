@@ -114,3 +114,11 @@ def test_rig_pin_overrides_heuristic():
     rig.selection["max_nodes"] = "three"
     with pytest.raises(RigError, match="selection.max_nodes"):
         SelectionConfig.from_rig(rig)
+
+
+def test_available_subset_and_unknown():
+    got = rank_sensors(_paper_rig(), _paper_window(), 20.0, available=["compass", "imu", "lidar"],
+                       registry=_registry())
+    assert got == ["imu", "lidar", "compass"]
+    with pytest.raises(ValueError, match="not in the rig"):
+        rank_sensors(_paper_rig(), available=["imu", "sonar"], registry=_registry())

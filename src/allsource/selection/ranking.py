@@ -90,7 +90,10 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
     buffered window the signal and quality figures are taken from (None: the
     static properties only)."""
     reg = registry or default_registry()
-    ids = [s.id for s in rig.sensors] if available is None else list(available)
+    ids = [s.id for s in rig.sensors] if available is None else list(dict.fromkeys(available))
+    unknown_ids = [i for i in ids if i not in {s.id for s in rig.sensors}]
+    if unknown_ids:
+        raise ValueError(f"available sensors not in the rig: {unknown_ids}")
     by_sensor: dict[str, list] = {i: [] for i in ids}
     if measurements is not None:
         for m in measurements:
