@@ -77,13 +77,10 @@ class _ClockUser:
     def _init_clock(self):
         self._last: tuple[float, int] | None = None
 
-    def _warm_start(self, ctx, key: int, t: float, own: dict[int, float], own_reliable: bool) -> bool:
-        """Fill the block's unset components; False when this reading's own
-        component could only be guessed from the rig's initial state (a sensor
-        plugged in mid-run before any estimate of its state)."""
+    def _warm_start(self, ctx, key: int, t: float, own: dict[int, float]) -> None:
         v = ctx.value(key)
         if v is None:
-            return True
+            return
         v = np.array(v, float).reshape(-1)
         pred = [None, None]
         if self._last is not None:
@@ -95,28 +92,16 @@ class _ClockUser:
                     pred[0] = c[0] + c[1] * (t - tl)
                 if c[1] != 0.0:
                     pred[1] = c[1]
-        changed, reliable = False, True
+        changed = False
         for i in (0, 1):
             if v[i] == 0.0:
                 g = pred[i] if pred[i] is not None else own.get(i)
                 if g is not None:
                     v[i], changed = g, True
-                    if pred[i] is None:
-                        reliable = own_reliable
         if changed:
             ctx.insert_value(key, v)
         if self._last is None or t >= self._last[0]:
             self._last = (t, key)
-        return reliable
-
-    def _noise(self, sigma: float, m, reliable: bool):
-        """The rig's noise (robust when configured). A fresh clock guessed from
-        the rig's initial state may be kilometres off, and a robust loss would
-        then freeze it; its first reading is used plainly (the factor is linear
-        in the clock, so one Gaussian update puts it right)."""
-        if reliable:
-            return self.noise_model([sigma])
-        return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma]))
 
 
 class PseudorangeNoise(ClockNoise):
@@ -150,8 +135,8 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         rho, sat = float(m.value[0]), m.value[1:4]
         est = ctx.estimate(s)
         p = est[0].transformFrom(self._arm) if est else np.asarray(self.rig.initial.position, float)
-        ok = self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))}, est is not None)
-        noise = self._noise(_sigma_from(m, self.noise.sigma_m), m, ok)
+        self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
+        noise = self.noise_model([_sigma_from(m, self.noise.sigma_m)])
         return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, noise)]
 
 
@@ -204,7 +189,7 @@ class DeltaRangeSensor(SensorPlugin, _ClockUser):
         p, v = ((est[0].transformFrom(self._arm), np.asarray(est[1]))
                 if est else (np.asarray(self.rig.initial.position, float), np.asarray(self.rig.initial.velocity, float)))
         u = (sat - p) / np.linalg.norm(sat - p)
-        ok = self._warm_start(ctx, kc, s.t, {1: rate - float(u @ (sat_v - v))}, est is not None)
-        noise = self._noise(_sigma_from(m, self.noise.sigma_mps), m, ok)
+        self._warm_start(ctx, kc, s.t, {1: rate - float(u @ (sat_v - v))})
+        noise = self.noise_model([_sigma_from(m, self.noise.sigma_mps)])
         omega = m.value[7:10] if m.value.size == 10 else None
         return [range_rate_factor(s.pose, s.vel, kc, rate, sat, sat_v, self._arm, noise, omega)]
