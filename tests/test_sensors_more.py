@@ -162,7 +162,7 @@ def test_delta_range_shares_the_pseudorange_clock(drive):
     clock blocks (no clock chain of its own), and together they beat either."""
     res, _ = drive
     est, e = run(res, ["imu", "pr", "dr"])
-    assert set(est._bias_chains) == {"pr"}
+    assert est.bias_keys("dr") == {} and len(est.bias_keys("pr")) == 91  # one clock block per epoch
     _, e_pr = run(res, ["imu", "pr"])
     assert rms(e["vel"]) < 0.5 * rms(e_pr["vel"])  # measured 0.038 vs 0.26 m/s
 
