@@ -97,6 +97,7 @@ class EstimatorConfig(_Strict):
     relinearize_velocity_mps: float = Field(0.2, gt=0)
     relinearize_other: float = Field(0.25, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
     relinearize_skip: int = Field(10, ge=1)
+    wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
     # constant-velocity process model (used when the rig has no IMU)

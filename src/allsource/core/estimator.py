@@ -79,6 +79,7 @@ class Estimator:
         p.relinearizeSkip = self.cfg.relinearize_skip
         p.setFactorization(self.cfg.factorization)
         p.enablePartialRelinearizationCheck = True
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self.cfg.wildfire_threshold))
         self.isam = gtsam.ISAM2(p)
         self.isam_params = p
         self.book = FactorBook()
