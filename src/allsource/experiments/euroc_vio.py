@@ -75,19 +75,32 @@ def read_eqvio(path) -> tuple[dict, list[Measurement], float]:
     return meta, sort_by_arrival(ms), t0
 
 
-def static_gyro_bias(ms: list[Measurement], max_s: float = 2.0, gyro_std: float = 0.1,
-                     accel_std: float = 0.5) -> np.ndarray | None:
-    """Mean gyro reading over the initial standstill (IMU alone decides: gyro
-    and accelerometer-norm spread below the thresholds), or None if the
-    recording does not start still (loose thresholds: rotor vibration on a
-    grounded drone reads 0.06 rad/s and 0.26 m/s^2 rms). EuRoC V1_01 sits still ~4 s with a
-    0.08 rad/s z gyro bias, which drifts 0.3 rad before the first parallax."""
-    imu = np.array([m.value for m in ms if m.sensor_id == "imu" and m.t_valid <= ms[0].t_valid + max_s])
+def initial_standstill(ms: list[Measurement], window_s: float = 0.5, gyro_std: float = 0.1,
+                       accel_std: float = 0.5) -> tuple[float, np.ndarray | None]:
+    """(end time, mean gyro) of the standstill the recording starts with, from
+    the IMU alone: consecutive windows whose gyro and accelerometer-norm spread
+    stay below the thresholds (loose: a grounded drone's rotors read 0.06 rad/s
+    and 0.3 m/s^2 rms). (start time, None) if it does not start still.
+
+    EuRoC V1_01 stands ~3.5 s with a 0.08 rad/s gyro bias; through a standstill
+    a monocular camera sees no parallax and cannot stop the IMU's velocity
+    drift, so the run starts at its end (the paper's known initial state) with
+    the standstill's mean gyro removed as the gyro bias."""
+    imu = np.array([[m.t_valid, *m.value] for m in ms if m.sensor_id == "imu"])
     if len(imu) < 20:
-        return None
-    if np.max(np.std(imu[:, 3:], axis=0)) > gyro_std or np.std(np.linalg.norm(imu[:, :3], axis=1)) > accel_std:
-        return None
-    return imu[:, 3:].mean(axis=0)
+        return ms[0].t_valid, None
+    t0 = imu[0, 0]
+    t = t0
+    while True:
+        w = imu[(imu[:, 0] >= t) & (imu[:, 0] < t + window_s)]
+        if len(w) < 10 or np.max(np.std(w[:, 4:], axis=0)) > gyro_std or \
+                np.std(np.linalg.norm(w[:, 1:4], axis=1)) > accel_std:
+            break
+        t += window_s
+    if t - t0 < 2 * window_s:
+        return float(t0), None
+    still = imu[imu[:, 0] < t]
+    return float(t), still[:, 4:].mean(axis=0)
 
 
 def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None,
@@ -128,18 +141,21 @@ def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None,
     features_csv = Path(features_csv or fc)
     gt_path = Path(gt_path or gp)
     meta, ms, t0 = read_eqvio(features_csv)
-    bg = static_gyro_bias(ms) if static_init else None
+    t_still, bg = initial_standstill(ms) if static_init else (ms[0].t_valid, None)
     if bg is not None:  # a calibrated front end: gyro readings with the standstill bias removed
         ms = [Measurement(m.sensor_id, m.t_valid, m.t_arrival, np.r_[m.value[:3], m.value[3:] - bg])
               if m.sensor_id == "imu" else m for m in ms]
     tg, pg, Rg = read_ground_truth(gt_path)
     tg = tg - t0
+    # start at the first camera frame after the standstill
+    t_start = min(m.t_valid for m in ms if m.t_valid >= t_still and m.sensor_id == "cam0") \
+        if "cam0" in sensors else t_still
+    ms = [m for m in ms if m.t_valid >= t_start]
     # the known initial state (paper: initial pose known): ground truth at the first reading
-    k = int(np.argmin(np.abs(tg - ms[0].t_valid)))
+    k = int(np.argmin(np.abs(tg - t_start)))
     v0 = (pg[min(k + 2, len(tg) - 1)] - pg[max(k - 2, 0)]) / (tg[min(k + 2, len(tg) - 1)] - tg[max(k - 2, 0)])
     # the first state at the first reading itself: a state microseconds from it would make an
-    # IMU segment too short to be well conditioned (the ground truth starts 3 us before)
-    t_start = ms[0].t_valid
+    # IMU segment too short to be well conditioned (ground truth and readings differ by microseconds)
     rig = make_rig(meta, t_start, pg[k], Rg[k], v0, maturity, selection).with_sensors(sensors)
     keep = set(sensors)
     ms = [m for m in ms if m.sensor_id in keep]
@@ -161,7 +177,8 @@ def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None,
             "stages": dict(cam.engine.stage_counts) if cam is not None else None,
             "rejections": {f"{a}: {b}": n for (a, b), n in est.rejections.items()},
             "duration_s": float(t_est[-1] - t_est[0]),
-            "static_gyro_bias": None if bg is None else [float(x) for x in bg]}
+            "static_gyro_bias": None if bg is None else [float(x) for x in bg],
+            "t_start_s": float(t_start)}
 
 
 def main(argv=None) -> None:

@@ -45,8 +45,10 @@ def fixed_stereo_error(pose: gtsam.Pose3, point: np.ndarray, measured: np.ndarra
                        K: np.ndarray, baseline: float, body_P_cam: gtsam.Pose3,
                        jacobians=None) -> np.ndarray:
     """e = (uL, uR, v) of the fixed point - measured (left camera at body_P_cam,
-    right camera `baseline` metres along the left camera's x axis)."""
-    fx, fy, s, cx, cy = K
+    right camera `baseline` metres along the left camera's x axis). Skew is
+    ignored, as GTSAM's StereoCamera does."""
+    fx, fy, _, cx, cy = K
+    s = 0.0
     pc, J_pc = _camera_point(pose, body_P_cam, point)
     x, y, z = pc
     z = z if abs(z) > 1e-9 else 1e-9

@@ -28,7 +28,7 @@ from ..sensors.camera import CameraParams
 from .sensor_models import _arrivals, sample_times, sensor_model
 
 _WORLD_DEFAULTS = {"landmarks_per_m": 3.0, "street_half_width_m": 10.0, "facade_height_m": 15.0,
-                   "world_seed": 0}
+                   "world_seed": 0, "extend_m": 80.0}
 _TRACKER = {"max_range_m": 45.0, "occlusion_turn_deg": 35.0, "lose_probability": 0.04,
             "max_track_frames": 60, "tracks_moving": 90, "tracks_stopped": 260,
             "stopped_speed_mps": 0.3}
@@ -46,14 +46,24 @@ class _World:
         grid = np.arange(0.0, s[-1] + 1.0, 1.0)
         gx, gy, gz = (np.interp(grid, s, p[:, i]) for i in range(3))
         hd = np.unwrap(np.arctan2(np.gradient(gy), np.gradient(gx))) if len(grid) > 2 else np.zeros(len(grid))
+        # the streets go on beyond the driven part: extend straight at both ends, so what a
+        # camera sees does not depend on where the simulation stops
+        ext = float(opts.get("extend_m", 80.0))
+        n_e = int(ext)
+        a = np.arange(1, n_e + 1, dtype=float)
+        gx = np.r_[gx[0] - a[::-1] * np.cos(hd[0]), gx, gx[-1] + a * np.cos(hd[-1])]
+        gy = np.r_[gy[0] - a[::-1] * np.sin(hd[0]), gy, gy[-1] + a * np.sin(hd[-1])]
+        gz = np.r_[np.full(n_e, gz[0]), gz, np.full(n_e, gz[-1])]
+        hd = np.r_[np.full(n_e, hd[0]), hd, np.full(n_e, hd[-1])]
+        grid = np.arange(len(gx), dtype=float) - n_e   # arc length, 0 at the start of the drive
         self.s_truth, self.grid, self.heading = s, grid, hd
         rng = np.random.default_rng(int(opts["world_seed"]))
         dens, W, H = opts["landmarks_per_m"], opts["street_half_width_m"], opts["facade_height_m"]
         pts, normals, sl = [], [], []
         for side in (+1.0, -1.0):
-            n = int(max(grid[-1] + 2 * W, 1.0) * dens)
-            sa = np.sort(rng.uniform(-W, grid[-1] + W, n))
-            sc = np.clip(sa, 0, grid[-1])
+            n = int(max(grid[-1] - grid[0], 1.0) * dens)
+            sa = np.sort(rng.uniform(grid[0], grid[-1], n))
+            sc = sa
             h = np.interp(sc, grid, hd)
             base = np.column_stack([np.interp(sc, grid, gx), np.interp(sc, grid, gy), np.interp(sc, grid, gz)])
             t_dir = np.column_stack([np.cos(h), np.sin(h), np.zeros(n)])
@@ -76,14 +86,15 @@ class _World:
         if idx.size == 0:
             return idx
         g = self.grid
-        ic = int(np.clip(round(s_c), 0, len(g) - 1))
+        off = -int(g[0])  # grid index of arc length 0
+        ic = int(np.clip(round(s_c) + off, 0, len(g) - 1))
         R = int(max_range) + 2
         h0 = self.heading[ic]
         fwd = self.heading[ic:min(ic + R, len(g))] - h0
         bwd = self.heading[max(ic - R, 0):ic + 1][::-1] - h0
         dev_f = np.maximum.accumulate(np.abs(fwd))
         dev_b = np.maximum.accumulate(np.abs(bwd))
-        k = np.round(self.s[idx] - ic).astype(int)
+        k = np.round(self.s[idx] + off - ic).astype(int)
         dev = np.where(k >= 0, dev_f[np.clip(k, 0, len(dev_f) - 1)], dev_b[np.clip(-k, 0, len(dev_b) - 1)])
         return idx[dev < max_turn_rad]
 

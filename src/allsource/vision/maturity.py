@@ -2,8 +2,8 @@
 
 Stage 1: no landmark variable. The used observations of the track form one
   GTSAM smart factor (SmartProjectionPoseFactorCal3_S2 with the camera's
-  body_P_sensor; for stereo the rig variant with the left and right
-  cameras), which triangulates internally and constrains only the poses.
+  body_P_sensor; for stereo, of the left camera: see smart_factor), which
+  triangulates internally and constrains only the poses.
   A smart factor cannot be changed once iSAM2 holds it, so when the track
   grows the old one is removed and a new one with all used observations is
   added (at most once per periodic update).
@@ -107,29 +107,19 @@ class MaturityEngine:
             sp.setDynamicOutlierRejectionThreshold(params.outlier_sigmas * cam.sigma)
         self._smart_params = sp
         if cam.stereo:
-            rig = gtsam.CameraSetPinholePoseCal3_S2()
-            for P in cam.camera_poses(gtsam.Pose3()):
-                rig.push_back(gtsam.PinholePoseCal3_S2(P, cam.K))
-            self._rig = rig
             self._Ks = gtsam.Cal3_S2Stereo(*cam.k5, cam.baseline)
         self.stage_counts = {1: 0, 2: 0, 3: 0}  # transitions into each stage
         self.rejected_triangulations = 0
 
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track):
-        used = track.used()
-        if self.cam.stereo:
-            f = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(
-                gtsam.noiseModel.Isotropic.Sigma(2, self.cam.sigma), self._rig, self._smart_params)
-            for o in used:
-                left, right = self.cam.split(o.z)
-                f.add(left, o.state.pose, 0)
-                f.add(right, o.state.pose, 1)
-            return f
+        # stereo: the left camera's rays only. GTSAM's stereo-capable smart factor (the rig
+        # variant) accepts only HESSIAN linearization, which QR elimination cannot take, and a
+        # stereo track is promoted to stage 2 as soon as its disparity triangulates it anyway
         f = gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, self.cam.sigma),
                                                    self.cam.K, self.cam.body_P_cam, self._smart_params)
-        for o in used:
-            f.add(o.z[:2], o.state.pose)
+        for o in track.used():
+            f.add(self.cam.split(o.z)[0], o.state.pose)
         return f
 
     def projection_factor(self, o, landmark_key: int):

@@ -1,0 +1,249 @@
+"""Cameras: fixed-landmark factors, track bookkeeping, maturity stages,
+maturity-based selection, simulated mono and stereo cameras."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from allsource.core.estimator import Estimator
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.factors.fixed_projection import fixed_projection_error, fixed_stereo_error
+from allsource.measurement import Measurement
+from allsource.sim.scenario import load_scenario, simulate
+from allsource.vision.selection import SelectionParams, length_threshold, select
+from allsource.vision.tracks import TrackStore
+from allsource.sensors.base import StateKeys
+
+from conftest import numerical_jacobians
+
+K5 = np.array([400.0, 410.0, 0.5, 320.0, 240.0])
+B_P_C = gtsam.Pose3(gtsam.Rot3.Ypr(-np.pi / 2, 0.02, -np.pi / 2), np.array([1.5, 0.1, 1.3]))
+POSE = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, 0.05, -0.02), np.array([3.0, 4.0, 1.0]))
+POINT = np.array([20.0, 8.0, 3.0])
+
+
+# ------------------------------------------------------------------ stage-3 factors
+def test_fixed_projection_matches_gtsam_projection_factor():
+    K = gtsam.Cal3_S2(*K5)
+    z = np.array([300.0, 200.0])
+    f = gtsam.GenericProjectionFactorCal3_S2(z, gtsam.noiseModel.Unit.Create(2), 1, 2, K, B_P_C)
+    v = gtsam.Values()
+    v.insert(1, POSE)
+    v.insert(2, POINT)
+    J = [None]
+    e = fixed_projection_error(POSE, POINT, z, K5, B_P_C, J)
+    np.testing.assert_allclose(e, f.unwhitenedError(v), atol=1e-9)
+    # GTSAM's own Jacobian w.r.t. the pose equals ours
+    np.testing.assert_allclose(J[0], f.linearize(v).jacobian()[0][:, :6], rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("stereo", [False, True])
+def test_fixed_projection_jacobians_numerically(stereo):
+    z = np.array([300.0, 280.0, 200.0]) if stereo else np.array([300.0, 200.0])
+
+    def f(pose):
+        if stereo:
+            return fixed_stereo_error(pose, POINT, z, K5, 0.3, B_P_C)
+        return fixed_projection_error(pose, POINT, z, K5, B_P_C)
+
+    J = [None]
+    if stereo:
+        fixed_stereo_error(POSE, POINT, z, K5, 0.3, B_P_C, J)
+    else:
+        fixed_projection_error(POSE, POINT, z, K5, B_P_C, J)
+    (Jn,) = numerical_jacobians(f, [POSE])
+    np.testing.assert_allclose(J[0], Jn, rtol=1e-5, atol=1e-5)
+
+
+def test_fixed_stereo_matches_gtsam_stereo_factor():
+    Ks = gtsam.Cal3_S2Stereo(*K5, 0.3)
+    z = gtsam.StereoPoint2(300.0, 280.0, 200.0)
+    f = gtsam.GenericStereoFactor3D(z, gtsam.noiseModel.Unit.Create(3), 1, 2, Ks, False, False, B_P_C)
+    v = gtsam.Values()
+    v.insert(1, POSE)
+    v.insert(2, POINT)
+    e = fixed_stereo_error(POSE, POINT, z.vector(), K5, 0.3, B_P_C)
+    np.testing.assert_allclose(e, f.unwhitenedError(v), atol=1e-9)
+
+
+# ------------------------------------------------------------------ selection
+def test_length_threshold_meets_the_cap():
+    lengths = [1, 2, 2, 3, 5, 5, 5, 8]
+    assert length_threshold(lengths, 10) == 1        # all fit
+    assert length_threshold(lengths, 4) == 4         # 5, 5, 5, 8 are the only ones >= 4
+    assert length_threshold(lengths, 3) == 6         # ties at 5 would exceed 3: only the 8 is kept
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(1, 60, 260)
+    thr = length_threshold(lengths, 100)
+    assert np.sum(lengths >= thr) <= 100 < np.sum(lengths >= thr - 1)
+
+
+def test_select_mature_only_and_cap():
+    p = SelectionParams(max_stage1=3, min_mature=2)
+    keep, fs = select([2, 3, 1, 1], [4, 9, 20, 1], p)          # two mature: only those
+    assert keep.tolist() == [True, True, False, False] and fs.selected == 2
+    keep, fs = select([2, 1, 1, 1, 1, 1], [4, 1, 7, 2, 9, 7], p)  # one mature, five stage-1 > cap 3
+    assert keep.tolist() == [True, False, True, False, True, True] and fs.length_threshold == 3
+    keep, _ = select([1] * 6, [1] * 6, SelectionParams(enabled=False))
+    assert keep.all()
+
+
+# ------------------------------------------------------------------ tracks
+def _state(i, t):
+    return StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i), None)
+
+
+def test_track_store_continuity_and_reused_ids():
+    ts = TrackStore()
+    s0, s1, s2 = _state(0, 0.0), _state(1, 0.25), _state(2, 0.5)
+    ts.add(7, s0, [1, 2]); ts.add(8, s0, [3, 4])
+    assert ts.check(7, 0.0) == "track id twice in one frame"
+    ts.add(8, s1, [3, 5])        # 7 is missing from frame 1: its track ends
+    ts.add(7, s2, [1, 2])        # 7 again: a new track (continuous tracks only)
+    ts.add(8, s2, [3, 6])
+    decided = list(ts.decide_until(1.0))
+    assert [f.t for f, _ in decided] == [0.0, 0.25, 0.5]
+    assert [len(e) for _, e in decided] == [0, 1, 0]
+    assert ts.alive[8].length == 3 and ts.alive[7].length == 1
+    assert ts.check(9, 0.25) == "frame older than one already decided"
+
+
+# ------------------------------------------------------------------ system (simulated)
+def _scenario(duration, cams=("cam_front", "cam_left", "cam_right"), **params):
+    sc = load_scenario("cameras")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration})})
+    sensors = []
+    for s in sc.sensors:
+        if s.type == "camera":
+            p = dict(s.params)
+            for k, v in params.items():
+                p[k] = {**p.get(k, {}), **v}
+            s = s.model_copy(update={"params": p})
+        sensors.append(s)
+    return sc.model_copy(update={"sensors": sensors}), ["imu", *cams]
+
+
+def _run(sc, ids):
+    res = simulate(sc, ids)
+    est = Estimator(res.rig)
+    sols = [s for s in est.run(res.measurements) if s is not None]
+    ref = Reference.from_truth(res.truth)
+    st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref)
+    return st.rms_m, est
+
+
+@pytest.fixture(scope="module")
+def runs_30s():
+    sc, ids = _scenario(30.0)
+    imu_rms, _ = _run(sc, ["imu"])
+    cam_rms, est = _run(sc, ids)
+    return imu_rms, cam_rms, est
+
+
+def test_cameras_beat_imu_alone(runs_30s):
+    imu_rms, cam_rms, est = runs_30s
+    # real-time (1 Hz) solution, measured (seed 11, 30 s): IMU alone 15.9 m, IMU + 3 cameras
+    # 1.3 m (0.9 m of it the initial position prior); require 5x better and < 2.5 m
+    assert cam_rms < 0.2 * imu_rms, (imu_rms, cam_rms)
+    assert cam_rms < 2.5
+    assert not est.rejections
+
+
+def test_tracks_reach_stage_2_and_factors_are_in_the_graph(runs_30s):
+    _, _, est = runs_30s
+    front = est.plugins["cam_front"]
+    assert front.engine.stage_counts[2] > 200       # measured ~1000 in 30 s
+    assert est.factor_count("camera") > 1000
+    # all features of a frame share a state: one state per 4 Hz frame (+ the first)
+    assert len(est.timeline) == pytest.approx(30 * 4 + 1, abs=2)
+
+
+def test_stage_3_relative_criterion_adds_pose_only_factors():
+    # the marginal criterion (default) is exercised on EuRoC below; in the simulator the
+    # marginal carries the 0.5 m initial prior, so test the transition with `relative`
+    sc, ids = _scenario(12.0, ("cam_left",), maturity={"stage3_uncertainty": "relative"})
+    rms, est = _run(sc, ids)
+    eng = est.plugins["cam_left"].engine
+    assert eng.stage_counts[3] > 10, eng.stage_counts       # measured 39
+    n_fixed = sum(1 for h in est.book.live.values() if isinstance(h.factor, gtsam.CustomFactor)
+                  and len(h.keys) == 1 and h.tag == "camera")
+    assert n_fixed > 50                                     # one pose-only factor per observation
+    assert rms < 3.0, rms   # measured 2.15 m (stages 1-2 only: 1.85 m; IMU alone 2.3 m)
+
+
+def test_selection_caps_stage1_features_when_stopped(runs_30s):
+    # the car stops at ~24 s: the tracker gives 260 features while still; the cap is 100
+    _, _, est = runs_30s
+    log = est.plugins["cam_front"].frame_log
+    assert max(f.available for f in log) > 200          # paper Fig. 8: > 200 when stopped
+    capped = 0
+    for f in log:
+        if f.mature >= 30:                               # enough stage-2/3: only those
+            assert f.selected == f.mature
+        elif f.stage1 > 100:                             # longest stage-1 tracks, at most the cap
+            assert f.selected - f.mature <= 100 and f.length_threshold is not None
+            capped += 1
+        else:
+            assert f.selected == f.available
+    assert sum(f.selected < f.available for f in log) > 20   # measured: about half of the frames
+
+
+def test_stereo_camera_beats_imu_alone():
+    sc = load_scenario("cameras")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 15.0})})
+    front = next(s for s in sc.sensors if s.id == "cam_front")
+    stereo = front.model_copy(update={"id": "stereo", "type": "stereo_camera",
+                                      "params": {**front.params, "baseline_m": 0.5}})
+    sc = sc.model_copy(update={"sensors": [sc.sensors[0], stereo]})
+    imu_rms, _ = _run(sc, ["imu"])
+    rms, est = _run(sc, ["imu", "stereo"])
+    # measured (15 s): IMU alone 2.9 m, IMU + stereo 0.93 m (0.9 m of it the initial prior)
+    assert rms < 0.4 * imu_rms, (imu_rms, rms)
+    assert est.plugins["stereo"].engine.stage_counts[2] > 50
+
+
+def test_bad_camera_readings_are_counted_rejections():
+    sc, ids = _scenario(3.0, ("cam_front",))
+    res = simulate(sc, ids)
+    est = Estimator(res.rig)
+    bad = [Measurement.make("cam_front", 1.0, [-3, 100.0, 100.0]),        # negative track id
+           Measurement.make("cam_front", 1.0, [5.5, 100.0, 100.0]),       # not an integer
+           Measurement.make("cam_front", 1.0, [5, 5000.0, 100.0]),        # outside the image
+           Measurement.make("cam_front", 1.0, [5, 100.0])]                # wrong size
+    for m in sorted(res.measurements + bad, key=lambda m: m.t_arrival):
+        est.process(m)
+    est.finish()
+    reasons = {r for (_, r) in est.rejections}
+    assert est.rejections.total() == 4, est.rejections
+    assert "feature outside the image" in reasons and "track id must be a non-negative integer" in reasons
+
+
+def test_invalid_camera_params_are_a_clear_error():
+    sc, ids = _scenario(2.0, ("cam_front",))
+    res = simulate(sc, ids)
+    rig = res.rig
+    cam = rig.sensor("cam_front").model_copy(update={"params": {"units": "pixels"}})
+    rig = rig.model_copy(update={"sensors": [rig.sensors[0], cam]})
+    with pytest.raises(ValueError, match="pixel units need params.intrinsics"):
+        Estimator(rig)
+
+
+# ------------------------------------------------------------------ real data
+def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
+    from allsource.experiments.euroc_vio import run
+    gt = shared_data / "euroc_v101" / "V101_gt.txt"
+    feats = gtsam_data / "eqvio_processed_30s.csv"
+    if not gt.exists() or not feats.exists():
+        pytest.skip(f"EuRoC files absent: {gt}, {feats}")
+    # camera frames at 5 Hz (every 4th of the 20 Hz tracks; the paper's cameras run at 4 Hz)
+    r = run(feats, gt, frame_step=4)
+    imu = run(feats, gt, sensors=("imu",))
+    # measured: smoothed ATE 0.024 m (SE(3) aligned), real time 0.10 m; IMU alone 4.6 m.
+    # Aim <= 0.2 m: margin 0.1 m for the smoothed, 0.2 m for the real-time solution
+    assert r["ate_smoothed_rms_m"] < 0.1, r
+    assert r["ate_realtime_rms_m"] < 0.2, r
+    assert imu["ate_smoothed_rms_m"] > 10 * r["ate_smoothed_rms_m"], imu
+    assert r["stages"][2] > 50 and r["duration_s"] > 25
+    assert r["stages"][3] > 20      # measured 52: the 1 cm initial prior lets marginals get small
