@@ -183,3 +183,16 @@ def test_unknown_dataset_and_missing_files(tmp_path):
         load("kitti00", gtsam_dir=tmp_path)
     with pytest.raises(DatasetNotFound):
         load("comma2k19", shared_dir=tmp_path)
+
+
+def test_real_bench_writes_the_table(shared_data, tmp_path):
+    """The benchmark runs on a small case and writes its markdown (figures: docs/benchmarks.md)."""
+    from allsource.bench_real import run_real_bench
+    out = tmp_path / "benchmarks.md"
+    rep = run_real_bench(out, only=["comma2k19"], quick=True, command="pytest", kitti_example=False)
+    assert [c["dataset"] for c in rep["cases"]] == ["comma2k19", "comma2k19"] and not rep["skipped"]
+    text = out.read_text()
+    assert "Produced by `pytest`" in text and "| comma2k19 IMU+GNSS+speed+compass |" in text
+    assert "fixes alone" in text and "SE3 Umeyama" in text
+    c = rep["cases"][0]
+    assert c["rtf"] > 1 and 0 < c["ate_rms_m"] < 0.35

@@ -121,6 +121,21 @@ def _comma_fixes(cr: CaseResult, ds, res) -> None:
     a, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, kind)
     cr.extra["gnss_fixes_alone"] = {"n": a.n, "rms_m": a.rms_m, "median_m": a.median_m, "p90_m": a.p90_m,
                                     "alignment": a.alignment}
+    t, p, _ = res.smoothed()
+    f2, _ = ate_interpolated(t, _flat(p, 2), ds.truth.t, _flat(ds.truth.p, 2), kind)
+    g2, _ = ate_interpolated(tf, _flat(pf, 2), ds.truth.t, _flat(ds.truth.p, 2), kind)
+    cr.extra["horizontal"] = {"fused_rms_m": f2.rms_m, "fixes_rms_m": g2.rms_m}
+
+
+def _plaza_after_calibration(cr: CaseResult, ds, res) -> None:
+    """The error after the segment whose ground truth calibrated the ranges."""
+    from .evaluation.align import ate_interpolated
+    t, p, _ = res.smoothed()
+    after = t > ds.extra["t_calib_end"]
+    if after.sum() >= 3 and ds.extra["t_calib_end"] > t[0]:
+        a, _ = ate_interpolated(t[after], _flat(p[after], 2), ds.truth.t, _flat(ds.truth.p, 2), "none")
+        cr.extra["after_calibration"] = {"t_from": ds.extra["t_calib_end"], "rms_m": a.rms_m,
+                                         "median_m": a.median_m, "p90_m": a.p90_m}
 
 
 def gtsam_kitti_example(gps_skip: int = 10, first_gps_pose: int = 1) -> dict:
@@ -160,9 +175,12 @@ def cases(quick: bool = False):
     q = {"duration_s": 120.0} if quick else {}
     return [
         ("KITTI 00 IMU+GPS (1 fix in 10)", "kitti00", dict(q), "se3", 3, 100.0, _kitti_heldout),
-        ("Plaza 1 odometry+ranges", "plaza1", dict(q), "none", 2, 10.0, None),
-        ("Plaza 1 odometry+ranges, Huber", "plaza1", {**q, "robust": "huber"}, "none", 2, 10.0, None),
-        ("Plaza 2 odometry+ranges", "plaza2", dict(q), "none", 2, 10.0, None),
+        ("Plaza 1 odometry+ranges", "plaza1", dict(q), "none", 2, 10.0, _plaza_after_calibration),
+        ("Plaza 1 odometry+ranges, Huber", "plaza1", {**q, "robust": "huber"}, "none", 2, 10.0,
+         _plaza_after_calibration),
+        ("Plaza 1 raw ranges (not calibrated), Huber", "plaza1",
+         {**q, "robust": "huber", "range_calibration": None}, "none", 2, 10.0, None),
+        ("Plaza 2 odometry+ranges", "plaza2", dict(q), "none", 2, 10.0, _plaza_after_calibration),
         ("comma2k19 IMU+GNSS+speed+compass", "comma2k19", {}, "se3", 3, 100.0, _comma_fixes),
         ("comma2k19 IMU+GNSS+speed+compass (no alignment)", "comma2k19", {}, "none", 3, 100.0, _comma_fixes),
         ("EuRoC V1_01 IMU+camera (30 s)", "euroc_v101", {"duration_s": 10.0} if quick else {}, "se3", 3, 1.0, None),
@@ -231,6 +249,17 @@ def markdown(report: dict) -> str:
             lines.append(f"- {c['case']}: the u-blox fixes alone, same reference and alignment kind: "
                          f"RMS {g['rms_m']:.3f} m, median {g['median_m']:.3f} m, p90 {g['p90_m']:.3f} m "
                          f"(fused: {c['ate_rms_m']:.3f} m).")
+        if "horizontal" in ex:
+            h = ex["horizontal"]
+            lines.append(f"- {c['case']}: horizontal only: fused {h['fused_rms_m']:.3f} m, fixes alone "
+                         f"{h['fixes_rms_m']:.3f} m.")
+        if "after_calibration" in ex:
+            h = ex["after_calibration"]
+            lines.append(f"- {c['case']}: after the range-calibration segment (t > {h['t_from']:.0f} s): "
+                         f"RMS {h['rms_m']:.3f} m, median {h['median_m']:.3f} m, p90 {h['p90_m']:.3f} m.")
+        if c["dataset"] == "kitti00" and c.get("online_rms_m"):
+            lines.append(f"- {c['case']}: the online figure is the newest state at each 1 Hz update, "
+                         "dead-reckoned on the IMU for up to 10 s since the last used fix.")
         if c.get("rejections"):
             lines.append(f"- {c['case']}: rejected readings {json.dumps(c['rejections'])}.")
         for n in c.get("notes", []):
