@@ -189,7 +189,8 @@ def test_real_bench_writes_the_table(shared_data, tmp_path):
     """The benchmark runs on a small case and writes its markdown (figures: docs/benchmarks.md)."""
     from allsource.bench_real import run_real_bench
     out = tmp_path / "benchmarks.md"
-    rep = run_real_bench(out, only=["comma2k19"], quick=True, command="pytest", kitti_example=False)
+    rep = run_real_bench(out, only=["comma2k19"], quick=True, command="pytest", kitti_example=False,
+                         selection_case=False)
     assert [c["dataset"] for c in rep["cases"]] == ["comma2k19", "comma2k19"] and not rep["skipped"]
     text = out.read_text()
     assert "Produced by `pytest`" in text and "| comma2k19 IMU+GNSS+speed+compass |" in text

@@ -169,6 +169,43 @@ def gtsam_kitti_example(gps_skip: int = 10, first_gps_pose: int = 1) -> dict:
     return {"status": status, "wall_s": time.perf_counter() - t0, "gtsam": version("gtsam")}
 
 
+def comma_selection(max_sensors: int | None = 3, window_s: float = 20.0) -> dict:
+    """The sensor selection (selection/, paper IV) on comma2k19's four sensors:
+    ranking, the ternary tree with each node's observability index and predicted
+    drift over the first window, the choice; then the chosen subset over the
+    whole minute against the reference (SE(3)), beside all four sensors."""
+    from .datasets.comma2k19 import load_comma2k19
+    from .evaluation.align import ate_interpolated
+    from .runner import run
+    from .selection.budget import Budget
+    from .selection.config import SelectionConfig
+    from .selection.select import select_sensors
+    ds = load_comma2k19()
+    cfg = SelectionConfig(window_s=window_s, executor="serial", budget=Budget(max_sensors=max_sensors))
+    w = time.perf_counter()
+    sel = select_sensors(ds.rig, ds.measurements, cfg, evaluate_all=True)
+    wall = time.perf_counter() - w
+    levels = []
+    for lv in sel.levels:
+        rows = []
+        for n in lv:
+            e = sel.eval_of(n)
+            rows.append({"sensors": list(n.sensors), "parents": [list(p) for p in n.parents],
+                         "index": None if e is None else e.index,
+                         "drift_mps": None if e is None else e.drift_mps,
+                         # a located candidate: within budget, no within-budget superset
+                         "within_budget": list(n.sensors) in [list(c) for c in sel.candidates]})
+        levels.append(rows)
+    runs = {}
+    for sub in {tuple(sel.chosen), tuple(s.id for s in ds.rig.sensors)}:
+        r = run(ds.rig.with_sensors(sub), [m for m in ds.measurements if m.sensor_id in sub])
+        t, p, _ = r.smoothed()
+        runs[", ".join(sub)] = ate_interpolated(t, p, ds.truth.t, ds.truth.p, "se3")[0].rms_m
+    return {"summary": sel.summary(), "ranking": [r.id for r in sel.ranking], "levels": levels,
+            "chosen": list(sel.chosen), "reason": sel.reason, "budget": cfg.budget.describe(),
+            "window_s": window_s, "selection_wall_s": wall, "ate_rms_m": runs}
+
+
 # ---------------------------------------------------------------- the cases
 def cases(quick: bool = False):
     """(case label, data set, loader kwargs, alignment, dims, rpe delta m, post)."""
@@ -188,7 +225,8 @@ def cases(quick: bool = False):
 
 
 def run_real_bench(out_md: str | Path | None = "docs/benchmarks.md", only: list[str] | None = None,
-                   quick: bool = False, command: str | None = None, kitti_example: bool = True) -> dict:
+                   quick: bool = False, command: str | None = None, kitti_example: bool = True,
+                   selection_case: bool = True) -> dict:
     """Run every available case; write the markdown table; return a JSON-able dict."""
     from .datasets.paths import DatasetNotFound
     results, skipped = [], []
@@ -204,9 +242,16 @@ def run_real_bench(out_md: str | Path | None = "docs/benchmarks.md", only: list[
             log.exception("case %s failed", label)
             skipped.append({"case": label, "reason": f"failed: {type(e).__name__}: {e}"})
     example = gtsam_kitti_example() if kitti_example and (not only or "kitti00" in only) else None
+    selection = None
+    if selection_case and (not only or "comma2k19" in only):
+        try:
+            selection = comma_selection()
+        except Exception as e:  # reported, not hidden
+            log.exception("selection on comma2k19 failed")
+            selection = {"error": f"{type(e).__name__}: {e}"}
     report = {"command": command or _command(), "platform": platform.platform(),
               "python": sys.version.split()[0], "cases": [asdict(r) for r in results],
-              "skipped": skipped, "gtsam_kitti_example": example}
+              "skipped": skipped, "gtsam_kitti_example": example, "comma_selection": selection}
     if out_md:
         p = Path(out_md)
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -268,6 +313,23 @@ def markdown(report: dict) -> str:
     if ex:
         lines += ["", f"gtsam {ex.get('gtsam', '')} `examples/IMUKittiExampleGPS.py` on the same data, "
                       f"same protocol: {ex['status']}."]
+    sel = report.get("comma_selection")
+    if sel and "error" not in sel:
+        lines += ["", f"## Sensor selection on comma2k19 ({sel['budget']}, window {sel['window_s']:g} s)", "",
+                  "```", sel["summary"], "```", "", "| level | node | parents | index | drift m/s | candidate |",
+                  "|---|---|---|---|---|---|"]
+        for i, lv in enumerate(sel["levels"], start=1):
+            for n in lv:
+                par = "; ".join("{" + ", ".join(p) + "}" for p in n["parents"]) or "-"
+                idx = "-" if n["index"] is None else f"{n['index']:.3g}"
+                lines.append(f"| {i} | {{{', '.join(n['sensors'])}}} | {par} | {idx} "
+                             f"| {_f(n['drift_mps'], 4)} | {'yes' if n['within_budget'] else 'no'} |")
+        lines += ["", "Candidates are the within-budget nodes with no within-budget superset in the tree.",
+                  "", "ATE RMS over the whole minute (SE(3)): " + "; ".join(
+            f"{{{k}}} {v:.3f} m" for k, v in sel["ate_rms_m"].items())
+            + f". Selection took {sel['selection_wall_s']:.1f} s."]
+    elif sel:
+        lines += ["", f"Sensor selection on comma2k19 failed: {sel['error']}"]
     if report["skipped"]:
         lines += ["", "Skipped:"] + [f"- {s['case']}: {s['reason']}" for s in report["skipped"]]
     return "\n".join(lines) + "\n"
