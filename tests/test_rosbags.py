@@ -87,3 +87,77 @@ def test_bad_mappings_are_clear_errors(shared_data, tmp_path):
     m = tmp_path / "map.yaml"
     m.write_text(ROS2_MAP)
     assert set(load_mapping(m).topics) == {"/odom", "/amcl_pose"}
+
+
+def _write_synthetic_ros2_bag(path):
+    """A small ROS 2 bag with one topic of each sensor message type."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    z9 = np.zeros(9)
+
+    def header(t):
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t % 1) * 1e9))),
+                                        frame_id="base_link")
+
+    V3 = lambda x, y, z: T["geometry_msgs/msg/Vector3"](x=x, y=y, z=z)  # noqa: E731
+    Q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    msgs = {
+        "/imu": ("sensor_msgs/msg/Imu", lambda t: T["sensor_msgs/msg/Imu"](
+            header=header(t), orientation=Q, orientation_covariance=z9, angular_velocity=V3(0.0, 0.0, 0.1),
+            angular_velocity_covariance=z9, linear_acceleration=V3(0.2, 0.0, 9.81),
+            linear_acceleration_covariance=z9)),
+        "/fix": ("sensor_msgs/msg/NavSatFix", lambda t: T["sensor_msgs/msg/NavSatFix"](
+            header=header(t), status=T["sensor_msgs/msg/NavSatStatus"](status=-1 if t > 100.35 else 0, service=1),
+            latitude=37.0 + 1e-5 * (t - 100), longitude=-122.0, altitude=10.0,
+            position_covariance=np.diag([4.0, 4.0, 9.0]).ravel(), position_covariance_type=2)),
+        "/mag": ("sensor_msgs/msg/MagneticField", lambda t: T["sensor_msgs/msg/MagneticField"](
+            header=header(t), magnetic_field=V3(0.0, 2.3e-5, -4.2e-5), magnetic_field_covariance=z9)),
+        "/baro": ("sensor_msgs/msg/FluidPressure", lambda t: T["sensor_msgs/msg/FluidPressure"](
+            header=header(t), fluid_pressure=101000.0, variance=4.0)),
+        "/sonar": ("sensor_msgs/msg/Range", lambda t: T["sensor_msgs/msg/Range"](
+            header=header(t), radiation_type=0, field_of_view=0.3, min_range=0.2, max_range=5.0,
+            range=9.0 if t > 100.35 else 2.5)),
+        "/twist": ("geometry_msgs/msg/TwistStamped", lambda t: T["geometry_msgs/msg/TwistStamped"](
+            header=header(t), twist=T["geometry_msgs/msg/Twist"](linear=V3(1.5, 0.0, 0.0), angular=V3(0.0, 0.0, 0.0)))),
+    }
+    with Writer(path, version=9) as w:
+        conns = {k: w.add_connection(k, mt, typestore=ts) for k, (mt, _) in msgs.items()}
+        for i in range(5):
+            t = 100.0 + 0.1 * i
+            for k, (mt, make) in msgs.items():
+                # received 20 ms after the stamp, on the same clock
+                w.write(conns[k], int(round((t + 0.02) * 1e9)), ts.serialize_cdr(make(t), mt))
+
+
+def test_every_sensor_message_type(tmp_path):
+    bag = tmp_path / "synthetic"
+    _write_synthetic_ros2_bag(bag)
+    res = read_bag(bag, {
+        "origin": {"lat_deg": 37.0, "lon_deg": -122.0, "alt_m": 10.0},
+        "topics": {"/imu": {"sensor": "imu", "type": "imu"}, "/fix": {"sensor": "gps", "type": "gps"},
+                   "/mag": {"sensor": "compass", "type": "compass", "declination_deg": 10.0},
+                   "/baro": {"sensor": "baro", "type": "barometer"},
+                   "/sonar": {"sensor": "r1", "type": "ranging", "beacon": [1.0, 2.0, 3.0]},
+                   "/twist": {"sensor": "speed", "type": "odometer"}}})
+    # t = 100.4 has no fix (status -1) and a range beyond max_range: counted, not converted
+    assert res.counts == {"imu": 5, "gps": 4, "compass": 5, "baro": 5, "r1": 4, "speed": 5}
+    assert res.rejections == {("/fix", "no fix (status < 0)"): 1,
+                              ("/sonar", "range outside [min_range, max_range]"): 1}
+    by = {}
+    for m in res.measurements:
+        by.setdefault(m.sensor_id, []).append(m)
+    assert np.allclose(by["imu"][0].value, [0.2, 0.0, 9.81, 0.0, 0.0, 0.1])
+    m = by["imu"][2]
+    assert m.t_valid == pytest.approx(100.2) and m.t_arrival == pytest.approx(100.22)  # same clock
+    # 1e-6 deg of latitude per 0.1 s step = 0.111 m north each; origin at the first fix
+    g = np.array([x.value for x in by["gps"]])
+    assert np.allclose(g[:, 0], 0, atol=1e-6) and np.allclose(np.diff(g[:, 1]), 0.1110, atol=2e-4)
+    assert np.allclose(by["gps"][0].covariance_matrix(), np.diag([4.0, 4.0, 9.0]))
+    # horizontal field along body +y: magnetic north is to the left, so body x points to
+    # magnetic east: yaw 0 from magnetic east, i.e. -10 deg from true east (declination 10 deg E)
+    assert by["compass"][0].value[0] == pytest.approx(np.radians(-10.0))
+    assert by["baro"][0].value[0] == 101000.0
+    assert np.allclose(by["r1"][0].value, [2.5, 1.0, 2.0, 3.0])
+    assert by["speed"][0].value[0] == 1.5
