@@ -154,7 +154,7 @@ def test_convert_writes_log_rig_and_truth(gtsam_data, tmp_path):
     from allsource.measurement import read_log
     from allsource.rig import load_rig
     paths = convert("plaza2", tmp_path, duration_s=100.0)
-    assert sorted(paths) == ["measurements", "rig", "truth"]
+    assert sorted(paths) == ["measurements", "rig", "truth"]  # Plaza has no (t, p) extras
     ds = load("plaza2", duration_s=100.0)
     ms = read_log(paths["measurements"])
     assert len(ms) == len(ds.measurements)
@@ -162,6 +162,13 @@ def test_convert_writes_log_rig_and_truth(gtsam_data, tmp_path):
     assert [s.id for s in rig.sensors] == ["odometry", "level", "ranges"]
     t, p, R = read_tum(paths["truth"])
     assert len(t) == len(ds.truth.t) and np.allclose(p, ds.truth.p, atol=1e-6)
+
+
+def test_convert_kitti_writes_the_heldout_fixes(shared_data, gtsam_data, tmp_path):
+    from allsource.datasets import convert
+    paths = convert("kitti00", tmp_path, duration_s=60.0)
+    held = np.loadtxt(paths["heldout"], delimiter=",", ndmin=2)
+    assert held.shape == (53, 4) and "used" in paths
 
 
 def test_dataset_cli(gtsam_data, tmp_path):

@@ -51,7 +51,9 @@ class Dataset:
 
 
 def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
-    """measurements.parquet, rig.yaml, truth.tum in out_dir."""
+    """measurements.parquet, rig.yaml, truth.tum in out_dir, plus one CSV
+    (t, x, y, z) per (times, positions) pair in ds.extra (e.g. KITTI's
+    held-out fixes)."""
     from ..evaluation.trajectory_io import write_tum
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -60,4 +62,9 @@ def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
         "rig": dump_rig(ds.rig, out / "rig.yaml"),
         "truth": write_tum(out / "truth.tum", *ds.truth),
     }
+    for key, val in ds.extra.items():
+        if (isinstance(val, tuple) and len(val) == 2 and np.ndim(val[0]) == 1
+                and np.shape(val[1]) == (len(val[0]), 3)):
+            paths[key] = out / f"{key}.csv"
+            np.savetxt(paths[key], np.column_stack(val), fmt="%.9f", delimiter=",", header="t,x,y,z")
     return paths
