@@ -113,9 +113,17 @@ def test_comma2k19_fusion_against_fixes(shared_data):
     fixes3, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, "se3")
     # measured horizontal: fused 0.176 m, fixes 0.185 m (ratio 0.95)
     assert fused2.rms_m < 0.98 * fixes2.rms_m
-    # measured 3D: fused 0.258 m, fixes 0.257 m
+    # measured 3D: fused 0.258 m, fixes 0.257 m: the car-disturbed magnetometer wanders
+    # +-3 deg (10 s means against the reference's yaw) and costs what the rest gains
     assert fused3.rms_m < 1.03 * fixes3.rms_m and fused3.rms_m < 0.35
     assert ds.duration_s / res.wall_s > 5 and not res.rejections
+    # without it (the selection's choice under a 3-sensor budget, docs/benchmarks.md):
+    # measured 0.242 m vs the fixes' 0.257 m (ratio 0.94)
+    sub = ("imu", "gnss", "speed")
+    r3 = run(ds.rig.with_sensors(sub), [m for m in ds.measurements if m.sensor_id in sub])
+    t3, p3, _ = r3.smoothed()
+    a3, _ = ate_interpolated(t3, p3, ds.truth.t, ds.truth.p, "se3")
+    assert a3.rms_m < 0.97 * fixes3.rms_m
 
 
 def test_comma2k19_compass_calibration(shared_data):
