@@ -212,3 +212,16 @@ def test_real_bench_writes_the_table(shared_data, tmp_path):
     assert "fixes alone" in text and "SE3 Umeyama" in text
     c = rep["cases"][0]
     assert c["rtf"] > 1 and 0 < c["ate_rms_m"] < 0.35
+
+
+def test_selection_on_comma2k19_sensors(shared_data):
+    """The sensor selection (selection/) on the four real sensors, 3-sensor budget."""
+    from allsource.bench_real import comma_selection
+    sel = comma_selection(max_sensors=3)
+    lv = sel["levels"]
+    assert [n["sensors"] for n in lv[0]] == [["imu"]] and len(lv[-1]) == 1
+    assert sorted(lv[-1][0]["sensors"]) == ["compass", "gnss", "imu", "speed"]
+    assert len(sel["chosen"]) == 3 and {"imu", "gnss"} <= set(sel["chosen"])
+    # with GNSS the predicted drift is ~0 (measured |drift| < 0.03 m/s); the IMU alone drifts (38 m/s)
+    drift = {tuple(n["sensors"]): n["drift_mps"] for level in lv for n in level}
+    assert drift[("imu",)] > 1.0 and abs(drift[("imu", "gnss")]) < 0.1
