@@ -91,6 +91,8 @@ def test_plaza_raw_ranges_are_long_in_proportion(gtsam_data):
     assert raw.extra["range_scale"] == 1.0
     with pytest.raises(ValueError):
         load_plaza(3, gtsam_data)
+    with pytest.raises(ValueError, match="unknown sensors"):
+        load_plaza(1, gtsam_data, sensors=("sonar",))
 
 
 # ------------------------------------------------------------------ comma2k19

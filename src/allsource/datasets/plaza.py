@@ -109,9 +109,12 @@ def load_plaza(which: int = 1, gtsam_dir: str | Path | None = None,
                calib_ranges: int = 400,
                robust: str | None = None, range_sigma_m: float = 1.0,
                odo_interval_s: float = 1.0, duration_s: float | None = None,
-               sensors: tuple[str, ...] = ("odometry", "ranges"), **_ignored) -> Dataset:
+               sensors: tuple[str, ...] = ("odometry", "ranges")) -> Dataset:
     """Plaza `which` (1 or 2). `robust` names a robust loss for the ranges
     (e.g. "huber", "cauchy"; threshold 1.345 sigma for Huber, 2.385 otherwise)."""
+    bad = set(sensors) - {"odometry", "ranges"}
+    if bad:
+        raise ValueError(f"Plaza: unknown sensors {sorted(bad)} (known: odometry, ranges)")
     dr, td, gt, beacons = read_plaza(which, gtsam_dir)
     unknown = set(np.unique(td[:, 2]).astype(int)) - set(beacons)
     if unknown:
