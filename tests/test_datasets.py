@@ -155,6 +155,14 @@ def test_euroc_reader(shared_data, gtsam_data):
     assert abs(c.extrinsic.rpy_deg[2] - 89.7) < 1.0
     assert ds.truth.same_frame is False and len(ds.truth.t) > 550
     assert ds.duration_s == pytest.approx(30.0, abs=0.1)
+    # the camera issue's protocol: from the end of the ~3.5 s standstill, its mean gyro removed
+    st = load_euroc(gtsam_data, shared_data, start="after_standstill", frame_step=4)
+    assert st.rig.initial.t == pytest.approx(3.5, abs=0.05)
+    assert np.allclose(st.extra["gyro_bias"], [-0.002, 0.021, 0.078], atol=2e-3)
+    frames = {m.t_valid for m in st.measurements if m.sensor_id == "cam0"}
+    assert 125 <= len(frames) <= 135  # 26.5 s of 20 Hz frames, every 4th
+    with pytest.raises(ValueError):
+        load_euroc(gtsam_data, shared_data, start="middle")
 
 
 # ------------------------------------------------------------------ convert / CLI

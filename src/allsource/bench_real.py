@@ -220,7 +220,9 @@ def cases(quick: bool = False):
         ("Plaza 2 odometry+ranges", "plaza2", dict(q), "none", 2, 10.0, _plaza_after_calibration),
         ("comma2k19 IMU+GNSS+speed+compass", "comma2k19", {}, "se3", 3, 100.0, _comma_fixes),
         ("comma2k19 IMU+GNSS+speed+compass (no alignment)", "comma2k19", {}, "none", 3, 100.0, _comma_fixes),
-        ("EuRoC V1_01 IMU+camera (30 s)", "euroc_v101", {"duration_s": 10.0} if quick else {}, "se3", 3, 1.0, None),
+        ("EuRoC V1_01 IMU+camera (camera issue protocol: after the standstill, 5 Hz frames)", "euroc_v101",
+         {"start": "after_standstill", "frame_step": 4, **({"duration_s": 10.0} if quick else {})},
+         "se3", 3, 1.0, None),
     ]
 
 

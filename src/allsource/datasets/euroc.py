@@ -26,6 +26,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -84,6 +85,30 @@ def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndar
     return read_tum(require(Path(path), "EuRoC ground truth"))
 
 
+def standstill_end(ms: list[Measurement], window_s: float = 0.5, gyro_std: float = 0.1,
+                   accel_std: float = 0.5) -> tuple[float, np.ndarray | None]:
+    """(end time, mean gyro) of the standstill a recording starts with, from the
+    IMU alone: the run of consecutive `window_s` windows from the first sample
+    in which every gyro axis and the accelerometer norm vary less than the
+    thresholds (a grounded drone's rotors still shake it). (first time, None)
+    when it does not start with at least two still windows. Same rule as the
+    camera experiment's (experiments/euroc_vio.py)."""
+    imu = np.array([[m.t_valid, *m.value] for m in ms if m.sensor_id == "imu"])
+    if len(imu) < 20:
+        return (ms[0].t_valid if ms else 0.0), None
+    t0 = t = imu[0, 0]
+    while True:
+        w = imu[(imu[:, 0] >= t) & (imu[:, 0] < t + window_s)]
+        still = (len(w) >= 10 and np.std(w[:, 4:7], axis=0).max() <= gyro_std
+                 and np.std(np.linalg.norm(w[:, 1:4], axis=1)) <= accel_std)
+        if not still:
+            break
+        t += window_s
+    if t - t0 < 2 * window_s:
+        return float(t0), None
+    return float(t), imu[imu[:, 0] < t, 4:7].mean(axis=0)
+
+
 def camera_config(meta: dict[str, str], sensor_id: str = "cam0", maturity: dict | None = None,
                   selection: dict | None = None) -> dict:
     """The rig entry of the camera from the file's meta rows."""
@@ -107,13 +132,36 @@ def camera_config(meta: dict[str, str], sensor_id: str = "cam0", maturity: dict 
 def load_euroc(gtsam_dir: str | Path | None = None, shared_dir: str | Path | None = None,
                features_csv: str | Path | None = None, gt_path: str | Path | None = None,
                sensors: tuple[str, ...] = ("imu", "cam0"), maturity: dict | None = None,
-               selection: dict | None = None, duration_s: float | None = None) -> Dataset:
+               selection: dict | None = None, duration_s: float | None = None,
+               start: Literal["first", "after_standstill"] = "first", frame_step: int = 1) -> Dataset:
+    """`start="after_standstill"`: the camera issue's protocol: begin at the first
+    camera frame after the initial standstill, with the standstill's mean gyro
+    removed from the IMU readings (a calibrated front end; a monocular camera
+    sees no parallax while still and cannot stop the velocity drift).
+    `frame_step` keeps every n-th camera frame (the paper's cameras run at 4 Hz)."""
+    if start not in ("first", "after_standstill"):
+        raise ValueError(f"start={start!r}: 'first' or 'after_standstill'")
+    if frame_step < 1:
+        raise ValueError(f"frame_step={frame_step} must be >= 1")
     fc = Path(features_csv) if features_csv else (Path(gtsam_dir) if gtsam_dir else gtsam_data_dir()) / "eqvio_processed_30s.csv"
     gp = Path(gt_path) if gt_path else (Path(shared_dir) if shared_dir else shared_data_dir()) / "euroc_v101" / "V101_gt.txt"
     meta, ms, t0 = read_eqvio(fc)
     tg, pg, Rg = read_ground_truth(gp)
     tg = tg - t0
     t_start = ms[0].t_valid
+    gyro_bias = None
+    if start == "after_standstill":
+        t_still, gyro_bias = standstill_end(ms)
+        if gyro_bias is not None:
+            ms = [Measurement(m.sensor_id, m.t_valid, m.t_arrival, np.r_[m.value[:3], m.value[3:] - gyro_bias])
+                  if m.sensor_id == "imu" else m for m in ms]
+        cams = [m.t_valid for m in ms if m.sensor_id == "cam0" and m.t_valid >= t_still]
+        t_start = min(cams) if cams and "cam0" in sensors else t_still
+        ms = [m for m in ms if m.t_valid >= t_start]
+    if frame_step > 1:
+        frames = sorted({m.t_valid for m in ms if m.sensor_id == "cam0"})
+        kept = set(frames[::frame_step])
+        ms = [m for m in ms if m.sensor_id != "cam0" or m.t_valid in kept]
     if duration_s is not None:
         ms = [m for m in ms if m.t_valid <= t_start + duration_s]
     keep = set(sensors)
@@ -131,8 +179,10 @@ def load_euroc(gtsam_dir: str | Path | None = None, shared_dir: str | Path | Non
     }
     rig = parse_rig({
         "name": "euroc_v101_30s",
+        # tight relinearization: a room-sized scene, projections are far from linear in translation
         "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5, "relinearize_skip": 1,
-                      "max_delay_s": 5.0},
+                      "relinearize_translation_m": 0.02, "relinearize_rotation_rad": 0.005,
+                      "relinearize_velocity_mps": 0.05, "relinearize_other": 0.02, "max_delay_s": 5.0},
         "initial": {"t": float(t_start), "position": [float(x) for x in pg[k]],
                     "rpy_deg": [float(roll), float(pitch), float(yaw)],
                     "velocity": [float(x) for x in v0], "position_sigma_m": 0.01,
@@ -149,4 +199,7 @@ def load_euroc(gtsam_dir: str | Path | None = None, shared_dir: str | Path | Non
         f"{sum(m.sensor_id == 'imu' for m in ms)} IMU samples, "
         f"{sum(m.sensor_id == 'cam0' for m in ms)} feature observations of {n_tracks} tracks",
         "times relative to t0_abs; initial state from the ground truth",
-    ], extra={"t0_abs": t0, "meta": meta})
+        *([f"start after the {t_start:.2f} s standstill, its mean gyro {np.round(gyro_bias, 4).tolist()} "
+           "rad/s removed"] if gyro_bias is not None else []),
+        *([f"every {frame_step}th camera frame"] if frame_step > 1 else []),
+    ], extra={"t0_abs": t0, "meta": meta, "gyro_bias": gyro_bias})
