@@ -54,6 +54,13 @@ def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
     assert a.rms_m < 2.0 and a.align_kind == "se3"
     # measured: 0.8 s for 468 s of data (RTF ~550); the issue asks for >= 20
     assert ds.duration_s / res.wall_s >= 20
+    # the metadata's IMU noise is optimistic for this IMU: inflated, the held-out
+    # RMS drops to 0.91 m (ground truth 0.93 m)
+    ds2 = load_kitti(gtsam_data, shared_data,
+                     imu_noise={"accel_noise_density": 0.02, "gyro_noise_density": 0.001})
+    res2 = run(ds2.rig, ds2.measurements)
+    _kitti_heldout(cr, ds2, res2)
+    assert cr.extra["heldout_fixes"]["rms_m"] < 1.2 and evaluate_run(res2, ds2.truth, "se3")[0].rms_m < 1.2
 
 
 def test_gtsam_kitti_example_fails_where_ours_runs(gtsam_data):

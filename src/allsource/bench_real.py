@@ -212,6 +212,9 @@ def cases(quick: bool = False):
     q = {"duration_s": 120.0} if quick else {}
     return [
         ("KITTI 00 IMU+GPS (1 fix in 10)", "kitti00", dict(q), "se3", 3, 100.0, _kitti_heldout),
+        ("KITTI 00 IMU+GPS (1 fix in 10), IMU noise x2 accel, x5.7 gyro", "kitti00",
+         {**q, "imu_noise": {"accel_noise_density": 0.02, "gyro_noise_density": 0.001}}, "se3", 3, 100.0,
+         _kitti_heldout),
         ("Plaza 1 odometry+ranges", "plaza1", dict(q), "none", 2, 10.0, _plaza_after_calibration),
         ("Plaza 1 odometry+ranges, Huber", "plaza1", {**q, "robust": "huber"}, "none", 2, 10.0,
          _plaza_after_calibration),

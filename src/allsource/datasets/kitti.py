@@ -106,10 +106,12 @@ def _level_rpy(acc: np.ndarray) -> tuple[float, float]:
 
 def load_kitti(gtsam_dir: str | Path | None = None, shared_dir: str | Path | None = None,
                gps_skip: int = 10, first_gps: int = 1, gps_sigma: float = math.sqrt(0.07),
-               duration_s: float | None = None) -> Dataset:
+               duration_s: float | None = None, imu_noise: dict | None = None) -> Dataset:
     """KITTI 00 IMU + GPS with the protocol of gtsam's IMUKittiExampleGPS.
 
-    `duration_s` keeps only a prefix (from the first state) for quick tests.
+    `duration_s` keeps only a prefix (from the first state) for quick tests;
+    `imu_noise` overrides entries of the IMU noise taken from the metadata
+    (e.g. {"accel_noise_density": 0.02, "gyro_noise_density": 0.001}).
     """
     g = Path(gtsam_dir) if gtsam_dir else gtsam_data_dir()
     s = (Path(shared_dir) if shared_dir else shared_data_dir()) / "kitti00"
@@ -169,7 +171,7 @@ def load_kitti(gtsam_dir: str | Path | None = None, shared_dir: str | Path | Non
                        "gyro_noise_density": meta["GyroscopeSigma"],
                        "accel_bias_rw": acc_bias_rw, "gyro_bias_rw": gyr_bias_rw,
                        "integration_sigma": max(meta["IntegrationSigma"], 1e-4),
-                       "gravity": 9.8, "max_gap_s": 0.1}},
+                       "gravity": 9.8, "max_gap_s": 0.1, **(imu_noise or {})}},
             {"id": "gps", "type": "gps", "rate_hz": 1.0 / gps_skip,
              "noise": {"sigma_h": float(gps_sigma), "sigma_v": float(gps_sigma)}},
         ],
