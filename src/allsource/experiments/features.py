@@ -4,7 +4,7 @@ IMU alone, IMU + three cameras without and with maturity-based selection.
     python -m allsource.experiments.features --duration 180 --out out/features
 
 prints the 3D RMS of the real-time (1 Hz) solution and the per-update
-inference time of each run, and writes the Fig. 8 plot and a JSON summary.
+inference time (CPU seconds of each periodic update) of each run, and writes the Fig. 8 plot and a JSON summary.
 """
 
 from __future__ import annotations
@@ -36,9 +36,25 @@ def _set_selection(sc, enabled: bool, cap: int | None = None):
     return sc.model_copy(update={"sensors": sensors})
 
 
+class _CpuTimedEstimator(Estimator):
+    """Records the CPU time of each periodic update: on a shared machine the
+    wall time of an update also counts the other processes."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.cpu_s: list[float] = []
+
+    def _tick(self, *a, **k):
+        t0 = time.process_time()
+        sol = super()._tick(*a, **k)
+        if sol is not None:
+            self.cpu_s.append(time.process_time() - t0)
+        return sol
+
+
 def run_one(sc, sensors=None) -> dict:
     res = simulate(sc, sensors)
-    est = Estimator(res.rig)
+    est = _CpuTimedEstimator(res.rig)
     t0 = time.perf_counter()
     sols = [s for s in est.run(res.measurements) if s is not None]
     wall = time.perf_counter() - t0
@@ -46,7 +62,7 @@ def run_one(sc, sensors=None) -> dict:
     t = np.array([s.t for s in sols])
     p = np.array([s.pose.translation() for s in sols])
     st = error_stats(t, p, ref)
-    w = np.array([s.wall_s for s in sols])
+    w = np.array(est.cpu_s[:len(sols)]) if len(est.cpu_s) >= len(sols) else np.array([s.wall_s for s in sols])
     cams = {sid: pl for sid, pl in est.plugins.items() if hasattr(pl, "frame_log")}
     return {"rms_m": st.rms_m, "p90_m": st.p90_m, "max_m": st.max_m, "run_s": wall,
             "update_mean_s": float(w.mean()), "update_max_s": float(w.max()),
@@ -72,6 +88,18 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     no_sel, sel = runs["IMU + cameras, no selection"], runs[f"IMU + cameras, selection (cap {cap})"]
     summary["time_ratio_selection_over_none"] = sel["update_mean_s"] / no_sel["update_mean_s"]
     summary["rms_ratio_selection_over_none"] = sel["rms_m"] / no_sel["rms_m"]
+    # the updates whose frames had more features than the cap in some camera (stops and the
+    # seconds after them): where the selection has something to cut
+    busy = set()
+    for log in sel["frames"].values():
+        for f in log:
+            if f.available > cap:
+                busy.add(int(np.ceil(f.t - 1e-9)))
+    def mean_busy(r):
+        m = [w for t, w in zip(r["t_update"], r["wall"]) if int(round(t)) in busy]
+        return float(np.mean(m)) if m else float("nan")
+    summary["updates_over_cap"] = len(busy)
+    summary["time_ratio_over_cap_updates"] = mean_busy(sel) / mean_busy(no_sel)
     fr = sel["frames"]
     cam = next(iter(fr))
     summary["front_camera_max_available"] = max(f.available for f in fr[cam])

@@ -40,10 +40,13 @@ class MaturityParams(BaseModel):
     stage2_max_reprojection: float = Field(2.0, gt=0, description="RMS reprojection error, in noise sigmas")
     max_distance_m: float = Field(80.0, gt=0, description="farther landmarks stay stage 1")
     min_depth_m: float = Field(0.2, gt=0)
+    promote_with_parallax_pair: bool = Field(
+        True, description="on promotion also use the track's first and last observations if the "
+        "selection skipped them (they carry the parallax)")
     landmark_prior_sigma_m: float = Field(50.0, gt=0, description="loose prior keeping a new landmark determined")
     stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
     stage3_min_observations: int = Field(6, ge=2)
-    stage3_checks_per_update: int = Field(10, ge=0, description="marginal-covariance checks per camera and "
+    stage3_checks_per_update: int = Field(5, ge=0, description="marginal-covariance checks per camera and "
                                           "update at most (each costs a partial Bayes-tree solve)")
     stage3_uncertainty: Literal["relative", "marginal"] = Field(
         "marginal", description="relative: covariance of the point given the current poses (its own "
@@ -138,8 +141,11 @@ class MaturityEngine:
 
     # ------------------------------------------------------------------ triangulation
     def triangulate(self, track: Track, ctx) -> np.ndarray | None:
-        """The landmark if the track is well triangulated, else None."""
-        used = track.used()
+        """The landmark if the track is well triangulated, else None. All the
+        track's observations count (used or not): triangulating adds nothing to
+        the graph, and a track whose observations the selection skipped must
+        still be able to mature."""
+        used = [o for o in track.obs if o.used is not None]  # decided frames only
         p = self.p
         if len(used) < p.stage2_min_observations:
             return None
@@ -190,7 +196,7 @@ class MaturityEngine:
         if self.p.stage3_uncertainty == "relative":
             return True
         if self._checks_left <= 0:
-            tr.next_check -= 4  # not checked: try again at the next update
+            tr.next_check = 0  # not checked: try again at the next update
             return False
         self._checks_left -= 1
         cov = ctx.marginal_covariance(tr.landmark)
@@ -235,14 +241,18 @@ class MaturityEngine:
                 self._stage3(tr, ctx)
 
     def _stage1(self, tr: Track, ctx) -> None:
-        n_used = sum(1 for o in tr.obs if o.used)
-        if n_used == tr.smart_size:
+        n_decided = sum(1 for o in tr.obs if o.used is not None)
+        if n_decided == tr.decided_seen:
             return
+        tr.decided_seen = n_decided
         if self.p.stages >= 2:
             pt = self.triangulate(tr, ctx)
             if pt is not None:
                 self._promote(tr, pt, ctx)
                 return
+        n_used = sum(1 for o in tr.obs if o.used)
+        if n_used == tr.smart_size:
+            return
         if n_used < 2 and not self.cam.stereo:
             return  # one ray says nothing about the poses
         if tr.smart is not None:
@@ -261,9 +271,17 @@ class MaturityEngine:
         tr.landmark = key
         tr.stage = 2
         self.stage_counts[2] += 1
-        for o in tr.used():
-            ctx.add_factor(self.projection_factor(o, key))
-            o.in_graph = True
+        # the used observations, plus the first and last decided ones even if the selection
+        # skipped them: they carry the parallax that triangulated the point, so the new
+        # landmark is determined by its own factors
+        if self.p.promote_with_parallax_pair:
+            decided = [o for o in tr.obs if o.used is not None]
+            for o in (decided[0], decided[-1]):
+                o.used = True
+        for o in tr.obs:
+            if o.used:
+                ctx.add_factor(self.projection_factor(o, key))
+                o.in_graph = True
 
     def _new_used(self, tr: Track):
         return [o for o in tr.obs if o.used and not o.in_graph]
@@ -274,7 +292,7 @@ class MaturityEngine:
             return
         n_in = sum(o.in_graph for o in tr.obs)
         if self.p.stages >= 3 and n_in >= self.p.stage3_min_observations and n_in >= tr.next_check:
-            tr.next_check = n_in + 4  # the check is not free: at most every 4 new observations
+            tr.next_check = 2 * n_in  # the check is not free: back off while it fails
             if self._stage3_ready(tr, ctx):
                 tr.point = np.asarray(ctx.value(tr.landmark), float)
                 tr.stage = 3

@@ -22,7 +22,7 @@ class SelectionParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
     max_stage1: int = Field(100, ge=1, description="per-camera cap on stage-1 features per frame")
-    min_mature: int = Field(30, ge=1, description="stage-2/3 features per frame that suffice alone")
+    min_mature: int = Field(40, ge=1, description="stage-2/3 features per frame that suffice alone")
 
 
 @dataclass

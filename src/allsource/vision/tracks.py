@@ -36,6 +36,7 @@ class Track:
     point: np.ndarray | None = None  # fixed landmark (stage 3)
     smart: object | None = None     # FactorHandle of the stage-1 smart factor
     smart_size: int = 0             # used observations the smart factor holds
+    decided_seen: int = 0           # decided observations when stage 1 was last looked at
     ended: bool = False
     next_check: int = 0             # in-graph observations at which to test stage 3 again
 
