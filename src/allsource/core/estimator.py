@@ -261,10 +261,13 @@ class Estimator:
             return self.cv_model
         if imu.bridges(a.t, b.t):
             return imu
-        # no IMU data for this span: wait while it may still arrive, then bridge by constant velocity
-        if self.imu_id not in self.active or b.t <= horizon:
-            return self.cv_model
-        return None
+        # the samples needed may still arrive: the one just after b.t is due within
+        # max_gap_s, plus the latency already in the horizon
+        if self.imu_id in self.active and b.t + imu.noise.max_gap_s > horizon:
+            return None
+        # no more IMU data can come for this span: hold the last sample over a short
+        # tail, bridge a real hole by constant velocity
+        return imu if imu.bridges(a.t, b.t, tail_ok=True) else self.cv_model
 
     def _state_by_index(self, i: int) -> StateKeys:
         return self._by_index[i]
@@ -401,12 +404,14 @@ class Estimator:
             log.warning("rejected %s reading at t=%.3f: %s", m.sensor_id, m.t_valid, reason)
 
     # ------------------------------------------------------------------ updates
-    def _tick(self, t_update: float, horizon: float | None = None) -> Solution | None:
+    def _tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
+        """One periodic update. `horizon`: no reading valid before it can still
+        arrive. `final`: no reading at all can arrive any more."""
         t0 = time.perf_counter()
         if horizon is None:
             horizon = t_update - self.max_latency
         self._make_fillers(horizon)
-        self._build_segments(horizon)
+        self._build_segments(math.inf if final else horizon)
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
             hook = getattr(self.plugins[sid], "before_update", None)
             if hook is not None:
@@ -460,7 +465,7 @@ class Estimator:
         """No more readings will come: make the remaining states up to the last
         time of validity seen, commit everything and iterate iSAM2."""
         end = self._last_valid
-        sol = self._tick(max(self._next_tick, self.clock), horizon=end)
+        sol = self._tick(max(self._next_tick, self.clock), horizon=end, final=True)
         self._commit(extra_iterations=iterations)
         return [sol] if sol is not None else []
 

@@ -78,9 +78,13 @@ class ImuPreintegrationModel:
     def covers(self, t: float) -> bool:
         return self._n > 0 and self._t[self._n - 1] >= t
 
-    def bridges(self, ta: float, tb: float) -> bool:
-        """True when the samples span [ta, tb] without a hole over max_gap_s."""
-        if not self.covers(tb) or self._t[0] > ta + self.noise.max_gap_s:
+    def bridges(self, ta: float, tb: float, tail_ok: bool = False) -> bool:
+        """True when the samples span [ta, tb] without a hole over max_gap_s.
+        tail_ok: the last sample may end up to max_gap_s before tb (it is held
+        to tb), for when no later sample can come any more."""
+        if self._n == 0 or self._t[0] > ta + self.noise.max_gap_s:
+            return False
+        if not self.covers(tb) and not (tail_ok and self._t[self._n - 1] >= tb - self.noise.max_gap_s):
             return False
         i0 = max(int(np.searchsorted(self._t[: self._n], ta, side="right")) - 1, 0)
         i1 = int(np.searchsorted(self._t[: self._n], tb, side="left"))
