@@ -2,7 +2,7 @@
 wheel's Data/eqvio_processed_30s.csv), ATE against the Vicon ground truth
 (../shared/data/euroc_v101/V101_gt.txt) after SE(3) alignment.
 
-    python -m allsource.experiments.euroc_vio
+    python -m allsource.experiments.euroc_vio [--frame-step 4] [--imu-only]
 
 The minimal reader here (`read_eqvio`) stands in until a datasets/euroc.py
 converter exists: IMU rows -> `imu` readings [ax ay az gx gy gz], feature rows
@@ -186,8 +186,11 @@ def main(argv=None) -> None:
     ap.add_argument("--features", default=None)
     ap.add_argument("--gt", default=None)
     ap.add_argument("--imu-only", action="store_true")
+    ap.add_argument("--frame-step", type=int, default=4,
+                    help="use every n-th camera frame (4: 5 Hz, near the paper's 4 Hz cameras)")
     a = ap.parse_args(argv)
-    print(json.dumps(run(a.features, a.gt, ("imu",) if a.imu_only else ("imu", "cam0")), indent=2))
+    print(json.dumps(run(a.features, a.gt, ("imu",) if a.imu_only else ("imu", "cam0"),
+                         frame_step=a.frame_step), indent=2))
 
 
 if __name__ == "__main__":
