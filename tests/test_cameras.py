@@ -84,8 +84,14 @@ def test_select_mature_only_and_cap():
     p = SelectionParams(max_stage1=3, min_mature=2)
     keep, fs = select([2, 3, 1, 1], [4, 9, 20, 1], p)          # two mature: only those
     assert keep.tolist() == [True, True, False, False] and fs.selected == 2
-    keep, fs = select([2, 1, 1, 1, 1, 1], [4, 1, 7, 2, 9, 7], p)  # one mature, five stage-1 > cap 3
+    p10 = SelectionParams(max_stage1=3, min_mature=2, max_total=10)
+    keep, fs = select([2, 1, 1, 1, 1, 1], [4, 1, 7, 2, 9, 7], p10)  # one mature, five stage-1 > cap 3
     assert keep.tolist() == [True, False, True, False, True, True] and fs.length_threshold == 3
+    # the total cap (default: max_stage1) keeps stage 3 first, then the longest tracks
+    keep, fs = select([2, 1, 1, 1, 1, 1], [4, 1, 7, 2, 9, 7], p)
+    assert keep.tolist() == [True, False, True, False, True, False] and fs.selected == 3  # ties: first
+    keep, fs = select([2, 2, 3, 2, 2], [5, 9, 2, 7, 1], p)  # mature alone over the cap
+    assert keep.tolist() == [False, True, True, True, False] and fs.selected == 3
     keep, _ = select([1] * 6, [1] * 6, SelectionParams(enabled=False))
     assert keep.all()
 

@@ -8,6 +8,11 @@ Per camera and per frame (one navigation state):
    longest tracks are kept, with the length threshold read off the
    track-length distribution: the smallest length L such that at most
    `max_stage1` tracks are L frames long or longer.
+3. whatever was kept is capped at `max_total` per frame (the paper keeps the
+   selected count of each camera "roughly under" its threshold, Fig. 8):
+   fixed landmarks (stage 3, the cheapest) first, then the longest tracks.
+   While the vehicle stands still the mature landmarks alone can exceed the
+   cap frame after frame, and they are what the inference time is spent on.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ class SelectionParams(BaseModel):
     enabled: bool = True
     max_stage1: int = Field(100, ge=1, description="per-camera cap on stage-1 features per frame")
     min_mature: int = Field(40, ge=1, description="stage-2/3 features per frame that suffice alone")
+    max_total: int | None = Field(None, ge=1, description="cap on all selected features per frame "
+                                  "(default: max_stage1)")
 
 
 @dataclass
@@ -54,12 +61,20 @@ def select(stages, lengths, params: SelectionParams) -> tuple[np.ndarray, FrameS
     mature = stages >= 2
     if not params.enabled:
         return np.ones(n, bool), FrameSelection(n, n, int(mature.sum()), None)
-    if mature.sum() >= params.min_mature:
-        return mature, FrameSelection(n, int(mature.sum()), int(mature.sum()), None)
-    keep = np.ones(n, bool)
     thr = None
-    s1 = ~mature
-    if s1.sum() > params.max_stage1:
-        thr = length_threshold(lengths[s1], params.max_stage1)
-        keep = mature | (lengths >= thr)
+    if mature.sum() >= params.min_mature:
+        keep = mature.copy()
+    else:
+        keep = np.ones(n, bool)
+        s1 = ~mature
+        if s1.sum() > params.max_stage1:
+            thr = length_threshold(lengths[s1], params.max_stage1)
+            keep = mature | (lengths >= thr)
+    cap = params.max_total or params.max_stage1
+    if keep.sum() > cap:
+        # rank the kept ones: stage 3 before stage 2 before stage 1, longer first
+        order = np.lexsort((-lengths, -stages))
+        ranked = order[keep[order]]
+        keep = np.zeros(n, bool)
+        keep[ranked[:cap]] = True
     return keep, FrameSelection(n, int(keep.sum()), int(mature.sum()), thr)
