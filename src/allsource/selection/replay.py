@@ -46,6 +46,8 @@ _JOB: dict = {}
 
 
 def _init(rig, ms, ref):
+    from .parallel import limit_blas_threads
+    limit_blas_threads(1)
     _JOB.update(rig=rig, ms=ms, ref=ref)
 
 
