@@ -70,7 +70,8 @@ def test_process_pool_matches_serial(demo):
     b = evaluate_many(demo.rig, demo.measurements, subsets, SelectionConfig(executor="process", workers=2))
     for x, y in zip(a, b):
         assert x.sensors == y.sensors and x.ok and y.ok
-        assert x.index == pytest.approx(y.index, rel=1e-9) and x.drift_mps == pytest.approx(y.drift_mps, rel=1e-9)
+        # workers run one BLAS thread: round-off differs (measured 1e-8 relative)
+        assert x.index == pytest.approx(y.index, rel=1e-6) and x.drift_mps == pytest.approx(y.drift_mps, rel=1e-6)
 
 
 def test_ray_requested_but_absent(demo):
