@@ -50,6 +50,14 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 
 
+@app.command("scenario1-timing")
+def scenario1_timing(workers: int = typer.Option(3, min=1), oracle: bool = typer.Option(True)):
+    """Time Scenario 1's selection: whole tree, each budget, exhaustive oracle."""
+    _quiet()
+    from .scenario1 import time_selection
+    time_selection(workers=workers, oracle=oracle, echo=typer.echo)
+
+
 @app.command("scenario2-timing")
 def scenario2_timing(max_sensors: int = typer.Option(8, min=1), oracle: bool = typer.Option(True),
                      workers: int = typer.Option(3, min=1)):
