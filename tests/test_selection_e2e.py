@@ -64,6 +64,12 @@ def test_power_budget_excludes_gps(demo):
     assert sel.chosen == () and "no tree node fits" in sel.reason
 
 
+def test_rig_selection_block_is_the_default_config(demo):
+    rig = demo.rig.model_copy(update={"selection": {"budget": {"max_sensors": 2}, "executor": "serial"}})
+    sel = select_sensors(rig, demo.measurements)
+    assert sel.chosen == ("imu", "gps") and sel.config.budget.max_sensors == 2
+
+
 def test_process_pool_matches_serial(demo):
     subsets = [("imu",), ("imu", "gps"), ("imu", "odom", "compass")]
     a = evaluate_many(demo.rig, demo.measurements, subsets, SelectionConfig(executor="serial"))

@@ -92,8 +92,9 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     """Run the whole selection on the buffered window starting at t0 (the rig's
     initial time by default; the rig's `initial` must be the prior there).
     `available`: sensor ids to choose from (default: the whole rig).
-    `evaluate_all`: also judge the tree nodes outside the budget (for reports)."""
-    cfg = cfg or SelectionConfig()
+    `evaluate_all`: also judge the tree nodes outside the budget (for reports).
+    Without `cfg`, the rig's optional `selection:` block (or the defaults)."""
+    cfg = cfg or SelectionConfig.from_rig(rig)
     if budget is not None:
         cfg = cfg.model_copy(update={"budget": budget})
     t0 = rig.initial.t if t0 is None else t0
