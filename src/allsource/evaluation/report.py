@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from .metrics import ErrorStats, Reference, error_stats, position_errors
 from .plots import plot_error_bounds, plot_trajectory

@@ -4,17 +4,15 @@ wheel's Data/eqvio_processed_30s.csv), ATE against the Vicon ground truth
 
     python -m allsource.experiments.euroc_vio [--frame-step 4] [--imu-only]
 
-The minimal reader here (`read_eqvio`) stands in until a datasets/euroc.py
-converter exists: IMU rows -> `imu` readings [ax ay az gx gy gz], feature rows
--> `cam0` readings [track_id, u, v] in normalised coordinates; the camera
-extrinsic (T_ci: camera pose in the IMU frame) and the noise come from the
-file's `meta` rows; times are relative to the first row.
+The file is read by datasets/euroc.py: IMU rows -> `imu` readings
+[ax ay az gx gy gz], feature rows -> `cam0` readings [track_id, u, v] in
+normalised coordinates; the camera extrinsic (T_ci: camera pose in the IMU
+frame) and the noise come from the file's `meta` rows.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from pathlib import Path
@@ -22,7 +20,9 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from ..measurement import Measurement, sort_by_arrival
+from ..datasets.euroc import read_eqvio, read_ground_truth
+from ..datasets.euroc import standstill_end as initial_standstill
+from ..measurement import Measurement
 from ..rig import parse_rig
 
 # ADIS16448 figures from the EuRoC sensor sheet, inflated x2 for unmodelled effects
@@ -34,73 +34,6 @@ def default_paths() -> tuple[Path, Path]:
     from ..datasets.paths import gtsam_data_dir, shared_data_dir
     return (gtsam_data_dir() / "eqvio_processed_30s.csv",
             shared_data_dir() / "euroc_v101" / "V101_gt.txt")
-
-
-def read_ground_truth(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """TUM file: t x y z qx qy qz qw -> (t, p (N,3), R (N,3,3))."""
-    a = np.loadtxt(path, comments="#")
-    if a.ndim != 2 or a.shape[1] != 8:
-        raise ValueError(f"{path}: expected 8 columns (TUM), got shape {a.shape}")
-    R = np.array([gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]).matrix() for q in a[:, 4:8]])
-    return a[:, 0], a[:, 1:4], R
-
-
-def read_eqvio(path) -> tuple[dict, list[Measurement], float]:
-    """(meta, measurements with times relative to t0, t0 absolute)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"EuRoC feature file not found: {path}")
-    meta: dict[str, str] = {}
-    rows = []
-    with open(path, newline="") as f:
-        r = csv.DictReader(f)
-        for row in r:
-            kind = row["row_type"]
-            if kind == "meta":
-                meta[row["key"]] = row["value"]
-            elif kind in ("imu", "vision_feature"):
-                rows.append(row)
-    if meta.get("measurement_space", "normalized") != "normalized":
-        raise ValueError(f"{path}: only normalised feature coordinates are supported")
-    t0 = float(meta.get("t0_abs", rows[0]["t_abs"]))
-    ms = []
-    for row in rows:
-        t = float(row["t_abs"]) - t0
-        if row["row_type"] == "imu":
-            v = [float(row[k]) for k in ("ax", "ay", "az", "gx", "gy", "gz")]
-            ms.append(Measurement.make("imu", t, v))
-        else:
-            ms.append(Measurement.make("cam0", t, [int(row["landmark_id"]), float(row["u_norm"]),
-                                                   float(row["v_norm"])]))
-    return meta, sort_by_arrival(ms), t0
-
-
-def initial_standstill(ms: list[Measurement], window_s: float = 0.5, gyro_std: float = 0.1,
-                       accel_std: float = 0.5) -> tuple[float, np.ndarray | None]:
-    """(end time, mean gyro) of the standstill the recording starts with, from
-    the IMU alone: consecutive windows whose gyro and accelerometer-norm spread
-    stay below the thresholds (loose: a grounded drone's rotors read 0.06 rad/s
-    and 0.3 m/s^2 rms). (start time, None) if it does not start still.
-
-    EuRoC V1_01 stands ~3.5 s with a 0.08 rad/s gyro bias; through a standstill
-    a monocular camera sees no parallax and cannot stop the IMU's velocity
-    drift, so the run starts at its end (the paper's known initial state) with
-    the standstill's mean gyro removed as the gyro bias."""
-    imu = np.array([[m.t_valid, *m.value] for m in ms if m.sensor_id == "imu"])
-    if len(imu) < 20:
-        return ms[0].t_valid, None
-    t0 = imu[0, 0]
-    t = t0
-    while True:
-        w = imu[(imu[:, 0] >= t) & (imu[:, 0] < t + window_s)]
-        if len(w) < 10 or np.max(np.std(w[:, 4:], axis=0)) > gyro_std or \
-                np.std(np.linalg.norm(w[:, 1:4], axis=1)) > accel_std:
-            break
-        t += window_s
-    if t - t0 < 2 * window_s:
-        return float(t0), None
-    still = imu[imu[:, 0] < t]
-    return float(t), still[:, 4:].mean(axis=0)
 
 
 def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None,

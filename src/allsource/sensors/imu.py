@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import gtsam
-import numpy as np
 from pydantic import Field
 
 from ..core.process_models import ImuNoise, ImuPreintegrationModel

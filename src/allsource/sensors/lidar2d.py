@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
 from pydantic import Field
 
 from ..factors.planar import planar_between_factor
