@@ -100,6 +100,7 @@ class Estimator:
             None if self.imu_model is None else (self.imu_model.noise.accel_bias_rw,
                                                  self.imu_model.noise.gyro_bias_rw))
         self._segments: dict[tuple[int, int], list[FactorHandle] | None] = {}
+        self._awaiting: set[tuple[int, int]] = set()  # segments not built yet
         self._pending_values: dict[int, object] = {}
         self._committed: set[int] = set()
         self._bias_chains: dict[str, _BiasChain] = {}
@@ -210,13 +211,16 @@ class Estimator:
         prev, nxt = self.timeline.neighbours(t)
         if nxt is not None:  # late reading: split the segment prev -> nxt (paper III-C)
             old = self._segments.pop((prev.index, nxt.index))
+            self._awaiting.discard((prev.index, nxt.index))
             if old is not _AWAITING:
                 for h in old:
                     self.book.remove(h)
                 if self.imu_model is not None:
                     self.imu_model.forget(prev.t, nxt.t)
             self._segments[(s.index, nxt.index)] = _AWAITING
+            self._awaiting.add((s.index, nxt.index))
         self._segments[(prev.index, s.index)] = _AWAITING
+        self._awaiting.add((prev.index, s.index))
         self.timeline.add(s)
         return s
 
@@ -236,8 +240,7 @@ class Estimator:
 
     def _build_segments(self, horizon: float) -> None:
         """Build the awaiting process-model segments whose data is complete."""
-        awaiting = sorted((k for k, v in self._segments.items() if v is _AWAITING),
-                          key=lambda k: self._state_by_index(k[0]).t)
+        awaiting = sorted(self._awaiting, key=lambda k: self._state_by_index(k[0]).t)
         for ia, ib in awaiting:
             a, b = self._state_by_index(ia), self._state_by_index(ib)
             if not self._state_ready(a):
@@ -246,6 +249,7 @@ class Estimator:
             if model is None:
                 continue
             self._segments[(ia, ib)] = [self.book.add(f, "motion") for f in model.factors(a, b)]
+            self._awaiting.discard((ia, ib))
             if not self._state_ready(b):
                 pose, vel, bias = self._estimate(a)
                 p, v = model.predict(pose, vel, bias if bias is not None else gtsam.imuBias.ConstantBias(),
@@ -445,7 +449,7 @@ class Estimator:
                 self.records.append(UpdateRecord(gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
 
     def _latest_solved(self) -> StateKeys | None:
-        for s in reversed(list(self.timeline)):
+        for s in reversed(self.timeline):
             if s.pose in self._committed:
                 return s
         return None

@@ -30,6 +30,9 @@ class Timeline:
     def __iter__(self) -> Iterator[StateKeys]:
         return iter(self._states)
 
+    def __reversed__(self) -> Iterator[StateKeys]:
+        return reversed(self._states)
+
     @property
     def first(self) -> StateKeys | None:
         return self._states[0] if self._states else None
