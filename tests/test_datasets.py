@@ -107,8 +107,8 @@ def test_comma2k19_fusion_against_fixes(shared_data):
     """IMU + u-blox fixes + CAN speed + magnetometer vs comma's reference.
 
     The fixes' error is slowly wandering (lag-5 s autocorrelation 0.94 along
-    track), which none of the other sensors observes, so fusion can only
-    match them in 3D; horizontally it is below them."""
+    track), which none of the other sensors observes, so fusion gains only a
+    few per cent on them."""
     from allsource.datasets.comma2k19 import load_comma2k19
     from allsource.runner import run
     ds = load_comma2k19(shared_data)
@@ -120,14 +120,14 @@ def test_comma2k19_fusion_against_fixes(shared_data):
     fixes2, _ = ate_interpolated(tf, _flat(pf), ds.truth.t, _flat(ds.truth.p), "se3")
     fused3, _ = ate_interpolated(t, p, ds.truth.t, ds.truth.p, "se3")
     fixes3, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, "se3")
-    # measured horizontal: fused 0.176 m, fixes 0.185 m (ratio 0.95)
+    # measured horizontal: fused 0.175 m, fixes 0.185 m (ratio 0.95)
     assert fused2.rms_m < 0.98 * fixes2.rms_m
-    # measured 3D: fused 0.258 m, fixes 0.257 m: the car-disturbed magnetometer wanders
-    # +-3 deg (10 s means against the reference's yaw) and costs what the rest gains
-    assert fused3.rms_m < 1.03 * fixes3.rms_m and fused3.rms_m < 0.35
+    # measured 3D: fused 0.247 m, fixes 0.257 m (ratio 0.96); with a 1 m vertical sigma on
+    # the fixes it was 0.258 m, level with them
+    assert fused3.rms_m < 0.99 * fixes3.rms_m and fused3.rms_m < 0.35
     assert ds.duration_s / res.wall_s > 5 and not res.rejections
     # without it (the selection's choice under a 3-sensor budget, docs/benchmarks.md):
-    # measured 0.242 m vs the fixes' 0.257 m (ratio 0.94)
+    # measured 0.245 m vs the fixes' 0.257 m (ratio 0.95)
     sub = ("imu", "gnss", "speed")
     r3 = run(ds.rig.with_sensors(sub), [m for m in ds.measurements if m.sensor_id in sub])
     t3, p3, _ = r3.smoothed()

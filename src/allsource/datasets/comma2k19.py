@@ -199,7 +199,9 @@ def load_comma2k19(shared_dir: str | Path | None = None, folder: str | Path | No
                 "noise": {"accel_noise_density": 0.05, "gyro_noise_density": 0.002,
                           "accel_bias_rw": 0.005, "gyro_bias_rw": 5e-5, "max_gap_s": 0.1}},
         "gnss": {"id": "gnss", "type": "gps", "rate_hz": 10.0, "latency_s": round(fix_latency + 0.01, 3),
-                 "noise": {"sigma_h": 0.5, "sigma_v": 1.0}},
+                 # the fix stream carries no accuracy figure: isotropic 0.5 m. (A 1 m
+                 # vertical guess left the 3D fused error equal to the fixes' own.)
+                 "noise": {"sigma_h": 0.5, "sigma_v": 0.5}},
         "gnss_speed": {"id": "gnss_speed", "type": "odometer", "rate_hz": 10.0,
                        "latency_s": round(fix_latency + 0.01, 3), "noise": {"sigma_mps": 0.05}},
         "speed": {"id": "speed", "type": "odometer", "rate_hz": 10.0 if resample else 83.0,
