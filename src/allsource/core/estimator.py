@@ -395,11 +395,10 @@ class Estimator:
             except ValueError as e:
                 raise _Reject(str(e)) from None
             return
-        ctx = _Context(self, plugin)
-        states = [self.state_at(t) for t in plugin.times(m)]
-        for f in plugin.factors(m, ctx):
+        for t in plugin.times(m):  # create or insert the states first (a split may be needed)
+            self.state_at(t)
+        for f in plugin.factors(m, _Context(self, plugin)):
             self.book.add(f, plugin.config.type)
-        del states
 
     def _reject(self, m: Measurement, reason: str) -> None:
         k = (m.sensor_id, reason)

@@ -192,7 +192,6 @@ def simulate_route(cfg: CityRoute, rng: np.random.Generator) -> Truth:
     pitch = -np.arctan(slope)
 
     R_des = np.array([gtsam.Rot3.Ypr(a, b, 0.0).matrix() for a, b in zip(psi, pitch)])
-    g = np.array([0.0, 0.0, -cfg.gravity])
     R = np.empty((n, 3, 3)); p = np.empty((n, 3)); vel = np.empty((n, 3))
     gyro = np.zeros((n, 3)); acc = np.zeros((n, 3))
     R[0] = R_des[0]; p[0] = [x[0], y[0], z[0]]; vel[0] = R[0][:, 0] * speed[0]
@@ -205,5 +204,4 @@ def simulate_route(cfg: CityRoute, rng: np.random.Generator) -> Truth:
         p[k + 1] = p[k] + vel[k] * dt + 0.5 * acc[k] * dt ** 2
         vel[k + 1] = vel[k] + acc[k] * dt
     gyro[-1] = gyro[-2]; acc[-1] = acc[-2]
-    del g
     return Truth(t, R, p, vel, gyro, acc, cfg.gravity)
