@@ -338,9 +338,8 @@ class Estimator:
         if m.t_arrival < self.clock - 1e-9:
             self._reject(m, "arrival time going backwards")
             return sols
-        while m.t_arrival > self._next_tick:
-            sols.append(self._tick(self._next_tick))
-            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        # the update at T takes every reading that arrived by T
+        sols = self._ticks_before(m.t_arrival, inclusive=False)
         self.clock = max(self.clock, m.t_arrival)
         try:
             self._accept(m)
@@ -355,12 +354,19 @@ class Estimator:
     def advance(self, t: float) -> list[Solution]:
         """Move the arrival clock to t without a reading (a live loop calls this
         at the output rate, so updates happen even when sensors fall silent)."""
-        sols = []
-        while t >= self._next_tick:
-            sols.append(self._tick(self._next_tick))
-            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        sols = self._ticks_before(t, inclusive=True)
         self.clock = max(self.clock, t)
-        return [s for s in sols if s is not None]
+        return sols
+
+    def _ticks_before(self, t: float, inclusive: bool) -> list[Solution]:
+        """Run the periodic updates due before time t (at t too if inclusive)."""
+        sols = []
+        while self._next_tick < t or (inclusive and self._next_tick == t):
+            sol = self._tick(self._next_tick)
+            if sol is not None:
+                sols.append(sol)
+            self._next_tick += 1.0 / self.cfg.output_rate_hz
+        return sols
 
     def _accept(self, m: Measurement) -> None:
         plugin = self.plugins.get(m.sensor_id)
@@ -457,12 +463,9 @@ class Estimator:
         s = self._latest_solved()
         if s is None:
             return None
-        pose = self.isam.calculateEstimatePose3(s.pose)
-        vel = self.isam.calculateEstimateVector(s.vel)
-        R = pose.rotation().matrix()
-        cov = self.isam.marginalCovariance(s.pose)[3:, 3:]
-        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), R @ cov @ R.T,
-                        wall + 0.0)
+        return Solution(t_update, s.t, s.index, self.isam.calculateEstimatePose3(s.pose),
+                        np.asarray(self.isam.calculateEstimateVector(s.vel)),
+                        self.position_covariance(s), wall)
 
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
@@ -495,6 +498,8 @@ class Estimator:
         return out
 
     def position_covariance(self, s: StateKeys) -> np.ndarray:
+        """3x3 position covariance of a solved state, in the navigation frame
+        (iSAM2's Pose3 marginal is in the body frame)."""
         pose = self.isam.calculateEstimatePose3(s.pose)
         R = pose.rotation().matrix()
         return R @ self.isam.marginalCovariance(s.pose)[3:, 3:] @ R.T
