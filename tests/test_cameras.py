@@ -92,6 +92,8 @@ def test_select_mature_only_and_cap():
     assert keep.tolist() == [True, False, True, False, True, False] and fs.selected == 3  # ties: first
     keep, fs = select([2, 2, 3, 2, 2], [5, 9, 2, 7, 1], p)  # mature alone over the cap
     assert keep.tolist() == [False, True, True, True, False] and fs.selected == 3
+    keep, fs = select([1] * 6, [1, 2, 1, 1, 1, 1], p)  # ties below the threshold fill the cap
+    assert keep.tolist() == [True, True, True, False, False, False] and fs.length_threshold == 2
     keep, _ = select([1] * 6, [1] * 6, SelectionParams(enabled=False))
     assert keep.all()
 

@@ -81,6 +81,7 @@ class Estimator:
         p.enablePartialRelinearizationCheck = True
         p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self.cfg.wildfire_threshold))
         self.isam = gtsam.ISAM2(p)
+        self.last_isam_result: gtsam.ISAM2Result | None = None
         self.isam_params = p
         self.book = FactorBook()
         self.timeline = Timeline(self.cfg.state_merge_s)
@@ -444,6 +445,7 @@ class Estimator:
                     _insert(values, k, self._pending_values.pop(k))
         if graph.size() or removed:
             res = self.isam.update(graph, values, removed)
+            self.last_isam_result = res  # for diagnostics: relinearized / re-eliminated counts
             self.book.committed(handles, res.getNewFactorsIndices())
             self._committed.update(values.keys())
             if self.records is not None:

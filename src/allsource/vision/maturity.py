@@ -245,7 +245,9 @@ class MaturityEngine:
         if n_decided == tr.decided_seen:
             return
         tr.decided_seen = n_decided
-        if self.p.stages >= 2:
+        # only a track the selection uses now may become a landmark: an unselected feature
+        # must cost nothing, and a landmark variable is what the inference time is spent on
+        if self.p.stages >= 2 and any(o.used and not o.in_graph for o in tr.obs):
             pt = self.triangulate(tr, ctx)
             if pt is not None:
                 self._promote(tr, pt, ctx)

@@ -7,7 +7,8 @@ Per camera and per frame (one navigation state):
 2. otherwise, when the stage-1 features exceed `max_stage1`, only the
    longest tracks are kept, with the length threshold read off the
    track-length distribution: the smallest length L such that at most
-   `max_stage1` tracks are L frames long or longer.
+   `max_stage1` tracks are L frames long or longer; the places left go to
+   tracks of length L-1 (the first ones), so the cap is met, not undershot.
 3. whatever was kept is capped at `max_total` per frame (the paper keeps the
    selected count of each camera "roughly under" its threshold, Fig. 8):
    fixed landmarks (stage 3, the cheapest) first, then the longest tracks.
@@ -70,6 +71,11 @@ def select(stages, lengths, params: SelectionParams) -> tuple[np.ndarray, FrameS
         if s1.sum() > params.max_stage1:
             thr = length_threshold(lengths[s1], params.max_stage1)
             keep = mature | (lengths >= thr)
+            # ties just below the threshold fill the places left (the first ones): a frame of
+            # equally long new tracks (the first frame, the end of a stop) still gets the cap
+            left = params.max_stage1 - int((s1 & keep).sum())
+            ties = np.flatnonzero(s1 & (lengths == thr - 1))[:left]
+            keep[ties] = True
     cap = params.max_total or params.max_stage1
     if keep.sum() > cap:
         # rank the kept ones: stage 3 before stage 2 before stage 1, longer first
