@@ -108,3 +108,20 @@ def test_baselines_agree_with_tree_on_small_rig(demo):
 def test_bad_candidate_is_reported_not_raised(demo):
     e = evaluate_many(demo.rig, demo.measurements, [("imu", "sonar")], SelectionConfig(executor="serial"))[0]
     assert not e.ok and "sonar" in e.error
+
+
+def test_full_run_cache_resumes_and_checks_the_scenario(demo, tmp_path):
+    from allsource.selection.replay import RunCache, full_runs
+    ref = Reference.from_truth(demo.truth)
+    subsets = [("imu",), ("imu", "gps")]
+    cache = RunCache(tmp_path / "runs.jsonl", "scenario-a")
+    first = full_runs(demo.rig, demo.measurements, subsets[:1], ref, workers=1, cache=cache)
+    # a new cache on the same file (a resumed experiment) has the first run and only does the second
+    again = RunCache(tmp_path / "runs.jsonl", "scenario-a")
+    assert again.get(("imu",)).rms == first[0].rms and again.get(("imu", "gps")) is None
+    both = full_runs(demo.rig, demo.measurements, subsets, ref, workers=1, cache=again)
+    assert both[0].rms == first[0].rms and both[1].rms < 3.0 < both[0].rms
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3   # fingerprint + 2 runs
+    # another scenario must not reuse these figures
+    other = RunCache(tmp_path / "runs.jsonl", "scenario-b")
+    assert other.get(("imu",)) is None

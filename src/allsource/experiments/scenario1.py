@@ -20,7 +20,7 @@ from ..evaluation.metrics import Reference
 from ..selection.baselines import all_subsets, greedy, oracle_window
 from ..selection.budget import Budget
 from ..selection.config import SelectionConfig
-from ..selection.replay import full_runs
+from ..selection.replay import RunCache, full_runs
 from ..selection.select import choose, select_sensors
 from ..sim.scenario import Scenario, load_scenario, simulate
 from .report import draw_tree, format_regret, format_tree, label, tree_rows
@@ -90,7 +90,12 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
         subsets += [s for s in all_subsets(ids[0], ids[1:], Budget(), res.rig)
                     if frozenset(s) not in {frozenset(t) for t in tree_sets}]
     w = time.perf_counter()
-    runs = {frozenset(r.sensors): r for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2))}
+    # cached per scenario (and readings): a stopped experiment resumes, and a rerun with
+    # the same scenario only redoes the selection
+    cache = RunCache(out / "full_runs.jsonl", RunCache.fingerprint_of(
+        sc.model_dump_json(), len(res.measurements), res.measurements[-1].t_valid, res.truth.p[-1]))
+    runs = {frozenset(r.sensors): r
+            for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2), cache)}
     full_time = time.perf_counter() - w
     echo(f"full runs of {len(subsets)} subsets: {full_time:.0f} s wall")
 

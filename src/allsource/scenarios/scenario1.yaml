@@ -20,7 +20,7 @@ estimator:
   relinearize_skip: 1
 initial:
   position_sigma_m: 0.5
-  rotation_sigma_deg: 0.1
+  rotation_sigma_deg: 1.0   # "known" initial pose: roll/pitch from gravity, heading to about a degree
   velocity_sigma_mps: 0.05
   accel_bias_sigma: 0.02
   gyro_bias_sigma: 5.0e-5
@@ -63,7 +63,7 @@ sensors:
   - id: mag
     type: magnetometer
     rate_hz: 10
-    noise: {sigma_h: 3.0, sigma_v: 3.0, max_peaks: 20}
+    noise: {sigma_h: 10.0, sigma_v: 10.0, max_peaks: 20}   # 10 Hz fixes of one anomaly map are correlated: not 3 m each
     cost: {power_w: 0.2, compute: 1.0}
     sim:
       truth: {n_peaks: 20, spread_m: 200.0, spread_v_m: 5.0}

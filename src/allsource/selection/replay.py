@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -55,14 +58,67 @@ def _one(sensors):
     return full_run(_JOB["rig"], _JOB["ms"], sensors, _JOB["ref"])
 
 
-def full_runs(rig, measurements, subsets, reference: Reference, workers: int = 2) -> list[FullRun]:
+def full_runs(rig, measurements, subsets, reference: Reference, workers: int = 2,
+              cache: "RunCache | None" = None) -> list[FullRun]:
+    """Full runs of `subsets`, in their order. With a cache, runs found in it
+    are not repeated and each finished run is stored at once, so a long
+    experiment that is stopped resumes where it was."""
     subsets = [tuple(s) for s in subsets]
-    if workers <= 1 or len(subsets) <= 1:
-        return [full_run(rig, measurements, s, reference) for s in subsets]
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-    with ProcessPoolExecutor(min(workers, len(subsets)), mp_context=ctx, initializer=_init,
-                             initargs=(rig, measurements, reference)) as ex:
-        return list(ex.map(_one, subsets))
+    done = {s: cache.get(s) for s in subsets} if cache is not None else {}
+    todo = [s for s in subsets if done.get(s) is None]
+    if workers <= 1 or len(todo) <= 1:
+        for s in todo:
+            done[s] = full_run(rig, measurements, s, reference)
+            if cache is not None:
+                cache.put(done[s])
+    else:
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init,
+                                 initargs=(rig, measurements, reference)) as ex:
+            futs = {ex.submit(_one, s): s for s in todo}
+            for f in as_completed(futs):
+                r = done[futs[f]] = f.result()
+                if cache is not None:
+                    cache.put(r)
+    return [done[s] for s in subsets]
+
+
+class RunCache:
+    """Full-run results on disk (JSON lines), valid for one scenario: the
+    file's first line is a fingerprint of the scenario and its readings, and
+    a file with another fingerprint is started afresh."""
+
+    def __init__(self, path: str | Path, fingerprint: str):
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+        self._runs: dict[frozenset, FullRun] = {}
+        lines = self.path.read_text().splitlines() if self.path.exists() else []
+        if lines and json.loads(lines[0]).get("fingerprint") == fingerprint:
+            for ln in lines[1:]:
+                d = json.loads(ln)
+                st = ErrorStats(**d["stats"]) if d["stats"] is not None else None
+                self._runs[frozenset(d["sensors"])] = FullRun(tuple(d["sensors"]), st, d["wall_s"], d["error"])
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text(json.dumps({"fingerprint": fingerprint}) + "\n")
+
+    @staticmethod
+    def fingerprint_of(*parts) -> str:
+        h = hashlib.sha256()
+        for p in parts:
+            h.update(str(p).encode())
+        return h.hexdigest()[:16]
+
+    def get(self, sensors) -> FullRun | None:
+        r = self._runs.get(frozenset(sensors))
+        return None if r is None else FullRun(tuple(sensors), r.stats, r.wall_s, r.error)
+
+    def put(self, r: FullRun) -> None:
+        self._runs[frozenset(r.sensors)] = r
+        d = {"sensors": list(r.sensors), "stats": r.stats.as_dict() if r.stats is not None else None,
+             "wall_s": r.wall_s, "error": r.error}
+        with self.path.open("a") as f:
+            f.write(json.dumps(d, default=float) + "\n")
 
 
 def rms_array(runs) -> np.ndarray:
