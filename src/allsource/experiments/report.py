@@ -47,7 +47,8 @@ def format_tree(rows: list[dict], short: dict | None = None) -> str:
         lines.append(f"{r['level']:>3}{mark} {label(r['sensors'], short):<{w}}  {r['index']:>9.4g}  "
                      f"{r['drift_mps']:>9.4f}  {r['rms_m']:>8.2f}  {r['median_m']:>8.2f}  {r['p90_m']:>8.2f}"
                      + (f"  [{r['error']}]" if r["error"] else ""))
-    lines.append("* = node with the largest observability index of its level")
+    lines.append("* = node with the largest observability index of its level (within 1 %: a tie, broken by "
+                 "the lower drift rate, as the selection does)")
     return "\n".join(lines)
 
 

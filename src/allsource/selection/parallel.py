@@ -75,9 +75,13 @@ def evaluate_many(rig, measurements, subsets, cfg: SelectionConfig | None = None
     if executor == "process":
         # fork hands the window to each worker without pickling it per task
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        # largest subsets first (longest job first): the last jobs to start are the short
+        # ones, so the workers finish together instead of waiting on one big graph
+        order = sorted(range(len(subsets)), key=lambda i: -len(subsets[i]))
         with ProcessPoolExecutor(min(workers, len(subsets)), mp_context=ctx, initializer=_init,
                                  initargs=(rig, measurements, cfg, t0)) as ex:
-            return list(ex.map(_one, subsets))
+            done = dict(zip(order, ex.map(_one, [subsets[i] for i in order])))
+        return [done[i] for i in range(len(subsets))]
     if executor == "ray":
         return _ray_many(rig, measurements, subsets, cfg, t0)
     raise ValueError(f"unknown executor {executor!r} (serial, process, ray)")

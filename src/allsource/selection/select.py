@@ -44,13 +44,15 @@ class Selection:
         return self.evals.get(frozenset(s))
 
     def max_index_nodes(self) -> dict[int, tuple[str, ...]]:
-        """Per level, the node with the largest index (of those evaluated)."""
+        """Per level, the node with the largest index (of those evaluated),
+        by the rule `choose` applies: indices within its tolerance are a tie,
+        broken by the lower drift, so the mark is the node the selection would
+        take at that level with no requirement."""
         out = {}
         for lv in self.levels:
-            ev = [(self.evals[n.key].index, n.sensors) for n in lv
-                  if n.key in self.evals and self.evals[n.key].ok]
+            ev = [self.evals[n.key] for n in lv if n.key in self.evals and self.evals[n.key].ok]
             if ev:
-                out[lv[0].level] = max(ev)[1]
+                out[lv[0].level] = choose(ev, None)[0]
         return out
 
     def summary(self) -> str:
