@@ -12,7 +12,7 @@ from allsource.evaluation.metrics import Reference, error_stats
 from allsource.factors.fixed_projection import fixed_projection_error, fixed_stereo_error
 from allsource.measurement import Measurement
 from allsource.sim.scenario import load_scenario, simulate
-from allsource.vision.selection import SelectionParams, length_threshold, select
+from allsource.vision.selection import SelectionParams, is_keyframe, length_threshold, select
 from allsource.vision.tracks import TrackStore
 from allsource.sensors.base import StateKeys
 
@@ -96,6 +96,24 @@ def test_select_mature_only_and_cap():
     assert keep.tolist() == [True, True, True, False, False, False] and fs.length_threshold == 2
     keep, _ = select([1] * 6, [1] * 6, SelectionParams(enabled=False))
     assert keep.all()
+
+
+def test_keyframes_skip_frames_taken_from_the_same_place():
+    p = SelectionParams()                     # 5 sigmas of median image motion, 10 shared tracks, 1 s
+    rng = np.random.default_rng(3)
+    base = {k: rng.uniform(0, 600, 2) for k in range(50)}
+    last = (10.0, base)
+    still = {k: z + rng.normal(0, 1.0, 2) for k, z in base.items()}     # standing: noise only
+    moved = {k: z + np.array([8.0, 0.0]) for k, z in base.items()}      # 8 px of parallax
+    assert is_keyframe(p, 10.25, still, None, 1.0)                      # the first frame
+    assert not is_keyframe(p, 10.25, still, last, 1.0)
+    assert is_keyframe(p, 10.25, moved, last, 1.0)
+    assert not is_keyframe(p, 10.25, moved, last, 2.0)                  # 8 px is 4 sigmas of 2 px
+    assert not is_keyframe(p, 10.75, still, last, 1.0) and is_keyframe(p, 11.0, still, last, 1.0)
+    new_scene = {k + 100: z for k, z in still.items()}                  # no shared tracks
+    assert is_keyframe(p, 10.25, new_scene, last, 1.0)
+    assert is_keyframe(SelectionParams(enabled=False), 10.25, still, last, 1.0)
+    assert is_keyframe(SelectionParams(keyframe_min_parallax_sigmas=None), 10.25, still, last, 1.0)
 
 
 # ------------------------------------------------------------------ tracks
@@ -187,7 +205,16 @@ def test_selection_caps_stage1_features_when_stopped(runs_30s):
     log = est.plugins["cam_front"].frame_log
     assert max(f.available for f in log) > 200          # paper Fig. 8: > 200 when stopped
     capped = 0
+    skipped = [f for f in log if not f.keyframe]
+    assert skipped and all(f.selected == 0 for f in skipped)
+    # standing still (260 features) one frame a second is used; skipped frames: the 5 s stop
+    # and the slow seconds of starting and braking (measured 27 of 121 frames)
+    still = [f for f in log if f.available >= 260]
+    kf_still = [f for f in still if f.keyframe]
+    assert len(still) >= 16 and len(kf_still) <= (still[-1].t - still[0].t) + 1
     for f in log:
+        if not f.keyframe:
+            continue
         if f.mature >= 40:                               # enough stage-2/3 (min_mature): only those
             assert f.selected == f.mature
         elif f.stage1 > 100:                             # longest stage-1 tracks, at most the cap

@@ -20,7 +20,9 @@ def plot_feature_selection(path, frames, update_times: dict[str, tuple], camera:
     t = np.array([f.t for f in frames])
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     a1.plot(t, [f.available for f in frames], "b-", lw=1, label="available")
-    a1.plot(t, [f.selected for f in frames], "r-", lw=1, label="selected")
+    # frames that are not keyframes (standing still) use nothing: the line joins the keyframes
+    kf = [f for f in frames if getattr(f, "keyframe", True)]
+    a1.plot([f.t for f in kf], [f.selected for f in kf], "r-", lw=1, label="selected (keyframes)")
     a1.set_ylabel("features per frame")
     a1.set_title(f"feature measurements, camera {camera}")
     a1.grid(True, alpha=0.3)

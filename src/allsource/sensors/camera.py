@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..noise.robust import apply_robust
 from ..vision.maturity import CameraModel, MaturityEngine, MaturityParams
-from ..vision.selection import SelectionParams, select
+from ..vision.selection import FrameSelection, SelectionParams, is_keyframe, select
 from ..vision.tracks import TrackStore
 from .base import NoiseParams, SensorInfo, SensorPlugin
 
@@ -63,6 +63,7 @@ class FrameRecord:
     stage1: int
     mature: int
     length_threshold: int | None
+    keyframe: bool = True      # False: no motion since the last used frame, none of it used
 
 
 class CameraSensor(SensorPlugin):
@@ -92,6 +93,7 @@ class CameraSensor(SensorPlugin):
         self.engine = MaturityEngine(self.model, p.maturity)
         self.tracks = TrackStore()
         self.frame_log: list[FrameRecord] = []
+        self._last_keyframe: tuple | None = None   # (t, {track: uv}) of the last used frame
 
     @classmethod
     def validate_noise(cls, noise):
@@ -127,12 +129,23 @@ class CameraSensor(SensorPlugin):
             stages = [tr.stage for tr in trs]
             lengths = [tr.length for tr in trs]
             keep, fs = select(stages, lengths, self.params.selection)
+            uv = {tr.uid: self._uv(tr, frame.t) for tr in trs}
+            key = is_keyframe(self.params.selection, frame.t, uv, self._last_keyframe, self.model.sigma)
+            if key:
+                self._last_keyframe = (frame.t, uv)
+            else:
+                keep[:] = False
+                fs = FrameSelection(fs.available, 0, fs.mature, fs.length_threshold)
             for tr, k in zip(trs, keep):
                 tr.obs[-1 if tr.obs[-1].state.t == frame.t else self._index(tr, frame.t)].used = bool(k)
                 touched[id(tr)] = tr
             self.frame_log.append(FrameRecord(frame.t, fs.available, fs.selected,
-                                              fs.available - fs.mature, fs.mature, fs.length_threshold))
+                                              fs.available - fs.mature, fs.mature, fs.length_threshold, key))
         self.engine.update(list(touched.values()), ctx)
+
+    def _uv(self, tr, t) -> np.ndarray:
+        z = tr.obs[self._index(tr, t)].z
+        return np.array([z[0], z[2]]) if self._stereo else np.asarray(z[:2], float)
 
     @staticmethod
     def _index(tr, t):

@@ -14,6 +14,10 @@ Per camera and per frame (one navigation state):
    fixed landmarks (stage 3, the cheapest) first, then the longest tracks.
    While the vehicle stands still the mature landmarks alone can exceed the
    cap frame after frame, and they are what the inference time is spent on.
+Before these, a frame is used at all only if it is a keyframe (`is_keyframe`):
+its features moved (median image motion of the tracks it shares with the
+last used frame, 5 noise sigmas by default), or a second passed. Moving,
+every frame is one; standing still, one a second is.
 """
 
 from __future__ import annotations
@@ -31,6 +35,15 @@ class SelectionParams(BaseModel):
     min_mature: int = Field(40, ge=1, description="stage-2/3 features per frame that suffice alone")
     max_total: int | None = Field(None, ge=1, description="cap on all selected features per frame "
                                   "(default: max_stage1)")
+    # keyframes: a frame taken from where the last used one was adds no parallax, only another
+    # pose tied to every landmark in view, and those poses make one dense clique that iSAM2
+    # re-eliminates at every update of a stop
+    keyframe_min_parallax_sigmas: float | None = Field(
+        5.0, gt=0, description="a frame is used only if its features moved this much (median over the "
+        "tracks it shares with the last used frame, in noise sigmas) or keyframe_max_interval_s "
+        "passed, or it shares fewer than keyframe_min_common tracks (None: every frame)")
+    keyframe_min_common: int = Field(10, ge=1)
+    keyframe_max_interval_s: float = Field(1.0, gt=0)
 
 
 @dataclass
@@ -39,6 +52,24 @@ class FrameSelection:
     selected: int
     mature: int
     length_threshold: int | None  # None: no cap applied
+
+
+def is_keyframe(params: SelectionParams, t: float, uv: dict, last: tuple | None, sigma: float) -> bool:
+    """uv: track -> image position (2,) of this frame's features; last: (t, uv)
+    of the last used frame of this camera, or None; sigma: the feature noise.
+    The median image motion of the shared tracks is the frame's parallax (with
+    the rotation in it: a turn is worth a frame too); standing still it is
+    the noise alone, about 1.7 sigma."""
+    if not params.enabled or params.keyframe_min_parallax_sigmas is None or last is None:
+        return True
+    t0, uv0 = last
+    if t - t0 >= params.keyframe_max_interval_s - 1e-9:
+        return True
+    common = [k for k in uv if k in uv0]
+    if len(common) < params.keyframe_min_common:
+        return True
+    moved = np.median([np.linalg.norm(uv[k] - uv0[k]) for k in common])
+    return bool(moved >= params.keyframe_min_parallax_sigmas * sigma)
 
 
 def length_threshold(lengths, cap: int) -> int:
