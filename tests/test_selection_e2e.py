@@ -125,3 +125,9 @@ def test_full_run_cache_resumes_and_checks_the_scenario(demo, tmp_path):
     # another scenario must not reuse these figures
     other = RunCache(tmp_path / "runs.jsonl", "scenario-b")
     assert other.get(("imu",)) is None
+
+
+def test_run_cache_fingerprint_covers_the_inputs():
+    from allsource.selection.replay import RunCache
+    a = RunCache.fingerprint_of("scenario", 100)
+    assert a == RunCache.fingerprint_of("scenario", 100) != RunCache.fingerprint_of("scenario", 101)

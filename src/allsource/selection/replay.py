@@ -84,9 +84,9 @@ def full_runs(rig, measurements, subsets, reference: Reference, workers: int = 2
 
 
 class RunCache:
-    """Full-run results on disk (JSON lines), valid for one scenario: the
-    file's first line is a fingerprint of the scenario and its readings, and
-    a file with another fingerprint is started afresh."""
+    """Full-run results on disk (JSON lines), valid for one scenario and one
+    version of the code: the file's first line is a fingerprint of both (see
+    fingerprint_of), and a file with another fingerprint is started afresh."""
 
     def __init__(self, path: str | Path, fingerprint: str):
         self.path = Path(path)
@@ -104,9 +104,14 @@ class RunCache:
 
     @staticmethod
     def fingerprint_of(*parts) -> str:
+        """A hash of `parts` and of this package's source: a run made by other
+        code (a changed estimator or sensor model) is never reused."""
         h = hashlib.sha256()
         for p in parts:
             h.update(str(p).encode())
+        root = Path(__file__).resolve().parents[1]
+        for f in sorted(root.rglob("*.py")):
+            h.update(f.read_bytes())
         return h.hexdigest()[:16]
 
     def get(self, sensors) -> FullRun | None:
