@@ -63,7 +63,7 @@ class FrameRecord:
     stage1: int
     mature: int
     length_threshold: int | None
-    keyframe: bool = True      # False: no motion since the last used frame, none of it used
+    keyframe: bool = True      # False: too little image motion since the last used frame; none used
 
 
 class CameraSensor(SensorPlugin):
