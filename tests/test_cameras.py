@@ -225,6 +225,20 @@ def test_selection_caps_stage1_features_when_stopped(runs_30s):
     assert sum(f.selected < f.available for f in log) > 20   # measured 54 of 121 frames
 
 
+def test_features_the_selection_never_uses_get_no_landmark():
+    # moving, 90 features a frame, at most 30 used (the longest): the others are well
+    # triangulated too (metres of baseline), but must cost nothing
+    sc, ids = _scenario(8.0, ("cam_front",), selection={"max_stage1": 30, "min_mature": 1000})
+    _, est = _run(sc, ids)
+    cam = est.plugins["cam_front"]
+    assert max(f.selected for f in cam.frame_log) <= 30 < max(f.available for f in cam.frame_log)
+    alive = list(cam.tracks.alive.values())
+    never_used = [tr for tr in alive if len(tr.obs) >= 6 and not any(o.used for o in tr.obs)]
+    assert len(never_used) > 10, len(never_used)   # measured 18 of the 90 alive at the end
+    assert all(tr.stage == 1 and tr.landmark is None for tr in never_used)
+    assert cam.engine.stage_counts[2] > 20      # the used ones do mature (measured 116)
+
+
 def test_stereo_camera_beats_imu_alone():
     sc = load_scenario("cameras")
     sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 15.0})})
