@@ -129,29 +129,31 @@ class CameraSensor(SensorPlugin):
             stages = [tr.stage for tr in trs]
             lengths = [tr.length for tr in trs]
             keep, fs = select(stages, lengths, self.params.selection)
-            uv = {tr.uid: self._uv(tr, frame.t) for tr in trs}
+            obs = [self._obs_at(tr, frame.t) for tr in trs]
+            uv = {tr.uid: self._image_point(o.z) for tr, o in zip(trs, obs)}
             key = is_keyframe(self.params.selection, frame.t, uv, self._last_keyframe, self.model.sigma)
             if key:
                 self._last_keyframe = (frame.t, uv)
             else:
                 keep[:] = False
                 fs = FrameSelection(fs.available, 0, fs.mature, fs.length_threshold)
-            for tr, k in zip(trs, keep):
-                tr.obs[-1 if tr.obs[-1].state.t == frame.t else self._index(tr, frame.t)].used = bool(k)
+            for tr, o, k in zip(trs, obs, keep):
+                o.used = bool(k)
                 touched[id(tr)] = tr
             self.frame_log.append(FrameRecord(frame.t, fs.available, fs.selected,
                                               fs.available - fs.mature, fs.mature, fs.length_threshold, key))
         self.engine.update(list(touched.values()), ctx)
 
-    def _uv(self, tr, t) -> np.ndarray:
-        z = tr.obs[self._index(tr, t)].z
+    def _image_point(self, z) -> np.ndarray:
+        """(u, v) of the (left) camera: the keyframe rule's image position."""
         return np.array([z[0], z[2]]) if self._stereo else np.asarray(z[:2], float)
 
     @staticmethod
-    def _index(tr, t):
-        for i in range(len(tr.obs) - 1, -1, -1):
-            if tr.obs[i].state.t == t:
-                return i
+    def _obs_at(tr, t):
+        """The track's observation in the frame at t (searched from the newest)."""
+        for o in reversed(tr.obs):
+            if o.state.t == t:
+                return o
         raise KeyError(t)
 
 
