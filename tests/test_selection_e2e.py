@@ -131,3 +131,10 @@ def test_run_cache_fingerprint_covers_the_inputs():
     from allsource.selection.replay import RunCache
     a = RunCache.fingerprint_of("scenario", 100)
     assert a == RunCache.fingerprint_of("scenario", 100) != RunCache.fingerprint_of("scenario", 101)
+
+
+def test_run_cache_fingerprint_reads_only_the_code_a_full_run_executes():
+    from allsource.selection.replay import RunCache
+    names = {f.as_posix().rsplit("allsource/", 1)[-1] for f in RunCache.run_sources()}
+    assert {"core/estimator.py", "sensors/camera.py", "sim/scenario.py", "selection/replay.py"} <= names
+    assert not names & {"selection/select.py", "selection/evaluate.py", "experiments/scenario1.py", "cli.py"}

@@ -102,17 +102,29 @@ class RunCache:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.path.write_text(json.dumps({"fingerprint": fingerprint}) + "\n")
 
-    @staticmethod
-    def fingerprint_of(*parts) -> str:
-        """A hash of `parts` and of this package's source: a run made by other
-        code (a changed estimator or sensor model) is never reused."""
+    # code a full run does not execute: changing how the selection ranks, or
+    # how an experiment reports, must not throw away hours of full runs
+    _NOT_RUN = ("selection/", "experiments/", "cli.py", "bench.py", "bench_real.py", "ros/")
+
+    @classmethod
+    def fingerprint_of(cls, *parts) -> str:
+        """A hash of `parts` and of the package source a full run executes
+        (estimator, factors, sensors, simulator, metrics, and full_run itself):
+        a run made by other code (a changed estimator or sensor model) is never
+        reused."""
         h = hashlib.sha256()
         for p in parts:
             h.update(str(p).encode())
-        root = Path(__file__).resolve().parents[1]
-        for f in sorted(root.rglob("*.py")):
+        for f in cls.run_sources():
             h.update(f.read_bytes())
         return h.hexdigest()[:16]
+
+    @classmethod
+    def run_sources(cls) -> list[Path]:
+        root = Path(__file__).resolve().parents[1]
+        return [f for f in sorted(root.rglob("*.py"))
+                if not f.relative_to(root).as_posix().startswith(cls._NOT_RUN)
+                or f.relative_to(root).as_posix() == "selection/replay.py"]
 
     def get(self, sensors) -> FullRun | None:
         r = self._runs.get(frozenset(sensors))
