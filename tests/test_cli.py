@@ -46,3 +46,11 @@ def test_bench_tiny(tmp_path):
         assert k in rep
     assert rep["overhead_ratio"] > 1.0  # our run includes the bare GTSAM work
     assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
+
+
+def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
+    for bad, why in (("21,21", "distinct"), ("21,x", "integers"), ("", "distinct")):
+        r = runner.invoke(app, ["experiment", "scenario1", "--seeds", bad, "--out", str(tmp_path)])
+        assert r.exit_code == 2 and why in r.output, r.output
+    r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--seed" in r.output

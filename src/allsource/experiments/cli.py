@@ -25,11 +25,25 @@ def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output fold
               requirement: float = typer.Option(0.075, help="drift-rate requirement, m/s"),
               oracle: str = typer.Option("full", help="full | window | none"),
               workers: int = typer.Option(3, min=1, help="processes for the candidates (full runs use at most 2)"),
-              seed: Optional[int] = typer.Option(None)):
+              seed: Optional[int] = typer.Option(None),
+              seeds: Optional[str] = typer.Option(None, help="comma-separated seeds: one full experiment each, "
+                                                  "then the checks on the RMS means over them")):
     """Initial selection among 7 sensors: the tree (Fig. 6), regret, PNG."""
     _quiet()
     if oracle not in ("full", "window", "none"):
         raise typer.BadParameter("oracle must be full, window or none")
+    if seeds is not None:
+        if seed is not None or oracle != "full":
+            raise typer.BadParameter("--seeds runs the full oracle per seed; it does not combine with --seed or --oracle")
+        try:
+            ss = [int(x) for x in seeds.split(",") if x.strip()]
+        except ValueError:
+            raise typer.BadParameter(f"seeds must be integers, got {seeds!r}") from None
+        if not ss or len(set(ss)) != len(ss):
+            raise typer.BadParameter(f"seeds must be distinct integers, got {seeds!r}")
+        from .scenario1 import run_scenario1_seeds
+        run_scenario1_seeds(out, ss, duration, requirement, workers, echo=typer.echo)
+        return
     from .scenario1 import run_scenario1
     run_scenario1(out, duration, requirement, workers, oracle, seed, echo=typer.echo)
 

@@ -1,0 +1,59 @@
+"""Scenario 1 over several seeds: the checks are made on RMS means."""
+
+import math
+
+import pytest
+
+from allsource.experiments.seeds import aggregate, format_aggregate
+
+
+def _result(rms: dict, tree: list, picks: dict):
+    """A run_scenario1 result with only what aggregate reads."""
+    return {"all_full_runs": [{"sensors": list(k), "rms_m": v, "error": None} for k, v in rms.items()],
+            "tree": [{"level": len(s), "sensors": list(s), "max_index": m} for s, m in tree],
+            "per_budget": [{"k": k, "chosen": list(c)} for k, c in picks.items()],
+            "checks": {"max_index_node_is_best_of_level": "x", "median_regret": 1.0,
+                       "lowest_rms_falls_with_level": True}}
+
+
+def test_aggregate_judges_the_picks_on_the_means_over_seeds():
+    subsets = [("i",), ("i", "a"), ("i", "b"), ("i", "a", "b")]
+    # seed 1 favours a, seed 2 favours b; on the mean, b is the better fixed 2-subset
+    rms1 = dict(zip(subsets, [100.0, 4.0, 6.0, 2.0]))
+    rms2 = dict(zip(subsets, [120.0, 10.0, 5.0, 3.0]))
+    tree = lambda pick: [(("i",), True), (("i", "a"), pick == "a"), (("i", "b"), pick == "b"),
+                         (("i", "a", "b"), True)]
+    picks = lambda p: {1: ("i",), 2: ("i", p), 3: ("i", "a", "b")}
+    res = {1: _result(rms1, tree("a"), picks("a")), 2: _result(rms2, tree("b"), picks("b"))}
+    agg = aggregate(res)
+    lv = {r["level"]: r for r in agg["levels"]}
+    # the policy took a in seed 1 (4 m) and b in seed 2 (5 m): 4.5 m, below both fixed subsets
+    assert lv[2]["policy_rms_m"] == pytest.approx(4.5)
+    assert set(lv[2]["best"]) == {"i", "b"} and lv[2]["best_rms_m"] == pytest.approx(5.5)
+    assert lv[2]["win"]
+    k = {r["k"]: r for r in agg["budgets"]}
+    assert k[2]["regret"] == pytest.approx(4.5 / 5.5)
+    assert k[1]["regret"] == pytest.approx(1.0) and k[3]["regret"] == pytest.approx(1.0)
+    c = agg["checks"]
+    assert c["wins"] == 3 and c["median_regret"] == pytest.approx(1.0)
+    assert c["lowest_rms_per_level"] == pytest.approx([110.0, 5.5, 2.5]) and c["lowest_rms_falls_with_level"]
+    assert "seed" in format_aggregate(agg)
+
+    # the same picks, but seed 2 also took a (10 m): the policy now loses level 2
+    res[2] = _result(rms2, tree("a"), picks("a"))
+    agg = aggregate(res)
+    r2 = next(r for r in agg["levels"] if r["level"] == 2)
+    assert r2["policy_rms_m"] == pytest.approx(7.0) and not r2["win"]
+    assert next(r for r in agg["budgets"] if r["k"] == 2)["regret"] == pytest.approx(7.0 / 5.5)
+
+
+def test_aggregate_ignores_subsets_a_seed_could_not_run():
+    rms = {("i",): 10.0, ("i", "a"): 1.0}
+    ok = _result(rms, [(("i",), True), (("i", "a"), True)], {1: ("i",), 2: ("i", "a")})
+    bad = _result({("i",): 12.0, ("i", "a"): math.nan}, [(("i",), True), (("i", "a"), True)],
+                  {1: ("i",), 2: ("i", "a")})
+    agg = aggregate({1: ok, 2: bad})
+    assert [r["k"] for r in agg["budgets"]] == [1]   # no 2-subset ran in every seed
+    assert [r["level"] for r in agg["levels"]] == [1]
+    with pytest.raises(ValueError):
+        aggregate({})
