@@ -57,3 +57,19 @@ def test_aggregate_ignores_subsets_a_seed_could_not_run():
     assert [r["level"] for r in agg["levels"]] == [1]
     with pytest.raises(ValueError):
         aggregate({})
+
+
+def test_scenario2_aggregate_means_per_limit():
+    from allsource.experiments.seeds import aggregate_scenario2, format_aggregate_scenario2
+
+    def res(r8, r9, answered=True):
+        ch = [{"t": 60.0, "kind": "online", "sensor": "rng", "reselected_at": 60.0 if answered else None}]
+        return {"runs": [{"max_sensors": 8, "rms_m": r8, "changes": ch},
+                         {"max_sensors": 9, "rms_m": r9, "changes": ch}]}
+
+    agg = aggregate_scenario2({1: res(0.40, 0.44), 2: res(0.60, 0.50), 3: res(0.50, 0.45)})
+    assert [r["mean_rms_m"] for r in agg["limits"]] == pytest.approx([0.50, 0.46333333])
+    c = agg["checks"]
+    assert c["mean_rms_falls_with_the_limit"] and c["seeds_where_it_falls"] == 2 and c["every_change_answered"]
+    assert "2 of 3 seeds" in format_aggregate_scenario2(agg)
+    assert not aggregate_scenario2({1: res(0.4, 0.3, answered=False)})["checks"]["every_change_answered"]

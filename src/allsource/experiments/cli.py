@@ -19,6 +19,16 @@ def _quiet():
     logging.getLogger("allsource.sensors").setLevel(logging.ERROR)
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        ss = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"seeds must be integers, got {text!r}") from None
+    if not ss or len(set(ss)) != len(ss):
+        raise typer.BadParameter(f"seeds must be distinct integers, got {text!r}")
+    return ss
+
+
 @app.command("scenario1")
 def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output folder"),
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 420)"),
@@ -35,14 +45,8 @@ def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output fold
     if seeds is not None:
         if seed is not None or oracle != "full":
             raise typer.BadParameter("--seeds runs the full oracle per seed; it does not combine with --seed or --oracle")
-        try:
-            ss = [int(x) for x in seeds.split(",") if x.strip()]
-        except ValueError:
-            raise typer.BadParameter(f"seeds must be integers, got {seeds!r}") from None
-        if not ss or len(set(ss)) != len(ss):
-            raise typer.BadParameter(f"seeds must be distinct integers, got {seeds!r}")
         from .scenario1 import run_scenario1_seeds
-        run_scenario1_seeds(out, ss, duration, requirement, workers, echo=typer.echo)
+        run_scenario1_seeds(out, _seed_list(seeds), duration, requirement, workers, echo=typer.echo)
         return
     from .scenario1 import run_scenario1
     run_scenario1(out, duration, requirement, workers, oracle, seed, echo=typer.echo)
@@ -53,13 +57,21 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 426)"),
               budgets: str = typer.Option("8,9", help="comma-separated sensor limits, one live run each"),
               workers: int = typer.Option(3, min=1, help="processes for the candidates (full runs use at most 2)"),
-              seed: Optional[int] = typer.Option(None)):
+              seed: Optional[int] = typer.Option(None),
+              seeds: Optional[str] = typer.Option(None, help="comma-separated seeds: one experiment each, "
+                                                  "then the RMS per limit over them")):
     """Plug-and-play: re-selection at every availability change (Fig. 9)."""
     _quiet()
     try:
         ks = tuple(int(x) for x in budgets.split(",") if x.strip())
     except ValueError:
         raise typer.BadParameter(f"budgets must be integers, got {budgets!r}") from None
+    if seeds is not None:
+        if seed is not None:
+            raise typer.BadParameter("give --seed or --seeds, not both")
+        from .scenario2 import run_scenario2_seeds
+        run_scenario2_seeds(out, _seed_list(seeds), duration, ks, workers, echo=typer.echo)
+        return
     from .scenario2 import run_scenario2
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 

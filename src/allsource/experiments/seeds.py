@@ -129,3 +129,40 @@ def format_aggregate(agg: dict, short: dict | None = None) -> str:
                                         f"{v['median_regret']:.3f}, falls {v['lowest_rms_falls_with_level']}"
                                         for s, v in c["per_seed"].items())]
     return "\n".join(lines)
+
+
+def aggregate_scenario2(results: dict[int, dict]) -> dict:
+    """Scenario 2 over seeds: per sensor limit, the live run's RMS in each seed
+    and its mean; whether every availability change got its re-selection in
+    every seed."""
+    if not results:
+        raise ValueError("no seeds to aggregate")
+    seeds = sorted(results)
+    limits = [r["max_sensors"] for r in results[seeds[0]]["runs"]]
+    rows = []
+    for i, k in enumerate(limits):
+        per = {s: results[s]["runs"][i]["rms_m"] for s in seeds}
+        rows.append({"max_sensors": k, "rms_m": per, "mean_rms_m": float(np.mean(list(per.values())))})
+    answered = all(c["reselected_at"] is not None for s in seeds for run in results[s]["runs"]
+                   for c in run["changes"])
+    checks = {"seeds": seeds, "every_change_answered": answered}
+    if len(rows) >= 2:
+        a, b = rows[0], rows[1]
+        checks["mean_rms_falls_with_the_limit"] = b["mean_rms_m"] < a["mean_rms_m"]
+        checks["seeds_where_it_falls"] = sum(b["rms_m"][s] < a["rms_m"][s] for s in seeds)
+    return {"limits": rows, "checks": checks}
+
+
+def format_aggregate_scenario2(agg: dict) -> str:
+    c = agg["checks"]
+    seeds = c["seeds"]
+    lines = [f"{'limit':>5}  {'mean RMS m':>10}  " + "  ".join(f"{'seed ' + str(s):>9}" for s in seeds)]
+    for r in agg["limits"]:
+        lines.append(f"{r['max_sensors']:>5}  {r['mean_rms_m']:>10.3f}  "
+                     + "  ".join(f"{r['rms_m'][s]:>9.3f}" for s in seeds))
+    lines.append(f"every availability change answered by a re-selection in every seed: {c['every_change_answered']}")
+    if "mean_rms_falls_with_the_limit" in c:
+        lo, hi = agg["limits"][0]["max_sensors"], agg["limits"][1]["max_sensors"]
+        lines.append(f"mean RMS with at most {hi} below that with at most {lo}: "
+                     f"{c['mean_rms_falls_with_the_limit']} (in {c['seeds_where_it_falls']} of {len(seeds)} seeds)")
+    return "\n".join(lines)
