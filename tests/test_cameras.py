@@ -98,6 +98,16 @@ def test_select_mature_only_and_cap():
     assert keep.all()
 
 
+def test_mature_features_suffice_alone_once_they_fill_the_budget():
+    p = SelectionParams(max_stage1=3)                    # min_mature: the budget, 3
+    keep, fs = select([2, 2, 1, 1], [4, 9, 20, 1], p)   # two mature: the rays still fit, all used
+    assert keep.tolist() == [True, True, True, False] and fs.selected == 3
+    keep, fs = select([2, 2, 3, 1], [4, 9, 2, 20], p)   # three mature fill it: no ray
+    assert keep.tolist() == [True, True, True, False]
+    keep, _ = select([2, 2, 1, 1], [4, 9, 20, 1], SelectionParams(max_stage1=3, max_total=2))
+    assert keep.tolist() == [True, True, False, False]  # the budget is max_total when given
+
+
 def test_keyframes_skip_frames_taken_from_the_same_place():
     p = SelectionParams()                     # 5 sigmas of median image motion, 10 shared tracks, 1 s
     rng = np.random.default_rng(3)
@@ -215,14 +225,17 @@ def test_selection_caps_stage1_features_when_stopped(runs_30s):
     for f in log:
         if not f.keyframe:
             continue
-        if f.mature >= 40:                               # enough stage-2/3 (min_mature): only those
-            assert f.selected == f.mature
+        if f.mature >= 100:                              # enough stage-2/3 to fill the budget: only those
+            assert f.selected == 100
         elif f.stage1 > 100:                             # longest stage-1 tracks, at most the cap
             assert f.selected - f.mature <= 100 and f.length_threshold is not None
             capped += 1
         else:
             assert f.selected == f.available
     assert sum(f.selected < f.available for f in log) > 20   # measured 54 of 121 frames
+    # the cap fires (measured 6 frames); no frame of these 30 s has 100 landmarks, so the
+    # mature-only rule is covered by test_mature_features_suffice_alone_once_they_fill_the_budget
+    assert capped > 0
 
 
 def test_features_the_selection_never_uses_get_no_landmark():

@@ -39,7 +39,7 @@ sensors:
       units: pixels
       intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
       image_size: [640, 480]
-      selection: {enabled: true, max_stage1: 100, min_mature: 40}
+      selection: {enabled: true, max_stage1: 100}
     cost: {power_w: 2.0, compute: 5.0}
     sim:
       truth: {landmarks_per_m: 5.0, tracks_moving: 90, tracks_stopped: 260}

@@ -41,7 +41,7 @@ sensors:
       units: pixels
       intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
       image_size: [640, 480]
-      selection: {enabled: true, max_stage1: 100, min_mature: 30}
+      selection: {enabled: true, max_stage1: 100, min_mature: 30}   # 30: the figures of docs/selection.md were measured with it (the default, the budget of 100, is more accurate: docs/cameras.md)
     cost: {power_w: 2.0, compute: 5.0}
   - <<: *cam
     id: cam_left

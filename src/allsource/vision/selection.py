@@ -3,7 +3,12 @@
 Per camera and per frame (one navigation state):
 1. when at least `min_mature` of its features are stage 2 or 3 (a landmark
    variable or a fixed landmark), only those are used: optimised 3D points
-   are worth more than unconstrained rays;
+   are worth more than unconstrained rays. By default `min_mature` is the
+   frame's budget (the cap of step 3): the mature ones alone suffice once
+   they fill it. A lower figure drops rays the budget had room for, which
+   costs accuracy and saves no time (60 s of the `cameras` scenario: RMS
+   17 % above no selection with min_mature 40, 2 % below it with the
+   budget, at the same update time);
 2. otherwise, when the stage-1 features exceed `max_stage1`, only the
    longest tracks are kept, with the length threshold read off the
    track-length distribution: the smallest length L such that at most
@@ -32,7 +37,8 @@ class SelectionParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
     max_stage1: int = Field(100, ge=1, description="per-camera cap on stage-1 features per frame")
-    min_mature: int = Field(40, ge=1, description="stage-2/3 features per frame that suffice alone")
+    min_mature: int | None = Field(None, ge=1, description="stage-2/3 features per frame that suffice "
+                                   "alone (None: the per-frame budget, max_total or else max_stage1)")
     max_total: int | None = Field(None, ge=1, description="cap on all selected features per frame "
                                   "(default: max_stage1)")
     # keyframes: a frame taken from where the last used one was adds no parallax, only another
@@ -94,7 +100,8 @@ def select(stages, lengths, params: SelectionParams) -> tuple[np.ndarray, FrameS
     if not params.enabled:
         return np.ones(n, bool), FrameSelection(n, n, int(mature.sum()), None)
     thr = None
-    if mature.sum() >= params.min_mature:
+    cap = params.max_total or params.max_stage1
+    if mature.sum() >= (params.min_mature or cap):
         keep = mature.copy()
     else:
         keep = np.ones(n, bool)
@@ -107,7 +114,6 @@ def select(stages, lengths, params: SelectionParams) -> tuple[np.ndarray, FrameS
             left = params.max_stage1 - int((s1 & keep).sum())
             ties = np.flatnonzero(s1 & (lengths == thr - 1))[:left]
             keep[ties] = True
-    cap = params.max_total or params.max_stage1
     if keep.sum() > cap:
         # rank the kept ones: stage 3 before stage 2 before stage 1, longer first
         order = np.lexsort((-lengths, -stages))
