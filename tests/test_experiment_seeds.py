@@ -73,3 +73,22 @@ def test_scenario2_aggregate_means_per_limit():
     assert c["mean_rms_falls_with_the_limit"] and c["seeds_where_it_falls"] == 2 and c["every_change_answered"]
     assert "2 of 3 seeds" in format_aggregate_scenario2(agg)
     assert not aggregate_scenario2({1: res(0.4, 0.3, answered=False)})["checks"]["every_change_answered"]
+
+
+def test_run_over_seeds_runs_each_seed_in_its_folder_and_writes_the_aggregate(tmp_path):
+    import json
+
+    from allsource.experiments.seeds import run_over_seeds
+    seen = []
+
+    def one(folder, seed):
+        seen.append((folder.name, seed))
+        return {"v": seed}
+
+    agg = run_over_seeds(tmp_path, [3, 5], one, lambda r: {"sum": sum(x["v"] for x in r.values())},
+                         lambda a: f"sum {a['sum']}", "demo", echo=lambda *a: None)
+    assert seen == [("seed_3", 3), ("seed_5", 5)] and agg == {"sum": 8}
+    assert json.loads((tmp_path / "demo_seeds.json").read_text()) == {"sum": 8}
+    assert (tmp_path / "demo_seeds.txt").read_text() == "sum 8\n"
+    with pytest.raises(ValueError):
+        run_over_seeds(tmp_path, [], one, dict, str, "demo")

@@ -169,21 +169,10 @@ def run_scenario1_seeds(out: str | Path, seeds: list[int], duration_s: float | N
                         requirement_mps: float = 0.075, workers: int = 3, echo=print) -> dict:
     """Scenario 1 once per seed (each in out/seed_<n>, with its own full-run
     cache), then the checks on the RMS means over the seeds (seeds.py)."""
-    from .seeds import aggregate, format_aggregate
-    if not seeds:
-        raise ValueError("give at least one seed")
-    out = Path(out)
-    results = {}
-    for s in seeds:
-        echo(f"=== seed {s}")
-        results[s] = run_scenario1(out / f"seed_{s}", duration_s, requirement_mps, workers, "full", s, echo)
-    agg = aggregate(results)
-    text = format_aggregate(agg, SHORT)
-    echo(text)
-    (out / "scenario1_seeds.json").write_text(json.dumps(agg, indent=1, default=float))
-    (out / "scenario1_seeds.txt").write_text(text + "\n")
-    echo(f"wrote {out / 'scenario1_seeds.json'}, {out / 'scenario1_seeds.txt'}")
-    return agg
+    from .seeds import aggregate, format_aggregate, run_over_seeds
+    return run_over_seeds(
+        out, seeds, lambda d, s: run_scenario1(d, duration_s, requirement_mps, workers, "full", s, echo),
+        aggregate, lambda agg: format_aggregate(agg, SHORT), "scenario1", echo)
 
 
 def parallel_speedup(duration_s: float = 25.0, workers: int = 3, echo=print) -> dict:

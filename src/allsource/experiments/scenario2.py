@@ -181,20 +181,10 @@ def run_scenario2(out: str | Path = "runs/scenario2", duration_s: float | None =
 def run_scenario2_seeds(out: str | Path, seeds: list[int], duration_s: float | None = None,
                         budgets=(8, 9), workers: int = 3, echo=print) -> dict:
     """Scenario 2 once per seed (out/seed_<n>), then the RMS per limit over the seeds."""
-    from .seeds import aggregate_scenario2, format_aggregate_scenario2
-    if not seeds:
-        raise ValueError("give at least one seed")
-    out = Path(out)
-    results = {}
-    for s in seeds:
-        echo(f"=== seed {s}")
-        results[s] = run_scenario2(out / f"seed_{s}", duration_s, budgets, workers=workers, seed=s, echo=echo)
-    agg = aggregate_scenario2(results)
-    text = format_aggregate_scenario2(agg)
-    echo(text)
-    (out / "scenario2_seeds.json").write_text(json.dumps(agg, indent=1, default=float))
-    (out / "scenario2_seeds.txt").write_text(text + "\n")
-    return agg
+    from .seeds import aggregate_scenario2, format_aggregate_scenario2, run_over_seeds
+    return run_over_seeds(
+        out, seeds, lambda d, s: run_scenario2(d, duration_s, budgets, workers=workers, seed=s, echo=echo),
+        aggregate_scenario2, format_aggregate_scenario2, "scenario2", echo)
 
 
 def time_initial_selection(max_sensors: int = 8, duration_s: float = 30.0, oracle: bool = True,

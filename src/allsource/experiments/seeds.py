@@ -18,11 +18,36 @@ Input: the result dicts of `run_scenario1` (one per seed, oracle "full").
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from .report import label
+
+
+def run_over_seeds(out: str | Path, seeds: list[int], run_one: Callable[[Path, int], dict],
+                   aggregate_fn: Callable[[dict], dict], format_fn: Callable[[dict], str], name: str,
+                   echo=print) -> dict:
+    """run_one(out/seed_<n>, n) for each seed, then aggregate_fn on the results;
+    writes <out>/<name>_seeds.json and .txt."""
+    if not seeds:
+        raise ValueError("give at least one seed")
+    out = Path(out)
+    results = {}
+    for s in seeds:
+        echo(f"=== seed {s}")
+        results[s] = run_one(out / f"seed_{s}", s)
+    agg = aggregate_fn(results)
+    text = format_fn(agg)
+    echo(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}_seeds.json").write_text(json.dumps(agg, indent=1, default=float))
+    (out / f"{name}_seeds.txt").write_text(text + "\n")
+    echo(f"wrote {out / (name + '_seeds.json')}, {out / (name + '_seeds.txt')}")
+    return agg
 
 
 def _rms_by_subset(result: dict) -> dict[frozenset, float]:
