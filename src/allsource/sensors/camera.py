@@ -126,17 +126,15 @@ class CameraSensor(SensorPlugin):
             for tr in ended:
                 touched[id(tr)] = tr
             trs = frame.tracks
-            stages = [tr.stage for tr in trs]
-            lengths = [tr.length for tr in trs]
-            keep, fs = select(stages, lengths, self.params.selection)
             obs = [self._obs_at(tr, frame.t) for tr in trs]
             uv = {tr.uid: self._image_point(o.z) for tr, o in zip(trs, obs)}
             key = is_keyframe(self.params.selection, frame.t, uv, self._last_keyframe, self.model.sigma)
             if key:
                 self._last_keyframe = (frame.t, uv)
-            else:
-                keep[:] = False
-                fs = FrameSelection(fs.available, 0, fs.mature, fs.length_threshold)
+                keep, fs = select([tr.stage for tr in trs], [tr.length for tr in trs], self.params.selection)
+            else:   # not a keyframe: nothing of it is used, so there is nothing to select
+                keep = [False] * len(trs)
+                fs = FrameSelection(len(trs), 0, sum(tr.stage >= 2 for tr in trs), None)
             for tr, o, k in zip(trs, obs, keep):
                 o.used = bool(k)
                 touched[id(tr)] = tr
