@@ -92,3 +92,49 @@ def test_run_over_seeds_runs_each_seed_in_its_folder_and_writes_the_aggregate(tm
     assert (tmp_path / "demo_seeds.txt").read_text() == "sum 8\n"
     with pytest.raises(ValueError):
         run_over_seeds(tmp_path, [], one, dict, str, "demo")
+
+
+def _features_summary(imu, none, sel, t_none, t_sel, n_busy=10, busy_ratio=0.4):
+    """A features.run summary with only what features.aggregate reads."""
+    return {"IMU alone": {"rms_m": imu}, "IMU + cameras, no selection": {"rms_m": none},
+            "IMU + cameras, selection (cap 100)": {"rms_m": sel},
+            "rms_ratio_selection_over_none": sel / none, "time_ratio_selection_over_none": t_sel / t_none,
+            "updates_over_cap": n_busy, "time_ratio_over_cap_updates": busy_ratio}
+
+
+def test_features_aggregate_means_the_per_seed_ratios():
+    from allsource.experiments.features import aggregate as feat_aggregate, format_aggregate as feat_format
+    # seed 1: 10 % worse, half the time; seed 2: 10 % better, 0.6 of the time
+    res = {1: _features_summary(100.0, 2.0, 2.2, 0.4, 0.2), 2: _features_summary(50.0, 3.0, 2.7, 0.5, 0.3)}
+    agg = feat_aggregate(res)
+    assert agg["mean"]["rms_ratio"] == pytest.approx(1.0)
+    assert agg["mean"]["time_ratio"] == pytest.approx(0.55)
+    assert agg["mean"]["no_selection_rms_m"] == pytest.approx(2.5)
+    assert agg["standard_error"]["rms_ratio"] == pytest.approx(0.1)     # std 0.1414 / sqrt(2)
+    c = agg["checks"]
+    assert c["rms_at_most_5_percent_higher"] and not c["time_ratio_at_most_half"]
+    assert c["seeds_meeting_both"] == 0            # seed 1 is 10 % worse, seed 2 too slow
+    text = feat_format(agg)
+    assert "0.550" in text and "seeds meeting both: 0 of 2" in text
+
+
+def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tmp_path):
+    import json
+
+    from allsource.experiments import features
+    sc = features._scenario(5.0, "cameras", 12)
+    stored = {"fingerprint": features._fingerprint(sc, 100), "marker": 1}
+    (tmp_path / "features.json").write_text(json.dumps(stored))
+    assert features.run(5.0, 100, tmp_path, seed=12, reuse=True) == stored
+    # another seed (or cap, or code) does not match: the runs are made and the file replaced
+    fresh = features.run(5.0, 100, tmp_path, seed=13, reuse=True)
+    assert fresh["seed"] == 13 and "marker" not in fresh
+    assert json.loads((tmp_path / "features.json").read_text())["fingerprint"] == fresh["fingerprint"]
+    assert features._fingerprint(sc, 100) != features._fingerprint(sc, 50)
+
+
+def test_features_cli_rejects_bad_seed_lists():
+    from allsource.experiments import features
+    for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"]):
+        with pytest.raises(SystemExit):
+            features.main(bad)

@@ -2,9 +2,17 @@
 IMU alone, IMU + three cameras without and with maturity-based selection.
 
     python -m allsource.experiments.features --duration 180 --out out/features
+    python -m allsource.experiments.features --duration 420 --seeds 11,12,13 --out out/features
 
 prints the 3D RMS of the real-time (1 Hz) solution and the per-update
 inference time (CPU seconds of each periodic update) of each run, and writes the Fig. 8 plot and a JSON summary.
+With --seeds, each seed (one draw of the route, its stops and every noise)
+runs in <out>/seed_<n>/, and the ratios are judged over the seeds: within a
+seed the two runs share the route and the machine's state, so each seed gives
+one RMS ratio and one time ratio, and their means are the figures. A seed
+whose features.json was written by the same code for the same settings is
+read back, not run again (seeds may be run in parallel processes, then
+aggregated by one more call with all of them).
 """
 
 from __future__ import annotations
@@ -72,20 +80,46 @@ def run_one(sc, sensors=None) -> dict:
             "n_measurements": len(res.measurements), "rejections": dict(est.rejections)}
 
 
-def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
-        scenario: str = "cameras") -> dict:
-    from ..evaluation.vision_plots import plot_feature_selection
+_NO_SEL, _SEL = "IMU + cameras, no selection", "IMU + cameras, selection (cap {cap})"
+
+
+def _scenario(duration: float, scenario: str, seed: int | None):
     sc = load_scenario(scenario)
-    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration})})
+    upd = {"route": sc.route.model_copy(update={"duration_s": duration})}
+    if seed is not None:
+        upd["seed"] = seed
+    return sc.model_copy(update=upd)
+
+
+def _fingerprint(sc, cap: int) -> str:
+    from ..selection.replay import RunCache
+    import inspect
+    # and the code of this module that makes a seed's figures (not its aggregation or printing)
+    own = "".join(inspect.getsource(f) for f in (_set_selection, _CpuTimedEstimator, run_one, run))
+    return RunCache.fingerprint_of(sc.model_dump_json(), cap, own)
+
+
+def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
+        scenario: str = "cameras", seed: int | None = None, reuse: bool = False) -> dict:
+    """The three runs on one draw (the scenario's seed unless `seed`). With
+    `reuse`, a features.json in `out` made by this code for these settings is
+    returned instead of running again."""
+    from ..evaluation.vision_plots import plot_feature_selection
+    sc = _scenario(duration, scenario, seed)
+    fp = _fingerprint(sc, cap)
+    if reuse and out is not None and (Path(out) / "features.json").exists():
+        old = json.loads((Path(out) / "features.json").read_text())
+        if old.get("fingerprint") == fp:
+            return old
     imu_id = next(s.id for s in sc.sensors if s.type == "imu")
     runs = {"IMU alone": run_one(sc, [imu_id]),
-            "IMU + cameras, no selection": run_one(_set_selection(sc, False)),
-            f"IMU + cameras, selection (cap {cap})": run_one(_set_selection(sc, True, cap))}
+            _NO_SEL: run_one(_set_selection(sc, False)),
+            _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap))}
     summary = {k: {kk: v for kk, v in r.items() if kk in ("rms_m", "p90_m", "max_m", "run_s",
                                                          "update_mean_s", "update_max_s",
                                                          "stages", "n_measurements")}
                for k, r in runs.items()}
-    no_sel, sel = runs["IMU + cameras, no selection"], runs[f"IMU + cameras, selection (cap {cap})"]
+    no_sel, sel = runs[_NO_SEL], runs[_SEL.format(cap=cap)]
     summary["time_ratio_selection_over_none"] = sel["update_mean_s"] / no_sel["update_mean_s"]
     summary["rms_ratio_selection_over_none"] = sel["rms_m"] / no_sel["rms_m"]
     # the updates whose frames had more features than the cap in some camera (stops and the
@@ -104,6 +138,9 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     cam = next(iter(fr))
     summary["front_camera_max_available"] = max(f.available for f in fr[cam])
     summary["front_camera_max_selected"] = max(f.selected for f in fr[cam])
+    summary["seed"] = sc.seed
+    summary["duration_s"] = duration
+    summary["fingerprint"] = fp
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -115,12 +152,78 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     return summary
 
 
+def aggregate(results: dict[int, dict], cap: int = 100) -> dict:
+    """{seed: run() summary} -> per-seed RMS and time ratios, their means and
+    the must-show checks (time ratio <= 0.5 and RMS ratio <= 1.05) on the means."""
+    if not results:
+        raise ValueError("no seeds to aggregate")
+    sel_key = _SEL.format(cap=cap)
+    rows = []
+    for s in sorted(results):
+        r = results[s]
+        rows.append({"seed": s, "imu_rms_m": r["IMU alone"]["rms_m"], "no_selection_rms_m": r[_NO_SEL]["rms_m"],
+                     "selection_rms_m": r[sel_key]["rms_m"],
+                     "rms_ratio": r["rms_ratio_selection_over_none"],
+                     "time_ratio": r["time_ratio_selection_over_none"],
+                     "time_ratio_over_cap_updates": r["time_ratio_over_cap_updates"],
+                     "updates_over_cap": r["updates_over_cap"]})
+    mean = {k: float(np.mean([row[k] for row in rows])) for k in rows[0] if k != "seed"}
+    sem = {k: float(np.std([row[k] for row in rows], ddof=1) / np.sqrt(len(rows))) if len(rows) > 1
+           else float("nan") for k in ("rms_ratio", "time_ratio")}
+    checks = {"seeds": [row["seed"] for row in rows],
+              "time_ratio_at_most_half": mean["time_ratio"] <= 0.5,
+              "rms_at_most_5_percent_higher": mean["rms_ratio"] <= 1.05,
+              "seeds_meeting_both": sum(row["time_ratio"] <= 0.5 and row["rms_ratio"] <= 1.05 for row in rows)}
+    return {"per_seed": rows, "mean": mean, "standard_error": sem, "checks": checks}
+
+
+def format_aggregate(agg: dict) -> str:
+    lines = [f"{'seed':>6}  {'IMU RMS':>8}  {'no sel.':>8}  {'sel.':>8}  {'RMS ratio':>9}  {'time ratio':>10}  "
+             f"{'over-cap updates: n, ratio':>26}"]
+    fmt = lambda lab, r: (f"{lab:>6}  {r['imu_rms_m']:>8.2f}  {r['no_selection_rms_m']:>8.3f}  "  # noqa: E731
+                          f"{r['selection_rms_m']:>8.3f}  {r['rms_ratio']:>9.3f}  {r['time_ratio']:>10.3f}  "
+                          f"{r['updates_over_cap']:>19.0f}, {r['time_ratio_over_cap_updates']:.2f}")
+    for r in agg["per_seed"]:
+        lines.append(fmt(r["seed"], r))
+    lines.append(fmt("mean", agg["mean"]))
+    se, c = agg["standard_error"], agg["checks"]
+    lines += [f"standard error of the mean: RMS ratio {se['rms_ratio']:.3f}, time ratio {se['time_ratio']:.3f}",
+              f"mean time ratio <= 0.5: {c['time_ratio_at_most_half']}; mean RMS ratio <= 1.05: "
+              f"{c['rms_at_most_5_percent_higher']}; seeds meeting both: {c['seeds_meeting_both']} of "
+              f"{len(c['seeds'])}"]
+    return "\n".join(lines)
+
+
+def run_seeds(duration: float, seeds: list[int], cap: int = 100, out: str | Path = "out/features",
+              scenario: str = "cameras", echo=print) -> dict:
+    from .seeds import run_over_seeds
+    return run_over_seeds(out, seeds, lambda d, s: run(duration, cap, d, scenario, s, reuse=True),
+                          lambda res: aggregate(res, cap), format_aggregate, "features", echo)
+
+
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds takes integers separated by commas, not {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds needs distinct seeds, got {text!r}")
+    return seeds
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--cap", type=int, default=100)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--seeds", type=_seed_list, default=None,
+                    help="comma-separated seeds: judge the ratios over several draws (needs --out)")
     a = ap.parse_args(argv)
+    if a.seeds is not None:
+        if a.out is None:
+            ap.error("--seeds needs --out (each seed's runs are kept there)")
+        run_seeds(a.duration, a.seeds, a.cap, a.out)
+        return
     print(json.dumps(run(a.duration, a.cap, a.out), indent=2))
 
 
