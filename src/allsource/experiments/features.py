@@ -92,9 +92,11 @@ def _scenario(duration: float, scenario: str, seed: int | None):
 
 
 def _fingerprint(sc, cap: int) -> str:
-    from ..selection.replay import RunCache
     import inspect
-    # and the code of this module that makes a seed's figures (not its aggregation or printing)
+
+    from ..selection.replay import RunCache
+    # the settings, the package code a run executes (RunCache), and the part of this module
+    # that makes a seed's figures (not its aggregation or printing)
     own = "".join(inspect.getsource(f) for f in (_set_selection, _CpuTimedEstimator, run_one, run))
     return RunCache.fingerprint_of(sc.model_dump_json(), cap, own)
 
