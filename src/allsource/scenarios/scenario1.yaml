@@ -18,6 +18,12 @@ estimator:
   output_rate_hz: 1.0
   state_interval_s: 1.0
   relinearize_skip: 1
+  # with the default 1 m the cameras' projections stay linearized where a pose
+  # was first put, and one sensor more or less moved the 420 s RMS by 0.3 m
+  # (seed 21: all 7 1.24 m, without the compass 0.94 m; at 0.3 m / 0.01 rad
+  # 1.07 and 1.07, at 0.1 m 1.06 and 1.06, for 1.1x and 7x the run time)
+  relinearize_translation_m: 0.3
+  relinearize_rotation_rad: 0.01
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 1.0   # "known" initial pose: roll/pitch from gravity, heading to about a degree

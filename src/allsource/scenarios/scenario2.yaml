@@ -20,6 +20,10 @@ estimator:
   output_rate_hz: 1.0
   state_interval_s: 1.0
   relinearize_skip: 1
+  # as in scenario1.yaml: with the default 1 m, cameras' projections stay
+  # linearized where a pose was first put, and the RMS swings with the subset
+  relinearize_translation_m: 0.3
+  relinearize_rotation_rad: 0.01
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 0.1
