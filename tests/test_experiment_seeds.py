@@ -138,3 +138,11 @@ def test_features_cli_rejects_bad_seed_lists():
     for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"]):
         with pytest.raises(SystemExit):
             features.main(bad)
+
+
+def test_parse_seeds():
+    from allsource.experiments.seeds import parse_seeds
+    assert parse_seeds("21, 22,23") == [21, 22, 23]
+    for bad in ("1,x", "1,1", "", ","):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)

@@ -20,13 +20,11 @@ def _quiet():
 
 
 def _seed_list(text: str) -> list[int]:
+    from .seeds import parse_seeds
     try:
-        ss = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise typer.BadParameter(f"seeds must be integers, got {text!r}") from None
-    if not ss or len(set(ss)) != len(ss):
-        raise typer.BadParameter(f"seeds must be distinct integers, got {text!r}")
-    return ss
+        return parse_seeds(text)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
 
 
 @app.command("scenario1")

@@ -28,6 +28,17 @@ import numpy as np
 from .report import label
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'21,22,23' -> [21, 22, 23]; ValueError unless they are distinct integers."""
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"seeds must be integers separated by commas, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct integers, got {text!r}")
+    return seeds
+
+
 def run_over_seeds(out: str | Path, seeds: list[int], run_one: Callable[[Path, int], dict],
                    aggregate_fn: Callable[[dict], dict], format_fn: Callable[[dict], str], name: str,
                    echo=print) -> dict:
