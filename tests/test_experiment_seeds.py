@@ -122,7 +122,8 @@ def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tm
     import json
 
     from allsource.experiments import features
-    sc = features._scenario(5.0, "cameras", 12)
+    from allsource.experiments.seeds import load_draw
+    sc = load_draw("cameras", 5.0, 12)
     stored = {"fingerprint": features._fingerprint(sc, 100), "marker": 1}
     (tmp_path / "features.json").write_text(json.dumps(stored))
     assert features.run(5.0, 100, tmp_path, seed=12, reuse=True) == stored

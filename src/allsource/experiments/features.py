@@ -26,7 +26,8 @@ import numpy as np
 
 from ..core.estimator import Estimator
 from ..evaluation.metrics import Reference, error_stats
-from ..sim.scenario import load_scenario, simulate
+from ..sim.scenario import simulate
+from .seeds import load_draw
 
 
 def _set_selection(sc, enabled: bool, cap: int | None = None):
@@ -83,14 +84,6 @@ def run_one(sc, sensors=None) -> dict:
 _NO_SEL, _SEL = "IMU + cameras, no selection", "IMU + cameras, selection (cap {cap})"
 
 
-def _scenario(duration: float, scenario: str, seed: int | None):
-    sc = load_scenario(scenario)
-    upd = {"route": sc.route.model_copy(update={"duration_s": duration})}
-    if seed is not None:
-        upd["seed"] = seed
-    return sc.model_copy(update=upd)
-
-
 def _fingerprint(sc, cap: int) -> str:
     import inspect
 
@@ -107,7 +100,7 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     `reuse`, a features.json in `out` made by this code for these settings is
     returned instead of running again."""
     from ..evaluation.vision_plots import plot_feature_selection
-    sc = _scenario(duration, scenario, seed)
+    sc = load_draw(scenario, duration, seed)
     fp = _fingerprint(sc, cap)
     if reuse and out is not None and (Path(out) / "features.json").exists():
         old = json.loads((Path(out) / "features.json").read_text())

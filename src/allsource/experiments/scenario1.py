@@ -22,8 +22,9 @@ from ..selection.budget import Budget
 from ..selection.config import SelectionConfig
 from ..selection.replay import RunCache, full_runs
 from ..selection.select import choose, select_sensors
-from ..sim.scenario import Scenario, load_scenario, simulate
+from ..sim.scenario import Scenario, simulate
 from .report import draw_tree, format_regret, format_tree, label, tree_rows
+from .seeds import aggregate, format_aggregate, load_draw, run_over_seeds
 
 SHORT = {"imu": "IMU", "cam_front": "Cam.F", "cam_left": "Cam.L", "cam_right": "Cam.R",
          "lidar2d": "Lidar2D", "compass": "Compass", "mag": "Mag."}
@@ -36,12 +37,7 @@ REPLAY_PARAMS = {"camera": {"selection": {"enabled": True, "max_stage1": 40, "mi
 
 
 def build_scenario1(duration_s: float | None = None, seed: int | None = None) -> Scenario:
-    sc = load_scenario("scenario1")
-    if duration_s is not None:
-        sc.route.duration_s = float(duration_s)
-    if seed is not None:
-        sc.seed = int(seed)
-    return sc
+    return load_draw("scenario1", duration_s, seed)
 
 
 def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None = None,
@@ -169,7 +165,6 @@ def run_scenario1_seeds(out: str | Path, seeds: list[int], duration_s: float | N
                         requirement_mps: float = 0.075, workers: int = 3, echo=print) -> dict:
     """Scenario 1 once per seed (each in out/seed_<n>, with its own full-run
     cache), then the checks on the RMS means over the seeds (seeds.py)."""
-    from .seeds import aggregate, format_aggregate, run_over_seeds
     return run_over_seeds(
         out, seeds, lambda d, s: run_scenario1(d, duration_s, requirement_mps, workers, "full", s, echo),
         aggregate, lambda agg: format_aggregate(agg, SHORT), "scenario1", echo)

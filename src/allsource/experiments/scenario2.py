@@ -21,9 +21,10 @@ from ..evaluation.metrics import Reference, error_stats
 from ..selection.budget import Budget
 from ..selection.config import SelectionConfig
 from ..selection.policy import LiveSelector
-from ..sim.scenario import Scenario, load_scenario, simulate
+from ..sim.scenario import Scenario, simulate
 from .report import label
 from .scenario1 import REPLAY_PARAMS
+from .seeds import aggregate_scenario2, format_aggregate_scenario2, load_draw, run_over_seeds
 
 SHORT = {"imu": "IMU", "pseudorange": "PR", "cam_a": "Cam.A", "mag": "Mag.", "compass": "Compass",
          "ranging": "Ranging", "baro": "Baro", "odom": "Odom", "cam_b": "Cam.B", "delta_range": "DR",
@@ -31,13 +32,10 @@ SHORT = {"imu": "IMU", "pseudorange": "PR", "cam_a": "Cam.A", "mag": "Mag.", "co
 
 
 def build_scenario2(duration_s: float | None = None, seed: int | None = None) -> Scenario:
-    sc = load_scenario("scenario2")
+    sc = load_draw("scenario2", duration_s, seed)
     if duration_s is not None:
-        sc.route.duration_s = float(duration_s)
         end = float(duration_s)
         sc.schedule = {k: [(a, min(b, end)) for a, b in v if a < end] for k, v in sc.schedule.items()}
-    if seed is not None:
-        sc.seed = int(seed)
     return sc
 
 
@@ -181,7 +179,6 @@ def run_scenario2(out: str | Path = "runs/scenario2", duration_s: float | None =
 def run_scenario2_seeds(out: str | Path, seeds: list[int], duration_s: float | None = None,
                         budgets=(8, 9), workers: int = 3, echo=print) -> dict:
     """Scenario 2 once per seed (out/seed_<n>), then the RMS per limit over the seeds."""
-    from .seeds import aggregate_scenario2, format_aggregate_scenario2, run_over_seeds
     return run_over_seeds(
         out, seeds, lambda d, s: run_scenario2(d, duration_s, budgets, workers=workers, seed=s, echo=echo),
         aggregate_scenario2, format_aggregate_scenario2, "scenario2", echo)

@@ -1,4 +1,4 @@
-"""Scenario 1 judged over several seeds.
+"""Experiments judged over several seeds; Scenario 1's aggregation.
 
 One seed is one draw of the route and of every sensor's noise. The selection
 decides at 20 s; whether its choice was right over 420 s is then partly that
@@ -26,6 +26,17 @@ from typing import Callable
 import numpy as np
 
 from .report import label
+
+
+def load_draw(name: str, duration_s: float | None = None, seed: int | None = None):
+    """A scenario with its route length and seed (one draw) set where given."""
+    from ..sim.scenario import load_scenario
+    sc = load_scenario(name)
+    if duration_s is not None:
+        sc.route.duration_s = float(duration_s)
+    if seed is not None:
+        sc.seed = int(seed)
+    return sc
 
 
 def parse_seeds(text: str) -> list[int]:
