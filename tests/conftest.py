@@ -13,11 +13,22 @@ SHARED_DATA = ROOT.parent / "shared" / "data"
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs_data(*paths): files or folders under ../shared/data the test reads")
+
+
 @pytest.fixture
-def shared_data() -> Path:
-    """../shared/data, or a skip with the reason when it is absent."""
+def shared_data(request, monkeypatch) -> Path:
+    """../shared/data, or a skip with the reason when it (or a path the
+    test's `needs_data` marker names) is absent. Loaders that look the
+    folder up themselves are pointed at the same one."""
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data folder {SHARED_DATA} is absent")
+    marker = request.node.get_closest_marker("needs_data")
+    for rel in marker.args if marker else ():
+        if not (SHARED_DATA / rel).exists():
+            pytest.skip(f"real data {SHARED_DATA / rel} is absent")
+    monkeypatch.setenv("ALLSOURCE_DATA", str(SHARED_DATA))
     return SHARED_DATA
 
 

@@ -293,6 +293,7 @@ def test_invalid_camera_params_are_a_clear_error():
 
 
 # ------------------------------------------------------------------ real data
+@pytest.mark.needs_data("euroc_v101/V101_gt.txt")
 def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
     from allsource.experiments.euroc_vio import run
     gt = shared_data / "euroc_v101" / "V101_gt.txt"
@@ -317,5 +318,15 @@ def test_features_experiment_runs_and_plots_fig8(tmp_path):
     s = run(duration=6.0, cap=50, out=tmp_path)
     assert (tmp_path / "fig8_features.png").stat().st_size > 10_000
     assert (tmp_path / "features.json").exists()
+    # measured (seed 11, 6 s): IMU alone 1.21 m, no selection 1.066 m, selection 1.049 m;
+    # the front camera saw up to 90 features and kept 50; CPU time ratio 0.77 (on a quiet machine)
     assert s["IMU alone"]["rms_m"] > s["IMU + cameras, no selection"]["rms_m"]
-    assert 0 < s["time_ratio_selection_over_none"] < 5 and 0.5 < s["rms_ratio_selection_over_none"] < 2
+    assert s["front_camera_max_available"] > 50 and s["front_camera_max_selected"] == 50
+    assert s["updates_over_cap"] > 0
+    assert 0.9 < s["rms_ratio_selection_over_none"] < 1.1, s["rms_ratio_selection_over_none"]
+    # fewer landmarks is where the time goes (measured 131 vs 169 front-camera promotions); the
+    # time ratio itself is too noisy at 6 s for a test (it is the experiment's figure)
+    promoted = [s[k]["stages"]["cam_front"][2] for k in ("IMU + cameras, selection (cap 50)",
+                                                          "IMU + cameras, no selection")]
+    assert promoted[0] < 0.9 * promoted[1], promoted
+    assert s["time_ratio_selection_over_none"] > 0

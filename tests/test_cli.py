@@ -24,6 +24,13 @@ def test_simulate_run_eval(tmp_path):
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
+    # the files the CLI wrote give the figure it printed: measured 1.32 m RMS, 100 % 3-sigma cover
+    from allsource.evaluation.metrics import Reference, error_stats
+    from allsource.evaluation.trajectory_io import read_solutions, read_tum
+    t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
+    st = error_stats(t, p, Reference(*read_tum(tmp_path / "sim" / "truth.tum")), R, C)
+    assert st.n == 40 and st.rms_m < 2.0, st
+    assert f"{st.rms_m:.2f}" in r.output
 
 
 def test_bad_inputs_give_clear_errors(tmp_path):
@@ -45,6 +52,7 @@ def test_bench_tiny(tmp_path):
     for k in ["update_latency_ms", "run_time_s", "real_time_factor", "peak_rss_mb", "overhead_ratio"]:
         assert k in rep
     assert rep["overhead_ratio"] > 1.0  # our run includes the bare GTSAM work
+    assert rep["real_time_factor"] > 1.0 and rep["run_time_s"] > 0 and rep["peak_rss_mb"] > 50
     assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
 
 

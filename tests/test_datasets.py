@@ -19,6 +19,7 @@ def _flat(p):
 
 
 # ------------------------------------------------------------------ KITTI 00
+@pytest.mark.needs_data("kitti00")
 def test_kitti_clock_offset_is_the_best(shared_data, gtsam_data):
     from allsource.datasets import kitti
     gps = kitti.read_gps(gtsam_data / "KittiGps_converted.txt")
@@ -35,6 +36,7 @@ def test_kitti_clock_offset_is_the_best(shared_data, gtsam_data):
     assert best < rms(kitti.KITTI_T0 - 0.05) and best < rms(kitti.KITTI_T0 + 0.05)
 
 
+@pytest.mark.needs_data("kitti00")
 def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
     """IMU + a GPS fix every 10th epoch; errors at the held-out fixes and against
     the KITTI ground truth; it runs to the end, at least 20x real time."""
@@ -103,6 +105,7 @@ def test_plaza_raw_ranges_are_long_in_proportion(gtsam_data):
 
 
 # ------------------------------------------------------------------ comma2k19
+@pytest.mark.needs_data("comma2k19_example1")
 def test_comma2k19_fusion_against_fixes(shared_data):
     """IMU + u-blox fixes + CAN speed + magnetometer vs comma's reference.
 
@@ -135,6 +138,7 @@ def test_comma2k19_fusion_against_fixes(shared_data):
     assert a3.rms_m < 0.97 * fixes3.rms_m
 
 
+@pytest.mark.needs_data("comma2k19_example1")
 def test_comma2k19_compass_calibration(shared_data):
     from allsource.datasets.comma2k19 import load_comma2k19
     ds = load_comma2k19(shared_data, sensors=("compass",))
@@ -146,6 +150,7 @@ def test_comma2k19_compass_calibration(shared_data):
 
 
 # ------------------------------------------------------------------ EuRoC reader
+@pytest.mark.needs_data("euroc_v101")
 def test_euroc_reader(shared_data, gtsam_data):
     from allsource.datasets.euroc import load_euroc
     ds = load_euroc(gtsam_data, shared_data)
@@ -189,6 +194,7 @@ def test_convert_writes_log_rig_and_truth(gtsam_data, tmp_path):
     assert len(t) == len(ds.truth.t) and np.allclose(p, ds.truth.p, atol=1e-6)
 
 
+@pytest.mark.needs_data("kitti00")
 def test_convert_kitti_writes_the_heldout_fixes(shared_data, gtsam_data, tmp_path):
     from allsource.datasets import convert
     paths = convert("kitti00", tmp_path, duration_s=60.0)
@@ -217,6 +223,7 @@ def test_unknown_dataset_and_missing_files(tmp_path):
         load("comma2k19", shared_dir=tmp_path)
 
 
+@pytest.mark.needs_data("comma2k19_example1")
 def test_real_bench_writes_the_table(shared_data, tmp_path):
     """The benchmark runs on a small case and writes its markdown (figures: docs/benchmarks.md)."""
     from allsource.bench_real import run_real_bench
@@ -231,6 +238,7 @@ def test_real_bench_writes_the_table(shared_data, tmp_path):
     assert c["rtf"] > 1 and 0 < c["ate_rms_m"] < 0.35
 
 
+@pytest.mark.needs_data("comma2k19_example1")
 def test_selection_on_comma2k19_sensors(shared_data):
     """The sensor selection (selection/) on the four real sensors, 3-sensor budget."""
     from allsource.bench_real import comma_selection

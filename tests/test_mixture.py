@@ -51,9 +51,13 @@ def test_em_converges_to_the_peak_consistent_with_the_prior():
 
 
 def test_em_is_local_two_close_peaks():
-    """Two peaks 30 m apart: EM settles on the one the other information supports."""
+    """Two peaks 30 m apart: EM settles on the one the other information
+    supports, at the fusion of that peak (3 m) with the prior (5 m); started
+    on the wrong side of the midpoint it stays with the nearer peak (local)."""
     peaks = np.array([[0.0, 0, 0], [30.0, 0, 0]])
-    for prior_x, expect in ((3.0, 0), (27.0, 1)):
-        p, w = _solve(np.array([prior_x, 0, 0]), np.array([5.0, 5.0, 5.0]), peaks, np.array([prior_x, 0, 0]))
-        assert np.argmax(w) == expect and w[expect] > 0.99
-        assert abs(p[0] - peaks[expect][0]) < 3.0
+    k = 5.0 ** 2 / (5.0 ** 2 + 3.0 ** 2)
+    for prior_x, init_x, expect in ((3.0, 3.0, 0), (27.0, 27.0, 1), (12.0, 12.0, 0), (12.0, 24.0, 1)):
+        p, w = _solve(np.array([prior_x, 0, 0]), np.array([5.0, 5.0, 5.0]), peaks, np.array([init_x, 0, 0]))
+        assert np.argmax(w) == expect and w[expect] > 0.99, (prior_x, init_x, w)
+        fused = prior_x + k * (peaks[expect][0] - prior_x)
+        assert abs(p[0] - fused) < 0.05, (prior_x, init_x, p[0], fused)

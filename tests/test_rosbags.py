@@ -18,6 +18,7 @@ topics:
 """
 
 
+@pytest.mark.needs_data("rosbags/ROS_example.bag")
 def test_ros1_pose_topics(shared_data):
     bag = shared_data / "rosbags" / "ROS_example.bag"
     res = read_bag(bag, {"topics": {"groundtruth": {"sensor": "gt", "type": "gps"},
@@ -33,6 +34,7 @@ def test_ros1_pose_topics(shared_data):
     assert all(-math.pi <= y <= math.pi for y in yaw)
 
 
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_ros2_odometry_and_amcl(shared_data):
     bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
     res = read_bag(bag, ROS2_MAP)
@@ -53,6 +55,7 @@ def test_ros2_odometry_and_amcl(shared_data):
     assert 20 < rig.sensor("wheel").rate_hz < 40
 
 
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_ros2_odometry_as_planar_relative_pose(shared_data):
     """Composing the lidar2d increments reproduces the /odom path."""
     bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
@@ -69,6 +72,7 @@ def test_ros2_odometry_as_planar_relative_pose(shared_data):
     assert math.hypot(x - p[-1, 0], y - p[-1, 1]) < 1e-6
 
 
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_bad_mappings_are_clear_errors(shared_data, tmp_path):
     bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
     with pytest.raises(BagError, match="not in the bag"):

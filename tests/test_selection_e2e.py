@@ -46,7 +46,8 @@ def test_selection_with_count_budget(demo):
     ref = Reference.from_truth(demo.truth)
     chosen = full_run(demo.rig, demo.measurements, sel.chosen, ref)
     alone = full_run(demo.rig, demo.measurements, ("imu",), ref)
-    assert chosen.rms < 3.0 and alone.rms > 5 * chosen.rms, (chosen.rms, alone.rms)
+    # measured: chosen {imu, gps, baro} 1.34 m, IMU alone 21.9 m
+    assert chosen.rms < 2.0 and alone.rms > 10 * chosen.rms, (chosen.rms, alone.rms)
 
 
 def test_power_budget_excludes_gps(demo):
@@ -81,7 +82,6 @@ def test_process_pool_matches_serial(demo):
 
 
 def test_ray_requested_but_absent(demo):
-    pytest.importorskip  # noqa: B018
     try:
         import ray  # noqa: F401
         pytest.skip("ray is installed; this checks the message when it is not")
@@ -120,7 +120,8 @@ def test_full_run_cache_resumes_and_checks_the_scenario(demo, tmp_path):
     again = RunCache(tmp_path / "runs.jsonl", "scenario-a")
     assert again.get(("imu",)).rms == first[0].rms and again.get(("imu", "gps")) is None
     both = full_runs(demo.rig, demo.measurements, subsets, ref, workers=1, cache=again)
-    assert both[0].rms == first[0].rms and both[1].rms < 3.0 < both[0].rms
+    # measured: IMU alone 21.9 m, IMU + GPS 1.62 m
+    assert both[0].rms == first[0].rms and both[1].rms < 2.5 and both[0].rms > 10.0
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3   # fingerprint + 2 runs
     # another scenario must not reuse these figures
     other = RunCache(tmp_path / "runs.jsonl", "scenario-b")

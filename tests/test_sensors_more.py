@@ -50,7 +50,8 @@ def _horiz(e):
     return rms(e["pos"][:, :2])
 
 
-# (sensor, what it observes, metric, measured IMU-only -> with the sensor, max ratio allowed)
+# (sensor, what it observes, metric, measured IMU-only -> with the sensor, max ratio allowed);
+# the value with the sensor must also stay within 2x of the measured one
 CASES = [
     ("pr", "3D position", lambda e: rms(e["pos"]), "60.8 -> 2.5 m", 0.2),
     ("dr", "velocity", lambda e: rms(e["vel"]), "1.77 -> 0.04 m/s", 0.2),
@@ -72,6 +73,9 @@ def test_adding_the_sensor_to_imu_lowers_the_error_it_observes(drive, sid, what,
     assert not [k for k in est.rejections if k[0] == sid], est.rejections
     base, with_it = metric(imu_only), metric(e)
     assert with_it < ratio * base, f"{what}: IMU only {base:.3f}, with {sid} {with_it:.3f} (measured {measured})"
+    # and within 2x of the measured value: the ratio alone would pass a sensor that got 10x worse
+    measured_with = float(measured.split("->")[1].split()[0])
+    assert with_it < 2.0 * measured_with, f"{what} with {sid}: {with_it:.3f} (measured {measured})"
 
 
 def test_gps_outliers_robust_loss():
