@@ -32,6 +32,10 @@ def test_ros1_pose_topics(shared_data):
     assert np.allclose([m.value for m in gt], p) and np.allclose([m.t_valid for m in gt], t)
     yaw = [m.value[0] for m in res.measurements if m.sensor_id == "sptam"]
     assert all(-math.pi <= y <= math.pi for y in yaw)
+    # the first ground-truth pose, read from the bag by hand (rosbags' AnyReader, header stamp)
+    assert gt[0].t_valid == pytest.approx(1502792570.2834048, abs=1e-6)
+    np.testing.assert_allclose(gt[0].value, [-0.004899939787714927, -0.01775981455685227,
+                                             -0.013755318406774505], atol=1e-12)
 
 
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
