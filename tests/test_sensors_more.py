@@ -17,7 +17,7 @@ from aiding_scenarios import rms, run, scenario
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.noise.robust import robust_names
-from allsource.rig import parse_rig
+from allsource.rig import RigError, parse_rig
 from allsource.sensors.barometer import height_to_pressure_pa
 from allsource.sensors.base import StateKeys
 from allsource.sensors.registry import default_registry
@@ -357,10 +357,10 @@ def test_bad_readings_are_rejected_with_a_reason(drive, caplog):
 
 
 def test_delta_range_clock_must_name_a_pseudorange_sensor():
-    rig = parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1},
-                                 {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]})
-    with pytest.raises(ValueError, match="not a pseudorange"):
-        Estimator(rig)
+    # the plugins are built once when the rig is read: the error comes at load, not mid-run
+    with pytest.raises(RigError, match=r"sensors\.1 \(dr\): .*not a pseudorange"):
+        parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1},
+                               {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]})
 
 
 # ------------------------------------------------------------------ simulator options

@@ -64,7 +64,7 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     try:
         r = load_rig(rig)
         ms = sort_by_arrival(read_log(log))
-    except (RigError, LogFormatError, FileNotFoundError) as e:
+    except (RigError, LogFormatError, OSError) as e:
         _fail(str(e))
     res = run_estimator(r, ms, progress=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -87,13 +87,16 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
     from .evaluation.plots import plot_error_bounds
     from .evaluation.report import stats_table
     from .evaluation.trajectory_io import read_solutions, read_tum
-    ref = Reference(*read_tum(truth))
     try:
-        t, p, R, C = read_solutions(estimate)
-    except ValueError:
-        t, p, R = read_tum(estimate)
-        C = None
-    st = error_stats(t, p, ref, R, C)
+        ref = Reference(*read_tum(truth))
+        try:
+            t, p, R, C = read_solutions(estimate)
+        except ValueError:
+            t, p, R = read_tum(estimate)
+            C = None
+        st = error_stats(t, p, ref, R, C)
+    except (OSError, ValueError, IndexError) as e:
+        _fail(f"cannot evaluate {estimate} against {truth}: {e}")
     console.print(stats_table({estimate.name: st}))
     if out is not None and C is not None:
         out.mkdir(parents=True, exist_ok=True)

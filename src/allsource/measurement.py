@@ -112,10 +112,16 @@ def iter_log(path: str | Path) -> Iterator[Measurement]:
         raise LogFormatError(f"{path}: missing columns {sorted(missing)}")
     cols = table.to_pydict()
     covs = cols.get("covariance", [None] * table.num_rows)
-    for sid, tv, ta, val, cov in zip(cols["sensor_id"], cols["t_valid"], cols["t_arrival"],
-                                     cols["value"], covs):
-        yield Measurement(sid, tv, ta, np.asarray(val, dtype=float),
-                          None if cov is None else np.asarray(cov, dtype=float))
+    for row, (sid, tv, ta, val, cov) in enumerate(zip(cols["sensor_id"], cols["t_valid"], cols["t_arrival"],
+                                                      cols["value"], covs)):
+        try:
+            if sid is None or tv is None or ta is None or val is None:
+                raise ValueError("empty sensor_id, t_valid, t_arrival or value")
+            m = Measurement(str(sid), float(tv), float(ta), np.asarray(val, dtype=float),
+                            None if cov is None else np.asarray(cov, dtype=float))
+        except (TypeError, ValueError) as e:
+            raise LogFormatError(f"{path}: row {row}: {e}") from None
+        yield m
 
 
 _CSV_HEADER = ["sensor_id", "t_valid", "t_arrival", "value", "covariance"]

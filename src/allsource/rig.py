@@ -24,7 +24,8 @@ class RigError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN or inf in a rig (YAML's .nan / .inf) is always a mistake
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Extrinsic(_Strict):
@@ -90,6 +91,9 @@ class EstimatorConfig(_Strict):
     state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
     state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")
     max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
+    max_clock_jump_s: float = Field(
+        600.0, gt=0, description="a reading arriving more than this after the clock is rejected (a wrong "
+        "clock); across a real gap of that length call advance()")
     # iSAM2 relinearizes a variable when its update exceeds these (per component);
     # translation and velocity enter the factors almost linearly, rotation does not
     relinearize_rotation_rad: float = Field(0.02, gt=0)
@@ -175,6 +179,10 @@ def parse_rig(data: dict, source: str = "<dict>") -> Rig:
             reg.get(s.type).validate_noise(s.noise)
         except ValidationError as e:
             raise RigError(_format_errors(e, source).replace("\n  ", f"\n  sensors.{i}.noise.")) from None
+        try:  # the plugin checks its params when built: build it once here, not mid-run
+            reg.get(s.type)(s, rig)
+        except ValueError as e:
+            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}): {e}") from None
     return rig
 
 
@@ -184,6 +192,8 @@ def load_rig(path: str | Path) -> Rig:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
         raise RigError(f"rig file not found: {path}") from None
+    except (OSError, UnicodeError) as e:
+        raise RigError(f"cannot read rig {path}: {e}") from None
     except yaml.YAMLError as e:
         raise RigError(f"invalid rig {path}: not YAML ({e})") from None
     return parse_rig(data, str(path))

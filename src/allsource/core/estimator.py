@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import gtsam
@@ -36,6 +36,9 @@ _B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
 # dimension, so iSAM2 can hold one relinearization threshold vector per character
 _AUX_CHARS = {1: "h", 2: "k", 3: "l", 4: "m", 5: "n", 6: "o", 7: "q", 8: "r", 9: "s"}
 _DIM_OF = {c: d for d, c in _AUX_CHARS.items()}
+# no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
+# a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
+_VALUE_LIMIT = 1e12
 
 
 @dataclass
@@ -105,6 +108,7 @@ class Estimator:
         self._pending_values: dict[int, object] = {}
         self._committed: set[int] = set()
         self._bias_chains: dict[str, _BiasChain] = {}
+        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
         self._n_states = 0
         self._by_index: dict[int, StateKeys] = {}
         self._n_aux = 0
@@ -125,7 +129,8 @@ class Estimator:
         return m
 
     # ------------------------------------------------------------------ sensors
-    def _make_plugin(self, sc: SensorConfig) -> SensorPlugin:
+    def _make_plugin(self, sc: SensorConfig, running: bool = False) -> SensorPlugin:
+        """Build and register a sensor's plugin; every check comes before any change."""
         cls = self.registry.get(sc.type)
         plugin = cls(sc, self.rig)
         mm = plugin.motion_model()
@@ -133,6 +138,9 @@ class Estimator:
             if self.imu_model is not None:
                 raise ValueError(f"sensor {sc.id!r}: only one motion source (IMU) is supported, "
                                  f"{self.imu_id!r} is already one")
+            if running:  # the states made so far have no IMU bias variable
+                raise ValueError("an IMU cannot be plugged in after start: declare it in the rig "
+                                 "with enabled: false and add it later")
             self.imu_model, self.imu_id = mm, sc.id
         self.plugins[sc.id] = plugin
         if sc.enabled:
@@ -140,20 +148,20 @@ class Estimator:
         return plugin
 
     def add_sensor(self, config: SensorConfig) -> None:
-        """Plug a sensor in while running (or re-activate a known one)."""
-        if config.id in self.plugins:
-            self.plugins[config.id].config = config
+        """Plug a sensor in while running (or re-activate a known one, with the
+        configuration it was declared with)."""
+        known = self.plugins.get(config.id)
+        if known is not None:
+            if config.model_copy(update={"enabled": True}) != known.config.model_copy(update={"enabled": True}):
+                raise ValueError(f"sensor {config.id!r} is known with another configuration; to change "
+                                 "it, add it under a new id (its plugin holds state built with the old one)")
             self.active.add(config.id)
             return
         try:
             self.registry.get(config.type)
         except KeyError:
             raise ValueError(f"unknown sensor type {config.type!r}") from None
-        plugin = self._make_plugin(config.model_copy(update={"enabled": True}))
-        if plugin.motion_model() is not None and self._n_states > 0 and self.timeline.first.bias is None:
-            raise ValueError("an IMU cannot be plugged in after start: declare it in the rig "
-                             "with enabled: false and add it later")
-        self.active.add(config.id)
+        self._make_plugin(config.model_copy(update={"enabled": True}), running=True)
 
     def remove_sensor(self, sensor_id: str) -> None:
         """Unplug a sensor; its past factors stay, new readings are rejected."""
@@ -339,6 +347,16 @@ class Estimator:
         if m.t_arrival < self.clock - 1e-9:
             self._reject(m, "arrival time going backwards")
             return sols
+        if m.t_arrival > self.clock + self.cfg.max_clock_jump_s:
+            # a wrong clock (say a Unix time among times since start) would otherwise make
+            # an update per output period up to it, and then reject every good reading
+            self._reject(m, "arrival time jumps ahead by more than max_clock_jump_s")
+            return sols
+        try:  # a reading rejected on its own merits does not move the clock
+            self._check_reading(m)
+        except _Reject as r:
+            self._reject(m, str(r))
+            return sols
         # the update at T takes every reading that arrived by T
         sols = self._ticks_before(m.t_arrival, inclusive=False)
         self.clock = max(self.clock, m.t_arrival)
@@ -369,7 +387,8 @@ class Estimator:
             self._next_tick += 1.0 / self.cfg.output_rate_hz
         return sols
 
-    def _accept(self, m: Measurement) -> None:
+    def _check_reading(self, m: Measurement) -> None:
+        """The checks of a reading on its own (no state of the estimator needed)."""
         plugin = self.plugins.get(m.sensor_id)
         if plugin is None:
             raise _Reject("unknown sensor")
@@ -378,17 +397,31 @@ class Estimator:
         if m.t_valid > m.t_arrival + 1e-9:
             raise _Reject("valid after its arrival")
         v = np.asarray(m.value)
-        if v.ndim != 1 or (plugin.value_size is not None and v.size != plugin.value_size):
+        if v.ndim != 1:
+            raise _Reject(f"value must be 1-D (got shape {v.shape})")
+        if plugin.value_size is not None and v.size != plugin.value_size:
             raise _Reject(f"wrong value size {v.size} (expected {plugin.value_size})")
         if not np.all(np.isfinite(v)):
             raise _Reject("non-finite value")
+        if v.size and np.max(np.abs(v)) > _VALUE_LIMIT:
+            raise _Reject(f"value out of range (|x| > {_VALUE_LIMIT:g})")
         if m.covariance is not None:
             c = np.asarray(m.covariance)
             if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
                 raise _Reject("bad covariance size or value")
             C = c.reshape(v.size, v.size)
-            if not np.allclose(C, C.T) or np.any(np.linalg.eigvalsh(C) <= 0):
+            if not np.allclose(C, C.T):
                 raise _Reject("covariance not symmetric positive definite")
+            ev = np.linalg.eigvalsh(C)
+            if ev.min() <= 0:
+                raise _Reject("covariance not symmetric positive definite")
+            # a sigma below 1e-9 (in the value's units) or a condition number above 1e12
+            # is a unit or scaling error, and would let this one reading override the graph
+            if ev.min() < 1e-18 or ev.max() > 1e12 * ev.min():
+                raise _Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
+
+    def _accept(self, m: Measurement) -> None:
+        plugin = self.plugins[m.sensor_id]
         if m.t_valid < self.clock - self.cfg.max_delay_s:
             raise _Reject("older than max_delay_s")
         if m.t_valid < self.timeline.first.t - self.cfg.state_merge_s:
@@ -396,6 +429,8 @@ class Estimator:
         reason = plugin.check(m)
         if reason:
             raise _Reject(reason)
+        if plugin.motion_model() is None:
+            self._check_duplicate(m)
         if plugin.motion_model() is not None:
             try:
                 plugin.ingest(m)
@@ -406,6 +441,21 @@ class Estimator:
             self.state_at(t)
         for f in plugin.factors(m, _Context(self, plugin)):
             self.book.add(f, plugin.config.type)
+
+    def _check_duplicate(self, m: Measurement) -> None:
+        """The same reading twice (a re-sent message) would count its information
+        twice. Kept for max_delay_s of arrival time: an older copy is rejected anyway."""
+        seen = self._seen.get(m.sensor_id)
+        if seen is None:
+            seen = self._seen[m.sensor_id] = (set(), deque())
+        keys, order = seen
+        while order and order[0][0] < self.clock - self.cfg.max_delay_s:
+            keys.discard(order.popleft()[1])
+        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
+        if k in keys:
+            raise _Reject("duplicate reading (same time and value)")
+        keys.add(k)
+        order.append((m.t_arrival, k))
 
     def _reject(self, m: Measurement, reason: str) -> None:
         k = (m.sensor_id, reason)
@@ -444,7 +494,15 @@ class Estimator:
                 if k not in self._committed and not values.exists(k):
                     _insert(values, k, self._pending_values.pop(k))
         if graph.size() or removed:
-            res = self.isam.update(graph, values, removed)
+            try:
+                res = self.isam.update(graph, values, removed)
+            except RuntimeError as e:
+                # the readings' checks should keep this from happening; if it does, this
+                # update's factors are dropped and counted, and the estimator goes on
+                log.error("iSAM2 update failed, %d new factors dropped: %s", graph.size(), e)
+                for h in handles:
+                    self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
+                return
             self.last_isam_result = res  # for diagnostics: relinearized / re-eliminated counts
             self.book.committed(handles, res.getNewFactorsIndices())
             self._committed.update(values.keys())

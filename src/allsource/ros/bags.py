@@ -75,7 +75,7 @@ class BagError(ValueError):
 
 
 class TopicMap(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sensor: str = Field(min_length=1)
     type: Literal["imu", "gps", "compass", "barometer", "ranging", "odometer", "lidar2d"]
     beacon: tuple[float, float, float] | None = None
@@ -83,14 +83,14 @@ class TopicMap(BaseModel):
 
 
 class Origin(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     lat_deg: float = Field(ge=-90, le=90)
     lon_deg: float = Field(ge=-180, le=180)
     alt_m: float = 0.0
 
 
 class BagMapping(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     origin: Origin | None = None
     time: Literal["header", "bag"] = "header"
     same_clock_s: float = Field(10.0, gt=0)

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class Budget(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     max_sensors: int | None = Field(None, ge=1)
     power_w: float | None = Field(None, ge=0)
     compute: float | None = Field(None, ge=0)

@@ -19,7 +19,7 @@ class IndexScaling(BaseModel):
     window), a velocity error of 1 m/s as `vel_s` metres (the displacement it
     causes in that time). `none` leaves SI units as they are.
     """
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mode: Literal["metres", "none"] = "metres"
     rot_m_per_rad: float = Field(100.0, gt=0)
     vel_s: float = Field(10.0, gt=0)
@@ -34,7 +34,7 @@ class IndexScaling(BaseModel):
 class SelectionConfig(BaseModel):
     """Everything the selection needs besides the rig and the window. A rig
     file can carry it as an optional top-level `selection:` block."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     window_s: float = Field(20.0, gt=0, description="length of the replayed window")
     max_nodes: int = Field(3, ge=1, description="K: nodes kept per tree level")
     branching: int = Field(3, ge=1, description="children per node (ternary: 3)")

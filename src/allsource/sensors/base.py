@@ -94,7 +94,7 @@ class FactorContext(Protocol):
 
 
 class NoiseParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SensorPlugin:

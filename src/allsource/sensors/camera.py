@@ -36,7 +36,7 @@ class CameraNoise(NoiseParams):
 
 
 class Intrinsics(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     fx: float = Field(gt=0)
     fy: float = Field(gt=0)
     cx: float = 0.0
@@ -45,7 +45,7 @@ class Intrinsics(BaseModel):
 
 
 class CameraParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     units: Literal["pixels", "normalized"] = "pixels"
     intrinsics: Intrinsics | None = Field(None, description="required for pixels; identity for normalized")
     image_size: tuple[int, int] | None = Field(None, description="(width, height) px; readings outside are rejected")

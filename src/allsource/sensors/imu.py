@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 from pydantic import Field
 
 from ..core.process_models import ImuNoise, ImuPreintegrationModel
@@ -17,6 +18,9 @@ class ImuNoiseParams(NoiseParams):
     integration_sigma: float = Field(1e-4, gt=0)
     gravity: float = Field(9.81, gt=0)
     max_gap_s: float = Field(0.1, gt=0, description="holes longer than this are bridged by constant velocity")
+    # measuring ranges: a sample beyond them is corrupt (a MEMS IMU saturates at 16 g / 2000 deg/s)
+    accel_range_mps2: float = Field(160.0, gt=0, description="largest specific force per axis")
+    gyro_range_radps: float = Field(35.0, gt=0, description="largest angular rate per axis")
 
 
 class ImuSensor(SensorPlugin):
@@ -35,6 +39,14 @@ class ImuSensor(SensorPlugin):
 
     def motion_model(self):
         return self._model
+
+    def check(self, m):
+        n = self.noise
+        if np.max(np.abs(m.value[:3])) > n.accel_range_mps2:
+            return "specific force beyond the IMU's range (accel_range_mps2)"
+        if np.max(np.abs(m.value[3:])) > n.gyro_range_radps:
+            return "angular rate beyond the IMU's range (gyro_range_radps)"
+        return None
 
     def ingest(self, m) -> None:
         self._model.add_sample(m.t_valid, m.value[:3], m.value[3:])

@@ -28,7 +28,7 @@ class SimSensor(SensorConfig):
 
 
 class Scenario(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     name: str
     seed: int = 0
     route: CityRoute = Field(default_factory=CityRoute)
@@ -71,7 +71,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise RigError(f"no scenario {name_or_path!r} (built-in: {', '.join(builtin_scenarios())})")
         text, src = f.read_text(), f"built-in scenario {name_or_path}"
     try:
-        return Scenario.model_validate(yaml.safe_load(text))
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise RigError(f"invalid scenario {src}: not YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise RigError(f"invalid scenario {src}: the top level must be a mapping")
+    try:
+        return Scenario.model_validate(data)
     except ValidationError as e:
         lines = [f"  {'.'.join(map(str, er['loc']))}: {er['msg']}" for er in e.errors()]
         raise RigError(f"invalid scenario {src}:\n" + "\n".join(lines)) from None

@@ -18,7 +18,7 @@ from .trajectory import Truth
 
 class SimSettings(BaseModel):
     """How the simulator corrupts a sensor, beyond the rig's noise figures."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     dropouts: list[tuple[float, float]] = Field(default_factory=list, description="[start, end) s, no output")
     latency: Literal["fixed", "uniform"] = "fixed"  # uniform: U(0, latency_s) per reading
     phase_s: float = 0.0

@@ -19,7 +19,7 @@ from scipy.ndimage import gaussian_filter1d
 
 
 class CityRoute(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     duration_s: float = Field(400.0, gt=0)
     block_m: float = Field(180.0, gt=10)
     corner_radius_m: float = Field(12.0, gt=1)

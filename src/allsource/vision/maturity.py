@@ -34,7 +34,7 @@ from .tracks import Track
 
 class MaturityParams(BaseModel):
     """Thresholds of the stage changes (rig: sensor `params.maturity`)."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     stage2_min_observations: int = Field(4, ge=2, description="used observations before triangulating")
     stage2_min_parallax_deg: float = Field(2.0, ge=0, description="largest angle between the rays")
     stage2_max_reprojection: float = Field(2.0, gt=0, description="RMS reprojection error, in noise sigmas")

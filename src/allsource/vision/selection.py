@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class SelectionParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     enabled: bool = True
     max_stage1: int = Field(100, ge=1, description="per-camera cap on stage-1 features per frame")
     min_mature: int | None = Field(None, ge=1, description="stage-2/3 features per frame that suffice "

@@ -1,0 +1,161 @@
+"""Bad input the estimator must survive: corrupt values, a wrong clock,
+re-sent readings, degenerate covariances, bad plug-ins and bad rig files.
+Each is a counted rejection or a clear error, and the good readings around
+it give the same answer as without it."""
+
+import logging
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from allsource.core.estimator import Estimator
+from allsource.measurement import Measurement as M
+from allsource.rig import RigError, load_rig, parse_rig
+
+RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
+       "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
+                   {"id": "gps", "type": "gps", "rate_hz": 1},
+                   {"id": "baro", "type": "barometer", "rate_hz": 5}]}
+
+
+def _stream(t_end=6.0, extra=()):
+    """A standing IMU at 100 Hz and GPS fixes at 1 Hz at the origin; `extra`
+    (t, measurement) are put in arrival order among them."""
+    ms = []
+    for k in range(1, int(t_end * 100) + 1):
+        t = k / 100
+        ms.append(M.make("imu", t, [0, 0, 9.81, 0, 0, 0]))
+        if k % 100 == 0:
+            ms.append(M.make("gps", t, [0.0, 0.0, 0.0]))
+    for m in extra:
+        i = next((i for i, x in enumerate(ms) if x.t_arrival > m.t_arrival), len(ms))
+        ms.insert(i, m)
+    return ms
+
+
+def _run(extra=(), rig=None):
+    est = Estimator(parse_rig(rig or RIG))
+    with _quiet():
+        est.run(_stream(extra=extra))
+    return est, est.solutions[-1].pose.translation()
+
+
+class _quiet:
+    def __enter__(self):
+        logging.disable(logging.CRITICAL)
+
+    def __exit__(self, *a):
+        logging.disable(logging.NOTSET)
+
+
+@pytest.fixture(scope="module")
+def clean():
+    est, p = _run()
+    assert not est.rejections
+    return p
+
+
+@pytest.mark.parametrize("bad,reason", [
+    (M.make("gps", 3.005, [1e300, 0, 0]), "value out of range"),
+    (M.make("imu", 3.005, [1e300, 0, 9.81, 0, 0, 0]), "value out of range"),
+    (M.make("imu", 3.005, [0, 0, 9.81, 1e10, 0, 0]), "angular rate beyond the IMU's range"),
+    (M.make("imu", 3.005, [0, 0, 500.0, 0, 0, 0]), "specific force beyond the IMU's range"),
+    (M.make("gps", 3.5, np.array([[1.0, 2.0, 3.0]])), "value must be 1-D"),
+    (M.make("gps", 3.5, [1.0, 0, 0], covariance=np.eye(3) * 1e-300), "covariance degenerate"),
+    (M.make("gps", 3.5, [1.0, 0, 0], covariance=np.diag([1.0, 1.0, 1e-14])), "covariance degenerate"),
+])
+def test_a_corrupt_reading_is_rejected_and_changes_nothing(clean, bad, reason):
+    est, p = _run([bad])
+    assert [k for k in est.rejections] == [(bad.sensor_id, k[1]) for k in est.rejections]
+    assert any(reason in k[1] for k in est.rejections), dict(est.rejections)
+    assert sum(est.rejections.values()) == 1
+    np.testing.assert_allclose(p, clean, atol=1e-9)
+
+
+def test_a_wrong_clock_is_rejected_without_stalling(clean):
+    # a Unix time among times since start: rejected at once (before: one update per
+    # second up to it, then every good reading rejected as going backwards)
+    wrong = M.make("gps", 3.5, [0.0, 0.0, 0.0], t_arrival=1.7e9)
+    t0 = time.process_time()
+    est, p = _run([wrong])
+    assert time.process_time() - t0 < 10
+    assert dict(est.rejections) == {("gps", "arrival time jumps ahead by more than max_clock_jump_s"): 1}
+    np.testing.assert_allclose(p, clean, atol=1e-9)
+
+
+def test_a_rejected_reading_does_not_move_the_clock(clean):
+    # an unknown sensor with a late-running arrival time: before, its arrival moved the
+    # clock and the good readings up to it were rejected as going backwards
+    est, p = _run([M("lidar_9", 3.0, 5.0, np.array([1.0]))])
+    assert dict(est.rejections) == {("lidar_9", "unknown sensor"): 1}
+    np.testing.assert_allclose(p, clean, atol=1e-9)
+
+
+def test_a_resent_reading_counts_once():
+    fix = M.make("gps", 3.0, [5.0, 0.0, 0.0])
+    once, p1 = _run()
+    est1, p_one = _run([M("gps", 3.0, 3.0 + 1e-4, fix.value)])
+    est10, p_ten = _run([M("gps", 3.0, 3.0 + k * 1e-4, fix.value) for k in range(1, 11)])
+    # the stream already has a fix at t=3 at the origin: the copy at 5 m is a different reading,
+    # its nine re-sends are duplicates
+    assert est10.rejections == {("gps", "duplicate reading (same time and value)"): 9}
+    np.testing.assert_allclose(p_ten, p_one, atol=1e-9)
+    assert not np.allclose(p_one, p1)
+
+
+def test_same_time_different_value_is_not_a_duplicate():
+    a = M("baro", 3.2, 3.2, np.array([101325.0]))
+    b = M("baro", 3.2, 3.2, np.array([101320.0]))
+    est, _ = _run([a, b])
+    assert not est.rejections
+
+
+def test_failed_add_sensor_leaves_the_estimator_unchanged(clean):
+    rig = {**RIG, "sensors": RIG["sensors"][1:]}          # no IMU
+    est = Estimator(parse_rig(rig))
+    imu = parse_rig(RIG).sensor("imu")
+    with pytest.raises(ValueError, match="IMU cannot be plugged in after start"):
+        est.add_sensor(imu)
+    assert "imu" not in est.plugins and est.imu_model is None
+    with _quiet():
+        for m in _stream(3.0):
+            est.process(m)   # the IMU's readings: unknown sensor, counted; no TypeError
+    assert est.rejections[("imu", "unknown sensor")] == 300 and est.solutions
+
+
+def test_add_sensor_with_a_known_id_and_another_config_is_an_error():
+    est = Estimator(parse_rig(RIG))
+    gps = parse_rig(RIG).sensor("gps")
+    est.remove_sensor("gps")
+    est.add_sensor(gps)                      # the same config: re-activated
+    assert "gps" in est.active
+    other = gps.model_copy(update={"noise": {"sigma_h": 100.0}})
+    with pytest.raises(ValueError, match="known with another configuration"):
+        est.add_sensor(other)
+
+
+@pytest.mark.parametrize("patch,where", [
+    ({"initial": {"position": [float("nan"), 0, 0]}}, "initial.position"),
+    ({"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": float("inf")}}, "origin.alt_m"),
+    ({"sensors": [{"id": "imu", "type": "imu", "rate_hz": float("inf")}]}, "sensors.0.rate_hz"),
+    ({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1, "noise": {"sigma_h": float("inf")}}]},
+     "sensors.0.noise.sigma_h"),
+    ({"sensors": [{"id": "c", "type": "camera", "rate_hz": 4, "params": {"units": "pixels"}}]},
+     "pixel units need params.intrinsics"),
+])
+def test_bad_rig_values_are_errors_at_load(tmp_path, patch, where):
+    f = tmp_path / "rig.yaml"
+    f.write_text(yaml.safe_dump({**RIG, **patch}))
+    with pytest.raises(RigError, match=where.replace(".", r"\.")):
+        load_rig(f)
+
+
+def test_unreadable_rig_file_is_a_rig_error(tmp_path):
+    f = tmp_path / "rig.yaml"
+    f.write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(RigError, match="cannot read rig"):
+        load_rig(f)
+    with pytest.raises(RigError, match="cannot read rig"):
+        load_rig(tmp_path)                   # a folder
