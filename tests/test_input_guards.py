@@ -159,3 +159,12 @@ def test_unreadable_rig_file_is_a_rig_error(tmp_path):
         load_rig(f)
     with pytest.raises(RigError, match="cannot read rig"):
         load_rig(tmp_path)                   # a folder
+
+
+def test_a_failed_scan_match_is_rejected():
+    rig = {**RIG, "sensors": RIG["sensors"] + [{"id": "lidar", "type": "lidar2d", "rate_hz": 1}]}
+    good = M.make("lidar", 4.0, [3.0, 0.01, 0.0, 0.0])
+    bad = M.make("lidar", 5.0, [4.0, 1e9, 0.0, 0.0])   # 1e9 m in 1 s: before, the answer moved 1.6e9 m
+    est, p = _run([good, bad], rig)
+    assert dict(est.rejections) == {("lidar", "displacement faster than max_speed_mps"): 1}
+    assert np.linalg.norm(p) < 1.0

@@ -23,6 +23,8 @@ from .base import NoiseParams, SensorInfo, SensorPlugin
 class Lidar2dNoise(NoiseParams):
     sigma_xy_m: float = Field(0.05, gt=0, description="per-scan-pair translation noise, m")
     sigma_yaw_deg: float = Field(0.1, gt=0, description="per-scan-pair yaw noise, deg")
+    max_speed_mps: float = Field(100.0, gt=0, description="a scan pair implying a faster motion is rejected "
+                                 "(a failed scan match)")
 
 
 class Lidar2dSensor(SensorPlugin):
@@ -39,6 +41,8 @@ class Lidar2dSensor(SensorPlugin):
             return f"scans {gap:.1f} s apart (more than max_delay_s)"
         if abs(m.value[3]) > math.pi:
             return "dyaw out of (-pi, pi]"
+        if math.hypot(m.value[1], m.value[2]) > self.noise.max_speed_mps * gap:
+            return "displacement faster than max_speed_mps"
         return None
 
     def times(self, m):
