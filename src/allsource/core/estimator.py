@@ -357,6 +357,9 @@ class Estimator:
         except _Reject as r:
             self._reject(m, str(r))
             return sols
+        except Exception as e:  # a value numpy cannot read, say
+            self._reject(m, f"unreadable reading: {type(e).__name__}: {e}")
+            return sols
         # the update at T takes every reading that arrived by T
         sols = self._ticks_before(m.t_arrival, inclusive=False)
         self.clock = max(self.clock, m.t_arrival)
@@ -429,14 +432,13 @@ class Estimator:
         reason = plugin.check(m)
         if reason:
             raise _Reject(reason)
-        if plugin.motion_model() is None:
-            self._check_duplicate(m)
         if plugin.motion_model() is not None:
             try:
                 plugin.ingest(m)
             except ValueError as e:
                 raise _Reject(str(e)) from None
             return
+        self._check_duplicate(m)
         for t in plugin.times(m):  # create or insert the states first (a split may be needed)
             self.state_at(t)
         for f in plugin.factors(m, _Context(self, plugin)):
