@@ -43,7 +43,11 @@ class MaturityParams(BaseModel):
     promote_with_parallax_pair: bool = Field(
         True, description="on promotion also use the track's first and last observations if the "
         "selection skipped them (they carry the parallax)")
-    landmark_prior_sigma_m: float = Field(50.0, gt=0, description="loose prior keeping a new landmark determined")
+    # the prior says "the point is where today's poses put it", which the data never said: each
+    # is weak, but thousands of them summed to an absolute position fix (at 50 m, IMU + front
+    # camera, 150 s: NEES 37 instead of 3, 3-sigma cover 46 %); at 1e4 m it only keeps the
+    # landmark's block positive definite
+    landmark_prior_sigma_m: float = Field(1.0e4, gt=0, description="vague prior keeping a new landmark determined")
     stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
     stage3_min_observations: int = Field(6, ge=2)
     stage3_checks_per_update: int = Field(5, ge=0, description="marginal-covariance checks per camera and "
