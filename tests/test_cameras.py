@@ -330,3 +330,23 @@ def test_features_experiment_runs_and_plots_fig8(tmp_path):
                                                           "IMU + cameras, no selection")]
     assert promoted[0] < 0.9 * promoted[1], promoted
     assert s["time_ratio_selection_over_none"] > 0
+
+
+def test_imu_plus_one_camera_is_consistent():
+    """The position covariance must cover the error. Landmark priors centred on
+    the current triangulation once summed to an absolute fix the data never gave
+    (50 m priors: NEES 26, 3-sigma cover 19 % east); Scenario 1's route, where a
+    lone camera drifts metres, shows it within 90 s."""
+    from allsource.experiments.scenario1 import build_scenario1
+    res = simulate(build_scenario1(90.0, seed=21))
+    keep = {"imu", "cam_front"}
+    rig = res.rig.with_sensors(sorted(keep))
+    rig = rig.model_copy(update={"sensors": [s.model_copy(update={"enabled": True}) for s in rig.sensors]})
+    est = Estimator(rig)
+    sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
+    st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
+                     None, [s.position_cov for s in sols])
+    # measured: RMS 6.44 m, NEES 4.54 (3 is ideal), cover 97 / 100 / 100 %
+    assert st.rms_m < 9.0, st
+    assert st.nees_mean < 8.0, st
+    assert min(st.coverage_3sigma) >= 0.9, st
