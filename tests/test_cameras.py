@@ -333,10 +333,10 @@ def test_features_experiment_runs_and_plots_fig8(tmp_path):
 
 
 def test_imu_plus_one_camera_is_consistent():
-    """The position covariance must cover the error. Landmark priors centred on
-    the current triangulation once summed to an absolute fix the data never gave
-    (50 m priors: NEES 26, 3-sigma cover 19 % east); Scenario 1's route, where a
-    lone camera drifts metres, shows it within 90 s."""
+    """The position covariance must cover the error. Absolute landmark priors
+    centred on the current triangulation once summed to a position fix the data
+    never gave (50 m: NEES 26, 3-sigma cover 19 % east); Scenario 1's route,
+    where a lone camera drifts metres, shows it within 90 s."""
     from allsource.experiments.scenario1 import build_scenario1
     res = simulate(build_scenario1(90.0, seed=21))
     keep = {"imu", "cam_front"}
@@ -346,7 +346,7 @@ def test_imu_plus_one_camera_is_consistent():
     sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
-    # measured: RMS 6.44 m, NEES 4.54 (3 is ideal), cover 97 / 100 / 100 %
+    # measured: RMS 6.65 m, NEES 4.76 (3 is ideal), cover 96 / 100 / 100 %
     assert st.rms_m < 9.0, st
     assert st.nees_mean < 8.0, st
     assert min(st.coverage_3sigma) >= 0.9, st

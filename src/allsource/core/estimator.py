@@ -501,7 +501,9 @@ class Estimator:
             except RuntimeError as e:
                 # the readings' checks should keep this from happening; if it does, this
                 # update's factors are dropped and counted, and the estimator goes on
-                log.error("iSAM2 update failed, %d new factors dropped: %s", graph.size(), e)
+                tags = Counter(h.tag for h in handles)
+                log.error("iSAM2 update failed (sensors %s), new factors dropped %s: %s",
+                          ",".join(sorted(self.active)), dict(tags), str(e).strip().splitlines()[0:2])
                 for h in handles:
                     self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
                 return

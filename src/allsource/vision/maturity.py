@@ -9,7 +9,9 @@ Stage 1: no landmark variable. The used observations of the track form one
   added (at most once per periodic update).
 Stage 2: once the track is well triangulated (enough observations, parallax,
   small reprojection error, sensible depth), the smart factor is removed, a
-  landmark variable is created at the triangulated point and every used
+  landmark variable is created at the triangulated point (with a loose range
+  prior from the first pose that saw it: relative, so it adds no information
+  on where the rig is) and every used
   observation becomes a GenericProjectionFactorCal3_S2 (GenericStereoFactor3D
   for stereo). Later observations are single projection factors.
 Stage 3: once the landmark's uncertainty (largest standard deviation; by
@@ -43,11 +45,12 @@ class MaturityParams(BaseModel):
     promote_with_parallax_pair: bool = Field(
         True, description="on promotion also use the track's first and last observations if the "
         "selection skipped them (they carry the parallax)")
-    # the prior says "the point is where today's poses put it", which the data never said: each
-    # is weak, but thousands of them summed to an absolute position fix (at 50 m, IMU + front
-    # camera, 150 s: NEES 37 instead of 3, 3-sigma cover 46 %); at 1e4 m it only keeps the
-    # landmark's block positive definite
-    landmark_prior_sigma_m: float = Field(1.0e4, gt=0, description="vague prior keeping a new landmark determined")
+    # relative on purpose: an absolute prior on the point says "it is where today's poses put
+    # it", which the data never said; each is weak, but thousands summed to an absolute position
+    # fix (50 m, IMU + front camera, 150 s: NEES 37 instead of 3). A range from the pose that
+    # first saw it keeps the point's depth determined and says nothing about where the rig is
+    landmark_prior_sigma_m: float = Field(50.0, gt=0, description="sigma of the loose range prior from the "
+                                          "first observing pose that keeps a new landmark determined")
     stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
     stage3_min_observations: int = Field(6, ge=2)
     stage3_checks_per_update: int = Field(5, ge=0, description="marginal-covariance checks per camera and "
@@ -214,7 +217,12 @@ class MaturityEngine:
             return None
         pt = np.asarray(pt, float)
         fx, fy, sk = self.cam.k5[:3]
-        info = np.eye(3) / self.p.landmark_prior_sigma_m ** 2
+        info = np.zeros((3, 3))
+        est = ctx.estimate(tr.anchor)
+        if est is not None:  # the range prior: information along the ray from its pose
+            u = pt - est[0].translation()
+            u /= max(np.linalg.norm(u), 1e-9)
+            info += np.outer(u, u) / self.p.landmark_prior_sigma_m ** 2
         for o in tr.obs:
             if not o.in_graph:
                 continue
@@ -229,7 +237,10 @@ class MaturityEngine:
                 d = np.array([[fx / z, sk / z, -(fx * x + sk * y) / z ** 2], [0, fy / z, -fy * y / z ** 2]])
                 J = d @ Rc.T
                 info += J.T @ J / self.cam.sigma ** 2
-        return np.linalg.inv(info)
+        try:
+            return np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return None
 
     # ------------------------------------------------------------------ per update
     def update(self, tracks: list[Track], ctx) -> None:
@@ -272,9 +283,12 @@ class MaturityEngine:
             tr.smart = None
         key = ctx.new_key()
         ctx.insert_value(key, gtsam.Point3(pt))
-        ctx.add_factor(gtsam.PriorFactorPoint3(key, gtsam.Point3(pt), gtsam.noiseModel.Isotropic.Sigma(
-            3, self.p.landmark_prior_sigma_m)))
+        anchor = next(o for o in tr.obs if o.used is not None).state
+        body, _ = ctx.estimate(anchor)
+        ctx.add_factor(gtsam.RangeFactor3D(anchor.pose, key, float(np.linalg.norm(pt - body.translation())),
+                                           gtsam.noiseModel.Isotropic.Sigma(1, self.p.landmark_prior_sigma_m)))
         tr.landmark = key
+        tr.anchor = anchor
         tr.stage = 2
         self.stage_counts[2] += 1
         # the used observations, plus the first and last decided ones even if the selection

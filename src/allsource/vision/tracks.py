@@ -34,6 +34,7 @@ class Track:
     stage: int = 1
     landmark: int | None = None   # key of the landmark variable (stage 2)
     point: np.ndarray | None = None  # fixed landmark (stage 3)
+    anchor: StateKeys | None = None  # state whose pose holds the landmark's range prior
     smart: object | None = None     # FactorHandle of the stage-1 smart factor
     smart_size: int = 0             # used observations the smart factor holds
     decided_seen: int = 0           # decided observations when stage 1 was last looked at
