@@ -70,9 +70,16 @@ sensors:
   - id: mag
     type: magnetometer
     rate_hz: 10
-    noise: {sigma_h: 3.0, sigma_v: 3.0, max_peaks: 20}
+    # as in scenario1.yaml: 10 m per fix (10 Hz fixes of one anomaly map are
+    # correlated), and fixes only inside the mapped regions, about half of its
+    # online time. With 3 m and no gaps it was 11x more informative than in
+    # Scenario 1: the RMS was 0.47 m (the paper: 6.7 m) and the 9th sensor
+    # moved it by 1 %, less than one draw does
+    noise: {sigma_h: 10.0, sigma_v: 10.0, max_peaks: 20}
     cost: {power_w: 0.2, compute: 1.0}
-    sim: {truth: {n_peaks: 20, spread_m: 200.0, spread_v_m: 5.0}}
+    sim:
+      truth: {n_peaks: 20, spread_m: 200.0, spread_v_m: 5.0}
+      dropouts: [[60, 120], [180, 240]]
   - id: compass
     type: compass
     rate_hz: 1
