@@ -109,6 +109,7 @@ class Estimator:
         self._committed: set[int] = set()
         self._bias_chains: dict[str, _BiasChain] = {}
         self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
+        self.failed_updates: list[str] = []   # iSAM2 errors the estimator went on after
         self._n_states = 0
         self._by_index: dict[int, StateKeys] = {}
         self._n_aux = 0
@@ -506,6 +507,8 @@ class Estimator:
                           ",".join(sorted(self.active)), dict(tags), str(e).strip().splitlines()[0:2])
                 for h in handles:
                     self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
+                # a caller judging a run (selection windows, full runs) must see it failed
+                self.failed_updates.append(f"{type(e).__name__}: {e}")
                 return
             self.last_isam_result = res  # for diagnostics: relinearized / re-eliminated counts
             self.book.committed(handles, res.getNewFactorsIndices())

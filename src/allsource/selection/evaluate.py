@@ -130,6 +130,8 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> N
         for m in window_of(measurements, sensors, t0, cfg.window_s):
             est.process(m)
         est.finish()
+        if est.failed_updates:   # the graph lost factors: not this subset's answer (Cholesky: retry with QR)
+            raise RuntimeError(est.failed_updates[0])
         sols = [s for s in est.solutions if s is not None]
         t = np.array([s.t for s in sols])
         b = three_sigma_bound([s.position_cov for s in sols])

@@ -39,6 +39,8 @@ def full_run(rig, measurements, sensors, reference: Reference) -> FullRun:
         keep = set(sensors)
         est = Estimator(sub)
         sols = [s for s in est.run([m for m in measurements if m.sensor_id in keep]) if s is not None]
+        if est.failed_updates:   # the graph lost factors: not this subset's figure
+            raise RuntimeError(f"{len(est.failed_updates)} failed iSAM2 updates, first: {est.failed_updates[0]}")
         st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], reference)
         return FullRun(sensors, st, time.perf_counter() - w)
     except Exception as e:
