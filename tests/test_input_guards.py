@@ -168,3 +168,36 @@ def test_a_failed_scan_match_is_rejected():
     est, p = _run([good, bad], rig)
     assert dict(est.rejections) == {("lidar", "displacement faster than max_speed_mps"): 1}
     assert np.linalg.norm(p) < 1.0
+
+
+def test_a_failed_update_is_counted_and_the_estimator_goes_on():
+    est = Estimator(parse_rig(RIG))
+
+    class FailOnce:   # iSAM2 raising once, as on an indeterminate system
+        def __init__(self, isam):
+            self.isam, self.failed = isam, False
+
+        def update(self, *args):
+            if not self.failed and args:
+                self.failed = True
+                raise RuntimeError("Indeterminate linear system detected near x3")
+            return self.isam.update(*args)
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+    ms = _stream()
+    with _quiet():
+        for m in ms[:250]:          # the first update (t = 1 s) commits the priors
+            est.process(m)
+        est.isam = FailOnce(est.isam)
+        for m in ms[250:]:
+            est.process(m)
+        est.finish()
+    assert len(est.failed_updates) == 1 and "Indeterminate" in est.failed_updates[0]
+    assert sum(v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed") > 0
+    # every update still gave a solution (no exception reached the caller); but the states
+    # whose motion factors were dropped stay unsolved, so the solution stops at t = 2 s:
+    # rebuilding iSAM2 without the failed factors is not done yet (docs/measurement_log.md)
+    assert [s.t_update for s in est.solutions][-1] >= 6.0
+    assert est.solutions[-1].t == 2.0
