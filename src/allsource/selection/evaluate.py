@@ -17,6 +17,7 @@ figures come out:
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -95,8 +96,15 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
     cfg = cfg or SelectionConfig()
     w0 = time.perf_counter()
     fact = cfg.replay_factorization
-    out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry,
-                    None if fact == "rig" else fact)
+    est_log = logging.getLogger("allsource.core.estimator")
+    level = est_log.level
+    if fact == "CHOLESKY":   # a failed update here is expected now and then, and retried with QR
+        est_log.setLevel(logging.CRITICAL)
+    try:
+        out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry,
+                        None if fact == "rig" else fact)
+    finally:
+        est_log.setLevel(level)
     if out.error is not None and fact == "CHOLESKY":   # indeterminant system: QR copes
         out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry, "QR")
     out.wall_s = time.perf_counter() - w0
