@@ -414,9 +414,7 @@ class Estimator:
             if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
                 raise _Reject("bad covariance size or value")
             C = c.reshape(v.size, v.size)
-            if not np.allclose(C, C.T):
-                raise _Reject("covariance not symmetric positive definite")
-            ev = np.linalg.eigvalsh(C)
+            ev = np.linalg.eigvalsh(C) if np.allclose(C, C.T) else np.zeros(1)
             if ev.min() <= 0:
                 raise _Reject("covariance not symmetric positive definite")
             # a sigma below 1e-9 (in the value's units) or a condition number above 1e12
@@ -501,7 +499,8 @@ class Estimator:
                 res = self.isam.update(graph, values, removed)
             except RuntimeError as e:
                 # the readings' checks should keep this from happening; if it does, this
-                # update's factors are dropped and counted, and the estimator goes on
+                # update's factors are dropped and counted and no exception reaches the
+                # caller (the states they held stay unsolved: no rebuild of iSAM2 yet)
                 tags = Counter(h.tag for h in handles)
                 log.error("iSAM2 update failed (sensors %s), new factors dropped %s: %s",
                           ",".join(sorted(self.active)), dict(tags), str(e).strip().splitlines()[0:2])
