@@ -208,6 +208,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--cap", type=int, default=100)
+    ap.add_argument("--scenario", default="cameras",
+                    help="built-in scenario or YAML file (scenario1: all 7 sensors, the paper's Fig. 8)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--seeds", type=_seed_list, default=None,
                     help="comma-separated seeds: judge the ratios over several draws (needs --out)")
@@ -215,9 +217,9 @@ def main(argv=None) -> None:
     if a.seeds is not None:
         if a.out is None:
             ap.error("--seeds needs --out (each seed's runs are kept there)")
-        run_seeds(a.duration, a.seeds, a.cap, a.out)
+        run_seeds(a.duration, a.seeds, a.cap, a.out, a.scenario)
         return
-    print(json.dumps(run(a.duration, a.cap, a.out), indent=2))
+    print(json.dumps(run(a.duration, a.cap, a.out, a.scenario), indent=2))
 
 
 if __name__ == "__main__":
