@@ -111,7 +111,7 @@ def test_mature_features_suffice_alone_once_they_fill_the_budget():
 def test_keyframes_skip_frames_taken_from_the_same_place():
     p = SelectionParams()                     # 5 sigmas of median image motion, 10 shared tracks, 1 s
     rng = np.random.default_rng(3)
-    base = {k: rng.uniform(0, 600, 2) for k in range(50)}
+    base = {k: rng.uniform(0, 600, 2) for k in range(150)}   # over the budget of 100
     last = (10.0, base)
     still = {k: z + rng.normal(0, 1.0, 2) for k, z in base.items()}     # standing: noise only
     moved = {k: z + np.array([8.0, 0.0]) for k, z in base.items()}      # 8 px of parallax
@@ -124,6 +124,13 @@ def test_keyframes_skip_frames_taken_from_the_same_place():
     assert is_keyframe(p, 10.25, new_scene, last, 1.0)
     assert is_keyframe(SelectionParams(enabled=False), 10.25, still, last, 1.0)
     assert is_keyframe(SelectionParams(keyframe_min_parallax_sigmas=None), 10.25, still, last, 1.0)
+    # a frame within the budget is always used: skipping it would save little and drop the
+    # little vision there is (a stop facing an empty street corner)
+    few = dict(list(still.items())[:100])
+    assert is_keyframe(p, 10.25, few, last, 1.0)
+    assert not is_keyframe(SelectionParams(max_stage1=99), 10.25, few, last, 1.0)
+    assert not is_keyframe(SelectionParams(keyframe_min_features=0), 10.25, few, last, 1.0)
+    assert is_keyframe(SelectionParams(max_stage1=50, max_total=100), 10.25, few, last, 1.0)
 
 
 # ------------------------------------------------------------------ tracks
@@ -218,7 +225,8 @@ def test_selection_caps_stage1_features_when_stopped(runs_30s):
     skipped = [f for f in log if not f.keyframe]
     assert skipped and all(f.selected == 0 for f in skipped)
     # standing still (260 features) one frame a second is used; skipped frames: the 5 s stop
-    # and the slow seconds of starting and braking (measured 27 of 121 frames)
+    # and the slow seconds of starting and braking while over the budget (measured 18 of 121
+    # frames; 27 when frames within the budget were skipped too)
     still = [f for f in log if f.available >= 260]
     kf_still = [f for f in still if f.keyframe]
     assert len(still) >= 16 and len(kf_still) <= (still[-1].t - still[0].t) + 1
@@ -232,7 +240,7 @@ def test_selection_caps_stage1_features_when_stopped(runs_30s):
             capped += 1
         else:
             assert f.selected == f.available
-    assert sum(f.selected < f.available for f in log) > 20   # measured 54 of 121 frames
+    assert sum(f.selected < f.available for f in log) > 20   # measured 24 of 121 frames
     # the cap fires (measured 6 frames); no frame of these 30 s has 100 landmarks, so the
     # mature-only rule is covered by test_mature_features_suffice_alone_once_they_fill_the_budget
     assert capped > 0

@@ -47,7 +47,10 @@ sensors:
       units: pixels
       intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
       image_size: [640, 480]
-      selection: {enabled: true, max_stage1: 100, min_mature: 30}   # 30: the figures of docs/selection.md were measured with it (the default, the budget of 100, is more accurate: docs/cameras.md)
+      # min_mature 30 and keyframe_min_features 0 (frames within the budget may be skipped too):
+      # the figures of docs/selection.md were measured with them; the defaults (the budget of
+      # 100 for both) are more accurate on the cameras scenario (docs/cameras.md)
+      selection: {enabled: true, max_stage1: 100, min_mature: 30, keyframe_min_features: 0}
     cost: {power_w: 2.0, compute: 5.0}
   - <<: *cam
     id: cam_left

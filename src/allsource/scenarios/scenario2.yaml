@@ -65,7 +65,7 @@ sensors:
       units: pixels
       intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
       image_size: [640, 480]
-      selection: {enabled: true, max_stage1: 100, min_mature: 30}   # as scenario1.yaml
+      selection: {enabled: true, max_stage1: 100, min_mature: 30, keyframe_min_features: 0}   # as scenario1.yaml
     cost: {power_w: 2.0, compute: 5.0}
   - id: mag
     type: magnetometer

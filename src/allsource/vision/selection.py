@@ -22,7 +22,11 @@ Per camera and per frame (one navigation state):
 Before these, a frame is used at all only if it is a keyframe (`is_keyframe`):
 its features moved (median image motion of the tracks it shares with the
 last used frame, 5 noise sigmas by default), or a second passed. Moving,
-every frame is one; standing still, one a second is.
+every frame is one; standing still, one a second is. A frame within the
+budget is always used: skipping it saves little, and a camera that sees
+little (a stop facing an empty corner, the side cameras at a stop) loses
+what it has (180 s, seeds 11-13: RMS ratio 1.07 against 1.24 when such
+frames were skipped, at about the same time ratio; docs/cameras.md).
 """
 
 from __future__ import annotations
@@ -49,6 +53,10 @@ class SelectionParams(BaseModel):
         "tracks it shares with the last used frame, in noise sigmas) or keyframe_max_interval_s "
         "passed, or it shares fewer than keyframe_min_common tracks (None: every frame)")
     keyframe_min_common: int = Field(10, ge=1)
+    keyframe_min_features: int | None = Field(
+        None, ge=0, description="a frame with at most this many features is always used: skipping it "
+        "saves little, and it drops what little vision there is (None: the frame's budget, max_total "
+        "or else max_stage1)")
     keyframe_max_interval_s: float = Field(1.0, gt=0)
 
 
@@ -67,6 +75,9 @@ def is_keyframe(params: SelectionParams, t: float, uv: dict, last: tuple | None,
     the rotation in it: a turn is worth a frame too); standing still it is
     the noise alone, about 1.7 sigma."""
     if not params.enabled or params.keyframe_min_parallax_sigmas is None or last is None:
+        return True
+    floor = params.keyframe_min_features
+    if len(uv) <= (floor if floor is not None else params.max_total or params.max_stage1):
         return True
     t0, uv0 = last
     if t - t0 >= params.keyframe_max_interval_s - 1e-9:
