@@ -136,7 +136,8 @@ def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tm
 
 def test_features_cli_rejects_bad_seed_lists():
     from allsource.experiments import features
-    for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"]):
+    for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"],
+                ["--scenario", "no_such_scenario", "--seeds", "3", "--out", "o"]):
         with pytest.raises(SystemExit):
             features.main(bad)
 

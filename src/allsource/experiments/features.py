@@ -27,6 +27,7 @@ import numpy as np
 from ..core.estimator import Estimator
 from ..evaluation.metrics import Reference, error_stats
 from ..sim.scenario import simulate
+from ..rig import RigError
 from .seeds import load_draw
 
 
@@ -214,6 +215,10 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=_seed_list, default=None,
                     help="comma-separated seeds: judge the ratios over several draws (needs --out)")
     a = ap.parse_args(argv)
+    try:
+        load_draw(a.scenario)
+    except RigError as e:   # an unknown name or a malformed file: say so, no traceback
+        ap.error(str(e))
     if a.seeds is not None:
         if a.out is None:
             ap.error("--seeds needs --out (each seed's runs are kept there)")
