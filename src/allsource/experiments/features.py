@@ -26,8 +26,8 @@ import numpy as np
 
 from ..core.estimator import Estimator
 from ..evaluation.metrics import Reference, error_stats
-from ..sim.scenario import simulate
 from ..rig import RigError
+from ..sim.scenario import simulate
 from .seeds import load_draw
 
 

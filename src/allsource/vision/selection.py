@@ -59,6 +59,11 @@ class SelectionParams(BaseModel):
         "or else max_stage1)")
     keyframe_max_interval_s: float = Field(1.0, gt=0)
 
+    @property
+    def budget(self) -> int:
+        """Features a frame may use: max_total, else max_stage1."""
+        return self.max_total or self.max_stage1
+
 
 @dataclass
 class FrameSelection:
@@ -77,7 +82,7 @@ def is_keyframe(params: SelectionParams, t: float, uv: dict, last: tuple | None,
     if not params.enabled or params.keyframe_min_parallax_sigmas is None or last is None:
         return True
     floor = params.keyframe_min_features
-    if len(uv) <= (floor if floor is not None else params.max_total or params.max_stage1):
+    if len(uv) <= (floor if floor is not None else params.budget):
         return True
     t0, uv0 = last
     if t - t0 >= params.keyframe_max_interval_s - 1e-9:
@@ -111,7 +116,7 @@ def select(stages, lengths, params: SelectionParams) -> tuple[np.ndarray, FrameS
     if not params.enabled:
         return np.ones(n, bool), FrameSelection(n, n, int(mature.sum()), None)
     thr = None
-    cap = params.max_total or params.max_stage1
+    cap = params.budget
     if mature.sum() >= (params.min_mature or cap):
         keep = mature.copy()
     else:
