@@ -137,9 +137,26 @@ def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tm
 def test_features_cli_rejects_bad_seed_lists():
     from allsource.experiments import features
     for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"],
-                ["--scenario", "no_such_scenario", "--seeds", "3", "--out", "o"]):
-        with pytest.raises(SystemExit):
+                ["--scenario", "no_such_scenario", "--seeds", "3", "--out", "o"],
+                ["--selection", "min_mature=abc"], ["--selection", "no_such_setting=1"],
+                ["--selection", "min_mature"], ["--selection", "enabled=false"],
+                ["--tracker", "no_such_setting=1"]):
+        with pytest.raises(SystemExit) as e:
             features.main(bad)
+        assert e.value.code == 2, bad    # an argument error, before any run
+
+
+def test_features_selection_and_tracker_settings_reach_the_runs(tmp_path):
+    from allsource.experiments import features
+    from allsource.experiments.seeds import load_draw
+    s = features.run(4.0, 100, tmp_path, seed=12, selection={"min_mature": 20}, tracker={"tracks_moving": 30})
+    assert s["front_camera_max_available"] <= 30      # the tracker setting: 90 features a frame by default
+    assert s["selection_settings"] == {"min_mature": 20} and s["tracker_settings"] == {"tracks_moving": 30}
+    sc = load_draw("cameras", 4.0, 12)
+    assert features._fingerprint(sc, 100, {"min_mature": 20}) != features._fingerprint(sc, 100)
+    sel = features._set_selection(sc, True, 100, {"min_mature": 20})
+    cams = [x for x in sel.sensors if x.type == "camera"]
+    assert cams and all(x.params["selection"]["min_mature"] == 20 for x in cams)
 
 
 def test_parse_seeds():

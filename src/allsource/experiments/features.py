@@ -23,26 +23,39 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
+from pydantic import ValidationError
 
 from ..core.estimator import Estimator
 from ..evaluation.metrics import Reference, error_stats
 from ..rig import RigError
+from ..sim.camera_models import TRUTH_SETTINGS
 from ..sim.scenario import simulate
+from ..vision.selection import SelectionParams
 from .seeds import load_draw
 
 
-def _set_selection(sc, enabled: bool, cap: int | None = None):
+def _set_selection(sc, enabled: bool, cap: int | None = None, overrides: dict | None = None):
     sensors = []
     for s in sc.sensors:
         if s.type in ("camera", "stereo_camera"):
             params = dict(s.params)
-            sel = dict(params.get("selection", {}))
+            sel = {**params.get("selection", {}), **(overrides or {})}
             sel["enabled"] = enabled
             if cap is not None:
                 sel["max_stage1"] = cap
             params["selection"] = sel
             s = s.model_copy(update={"params": params})
         sensors.append(s)
+    return sc.model_copy(update={"sensors": sensors})
+
+
+def _set_tracker(sc, settings: dict | None):
+    """The simulated cameras' `sim.truth` settings (e.g. tracks_moving), for all runs."""
+    if not settings:
+        return sc
+    sensors = [s.model_copy(update={"sim": s.sim.model_copy(update={"truth": {**s.sim.truth, **settings}})})
+               if s.type in ("camera", "stereo_camera") else s for s in sc.sensors]
     return sc.model_copy(update={"sensors": sensors})
 
 
@@ -85,24 +98,27 @@ def run_one(sc, sensors=None) -> dict:
 _NO_SEL, _SEL = "IMU + cameras, no selection", "IMU + cameras, selection (cap {cap})"
 
 
-def _fingerprint(sc, cap: int) -> str:
+def _fingerprint(sc, cap: int, selection: dict | None = None) -> str:
     import inspect
 
     from ..selection.replay import RunCache
     # the settings, the package code a run executes (RunCache), and the part of this module
     # that makes a seed's figures (not its aggregation or printing)
-    own = "".join(inspect.getsource(f) for f in (_set_selection, _CpuTimedEstimator, run_one, run))
-    return RunCache.fingerprint_of(sc.model_dump_json(), cap, own)
+    own = "".join(inspect.getsource(f) for f in (_set_selection, _set_tracker, _CpuTimedEstimator, run_one, run))
+    return RunCache.fingerprint_of(sc.model_dump_json(), cap, json.dumps(selection or {}, sort_keys=True), own)
 
 
 def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
-        scenario: str = "cameras", seed: int | None = None, reuse: bool = False) -> dict:
+        scenario: str = "cameras", seed: int | None = None, reuse: bool = False,
+        selection: dict | None = None, tracker: dict | None = None) -> dict:
     """The three runs on one draw (the scenario's seed unless `seed`). With
     `reuse`, a features.json in `out` made by this code for these settings is
-    returned instead of running again."""
+    returned instead of running again. `selection`: settings of the selection
+    run's SelectionParams beside the cap; `tracker`: the simulated cameras'
+    sim.truth settings, for every run."""
     from ..evaluation.vision_plots import plot_feature_selection
-    sc = load_draw(scenario, duration, seed)
-    fp = _fingerprint(sc, cap)
+    sc = _set_tracker(load_draw(scenario, duration, seed), tracker)
+    fp = _fingerprint(sc, cap, selection)
     if reuse and out is not None and (Path(out) / "features.json").exists():
         old = json.loads((Path(out) / "features.json").read_text())
         if old.get("fingerprint") == fp:
@@ -110,7 +126,7 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     imu_id = next(s.id for s in sc.sensors if s.type == "imu")
     runs = {"IMU alone": run_one(sc, [imu_id]),
             _NO_SEL: run_one(_set_selection(sc, False)),
-            _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap))}
+            _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap, selection))}
     summary = {k: {kk: v for kk, v in r.items() if kk in ("rms_m", "p90_m", "max_m", "run_s",
                                                          "update_mean_s", "update_max_s",
                                                          "stages", "n_measurements")}
@@ -135,6 +151,8 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     summary["front_camera_max_available"] = max(f.available for f in fr[cam])
     summary["front_camera_max_selected"] = max(f.selected for f in fr[cam])
     summary["seed"] = sc.seed
+    summary["selection_settings"] = selection or {}
+    summary["tracker_settings"] = tracker or {}
     summary["duration_s"] = duration
     summary["fingerprint"] = fp
     if out is not None:
@@ -191,9 +209,11 @@ def format_aggregate(agg: dict) -> str:
 
 
 def run_seeds(duration: float, seeds: list[int], cap: int = 100, out: str | Path = "out/features",
-              scenario: str = "cameras", echo=print) -> dict:
+              scenario: str = "cameras", echo=print, selection: dict | None = None,
+              tracker: dict | None = None) -> dict:
     from .seeds import run_over_seeds
-    return run_over_seeds(out, seeds, lambda d, s: run(duration, cap, d, scenario, s, reuse=True),
+    return run_over_seeds(out, seeds, lambda d, s: run(duration, cap, d, scenario, s, reuse=True,
+                                                       selection=selection, tracker=tracker),
                           lambda res: aggregate(res, cap), format_aggregate, "features", echo)
 
 
@@ -214,17 +234,44 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--seeds", type=_seed_list, default=None,
                     help="comma-separated seeds: judge the ratios over several draws (needs --out)")
+    ap.add_argument("--selection", action="append", default=[], metavar="NAME=VALUE",
+                    help="a selection setting of the selection run (e.g. min_mature=40); repeatable")
+    ap.add_argument("--tracker", action="append", default=[], metavar="NAME=VALUE",
+                    help="a simulated-camera sim.truth setting for all runs (e.g. tracks_moving=150)")
     a = ap.parse_args(argv)
     try:
         load_draw(a.scenario)
     except RigError as e:   # an unknown name or a malformed file: say so, no traceback
         ap.error(str(e))
+    selection = _settings(ap, a.selection, "--selection")
+    if {"enabled", "max_stage1"} & set(selection):
+        ap.error("--selection cannot set enabled or max_stage1: the runs are with and without "
+                 "selection, and the cap is --cap")
+    try:
+        SelectionParams.model_validate(selection)
+    except ValidationError as e:
+        ap.error(f"--selection: {e}")
+    tracker = _settings(ap, a.tracker, "--tracker")
+    if set(tracker) - set(TRUTH_SETTINGS):
+        ap.error(f"--tracker: unknown settings {sorted(set(tracker) - set(TRUTH_SETTINGS))} "
+                 f"(known: {', '.join(TRUTH_SETTINGS)})")
     if a.seeds is not None:
         if a.out is None:
             ap.error("--seeds needs --out (each seed's runs are kept there)")
-        run_seeds(a.duration, a.seeds, a.cap, a.out, a.scenario)
+        run_seeds(a.duration, a.seeds, a.cap, a.out, a.scenario, selection=selection, tracker=tracker)
         return
-    print(json.dumps(run(a.duration, a.cap, a.out, a.scenario), indent=2))
+    print(json.dumps(run(a.duration, a.cap, a.out, a.scenario, selection=selection, tracker=tracker), indent=2))
+
+
+def _settings(ap, items: list[str], flag: str) -> dict:
+    """NAME=VALUE strings -> {name: value}, values read as YAML scalars (40, 0.5, null)."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            ap.error(f"{flag} {item!r}: expected NAME=VALUE")
+        out[name.strip()] = yaml.safe_load(value)
+    return out
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ _WORLD_DEFAULTS = {"landmarks_per_m": 3.0, "street_half_width_m": 10.0, "facade_
 _TRACKER = {"max_range_m": 45.0, "occlusion_turn_deg": 35.0, "lose_probability": 0.04,
             "max_track_frames": 60, "tracks_moving": 90, "tracks_stopped": 260,
             "stopped_speed_mps": 0.3}
+TRUTH_SETTINGS = (*_WORLD_DEFAULTS, *_TRACKER)   # the names a camera's sim.truth may set
 _CACHE: dict = {}
 
 
@@ -120,7 +121,7 @@ def _simulate(truth, cfg, sim, rig, rng, stereo: bool):
     noise = default_registry().get(cfg.type).validate_noise(cfg.noise)
     opts = {**_WORLD_DEFAULTS, **{k: v for k, v in sim.truth.items() if k in _WORLD_DEFAULTS}}
     trk = {**_TRACKER, **{k: v for k, v in sim.truth.items() if k in _TRACKER}}
-    unknown = set(sim.truth) - set(_WORLD_DEFAULTS) - set(_TRACKER)
+    unknown = set(sim.truth) - set(TRUTH_SETTINGS)
     if unknown:
         raise ValueError(f"camera {cfg.id!r}: unknown sim.truth settings {sorted(unknown)}")
     if params.units == "pixels":
