@@ -338,6 +338,8 @@ def test_features_experiment_runs_and_plots_fig8(tmp_path):
                                                           "IMU + cameras, no selection")]
     assert promoted[0] < 0.9 * promoted[1], promoted
     assert s["time_ratio_selection_over_none"] > 0
+    for k in ("IMU + cameras, selection (cap 50)", "IMU + cameras, no selection"):
+        assert 0 < s[k]["isam_mean_s"] < s[k]["update_mean_s"], s[k]   # the commit is part of the update
 
 
 def test_imu_plus_one_camera_is_consistent():

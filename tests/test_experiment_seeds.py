@@ -99,6 +99,7 @@ def _features_summary(imu, none, sel, t_none, t_sel, n_busy=10, busy_ratio=0.4):
     return {"IMU alone": {"rms_m": imu}, "IMU + cameras, no selection": {"rms_m": none},
             "IMU + cameras, selection (cap 100)": {"rms_m": sel},
             "rms_ratio_selection_over_none": sel / none, "time_ratio_selection_over_none": t_sel / t_none,
+            "isam_time_ratio_selection_over_none": 0.9 * t_sel / t_none,
             "updates_over_cap": n_busy, "time_ratio_over_cap_updates": busy_ratio}
 
 
@@ -109,6 +110,7 @@ def test_features_aggregate_means_the_per_seed_ratios():
     agg = feat_aggregate(res)
     assert agg["mean"]["rms_ratio"] == pytest.approx(1.0)
     assert agg["mean"]["time_ratio"] == pytest.approx(0.55)
+    assert agg["mean"]["isam_time_ratio"] == pytest.approx(0.495)
     assert agg["mean"]["no_selection_rms_m"] == pytest.approx(2.5)
     assert agg["standard_error"]["rms_ratio"] == pytest.approx(0.1)     # std 0.1414 / sqrt(2)
     c = agg["checks"]

@@ -4,8 +4,14 @@ IMU alone, IMU + three cameras without and with maturity-based selection.
     python -m allsource.experiments.features --duration 180 --out out/features
     python -m allsource.experiments.features --duration 420 --seeds 11,12,13 --out out/features
 
-prints the 3D RMS of the real-time (1 Hz) solution and the per-update
-inference time (CPU seconds of each periodic update) of each run, and writes the Fig. 8 plot and a JSON summary.
+    python -m allsource.experiments.features --seeds 12,13 --out DIR --selection min_mature=40
+    python -m allsource.experiments.features --seeds 12,13 --out DIR --tracker tracks_moving=150
+
+prints the 3D RMS of the real-time (1 Hz) solution and the per-update time
+(CPU seconds of each periodic update, and of its iSAM2 commit alone: the
+inference proper) of each run, and writes the Fig. 8 plot and a JSON summary.
+`--selection` sets the selection run's settings beside the cap, `--tracker`
+the simulated cameras' (both NAME=VALUE, repeatable, checked before any run).
 With --seeds, each seed (one draw of the route, its stops and every noise)
 runs in <out>/seed_<n>/, and the ratios are judged over the seeds: within a
 seed the two runs share the route and the machine's state, so each seed gives
@@ -60,18 +66,29 @@ def _set_tracker(sc, settings: dict | None):
 
 
 class _CpuTimedEstimator(Estimator):
-    """Records the CPU time of each periodic update: on a shared machine the
-    wall time of an update also counts the other processes."""
+    """Records the CPU time of each periodic update (on a shared machine the
+    wall time of an update also counts the other processes), and of its iSAM2
+    commit alone: the inference proper, without the cameras' own work
+    (selection, triangulation, factor building) and the solution's readout."""
 
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
         self.cpu_s: list[float] = []
+        self.isam_cpu_s: list[float] = []
+        self._isam_s = 0.0
+
+    def _commit(self, *a, **k):
+        t0 = time.process_time()
+        super()._commit(*a, **k)
+        self._isam_s += time.process_time() - t0
 
     def _tick(self, *a, **k):
+        self._isam_s = 0.0
         t0 = time.process_time()
         sol = super()._tick(*a, **k)
         if sol is not None:
             self.cpu_s.append(time.process_time() - t0)
+            self.isam_cpu_s.append(self._isam_s)
         return sol
 
 
@@ -89,6 +106,7 @@ def run_one(sc, sensors=None) -> dict:
     cams = {sid: pl for sid, pl in est.plugins.items() if hasattr(pl, "frame_log")}
     return {"rms_m": st.rms_m, "p90_m": st.p90_m, "max_m": st.max_m, "run_s": wall,
             "update_mean_s": float(w.mean()), "update_max_s": float(w.max()),
+            "isam_mean_s": float(np.mean(est.isam_cpu_s[:len(sols)])) if est.isam_cpu_s else float("nan"),
             "t_update": np.array([s.t_update for s in sols]), "wall": w,
             "frames": {sid: pl.frame_log for sid, pl in cams.items()},
             "stages": {sid: dict(pl.engine.stage_counts) for sid, pl in cams.items()},
@@ -128,11 +146,12 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
             _NO_SEL: run_one(_set_selection(sc, False)),
             _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap, selection))}
     summary = {k: {kk: v for kk, v in r.items() if kk in ("rms_m", "p90_m", "max_m", "run_s",
-                                                         "update_mean_s", "update_max_s",
+                                                         "update_mean_s", "update_max_s", "isam_mean_s",
                                                          "stages", "n_measurements")}
                for k, r in runs.items()}
     no_sel, sel = runs[_NO_SEL], runs[_SEL.format(cap=cap)]
     summary["time_ratio_selection_over_none"] = sel["update_mean_s"] / no_sel["update_mean_s"]
+    summary["isam_time_ratio_selection_over_none"] = sel["isam_mean_s"] / no_sel["isam_mean_s"]
     summary["rms_ratio_selection_over_none"] = sel["rms_m"] / no_sel["rms_m"]
     # the updates whose frames had more features than the cap in some camera (stops and the
     # seconds after them): where the selection has something to cut
@@ -179,11 +198,12 @@ def aggregate(results: dict[int, dict], cap: int = 100) -> dict:
                      "selection_rms_m": r[sel_key]["rms_m"],
                      "rms_ratio": r["rms_ratio_selection_over_none"],
                      "time_ratio": r["time_ratio_selection_over_none"],
+                     "isam_time_ratio": r.get("isam_time_ratio_selection_over_none", float("nan")),
                      "time_ratio_over_cap_updates": r["time_ratio_over_cap_updates"],
                      "updates_over_cap": r["updates_over_cap"]})
     mean = {k: float(np.mean([row[k] for row in rows])) for k in rows[0] if k != "seed"}
     sem = {k: float(np.std([row[k] for row in rows], ddof=1) / np.sqrt(len(rows))) if len(rows) > 1
-           else float("nan") for k in ("rms_ratio", "time_ratio")}
+           else float("nan") for k in ("rms_ratio", "time_ratio", "isam_time_ratio")}
     checks = {"seeds": [row["seed"] for row in rows],
               "time_ratio_at_most_half": mean["time_ratio"] <= 0.5,
               "rms_at_most_5_percent_higher": mean["rms_ratio"] <= 1.05,
@@ -193,9 +213,10 @@ def aggregate(results: dict[int, dict], cap: int = 100) -> dict:
 
 def format_aggregate(agg: dict) -> str:
     lines = [f"{'seed':>6}  {'IMU RMS':>8}  {'no sel.':>8}  {'sel.':>8}  {'RMS ratio':>9}  {'time ratio':>10}  "
-             f"{'over-cap updates: n, ratio':>26}"]
+             f"{'iSAM2 ratio':>11}  {'over-cap updates: n, ratio':>26}"]
     fmt = lambda lab, r: (f"{lab:>6}  {r['imu_rms_m']:>8.2f}  {r['no_selection_rms_m']:>8.3f}  "  # noqa: E731
                           f"{r['selection_rms_m']:>8.3f}  {r['rms_ratio']:>9.3f}  {r['time_ratio']:>10.3f}  "
+                          f"{r['isam_time_ratio']:>11.3f}  "
                           f"{r['updates_over_cap']:>19.0f}, {r['time_ratio_over_cap_updates']:.2f}")
     for r in agg["per_seed"]:
         lines.append(fmt(r["seed"], r))
