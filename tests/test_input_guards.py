@@ -170,34 +170,88 @@ def test_a_failed_scan_match_is_rejected():
     assert np.linalg.norm(p) < 1.0
 
 
-def test_a_failed_update_is_counted_and_the_estimator_goes_on():
+class _FailOnce:
+    """iSAM2 raising once on an update with new factors, as on an indeterminate system."""
+
+    def __init__(self, isam):
+        self.isam, self.failed = isam, False
+
+    def update(self, *args):
+        if not self.failed and args:
+            self.failed = True
+            raise RuntimeError("Indeterminate linear system detected near x3")
+        return self.isam.update(*args)
+
+    def __getattr__(self, name):
+        return getattr(self.isam, name)
+
+
+def _run_failing_once(make_isam=None):
     est = Estimator(parse_rig(RIG))
-
-    class FailOnce:   # iSAM2 raising once, as on an indeterminate system
-        def __init__(self, isam):
-            self.isam, self.failed = isam, False
-
-        def update(self, *args):
-            if not self.failed and args:
-                self.failed = True
-                raise RuntimeError("Indeterminate linear system detected near x3")
-            return self.isam.update(*args)
-
-        def __getattr__(self, name):
-            return getattr(self.isam, name)
-
     ms = _stream()
     with _quiet():
         for m in ms[:250]:          # the first update (t = 1 s) commits the priors
             est.process(m)
-        est.isam = FailOnce(est.isam)
+        failing = est.isam = _FailOnce(est.isam)
+        if make_isam is not None:   # what the rebuild gets in place of a new iSAM2
+            import allsource.core.estimator as mod
+            real = mod.gtsam.ISAM2
+            mod.gtsam.ISAM2 = make_isam(real)
+        try:
+            for m in ms[250:]:
+                est.process(m)
+            est.finish()
+        finally:
+            if make_isam is not None:
+                mod.gtsam.ISAM2 = real
+    assert failing.failed
+    return est
+
+
+def test_a_failed_update_rebuilds_isam2_and_the_estimator_goes_on():
+    est = _run_failing_once()
+    assert len(est.failed_updates) == 1 and "Indeterminate" in est.failed_updates[0]
+    assert est.rebuilds == 1
+    # the failed update's GPS fix is dropped and counted; its motion factors are kept
+    dropped = {k: v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed"}
+    assert dropped == {("gps", "dropped: iSAM2 update failed"): 1}, dropped
+    # every update gave a solution, and the states go on being solved to the end (before the
+    # rebuild the failed update's states stayed unsolved and the solution stopped at t = 2 s)
+    assert [s.t_update for s in est.solutions][-1] >= 6.0
+    assert est.solutions[-1].t == pytest.approx(6.0)
+    assert np.linalg.norm(est.solutions[-1].pose.translation()) < 0.5   # standing at the origin
+    assert est.factor_count("gps") == 5                                 # 6 fixes, one dropped
+
+
+def test_without_rebuild_the_failed_update_is_dropped_and_the_solution_stops():
+    # what a selection window does (it discards a run with a failed update anyway)
+    est = Estimator(parse_rig(RIG))
+    est.rebuild_on_failure = False
+    ms = _stream()
+    with _quiet():
+        for m in ms[:250]:
+            est.process(m)
+        est.isam = _FailOnce(est.isam)
         for m in ms[250:]:
             est.process(m)
         est.finish()
-    assert len(est.failed_updates) == 1 and "Indeterminate" in est.failed_updates[0]
-    assert sum(v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed") > 0
-    # every update still gave a solution (no exception reached the caller); but the states
-    # whose motion factors were dropped stay unsolved, so the solution stops at t = 2 s:
-    # rebuilding iSAM2 without the failed factors is not done yet (docs/measurement_log.md)
-    assert [s.t_update for s in est.solutions][-1] >= 6.0
-    assert est.solutions[-1].t == 2.0
+    assert est.rebuilds == 0 and len(est.failed_updates) == 1
+    assert est.rejections[("motion", "dropped: iSAM2 update failed")] > 0
+    assert [s.t_update for s in est.solutions][-1] >= 6.0 and est.solutions[-1].t == 2.0
+
+
+def test_when_the_rebuild_fails_too_the_committed_factors_are_kept():
+    # a rebuild with the failed update's motion factors raises as well: iSAM2 is rebuilt from
+    # the factors committed before, and the update's states stay unsolved
+    def make_isam(real):
+        calls = []
+
+        def isam(params):
+            calls.append(1)
+            return _FailOnce(real(params)) if len(calls) == 1 else real(params)
+        return isam
+    est = _run_failing_once(make_isam)
+    assert est.rebuilds == 1 and len(est.failed_updates) == 1
+    dropped = {k: v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed"}
+    assert dropped.get(("gps", "dropped: iSAM2 update failed")) == 1 and dropped.get(("motion", "dropped: iSAM2 update failed"), 0) > 0
+    assert est.solutions[-1].t == 2.0     # the last state solved before the failure

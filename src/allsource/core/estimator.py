@@ -39,6 +39,8 @@ _DIM_OF = {c: d for d, c in _AUX_CHARS.items()}
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
 _VALUE_LIMIT = 1e12
+# the factors that keep the states solvable: kept when iSAM2 is rebuilt after a failed update
+_STRUCTURAL = ("prior", "motion", "bias")
 
 
 @dataclass
@@ -110,6 +112,10 @@ class Estimator:
         self._bias_chains: dict[str, _BiasChain] = {}
         self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
         self.failed_updates: list[str] = []   # iSAM2 errors the estimator went on after
+        self.rebuilds = 0                      # iSAM2 rebuilt after a failed update
+        # False: a caller that discards a run with a failed update anyway (a selection window)
+        # saves the rebuild, a batch solve of the whole graph
+        self.rebuild_on_failure = True
         self._n_states = 0
         self._by_index: dict[int, StateKeys] = {}
         self._n_aux = 0
@@ -498,16 +504,17 @@ class Estimator:
             try:
                 res = self.isam.update(graph, values, removed)
             except RuntimeError as e:
-                # the readings' checks should keep this from happening; if it does, this
-                # update's factors are dropped and counted and no exception reaches the
-                # caller (the states they held stay unsolved: no rebuild of iSAM2 yet)
-                tags = Counter(h.tag for h in handles)
-                log.error("iSAM2 update failed (sensors %s), new factors dropped %s: %s",
-                          ",".join(sorted(self.active)), dict(tags), str(e).strip().splitlines()[0:2])
-                for h in handles:
-                    self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
-                # a caller judging a run (selection windows, full runs) must see it failed
+                # the readings' checks should keep this from happening; if it does, no
+                # exception reaches the caller, and a caller judging a run (selection
+                # windows, full runs) must see that it failed
                 self.failed_updates.append(f"{type(e).__name__}: {e}")
+                log.error("iSAM2 update failed (sensors %s, new factors %s): %s", ",".join(sorted(self.active)),
+                          dict(Counter(h.tag for h in handles)), str(e).strip().splitlines()[0:2])
+                if self.rebuild_on_failure:
+                    self._rebuild(handles, values)
+                else:
+                    for h in handles:
+                        self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
                 return
             self.last_isam_result = res  # for diagnostics: relinearized / re-eliminated counts
             self.book.committed(handles, res.getNewFactorsIndices())
@@ -518,6 +525,52 @@ class Estimator:
             self.isam.update()
             if self.records is not None:
                 self.records.append(UpdateRecord(gtsam.NonlinearFactorGraph(), gtsam.Values(), []))
+
+    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values) -> None:
+        """After a failed update, whose Bayes tree iSAM2 may have left half
+        changed: a new iSAM2 from the factors committed before, at their
+        linearization point, plus this update's priors, motion and bias
+        factors, so its states still get solved and later ones chain on; the
+        sensors' new factors are dropped and counted. (Without this the failed
+        update's states stayed unsolved, and the solution stopped there.) If
+        that fails too, only the factors committed before are kept; the values
+        no kept factor needs are dropped with their factors."""
+        keep = [h for h in handles if h.tag in _STRUCTURAL]
+        old = list(self.book.live.values())
+        theta = self.isam.getLinearizationPoint()
+        for attempt in (keep, []):
+            graph = gtsam.NonlinearFactorGraph()
+            for h in old + attempt:
+                graph.add(h.factor)
+            needed = {k for h in attempt for k in h.keys} - self._committed
+            init = gtsam.Values(theta)
+            for k in list(init.keys()):
+                if k not in self._committed:
+                    init.erase(k)
+            new = gtsam.Values(values)
+            for k in list(new.keys()):
+                if k not in needed:
+                    new.erase(k)
+            init.insert(new)
+            isam = gtsam.ISAM2(self.isam_params)
+            try:
+                res = isam.update(graph, init)
+            except RuntimeError as e:
+                log.error("rebuilding iSAM2 %s failed: %s", "with this update's motion factors" if attempt
+                          else "from the committed factors", str(e).strip().splitlines()[0:1])
+                continue
+            dropped = [h for h in handles if h not in attempt]
+            for h in dropped:
+                self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
+            self.isam, self.last_isam_result = isam, res
+            self.book.live = {}
+            self.book.committed(old + attempt, res.getNewFactorsIndices())
+            self._committed.update(new.keys())
+            self.rebuilds += 1
+            log.warning("iSAM2 rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))
+            return
+        for h in handles:   # nothing could be rebuilt: go on with iSAM2 as it is
+            self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
 
     def _latest_solved(self) -> StateKeys | None:
         for s in reversed(self.timeline):

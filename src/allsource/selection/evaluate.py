@@ -132,6 +132,7 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> N
             upd["estimator"] = sub.estimator.model_copy(update={"factorization": factorization})
         sub = sub.model_copy(update=upd)
         est = Estimator(sub, registry=registry)
+        est.rebuild_on_failure = False   # a window with a failed update is not used (below)
         grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
         for g in grid[1:]:
             est.state_at(float(g))
