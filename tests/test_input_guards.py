@@ -255,3 +255,16 @@ def test_when_the_rebuild_fails_too_the_committed_factors_are_kept():
     dropped = {k: v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed"}
     assert dropped.get(("gps", "dropped: iSAM2 update failed")) == 1 and dropped.get(("motion", "dropped: iSAM2 update failed"), 0) > 0
     assert est.solutions[-1].t == 2.0     # the last state solved before the failure
+
+
+def test_a_factor_dropped_by_a_failed_update_can_still_be_removed():
+    # a camera replaces its smart factor at the next update: the one a failed update dropped
+    # is neither pending nor committed, and removing it must not raise
+    import gtsam
+
+    from allsource.core.factor_book import FactorBook
+    book = FactorBook()
+    h = book.add(gtsam.PriorFactorDouble(1, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 1.0)), "camera")
+    book.dropped(book.take_ready(lambda k: True))
+    book.remove(h)
+    assert book.pending == [] and book.to_remove == [] and book.count() == 0

@@ -513,8 +513,7 @@ class Estimator:
                 if self.rebuild_on_failure:
                     self._rebuild(handles, values)
                 else:
-                    for h in handles:
-                        self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
+                    self._drop(handles)
                 return
             self.last_isam_result = res  # for diagnostics: relinearized / re-eliminated counts
             self.book.committed(handles, res.getNewFactorsIndices())
@@ -560,8 +559,7 @@ class Estimator:
                           else "from the committed factors", str(e).strip().splitlines()[0:1])
                 continue
             dropped = [h for h in handles if h not in attempt]
-            for h in dropped:
-                self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
+            self._drop(dropped)
             self.isam, self.last_isam_result = isam, res
             self.book.live = {}
             self.book.committed(old + attempt, res.getNewFactorsIndices())
@@ -569,7 +567,11 @@ class Estimator:
             self.rebuilds += 1
             log.warning("iSAM2 rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))
             return
-        for h in handles:   # nothing could be rebuilt: go on with iSAM2 as it is
+        self._drop(handles)   # nothing could be rebuilt: go on with iSAM2 as it is
+
+    def _drop(self, handles: list[FactorHandle]) -> None:
+        self.book.dropped(handles)
+        for h in handles:
             self.rejections[(h.tag, "dropped: iSAM2 update failed")] += 1
 
     def _latest_solved(self) -> StateKeys | None:

@@ -56,6 +56,13 @@ class FactorBook:
             h.slot = int(s)
             self.live[h.slot] = h
 
+    def dropped(self, handles: list[FactorHandle]) -> None:
+        """Factors taken for an update that failed and will not be committed: a
+        plugin that later removes one (a camera replacing a smart factor) must
+        find it gone, not pending."""
+        for h in handles:
+            h.removed = True
+
     def take_removals(self) -> list[int]:
         out, self.to_remove = self.to_remove, []
         return out
