@@ -360,3 +360,44 @@ def test_imu_plus_one_camera_is_consistent():
     assert st.rms_m < 9.0, st
     assert st.nees_mean < 8.0, st
     assert min(st.coverage_3sigma) >= 0.9, st
+
+
+def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
+    # iSAM2 raising once mid-run (as on an indeterminate system): the rebuild drops that
+    # update's camera factors, the cameras later replace smart factors it dropped, and the
+    # run goes on to the end (measured, seed 11, 10 s: RMS 1.75 m against 1.83 m unfailed)
+    import logging
+
+    from allsource.experiments.seeds import load_draw
+
+    class FailFourth:
+        def __init__(self, isam):
+            self.isam, self.calls = isam, 0
+
+        def update(self, *args):
+            self.calls += bool(args)
+            if args and self.calls == 4:
+                raise RuntimeError("Indeterminate linear system detected near x9")
+            return self.isam.update(*args)
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+    res = simulate(load_draw("cameras", 10.0, 11))
+    ref = Reference.from_truth(res.truth)
+    rms = {}
+    for fail in (False, True):
+        est = Estimator(res.rig)
+        if fail:
+            est.isam = FailFourth(est.isam)
+        logging.disable(logging.CRITICAL)
+        try:
+            sols = [s for s in est.run(res.measurements) if s is not None]
+        finally:
+            logging.disable(logging.NOTSET)
+        rms[fail] = error_stats(np.array([s.t for s in sols]), np.array([s.pose.translation() for s in sols]),
+                                ref).rms_m
+        assert sols[-1].t == pytest.approx(10.0)
+    assert est.rebuilds == 1 and len(est.failed_updates) == 1
+    assert est.rejections[("camera", "dropped: iSAM2 update failed")] > 100   # measured 673
+    assert rms[True] < 1.2 * rms[False], rms
