@@ -142,7 +142,8 @@ def test_features_cli_rejects_bad_seed_lists():
                 ["--scenario", "no_such_scenario", "--seeds", "3", "--out", "o"],
                 ["--selection", "min_mature=abc"], ["--selection", "no_such_setting=1"],
                 ["--selection", "min_mature"], ["--selection", "enabled=false"],
-                ["--tracker", "no_such_setting=1"]):
+                ["--tracker", "no_such_setting=1"], ["--tracker", "tracks_moving=many"],
+                ["--tracker", "tracks_moving=-5"], ["--tracker", "tracks_moving=.nan"]):
         with pytest.raises(SystemExit) as e:
             features.main(bad)
         assert e.value.code == 2, bad    # an argument error, before any run

@@ -276,6 +276,10 @@ def main(argv=None) -> None:
     if set(tracker) - set(TRUTH_SETTINGS):
         ap.error(f"--tracker: unknown settings {sorted(set(tracker) - set(TRUTH_SETTINGS))} "
                  f"(known: {', '.join(TRUTH_SETTINGS)})")
+    bad = [k for k, v in tracker.items() if isinstance(v, bool) or not isinstance(v, (int, float))
+           or not np.isfinite(v) or v < 0]
+    if bad:
+        ap.error(f"--tracker: {', '.join(bad)} must be a non-negative number")
     if a.seeds is not None:
         if a.out is None:
             ap.error("--seeds needs --out (each seed's runs are kept there)")
