@@ -536,16 +536,16 @@ class Estimator:
         no kept factor needs are dropped with their factors."""
         keep = [h for h in handles if h.tag in _STRUCTURAL]
         old = list(self.book.live.values())
-        theta = self.isam.getLinearizationPoint()
+        committed = gtsam.Values(self.isam.getLinearizationPoint())
+        for k in list(committed.keys()):
+            if k not in self._committed:   # inserted by the failed update
+                committed.erase(k)
         for attempt in (keep, []):
             graph = gtsam.NonlinearFactorGraph()
             for h in old + attempt:
                 graph.add(h.factor)
             needed = {k for h in attempt for k in h.keys} - self._committed
-            init = gtsam.Values(theta)
-            for k in list(init.keys()):
-                if k not in self._committed:
-                    init.erase(k)
+            init = gtsam.Values(committed)
             new = gtsam.Values(values)
             for k in list(new.keys()):
                 if k not in needed:
@@ -561,8 +561,7 @@ class Estimator:
             dropped = [h for h in handles if h not in attempt]
             self._drop(dropped)
             self.isam, self.last_isam_result = isam, res
-            self.book.live = {}
-            self.book.committed(old + attempt, res.getNewFactorsIndices())
+            self.book.recommitted(old + attempt, res.getNewFactorsIndices())
             self._committed.update(new.keys())
             self.rebuilds += 1
             log.warning("iSAM2 rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))

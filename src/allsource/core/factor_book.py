@@ -56,6 +56,11 @@ class FactorBook:
             h.slot = int(s)
             self.live[h.slot] = h
 
+    def recommitted(self, handles: list[FactorHandle], slots) -> None:
+        """All live factors, committed again to a new iSAM2 (a rebuild): its slots replace the old."""
+        self.live = {}
+        self.committed(handles, slots)
+
     def dropped(self, handles: list[FactorHandle]) -> None:
         """Factors taken for an update that failed and will not be committed: a
         plugin that later removes one (a camera replacing a smart factor) must
