@@ -14,7 +14,7 @@ from allsource.measurement import Measurement
 from allsource.sim.scenario import load_scenario, simulate
 from allsource.vision.selection import SelectionParams, is_keyframe, length_threshold, select
 from allsource.vision.tracks import TrackStore
-from allsource.sensors.base import StateKeys
+from allsource.api import StateKeys
 
 from conftest import numerical_jacobians
 
@@ -200,7 +200,7 @@ def test_tracks_reach_stage_2_and_factors_are_in_the_graph(runs_30s):
     assert front.engine.stage_counts[2] > 200       # measured 853 in 30 s
     assert est.factor_count("camera") > 1000
     # all features of a frame share a state: one state per 4 Hz frame (+ the first)
-    assert len(est.timeline) == pytest.approx(30 * 4 + 1, abs=2)
+    assert est.n_states == pytest.approx(30 * 4 + 1, abs=2)
 
 
 def test_stage_3_relative_criterion_adds_pose_only_factors():

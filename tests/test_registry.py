@@ -13,7 +13,7 @@ from allsource.sensors.registry import SensorRegistry
 PLUGIN = textwrap.dedent('''
     import gtsam
     from pydantic import Field
-    from allsource.sensors.base import NoiseParams, SensorInfo, SensorPlugin
+    from allsource.api import NoiseParams, SensorInfo, SensorPlugin
 
     class AltimeterNoise(NoiseParams):
         sigma_m: float = Field(0.3, gt=0)

@@ -8,7 +8,7 @@ from allsource.measurement import Measurement
 from allsource.rig import Rig, RigError, SensorConfig
 from allsource.selection.config import SelectionConfig
 from allsource.selection.ranking import rank_sensors, score_sensors
-from allsource.sensors.base import SensorInfo, SensorPlugin
+from allsource.api import SensorInfo, SensorPlugin
 from allsource.sensors.imu import ImuSensor
 from allsource.sensors.registry import SensorRegistry
 

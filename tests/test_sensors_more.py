@@ -19,7 +19,7 @@ from allsource.measurement import Measurement
 from allsource.noise.robust import robust_names
 from allsource.rig import RigError, parse_rig
 from allsource.sensors.barometer import height_to_pressure_pa
-from allsource.sensors.base import StateKeys
+from allsource.api import StateKeys
 from allsource.sensors.registry import default_registry
 from allsource.sim.scenario import simulate
 

@@ -87,6 +87,11 @@ class InitialState(_Strict):
 
 
 class EstimatorConfig(_Strict):
+    smoother: Literal["fixed_lag", "full"] = Field(
+        "fixed_lag", description="fixed_lag: states older than lag_s behind the data horizon are "
+        "marginalized (bounded cost and memory, for live runs); full: iSAM2 keeps the whole history")
+    lag_s: float = Field(10.0, gt=0, description="fixed-lag window, s: at least the largest sensor latency "
+                         "+ state_interval_s + one output period (see docs/architecture.md)")
     output_rate_hz: float = Field(1.0, gt=0)
     state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
     state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")

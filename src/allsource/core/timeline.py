@@ -13,7 +13,7 @@ import bisect
 from dataclasses import dataclass, field
 from typing import Generic, Hashable, Iterator, TypeVar
 
-from ..sensors.base import StateKeys
+from ..api import StateKeys
 
 N = TypeVar("N", bound=Hashable)
 
@@ -64,6 +64,15 @@ class Timeline:
         self._times.insert(i, s.t)
         self._states.insert(i, s)
 
+    def drop_while(self, pred) -> list[StateKeys]:
+        """Remove the oldest states while pred(state) holds; returns them."""
+        i = 0
+        while i < len(self._states) and pred(self._states[i]):
+            i += 1
+        out = self._states[:i]
+        del self._states[:i], self._times[:i]
+        return out
+
 
 @dataclass
 class SegmentChain(Generic[N]):
@@ -71,6 +80,7 @@ class SegmentChain(Generic[N]):
     _times: list[float] = field(default_factory=list)
     _nodes: list = field(default_factory=list)
     segments: dict = field(default_factory=dict)
+    trimmed: bool = False   # older nodes were dropped (marginalized): no prior on a new first node
 
     def __len__(self) -> int:
         return len(self._nodes)
@@ -78,6 +88,10 @@ class SegmentChain(Generic[N]):
     @property
     def first(self):
         return self._nodes[0] if self._nodes else None
+
+    @property
+    def nodes(self) -> list:
+        return self._nodes
 
     def insert(self, t: float, node: N):
         """Insert a node; returns (prev, next, replaced) where `replaced` is the
@@ -89,3 +103,16 @@ class SegmentChain(Generic[N]):
         self._times.insert(i, t)
         self._nodes.insert(i, node)
         return prev, nxt, replaced
+
+    def drop_while(self, pred) -> None:
+        """Remove the oldest nodes while pred(node) holds, with their segments."""
+        i = 0
+        while i < len(self._nodes) and pred(self._nodes[i]):
+            i += 1
+        if not i:
+            return
+        gone = set(self._nodes[:i])
+        del self._nodes[:i], self._times[:i]
+        for seg in [seg for seg in self.segments if seg[0] in gone or seg[1] in gone]:
+            del self.segments[seg]
+        self.trimmed = True

@@ -72,7 +72,7 @@ def _scale_vector(cfg: SelectionConfig, n_grid: int) -> np.ndarray:
 def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
     """sigma_min of the scaled joint marginal information of the grid states."""
     states = [est.timeline.find(float(g)) for g in grid]
-    states = [s for s in states if s is not None and s.pose in est._committed]
+    states = [s for s in states if s is not None and est.is_solved(s)]
     if not states:
         raise RuntimeError("no grid state was solved")
     keys = []
@@ -80,7 +80,7 @@ def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[flo
         keys.append(s.pose)
         if cfg.grid_variables == "pose_velocity":
             keys.append(s.vel)
-    info = est.isam.jointMarginalInformation(keys).fullMatrix()
+    info = est.joint_marginal_information(keys)
     d = _scale_vector(cfg, len(states))
     info = info / np.outer(d, d)   # information in metres: S^-1 I S^-1
     # symmetric positive semi-definite: the singular values are the eigenvalues
@@ -131,7 +131,8 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> N
         if factorization is not None:
             upd["estimator"] = sub.estimator.model_copy(update={"factorization": factorization})
         sub = sub.model_copy(update=upd)
-        est = Estimator(sub, registry=registry)
+        # the window's grid states must all stay in the graph: no marginalization here
+        est = Estimator(sub, registry=registry, smoother="full")
         est.rebuild_on_failure = False   # a window with a failed update is not used (below)
         grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
         for g in grid[1:]:
@@ -148,7 +149,7 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> N
         out.drift_mps, out.bound0_m = fit.slope_mps, fit.intercept_m
         out.bound_t, out.bound_m = t.tolist(), b.tolist()
         out.index, out.n_grid = observability_index(est, grid, cfg)
-        out.n_states = len(est.timeline)
+        out.n_states = est.n_states
         out.n_rejected = sum(est.rejections.values())
     except Exception as e:  # one failing candidate must not sink the selection
         out.error = f"{type(e).__name__}: {e}"

@@ -3,17 +3,15 @@
 statistical bounds (normalized innovation squared above the chi-square
 quantile over a window). Findings feed the re-selection policy.
 
-Innovations are taken from the factors a sensor's plugin returns from
-`factors()` (the monitor wraps that method on the live estimator's plugin
-objects; plugins that build factors elsewhere, like cameras, are only checked
-for staleness and frozen data). The statistic over a sensor's factors of the
-last `window_s` is sum(||whitened residual||^2) at the current estimate,
-against chi2.ppf(1 - alpha, sum of their dimensions).
+Innovations are taken from the factors the estimator holds for each sensor
+(its factor book keeps the sensor id of every factor, so two sensors of one
+type are told apart). The statistic over a sensor's factors of the last
+`window_s` is sum(||whitened residual||^2) at the current estimate, against
+chi2.ppf(1 - alpha, sum of their dimensions).
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +32,6 @@ class _Track:
     last_arrival: float | None = None
     last_value: np.ndarray | None = None
     repeats: int = 0
-    factors: deque = field(default_factory=deque)   # (t_valid, factor)
 
 
 class HealthMonitor:
@@ -54,22 +51,6 @@ class HealthMonitor:
         return max(self.stale_periods / self.tracks[sensor_id].rate_hz, self.stale_min_s)
 
     # ---------------------------------------------------------------- inputs
-    def attach(self, est) -> None:
-        """Record the factors each plugin of the live estimator makes."""
-        for sid, plugin in est.plugins.items():
-            if sid not in self.tracks or getattr(plugin, "_health_wrapped", False):
-                continue
-            inner = plugin.factors
-            track = self.tracks[sid]
-
-            def recording(m, ctx, _inner=inner, _track=track):
-                fs = _inner(m, ctx)
-                for f in fs:
-                    _track.factors.append((m.t_valid, f))
-                return fs
-            plugin.factors = recording
-            plugin._health_wrapped = True
-
     def observe(self, m) -> list[Finding]:
         tr = self.tracks.get(m.sensor_id)
         if tr is None:
@@ -106,15 +87,16 @@ class HealthMonitor:
     def _innovations(self, t: float, est) -> list[Finding]:
         out = []
         values = None
-        for sid, tr in self.tracks.items():
-            while tr.factors and tr.factors[0][0] < t - self.window_s:
-                tr.factors.popleft()
-            if not tr.factors or sid not in est.active:
+        for sid in self.tracks:
+            if sid not in est.active:
+                continue
+            factors = est.recent_factors(sid, t - self.window_s)
+            if not factors:
                 continue
             if values is None:
-                values = est.isam.calculateEstimate()
+                values = est.estimate_values()
             stat, dim, n = 0.0, 0, 0
-            for _, f in tr.factors:
+            for f in factors:
                 if not all(values.exists(k) for k in f.keys()):
                     continue
                 try:

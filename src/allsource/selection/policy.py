@@ -65,7 +65,6 @@ class LiveSelector:
         rig = self.est.rig
         if self.health is None:
             self.health = HealthMonitor(rig)
-        self.health.attach(self.est)
         t0 = rig.initial.t
         first = t0 + (self.config.window_s if self.start_after_s is None else self.start_after_s)
         self._pending.append((first, [Event(first, "start", None, "initial selection")]))

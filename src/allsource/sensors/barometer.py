@@ -8,7 +8,7 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from .base import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
 
 
 class BaroNoise(NoiseParams):

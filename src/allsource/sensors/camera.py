@@ -28,7 +28,7 @@ from ..noise.robust import apply_robust
 from ..vision.maturity import CameraModel, MaturityEngine, MaturityParams
 from ..vision.selection import FrameSelection, SelectionParams, is_keyframe, select
 from ..vision.tracks import TrackStore
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class CameraNoise(NoiseParams):
@@ -141,6 +141,11 @@ class CameraSensor(SensorPlugin):
             self.frame_log.append(FrameRecord(frame.t, fs.available, fs.selected,
                                               fs.available - fs.mature, fs.mature, fs.length_threshold, key))
         self.engine.update(list(touched.values()), ctx)
+
+    def purge(self, t: float) -> None:
+        """Live tracks forget the observations whose state left the window."""
+        for tr in self.tracks.alive.values():
+            tr.drop_before(t)
 
     def _image_point(self, z) -> np.ndarray:
         """(u, v) of the (left) camera: the keyframe rule's image position."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from ..factors.heading import yaw_factor
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class CompassNoise(NoiseParams):

@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class GpsNoise(NoiseParams):

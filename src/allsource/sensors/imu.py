@@ -1,13 +1,23 @@
 """IMU: the motion source. Value: [ax, ay, az, gx, gy, gz], specific force
-(m/s^2) and angular rate (rad/s) in the IMU frame."""
+(m/s^2) and angular rate (rad/s) in the IMU frame.
+
+The plugin provides the estimator's MotionModel: CombinedImuFactor between
+any two state times, preintegrated from the buffered raw samples, and
+constant velocity over a hole in them. Samples and preintegrations older
+than the estimator's window are purged.
+"""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
+import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..core.process_models import ImuNoise, ImuPreintegrationModel
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin, StateKeys
+from ..core.constant_velocity import ConstantVelocityModel
 
 
 class ImuNoiseParams(NoiseParams):
@@ -23,6 +33,183 @@ class ImuNoiseParams(NoiseParams):
     gyro_range_radps: float = Field(35.0, gt=0, description="largest angular rate per axis")
 
 
+class ImuSamples:
+    """Raw samples in time order; the oldest can be dropped (a sliding buffer)."""
+
+    def __init__(self):
+        self._t = np.empty(1024)
+        self._v = np.empty((1024, 6))
+        self._i0 = 0   # first live sample
+        self._n = 0    # end of the live samples
+
+    def __len__(self) -> int:
+        return self._n - self._i0
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[self._i0: self._n]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self._v[self._i0: self._n]
+
+    @property
+    def last_time(self) -> float:
+        return self._t[self._n - 1] if len(self) else -np.inf
+
+    def add(self, t: float, acc, gyr) -> None:
+        if len(self) and t <= self.last_time:
+            raise ValueError(f"IMU sample at {t:.6f} s is not after the previous one ({self.last_time:.6f} s)")
+        if self._n == len(self._t):
+            live = len(self)
+            cap = max(1024, 2 * live)
+            t_new, v_new = np.empty(cap), np.empty((cap, 6))
+            t_new[:live], v_new[:live] = self.t, self.v
+            self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
+        self._t[self._n] = t
+        self._v[self._n, :3] = acc
+        self._v[self._n, 3:] = gyr
+        self._n += 1
+
+    def drop_before(self, t: float) -> None:
+        """Drop samples before t, keeping the one that holds at t (zero-order hold)."""
+        k = int(np.searchsorted(self.t, t, side="right")) - 1
+        if k > 0:
+            self._i0 += k
+
+
+@dataclass
+class _ImuSegment:
+    pim: gtsam.PreintegratedCombinedMeasurements
+    factors: list
+
+    def predict(self, pose, vel, bias):
+        nav = self.pim.predict(gtsam.NavState(pose, vel), bias)
+        return nav.pose(), np.asarray(nav.velocity())
+
+
+class ImuMotionModel:
+    """CombinedImuFactor between two states from the buffered raw samples.
+
+    Preintegration always uses the same bias linearization point (the prior
+    bias): the factor of a segment is then a function of the samples alone,
+    so the same segment built early or late, in order or after a split, is
+    the same factor; GTSAM's first-order bias correction handles the rest.
+    """
+
+    has_bias = True
+
+    def __init__(self, noise: ImuNoiseParams, body_P_sensor: gtsam.Pose3 | None, cv_accel_sigma: float,
+                 cv_rot_sigma_rad: float):
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(noise.gravity)
+        I3 = np.eye(3)
+        p.setAccelerometerCovariance(noise.accel_noise_density ** 2 * I3)
+        p.setGyroscopeCovariance(noise.gyro_noise_density ** 2 * I3)
+        p.setIntegrationCovariance(noise.integration_sigma ** 2 * I3)
+        p.setBiasAccCovariance(noise.accel_bias_rw ** 2 * I3)
+        p.setBiasOmegaCovariance(noise.gyro_bias_rw ** 2 * I3)
+        if body_P_sensor is not None and not body_P_sensor.equals(gtsam.Pose3(), 1e-12):
+            p.setBodyPSensor(body_P_sensor)
+        self.params = p
+        self.noise = noise
+        self.bias0 = gtsam.imuBias.ConstantBias()
+        self.samples = ImuSamples()
+        self._cache: dict[tuple[float, float], gtsam.PreintegratedCombinedMeasurements] = {}
+        # over a hole in the samples: constant velocity, the bias held by its random walk
+        self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad,
+                                            (noise.accel_bias_rw, noise.gyro_bias_rw))
+
+    # --- MotionModel -------------------------------------------------------
+    def first_state(self, s: StateKeys, initial) -> tuple[list, dict]:
+        prior = gtsam.PriorFactorConstantBias(s.bias, self.bias0, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, initial.accel_bias_sigma), np.full(3, initial.gyro_bias_sigma)]))
+        return [prior], {s.bias: self.bias0}
+
+    def segment(self, a: StateKeys, b: StateKeys, horizon: float, live: bool):
+        if self.bridges(a.t, b.t):
+            return self._imu_segment(a, b)
+        # the samples needed may still arrive: the one just after b.t is due within
+        # max_gap_s, plus the latency already in the horizon
+        if live and b.t + self.noise.max_gap_s > horizon:
+            return None
+        # no more IMU data can come for this span: hold the last sample over a short
+        # tail, bridge a real hole by constant velocity
+        if self.bridges(a.t, b.t, tail_ok=True):
+            return self._imu_segment(a, b)
+        return self.bridge.segment(a, b, horizon, live)
+
+    def forget(self, ta: float, tb: float) -> None:
+        self._cache.pop((ta, tb), None)
+
+    def purge(self, t: float) -> None:
+        self.samples.drop_before(t)
+        for k in [k for k in self._cache if k[0] < t]:
+            del self._cache[k]
+
+    def propagate(self, pose, vel, bias, ta: float, tb: float):
+        """Preintegrate the samples after ta (the last one held to tb)."""
+        pim = self._integrate(ta, tb)
+        nav = pim.predict(gtsam.NavState(pose, vel), bias)
+        R = pose.rotation().matrix()
+        dR = pim.deltaRij().matrix()
+        dt = tb - ta
+        F = np.eye(9)
+        F[0:3, 0:3] = dR.T
+        F[3:6, 0:3] = -R @ _skew(pim.deltaPij())
+        F[3:6, 6:9] = dt * np.eye(3)
+        F[6:9, 0:3] = -R @ _skew(pim.deltaVij())
+        C = pim.preintMeasCov()[:9, :9]     # [rotation, position, velocity] in the frame at ta
+        G = np.eye(9)
+        G[3:6, 3:6] = R
+        G[6:9, 6:9] = R
+        return nav.pose(), np.asarray(nav.velocity()), F, G @ C @ G.T
+
+    # --- samples -----------------------------------------------------------
+    def add_sample(self, t: float, acc, gyr) -> None:
+        self.samples.add(t, acc, gyr)
+
+    def bridges(self, ta: float, tb: float, tail_ok: bool = False) -> bool:
+        """True when the samples span [ta, tb] without a hole over max_gap_s.
+        tail_ok: the last sample may end up to max_gap_s before tb (it is held
+        to tb), for when no later sample can come any more."""
+        t = self.samples.t
+        gap = self.noise.max_gap_s
+        if not len(t) or t[0] > ta + gap:
+            return False
+        if t[-1] < tb and not (tail_ok and t[-1] >= tb - gap):
+            return False
+        i0 = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(t, tb, side="left"))
+        ts = t[i0: i1 + 1]
+        return len(ts) < 2 or float(np.max(np.diff(ts))) <= gap
+
+    def _imu_segment(self, a: StateKeys, b: StateKeys) -> _ImuSegment:
+        key = (a.t, b.t)
+        pim = self._cache.get(key)
+        if pim is None:
+            pim = self._cache[key] = self._integrate(a.t, b.t)
+        return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.bias, b.bias, pim)])
+
+    def _integrate(self, ta: float, tb: float):
+        # the last sample holds until tb (a tail, or a prediction past the data)
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias0)
+        t, v = self.samples.t, self.samples.v
+        n = len(t)
+        k = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
+        # zero-order hold: sample k holds from t[k] until t[k+1]
+        while k < n and t[k] < tb:
+            start = max(t[k], ta)
+            end = min(t[k + 1], tb) if k + 1 < n else tb
+            if end - start > 1e-9:
+                pim.integrateMeasurement(v[k, :3], v[k, 3:], end - start)
+            k += 1
+        return pim
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
 class ImuSensor(SensorPlugin):
     type_name = "imu"
     info = SensorInfo("motion", "differential", ("rotation", "acceleration"), 6)
@@ -31,11 +218,9 @@ class ImuSensor(SensorPlugin):
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
-        n = self.noise
-        self._model = ImuPreintegrationModel(
-            ImuNoise(n.accel_noise_density, n.gyro_noise_density, n.accel_bias_rw, n.gyro_bias_rw,
-                     n.integration_sigma, n.gravity, n.max_gap_s),
-            body_P_sensor=config.extrinsic.pose3())
+        est = rig.estimator
+        self._model = ImuMotionModel(self.noise, config.extrinsic.pose3(), est.cv_accel_sigma,
+                                     math.radians(est.cv_rot_sigma_deg))
 
     def motion_model(self):
         return self._model

@@ -17,7 +17,7 @@ import math
 from pydantic import Field
 
 from ..factors.planar import planar_between_factor
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class Lidar2dNoise(NoiseParams):

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import Field
 
 from ..noise.mixture import MixturePositionFactor
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class MagnetometerNoise(NoiseParams):

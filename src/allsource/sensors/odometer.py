@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from ..factors.speed import speed_factor
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class OdometerNoise(NoiseParams):

@@ -23,7 +23,7 @@ import numpy as np
 from pydantic import Field
 
 from ..factors.whitened import with_robust
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class PlanesNoise(NoiseParams):

@@ -38,7 +38,7 @@ import numpy as np
 from pydantic import Field
 
 from ..factors.gnss import clock_between_factor, pseudorange_factor, range_rate_factor
-from .base import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
 
 log = logging.getLogger(__name__)
 

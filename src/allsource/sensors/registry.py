@@ -7,7 +7,7 @@ import importlib
 import logging
 from importlib.metadata import entry_points
 
-from .base import SensorPlugin
+from ..api import SensorPlugin
 
 log = logging.getLogger(__name__)
 

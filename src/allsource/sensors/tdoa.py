@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import Field
 
 from ..factors.tdoa import tdoa_factor
-from .base import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
 class TdoaNoise(NoiseParams):

@@ -122,13 +122,13 @@ class MaturityEngine:
         self.rejected_triangulations = 0
 
     # ------------------------------------------------------------------ factors
-    def smart_factor(self, track: Track):
+    def smart_factor(self, track: Track, obs=None):
         # stereo: the left camera's rays only. GTSAM's stereo-capable smart factor (the rig
         # variant) accepts only HESSIAN linearization, which QR elimination cannot take, and a
         # stereo track is promoted to stage 2 as soon as its disparity triangulates it anyway
         f = gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, self.cam.sigma),
                                                    self.cam.K, self.cam.body_P_cam, self._smart_params)
-        for o in track.used():
+        for o in (track.used() if obs is None else obs):
             f.add(self.cam.split(o.z)[0], o.state.pose)
         return f
 
@@ -152,7 +152,8 @@ class MaturityEngine:
         track's observations count (used or not): triangulating adds nothing to
         the graph, and a track whose observations the selection skipped must
         still be able to mature."""
-        used = [o for o in track.obs if o.used is not None]  # decided frames only
+        # decided frames only, and only those whose state is still in the window
+        used = [o for o in track.obs if o.used is not None and ctx.in_window(o.state)]
         p = self.p
         if len(used) < p.stage2_min_observations:
             return None
@@ -224,7 +225,7 @@ class MaturityEngine:
             u /= max(np.linalg.norm(u), 1e-9)
             info += np.outer(u, u) / self.p.landmark_prior_sigma_m ** 2
         for o in tr.obs:
-            if not o.in_graph:
+            if not o.in_graph or not ctx.in_window(o.state):   # out of the window: in the marginal
                 continue
             est = ctx.estimate(o.state)
             if est is None:
@@ -248,6 +249,8 @@ class MaturityEngine:
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
         self._checks_left = self.p.stage3_checks_per_update
         for tr in tracks:
+            if tr.retired:
+                continue
             if tr.stage == 1:
                 self._stage1(tr, ctx)
             elif tr.stage == 2:
@@ -260,6 +263,12 @@ class MaturityEngine:
         if n_decided == tr.decided_seen:
             return
         tr.decided_seen = n_decided
+        if tr.smart is not None and not ctx.live(tr.smart):
+            # the fixed-lag window marginalized it (its oldest pose left): what it held is in
+            # the marginal now, so its observations must not count again in a new one
+            for o in tr.smart_obs:
+                o.consumed = True
+            tr.smart, tr.smart_size, tr.smart_obs = None, 0, []
         # only a track the selection uses now may become a landmark: an unselected feature
         # must cost nothing, and a landmark variable is what the inference time is spent on
         if self.p.stages >= 2 and any(o.used and not o.in_graph for o in tr.obs):
@@ -267,15 +276,16 @@ class MaturityEngine:
             if pt is not None:
                 self._promote(tr, pt, ctx)
                 return
-        n_used = sum(1 for o in tr.obs if o.used)
+        usable = [o for o in tr.obs if o.used and not o.consumed and ctx.in_window(o.state)]
+        n_used = len(usable)
         if n_used == tr.smart_size:
             return
         if n_used < 2 and not self.cam.stereo:
             return  # one ray says nothing about the poses
         if tr.smart is not None:
             ctx.remove_factor(tr.smart)
-        tr.smart = ctx.add_factor(self.smart_factor(tr))
-        tr.smart_size = n_used
+        tr.smart = ctx.add_factor(self.smart_factor(tr, usable))
+        tr.smart_size, tr.smart_obs = n_used, usable
 
     def _promote(self, tr: Track, pt: np.ndarray, ctx) -> None:
         if tr.smart is not None:
@@ -283,7 +293,7 @@ class MaturityEngine:
             tr.smart = None
         key = ctx.new_key()
         ctx.insert_value(key, gtsam.Point3(pt))
-        anchor = next(o for o in tr.obs if o.used is not None).state
+        anchor = next(o for o in tr.obs if o.used is not None and ctx.in_window(o.state)).state
         body, _ = ctx.estimate(anchor)
         ctx.add_factor(gtsam.RangeFactor3D(anchor.pose, key, float(np.linalg.norm(pt - body.translation())),
                                            gtsam.noiseModel.Isotropic.Sigma(1, self.p.landmark_prior_sigma_m)))
@@ -294,21 +304,24 @@ class MaturityEngine:
         # the used observations, plus the first and last decided ones even if the selection
         # skipped them: they carry the parallax that triangulated the point, so the new
         # landmark is determined by its own factors
-        if self.p.promote_with_parallax_pair:
-            decided = [o for o in tr.obs if o.used is not None]
-            for o in (decided[0], decided[-1]):
+        fresh = [o for o in tr.obs if o.used is not None and not o.consumed and ctx.in_window(o.state)]
+        if self.p.promote_with_parallax_pair and fresh:
+            for o in (fresh[0], fresh[-1]):
                 o.used = True
-        for o in tr.obs:
+        for o in fresh:
             if o.used:
                 ctx.add_factor(self.projection_factor(o, key))
                 o.in_graph = True
 
     def _new_used(self, tr: Track):
-        return [o for o in tr.obs if o.used and not o.in_graph]
+        return [o for o in tr.obs if o.used and not o.in_graph and not o.consumed]
 
     def _stage2(self, tr: Track, ctx) -> None:
         new = self._new_used(tr)
         if not new:
+            return
+        if ctx.value(tr.landmark) is None:   # the landmark left the fixed-lag window
+            tr.retired = True
             return
         n_in = sum(o.in_graph for o in tr.obs)
         if self.p.stages >= 3 and n_in >= self.p.stage3_min_observations and n_in >= tr.next_check:

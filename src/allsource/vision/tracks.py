@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..sensors.base import StateKeys
+from ..api import StateKeys
 
 
 @dataclass(eq=False)
@@ -24,6 +24,7 @@ class Observation:
     z: np.ndarray              # (u, v) mono or (uL, uR, v) stereo
     used: bool | None = None   # None until its frame is decided
     in_graph: bool = False     # a stage-2/3 factor holds it (stage 1: the smart factor does)
+    consumed: bool = False     # its smart factor went into the fixed-lag marginal: never used again
 
 
 @dataclass(eq=False)
@@ -37,6 +38,9 @@ class Track:
     anchor: StateKeys | None = None  # state whose pose holds the landmark's range prior
     smart: object | None = None     # FactorHandle of the stage-1 smart factor
     smart_size: int = 0             # used observations the smart factor holds
+    smart_obs: list = field(default_factory=list)   # the observations it holds
+    purged: int = 0                 # observations dropped once their state left the window
+    retired: bool = False           # its landmark left the window: no more factors
     decided_seen: int = 0           # decided observations when stage 1 was last looked at
     ended: bool = False
     next_check: int = 0             # in-graph observations at which to test stage 3 again
@@ -44,7 +48,17 @@ class Track:
     @property
     def length(self) -> int:
         """Number of frames tracked so far (used or not)."""
-        return len(self.obs)
+        return self.purged + len(self.obs)
+
+    def drop_before(self, t: float) -> None:
+        """Forget the observations whose state left the window (their factors are
+        in the marginal or were never made)."""
+        k = 0
+        while k < len(self.obs) and self.obs[k].state.t < t and self.obs[k].used is not None:
+            k += 1
+        if k:
+            del self.obs[:k]
+            self.purged += k
 
     def used(self) -> list[Observation]:
         return [o for o in self.obs if o.used]

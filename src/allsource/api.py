@@ -1,9 +1,11 @@
-"""The sensor plugin interface: the heart of plug-and-play.
+"""The types a sensor plugin sees: the bottom layer of the package.
 
 A plugin turns one Measurement plus the keys of the state(s) at its time(s)
 into GTSAM factors. The core never names a concrete sensor: it only talks to
-this interface (and to an optional motion model a plugin may provide, as the
-IMU does).
+this interface, and to the `MotionModel` a plugin may provide (the IMU does;
+without one the core uses constant velocity). `rig.py`, the sensor registry,
+the plugins and the core all import from here, and this module imports none
+of them.
 """
 
 from __future__ import annotations
@@ -15,11 +17,11 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from ..noise.robust import apply_robust
+from .noise.robust import apply_robust
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..measurement import Measurement
-    from ..rig import Rig, SensorConfig
+    from .measurement import Measurement
+    from .rig import Rig, SensorConfig
 
 FactorClass = Literal["motion", "unary", "binary", "extrinsic"]
 InfoType = Literal["global", "differential"]
@@ -57,6 +59,45 @@ class BiasBlock:
     between: Callable[[int, int, float], gtsam.NonlinearFactor]
 
 
+class Segment(Protocol):
+    """The motion factors between two states, and the prediction they make."""
+
+    factors: list
+
+    def predict(self, pose: gtsam.Pose3, vel: np.ndarray, bias) -> tuple[gtsam.Pose3, np.ndarray]:
+        """State b from state a's estimate (the new state's initial value)."""
+
+
+class MotionModel(Protocol):
+    """Constraints between two arbitrary state times (fuse's motion-model role).
+
+    The state graph owns the chain of segments; a late reading splits one by
+    asking for two. `has_bias`: the states carry a 6-D IMU bias variable.
+    """
+
+    has_bias: bool
+
+    def first_state(self, s: StateKeys, initial) -> tuple[list, dict]:
+        """Factors and values the first state needs beyond the pose and
+        velocity priors (the bias prior); `initial` is the rig's InitialState."""
+
+    def segment(self, a: StateKeys, b: StateKeys, horizon: float, live: bool) -> Segment | None:
+        """The segment a -> b, or None while its data may still arrive (no
+        reading valid before `horizon` can; `live`: the source is plugged in)."""
+
+    def forget(self, ta: float, tb: float) -> None:
+        """The segment ta -> tb was split: drop what was cached for it."""
+
+    def purge(self, t: float) -> None:
+        """No segment will start before t again: drop the data before it."""
+
+    def propagate(self, pose: gtsam.Pose3, vel: np.ndarray, bias, ta: float, tb: float):
+        """(pose, velocity, F, Q) at tb from the state at ta with the data up
+        to now (Estimator.predict). F (9x9) maps an error of the state at ta to
+        one at tb and Q (9x9) is the noise added, both in [rotation (body
+        frame), position, velocity (navigation frame)]."""
+
+
 class FactorContext(Protocol):
     """What the estimator offers a plugin while it builds factors."""
 
@@ -91,6 +132,13 @@ class FactorContext(Protocol):
 
     def marginal_covariance(self, key: int) -> np.ndarray | None:
         """Marginal covariance of a committed variable, else None."""
+
+    def in_window(self, state: StateKeys) -> bool:
+        """False once the state has been marginalized (fixed-lag backend): a
+        new factor must not touch it."""
+
+    def live(self, handle: Any) -> bool:
+        """False once the factor was removed or marginalized."""
 
 
 class NoiseParams(BaseModel):
@@ -143,6 +191,16 @@ class SensorPlugin:
     def ingest(self, m: "Measurement") -> None:
         """Feed a reading to the motion model (motion sources only)."""
         raise NotImplementedError
+
+    def before_update(self, ctx: FactorContext, horizon: float) -> None:
+        """Called at each periodic update before the commit, for plugins that
+        batch their readings (cameras); no reading valid before `horizon` can
+        still arrive."""
+        return None
+
+    def purge(self, t: float) -> None:
+        """The states before t have left the window: drop what refers to them."""
+        return None
 
     # --- helpers for subclasses -----------------------------------------------
     def noise_model(self, sigmas, m: "Measurement | None" = None) -> gtsam.noiseModel.Base:

@@ -1,0 +1,231 @@
+"""Inference backends behind one seam.
+
+The estimator hands a backend the factors and new values of each periodic
+update, with a time stamp per new variable; the backend solves and reads
+out. Two implementations:
+
+- `FullHistoryBackend`: iSAM2 over the whole run (every variable kept). The
+  offline answer; its cost per update grows with the run.
+- `FixedLagBackend`: `gtsam.IncrementalFixedLagSmoother` (iSAM2 inside).
+  Variables whose stamp falls behind the cutoff the estimator passes are
+  marginalized: their factors become one linear factor on the variables
+  they touched, so cost and memory stay bounded. The default for live runs.
+
+The estimator, not the smoother, chooses the cutoff (see `update`), so the
+variables marginalized at an update do not depend on which readings arrived
+early: the same states leave the window in an in-order and a delayed run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import gtsam
+import numpy as np
+
+# typed readers of one variable, tried in turn (the wrapper has one per type)
+_GETTERS = ("calculateEstimatePose3", "calculateEstimateVector", "calculateEstimateConstantBias",
+            "calculateEstimatePoint3", "calculateEstimateDouble")
+
+
+@dataclass
+class UpdateResult:
+    slots: list[int]               # backend factor index of each new factor, in order
+    marginalized: list[int]        # keys that left the window in this update
+    edge: float = -np.inf          # keys stamped before this were marginalized
+    relinearized: int = 0          # variables relinearized (diagnostics)
+
+
+class Backend(Protocol):
+    """What the estimator needs from an incremental smoother."""
+
+    params: gtsam.ISAM2Params
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               stamps: dict[int, float], removed: list[int], cutoff: float | None = None) -> UpdateResult:
+        """Add factors and values (stamps: a time per new or refreshed key),
+        remove factor slots, solve; marginalize keys stamped before `cutoff`."""
+
+    def leaving(self, stamps: dict[int, float], cutoff: float | None) -> tuple[float, list[int]]:
+        """(edge, keys) that an update with these new stamps and this cutoff
+        would marginalize (read their estimates before it)."""
+
+    def iterate(self) -> None:
+        """One more solver step without new data."""
+
+    def estimate(self) -> gtsam.Values:
+        """The current estimate of every variable the backend holds."""
+
+    def value(self, key: int, getter: str):
+        """One variable through a typed reader (e.g. 'calculateEstimatePose3')."""
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        ...
+
+    def joint_marginal_information(self, keys: list[int]) -> np.ndarray:
+        ...
+
+    def joint_marginal_covariance(self, keys: list[int]) -> np.ndarray:
+        ...
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        """The factors held now (slots of removed factors are empty)."""
+
+    def linearization_point(self) -> gtsam.Values:
+        ...
+
+    def marginal_factors(self) -> list[gtsam.NonlinearFactor]:
+        """The factors marginalization made (they belong to no sensor)."""
+
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                stamps: dict[int, float]) -> list[int]:
+        """Start afresh from these factors (a failed update may have left the
+        Bayes tree half changed); returns the new slots, in order."""
+
+
+def isam2_params(cfg, thresholds: gtsam.ISAM2ThresholdMap, reuse_slots: bool) -> gtsam.ISAM2Params:
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(thresholds)
+    p.relinearizeSkip = cfg.relinearize_skip
+    p.setFactorization(cfg.factorization)
+    p.enablePartialRelinearizationCheck = True
+    p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(cfg.wildfire_threshold))
+    # a bounded graph frees slots all the time; without reuse its slot vector grows forever
+    p.findUnusedFactorSlots = reuse_slots
+    return p
+
+
+class _Isam2Readout:
+    """Readouts shared by both backends (`_isam` is the gtsam.ISAM2 inside)."""
+
+    _isam: gtsam.ISAM2
+
+    def value(self, key: int, getter: str):
+        return getattr(self._isam, getter)(key)
+
+    def estimate(self) -> gtsam.Values:
+        return self._isam.calculateEstimate()
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        return self._isam.marginalCovariance(key)
+
+    def joint_marginal_information(self, keys: list[int]) -> np.ndarray:
+        return self._isam.jointMarginalInformation(gtsam.KeyVector(keys)).fullMatrix()
+
+    def joint_marginal_covariance(self, keys: list[int]) -> np.ndarray:
+        return self._isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+
+    def factors(self) -> gtsam.NonlinearFactorGraph:
+        return self._isam.getFactorsUnsafe()
+
+    def linearization_point(self) -> gtsam.Values:
+        return self._isam.getLinearizationPoint()
+
+    def iterate(self) -> None:
+        self._isam.update()
+
+
+class FullHistoryBackend(_Isam2Readout):
+    """iSAM2 over the whole run: nothing is marginalized."""
+
+    name = "full"
+
+    def __init__(self, params: gtsam.ISAM2Params):
+        self.params = params
+        self._isam = gtsam.ISAM2(params)
+
+    def leaving(self, stamps, cutoff):
+        return -np.inf, []
+
+    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+        res = self._isam.update(graph, values, removed)
+        return UpdateResult([int(s) for s in res.getNewFactorsIndices()], [], -np.inf,
+                            res.getVariablesRelinearized())
+
+    def marginal_factors(self) -> list:
+        return []
+
+    def rebuild(self, graph, values, stamps) -> list[int]:
+        isam = gtsam.ISAM2(self.params)
+        res = isam.update(graph, values)
+        self._isam = isam
+        return [int(s) for s in res.getNewFactorsIndices()]
+
+
+class FixedLagBackend(_Isam2Readout):
+    """gtsam.IncrementalFixedLagSmoother, marginalizing what the estimator's
+    cutoff leaves behind."""
+
+    name = "fixed_lag"
+
+    def __init__(self, params: gtsam.ISAM2Params):
+        self.params = params
+        self._new()
+
+    def _new(self) -> None:
+        self._smoother = gtsam.IncrementalFixedLagSmoother(1e9, self.params)
+        self._isam = self._smoother.getISAM2()
+        # our copy of the smoother's stamps: it marginalizes the keys stamped before
+        # (its newest stamp - its lag), so the keys it will drop can be named here
+        self._stamps: dict[int, float] = {}
+        self._newest = -np.inf
+
+    def _lag(self, stamps, cutoff) -> tuple[float, float, float]:
+        newest = max([self._newest, *stamps.values()])
+        if newest == np.inf:
+            raise ValueError("a variable stamped at infinity would marginalize every other one")
+        if cutoff is None or not np.isfinite(newest):
+            return 1e9, -np.inf, newest
+        lag = max(newest - cutoff, 0.0)
+        return lag, newest - lag, newest     # the smoother computes exactly this double as its edge
+
+    def leaving(self, stamps, cutoff):
+        lag, edge, _ = self._lag(stamps, cutoff)
+        merged = {**self._stamps, **stamps}
+        return edge, [k for k, t in merged.items() if t < edge]
+
+    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+        lag, edge, gone = *self._lag(stamps, cutoff)[:2], self.leaving(stamps, cutoff)[1]
+        self._smoother.setSmootherLag(lag)
+        self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
+        self._isam = self._smoother.getISAM2()
+        self._stamps.update(stamps)
+        self._newest = max([self._newest, *stamps.values()])
+        for k in gone:
+            del self._stamps[k]
+        res = self._smoother.getISAM2Result()
+        return UpdateResult([int(s) for s in res.getNewFactorsIndices()], gone, edge,
+                            res.getVariablesRelinearized())
+
+    def marginal_factors(self) -> list:
+        # we add no LinearContainerFactor ourselves: each one is a marginal
+        g = self._smoother.getFactors()
+        return [g.at(i) for i in range(g.size())
+                if g.exists(i) and isinstance(g.at(i), gtsam.LinearContainerFactor)]
+
+    def rebuild(self, graph, values, stamps) -> list[int]:
+        self._new()
+        return self.update(graph, values, stamps, []).slots
+
+    @property
+    def window_keys(self) -> int:
+        return len(self._stamps)
+
+
+def make_backend(kind: str, params: gtsam.ISAM2Params) -> Backend:
+    if kind == "full":
+        return FullHistoryBackend(params)
+    if kind == "fixed_lag":
+        return FixedLagBackend(params)
+    raise ValueError(f"unknown smoother {kind!r} (full or fixed_lag)")
+
+
+def read_value(backend: Backend, key: int):
+    """The estimate of one variable whatever its type."""
+    for getter in _GETTERS:
+        try:
+            return backend.value(key, getter)
+        except RuntimeError:
+            continue
+    return backend.estimate().atOrientedPlane3(key)

@@ -1,0 +1,99 @@
+"""What a reading must pass before it reaches the state graph.
+
+The arrival clock, the checks of a reading on its own (time, value and
+covariance), duplicates, and the count of every reading refused, keyed by
+sensor id and reason. No exception reaches the caller: a refused reading is
+counted and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter, deque
+
+import numpy as np
+
+from ..measurement import Measurement
+from .state_graph import Reject
+
+log = logging.getLogger("allsource.core.estimator")
+
+# no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
+# a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
+VALUE_LIMIT = 1e12
+
+
+class InputGate:
+    def __init__(self, cfg, t0: float):
+        self.cfg = cfg
+        self.clock = t0
+        self.rejections: Counter[tuple[str, str]] = Counter()
+        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
+
+    def arrival(self, m: Measurement) -> None:
+        """The checks of a reading's arrival time against the clock."""
+        if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
+            raise Reject("non-finite time")
+        if m.t_arrival < self.clock - 1e-9:
+            raise Reject("arrival time going backwards")
+        if m.t_arrival > self.clock + self.cfg.max_clock_jump_s:
+            # a wrong clock (say a Unix time among times since start) would otherwise make
+            # an update per output period up to it, and then reject every good reading
+            raise Reject("arrival time jumps ahead by more than max_clock_jump_s")
+
+    @staticmethod
+    def check_reading(m: Measurement, plugin, active: bool) -> None:
+        """The checks of a reading on its own (no state of the estimator needed)."""
+        if plugin is None:
+            raise Reject("unknown sensor")
+        if not active:
+            raise Reject("sensor not active")
+        if m.t_valid > m.t_arrival + 1e-9:
+            raise Reject("valid after its arrival")
+        v = np.asarray(m.value)
+        if v.ndim != 1:
+            raise Reject(f"value must be 1-D (got shape {v.shape})")
+        if plugin.value_size is not None and v.size != plugin.value_size:
+            raise Reject(f"wrong value size {v.size} (expected {plugin.value_size})")
+        if not np.all(np.isfinite(v)):
+            raise Reject("non-finite value")
+        if v.size and np.max(np.abs(v)) > VALUE_LIMIT:
+            raise Reject(f"value out of range (|x| > {VALUE_LIMIT:g})")
+        if m.covariance is not None:
+            c = np.asarray(m.covariance)
+            if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
+                raise Reject("bad covariance size or value")
+            C = c.reshape(v.size, v.size)
+            ev = np.linalg.eigvalsh(C) if np.allclose(C, C.T) else np.zeros(1)
+            if ev.min() <= 0:
+                raise Reject("covariance not symmetric positive definite")
+            # a sigma below 1e-9 (in the value's units) or a condition number above 1e12
+            # is a unit or scaling error, and would let this one reading override the graph
+            if ev.min() < 1e-18 or ev.max() > 1e12 * ev.min():
+                raise Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
+
+    def check_age(self, m: Measurement) -> None:
+        if m.t_valid < self.clock - self.cfg.max_delay_s:
+            raise Reject("older than max_delay_s")
+
+    def check_duplicate(self, m: Measurement) -> None:
+        """The same reading twice (a re-sent message) would count its information
+        twice. Kept for max_delay_s of arrival time: an older copy is rejected anyway."""
+        seen = self._seen.get(m.sensor_id)
+        if seen is None:
+            seen = self._seen[m.sensor_id] = (set(), deque())
+        keys, order = seen
+        while order and order[0][0] < self.clock - self.cfg.max_delay_s:
+            keys.discard(order.popleft()[1])
+        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
+        if k in keys:
+            raise Reject("duplicate reading (same time and value)")
+        keys.add(k)
+        order.append((m.t_arrival, k))
+
+    def reject(self, m: Measurement, reason: str) -> None:
+        k = (m.sensor_id, reason)
+        self.rejections[k] += 1
+        if self.rejections[k] <= 3:
+            log.warning("rejected %s reading at t=%.3f: %s", m.sensor_id, m.t_valid, reason)
