@@ -371,17 +371,17 @@ def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
     from allsource.experiments.seeds import load_draw
 
     class FailFourth:
-        def __init__(self, isam):
-            self.isam, self.calls = isam, 0
+        def __init__(self, backend):
+            self.backend, self.calls = backend, 0
 
-        def update(self, *args):
-            self.calls += bool(args)
-            if args and self.calls == 4:
+        def update(self, *args, **kw):
+            self.calls += 1
+            if self.calls == 4:
                 raise RuntimeError("Indeterminate linear system detected near x9")
-            return self.isam.update(*args)
+            return self.backend.update(*args, **kw)
 
         def __getattr__(self, name):
-            return getattr(self.isam, name)
+            return getattr(self.backend, name)
 
     res = simulate(load_draw("cameras", 10.0, 11))
     ref = Reference.from_truth(res.truth)
@@ -389,7 +389,7 @@ def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
     for fail in (False, True):
         est = Estimator(res.rig)
         if fail:
-            est.isam = FailFourth(est.isam)
+            est.backend = FailFourth(est.backend)
         logging.disable(logging.CRITICAL)
         try:
             sols = [s for s in est.run(res.measurements) if s is not None]

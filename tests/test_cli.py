@@ -49,10 +49,18 @@ def test_bench_tiny(tmp_path):
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "20", "--sensors", "imu,gps"])
     assert r.exit_code == 0, r.output
     rep = json.loads(out.read_text())
-    for k in ["update_latency_ms", "run_time_s", "real_time_factor", "peak_rss_mb", "overhead_ratio"]:
-        assert k in rep
-    assert rep["overhead_ratio"] > 1.0  # our run includes the bare GTSAM work
-    assert rep["real_time_factor"] > 1.0 and rep["run_time_s"] > 0 and rep["peak_rss_mb"] > 50
+    assert set(rep["runs"]) == {"fixed_lag", "full"}
+    for run in rep["runs"].values():
+        for k in ["update_cpu_ms", "update_wall_ms", "real_time_factor", "rss_mb", "callbacks_per_update",
+                  "replay_ratio"]:
+            assert k in run
+        assert set(run["update_cpu_ms"]) >= {"p50", "p90", "p99", "max"}
+        assert run["replay_ratio"] > 1.0   # our run includes the bare backend's work
+        assert run["real_time_factor"] > 1.0 and run["updates"] >= 19 and run["rss_mb"][-1][1] > 50
+        assert run["callbacks_per_update"]["max"] == 0   # IMU + GPS: GTSAM's own factors only
+        assert run["online_rms_m"] < 3.0
+    # the delayed run agrees with the in-order one (fixed lag; measured 0.0 m for IMU + GPS)
+    assert rep["delayed"]["smoother"] == "fixed_lag"
     assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
 
 

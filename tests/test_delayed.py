@@ -17,12 +17,18 @@ def _short(seconds):
     return sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": seconds})})
 
 
+def _full(rig_ms):
+    """The full-history smoother: these tests check the whole graph's structure."""
+    rig, ms = rig_ms
+    return rig.model_copy(update={"estimator": rig.estimator.model_copy(update={"smoother": "full"})}), ms
+
+
 def _batch_positions(res):
     return {round(t, 6): pose.translation() for t, pose, _ in res.estimator.trajectory(batch=True)}
 
 
 def _live_factors(est):
-    g = est.isam.getFactorsUnsafe()
+    g = est.backend.factors()
     return [g.at(i) for i in range(g.size()) if g.exists(i)]
 
 
@@ -56,10 +62,27 @@ def _factor_signature(est, values_by_time, baro_by_time):
     return sorted(out)
 
 
-def test_in_order_and_delayed_agree_with_imu():
-    sim = simulate(_short(60), ["imu", "gps", "baro", "compass", "odom"])
+@pytest.mark.parametrize("sensors,margin", [(["imu", "gps"], 1e-6), (["imu", "gps", "baro", "compass", "odom"], 3e-4)])
+def test_fixed_lag_in_order_and_delayed_agree(sensors, margin):
+    """The fixed-lag smoother commits nothing past the data horizon and finishes with the
+    updates the latency allows, so each state leaves the window with the same data
+    whatever the arrival order. What is left is iSAM2's own approximation (wildfire,
+    relinearization) taking another path: measured 0.0 m for IMU + GPS, 6.0e-5 m with
+    five sensors over 60 s."""
+    sim = simulate(_short(60), sensors)
     r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False))
     r_d = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True))
+    assert r_in.estimator.smoother == "fixed_lag" and len(r_in.estimator.archive) > 40
+    assert not r_in.rejections and not r_d.rejections
+    a, b = _batch_positions(r_in), _batch_positions(r_d)
+    assert a.keys() == b.keys()
+    assert max(np.linalg.norm(a[t] - b[t]) for t in a) < margin
+
+
+def test_in_order_and_delayed_agree_with_imu():
+    sim = simulate(_short(60), ["imu", "gps", "baro", "compass", "odom"])
+    r_in = run(*_full(with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False)))
+    r_d = run(*_full(with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True)))
     assert not r_in.rejections and not r_d.rejections
     a, b = _batch_positions(r_in), _batch_positions(r_d)
     assert a.keys() == b.keys() and len(a) > 300
@@ -76,10 +99,10 @@ def test_constant_velocity_factors_split_the_same_way():
     delayed run ends with the very same graph (same factors on the same state
     times, same error at a common point)."""
     sim = simulate(_short(30), ["gps", "odom", "compass", "baro"])
-    r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False))
-    r_d = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True))
+    r_in = run(*_full(with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False)))
+    r_d = run(*_full(with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True)))
     point = {round(t, 6): (p, v) for t, p, v in r_in.trajectory}
-    est = r_in.estimator.isam.calculateEstimate()
+    est = r_in.estimator.estimate_values()
     baro = {round(t, 6): est.atDouble(k) for t, k in r_in.estimator.bias_keys("baro").items()}
     sig_in = _factor_signature(r_in.estimator, point, baro)
     sig_d = _factor_signature(r_d.estimator, point, baro)
@@ -96,7 +119,7 @@ def test_fig1_late_barometer_gets_its_own_state():
         s.model_copy(update={"latency_s": 1.5}) if s.id == "baro" else s for s in sim.rig.sensors]})
     baro = [m for m in sim.measurements if m.sensor_id == "baro" and abs(m.t_valid - 2.4) < 1e-9][0]
     stream = [m for m in sim.measurements if m.sensor_id in ("imu", "gps")]
-    est = Estimator(rig)
+    est = Estimator(rig, smoother="full")
     for m in [m for m in stream if m.t_arrival <= 3.7]:
         est.process(m)
     x2, x3 = est.timeline.find(2.0), est.timeline.find(3.0)
@@ -124,6 +147,6 @@ def test_too_old_and_before_start_are_rejected():
     rig = sim.rig.model_copy(update={"estimator": sim.rig.estimator.model_copy(update={"max_delay_s": 5.0})})
     extra = [Measurement.make("gps", 12.0, [0, 0, 0], t_arrival=20.0),   # 8 s late > 5 s
              Measurement.make("gps", -3.0, [0, 0, 0], t_arrival=0.5)]   # before the first state
-    res = run(rig, sort_by_arrival(list(sim.measurements) + extra))
+    res = run(*_full((rig, sort_by_arrival(list(sim.measurements) + extra))))
     assert res.rejections == {"gps: older than max_delay_s": 1, "gps: before the first state": 1}
     _check_motion_chain(res.estimator)

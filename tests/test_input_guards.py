@@ -118,7 +118,7 @@ def test_failed_add_sensor_leaves_the_estimator_unchanged(clean):
     imu = parse_rig(RIG).sensor("imu")
     with pytest.raises(ValueError, match="IMU cannot be plugged in after start"):
         est.add_sensor(imu)
-    assert "imu" not in est.plugins and est.imu_model is None
+    assert "imu" not in est.plugins and est.motion_id is None
     with _quiet():
         for m in _stream(3.0):
             est.process(m)   # the IMU's readings: unknown sensor, counted; no TypeError
@@ -171,39 +171,38 @@ def test_a_failed_scan_match_is_rejected():
 
 
 class _FailOnce:
-    """iSAM2 raising once on an update with new factors, as on an indeterminate system."""
+    """A backend raising once on an update with new factors, as on an indeterminate
+    system (and, with fail_rebuild, on the first rebuild too)."""
 
-    def __init__(self, isam):
-        self.isam, self.failed = isam, False
+    def __init__(self, backend, fail_rebuild=False):
+        self.backend, self.failed, self.fail_rebuild = backend, False, fail_rebuild
 
-    def update(self, *args):
-        if not self.failed and args:
+    def update(self, graph, *args, **kw):
+        if not self.failed and graph.size():
             self.failed = True
             raise RuntimeError("Indeterminate linear system detected near x3")
-        return self.isam.update(*args)
+        return self.backend.update(graph, *args, **kw)
+
+    def rebuild(self, *args):
+        if self.fail_rebuild:
+            self.fail_rebuild = False
+            raise RuntimeError("Indeterminate linear system detected near x3")
+        return self.backend.rebuild(*args)
 
     def __getattr__(self, name):
-        return getattr(self.isam, name)
+        return getattr(self.backend, name)
 
 
-def _run_failing_once(make_isam=None):
+def _run_failing_once(fail_rebuild=False):
     est = Estimator(parse_rig(RIG))
     ms = _stream()
     with _quiet():
         for m in ms[:250]:          # the first update (t = 1 s) commits the priors
             est.process(m)
-        failing = est.isam = _FailOnce(est.isam)
-        if make_isam is not None:   # what the rebuild gets in place of a new iSAM2
-            import allsource.core.estimator as mod
-            real = mod.gtsam.ISAM2
-            mod.gtsam.ISAM2 = make_isam(real)
-        try:
-            for m in ms[250:]:
-                est.process(m)
-            est.finish()
-        finally:
-            if make_isam is not None:
-                mod.gtsam.ISAM2 = real
+        failing = est.backend = _FailOnce(est.backend, fail_rebuild)
+        for m in ms[250:]:
+            est.process(m)
+        est.finish()
     assert failing.failed
     return est
 
@@ -231,7 +230,7 @@ def test_without_rebuild_the_failed_update_is_dropped_and_the_solution_stops():
     with _quiet():
         for m in ms[:250]:
             est.process(m)
-        est.isam = _FailOnce(est.isam)
+        est.backend = _FailOnce(est.backend)
         for m in ms[250:]:
             est.process(m)
         est.finish()
@@ -243,14 +242,7 @@ def test_without_rebuild_the_failed_update_is_dropped_and_the_solution_stops():
 def test_when_the_rebuild_fails_too_the_committed_factors_are_kept():
     # a rebuild with the failed update's motion factors raises as well: iSAM2 is rebuilt from
     # the factors committed before, and the update's states stay unsolved
-    def make_isam(real):
-        calls = []
-
-        def isam(params):
-            calls.append(1)
-            return _FailOnce(real(params)) if len(calls) == 1 else real(params)
-        return isam
-    est = _run_failing_once(make_isam)
+    est = _run_failing_once(fail_rebuild=True)
     assert est.rebuilds == 1 and len(est.failed_updates) == 1
     dropped = {k: v for k, v in est.rejections.items() if k[1] == "dropped: iSAM2 update failed"}
     assert dropped.get(("gps", "dropped: iSAM2 update failed")) == 1 and dropped.get(("motion", "dropped: iSAM2 update failed"), 0) > 0

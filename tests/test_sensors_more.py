@@ -166,7 +166,10 @@ def test_delta_range_shares_the_pseudorange_clock(drive):
     clock blocks (no clock chain of its own), and together they beat either."""
     res, _ = drive
     est, e = run(res, ["imu", "pr", "dr"])
-    assert est.bias_keys("dr") == {} and len(est.bias_keys("pr")) == 91  # one clock block per epoch
+    # one clock block per epoch: 90 clock factors between 91 blocks and the first block's prior,
+    # over the run (the fixed-lag window holds the last few)
+    assert est.bias_keys("dr") == {} and est.factor_count("bias") == 91
+    assert 5 <= len(est.bias_keys("pr")) <= 15
     _, e_pr = run(res, ["imu", "pr"])
     assert rms(e["vel"]) < 0.5 * rms(e_pr["vel"])  # measured 0.038 vs 0.26 m/s
 
@@ -258,7 +261,7 @@ class FakeCtx:
             self.insert_value(k, self.plugins[sid].bias_block().initial)
         return k
 
-    def new_key(self, dim=3):
+    def new_key(self, dim=3, persistent=False):
         self.n += 1
         return gtsam.symbol("z", self.n)
 

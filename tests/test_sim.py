@@ -39,14 +39,15 @@ def test_noise_free_imu_reproduces_the_truth():
     """The truth is integrated from ideal IMU samples held over each 10 ms step:
     a perfect IMU, preintegrated by GTSAM, predicts it to well under a millimetre."""
     import gtsam
-    from allsource.core.process_models import ImuNoise, ImuPreintegrationModel
+    from allsource.sensors.imu import ImuMotionModel, ImuNoiseParams
     sim = simulate(_short(30), ["imu"])
     tr = sim.truth
-    m = ImuPreintegrationModel(ImuNoise(1e-3, 1e-4, 1e-4, 1e-6, gravity=tr.gravity))
+    m = ImuMotionModel(ImuNoiseParams(accel_noise_density=1e-3, gyro_noise_density=1e-4, accel_bias_rw=1e-4,
+                                      gyro_bias_rw=1e-6, gravity=tr.gravity), None, 0.5, 0.1)
     for t, f, w in zip(tr.t, tr.specific_force, tr.gyro):
         m.add_sample(t, f, w)
     pose0 = gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p[0])
-    pose, vel = m.predict(pose0, tr.v[0], gtsam.imuBias.ConstantBias(), 0.0, 25.0)
+    pose, vel, _, _ = m.propagate(pose0, tr.v[0], gtsam.imuBias.ConstantBias(), 0.0, 25.0)
     R, p, v = tr.at(25.0)
     # measured: 0.28 mm and 0.16 mm/s after 25 s and 176 m (GTSAM's step differs from ours at second order)
     assert np.linalg.norm(pose.translation() - p) < 1e-3

@@ -109,9 +109,11 @@ class FactorContext(Protocol):
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         """Key of this sensor's bias block on `state`, created if needed."""
 
-    def new_key(self, dim: int = 3) -> int:
+    def new_key(self, dim: int = 3, persistent: bool = False) -> int:
         """A fresh key for a variable the plugin owns (e.g. a landmark), of
-        tangent dimension `dim` (3 for a Point3 or an OrientedPlane3)."""
+        tangent dimension `dim` (3 for a Point3 or an OrientedPlane3). It leaves
+        the fixed-lag window with the last state its factors touch, unless
+        `persistent` (a map variable: a beacon, a plane)."""
 
     def insert_value(self, key: int, value: Any) -> None:
         """Initial value for a variable the plugin created with new_key()."""

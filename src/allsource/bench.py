@@ -1,84 +1,181 @@
-"""`allsource bench`: measured, not guessed. Times are compared as ratios
-within one run because the machine is shared and noisy."""
+"""`allsource bench`: measured, not guessed.
+
+Per update: main-thread CPU (`time.thread_time`) and wall time, p50 / p90 /
+p99 / max; real-time factor; resident memory over the run; Python
+CustomFactor callbacks per update; the replay ratio (the whole run against a
+bare backend of the same kind fed the recorded updates, with the per-update
+readout); in-order against delayed delivery. Times are compared as ratios
+within one run because the machine is shared and noisy.
+"""
 
 from __future__ import annotations
 
+import os
 import platform
-import resource
 import time
 
 import gtsam
 import numpy as np
 
-from .runner import run
+from .core.backend import isam2_params, make_backend
+from .core.estimator import Estimator
 from .sim.delivery import with_latency
 from .sim.scenario import load_scenario, simulate
 
+_PAGE = os.sysconf("SC_PAGE_SIZE")
 
-def replay_gtsam(records, params: gtsam.ISAM2Params) -> float:
-    """Wall time of feeding exactly the recorded factor graphs, values and
-    removals to a bare iSAM2: the GTSAM-only cost of the same run."""
-    isam = gtsam.ISAM2(params)
-    t0 = time.perf_counter()
-    for r in records:
-        isam.update(r.graph, r.values, r.removed)
-    return time.perf_counter() - t0
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * _PAGE / 2**20
+
+
+def _stats_ms(x) -> dict:
+    x = 1e3 * np.asarray(x, float)
+    if not x.size:
+        return {}
+    return {"p50": float(np.percentile(x, 50)), "p90": float(np.percentile(x, 90)),
+            "p99": float(np.percentile(x, 99)), "max": float(x.max()), "mean": float(x.mean())}
+
+
+def _scenario(name: str, duration_s: float | None, seed: int | None):
+    sc = load_scenario(name)
+    upd = {}
+    if duration_s is not None:
+        upd["route"] = sc.route.model_copy(update={"duration_s": float(duration_s)})
+    if seed is not None:
+        upd["seed"] = int(seed)
+    return sc.model_copy(update=upd) if upd else sc
+
+
+def _with_smoother(rig, smoother: str):
+    return rig.model_copy(update={"estimator": rig.estimator.model_copy(update={"smoother": smoother})})
+
+
+def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_s: float = 60.0,
+              progress=None) -> dict:
+    """Run the stream through one estimator; per-update figures and memory over time."""
+    est = Estimator(_with_smoother(rig, smoother), record=record)
+    rss, next_rss = [], -np.inf
+    w0, c0 = time.perf_counter(), time.thread_time()
+    for i, m in enumerate(measurements):
+        est.process(m)
+        if m.t_arrival >= next_rss:
+            rss.append((float(m.t_arrival), rss_mb()))
+            next_rss = m.t_arrival + rss_every_s
+        if progress is not None and i % 5000 == 0:
+            progress(m.t_arrival)
+    est.finish()
+    rss.append((float(est.clock), rss_mb()))
+    wall, cpu = time.perf_counter() - w0, time.thread_time() - c0
+    sols = est.solutions
+    return {"estimator": est, "wall_s": wall, "cpu_s": cpu, "rss": rss,
+            "t": np.array([s.t_update for s in sols]), "cpu": np.array([s.cpu_s for s in sols]),
+            "upd_wall": np.array([s.wall_s for s in sols]), "callbacks": np.array([s.callbacks for s in sols])}
+
+
+def replay(est: Estimator) -> float:
+    """Main-thread CPU of feeding the recorded updates to a bare backend of the
+    same kind, with the same per-update readout (latest pose and its marginal)."""
+    b = make_backend(est.smoother, isam2_params(est.cfg, est._thresholds(), est.smoother != "full"))
+    c0 = time.thread_time()
+    newest = None
+    for r in est.records:
+        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff)
+        for k in r.values.keys():
+            if gtsam.Symbol(k).chr() == ord("x"):
+                newest = k if newest is None or gtsam.Symbol(k).index() > gtsam.Symbol(newest).index() else newest
+        if newest is not None and r.graph.size():
+            try:
+                b.value(newest, "calculateEstimatePose3")
+                b.marginal_covariance(newest)
+            except (RuntimeError, IndexError):   # marginalized since
+                newest = None
+    return time.thread_time() - c0
+
+
+def _window_p50(t, cpu, lo, hi) -> float | None:
+    sel = (t >= lo) & (t < hi)
+    return 1e3 * float(np.median(cpu[sel])) if sel.sum() >= 10 else None
 
 
 def _max_diff(a, b) -> float:
-    ta = {round(t, 6): p for t, p in zip(*a[:2])}
-    d = [np.linalg.norm(ta[round(t, 6)] - p) for t, p in zip(*b[:2]) if round(t, 6) in ta]
+    ta = {round(t, 6): p.translation() for t, p, _ in a}
+    d = [np.linalg.norm(ta[round(t, 6)] - p.translation()) for t, p, _ in b if round(t, 6) in ta]
     return float(max(d)) if d else float("nan")
 
 
-def _batch(res):
-    tr = res.estimator.trajectory(batch=True)
-    return np.array([x[0] for x in tr]), np.array([x[1].translation() for x in tr])
-
-
 def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_s: float = 2.0,
-              seed: int = 1, duration_s: float | None = None) -> dict:
-    sc = load_scenario(scenario)
-    if duration_s is not None:
-        sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration_s})})
+              seed: int | None = None, duration_s: float | None = None, smoothers=("fixed_lag", "full"),
+              delayed: bool = True, echo=None) -> dict:
+    sc = _scenario(scenario, duration_s, seed)
     sim = simulate(sc, sensors)
     duration = sim.truth.duration
-
-    res = run(sim.rig, sim.measurements, record=True)
-    walls = res.update_walls
-    gtsam_only = replay_gtsam(res.estimator.records, res.estimator.isam_params)
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-    rig_in, ms_in = with_latency(sim.rig, sim.measurements, latency_s, seed, delayed=False)
-    rig_d, ms_d = with_latency(sim.rig, sim.measurements, latency_s, seed, delayed=True)
-    r_in = run(rig_in, ms_in)
-    r_d = run(rig_d, ms_d)
-
-    return {
-        "scenario": sc.name,
-        "sensors": [s.id for s in sim.rig.sensors],
-        "duration_s": duration,
-        "distance_km": sim.truth.distance() / 1000,
-        "measurements": len(sim.measurements),
-        "states": len(res.estimator.timeline),
-        "updates": len(walls),
-        "update_latency_ms": {"p50": 1e3 * float(np.percentile(walls, 50)),
-                              "p99": 1e3 * float(np.percentile(walls, 99)),
-                              "max": 1e3 * float(walls.max())},
-        "run_time_s": res.wall_s,
-        "real_time_factor": duration / res.wall_s,
-        "peak_rss_mb": peak_mb,
-        "gtsam_only_time_s": gtsam_only,
-        "overhead_ratio": res.wall_s / gtsam_only,
-        "delayed": {
-            "max_latency_s": latency_s,
-            "in_order_time_s": r_in.wall_s,
-            "delayed_time_s": r_d.wall_s,
-            "delayed_over_in_order": r_d.wall_s / r_in.wall_s,
-            "max_trajectory_difference_m": _max_diff(_batch(r_in), _batch(r_d)),
-        },
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-        "notes": ("overhead_ratio = our whole-run time / time of a bare gtsam.ISAM2 fed the same recorded "
-                  "graphs (factor construction, preintegration and bookkeeping are ours); peak_rss_mb is the "
-                  "process's peak resident memory (includes the simulation)"),
-    }
+    from .evaluation.metrics import Reference, error_stats
+    ref = Reference.from_truth(sim.truth)
+    out = {"scenario": sc.name, "seed": sc.seed, "sensors": [s.id for s in sim.rig.sensors],
+           "duration_s": duration, "distance_km": sim.truth.distance() / 1000,
+           "measurements": len(sim.measurements), "runs": {}}
+    for sm in smoothers:
+        if echo:
+            echo(f"{sm}: running {duration:.0f} s of {sc.name}")
+        # recording every update's graph grows memory with the run: long runs are timed and
+        # measured without it, and the replay ratio comes from a recorded first 600 s
+        long_run = duration > 1800
+        r = timed_run(sim.rig, sim.measurements, sm, record=not long_run,
+                      progress=(lambda t: echo(f"  {sm} t = {t:.0f} s")) if echo else None)
+        est = r.pop("estimator")
+        t, cpu = r["t"], r["cpu"]
+        sols = est.solutions
+        st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref,
+                         None, [s.position_cov for s in sols])
+        rss = np.array(r["rss"])
+        if long_run:
+            prefix = [m for m in sim.measurements if m.t_arrival <= 600.0]
+            rp = timed_run(sim.rig, prefix, sm, record=True)
+            replay_cpu, run_cpu = replay(rp["estimator"]), rp["cpu_s"]
+            del rp
+        else:
+            replay_cpu, run_cpu = replay(est), r["cpu_s"]
+        run = {
+            "update_cpu_ms": _stats_ms(cpu), "update_wall_ms": _stats_ms(r["upd_wall"]),
+            "run_wall_s": r["wall_s"], "run_cpu_s": r["cpu_s"], "real_time_factor": duration / r["wall_s"],
+            "updates": len(cpu), "states": est.n_states, "states_in_window": len(est.timeline),
+            "callbacks_per_update": {"mean": float(r["callbacks"].mean()) if len(cpu) else 0.0,
+                                     "max": int(r["callbacks"].max()) if len(cpu) else 0},
+            "rss_mb": [[float(a), float(b)] for a, b in rss],
+            "online_rms_m": st.rms_m, "online_nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma),
+            "replay_cpu_s": replay_cpu, "replay_ratio": run_cpu / replay_cpu if replay_cpu > 0 else None,
+            "replay_span_s": 600.0 if long_run else duration,
+            "failed_updates": len(est.failed_updates), "rejections": sum(est.rejections.values()),
+        }
+        if duration >= 1800:
+            run["p50_min5_15_ms"] = _window_p50(t, cpu, 300, 900)
+            run["p50_last10min_ms"] = _window_p50(t, cpu, duration - 600, duration + 1)
+            sel = rss[:, 0] >= 1800
+            if sel.any():
+                run["rss_growth_min30_to_end_mb"] = float(rss[-1, 1] - rss[sel][0, 1])
+        out["runs"][sm] = run
+        if echo:
+            echo(f"  {sm}: p50/p99 {run['update_cpu_ms']['p50']:.1f}/{run['update_cpu_ms']['p99']:.1f} ms, "
+                 f"RTF {run['real_time_factor']:.1f}, RMS {st.rms_m:.3f} m")
+        del est
+    if delayed:
+        sm = smoothers[0]
+        rig_in, ms_in = with_latency(sim.rig, sim.measurements, latency_s, 1, delayed=False)
+        rig_d, ms_d = with_latency(sim.rig, sim.measurements, latency_s, 1, delayed=True)
+        r_in = timed_run(rig_in, ms_in, sm)
+        r_d = timed_run(rig_d, ms_d, sm)
+        out["delayed"] = {
+            "smoother": sm, "max_latency_s": latency_s, "in_order_cpu_s": r_in["cpu_s"],
+            "delayed_cpu_s": r_d["cpu_s"], "delayed_over_in_order": r_d["cpu_s"] / r_in["cpu_s"],
+            "max_trajectory_difference_m": _max_diff(r_in["estimator"].trajectory(batch=True),
+                                                     r_d["estimator"].trajectory(batch=True)),
+        }
+    out["machine"] = {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
+                      "cpus": os.cpu_count()}
+    out["notes"] = ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
+                    "replay_ratio: whole-run CPU / CPU of a bare backend of the same kind fed the recorded "
+                    "updates with the per-update readout (preintegration and factor building are ours); "
+                    "rss_mb: [arrival time s, resident MB] through the run (includes the simulation)")
+    return out

@@ -55,8 +55,13 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
 
 @app.command()
 def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argument(..., help="measurement log"),
-        out: Path = typer.Option(Path("out/run"), help="output folder")):
+        out: Path = typer.Option(Path("out/run"), help="output folder"),
+        smoother: Optional[str] = typer.Option(None, help="fixed (fixed-lag, bounded; the rig's default) "
+                                               "or full (whole history: the offline answer)")):
     """Run the estimator on a log: writes estimate.tum (smoothed) and solutions.txt (per update)."""
+    kinds = {None: None, "fixed": "fixed_lag", "fixed_lag": "fixed_lag", "full": "full"}
+    if smoother not in kinds:
+        _fail(f"--smoother must be fixed or full (got {smoother!r})")
     from .evaluation.trajectory_io import write_solutions, write_tum
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
@@ -66,7 +71,10 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         ms = sort_by_arrival(read_log(log))
     except (RigError, LogFormatError, OSError) as e:
         _fail(str(e))
-    res = run_estimator(r, ms, progress=True)
+    try:
+        res = run_estimator(r, ms, progress=True, smoother=kinds[smoother])
+    except ValueError as e:   # a rig the estimator refuses (a lag shorter than a latency)
+        _fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
     ts, ps, Rs = res.smoothed()
     write_tum(out / "estimate.tum", ts, ps, Rs)
@@ -140,14 +148,22 @@ def _pct(a, q):
 
 @app.command()
 def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
-          scenario: str = typer.Option("demo", help="scenario to run"),
+          scenario: str = typer.Option("demo", help="scenario to run: demo, scenario1, cameras, ... or a YAML file"),
           sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
-          duration: Optional[float] = typer.Option(None, help="shorten the scenario to this many seconds"),
+          duration: Optional[float] = typer.Option(None, help="set the route to this many seconds"),
+          seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
+          smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
+          delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
           real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)")):
-    """Measure the estimator: update latency p50/p99, run time, real-time factor, peak memory,
-    overhead over plain GTSAM, delayed/in-order ratio. Writes JSON."""
+    """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
+    memory over time, CustomFactor callbacks, replay ratio, delayed/in-order. Writes JSON."""
     from .bench import run_bench
-    report = run_bench(scenario, _sensor_list(sensors), duration_s=duration)
+    kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
+             "both": ("fixed_lag", "full")}
+    if smoother not in kinds:
+        _fail(f"--smoother must be fixed, full or both (got {smoother!r})")
+    report = run_bench(scenario, _sensor_list(sensors), duration_s=duration, seed=seed,
+                       smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
     if real:
         try:
             from .bench_real import run_real_bench
@@ -156,7 +172,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         report["real"] = run_real_bench()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
-    console.print_json(json.dumps(report))
+    console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
     console.print(f"wrote {out}")
 
 

@@ -86,6 +86,14 @@ class InitialState(_Strict):
     gyro_bias_sigma: float = Field(0.005, gt=0)
 
 
+RELINEARIZE_DEFAULTS = {
+    "fixed_lag": {"relinearize_rotation_rad": 0.005, "relinearize_translation_m": 0.05,
+                  "relinearize_velocity_mps": 0.05, "relinearize_other": 0.05, "relinearize_skip": 1},
+    "full": {"relinearize_rotation_rad": 0.02, "relinearize_translation_m": 1.0,
+             "relinearize_velocity_mps": 0.2, "relinearize_other": 0.25, "relinearize_skip": 10},
+}
+
+
 class EstimatorConfig(_Strict):
     smoother: Literal["fixed_lag", "full"] = Field(
         "fixed_lag", description="fixed_lag: states older than lag_s behind the data horizon are "
@@ -100,15 +108,23 @@ class EstimatorConfig(_Strict):
         600.0, gt=0, description="a reading arriving more than this after the clock is rejected (a wrong "
         "clock); across a real gap of that length call advance()")
     # iSAM2 relinearizes a variable when its update exceeds these (per component);
-    # translation and velocity enter the factors almost linearly, rotation does not
-    relinearize_rotation_rad: float = Field(0.02, gt=0)
-    relinearize_translation_m: float = Field(1.0, gt=0)
-    relinearize_velocity_mps: float = Field(0.2, gt=0)
-    relinearize_other: float = Field(0.25, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
-    relinearize_skip: int = Field(10, ge=1)
+    # translation and velocity enter the factors almost linearly, rotation does not.
+    # None: the smoother's default (RELINEARIZE_DEFAULTS): a window is small, so the fixed-lag
+    # smoother relinearizes at every update with tight thresholds (a state must leave the window
+    # at a converged linearization point), the full history every 10th with loose ones
+    relinearize_rotation_rad: float | None = Field(None, gt=0)
+    relinearize_translation_m: float | None = Field(None, gt=0)
+    relinearize_velocity_mps: float | None = Field(None, gt=0)
+    relinearize_other: float | None = Field(None, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
+    relinearize_skip: int | None = Field(None, ge=1)
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
+    def resolved(self, smoother: str | None = None) -> "EstimatorConfig":
+        """A copy with the relinearization settings left at None filled in for `smoother`."""
+        d = RELINEARIZE_DEFAULTS[smoother or self.smoother]
+        return self.model_copy(update={k: v for k, v in d.items() if getattr(self, k) is None})
+
     # constant-velocity process model (used when the rig has no IMU)
     cv_accel_sigma: float = Field(0.5, gt=0, description="white-acceleration density, m/s^2/sqrt(Hz)")
     cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")

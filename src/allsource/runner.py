@@ -38,10 +38,12 @@ class RunResult:
 
 
 def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
-        record: bool = False, schedule=None) -> RunResult:
+        record: bool = False, schedule=None, smoother: str | None = None, registry=None) -> RunResult:
     """Process the stream in arrival order. `schedule` is an optional list of
-    (t_arrival, callable(estimator)) events, e.g. unplugging a sensor."""
-    est = Estimator(rig, record=record)
+    (t_arrival, callable(estimator)) events, e.g. unplugging a sensor;
+    `smoother` overrides the rig's (fixed_lag or full); `registry` a custom
+    SensorRegistry."""
+    est = Estimator(rig, registry=registry, record=record, smoother=smoother)
     events = sorted(schedule or [], key=lambda e: e[0])
     t0 = time.perf_counter()
     bar = None

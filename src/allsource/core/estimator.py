@@ -24,6 +24,7 @@ import gtsam
 import numpy as np
 
 from ..api import SensorPlugin, StateKeys
+from ..factors.custom import callbacks
 from ..measurement import Measurement
 from ..rig import Rig, SensorConfig
 from ..sensors.registry import SensorRegistry, default_registry
@@ -47,6 +48,7 @@ class Solution:
     position_cov: np.ndarray  # 3x3, navigation frame
     wall_s: float            # time the update took
     cpu_s: float = 0.0       # main-thread CPU time of the update
+    callbacks: int = 0       # Python CustomFactor evaluations it made
 
 
 @dataclass
@@ -77,9 +79,9 @@ class Estimator:
     def __init__(self, rig: Rig, registry: SensorRegistry | None = None, record: bool = False,
                  smoother: str | None = None):
         self.rig = rig
-        self.cfg = cfg = rig.estimator
+        self.smoother = smoother or rig.estimator.smoother
+        self.cfg = cfg = rig.estimator.resolved(self.smoother)
         self.registry = registry or default_registry()
-        self.smoother = smoother or cfg.smoother
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
         self.active: set[str] = set()
         self.motion_id: str | None = None
@@ -301,7 +303,7 @@ class Estimator:
     def _tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
         """One periodic update. `horizon`: no reading valid before it can still
         arrive. `final`: no reading at all can arrive any more."""
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0, n0 = time.perf_counter(), time.thread_time(), callbacks()
         if horizon is None:
             horizon = t_update - self.max_latency
         self.graph.make_fillers(horizon)
@@ -315,6 +317,7 @@ class Estimator:
         sol = self._solution(t_update)
         if sol is not None:
             sol.wall_s, sol.cpu_s = time.perf_counter() - t0, time.thread_time() - c0
+            sol.callbacks = callbacks() - n0
             self.solutions.append(sol)
         return sol
 
@@ -447,7 +450,7 @@ class Estimator:
         if self.smoother != "full":
             # the updates a reading valid at the end could still have come in: with them the
             # states leave the window with the same data whatever the order of arrival was
-            sols = self.advance(end + self.max_latency)
+            sols = self._ticks_before(end + self.max_latency, inclusive=False)
         sol = self._tick(max(self._next_tick, self.gate.clock), horizon=end, final=True)
         self._commit(extra_iterations=iterations)
         return sols + ([sol] if sol is not None else [])
@@ -524,8 +527,10 @@ class Estimator:
         """State time -> key of this sensor's own bias block."""
         return self.graph.bias_keys(sensor_id)
 
-    def factor_count(self, tag: str | None = None, sensor: str | None = None) -> int:
-        return self.book.count(tag, sensor)
+    def factor_count(self, tag: str | None = None, sensor: str | None = None, window: bool = False) -> int:
+        """Factors committed over the run and not removed (window=True: only those
+        the backend holds now, outside the marginals)."""
+        return self.book.count(tag, sensor) if window else self.book.total(tag, sensor)
 
     def run(self, measurements, progress=None) -> list[Solution]:
         """Process a whole stream (already in arrival order) and finish."""
@@ -551,8 +556,8 @@ class _Context:
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         return self._est.graph.bias_key(self._est.plugins[sensor_id], state)
 
-    def new_key(self, dim: int = 3) -> int:
-        return self._est.graph.new_key(dim)
+    def new_key(self, dim: int = 3, persistent: bool = False) -> int:
+        return self._est.graph.new_key(dim, persistent=persistent)
 
     def insert_value(self, key: int, value) -> None:
         dim = value.dim() if hasattr(value, "dim") else int(np.size(value))

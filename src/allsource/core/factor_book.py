@@ -12,7 +12,7 @@ type keep their own counts.
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
 import gtsam
@@ -46,6 +46,7 @@ class FactorBook:
     to_remove: list[int] = field(default_factory=list)
     live: dict[int, FactorHandle] = field(default_factory=dict)  # slot -> handle
     _by_key: dict = field(default_factory=lambda: defaultdict(set))   # key -> committed handles
+    _total: Counter = field(default_factory=Counter)   # (kind, sensor) -> committed and not removed
 
     def add(self, factor: gtsam.NonlinearFactor, kind: str, sensor: str | None = None,
             t: float | None = None) -> FactorHandle:
@@ -62,6 +63,7 @@ class FactorBook:
         else:
             self.to_remove.append(h.slot)
             self._release(h)
+            self._total[(h.kind, h.sensor)] -= 1
 
     def _release(self, h: FactorHandle) -> None:
         self.live.pop(h.slot, None)
@@ -96,12 +98,15 @@ class FactorBook:
             self.live[h.slot] = h
             for k in h.keys:
                 self._by_key[k].add(h)
+            self._total[(h.kind, h.sensor)] += 1
 
     def recommitted(self, handles: list[FactorHandle], slots) -> None:
         """All live factors, committed again to a new backend (a rebuild): its slots replace the old."""
         self.live = {}
         self._by_key = defaultdict(set)
+        total = self._total.copy()
         self.committed(handles, slots)
+        self._total = total
 
     def dropped(self, handles: list[FactorHandle]) -> None:
         """Factors taken for an update that failed and will not be committed: a
@@ -128,6 +133,11 @@ class FactorBook:
     def count(self, tag: str | None = None, sensor: str | None = None) -> int:
         return sum(1 for h in self.live.values()
                    if (tag is None or h.kind == tag) and (sensor is None or h.sensor == sensor))
+
+    def total(self, tag: str | None = None, sensor: str | None = None) -> int:
+        """Like count, over the whole run (marginalized factors included)."""
+        return sum(n for (k, sid), n in self._total.items()
+                   if (tag is None or k == tag) and (sensor is None or sid == sensor))
 
     def of_sensor(self, sensor: str, since: float = -float("inf")) -> list[FactorHandle]:
         """Committed factors of one sensor valid at or after `since`, by time."""

@@ -61,6 +61,7 @@ class StateGraph:
         self.stamps: dict[int, float] = {}        # every live key -> its time in the window
         self.free: set[int] = set()               # plugin variables whose stamp follows their factors
         self.block_state: dict[int, StateKeys] = {}   # bias block key -> its state
+        self.persistent: set[int] = set()          # map variables kept in the window
         self.chains: dict[str, _BiasChain] = {}
         self.by_index: dict[int, StateKeys] = {}
         self.edge = -math.inf                     # states before this were marginalized
@@ -81,9 +82,10 @@ class StateGraph:
                 self.stamps[k] = t
         return s
 
-    def new_key(self, dim: int = 3, t: float | None = None) -> int:
+    def new_key(self, dim: int = 3, t: float | None = None, persistent: bool = False) -> int:
         """A fresh key for a plugin-owned variable of tangent dimension `dim`;
-        its window stamp follows the states its factors touch."""
+        its window stamp follows the states its factors touch. `persistent`: a
+        map variable (a beacon, a plane) that stays in the window for the run."""
         if dim not in AUX_CHARS:
             raise ValueError(f"plugin variables of dimension {dim} are not supported (1..9)")
         self._n_aux += 1
@@ -92,6 +94,8 @@ class StateGraph:
             t = self.horizon if math.isfinite(self.horizon) else self.timeline.last.t
         self.stamps[k] = t
         self.free.add(k)
+        if persistent:
+            self.persistent.add(k)
         return k
 
     @property
@@ -256,6 +260,9 @@ class StateGraph:
                 if self.stamps[k] < t:
                     self.stamps[k] = out[k] = t
         hold = self.horizon
+        for k in self.persistent:
+            if (k in self.committed or k in out) and self.stamps[k] < hold:
+                self.stamps[k] = out[k] = hold
         for bc in self.chains.values():
             for _, k in reversed(bc.chain.nodes):   # the newest block the backend will hold
                 if k in self.committed or k in out:
@@ -282,6 +289,7 @@ class StateGraph:
             self.pending.pop(k, None)
             self.free.discard(k)
             self.block_state.pop(k, None)
+            self.persistent.discard(k)
         self.book.marginalized(keys)
         lost = self.book.take_pending(lambda k: k in keys)
         gone = {s.index for s in dropped}

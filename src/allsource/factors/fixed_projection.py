@@ -13,6 +13,7 @@ import gtsam
 import numpy as np
 
 from .heading import _skew
+from .custom import custom_factor
 
 
 def _camera_point(pose: gtsam.Pose3, body_P_cam: gtsam.Pose3, point: np.ndarray):
@@ -71,7 +72,7 @@ def fixed_projection_factor(pose_key: int, point, measured, K, body_P_cam: gtsam
     def err(this, values, jac):
         return fixed_projection_error(values.atPose3(this.keys()[0]), point, measured, K, body_P_cam, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key], err)
+    return custom_factor(noise, [pose_key], err)
 
 
 def fixed_stereo_factor(pose_key: int, point, measured, K, baseline: float,
@@ -84,4 +85,4 @@ def fixed_stereo_factor(pose_key: int, point, measured, K, baseline: float,
         return fixed_stereo_error(values.atPose3(this.keys()[0]), point, measured, K, baseline,
                                   body_P_cam, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key], err)
+    return custom_factor(noise, [pose_key], err)

@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 
 from .heading import _skew
+from .custom import custom_factor
 
 
 def antenna_position(pose: gtsam.Pose3, arm: np.ndarray):
@@ -92,7 +93,7 @@ def pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, nois
         k = this.keys()
         return pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key, clock_key], err)
+    return custom_factor(noise, [pose_key, clock_key], err)
 
 
 def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, sat, sat_vel, arm,
@@ -105,7 +106,7 @@ def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, 
         return range_rate_error(values.atPose3(k[0]), values.atVector(k[1]), values.atVector(k[2]),
                                 sat, sat_vel, rate, arm, omega, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key, vel_key, clock_key], err)
+    return custom_factor(noise, [pose_key, vel_key, clock_key], err)
 
 
 def clock_between_factor(ki: int, kj: int, dt: float, bias_rw: float, drift_rw: float) -> gtsam.CustomFactor:
@@ -113,4 +114,4 @@ def clock_between_factor(ki: int, kj: int, dt: float, bias_rw: float, drift_rw: 
         k = this.keys()
         return clock_between_error(dt, values.atVector(k[0]), values.atVector(k[1]), jac)
 
-    return gtsam.CustomFactor(clock_noise(dt, bias_rw, drift_rw), [ki, kj], err)
+    return custom_factor(clock_noise(dt, bias_rw, drift_rw), [ki, kj], err)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from .custom import custom_factor
 
 
 def _skew(v):
@@ -40,4 +41,4 @@ def yaw_factor(pose_key: int, yaw_meas: float, noise, R_bs: np.ndarray | None = 
     def err(this, values, jac):
         return yaw_error(values.atPose3(this.keys()[0]), yaw_meas, R_bs, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key], err)
+    return custom_factor(noise, [pose_key], err)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from .custom import custom_factor
 
 
 def cv_error(dt: float, pose_i: gtsam.Pose3, v_i, pose_j: gtsam.Pose3, v_j,
@@ -52,4 +53,4 @@ def constant_velocity_factor(xi: int, vi: int, xj: int, vj: int, dt: float,
         return cv_error(dt, values.atPose3(k[0]), values.atVector(k[1]),
                         values.atPose3(k[2]), values.atVector(k[3]), jac)
 
-    return gtsam.CustomFactor(cv_noise(dt, accel_density, rot_density_rad), [xi, vi, xj, vj], err)
+    return custom_factor(cv_noise(dt, accel_density, rot_density_rad), [xi, vi, xj, vj], err)

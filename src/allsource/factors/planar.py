@@ -16,6 +16,7 @@ import gtsam
 import numpy as np
 
 from .heading import _skew, wrap_angle
+from .custom import custom_factor
 
 
 def _planar(pose: gtsam.Pose3, T_bs_R: np.ndarray, T_bs_t: np.ndarray):
@@ -61,4 +62,4 @@ def planar_between_factor(key_i: int, key_j: int, meas, noise, body_T_sensor: gt
         k = this.keys()
         return planar_between_error(values.atPose3(k[0]), values.atPose3(k[1]), meas, R_bs, t_bs, jac)
 
-    return gtsam.CustomFactor(noise, [key_i, key_j], err)
+    return custom_factor(noise, [key_i, key_j], err)

@@ -7,6 +7,7 @@ import gtsam
 import numpy as np
 
 from .heading import _skew
+from .custom import custom_factor
 
 
 def speed_error(pose: gtsam.Pose3, vel: np.ndarray, speed_meas: float, R_bs: np.ndarray,
@@ -34,4 +35,4 @@ def speed_factor(pose_key: int, vel_key: int, speed_meas: float, noise,
         k = this.keys()
         return speed_error(values.atPose3(k[0]), values.atVector(k[1]), speed_meas, R_bs, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key, vel_key], err)
+    return custom_factor(noise, [pose_key, vel_key], err)

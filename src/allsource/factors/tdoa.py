@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 
 from .gnss import antenna_position
+from .custom import custom_factor
 
 
 def tdoa_error(pose: gtsam.Pose3, b1: np.ndarray, b2: np.ndarray, meas: float, arm: np.ndarray,
@@ -28,4 +29,4 @@ def tdoa_factor(pose_key: int, b1, b2, meas: float, arm, noise) -> gtsam.CustomF
     def err(this, values, jac):
         return tdoa_error(values.atPose3(this.keys()[0]), b1, b2, meas, arm, jac)
 
-    return gtsam.CustomFactor(noise, [pose_key], err)
+    return custom_factor(noise, [pose_key], err)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from .custom import custom_factor
 
 
 def whitened_error(inner: gtsam.NonlinearFactor, values: gtsam.Values, dims, jacobians=None) -> np.ndarray:
@@ -28,4 +29,4 @@ def with_robust(inner: gtsam.NonlinearFactor, dims, robust_unit_noise) -> gtsam.
     def err(this, values, jac):
         return whitened_error(inner, values, dims, jac)
 
-    return gtsam.CustomFactor(robust_unit_noise, keys, err)
+    return custom_factor(robust_unit_noise, keys, err)

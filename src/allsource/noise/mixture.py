@@ -22,6 +22,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from ..factors.custom import custom_factor
 from ..factors.gnss import antenna_position
 
 
@@ -69,7 +70,7 @@ class MixturePositionFactor:
         self.null_weight = float(null_weight)
         self.null_sigma = float(null_sigma)
         self.weights = np.full(K, 1.0 / K)
-        self.factor = gtsam.CustomFactor(noise_unit, [pose_key], self._err)
+        self.factor = custom_factor(noise_unit, [pose_key], self._err)
 
     def _err(self, this, values, jac):
         pose = values.atPose3(this.keys()[0])

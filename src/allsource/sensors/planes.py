@@ -78,7 +78,7 @@ class PlanesSensor(SensorPlugin):
         for st, zb, _ in waiting:
             est = ctx.estimate(st)
             if est is not None:  # landmark = this observation moved to the navigation frame
-                key = self._landmarks[pid] = ctx.new_key(3)  # OrientedPlane3: 3 dof
+                key = self._landmarks[pid] = ctx.new_key(3, persistent=True)  # OrientedPlane3: 3 dof
                 ctx.insert_value(key, zb.transform(est[0].inverse()))
                 del self._waiting[pid]
                 return [self._factor(a, b, g, key) for a, b, g in waiting]
