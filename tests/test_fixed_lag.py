@@ -1,0 +1,80 @@
+"""The fixed-lag backend: bounded state, the whole trajectory kept, readings older
+than the window rejected with their own reason, prediction between updates."""
+
+import numpy as np
+import pytest
+
+from allsource.core.estimator import Estimator
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.measurement import Measurement
+from allsource.runner import run
+from allsource.sim.scenario import load_scenario, simulate
+
+
+@pytest.fixture(scope="module")
+def sim120():
+    sc = load_scenario("demo")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 120})})
+    return simulate(sc, ["imu", "gps", "baro", "compass", "odom"])
+
+
+def test_window_stays_bounded_and_the_trajectory_is_whole(sim120):
+    res = run(sim120.rig, sim120.measurements)
+    est = res.estimator
+    assert est.smoother == "fixed_lag" and est.n_states > 500
+    # 10 s lag at 5 states a second (the barometer), plus the horizon: about 60 states
+    assert len(est.timeline) < 80
+    assert len(est.motion.samples) < 1500            # raw IMU samples: the window's, not the run's
+    assert est.book.count() < 600 and est.factor_count() > 2000
+    assert len(res.trajectory) == est.n_states       # marginalized states keep their estimate
+    t = [x[0] for x in res.trajectory]
+    assert t == sorted(t)
+
+
+def test_fixed_lag_online_accuracy_matches_the_full_history(sim120):
+    ref = Reference.from_truth(sim120.truth)
+    rms = {}
+    for sm in ("full", "fixed_lag"):
+        r = run(sim120.rig, sim120.measurements, smoother=sm)
+        t, p, R, C = r.online()
+        rms[sm] = error_stats(t, p, ref, R, C)
+    # measured 120 s: 1.12 m both
+    assert rms["fixed_lag"].rms_m < 1.05 * rms["full"].rms_m
+    assert rms["fixed_lag"].nees_mean < 5.0
+
+
+def test_a_reading_older_than_the_window_is_rejected(sim120):
+    rig = sim120.rig.model_copy(update={"estimator": sim120.rig.estimator.model_copy(update={"max_delay_s": 60.0})})
+    est = Estimator(rig)
+    ms = [m for m in sim120.measurements if m.t_arrival <= 60.0]
+    for m in ms:
+        est.process(m)
+    est.process(Measurement.make("gps", 30.0, [0.0, 0.0, 0.0], t_arrival=60.0))   # 30 s late, lag 10 s
+    assert est.rejections[("gps", "older than the fixed-lag window")] == 1
+
+
+def test_a_lag_shorter_than_a_latency_is_refused(sim120):
+    sensors = [s.model_copy(update={"latency_s": 12.0}) if s.id == "gps" else s for s in sim120.rig.sensors]
+    rig = sim120.rig.model_copy(update={"sensors": sensors})
+    with pytest.raises(ValueError, match="lag_s"):
+        Estimator(rig)
+    Estimator(rig, smoother="full")   # the full history has no window
+
+
+def test_predict_propagates_the_imu_between_updates(sim120):
+    est = Estimator(sim120.rig)
+    for m in sim120.measurements:
+        if m.t_arrival > 50.05:
+            break
+        est.process(m)
+    last = est.solutions[-1]
+    p = est.predict(50.05)
+    assert p.from_t == last.t and p.t == 50.05
+    R, pos, vel = sim120.truth.at(50.05)
+    assert np.linalg.norm(p.pose.translation() - pos) < 3.0       # the online error is ~1 m
+    assert np.linalg.norm(p.velocity - vel) < 0.5
+    # the covariance grows from the solved state's
+    assert np.trace(p.position_cov) > np.trace(last.position_cov)
+    assert np.all(np.linalg.eigvalsh(p.covariance) > 0)
+    with pytest.raises(ValueError, match="before the latest solved state"):
+        est.predict(last.t - 1.0)
