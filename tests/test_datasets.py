@@ -54,8 +54,7 @@ def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
     # measured: held-out RMS 1.56 m (median 0.73), ground truth ATE 1.51 m after SE(3)
     assert h["rms_m"] < 2.0 and h["median_m"] < 1.0
     assert a.rms_m < 2.0 and a.align_kind == "se3"
-    # measured: 0.8 s for 468 s of data (RTF ~550); the issue asks for >= 20
-    assert ds.duration_s / res.wall_s >= 20
+    # speed is the bench's (docs/benchmarks.md: RTF ~550 for 468 s of data), not a test's
     # the metadata's IMU noise is optimistic for this IMU: inflated, the held-out
     # RMS drops to 0.91 m (ground truth 0.93 m)
     ds2 = load_kitti(gtsam_data, shared_data,

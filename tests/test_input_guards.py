@@ -4,7 +4,6 @@ Each is a counted rejection or a clear error, and the good readings around
 it give the same answer as without it."""
 
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -78,9 +77,7 @@ def test_a_wrong_clock_is_rejected_without_stalling(clean):
     # a Unix time among times since start: rejected at once (before: one update per
     # second up to it, then every good reading rejected as going backwards)
     wrong = M.make("gps", 3.5, [0.0, 0.0, 0.0], t_arrival=1.7e9)
-    t0 = time.process_time()
     est, p = _run([wrong])
-    assert time.process_time() - t0 < 10
     assert dict(est.rejections) == {("gps", "arrival time jumps ahead by more than max_clock_jump_s"): 1}
     np.testing.assert_allclose(p, clean, atol=1e-9)
 

@@ -181,12 +181,17 @@ class FixedLagBackend(_Isam2Readout):
         return lag, newest - lag, newest     # the smoother computes exactly this double as its edge
 
     def leaving(self, stamps, cutoff):
-        lag, edge, _ = self._lag(stamps, cutoff)
-        merged = {**self._stamps, **stamps}
-        return edge, [k for k, t in merged.items() if t < edge]
+        _, edge, _ = self._lag(stamps, cutoff)
+        return edge, self._before(stamps, edge)
+
+    def _before(self, stamps, edge) -> list[int]:
+        """Keys stamped before edge, the new stamps taking precedence (no merged copy)."""
+        old = [k for k, t in self._stamps.items() if t < edge and k not in stamps]
+        return old + [k for k, t in stamps.items() if t < edge]
 
     def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
-        lag, edge, gone = *self._lag(stamps, cutoff)[:2], self.leaving(stamps, cutoff)[1]
+        lag, edge, _ = self._lag(stamps, cutoff)
+        gone = self._before(stamps, edge)
         self._smoother.setSmootherLag(lag)
         self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
         self._isam = self._smoother.getISAM2()

@@ -12,7 +12,7 @@ chi2.ppf(1 - alpha, sum of their dimensions).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import chi2
