@@ -128,6 +128,21 @@ def test_mixture_jacobian_with_weights_frozen(trial):
     _check(lambda p: mixture_error(p, means, L, arm, w), [pose], H)
 
 
+@pytest.mark.parametrize("trial", range(3))
+def test_mixture_jacobian_attached_to_the_nearest_state(trial):
+    """A reading dt after its state: p + R arm + v dt, Jacobians in pose and velocity."""
+    pose, vel, dt = _pose(), RNG.normal(0, 8, 3), float(RNG.uniform(-0.5, 0.5))
+    means = pose.translation() + RNG.normal(0, 5, (4, 3))
+    L = np.linalg.inv(np.linalg.cholesky(np.diag([4.0, 4.0, 9.0])))
+    w = RNG.dirichlet(np.ones(4))
+    arm = RNG.normal(0, 1, 3)
+    H = [None, None]
+    e = mixture_error(pose, means, L, arm, w, H, vel, dt)
+    _check(lambda p, v: mixture_error(p, means, L, arm, w, None, v, dt), [pose, vel], H)
+    # the bridged position is the sensor's position dt later at that velocity
+    np.testing.assert_allclose(e, mixture_error(pose, means - dt * vel, L, arm, w), atol=1e-9)
+
+
 def test_whitened_wrapper_matches_inner_factor():
     """The robust wrapper of OrientedPlane3Factor: same whitened error and
     Jacobians as the inner factor (numerically checked too)."""

@@ -257,3 +257,33 @@ def test_a_factor_dropped_by_a_failed_update_can_still_be_removed():
     book.dropped(book.take_ready(lambda k: True))
     book.remove(h)
     assert book.pending == [] and book.to_remove == [] and book.count() == 0
+
+
+def test_a_readout_that_raises_costs_that_solution_only():
+    # a backend that cannot give the latest state (an indeterminate system, or one left
+    # without the state after every rebuild failed): that update has no solution, the failure
+    # is on record, and the run goes on (before, the IndexError reached the caller)
+    est = Estimator(parse_rig(RIG))
+    ms = _stream()
+
+    class _NoReadout:
+        def __init__(self, backend):
+            self.backend, self.calls = backend, 0
+
+        def marginal_covariance(self, key):
+            self.calls += 1
+            if self.calls == 3:
+                raise IndexError("Requested the BayesTree clique for a key that is not in the BayesTree")
+            return self.backend.marginal_covariance(key)
+
+        def __getattr__(self, name):
+            return getattr(self.backend, name)
+
+    with _quiet():
+        est.backend = _NoReadout(est.backend)
+        for m in ms:
+            est.process(m)
+        est.finish()
+    assert len(est.failed_updates) == 1 and est.failed_updates[0].startswith("readout: IndexError")
+    ticks = [s.t_update for s in est.solutions]
+    assert len(ticks) == len(set(ticks)) and 3.0 not in ticks and ticks[-1] >= 6.0

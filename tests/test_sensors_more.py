@@ -254,6 +254,9 @@ class FakeCtx:
             self.insert_value(s.vel, np.zeros(3))
         return self.states[t]
 
+    def offset(self, t):
+        return 0.0
+
     def bias_key(self, sid, s):
         k = self.bias.get((sid, s.index))
         if k is None:

@@ -104,7 +104,13 @@ class FactorContext(Protocol):
     rig: "Rig"
 
     def state(self, t: float) -> StateKeys:
-        """Keys of the state at time t, created (or inserted) if needed."""
+        """Keys of the state at time t, created (or inserted) if needed. For a
+        sensor that attaches to the nearest state, that state (see offset)."""
+
+    def offset(self, t: float) -> float:
+        """t minus the time of the state that state(t) gave: 0 for a reading with
+        its own state; for one attached to the nearest state, the interval the
+        factor must bridge (with the state's velocity, say)."""
 
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         """Key of this sensor's bias block on `state`, created if needed."""
@@ -112,8 +118,9 @@ class FactorContext(Protocol):
     def new_key(self, dim: int = 3, persistent: bool = False) -> int:
         """A fresh key for a variable the plugin owns (e.g. a landmark), of
         tangent dimension `dim` (3 for a Point3 or an OrientedPlane3). It leaves
-        the fixed-lag window with the last state its factors touch, unless
-        `persistent` (a map variable: a beacon, a plane)."""
+        the fixed-lag window with the last state its factors touch (value() is
+        None after that), unless `persistent` (a map variable: a beacon, a
+        plane, which stays)."""
 
     def insert_value(self, key: int, value: Any) -> None:
         """Initial value for a variable the plugin created with new_key()."""
@@ -139,6 +146,9 @@ class FactorContext(Protocol):
         """False once the state has been marginalized (fixed-lag backend): a
         new factor must not touch it."""
 
+    def leaving(self, state: StateKeys) -> bool:
+        """True if the current update (in before_update) marginalizes the state."""
+
     def live(self, handle: Any) -> bool:
         """False once the factor was removed or marginalized."""
 
@@ -155,6 +165,10 @@ class SensorPlugin:
     info: ClassVar[SensorInfo]
     Noise: ClassVar[type[NoiseParams]] = NoiseParams
     value_size: ClassVar[int | None] = None  # None: variable length, checked by `check`
+    # how a reading meets the timeline: "own_state" (paper III-C: a state at its time) or
+    # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
+    # then bridge ctx.offset(t)). The first is the type's default; the rig may pick another
+    attach_modes: ClassVar[tuple[str, ...]] = ("own_state",)
 
     def __init__(self, config: "SensorConfig", rig: "Rig"):
         self.config = config

@@ -65,6 +65,9 @@ class SensorConfig(_Strict):
     cost: Cost = Field(default_factory=Cost)
     enabled: bool = True
     params: dict = Field(default_factory=dict, description="type-specific, non-noise settings")
+    attach: Literal["own_state", "nearest"] | None = Field(
+        None, description="own_state: a navigation state per reading; nearest: the nearest existing "
+        "state (high-rate aiding, e.g. the 10 Hz magnetometer); None: the sensor type's default")
 
 
 class Origin(_Strict):
@@ -103,6 +106,11 @@ class EstimatorConfig(_Strict):
     output_rate_hz: float = Field(1.0, gt=0)
     state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
     state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")
+    # the bridge (velocity x dt) leaves out the acceleration: 1 cm at 1 m/s^2 over 0.15 s. Measured
+    # on Scenario 2's 1 Hz states with a 10 Hz magnetometer, 60 s: RMS +0.5 % at 0.15 s, +3.6 % at 0.5 s
+    nearest_state_s: float = Field(0.15, gt=0, description="a reading of a sensor that attaches to the "
+                                   "nearest state uses one within this much (else it gets its own); "
+                                   "it is attached once the data horizon is this far past it")
     max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
     max_clock_jump_s: float = Field(
         600.0, gt=0, description="a reading arriving more than this after the clock is rejected (a wrong "

@@ -25,8 +25,8 @@ import gtsam
 import numpy as np
 
 # typed readers of one variable, tried in turn (the wrapper has one per type)
-_GETTERS = ("calculateEstimatePose3", "calculateEstimateVector", "calculateEstimateConstantBias",
-            "calculateEstimatePoint3", "calculateEstimateDouble")
+_GETTERS = ("calculateEstimatePoint3", "calculateEstimateVector", "calculateEstimateConstantBias",
+            "calculateEstimateDouble", "calculateEstimatePose3")   # landmarks first: the most read
 
 
 @dataclass

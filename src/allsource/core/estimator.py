@@ -84,6 +84,8 @@ class Estimator:
         self.registry = registry or default_registry()
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
         self.active: set[str] = set()
+        self._nearest: set[str] = set()              # sensors whose readings use the nearest state
+        self._deferred: list[Measurement] = []       # their readings not attached yet
         self.motion_id: str | None = None
         self.motion = None
         for sc in rig.sensors:
@@ -110,6 +112,7 @@ class Estimator:
         self._next_tick = rig.initial.t + 1.0 / cfg.output_rate_hz
         self._last_valid = rig.initial.t
         self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
+        self._cutoff: float | None = None   # the current update's cutoff, once known
         self.graph.create_first_state(rig.initial)
 
     # ------------------------------------------------------------------ views
@@ -159,6 +162,10 @@ class Estimator:
     def _make_plugin(self, sc: SensorConfig, running: bool = False) -> SensorPlugin:
         """Build and register a sensor's plugin; every check comes before any change."""
         cls = self.registry.get(sc.type)
+        mode = sc.attach or cls.attach_modes[0]
+        if mode not in cls.attach_modes:
+            raise ValueError(f"sensor {sc.id!r}: a {sc.type} cannot attach to the {mode!r} state "
+                             f"(it can: {', '.join(cls.attach_modes)})")
         plugin = cls(sc, self.rig)
         mm = plugin.motion_model()
         if mm is not None:
@@ -170,6 +177,8 @@ class Estimator:
                                  "with enabled: false and add it later")
             self.motion, self.motion_id = mm, sc.id
         self.plugins[sc.id] = plugin
+        if mode == "nearest":
+            self._nearest.add(sc.id)
         if sc.enabled:
             self.active.add(sc.id)
         return plugin
@@ -293,11 +302,38 @@ class Estimator:
                 raise Reject(str(e)) from None
             return
         self.gate.check_duplicate(m)
+        if m.sensor_id in self._nearest:   # attached once every state near it is known
+            self._deferred.append(m)
+            return
         for t in plugin.times(m):  # create or insert the states first (a split may be needed)
             self.graph.state_at(t)
         ctx = _Context(self, plugin)
         for f in plugin.factors(m, ctx):
             ctx.add_factor(f, m.t_valid)
+
+    def _attach_deferred(self, horizon: float) -> None:
+        """Attach the deferred readings (sensors that use the nearest state) whose
+        neighbourhood is complete: every state within nearest_state_s of them
+        exists once the horizon is that far past, so the state chosen does not
+        depend on the arrival order. Without one that near, a reading gets its
+        own state."""
+        r = self.cfg.nearest_state_s
+        due = sorted((m for m in self._deferred if m.t_valid + r <= horizon), key=lambda m: m.t_valid)
+        if not due:
+            return
+        self._deferred = [m for m in self._deferred if m.t_valid + r > horizon]
+        for m in due:
+            plugin = self.plugins[m.sensor_id]
+            try:
+                s = self.graph.nearest_state(m.t_valid, r) or self.graph.state_at(m.t_valid)
+                ctx = _Context(self, plugin, (m.t_valid, s))
+                for f in plugin.factors(m, ctx):
+                    ctx.add_factor(f, m.t_valid)
+            except Reject as e:
+                self.gate.reject(m, str(e))
+            except Exception as e:  # a plugin bug must not take the estimator down
+                log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
+                self.gate.reject(m, f"plugin error: {type(e).__name__}: {e}")
 
     # ------------------------------------------------------------------ updates
     def _tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
@@ -307,12 +343,14 @@ class Estimator:
         if horizon is None:
             horizon = t_update - self.max_latency
         self.graph.make_fillers(horizon)
+        self._attach_deferred(math.inf if final else horizon)
         until = math.inf if final or self.smoother == "full" else horizon
         self.graph.horizon = horizon   # stamps of new plugin variables and of the bias chains' heads
         self.graph.build_segments(math.inf if final else horizon, self.motion_id in self.active, until)
+        cutoff = None if self.smoother == "full" or final else horizon - self.cfg.lag_s
+        self._cutoff = cutoff   # plugins may ask which states this update marginalizes
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
             self.plugins[sid].before_update(_Context(self, self.plugins[sid]), horizon)
-        cutoff = None if self.smoother == "full" or final else horizon - self.cfg.lag_s
         self._commit(cutoff)
         sol = self._solution(t_update)
         if sol is not None:
@@ -439,8 +477,17 @@ class Estimator:
         s = self._latest_solved()
         if s is None:
             return None
-        pose, vel, _ = self._read_state(s)
-        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), self.position_covariance(s), 0.0)
+        try:
+            pose, vel, _ = self._read_state(s)
+            cov = self.position_covariance(s)
+        except (RuntimeError, IndexError) as e:
+            # a backend left without the state (every rebuild failed) or with an indeterminate
+            # system: no solution this time, and the failure is on record
+            self.failed_updates.append(f"readout: {type(e).__name__}: {e}")
+            log.error("no solution at t=%.3f: reading state %d failed: %s", t_update, s.index,
+                      str(e).strip().splitlines()[0:1])
+            return None
+        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), cov, 0.0)
 
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
@@ -545,13 +592,21 @@ class Estimator:
 class _Context:
     """The FactorContext a plugin sees while it turns one reading into factors."""
 
-    def __init__(self, est: Estimator, plugin: SensorPlugin):
+    def __init__(self, est: Estimator, plugin: SensorPlugin, attached: tuple | None = None):
         self._est = est
         self._plugin = plugin
         self.rig = est.rig
+        self._attached = attached   # (t, state): a deferred reading's nearest state
 
     def state(self, t: float) -> StateKeys:
+        if self._attached is not None and t == self._attached[0]:
+            return self._attached[1]
         return self._est.graph.state_at(t)
+
+    def offset(self, t: float) -> float:
+        if self._attached is not None and t == self._attached[0]:
+            return t - self._attached[1].t
+        return 0.0
 
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         return self._est.graph.bias_key(self._est.plugins[sensor_id], state)
@@ -604,6 +659,10 @@ class _Context:
 
     def in_window(self, state: StateKeys) -> bool:
         return self._est.graph.is_live(state.pose)
+
+    def leaving(self, state: StateKeys) -> bool:
+        c = self._est._cutoff
+        return c is not None and state.t < c
 
     def marginal_covariance(self, key: int):
         """The backend's marginal covariance of a committed variable, else None."""

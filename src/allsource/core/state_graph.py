@@ -158,6 +158,14 @@ class StateGraph:
         self.timeline.add(s)
         return s
 
+    def nearest_state(self, t: float, radius: float) -> StateKeys | None:
+        """The existing state nearest to t within radius (the earlier on a tie), or None."""
+        s = self.timeline.find(t)
+        if s is not None:
+            return s
+        near = [n for n in self.timeline.neighbours(t) if n is not None and abs(n.t - t) <= radius]
+        return min(near, key=lambda n: (abs(n.t - t), n.t)) if near else None
+
     def state_ready(self, s: StateKeys) -> bool:
         return self.ready(s.pose)
 
@@ -247,7 +255,14 @@ class StateGraph:
         """The stamps to hand the backend with an update: the new keys', and
         those of plugin variables (landmarks) a new factor ties to a later state,
         and of each chain's newest block, held at the newest state so that the
-        next block can always link to it."""
+        next block can always link to it.
+
+        A landmark stays while a state in the window sees it. (Letting it leave
+        with the first state that saw it, to keep the marginal sparse, fixes the
+        linearization point of every later state that saw it: iSAM2 holds the
+        variables of a marginal factor where they were. With IMU and one camera
+        that diverged within 20 s. The camera keeps the marginal sparse instead
+        by dropping the leaving states' observations of landmarks that stay.)"""
         out = {k: self.stamps[k] for k in new_keys}
         for h in handles:
             free = [k for k in h.keys if k in self.free]

@@ -42,15 +42,25 @@ def responsibilities(p: np.ndarray, means: np.ndarray, L: np.ndarray, prior: np.
     return w[:len(means)]
 
 
-def mixture_error(pose: gtsam.Pose3, means: np.ndarray, L: np.ndarray, arm: np.ndarray,
-                  weights: np.ndarray, jacobians=None) -> np.ndarray:
-    """Stacked [sqrt(w_k) L (p_s - mu_k)] for the sensor position p_s = p + R arm."""
+def sensor_position(pose: gtsam.Pose3, arm: np.ndarray, vel=None, dt: float = 0.0):
+    """Sensor position dt after the state, p + R arm + v dt, and its Jacobian in the pose."""
     pa, Jp = antenna_position(pose, arm)
+    if vel is not None:
+        pa = pa + dt * np.asarray(vel, float)
+    return pa, Jp
+
+
+def mixture_error(pose: gtsam.Pose3, means: np.ndarray, L: np.ndarray, arm: np.ndarray,
+                  weights: np.ndarray, jacobians=None, vel=None, dt: float = 0.0) -> np.ndarray:
+    """Stacked [sqrt(w_k) L (p_s - mu_k)] for the sensor position p_s = p + R arm
+    (+ v dt for a reading dt after the state it is attached to)."""
+    pa, Jp = sensor_position(pose, arm, vel, dt)
     sw = np.sqrt(weights)[:, None]
     e = (sw * ((pa - means) @ L.T)).reshape(-1)
     if jacobians is not None:
-        LJ = L @ Jp
-        jacobians[0] = np.vstack([s * LJ for s in sw[:, 0]])
+        jacobians[0] = np.vstack([s * (L @ Jp) for s in sw[:, 0]])
+        if vel is not None:
+            jacobians[1] = np.vstack([s * (dt * L) for s in sw[:, 0]])
     return e
 
 
@@ -58,7 +68,11 @@ class MixturePositionFactor:
     """Builds the CustomFactor and keeps the last weights (for inspection and tests)."""
 
     def __init__(self, pose_key: int, means, cov: np.ndarray, noise_unit: gtsam.noiseModel.Base,
-                 arm=None, prior=None, null_weight: float = 0.05, null_sigma: float = 100.0):
+                 arm=None, prior=None, null_weight: float = 0.05, null_sigma: float = 100.0,
+                 vel_key: int | None = None, dt: float = 0.0):
+        """vel_key, dt: a reading dt after the state it is attached to (its
+        position bridged by the state's velocity; the acceleration term, under
+        0.13 m for 1 m/s^2 over 0.5 s, is left out)."""
         self.means = np.asarray(means, float).reshape(-1, 3)
         K = len(self.means)
         if K == 0:
@@ -70,10 +84,14 @@ class MixturePositionFactor:
         self.null_weight = float(null_weight)
         self.null_sigma = float(null_sigma)
         self.weights = np.full(K, 1.0 / K)
-        self.factor = custom_factor(noise_unit, [pose_key], self._err)
+        self.dt = float(dt) if vel_key is not None else 0.0
+        keys = [pose_key] if vel_key is None else [pose_key, vel_key]
+        self.factor = custom_factor(noise_unit, keys, self._err)
 
     def _err(self, this, values, jac):
-        pose = values.atPose3(this.keys()[0])
-        pa, _ = antenna_position(pose, self.arm)
+        keys = this.keys()
+        pose = values.atPose3(keys[0])
+        vel = values.atVector(keys[1]) if len(keys) > 1 else None
+        pa, _ = sensor_position(pose, self.arm, vel, self.dt)
         self.weights = responsibilities(pa, self.means, self.L, self.prior, self.null_weight, self.null_sigma)
-        return mixture_error(pose, self.means, self.L, self.arm, self.weights, jac)
+        return mixture_error(pose, self.means, self.L, self.arm, self.weights, jac, vel, self.dt)

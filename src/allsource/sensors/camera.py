@@ -101,15 +101,15 @@ class CameraSensor(SensorPlugin):
 
     # ------------------------------------------------------------------ readings
     def check(self, m):
-        v = m.value
-        if v[0] != np.round(v[0]) or v[0] < 0:
+        v = m.value.tolist()   # plain floats: this runs for every feature of every frame
+        if v[0] != round(v[0]) or v[0] < 0:
             return "track id must be a non-negative integer"
         if self.params.image_size is not None and self.params.units == "pixels":
             w, h = self.params.image_size
             us = v[1:3] if self._stereo else v[1:2]
             vv = v[3] if self._stereo else v[2]
             tol = 5 * self.noise.sigma  # noise may push a feature at the border just outside
-            if np.any(us < -tol) or np.any(us > w + tol) or vv < -tol or vv > h + tol:
+            if min(us) < -tol or max(us) > w + tol or vv < -tol or vv > h + tol:
                 return "feature outside the image"
         return self.tracks.check(int(v[0]), m.t_valid)
 

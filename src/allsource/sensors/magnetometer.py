@@ -30,6 +30,9 @@ class MagnetometerSensor(SensorPlugin):
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = MagnetometerNoise
     value_size = None
+    # 10 Hz fixes would triple the states of a camera rig; the nearest state, bridged by its
+    # velocity, gives the same answer (paper III-C makes a state per reading: attach: own_state)
+    attach_modes = ("nearest", "own_state")
 
     def check(self, m):
         n = m.value.size
@@ -41,11 +44,12 @@ class MagnetometerSensor(SensorPlugin):
 
     def factors(self, m, ctx):
         s = ctx.state(m.t_valid)
+        dt = ctx.offset(m.t_valid)
         n = self.noise
         c = m.covariance_matrix()
         cov = c[:3, :3] if c is not None else np.diag(np.square([n.sigma_h, n.sigma_h, n.sigma_v or n.sigma_h]))
         K = m.value.size // 3
         f = MixturePositionFactor(s.pose, m.value.reshape(K, 3), cov, self.noise_model(np.ones(3 * K)),
                                   arm=self.config.extrinsic.translation, null_weight=n.null_weight,
-                                  null_sigma=n.null_sigma_m)
+                                  null_sigma=n.null_sigma_m, vel_key=s.vel if dt else None, dt=dt)
         return [f.factor]

@@ -9,9 +9,11 @@ Stage 1: no landmark variable. The used observations of the track form one
   added (at most once per periodic update).
 Stage 2: once the track is well triangulated (enough observations, parallax,
   small reprojection error, sensible depth), the smart factor is removed, a
-  landmark variable is created at the triangulated point (with a loose range
-  prior from the first pose that saw it: relative, so it adds no information
-  on where the rig is) and every used
+  landmark variable is created at the triangulated point (with a loose
+  bearing-and-range prior from the first pose that saw it: relative, so it
+  adds no information on where the rig is, and it keeps the landmark
+  determined when a bad step puts it behind the cameras, whose projection
+  factors then have no Jacobian) and every used
   observation becomes a GenericProjectionFactorCal3_S2 (GenericStereoFactor3D
   for stereo). Later observations are single projection factors.
 Stage 3: once the landmark's uncertainty (largest standard deviation; by
@@ -49,7 +51,7 @@ class MaturityParams(BaseModel):
     # it", which the data never said; each is weak, but thousands summed to an absolute position
     # fix (50 m, IMU + front camera, 150 s: NEES 37 instead of 3). A range from the pose that
     # first saw it keeps the point's depth determined and says nothing about where the rig is
-    landmark_prior_sigma_m: float = Field(50.0, gt=0, description="sigma of the loose range prior from the "
+    landmark_prior_sigma_m: float = Field(50.0, gt=0, description="sigma of the loose bearing-range prior from the "
                                           "first observing pose that keeps a new landmark determined")
     stage3_max_sigma_m: float = Field(0.05, gt=0, description="largest marginal std for a fixed landmark")
     stage3_min_observations: int = Field(6, ge=2)
@@ -67,6 +69,10 @@ class MaturityParams(BaseModel):
         10.0, gt=0, description="smart-factor outlier rejection, in sigmas (None: off; a poor initial "
         "guess, e.g. an unknown gyro bias, makes every track look like an outlier)")
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
+    marginal_landmarks: int = Field(
+        10, ge=0, description="fixed lag: landmarks that stay and keep the observations of the states that "
+        "leave, per update and camera (the most observed first); the others lose them. Each one kept "
+        "joins the marginal, which every later update re-eliminates")
 
 
 @dataclass
@@ -120,6 +126,11 @@ class MaturityEngine:
             self._Ks = gtsam.Cal3_S2Stereo(*cam.k5, cam.baseline)
         self.stage_counts = {1: 0, 2: 0, 3: 0}  # transitions into each stage
         self.rejected_triangulations = 0
+        self.restarts = 0    # tracks that outlived their landmark and started again
+        self.dropped_observations = 0   # of landmarks that stayed, from states that left (_keep_sparse)
+        self._held: dict[int, tuple] = {}   # state index -> (state, tracks with a projection factor on it)
+        self._K_inv = np.linalg.inv(cam.K.K())
+        self._rot_cache: dict[int, list] = {}
 
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track, obs=None):
@@ -152,29 +163,29 @@ class MaturityEngine:
         track's observations count (used or not): triangulating adds nothing to
         the graph, and a track whose observations the selection skipped must
         still be able to mature."""
-        # decided frames only, and only those whose state is still in the window
-        used = [o for o in track.obs if o.used is not None and ctx.in_window(o.state)]
+        # decided frames only, whose state is still in the window and whose ray no marginal
+        # holds already: the landmark's own factors must carry the parallax that placed it
+        used = [o for o in track.obs if o.used is not None and not o.consumed and ctx.in_window(o.state)]
         p = self.p
         if len(used) < p.stage2_min_observations:
             return None
-        poses, zs = [], []
-        for o in used:
-            est = ctx.estimate(o.state)
-            if est is None:
-                return None
-            for P, z in zip(self.cam.camera_poses(est[0]), self.cam.split(o.z)):
-                poses.append(P)
-                zs.append(z)
         # bearing rays in the navigation frame: parallax from the widest pair with the first
-        K_inv = np.linalg.inv(self.cam.K.K())
-        rays = []
-        for P, z in zip(poses, zs):
-            r = P.rotation().matrix() @ (K_inv @ np.array([z[0], z[1], 1.0]))
-            rays.append(r / np.linalg.norm(r))
-        rays = np.array(rays)
+        # (from cached rotations: most tries end here, before any Pose3 is made)
+        rots, zs = [], []
+        for o in used:
+            Rs = self._camera_rotations(o.state, ctx)
+            if Rs is None:
+                return None
+            for R, z in zip(Rs, self.cam.split(o.z)):
+                rots.append(R)
+                zs.append(z)
+        uv1 = np.column_stack([np.asarray(zs), np.ones(len(zs))]) @ self._K_inv.T
+        rays = np.einsum("nij,nj->ni", np.asarray(rots), uv1)
+        rays /= np.linalg.norm(rays, axis=1)[:, None]
         cosang = np.clip(rays @ rays[0], -1.0, 1.0)
         if np.degrees(np.arccos(cosang.min())) < p.stage2_min_parallax_deg and not self.cam.stereo:
             return None
+        poses = [P for o in used for P in self.cam.camera_poses(ctx.estimate(o.state)[0])]
         try:
             pt = gtsam.triangulatePoint3(poses, self.cam.K, zs, 1e-9, True)
         except RuntimeError:
@@ -194,6 +205,16 @@ class MaturityEngine:
             self.rejected_triangulations += 1
             return None
         return pt
+
+    def _camera_rotations(self, state, ctx):
+        """Navigation-frame rotation of each physical camera at a state (cached per update)."""
+        R = self._rot_cache.get(state.index)
+        if R is None:
+            est = ctx.estimate(state)
+            if est is None:
+                return None
+            R = self._rot_cache[state.index] = [P.rotation().matrix() for P in self.cam.camera_poses(est[0])]
+        return R
 
     def _stage3_ready(self, tr: Track, ctx) -> bool:
         thr2 = self.p.stage3_max_sigma_m ** 2
@@ -220,10 +241,12 @@ class MaturityEngine:
         fx, fy, sk = self.cam.k5[:3]
         info = np.zeros((3, 3))
         est = ctx.estimate(tr.anchor)
-        if est is not None:  # the range prior: information along the ray from its pose
+        if est is not None:  # the anchor prior: range along the ray, bearing across it
             u = pt - est[0].translation()
-            u /= max(np.linalg.norm(u), 1e-9)
-            info += np.outer(u, u) / self.p.landmark_prior_sigma_m ** 2
+            rng = max(np.linalg.norm(u), 1e-3)
+            u /= rng
+            across = rng * self._prior_bearing_sigma(rng)
+            info += np.outer(u, u) / self.p.landmark_prior_sigma_m ** 2 + (np.eye(3) - np.outer(u, u)) / across ** 2
         for o in tr.obs:
             if not o.in_graph or not ctx.in_window(o.state):   # out of the window: in the marginal
                 continue
@@ -247,16 +270,57 @@ class MaturityEngine:
     def update(self, tracks: list[Track], ctx) -> None:
         """Bring the graph up to date with the tracks' used observations."""
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
+        self._rot_cache: dict[int, list] = {}
         self._checks_left = self.p.stage3_checks_per_update
         for tr in tracks:
-            if tr.retired:
-                continue
             if tr.stage == 1:
                 self._stage1(tr, ctx)
             elif tr.stage == 2:
                 self._stage2(tr, ctx)
             else:
                 self._stage3(tr, ctx)
+        self._keep_sparse(ctx)
+
+    def _keep_sparse(self, ctx) -> None:
+        """Before the oldest states leave the window: a landmark that stays
+        loses their observations of it, and its anchor prior moves to the
+        earliest state that stays. Marginalized, those observations would join
+        the landmark and every later state that saw it in one dense marginal
+        factor, re-eliminated at every update, and hold those states'
+        linearization points fixed. OKVIS drops them for the same reason
+        (Leutenegger et al., IJRR 2015); the information they held is lost."""
+        live, leaving = ctx.live, ctx.leaving
+        tracks: dict[int, Track] = {}
+        for idx, (state, trs) in list(self._held.items()):
+            if leaving(state) or not ctx.in_window(state):
+                del self._held[idx]
+                if ctx.in_window(state):
+                    tracks.update((tr.uid, tr) for tr in trs)
+        cands = []
+        for tr in tracks.values():
+            if tr.landmark is None:
+                continue
+            held = [o for o in tr.obs if live(o.handle)]
+            leave = [o for o in held if leaving(o.state)]
+            if not leave or len(leave) == len(held):
+                continue   # nothing leaves, or the landmark goes with them
+            cands.append((len(held) - len(leave), tr, held, leave))
+        # the landmarks seen most often by the states that stay keep what the leaving states
+        # saw of them (in the marginal); the others lose it
+        cands.sort(key=lambda c: (-c[0], c[1].uid))
+        for _, tr, held, leave in cands[self.p.marginal_landmarks:]:
+            for o in leave:
+                ctx.remove_factor(o.handle)
+                o.handle, o.consumed = None, True
+                self.dropped_observations += 1
+            if ctx.live(tr.prior) and ctx.leaving(tr.anchor):
+                stay = next(o for o in held if not ctx.leaving(o.state))
+                est, pt = ctx.estimate(stay.state), ctx.value(tr.landmark)
+                if est is not None and pt is not None:
+                    ctx.remove_factor(tr.prior)
+                    tr.prior = ctx.add_factor(self._anchor_prior(stay.state, tr.landmark, est[0],
+                                                                 np.asarray(pt, float)))
+                    tr.anchor = stay.state
 
     def _stage1(self, tr: Track, ctx) -> None:
         n_decided = sum(1 for o in tr.obs if o.used is not None)
@@ -287,6 +351,17 @@ class MaturityEngine:
         tr.smart = ctx.add_factor(self.smart_factor(tr, usable))
         tr.smart_size, tr.smart_obs = n_used, usable
 
+    def _anchor_prior(self, anchor, key: int, body: gtsam.Pose3, pt: np.ndarray):
+        rng = float(np.linalg.norm(pt - body.translation()))
+        sb = self._prior_bearing_sigma(rng)
+        return gtsam.BearingRangeFactor3D(anchor.pose, key, body.bearing(gtsam.Point3(pt)), rng,
+                                          gtsam.noiseModel.Diagonal.Sigmas(
+                                              np.array([sb, sb, self.p.landmark_prior_sigma_m])))
+
+    def _prior_bearing_sigma(self, rng: float) -> float:
+        """Bearing sigma of the anchor prior: about landmark_prior_sigma_m across, at most 1 rad."""
+        return min(self.p.landmark_prior_sigma_m / max(rng, 1e-3), 1.0)
+
     def _promote(self, tr: Track, pt: np.ndarray, ctx) -> None:
         if tr.smart is not None:
             ctx.remove_factor(tr.smart)
@@ -295,9 +370,8 @@ class MaturityEngine:
         ctx.insert_value(key, gtsam.Point3(pt))
         anchor = next(o for o in tr.obs if o.used is not None and ctx.in_window(o.state)).state
         body, _ = ctx.estimate(anchor)
-        ctx.add_factor(gtsam.RangeFactor3D(anchor.pose, key, float(np.linalg.norm(pt - body.translation())),
-                                           gtsam.noiseModel.Isotropic.Sigma(1, self.p.landmark_prior_sigma_m)))
         tr.landmark = key
+        tr.prior = ctx.add_factor(self._anchor_prior(anchor, key, body, pt))
         tr.anchor = anchor
         tr.stage = 2
         self.stage_counts[2] += 1
@@ -310,8 +384,12 @@ class MaturityEngine:
                 o.used = True
         for o in fresh:
             if o.used:
-                ctx.add_factor(self.projection_factor(o, key))
-                o.in_graph = True
+                self._project(tr, o, ctx)
+
+    def _project(self, tr: Track, o, ctx) -> None:
+        o.handle = ctx.add_factor(self.projection_factor(o, tr.landmark))
+        o.in_graph = True
+        self._held.setdefault(o.state.index, (o.state, set()))[1].add(tr)
 
     def _new_used(self, tr: Track):
         return [o for o in tr.obs if o.used and not o.in_graph and not o.consumed]
@@ -321,7 +399,8 @@ class MaturityEngine:
         if not new:
             return
         if ctx.value(tr.landmark) is None:   # the landmark left the fixed-lag window
-            tr.retired = True
+            self._restart(tr)
+            self._stage1(tr, ctx)
             return
         n_in = sum(o.in_graph for o in tr.obs)
         if self.p.stages >= 3 and n_in >= self.p.stage3_min_observations and n_in >= tr.next_check:
@@ -333,8 +412,19 @@ class MaturityEngine:
                 self._stage3(tr, ctx)
                 return
         for o in new:
-            ctx.add_factor(self.projection_factor(o, tr.landmark))
-            o.in_graph = True
+            self._project(tr, o, ctx)
+
+    def _restart(self, tr: Track) -> None:
+        """A track that outlived its landmark (which left the window with the
+        first state that saw it) goes on as a new stage-1 track: what the old
+        factors held is in the marginal, so their observations do not count again."""
+        for o in tr.obs:
+            if o.in_graph:
+                o.consumed = True
+        tr.stage, tr.landmark, tr.anchor, tr.prior = 1, None, None, None
+        tr.smart, tr.smart_size, tr.smart_obs = None, 0, []
+        tr.decided_seen, tr.next_check = 0, 0
+        self.restarts += 1
 
     def _stage3(self, tr: Track, ctx) -> None:
         for o in self._new_used(tr):

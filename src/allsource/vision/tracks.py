@@ -24,7 +24,8 @@ class Observation:
     z: np.ndarray              # (u, v) mono or (uL, uR, v) stereo
     used: bool | None = None   # None until its frame is decided
     in_graph: bool = False     # a stage-2/3 factor holds it (stage 1: the smart factor does)
-    consumed: bool = False     # its smart factor went into the fixed-lag marginal: never used again
+    consumed: bool = False     # its factor went into the fixed-lag marginal or was dropped: never used again
+    handle: object | None = None   # FactorHandle of its stage-2 projection factor
 
 
 @dataclass(eq=False)
@@ -35,12 +36,12 @@ class Track:
     stage: int = 1
     landmark: int | None = None   # key of the landmark variable (stage 2)
     point: np.ndarray | None = None  # fixed landmark (stage 3)
-    anchor: StateKeys | None = None  # state whose pose holds the landmark's range prior
+    anchor: StateKeys | None = None  # state whose pose holds the landmark's prior
+    prior: object | None = None      # FactorHandle of that prior
     smart: object | None = None     # FactorHandle of the stage-1 smart factor
     smart_size: int = 0             # used observations the smart factor holds
     smart_obs: list = field(default_factory=list)   # the observations it holds
     purged: int = 0                 # observations dropped once their state left the window
-    retired: bool = False           # its landmark left the window: no more factors
     decided_seen: int = 0           # decided observations when stage 1 was last looked at
     ended: bool = False
     next_check: int = 0             # in-graph observations at which to test stage 3 again
@@ -69,6 +70,7 @@ class Frame:
     t: float
     state: StateKeys
     tracks: list[Track] = field(default_factory=list)
+    ids: set = field(default_factory=set)   # front-end track ids seen in it
 
 
 class TrackStore:
@@ -86,7 +88,7 @@ class TrackStore:
         if t <= self.last_decided_t:
             return "frame older than one already decided"
         f = self.frames.get(t)
-        if f is not None and any(tr.track_id == track_id for tr in f.tracks):
+        if f is not None and track_id in f.ids:
             return "track id twice in one frame"
         return None
 
@@ -106,6 +108,7 @@ class TrackStore:
             self._next_uid += 1
             self.stats["tracks"] += 1
         f.tracks.append(tr)
+        f.ids.add(track_id)
         tr.obs.append(Observation(state, np.asarray(z, float)))
         self.stats["observations"] += 1
 

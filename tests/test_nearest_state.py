@@ -1,0 +1,67 @@
+"""High-rate aiding readings attached to the nearest state (rig `attach`)."""
+
+import numpy as np
+import pytest
+
+from allsource.core.estimator import Estimator
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.runner import run
+from allsource.sim.delivery import with_latency
+from allsource.sim.scenario import load_scenario, simulate
+
+SENSORS = ["imu", "mag", "compass", "odom"]
+
+
+def _sim(seconds=60.0):
+    sc = load_scenario("scenario2")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": seconds}), "schedule": {}})
+    return simulate(sc, SENSORS)
+
+
+def _attach(rig, mode):
+    return rig.model_copy(update={"sensors": [s.model_copy(update={"attach": mode}) if s.id == "mag" else s
+                                              for s in rig.sensors]})
+
+
+def _online(est, truth):
+    sols = est.solutions
+    return error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(truth),
+                       None, [s.position_cov for s in sols])
+
+
+def test_magnetometer_costs_no_state_and_gives_the_same_answer():
+    sim = _sim()
+    near = Estimator(sim.rig)
+    own = Estimator(_attach(sim.rig, "own_state"))
+    for est in (near, own):
+        est.run(sim.measurements)
+    # 10 Hz fixes: one state each (own_state); within 0.15 s of the 1 Hz states of the others or
+    # of each other, they share (measured 60 s: 601 states against 301)
+    assert own.n_states > 550 and near.n_states < 0.55 * own.n_states, (own.n_states, near.n_states)
+    assert near.factor_count("magnetometer") == own.factor_count("magnetometer") > 500
+    # the velocity-bridged fix says what a state of its own said: measured RMS 3.32 m against
+    # 3.30 m, NEES 8.6 both, largest difference of the solutions 0.86 m (the mixture's choice
+    # of peak amplifies small differences)
+    a, b = _online(near, sim.truth), _online(own, sim.truth)
+    assert a.rms_m < 1.02 * b.rms_m, (a, b)
+    assert abs(a.nees_mean - b.nees_mean) < 0.5, (a, b)
+
+
+def test_nearest_attachment_does_not_depend_on_the_arrival_order():
+    """A reading waits until every state within nearest_state_s of it is known."""
+    sim = _sim(40.0)
+    r_in = run(*with_latency(sim.rig, sim.measurements, 0.5, seed=3, delayed=False))
+    r_d = run(*with_latency(sim.rig, sim.measurements, 0.5, seed=3, delayed=True))
+    assert not r_in.rejections and not r_d.rejections
+    a = {round(t, 6): p.translation() for t, p, _ in r_in.estimator.trajectory(batch=True)}
+    b = {round(t, 6): p.translation() for t, p, _ in r_d.estimator.trajectory(batch=True)}
+    assert a.keys() == b.keys()
+    assert max(np.linalg.norm(a[t] - b[t]) for t in a) < 1e-6
+
+
+def test_a_sensor_that_cannot_bridge_is_refused_nearest():
+    sim = _sim(5.0)
+    rig = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"attach": "nearest"}) if s.id == "odom"
+                                                 else s for s in sim.rig.sensors]})
+    with pytest.raises(ValueError, match="odom.*cannot attach"):
+        Estimator(rig)
