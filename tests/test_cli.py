@@ -70,3 +70,16 @@ def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
         assert r.exit_code == 2 and why in r.output, r.output
     r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--seed" in r.output
+
+
+def test_bench_overhead_against_the_hand_written_loop(tmp_path):
+    """On the demo's five sensors the bench runs bench_raw.py's hand-written GTSAM loop too.
+    It builds the same graph (same factor types and window), so it gives the same answer:
+    measured 60 s, online RMS 1.178 m (estimator) and 1.153 m (loop: it solves a state once the
+    IMU reaches it, the estimator 0.1 s later, when no sample can fill a hole any more)."""
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "60", "--smoother", "fixed", "--no-delayed"])
+    assert r.exit_code == 0, r.output
+    ov = json.loads(out.read_text())["overhead"]
+    assert ov["raw_cpu_s"] > 0 and ov["estimator_cpu_s"] > 0 and ov["whole_run_ratio"] > 0
+    assert abs(ov["estimator_rms_m"] - ov["raw_rms_m"]) < 0.05 * ov["raw_rms_m"], ov

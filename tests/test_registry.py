@@ -73,3 +73,37 @@ def test_runtime_registration():
         reg.register(int)
     with pytest.raises(KeyError):
         reg.get("no_such_type")
+
+
+from allsource.sensors.gps import GpsSensor  # noqa: E402
+
+
+class RenamedGps(GpsSensor):
+    """A type only a custom registry knows (module level: it must pickle to a worker)."""
+    type_name = "renamed_gps"
+
+
+def test_a_custom_registry_reaches_the_selection_and_its_workers():
+    from allsource.selection.budget import Budget
+    from allsource.selection.config import SelectionConfig
+    from allsource.selection.policy import LiveSelector
+    from allsource.selection.select import select_sensors
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("demo")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 25.0})})
+    sim = simulate(sc, ["imu", "gps", "baro"])
+    reg = SensorRegistry(discover=False)
+    reg.register(RenamedGps)
+    rig = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"type": "renamed_gps"}) if s.id == "gps"
+                                                 else s for s in sim.rig.sensors]})
+    cfg = SelectionConfig(budget=Budget(max_sensors=2), executor="process", workers=2, window_s=10.0)
+    sel = select_sensors(rig, sim.measurements, cfg, registry=reg)
+    assert sel.evals and all(e.error is None for e in sel.evals.values()), [e.error for e in sel.evals.values()]
+    assert sel.chosen == ("imu", "gps")
+    with pytest.raises(KeyError, match="renamed_gps"):   # without it the type is unknown
+        select_sensors(rig, sim.measurements, cfg)
+    # the live selector hands the estimator's registry to its background worker
+    est = Estimator(rig, registry=reg)
+    live = LiveSelector(est, cfg.model_copy(update={"executor": "serial"}), background=True)
+    live.run(sim.measurements)
+    assert live.reselections and live.reselections[0].chosen == ("imu", "gps")

@@ -89,3 +89,65 @@ def test_budget_change_reselects():
     last = live.reselections[-1]
     assert last.trigger[0].kind == "budget" and "gps" not in last.chosen
     assert sum(res.rig.sensor(s).cost.power_w for s in est.active) <= 2.0
+
+
+_GATE = None   # a multiprocessing Event the fake selection waits on (inherited by fork)
+
+
+def _gated_select(rig, window, config, available, t0, registry):
+    """A selection that finishes only once the parent has made three more updates."""
+    from allsource.selection.policy import _real_select_job
+    if not _GATE.wait(60.0):
+        raise RuntimeError("the estimator never got to the updates it should make meanwhile")
+    return _real_select_job(rig, window, config, available, t0, registry)
+
+
+@pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="needs fork")
+def test_background_reselection_keeps_the_updates_going(monkeypatch):
+    """The GPS goes offline; its re-selection runs in a worker that cannot finish until
+    the live estimator has made three more periodic updates: so none of them waited.
+    Its result is applied before the first update after it is ready."""
+    import multiprocessing as mp
+
+    import allsource.selection.policy as policy
+    global _GATE
+    _GATE = mp.get_context("fork").Event()
+    monkeypatch.setattr(policy, "_real_select_job", policy._select_job, raising=False)
+    monkeypatch.setattr(policy, "_select_job", _gated_select)
+    res = _sim(60.0, {"gps": [(0.0, 30.0)]})
+    est = Estimator(res.rig)
+    cfg = SelectionConfig(budget=Budget(max_sensors=3), executor="serial", window_s=10.0)
+    live = LiveSelector(est, cfg, settle_s=5.0, background=True)
+    started = None
+    for m in res.measurements:
+        live.process(m)
+        if live._running is not None and started is None:
+            started = len(est.solutions)
+        if started is not None and len(est.solutions) >= started + 3:
+            _GATE.set()
+        if live._running is None:
+            started = None
+    live.close()
+    est.finish()
+    assert len(live.reselections) == 2, [(r.t, r.chosen) for r in live.reselections]
+    for r in live.reselections:
+        assert r.updates_meanwhile >= 3, r
+        assert r.applied_t > r.t
+    off = live.reselections[1]
+    assert off.trigger[0].kind == "offline" and "gps" not in off.chosen
+    assert est.active == set(off.chosen)
+    # one solution per second throughout: no update was skipped or held back
+    ticks = [s.t_update for s in est.solutions]
+    assert ticks == sorted(set(ticks)) and len(ticks) >= 59
+
+
+def test_inline_and_background_choose_the_same():
+    res = _sim(40.0, {"gps": [(0.0, 25.0)]})
+    out = []
+    for bg in (False, True):
+        est = Estimator(res.rig)
+        live = LiveSelector(est, SelectionConfig(budget=Budget(max_sensors=3), executor="serial", window_s=10.0),
+                            settle_s=5.0, background=bg)
+        live.run(res.measurements)
+        out.append([(r.t, r.chosen) for r in live.reselections])
+    assert out[0] == out[1] and len(out[0]) == 2

@@ -94,6 +94,31 @@ def replay(est: Estimator) -> float:
     return time.thread_time() - c0
 
 
+RAW_SENSORS = {"imu", "gps", "baro", "compass", "odom"}   # the demo's, which bench_raw.py builds by hand
+
+
+def overhead(rig, measurements, ref, repeats: int = 2) -> dict:
+    """Whole-run and per-update CPU of the estimator over the hand-written GTSAM
+    loop on the same readings, alternated in this process (medians of `repeats`)."""
+    from .bench_raw import raw_demo_run
+    from .evaluation.metrics import error_stats
+    est_cpu, raw_cpu, est_p50, raw_p50 = [], [], [], []
+    for _ in range(repeats):
+        e = timed_run(rig, measurements, "fixed_lag")
+        est_cpu.append(e["cpu_s"])
+        est_p50.append(float(np.median(e["cpu"])))
+        r = raw_demo_run(rig, measurements)
+        raw_cpu.append(r["cpu_s"])
+        raw_p50.append(float(np.median(r["cpu"])))
+    sols = e["estimator"].solutions
+    st_e = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref)
+    st_r = error_stats([s[0] for s in r["solutions"]], [s[1].translation() for s in r["solutions"]], ref)
+    return {"span_s": float(measurements[-1].t_arrival), "estimator_cpu_s": float(np.median(est_cpu)),
+            "raw_cpu_s": float(np.median(raw_cpu)), "whole_run_ratio": float(np.median(est_cpu) / np.median(raw_cpu)),
+            "update_p50_ratio": float(np.median(est_p50) / np.median(raw_p50)),
+            "estimator_rms_m": st_e.rms_m, "raw_rms_m": st_r.rms_m}
+
+
 def _window_p50(t, cpu, lo, hi) -> float | None:
     sel = (t >= lo) & (t < hi)
     return 1e3 * float(np.median(cpu[sel])) if sel.sum() >= 10 else None
@@ -160,6 +185,10 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             echo(f"  {sm}: p50/p99 {run['update_cpu_ms']['p50']:.1f}/{run['update_cpu_ms']['p99']:.1f} ms, "
                  f"RTF {run['real_time_factor']:.1f}, RMS {st.rms_m:.3f} m")
         del est
+    if "fixed_lag" in smoothers and set(out["sensors"]) == RAW_SENSORS:
+        if echo:
+            echo("overhead against the hand-written GTSAM loop (bench_raw.py)")
+        out["overhead"] = overhead(sim.rig, [m for m in sim.measurements if m.t_arrival <= 600.0], ref)
     if delayed:
         sm = smoothers[0]
         rig_in, ms_in = with_latency(sim.rig, sim.measurements, latency_s, 1, delayed=False)
@@ -177,5 +206,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
     out["notes"] = ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
                     "replay_ratio: whole-run CPU / CPU of a bare backend of the same kind fed the recorded "
                     "updates with the per-update readout (preintegration and factor building are ours); "
-                    "rss_mb: [arrival time s, resident MB] through the run (includes the simulation)")
+                    "rss_mb: [arrival time s, resident MB] through the run (includes the simulation); "
+                    "overhead: the estimator's CPU over bench_raw.py's hand-written GTSAM loop building the "
+                    "same graph with the same backend and readout (demo sensors only), alternated in-process")
     return out

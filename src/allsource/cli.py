@@ -156,7 +156,8 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
           real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
-    memory over time, CustomFactor callbacks, replay ratio, delayed/in-order. Writes JSON."""
+    memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
+    GTSAM loop (demo), delayed/in-order. Writes JSON."""
     from .bench import run_bench
     kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
              "both": ("fixed_lag", "full")}

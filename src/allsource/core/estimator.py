@@ -121,6 +121,12 @@ class Estimator:
         return self.graph.timeline
 
     @property
+    def next_update(self) -> float:
+        """Arrival time of the next periodic update (it runs before the first
+        reading that arrives after it)."""
+        return self._next_tick
+
+    @property
     def rejections(self) -> Counter:
         return self.gate.rejections
 
@@ -256,11 +262,14 @@ class Estimator:
             self.gate.reject(m, f"unreadable reading: {type(e).__name__}: {e}")
             return sols
         # the update at T takes every reading that arrived by T
-        sols = self._ticks_before(m.t_arrival, inclusive=False)
-        self.gate.clock = max(self.gate.clock, m.t_arrival)
+        if self._next_tick < m.t_arrival:
+            sols = self._ticks_before(m.t_arrival, inclusive=False)
+        if m.t_arrival > self.gate.clock:
+            self.gate.clock = m.t_arrival
         try:
             self._accept(m)
-            self._last_valid = max(self._last_valid, m.t_valid)
+            if m.t_valid > self._last_valid:
+                self._last_valid = m.t_valid
         except Reject as r:
             self.gate.reject(m, str(r))
         except Exception as e:  # a plugin bug must not take the estimator down
@@ -295,7 +304,7 @@ class Estimator:
         reason = plugin.check(m)
         if reason:
             raise Reject(reason)
-        if plugin.motion_model() is not None:
+        if m.sensor_id == self.motion_id:
             try:
                 plugin.ingest(m)
             except ValueError as e:

@@ -56,9 +56,9 @@ class InputGate:
             raise Reject(f"value must be 1-D (got shape {v.shape})")
         if plugin.value_size is not None and v.size != plugin.value_size:
             raise Reject(f"wrong value size {v.size} (expected {plugin.value_size})")
-        if not np.all(np.isfinite(v)):
-            raise Reject("non-finite value")
-        if v.size and np.max(np.abs(v)) > VALUE_LIMIT:
+        if v.size and not np.abs(v).max() <= VALUE_LIMIT:   # one pass; NaN fails it too
+            if not np.all(np.isfinite(v)):
+                raise Reject("non-finite value")
             raise Reject(f"value out of range (|x| > {VALUE_LIMIT:g})")
         if m.covariance is not None:
             c = np.asarray(m.covariance)

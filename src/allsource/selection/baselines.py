@@ -45,13 +45,13 @@ class OracleResult:
 
 
 def oracle_window(rig, measurements, cfg: SelectionConfig | None = None, available=None,
-                  t0: float | None = None) -> OracleResult:
+                  t0: float | None = None, registry=None) -> OracleResult:
     """Every subset within budget judged on the window by the selection's rule."""
     cfg = cfg or SelectionConfig()
     w = time.perf_counter()
-    ranking = [r.id for r in score_sensors(rig, None, None, available, pins=cfg.pins)]
+    ranking = [r.id for r in score_sensors(rig, None, None, available, registry, pins=cfg.pins)]
     subsets = all_subsets(ranking[0], ranking[1:], cfg.budget, rig)
-    evals = evaluate_many(rig, measurements, subsets, cfg, t0)
+    evals = evaluate_many(rig, measurements, subsets, cfg, t0, registry=registry)
     chosen, why, _ = choose(evals, cfg.drift_requirement_mps)
     return OracleResult(evals, chosen, why, time.perf_counter() - w)
 
@@ -77,22 +77,22 @@ class GreedyResult:
 
 
 def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None,
-           t0: float | None = None) -> GreedyResult:
+           t0: float | None = None, registry=None) -> GreedyResult:
     """Add, one at a time, the sensor whose addition raises the index most;
     stops when nothing more fits the budget. `chosen` is the last set."""
     cfg = cfg or SelectionConfig()
     w = time.perf_counter()
-    ids = [r.id for r in score_sensors(rig, None, None, available, pins=cfg.pins)]
+    ids = [r.id for r in score_sensors(rig, None, None, available, registry, pins=cfg.pins)]
     cur = (ids[0],)
     res = GreedyResult()
-    first = evaluate_many(rig, measurements, [cur], cfg, t0)[0]
+    first = evaluate_many(rig, measurements, [cur], cfg, t0, registry=registry)[0]
     res.steps.append(first)
     res.n_evaluated = 1
     while True:
         cand = [cur + (s,) for s in ids if s not in cur and within_budget(rig, cur + (s,), cfg.budget)]
         if not cand:
             break
-        ev = [e for e in evaluate_many(rig, measurements, cand, cfg, t0) if e.ok]
+        ev = [e for e in evaluate_many(rig, measurements, cand, cfg, t0, registry=registry) if e.ok]
         res.n_evaluated += len(cand)
         if not ev:
             break

@@ -10,13 +10,21 @@ covariance; rotation, velocity and bias sigmas from the rig's `initial`).
 A sensor that has just come online has no data in that window yet, so an
 online event re-selects `settle_s` later (offline, degraded and budget
 events re-select at once).
+
+With `background`, a re-selection (1.6-2.9 s of CPU in Scenario 2) runs in a
+worker process on a copy of the window while the estimator goes on taking
+readings and producing solutions; its result is applied before the first
+periodic update after it is ready. Events that come meanwhile are held and
+answered by one re-selection once it is done.
 """
 
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +51,13 @@ class Reselection:
     chosen: tuple[str, ...]
     selection: Selection | None
     wall_s: float
+    applied_t: float | None = None   # arrival time of the update it was applied before
+    updates_meanwhile: int = 0       # periodic updates the estimator made while it ran (background)
+
+
+def _select_job(rig, window, config, available, t0, registry):
+    """A re-selection in the worker process."""
+    return select_sensors(rig, window, config, available=available, t0=t0, registry=registry)
 
 
 @dataclass
@@ -54,17 +69,22 @@ class LiveSelector:
     health: HealthMonitor | None = None
     settle_s: float = 10.0
     start_after_s: float | None = None   # first selection (default: one window after the start)
+    background: bool = False             # re-select in a worker process (see the module doc)
+    registry: object | None = None       # custom SensorRegistry (default: the estimator's)
     buffer: deque = field(default_factory=deque)
     available: set = field(default_factory=set)
     events: list[Event] = field(default_factory=list)
     reselections: list[Reselection] = field(default_factory=list)
     _pending: list = field(default_factory=list)   # (due time, events)
     _clock: float = -math.inf
+    _running: dict | None = None                    # the background re-selection under way
 
     def __post_init__(self):
         rig = self.est.rig
         if self.health is None:
             self.health = HealthMonitor(rig)
+        if self.registry is None:
+            self.registry = getattr(self.est, "registry", None)
         t0 = rig.initial.t
         first = t0 + (self.config.window_s if self.start_after_s is None else self.start_after_s)
         self._pending.append((first, [Event(first, "start", None, "initial selection")]))
@@ -80,13 +100,22 @@ class LiveSelector:
                 and m.sensor_id not in self.health.degraded):
             self.available.add(m.sensor_id)
             self._event(Event(m.t_arrival, "online", m.sensor_id), delay=self.settle_s)
+        if self._running is not None and self.est.next_update < m.t_arrival:
+            self._collect(wait=False)   # an update is due: apply a finished re-selection first
         return self.est.process(m)
 
     def run(self, measurements):
         for m in measurements:
             self.process(m)
+        if self._running is not None:
+            self._collect(wait=True)
         self.est.finish()
         return self.est.solutions
+
+    def close(self) -> None:
+        """Wait for a background re-selection still running and apply it."""
+        if self._running is not None:
+            self._collect(wait=True)
 
     def set_budget(self, budget: Budget, t: float | None = None) -> None:
         """A budget change (e.g. a power shortage): re-select now."""
@@ -120,7 +149,7 @@ class LiveSelector:
                 self._finding(f)
             self._next_check += 1.0
         due = [p for p in self._pending if p[0] <= t]
-        if due:
+        if due and self._running is None:   # else held until the running one is applied
             self._pending = [p for p in self._pending if p[0] > t]
             self.reselect(t, [e for _, evs in due for e in evs])
         horizon = t - self.config.window_s - 5.0
@@ -142,23 +171,44 @@ class LiveSelector:
             "velocity": tuple(map(float, s.velocity)), "position_sigma_m": sig})
         return rig.model_copy(update={"initial": ini}), float(s.t)
 
-    def reselect(self, t: float, trigger: list[Event]) -> Reselection:
+    def reselect(self, t: float, trigger: list[Event]) -> Reselection | None:
+        """Re-select now (or start doing so in the worker: then None)."""
         w = time.perf_counter()
         avail = [s.id for s in self.est.rig.sensors if s.id in self.available]
-        imu = getattr(self.est, "imu_id", None)
+        imu = getattr(self.est, "motion_id", None)
         if imu is not None and imu not in avail and imu not in self.health.degraded:
             avail.insert(0, imu)          # the motion source is read continuously
-        sel = None
         if not avail:
-            chosen = ()
-        else:
-            rig, t0 = self._prior_rig(max(self.est.rig.initial.t, t - self.config.window_s))
-            win = [m for m in self.buffer if m.t_valid >= t0 - 1e-9 and m.t_arrival <= t]
-            sel = select_sensors(rig, win, self.config, available=avail, t0=t0)
-            chosen = sel.chosen
-        if chosen:
-            self.est.set_active(chosen)
-        r = Reselection(t, trigger, tuple(avail), tuple(chosen), sel, time.perf_counter() - w)
+            return self._record(Reselection(t, trigger, (), (), None, time.perf_counter() - w))
+        rig, t0 = self._prior_rig(max(self.est.rig.initial.t, t - self.config.window_s))
+        win = [m for m in self.buffer if m.t_valid >= t0 - 1e-9 and m.t_arrival <= t]
+        args = (rig, win, self.config, avail, t0, self.registry)
+        if not self.background:
+            sel = _select_job(*args)
+            return self._record(Reselection(t, trigger, tuple(avail), tuple(sel.chosen), sel,
+                                            time.perf_counter() - w, applied_t=t))
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        pool = ProcessPoolExecutor(1, mp_context=ctx)
+        self._running = {"future": pool.submit(_select_job, *args), "pool": pool, "t": t, "trigger": trigger,
+                         "available": tuple(avail), "wall": w, "updates": len(self.est.solutions)}
+        return None
+
+    def _collect(self, wait: bool) -> None:
+        run = self._running
+        if not wait and not run["future"].done():
+            return
+        try:
+            sel = run["future"].result()
+        finally:
+            run["pool"].shutdown(wait=False)
+            self._running = None
+        self._record(Reselection(run["t"], run["trigger"], run["available"], tuple(sel.chosen), sel,
+                                 time.perf_counter() - run["wall"], applied_t=self._clock,
+                                 updates_meanwhile=len(self.est.solutions) - run["updates"]))
+
+    def _record(self, r: Reselection) -> Reselection:
+        if r.chosen:
+            self.est.set_active(r.chosen)
         self.reselections.append(r)
         return r
 

@@ -90,12 +90,13 @@ def choose(evals: list[NodeEval], requirement: float | None,
 
 def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, available=None,
                    t0: float | None = None, evaluate_all: bool = False,
-                   budget: Budget | None = None) -> Selection:
+                   budget: Budget | None = None, registry=None) -> Selection:
     """Run the whole selection on the buffered window starting at t0 (the rig's
     initial time by default; the rig's `initial` must be the prior there).
     `available`: sensor ids to choose from (default: the whole rig).
     `evaluate_all`: also judge the tree nodes outside the budget (for reports).
-    Without `cfg`, the rig's optional `selection:` block (or the defaults)."""
+    Without `cfg`, the rig's optional `selection:` block (or the defaults).
+    `registry`: a custom SensorRegistry, used for the ranking and every candidate."""
     cfg = cfg or SelectionConfig.from_rig(rig)
     if budget is not None:
         cfg = cfg.model_copy(update={"budget": budget})
@@ -103,7 +104,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     timing = {}
     w = time.perf_counter()
     win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
-    ranking = score_sensors(rig, win, cfg.window_s, available, pins=cfg.pins)
+    ranking = score_sensors(rig, win, cfg.window_s, available, registry, pins=cfg.pins)
     # a sensor that does not fit the budget even beside the root alone can be in
     # no candidate: leave it out of the tree so it does not crowd out affordable ones
     ids = [r.id for r in ranking]
@@ -118,7 +119,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
         within = [s for s, k in zip(within, keys) if not any(k < o for o in keys)]
     todo = [n.sensors for n in nodes] if evaluate_all else within
     w = time.perf_counter()
-    evals = evaluate_many(rig, win, todo, cfg, t0)
+    evals = evaluate_many(rig, win, todo, cfg, t0, registry=registry)
     timing["evaluate_s"] = time.perf_counter() - w
     timing["n_evaluated"] = len(todo)
     by = {frozenset(e.sensors): e for e in evals}

@@ -57,8 +57,9 @@ class ImuSamples:
     def last_time(self) -> float:
         return self._t[self._n - 1] if len(self) else -np.inf
 
-    def add(self, t: float, acc, gyr) -> None:
-        if len(self) and t <= self.last_time:
+    def add(self, t: float, acc, gyr=None) -> None:
+        """A sample: specific force and angular rate, or one 6-vector [acc, gyr]."""
+        if self._n > self._i0 and t <= self._t[self._n - 1]:
             raise ValueError(f"IMU sample at {t:.6f} s is not after the previous one ({self.last_time:.6f} s)")
         if self._n == len(self._t):
             live = len(self)
@@ -67,8 +68,11 @@ class ImuSamples:
             t_new[:live], v_new[:live] = self.t, self.v
             self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
         self._t[self._n] = t
-        self._v[self._n, :3] = acc
-        self._v[self._n, 3:] = gyr
+        if gyr is None:
+            self._v[self._n] = acc
+        else:
+            self._v[self._n, :3] = acc
+            self._v[self._n, 3:] = gyr
         self._n += 1
 
     def drop_before(self, t: float) -> None:
@@ -165,7 +169,7 @@ class ImuMotionModel:
         return nav.pose(), np.asarray(nav.velocity()), F, G @ C @ G.T
 
     # --- samples -----------------------------------------------------------
-    def add_sample(self, t: float, acc, gyr) -> None:
+    def add_sample(self, t: float, acc, gyr=None) -> None:
         self.samples.add(t, acc, gyr)
 
     def bridges(self, ta: float, tb: float, tail_ok: bool = False) -> bool:
@@ -227,11 +231,12 @@ class ImuSensor(SensorPlugin):
 
     def check(self, m):
         n = self.noise
-        if np.max(np.abs(m.value[:3])) > n.accel_range_mps2:
+        a = m.value.tolist()   # plain floats: this runs 100 times a second
+        if max(abs(a[0]), abs(a[1]), abs(a[2])) > n.accel_range_mps2:
             return "specific force beyond the IMU's range (accel_range_mps2)"
-        if np.max(np.abs(m.value[3:])) > n.gyro_range_radps:
+        if max(abs(a[3]), abs(a[4]), abs(a[5])) > n.gyro_range_radps:
             return "angular rate beyond the IMU's range (gyro_range_radps)"
         return None
 
     def ingest(self, m) -> None:
-        self._model.add_sample(m.t_valid, m.value[:3], m.value[3:])
+        self._model.add_sample(m.t_valid, m.value)
