@@ -153,6 +153,21 @@ def test_track_store_continuity_and_reused_ids():
     assert ts.check(9, 0.25) == "frame older than one already decided"
 
 
+def test_a_track_whose_observations_all_left_the_window_is_over():
+    """No frame for a whole window (seed 22 of Scenario 1 hit it): purging the old
+    observations leaves a live track with none; it ends, and its id starts afresh."""
+    ts = TrackStore()
+    ts.add(7, _state(0, 0.0), [1, 2])
+    for f, _ in ts.decide_until(0.0):
+        for tr in f.tracks:
+            tr.obs[-1].used = True      # what the camera's selection does with a decided frame
+    ts.purge(10.0)                      # the fixed-lag window moved past its only frame
+    assert 7 not in ts.alive
+    ts.add(7, _state(1, 11.0), [1, 2])  # before: IndexError on the empty track
+    decided = list(ts.decide_until(11.0))
+    assert [f.t for f, _ in decided] == [11.0] and ts.alive[7].length == 1
+
+
 # ------------------------------------------------------------------ system (simulated)
 def _scenario(duration, cams=("cam_front", "cam_left", "cam_right"), **params):
     sc = load_scenario("cameras")

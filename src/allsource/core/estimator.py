@@ -359,7 +359,11 @@ class Estimator:
         cutoff = None if self.smoother == "full" or final else horizon - self.cfg.lag_s
         self._cutoff = cutoff   # plugins may ask which states this update marginalizes
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
-            self.plugins[sid].before_update(_Context(self, self.plugins[sid]), horizon)
+            try:
+                self.plugins[sid].before_update(_Context(self, self.plugins[sid]), horizon)
+            except Exception as e:   # a plugin bug must not take the estimator down
+                log.exception("sensor %s raised in before_update at t=%.3f", sid, t_update)
+                self.gate.rejections[(sid, f"plugin error in before_update: {type(e).__name__}")] += 1
         self._commit(cutoff)
         sol = self._solution(t_update)
         if sol is not None:
@@ -407,8 +411,12 @@ class Estimator:
             if res.marginalized:
                 for h in g.forget(res.marginalized, res.edge):
                     self.gate.rejections[(h.sensor or h.kind, "older than the fixed-lag window")] += 1
-                for p in self.plugins.values():
-                    p.purge(g.edge)
+                for sid, p in self.plugins.items():
+                    try:
+                        p.purge(g.edge)
+                    except Exception as e:   # a plugin bug must not take the estimator down
+                        log.exception("sensor %s raised in purge", sid)
+                        self.gate.rejections[(sid, f"plugin error in purge: {type(e).__name__}")] += 1
         for _ in range(extra_iterations):
             self.backend.iterate()
             if self.records is not None:

@@ -144,8 +144,7 @@ class CameraSensor(SensorPlugin):
 
     def purge(self, t: float) -> None:
         """Live tracks forget the observations whose state left the window."""
-        for tr in self.tracks.alive.values():
-            tr.drop_before(t)
+        self.tracks.purge(t)
 
     def _image_point(self, z) -> np.ndarray:
         """(u, v) of the (left) camera: the keyframe rule's image position."""

@@ -128,6 +128,15 @@ class TrackStore:
             self.last_decided_t = t
             yield f, ended
 
+    def purge(self, t: float) -> None:
+        """Live tracks forget the observations whose state left the window; one
+        left with none (no frame came for a whole window) is over."""
+        for tid, tr in list(self.alive.items()):
+            tr.drop_before(t)
+            if not tr.obs:
+                tr.ended = True
+                del self.alive[tid]
+
     def end_all(self) -> list[Track]:
         out = list(self.alive.values())
         for tr in out:
