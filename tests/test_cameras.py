@@ -371,7 +371,8 @@ def test_imu_plus_one_camera_is_consistent():
     sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
-    # measured: RMS 6.58 m, NEES 4.85 (3 is ideal), cover 94 / 100 / 100 %
+    # measured: RMS 6.88 m, NEES 5.87 (3 is ideal), cover 90 / 100 / 100 % (the code of 14 Dec
+    # gave 6.92 m, 5.79, 90 %)
     assert st.rms_m < 9.0, st
     assert st.nees_mean < 8.0, st
     assert min(st.coverage_3sigma) >= 0.9, st

@@ -69,10 +69,14 @@ class MaturityParams(BaseModel):
         10.0, gt=0, description="smart-factor outlier rejection, in sigmas (None: off; a poor initial "
         "guess, e.g. an unknown gyro bias, makes every track look like an outlier)")
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
-    marginal_landmarks: int = Field(
-        10, ge=0, description="fixed lag: landmarks that stay and keep the observations of the states that "
-        "leave, per update and camera (the most observed first); the others lose them. Each one kept "
-        "joins the marginal, which every later update re-eliminates")
+    # None by default: dropping is faster (Scenario 1 seed 21, 10 kept: update p50 131 ms against
+    # 216 ms, RMS 0.97 m against 1.03 m) but in seed 23 the weaker window let the magnetometer's
+    # mixture lock onto a wrong peak when its map came back at 240 s (RMS 364 m; 132 m with 20
+    # kept, 15 m with 30, 0.92 m keeping all). docs/cameras.md
+    marginal_landmarks: int | None = Field(
+        None, ge=0, description="fixed lag: landmarks that stay and keep the observations of the states that "
+        "leave, per update and camera (the most observed first); the others lose them (None: all keep "
+        "them). Each one kept joins the marginal, which every later update re-eliminates")
 
 
 @dataclass
@@ -288,7 +292,10 @@ class MaturityEngine:
         the landmark and every later state that saw it in one dense marginal
         factor, re-eliminated at every update, and hold those states'
         linearization points fixed. OKVIS drops them for the same reason
-        (Leutenegger et al., IJRR 2015); the information they held is lost."""
+        (Leutenegger et al., IJRR 2015); the information they held is lost.
+        Only with `marginal_landmarks` set (see MaturityParams)."""
+        if self.p.marginal_landmarks is None:
+            return
         live, leaving = ctx.live, ctx.leaving
         tracks: dict[int, Track] = {}
         for idx, (state, trs) in list(self._held.items()):
@@ -389,7 +396,8 @@ class MaturityEngine:
     def _project(self, tr: Track, o, ctx) -> None:
         o.handle = ctx.add_factor(self.projection_factor(o, tr.landmark))
         o.in_graph = True
-        self._held.setdefault(o.state.index, (o.state, set()))[1].add(tr)
+        if self.p.marginal_landmarks is not None:   # what _keep_sparse looks at
+            self._held.setdefault(o.state.index, (o.state, set()))[1].add(tr)
 
     def _new_used(self, tr: Track):
         return [o for o in tr.obs if o.used and not o.in_graph and not o.consumed]
