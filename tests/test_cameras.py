@@ -417,3 +417,29 @@ def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
     assert est.rebuilds == 1 and len(est.failed_updates) == 1
     assert est.rejections[("camera", "dropped: iSAM2 update failed")] > 100   # measured 673
     assert rms[True] < 1.2 * rms[False], rms
+
+
+def test_a_triangulation_that_comes_out_nan_is_rejected(monkeypatch):
+    """NaN passes every comparison: a degenerate set of rays once became a landmark
+    at NaN, and every factor on it poisoned the window (cameras scenario, seed 16)."""
+    import allsource.vision.maturity as mat
+    from allsource.vision.maturity import CameraModel, MaturityEngine, MaturityParams
+    from allsource.vision.tracks import Observation, Track
+    cam = CameraModel(gtsam.Cal3_S2(400, 400, 0, 320, 240), gtsam.Pose3(), 1.0)
+    eng = MaturityEngine(cam, MaturityParams())
+    tr = Track(0, 7)
+    for i in range(5):   # a 2 m baseline, plenty of parallax for a point 10 m ahead
+        s = _state(i, 0.25 * i)
+        u = 320 + 400 * (1.0 - 0.5 * i) / 10.0   # the point (1, 0, 10), cameras along x
+        tr.obs.append(Observation(s, np.array([u, 240.0]), used=True))
+
+    class Ctx:
+        def in_window(self, s):
+            return True
+
+        def estimate(self, s):
+            return gtsam.Pose3(gtsam.Rot3(), np.array([0.5 * s.index, 0.0, 0.0])), np.zeros(3)
+
+    assert eng.triangulate(tr, Ctx()) is not None   # the real thing works
+    monkeypatch.setattr(mat.gtsam, "triangulatePoint3", lambda *a: np.array([np.nan, np.nan, np.nan]))
+    assert eng.triangulate(tr, Ctx()) is None and eng.rejected_triangulations == 1

@@ -113,6 +113,7 @@ class Estimator:
         self._last_valid = rig.initial.t
         self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
         self._cutoff: float | None = None   # the current update's cutoff, once known
+        self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
         self.graph.create_first_state(rig.initial)
 
     # ------------------------------------------------------------------ views
@@ -235,9 +236,20 @@ class Estimator:
 
     def _read_state(self, s: StateKeys):
         b = self.backend
-        pose = b.value(s.pose, "calculateEstimatePose3")
-        vel = b.value(s.vel, "calculateEstimateVector")
-        bias = b.value(s.bias, "calculateEstimateConstantBias") if s.bias is not None else None
+        try:
+            pose = b.value(s.pose, "calculateEstimatePose3")
+            vel = b.value(s.vel, "calculateEstimateVector")
+            bias = b.value(s.bias, "calculateEstimateConstantBias") if s.bias is not None else None
+        except RuntimeError as e:
+            # iSAM2 took the update but cannot back-substitute (an indeterminate system that
+            # QR only finds when solving): carry on from the linearization point, and
+            # rebuild before the next update
+            if self._indeterminate is None:
+                self._indeterminate = str(e).strip().splitlines()[0:2]
+                log.error("state %d cannot be solved: %s", s.index, self._indeterminate)
+            lp = b.linearization_point()
+            pose, vel = lp.atPose3(s.pose), lp.atVector(s.vel)
+            bias = lp.atConstantBias(s.bias) if s.bias is not None else None
         return pose, vel, bias
 
     def bias_key(self, plugin: SensorPlugin, s: StateKeys) -> int:
@@ -374,6 +386,11 @@ class Estimator:
 
     def _commit(self, cutoff: float | None = None, extra_iterations: int = 0) -> None:
         g = self.graph
+        if self._indeterminate is not None:
+            self.failed_updates.append(f"indeterminate after an update: {' '.join(self._indeterminate)}")
+            self._indeterminate = None
+            self.book.take_removals()            # their slots are the old backend's; live holds none of them
+            self._rebuild([], gtsam.Values())   # afresh from what it holds, in a new order
         handles = self.book.take_ready(g.ready)
         removed = self.book.take_removals()
         graph = gtsam.NonlinearFactorGraph()
@@ -418,7 +435,12 @@ class Estimator:
                         log.exception("sensor %s raised in purge", sid)
                         self.gate.rejections[(sid, f"plugin error in purge: {type(e).__name__}")] += 1
         for _ in range(extra_iterations):
-            self.backend.iterate()
+            try:
+                self.backend.iterate()
+            except RuntimeError as e:   # an indeterminate system: the estimate stays as it is
+                self.failed_updates.append(f"final iteration: {type(e).__name__}: {e}")
+                log.error("final iteration failed: %s", str(e).strip().splitlines()[0:2])
+                break
             if self.records is not None:
                 self.records.append(UpdateRecord(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], {}, None))
 

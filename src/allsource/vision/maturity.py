@@ -196,16 +196,19 @@ class MaturityEngine:
             self.rejected_triangulations += 1
             return None
         pt = np.asarray(pt, float)
+        if not np.all(np.isfinite(pt)):   # a degenerate set of rays: NaN would pass every check below
+            self.rejected_triangulations += 1
+            return None
         errs = []
         for P, z in zip(poses, zs):
             pc = P.transformTo(pt)
-            if pc[2] < p.min_depth_m or np.linalg.norm(pc) > p.max_distance_m:
+            if not (pc[2] >= p.min_depth_m and np.linalg.norm(pc) <= p.max_distance_m):
                 self.rejected_triangulations += 1
                 return None
             uv = self.cam.K.K() @ (pc / pc[2])
             errs.append(uv[:2] - z)
         rms = np.sqrt(np.mean(np.sum(np.square(errs), axis=1)))
-        if rms > p.stage2_max_reprojection * self.cam.sigma:
+        if not rms <= p.stage2_max_reprojection * self.cam.sigma:
             self.rejected_triangulations += 1
             return None
         return pt
