@@ -28,16 +28,19 @@ class FullRun:
         return self.stats.rms_m if self.stats is not None else float("nan")
 
 
-def full_run(rig, measurements, sensors, reference: Reference) -> FullRun:
+def full_run(rig, measurements, sensors, reference: Reference, smoother: str = "full") -> FullRun:
     """Run the whole stream with only `sensors`; errors of the periodic
-    (online) navigation solutions against the reference."""
+    (online) navigation solutions against the reference. The full-history
+    backend by default: this is the offline judge of a subset, and under the
+    fixed-lag window IMU + cameras alone (no absolute sensor) drift away over
+    minutes (docs/benchmarks.md)."""
     w = time.perf_counter()
     sensors = tuple(sensors)
     try:
         sub = rig.with_sensors(sensors)
         sub = sub.model_copy(update={"sensors": [s.model_copy(update={"enabled": True}) for s in sub.sensors]})
         keep = set(sensors)
-        est = Estimator(sub)
+        est = Estimator(sub, smoother=smoother)
         sols = [s for s in est.run([m for m in measurements if m.sensor_id in keep]) if s is not None]
         if est.failed_updates:   # the graph lost factors: not this subset's figure
             raise RuntimeError(f"{len(est.failed_updates)} failed iSAM2 updates, first: {est.failed_updates[0]}")
