@@ -287,3 +287,36 @@ def test_a_readout_that_raises_costs_that_solution_only():
     assert len(est.failed_updates) == 1 and est.failed_updates[0].startswith("readout: IndexError")
     ticks = [s.t_update for s in est.solutions]
     assert len(ticks) == len(set(ticks)) and 3.0 not in ticks and ticks[-1] >= 6.0
+
+
+def test_a_state_the_backend_cannot_solve_is_read_at_its_linearization_point_and_rebuilt():
+    # iSAM2 took an update but back-substitution fails (an indeterminate system QR only
+    # finds when solving): the state comes from the linearization point, the failure is on
+    # record, and the backend is rebuilt before the next update
+    est = Estimator(parse_rig(RIG))
+    ms = _stream()
+
+    class _NoSolve:
+        def __init__(self, backend):
+            self.backend, self.calls = backend, 0
+
+        def value(self, key, getter):
+            self.calls += 1
+            if self.calls == 5:
+                raise RuntimeError("Indeterminate linear system detected while working near variable\\nx3")
+            return self.backend.value(key, getter)
+
+        def __getattr__(self, name):
+            return getattr(self.backend, name)
+
+    with _quiet():
+        for m in ms[:250]:
+            est.process(m)
+        est.backend = _NoSolve(est.backend)
+        for m in ms[250:]:
+            est.process(m)
+        est.finish()
+    assert est.rebuilds == 1
+    assert any(f.startswith("indeterminate after an update") for f in est.failed_updates), est.failed_updates
+    assert [s.t_update for s in est.solutions][-1] >= 6.0
+    assert np.linalg.norm(est.solutions[-1].pose.translation()) < 0.5   # standing at the origin
