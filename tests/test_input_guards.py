@@ -190,6 +190,25 @@ class _FailOnce:
         return getattr(self.backend, name)
 
 
+class _RaiseOnCall:
+    """A backend whose n-th call of one method raises exc."""
+
+    def __init__(self, backend, method, n, exc):
+        self.backend, self.method, self.n, self.exc, self.calls = backend, method, n, exc, 0
+
+    def __getattr__(self, name):
+        attr = getattr(self.backend, name)
+        if name != self.method:
+            return attr
+
+        def call(*args, **kw):
+            self.calls += 1
+            if self.calls == self.n:
+                raise self.exc
+            return attr(*args, **kw)
+        return call
+
+
 def _run_failing_once(fail_rebuild=False):
     est = Estimator(parse_rig(RIG))
     ms = _stream()
@@ -265,22 +284,9 @@ def test_a_readout_that_raises_costs_that_solution_only():
     # is on record, and the run goes on (before, the IndexError reached the caller)
     est = Estimator(parse_rig(RIG))
     ms = _stream()
-
-    class _NoReadout:
-        def __init__(self, backend):
-            self.backend, self.calls = backend, 0
-
-        def marginal_covariance(self, key):
-            self.calls += 1
-            if self.calls == 3:
-                raise IndexError("Requested the BayesTree clique for a key that is not in the BayesTree")
-            return self.backend.marginal_covariance(key)
-
-        def __getattr__(self, name):
-            return getattr(self.backend, name)
-
     with _quiet():
-        est.backend = _NoReadout(est.backend)
+        est.backend = _RaiseOnCall(est.backend, "marginal_covariance", 3, IndexError(
+            "Requested the BayesTree clique for a key that is not in the BayesTree"))
         for m in ms:
             est.process(m)
         est.finish()
@@ -295,24 +301,11 @@ def test_a_state_the_backend_cannot_solve_is_read_at_its_linearization_point_and
     # record, and the backend is rebuilt before the next update
     est = Estimator(parse_rig(RIG))
     ms = _stream()
-
-    class _NoSolve:
-        def __init__(self, backend):
-            self.backend, self.calls = backend, 0
-
-        def value(self, key, getter):
-            self.calls += 1
-            if self.calls == 5:
-                raise RuntimeError("Indeterminate linear system detected while working near variable\\nx3")
-            return self.backend.value(key, getter)
-
-        def __getattr__(self, name):
-            return getattr(self.backend, name)
-
     with _quiet():
         for m in ms[:250]:
             est.process(m)
-        est.backend = _NoSolve(est.backend)
+        est.backend = _RaiseOnCall(est.backend, "value", 5, RuntimeError(
+            "Indeterminate linear system detected while working near variable\nx3"))
         for m in ms[250:]:
             est.process(m)
         est.finish()

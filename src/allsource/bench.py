@@ -19,6 +19,7 @@ import numpy as np
 
 from .core.backend import isam2_params, make_backend
 from .core.estimator import Estimator
+from .core.state_graph import relinearize_thresholds
 from .sim.delivery import with_latency
 from .sim.scenario import load_scenario, simulate
 
@@ -77,7 +78,7 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
 def replay(est: Estimator) -> float:
     """Main-thread CPU of feeding the recorded updates to a bare backend of the
     same kind, with the same per-update readout (latest pose and its marginal)."""
-    b = make_backend(est.smoother, isam2_params(est.cfg, est._thresholds(), est.smoother != "full"))
+    b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg), est.smoother != "full"))
     c0 = time.thread_time()
     newest = None
     for r in est.records:

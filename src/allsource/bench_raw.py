@@ -24,8 +24,11 @@ import gtsam
 import numpy as np
 
 from .core.backend import isam2_params
+from .core.state_graph import relinearize_thresholds
 from .factors.heading import yaw_factor
 from .factors.speed import speed_factor
+from .sensors.imu import ImuNoiseParams, preintegration_params
+
 
 def X(i):
     return gtsam.symbol("x", i)
@@ -43,34 +46,12 @@ def H(i):
     return gtsam.symbol("h", i)
 
 
-def _thresholds(cfg) -> gtsam.ISAM2ThresholdMap:
-    m = gtsam.ISAM2ThresholdMap()
-    m.insert(("x", np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)]))
-    m.insert(("v", np.full(3, cfg.relinearize_velocity_mps)))
-    m.insert(("b", np.r_[np.full(3, 0.1 * cfg.relinearize_other), np.full(3, 0.01 * cfg.relinearize_other)]))
-    m.insert(("h", np.full(1, cfg.relinearize_other)))
-    return m
-
-
-def _pim_params(noise) -> gtsam.PreintegrationCombinedParams:
-    p = gtsam.PreintegrationCombinedParams.MakeSharedU(noise["gravity"])
-    I3 = np.eye(3)
-    p.setAccelerometerCovariance(noise["accel_noise_density"] ** 2 * I3)
-    p.setGyroscopeCovariance(noise["gyro_noise_density"] ** 2 * I3)
-    p.setIntegrationCovariance(noise["integration_sigma"] ** 2 * I3)
-    p.setBiasAccCovariance(noise["accel_bias_rw"] ** 2 * I3)
-    p.setBiasOmegaCovariance(noise["gyro_bias_rw"] ** 2 * I3)
-    return p
-
-
 def raw_demo_run(rig, measurements) -> dict:
     """Run the demo's readings (IMU, gps, baro, compass, odom; in arrival
     order, no latency) through the hand-written loop."""
-    from .sensors.imu import ImuNoiseParams
     cfg = rig.estimator.resolved("fixed_lag")
     sc = {s.id: s for s in rig.sensors}
-    imu_noise = ImuNoiseParams.model_validate(sc["imu"].noise).model_dump()
-    params = _pim_params(imu_noise)
+    params = preintegration_params(ImuNoiseParams.model_validate(sc["imu"].noise))
     bias0 = gtsam.imuBias.ConstantBias()
     n = {k: sc[k].noise for k in ("gps", "baro", "compass", "odom")}
     gps_arm = np.asarray(sc["gps"].extrinsic.translation, float)
@@ -81,7 +62,7 @@ def raw_demo_run(rig, measurements) -> dict:
     conv = gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1))
     alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
 
-    smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, isam2_params(cfg, _thresholds(cfg), True))
+    smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, isam2_params(cfg, relinearize_thresholds(cfg), True))
     ini = rig.initial
     r = np.radians(ini.rpy_deg)
     pose0 = gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(ini.position, float))

@@ -32,7 +32,7 @@ from .backend import Backend, isam2_params, make_backend, read_value
 from .constant_velocity import ConstantVelocityModel
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
 from .input_gate import InputGate
-from .state_graph import AUX_CHARS, DIM_OF, Reject, StateGraph
+from .state_graph import AUX_CHARS, DIM_OF, Reject, StateGraph, relinearize_thresholds
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ class Estimator:
         self.graph = StateGraph(cfg, self.motion, self.book)
         self.graph.estimate_of = self._read_state
         self.gate = InputGate(cfg, rig.initial.t)
-        self.backend: Backend = make_backend(self.smoother, isam2_params(cfg, self._thresholds(),
+        self.backend: Backend = make_backend(self.smoother, isam2_params(cfg, relinearize_thresholds(cfg),
                                                                          reuse_slots=self.smoother != "full"))
         self.solutions: list[Solution] = []
         self.records: list[UpdateRecord] | None = [] if record else None
@@ -144,16 +144,6 @@ class Estimator:
     def window_edge(self) -> float:
         """States before this time have been marginalized (-inf: none)."""
         return self.graph.edge
-
-    def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
-        c = self.cfg
-        m = gtsam.ISAM2ThresholdMap()
-        m.insert(("x", np.r_[np.full(3, c.relinearize_rotation_rad), np.full(3, c.relinearize_translation_m)]))
-        m.insert(("v", np.full(3, c.relinearize_velocity_mps)))
-        m.insert(("b", np.r_[np.full(3, 0.1 * c.relinearize_other), np.full(3, 0.01 * c.relinearize_other)]))
-        for dim, ch in AUX_CHARS.items():
-            m.insert((ch, np.full(dim, c.relinearize_other)))
-        return m
 
     def _check_lag(self) -> None:
         if self.smoother == "full":
@@ -278,16 +268,29 @@ class Estimator:
             sols = self._ticks_before(m.t_arrival, inclusive=False)
         if m.t_arrival > self.gate.clock:
             self.gate.clock = m.t_arrival
+        if self._admit(m, self._accept) and m.t_valid > self._last_valid:
+            self._last_valid = m.t_valid
+        return sols
+
+    def _admit(self, m: Measurement, take) -> bool:
+        """take(m); a Reject or a plugin's error is a counted rejection of m."""
         try:
-            self._accept(m)
-            if m.t_valid > self._last_valid:
-                self._last_valid = m.t_valid
+            take(m)
+            return True
         except Reject as r:
             self.gate.reject(m, str(r))
         except Exception as e:  # a plugin bug must not take the estimator down
             log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
             self.gate.reject(m, f"plugin error: {type(e).__name__}: {e}")
-        return sols
+        return False
+
+    def _hook(self, sid: str, name: str, *args) -> None:
+        """A plugin's per-update hook; its error is logged and counted, the run goes on."""
+        try:
+            getattr(self.plugins[sid], name)(*args)
+        except Exception as e:   # a plugin bug must not take the estimator down
+            log.exception("sensor %s raised in %s", sid, name)
+            self.gate.rejections[(sid, f"plugin error in {name}: {type(e).__name__}")] += 1
 
     def advance(self, t: float) -> list[Solution]:
         """Move the arrival clock to t without a reading (a live loop calls this
@@ -344,17 +347,13 @@ class Estimator:
             return
         self._deferred = [m for m in self._deferred if m.t_valid + r > horizon]
         for m in due:
-            plugin = self.plugins[m.sensor_id]
-            try:
-                s = self.graph.nearest_state(m.t_valid, r) or self.graph.state_at(m.t_valid)
-                ctx = _Context(self, plugin, (m.t_valid, s))
-                for f in plugin.factors(m, ctx):
-                    ctx.add_factor(f, m.t_valid)
-            except Reject as e:
-                self.gate.reject(m, str(e))
-            except Exception as e:  # a plugin bug must not take the estimator down
-                log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
-                self.gate.reject(m, f"plugin error: {type(e).__name__}: {e}")
+            self._admit(m, self._attach)
+
+    def _attach(self, m: Measurement) -> None:
+        s = self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s) or self.graph.state_at(m.t_valid)
+        ctx = _Context(self, self.plugins[m.sensor_id], (m.t_valid, s))
+        for f in self.plugins[m.sensor_id].factors(m, ctx):
+            ctx.add_factor(f, m.t_valid)
 
     # ------------------------------------------------------------------ updates
     def _tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
@@ -371,11 +370,7 @@ class Estimator:
         cutoff = None if self.smoother == "full" or final else horizon - self.cfg.lag_s
         self._cutoff = cutoff   # plugins may ask which states this update marginalizes
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
-            try:
-                self.plugins[sid].before_update(_Context(self, self.plugins[sid]), horizon)
-            except Exception as e:   # a plugin bug must not take the estimator down
-                log.exception("sensor %s raised in before_update at t=%.3f", sid, t_update)
-                self.gate.rejections[(sid, f"plugin error in before_update: {type(e).__name__}")] += 1
+            self._hook(sid, "before_update", _Context(self, self.plugins[sid]), horizon)
         self._commit(cutoff)
         sol = self._solution(t_update)
         if sol is not None:
@@ -428,12 +423,8 @@ class Estimator:
             if res.marginalized:
                 for h in g.forget(res.marginalized, res.edge):
                     self.gate.rejections[(h.sensor or h.kind, "older than the fixed-lag window")] += 1
-                for sid, p in self.plugins.items():
-                    try:
-                        p.purge(g.edge)
-                    except Exception as e:   # a plugin bug must not take the estimator down
-                        log.exception("sensor %s raised in purge", sid)
-                        self.gate.rejections[(sid, f"plugin error in purge: {type(e).__name__}")] += 1
+                for sid in self.plugins:
+                    self._hook(sid, "purge", g.edge)
         for _ in range(extra_iterations):
             try:
                 self.backend.iterate()

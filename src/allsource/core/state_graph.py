@@ -33,6 +33,17 @@ _B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
 AUX_CHARS = {1: "h", 2: "k", 3: "l", 4: "m", 5: "n", 6: "o", 7: "q", 8: "r", 9: "s"}
 DIM_OF = {c: d for d, c in AUX_CHARS.items()}
 
+
+def relinearize_thresholds(cfg) -> gtsam.ISAM2ThresholdMap:
+    """iSAM2's relinearization thresholds per key character (a resolved EstimatorConfig)."""
+    m = gtsam.ISAM2ThresholdMap()
+    m.insert(("x", np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)]))
+    m.insert(("v", np.full(3, cfg.relinearize_velocity_mps)))
+    m.insert(("b", np.r_[np.full(3, 0.1 * cfg.relinearize_other), np.full(3, 0.01 * cfg.relinearize_other)]))
+    for dim, ch in AUX_CHARS.items():
+        m.insert((ch, np.full(dim, cfg.relinearize_other)))
+    return m
+
 _AWAITING = None   # a motion segment whose factors are not built yet
 
 

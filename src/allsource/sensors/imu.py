@@ -82,6 +82,20 @@ class ImuSamples:
             self._i0 += k
 
 
+def preintegration_params(noise: "ImuNoiseParams", body_P_sensor: gtsam.Pose3 | None = None):
+    """GTSAM's CombinedImuFactor parameters for this noise (navigation frame z up)."""
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(noise.gravity)
+    I3 = np.eye(3)
+    p.setAccelerometerCovariance(noise.accel_noise_density ** 2 * I3)
+    p.setGyroscopeCovariance(noise.gyro_noise_density ** 2 * I3)
+    p.setIntegrationCovariance(noise.integration_sigma ** 2 * I3)
+    p.setBiasAccCovariance(noise.accel_bias_rw ** 2 * I3)
+    p.setBiasOmegaCovariance(noise.gyro_bias_rw ** 2 * I3)
+    if body_P_sensor is not None and not body_P_sensor.equals(gtsam.Pose3(), 1e-12):
+        p.setBodyPSensor(body_P_sensor)
+    return p
+
+
 @dataclass
 class _ImuSegment:
     pim: gtsam.PreintegratedCombinedMeasurements
@@ -105,16 +119,7 @@ class ImuMotionModel:
 
     def __init__(self, noise: ImuNoiseParams, body_P_sensor: gtsam.Pose3 | None, cv_accel_sigma: float,
                  cv_rot_sigma_rad: float):
-        p = gtsam.PreintegrationCombinedParams.MakeSharedU(noise.gravity)
-        I3 = np.eye(3)
-        p.setAccelerometerCovariance(noise.accel_noise_density ** 2 * I3)
-        p.setGyroscopeCovariance(noise.gyro_noise_density ** 2 * I3)
-        p.setIntegrationCovariance(noise.integration_sigma ** 2 * I3)
-        p.setBiasAccCovariance(noise.accel_bias_rw ** 2 * I3)
-        p.setBiasOmegaCovariance(noise.gyro_bias_rw ** 2 * I3)
-        if body_P_sensor is not None and not body_P_sensor.equals(gtsam.Pose3(), 1e-12):
-            p.setBodyPSensor(body_P_sensor)
-        self.params = p
+        self.params = preintegration_params(noise, body_P_sensor)
         self.noise = noise
         self.bias0 = gtsam.imuBias.ConstantBias()
         self.samples = ImuSamples()
