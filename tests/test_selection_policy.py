@@ -149,5 +149,7 @@ def test_inline_and_background_choose_the_same():
         live = LiveSelector(est, SelectionConfig(budget=Budget(max_sensors=3), executor="serial", window_s=10.0),
                             settle_s=5.0, background=bg)
         live.run(res.measurements)
-        out.append([(r.t, r.chosen) for r in live.reselections])
+        out.append([([e.kind for e in r.trigger], r.chosen) for r in live.reselections])
+    # not the times: an event that comes while the worker runs waits for it (how long
+    # depends on the machine), and is answered on the window of that moment
     assert out[0] == out[1] and len(out[0]) == 2
