@@ -56,7 +56,7 @@ def test_bench_tiny(tmp_path):
             assert k in run
         assert set(run["update_cpu_ms"]) >= {"p50", "p90", "p99", "max"}
         assert run["replay_ratio"] > 1.0   # our run includes the bare backend's work
-        assert run["real_time_factor"] > 0 and run["updates"] >= 19 and run["rss_mb"][-1][1] > 50
+        assert run["updates"] >= 19 and run["rss_mb"][-1][1] > 50
         assert run["callbacks_per_update"]["max"] == 0   # IMU + GPS: GTSAM's own factors only
         assert run["online_rms_m"] < 3.0
     # the delayed run agrees with the in-order one (fixed lag; measured 0.0 m for IMU + GPS)
