@@ -78,10 +78,10 @@ def test_bad_input_is_counted_and_the_run_goes_on(demo):
     res = run(sim.rig, stream)
     assert res.rejections == {
         "gps: non-finite value": 1,
-        "gps: wrong value size 2 (expected 3)": 1,
+        "gps: wrong value size": 1,
         "lidar_9: unknown sensor": 1,
-        "imu: IMU sample at 13.005000 s is not after the previous one (13.010000 s)": 1,
-        "baro: pressure 5.0 Pa out of range": 1,
+        "imu: IMU sample not after the previous one": 1,
+        "baro: pressure # Pa out of range": 1,   # reasons are categories: the values are examples
         "gps: covariance not symmetric positive definite": 1,
         "gps: arrival time going backwards": 1,
     }

@@ -112,6 +112,10 @@ class EstimatorConfig(_Strict):
                                    "nearest state uses one within this much (else it gets its own); "
                                    "it is attached once the data horizon is this far past it")
     max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
+    clock_confirm_s: float = Field(
+        2.0, gt=0, description="a reading arriving more than this after the clock waits until a later "
+        "reading (or advance()) confirms its time, and is refused if two later ones arrived well before "
+        "it: one wrongly stamped reading cannot move the clock past every other sensor's")
     max_clock_jump_s: float = Field(
         600.0, gt=0, description="a reading arriving more than this after the clock is rejected (a wrong "
         "clock); across a real gap of that length call advance()")

@@ -31,7 +31,7 @@ from ..sensors.registry import SensorRegistry, default_registry
 from .backend import Backend, isam2_params, make_backend, read_value
 from .constant_velocity import ConstantVelocityModel
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
-from .input_gate import InputGate
+from .input_gate import InputGate, _is_time, category
 from .state_graph import AUX_CHARS, DIM_OF, Reject, StateGraph, relinearize_thresholds
 
 log = logging.getLogger(__name__)
@@ -105,6 +105,7 @@ class Estimator:
         self.archive: list[tuple[float, gtsam.Pose3, np.ndarray]] = []  # marginalized states' last estimates
         self.failed_updates: list[str] = []   # backend errors the estimator went on after
         self.rebuilds = 0                      # backend rebuilt after a failed update
+        self.factorization_fallbacks = 0       # Cholesky failed, QR took over
         # False: a caller that discards a run with a failed update anyway (a selection window)
         # saves the rebuild, a batch solve of the whole graph
         self.rebuild_on_failure = True
@@ -114,6 +115,7 @@ class Estimator:
         self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
         self._cutoff: float | None = None   # the current update's cutoff, once known
         self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
+        self._held: list | None = None   # [reading far ahead of the clock, readings since that contradict it]
         self.graph.create_first_state(rig.initial)
 
     # ------------------------------------------------------------------ views
@@ -253,16 +255,51 @@ class Estimator:
     def process(self, m: Measurement) -> list[Solution]:
         """Take one measurement (in arrival order); returns the solutions of
         the periodic updates that became due before it."""
-        sols: list[Solution] = []
-        try:  # a reading rejected on its own merits does not move the clock
+        try:  # a reading refused on its own merits does not move the clock
             self.gate.arrival(m)
-            self.gate.check_reading(m, self.plugins.get(m.sensor_id), m.sensor_id in self.active)
+            plugin = self.plugins.get(m.sensor_id)
+            self.gate.check_reading(m, plugin, m.sensor_id in self.active)
+            self.gate.check_age(m)
+            reason = plugin.check(m)
+            if reason:   # a plugin's reason may carry the values: count it by kind
+                raise Reject(category(reason), reason)
         except Reject as r:
-            self.gate.reject(m, str(r))
-            return sols
+            self.gate.reject(m, *r.args)
+            return []
         except Exception as e:  # a value numpy cannot read, say
-            self.gate.reject(m, f"unreadable reading: {type(e).__name__}: {e}")
+            self.gate.reject(m, f"unreadable reading ({type(e).__name__})", str(e))
+            return []
+        sols = self._release_held(m.t_arrival, by_reading=True)
+        if m.t_arrival > self.gate.clock + self.cfg.clock_confirm_s:
+            # one reading must not move the clock far ahead of the others (a wrong stamp
+            # would make every other sensor's readings "going backwards"): it waits until a
+            # later one, or advance(), confirms its time
+            if self._held is not None:
+                self.gate.reject(self._held[0], self._AHEAD)
+            self._held = [m, 0]
             return sols
+        return sols + self._take(m)
+
+    _AHEAD = "arrival time ahead of the other readings' (a wrong clock?)"
+
+    def _release_held(self, t: float, by_reading: bool) -> list[Solution]:
+        """A held reading is taken once something arrives at about its time, and
+        refused once two readings after it arrived well before it."""
+        if self._held is None:
+            return []
+        h = self._held
+        if t >= h[0].t_arrival - self.cfg.clock_confirm_s:
+            self._held = None
+            return self._take(h[0])
+        if by_reading:
+            h[1] += 1
+            if h[1] >= 2:
+                self._held = None
+                self.gate.reject(h[0], self._AHEAD)
+        return []
+
+    def _take(self, m: Measurement) -> list[Solution]:
+        sols: list[Solution] = []
         # the update at T takes every reading that arrived by T
         if self._next_tick < m.t_arrival:
             sols = self._ticks_before(m.t_arrival, inclusive=False)
@@ -278,10 +315,10 @@ class Estimator:
             take(m)
             return True
         except Reject as r:
-            self.gate.reject(m, str(r))
+            self.gate.reject(m, *r.args)
         except Exception as e:  # a plugin bug must not take the estimator down
             log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
-            self.gate.reject(m, f"plugin error: {type(e).__name__}: {e}")
+            self.gate.reject(m, f"plugin error ({type(e).__name__})", str(e))
         return False
 
     def _hook(self, sid: str, name: str, *args) -> None:
@@ -295,7 +332,15 @@ class Estimator:
     def advance(self, t: float) -> list[Solution]:
         """Move the arrival clock to t without a reading (a live loop calls this
         at the output rate, so updates happen even when sensors fall silent)."""
-        sols = self._ticks_before(t, inclusive=True)
+        if not _is_time(t) or not math.isfinite(t):
+            raise ValueError(f"advance({t!r}): the time must be a finite number of seconds")
+        if t > self.gate.clock + self.cfg.max_clock_jump_s:
+            raise ValueError(
+                f"advance({t:.6g}) is {t - self.gate.clock:.6g} s past the clock ({self.gate.clock:.6g} s), "
+                f"more than max_clock_jump_s ({self.cfg.max_clock_jump_s:g} s): a Unix or millisecond "
+                "time among times since start? Advance in steps across a real gap that long")
+        sols = self._release_held(t, by_reading=False)
+        sols += self._ticks_before(t, inclusive=True)
         self.gate.clock = max(self.gate.clock, t)
         return sols
 
@@ -316,14 +361,11 @@ class Estimator:
         if m.t_valid < first.t - self.cfg.state_merge_s:
             raise Reject("older than the fixed-lag window" if self.graph.edge > -math.inf
                          else "before the first state")
-        reason = plugin.check(m)
-        if reason:
-            raise Reject(reason)
         if m.sensor_id == self.motion_id:
             try:
                 plugin.ingest(m)
             except ValueError as e:
-                raise Reject(str(e)) from None
+                raise Reject(category(str(e)), str(e)) from None
             return
         self.gate.check_duplicate(m)
         if m.sensor_id in self._nearest:   # attached once every state near it is known
@@ -409,7 +451,16 @@ class Estimator:
                 self.failed_updates.append(f"{type(e).__name__}: {e}")
                 log.error("backend update failed (sensors %s, new factors %s): %s", ",".join(sorted(self.active)),
                           dict(Counter(h.kind for h in handles)), str(e).strip().splitlines()[0:2])
-                if self.rebuild_on_failure:
+                if self.backend.params.getFactorization() == "CHOLESKY":
+                    # Cholesky squares the condition number: what fails it, QR solves. Go on with
+                    # QR from here (rebuilt with this update's factors, so no reading is lost)
+                    self.backend.params = isam2_params(   # the rebuild makes a new one with these
+                        self.cfg.model_copy(update={"factorization": "QR"}), relinearize_thresholds(self.cfg),
+                        reuse_slots=self.smoother != "full")
+                    self.factorization_fallbacks += 1
+                    log.warning("switched the backend from Cholesky to QR")
+                    self._rebuild(handles, values, everything=True)
+                elif self.rebuild_on_failure:
                     self._rebuild(handles, values)
                 else:
                     self._drop(handles)
@@ -447,13 +498,14 @@ class Estimator:
                 pose, vel, _ = self._read_state(s)
                 self.archive.append((s.t, pose, np.asarray(vel)))
 
-    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values) -> None:
+    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values, everything: bool = False) -> None:
         """After a failed update, whose Bayes tree the backend may have left
         half changed: a new backend from the factors committed before (with the
         marginals), at their linearization point, plus this update's priors,
         motion and bias factors, so its states still get solved and later ones
         chain on; the sensors' new factors are dropped and counted. If that
-        fails too, only the factors committed before are kept."""
+        fails too, only the factors committed before are kept. `everything`: try
+        with all of this update's factors first (a new backend that may take them)."""
         g = self.graph
         keep = [h for h in handles if h.kind in STRUCTURAL]
         old = list(self.book.live.values())
@@ -462,7 +514,7 @@ class Estimator:
         for k in list(committed.keys()):
             if k not in g.committed:   # inserted by the failed update
                 committed.erase(k)
-        for attempt in (keep, []):
+        for attempt in ((handles, keep, []) if everything else (keep, [])):
             graph = gtsam.NonlinearFactorGraph()
             for h in old + attempt:
                 graph.add(h.factor)
@@ -522,6 +574,9 @@ class Estimator:
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
         time of validity seen, commit everything and iterate."""
+        if self._held is not None:   # nothing came to confirm its time
+            self.gate.reject(self._held[0], self._AHEAD)
+            self._held = None
         end = self._last_valid
         sols = []
         if self.smoother != "full":

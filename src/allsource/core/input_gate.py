@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
+import re
 from collections import Counter, deque
 
 import numpy as np
@@ -22,6 +24,23 @@ log = logging.getLogger("allsource.core.estimator")
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
 VALUE_LIMIT = 1e12
+EXAMPLES_PER_REASON = 3   # readings kept as examples of each (sensor, reason)
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def category(reason: str) -> str:
+    """A reason without the values in it: rejections are counted by kind, so a
+    stream of bad readings makes a few counters, not one per reading."""
+    return _NUMBER.sub("#", reason)
+
+
+def sensor_key(sensor_id) -> str:
+    """The id a rejection is counted under (a malformed id must not break the count)."""
+    return sensor_id if isinstance(sensor_id, str) else "<invalid sensor id>"
+
+
+def _is_time(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 class InputGate:
@@ -29,10 +48,17 @@ class InputGate:
         self.cfg = cfg
         self.clock = t0
         self.rejections: Counter[tuple[str, str]] = Counter()
+        # (sensor, reason) -> the first readings rejected for it, as (t_valid, full message)
+        self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
         self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
 
     def arrival(self, m: Measurement) -> None:
         """The checks of a reading's arrival time against the clock."""
+        if not isinstance(m.sensor_id, str):
+            raise Reject("sensor id must be a string", f"got {type(m.sensor_id).__name__}")
+        if not (_is_time(m.t_arrival) and _is_time(m.t_valid)):
+            raise Reject("time must be a real number",
+                         f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
         if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
             raise Reject("non-finite time")
         if m.t_arrival < self.clock - 1e-9:
@@ -52,16 +78,20 @@ class InputGate:
         if m.t_valid > m.t_arrival + 1e-9:
             raise Reject("valid after its arrival")
         v = np.asarray(m.value)
+        if v.dtype.kind not in "fiu":   # complex (its imaginary part would be dropped), text, objects
+            raise Reject("value must be real numbers", f"dtype {v.dtype}")
         if v.ndim != 1:
-            raise Reject(f"value must be 1-D (got shape {v.shape})")
+            raise Reject("value must be 1-D", f"shape {v.shape}")
         if plugin.value_size is not None and v.size != plugin.value_size:
-            raise Reject(f"wrong value size {v.size} (expected {plugin.value_size})")
+            raise Reject("wrong value size", f"{v.size}, expected {plugin.value_size}")
         if v.size and not np.abs(v).max() <= VALUE_LIMIT:   # one pass; NaN fails it too
             if not np.all(np.isfinite(v)):
                 raise Reject("non-finite value")
             raise Reject(f"value out of range (|x| > {VALUE_LIMIT:g})")
         if m.covariance is not None:
             c = np.asarray(m.covariance)
+            if c.dtype.kind not in "fiu":
+                raise Reject("covariance must be real numbers", f"dtype {c.dtype}")
             if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
                 raise Reject("bad covariance size or value")
             C = c.reshape(v.size, v.size)
@@ -74,7 +104,8 @@ class InputGate:
                 raise Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
 
     def check_age(self, m: Measurement) -> None:
-        if m.t_valid < self.clock - self.cfg.max_delay_s:
+        """Against the clock as it will be once this reading arrived."""
+        if m.t_valid < max(self.clock, m.t_arrival) - self.cfg.max_delay_s:
             raise Reject("older than max_delay_s")
 
     def check_duplicate(self, m: Measurement) -> None:
@@ -92,8 +123,17 @@ class InputGate:
         keys.add(k)
         order.append((m.t_arrival, k))
 
-    def reject(self, m: Measurement, reason: str) -> None:
-        k = (m.sensor_id, reason)
+    def reject(self, m: Measurement, reason: str, detail: str = "") -> None:
+        self.count(sensor_key(m.sensor_id), reason, m.t_valid, detail)
+
+    def count(self, sensor: str, reason: str, t=math.nan, detail: str = "") -> None:
+        """One refused reading (or factor) of `sensor`, counted under its reason (a
+        category: the values go into `detail`); the first few keep their full message."""
+        k = (sensor, reason)
         self.rejections[k] += 1
-        if self.rejections[k] <= 3:
-            log.warning("rejected %s reading at t=%.3f: %s", m.sensor_id, m.t_valid, reason)
+        if self.rejections[k] <= EXAMPLES_PER_REASON:
+            t = float(t) if _is_time(t) else math.nan
+            # a detail that is the reason with its values (category()) stands alone
+            msg = reason if not detail else detail if category(detail) == reason else f"{reason}: {detail}"
+            self.examples.setdefault(k, []).append((t, msg))
+            log.warning("rejected %s reading at t=%.3f: %s", sensor, t, msg)

@@ -205,9 +205,17 @@ class ImuMotionModel:
         t, v = self.samples.t, self.samples.v
         n = len(t)
         k = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
-        # zero-order hold: sample k holds from t[k] until t[k+1]
+        # zero-order hold: sample k holds from t[k] until t[k+1]; the first one also back
+        # to ta when it starts after it (bridges() allowed that gap): a segment must cover
+        # its whole span, and one with no sample in it would preintegrate zero time (a
+        # factor with a zero covariance, an indeterminate system)
+        if k < n and t[k] >= tb and tb - ta > 1e-9:   # no sample inside: the next one holds
+            pim.integrateMeasurement(v[k, :3], v[k, 3:], tb - ta)
+            return pim
+        first = True
         while k < n and t[k] < tb:
-            start = max(t[k], ta)
+            start = ta if first else max(t[k], ta)
+            first = False
             end = min(t[k + 1], tb) if k + 1 < n else tb
             if end - start > 1e-9:
                 pim.integrateMeasurement(v[k, :3], v[k, 3:], end - start)
@@ -241,6 +249,9 @@ class ImuSensor(SensorPlugin):
             return "specific force beyond the IMU's range (accel_range_mps2)"
         if max(abs(a[3]), abs(a[4]), abs(a[5])) > n.gyro_range_radps:
             return "angular rate beyond the IMU's range (gyro_range_radps)"
+        last = self._model.samples.last_time
+        if last is not None and m.t_valid <= last:
+            return "IMU sample not after the previous one"
         return None
 
     def ingest(self, m) -> None:
