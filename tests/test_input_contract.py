@@ -24,8 +24,9 @@ RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
 T_END = 6.0
 
 
-def _good(t_end=T_END, t_first=0.01):
-    """A standing IMU at 100 Hz from t_first and GPS fixes at 1 Hz at the origin."""
+def _good(t_end=T_END, t_first=0.01, odometer=False):
+    """A standing IMU at 100 Hz from t_first and GPS fixes at 1 Hz at the origin
+    (and odometer readings of zero speed at 1 Hz)."""
     ms = []
     k0 = int(round(t_first * 100))
     for k in range(k0, int(t_end * 100) + 1):
@@ -33,6 +34,8 @@ def _good(t_end=T_END, t_first=0.01):
         ms.append(M.make("imu", t, [0, 0, 9.81, 0, 0, 0]))
         if (k - k0) % 100 == 0:
             ms.append(M.make("gps", t, [0.0, 0.0, 0.0]))
+        if odometer and (k - k0) % 100 == 50:
+            ms.append(M.make("odo", t, [0.0]))
     return ms
 
 
@@ -226,12 +229,82 @@ def test_cholesky_without_a_fix_for_30_s_falls_back_to_qr_and_loses_nothing():
     assert np.linalg.norm(_final(est)) < 0.05
 
 
-def test_cholesky_with_a_very_tight_fix_keeps_the_good_readings(clean):
+def test_a_fix_far_tighter_than_its_sensor_is_refused_as_a_unit_mistake(clean):
     ms = _good()
-    i = 300
-    ms.insert(i, M.make("gps", ms[i - 1].t_valid, [0.0, 0, 0], covariance=np.eye(3) * 9e-18))  # 3e-9 m
-    est = _run(ms, _cholesky())
+    ms.insert(300, M.make("gps", ms[299].t_valid, [0.0, 0, 0], covariance=np.eye(3) * 9e-18))  # 3e-9 m
+    est = _run(ms)
+    assert list(est.rejections) == [("gps", "covariance far below the sensor's noise (a variance given "
+                                             "as a sigma? wrong units?)")]
+    np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
+
+
+def test_cholesky_with_a_very_tight_fix_keeps_the_good_readings(clean):
+    # a sensor that is that precise (the rig says so): Cholesky fails on it, QR does not
+    rig = _cholesky()
+    rig["sensors"] = [dict(s, noise={"sigma_h": 3e-6}) if s["id"] == "gps" else s for s in rig["sensors"]]
+    ms = _good()
+    ms.insert(300, M.make("gps", ms[299].t_valid, [0.0, 0, 0], covariance=np.eye(3) * 9e-18))
+    est = _run(ms, rig)
     assert est.factorization_fallbacks == 1
     assert not est.rejections      # before: the update failed and its good readings were dropped
     assert len(est.solutions) == len(clean.solutions)
     assert np.linalg.norm(_final(est)) < 0.05
+
+
+# ---------------------------------------------------------------- values inside the old contract
+
+ODO_RIG = {**RIG, "sensors": RIG["sensors"] + [{"id": "odo", "type": "odometer", "rate_hz": 1}]}
+
+
+@pytest.mark.parametrize("bad,reason", [
+    (M.make("gps", 3.0, [1e11, 0, 0]), "beyond max_distance_m"),
+    (M.make("gps", 3.0, [4.5e6, 0.6e6, 4.4e6]), "ECEF coordinates given as ENU?"),
+    (M.make("gps", 3.0, [1000.0, 0, 0]), "beyond the innovation gate"),
+    (M.make("gps", 3.0, [1000.0, 0, 0], covariance=np.eye(3) * 1e-16), "covariance far below"),
+    (M.make("gps", 3.0, [0.0, 0, 0], covariance=[1e-16, 9e-9, 0, 0, 1, 0, 0, 0, 1]), "not symmetric"),
+    (M.make("odo", 3.0, [1e11]), "beyond max_speed_mps"),
+    (M.make("odo", 3.0, [40.0]), "beyond the innovation gate"),
+])
+def test_a_value_that_would_poison_the_estimate_is_refused(bad, reason):
+    ms = _good(odometer=True)
+    i = next(i for i, m in enumerate(ms) if m.t_arrival > 3.0)
+    clean = _run(ms, ODO_RIG)
+    ms.insert(i, bad)
+    est = _run(ms, ODO_RIG)
+    assert sum(est.rejections.values()) == 1
+    (sid, why), = est.rejections
+    assert sid == bad.sensor_id and reason in est.gate.examples[(sid, why)][0][1], est.gate.examples
+    np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
+
+
+def test_readings_held_by_the_gate_are_all_taken_when_it_reopens():
+    # a gate no fix can pass (its bound is ~1e-20): each run of five held fixes ends with the
+    # sixth, and all six go in (a held reading is refused only when a later one passes).
+    # Nothing is lost: the answer is the ungated one
+    rng = np.random.default_rng(3)
+    ms = [M.make("gps", m.t_valid, rng.normal(0, 0.5, 3)) if m.sensor_id == "gps" else m
+          for m in _good(t_end=13.0)]   # 13 fixes: the first ungated (nothing solved yet), 2 x 6
+    ungated = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": None}})
+    est = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": 1e-9}})
+    assert est.gate_overruled["gps"] == 12 and not est.rejections
+    # the same fixes, added late (they left the fixed-lag window linearized elsewhere): within
+    # 2 cm of the ungated answer; with the held fixes lost it is 0.5 m off
+    one_fix = _run([m for m in ms if m.sensor_id != "gps" or m.t_valid < 1.0])
+    assert np.linalg.norm(_final(one_fix) - _final(ungated)) > 0.3
+    np.testing.assert_allclose(_final(est), _final(ungated), atol=0.02)
+
+
+def test_the_gate_can_be_turned_off():
+    ms = _good()
+    ms.insert(300, M.make("gps", ms[299].t_valid, [1000.0, 0, 0]))
+    est = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": None}})
+    assert not est.rejections
+
+
+def test_a_lone_gated_reading_is_taken_before_it_would_leave_the_window():
+    # nothing after it says the estimate was right: it goes in before its state leaves
+    ms = [m for m in _good(t_end=20.0) if m.sensor_id == "imu" or m.t_valid < 3.5]
+    i = next(i for i, m in enumerate(ms) if m.t_arrival > 3.6)
+    ms.insert(i, M.make("gps", ms[i - 1].t_valid, [30.0, 0, 0]))
+    est = _run(ms)
+    assert est.gate_overruled["gps"] == 1 and not est.rejections

@@ -103,8 +103,10 @@ def test_a_resent_reading_counts_once():
 
 
 def test_same_time_different_value_is_not_a_duplicate():
-    a = M("baro", 3.2, 3.2, np.array([101325.0]))
-    b = M("baro", 3.2, 3.2, np.array([101320.0]))
+    # about the standard pressure at the rig's 500 m (a sea-level pressure pulled the altitude
+    # 9 m away from the fixes, which the innovation gate then refused)
+    a = M("baro", 3.2, 3.2, np.array([95461.0]))
+    b = M("baro", 3.2, 3.2, np.array([95456.0]))
     est, _ = _run([a, b])
     assert not est.rejections
 
@@ -154,8 +156,8 @@ def test_unreadable_rig_file_is_a_rig_error(tmp_path):
     f.write_bytes(b"\xff\xfe\x00binary")
     with pytest.raises(RigError, match="cannot read rig"):
         load_rig(f)
-    with pytest.raises(RigError, match="cannot read rig"):
-        load_rig(tmp_path)                   # a folder
+    with pytest.raises(RigError, match="a folder, not a rig"):
+        load_rig(tmp_path)
 
 
 def test_a_failed_scan_match_is_rejected():

@@ -6,6 +6,7 @@ Measured values quoted in the comments come from these exact seeds."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -96,7 +97,10 @@ def test_gps_outliers_robust_loss():
     moved = [d for d in moved if d > 0]
     assert len(g0) == 91 and len(moved) == 5 and 50 <= min(moved) and max(moved) <= 500
     r_clean = rms(run(clean, ["imu", "gps"])[1]["pos"])
-    r_plain = rms(run(bad, ["imu", "gps"])[1]["pos"])
+    # without the innovation gate, which refuses most of these outliers on its own (RMS 4.05 m)
+    nogate = bad.rig.model_copy(update={"estimator": bad.rig.estimator.model_copy(
+        update={"innovation_gate_sigmas": None})})
+    r_plain = rms(run(dataclasses.replace(bad, rig=nogate), ["imu", "gps"])[1]["pos"])
     r_rob = rms(run(robust, ["imu", "gps"])[1]["pos"])
     assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 16x

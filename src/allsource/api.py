@@ -24,6 +24,16 @@ if TYPE_CHECKING:  # pragma: no cover
     from .rig import Rig, SensorConfig
 
 FactorClass = Literal["motion", "unary", "binary", "extrinsic"]
+
+# a per-reading sigma this far below the sensor's own is a unit or scaling mistake (a
+# variance given as a sigma, mm as m): the reading would override everything else
+SIGMA_FLOOR_RATIO = 1e-3
+
+
+class Reject(Exception):
+    """A reading refused: args[0] is its counted reason (a category, no values),
+    args[1] (optional) the detail with the values."""
+
 InfoType = Literal["global", "differential"]
 
 
@@ -169,6 +179,9 @@ class SensorPlugin:
     # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
     # then bridge ctx.offset(t)). The first is the type's default; the rig may pick another
     attach_modes: ClassVar[tuple[str, ...]] = ("own_state",)
+    # False: the readings' factors are not Gaussian (a mixture), so the core's innovation
+    # gate, a chi-square test, does not apply to them
+    gaussian: ClassVar[bool] = True
 
     def __init__(self, config: "SensorConfig", rig: "Rig"):
         self.config = config
@@ -224,6 +237,11 @@ class SensorPlugin:
         `sigmas`; wrapped in the rig's robust loss when one is configured."""
         cov = None if m is None else m.covariance_matrix()
         if cov is not None:
+            floor = SIGMA_FLOOR_RATIO * float(np.min(sigmas))
+            least = float(np.sqrt(max(np.linalg.eigvalsh(cov).min(), 0.0)))
+            if least < floor:
+                raise Reject("covariance far below the sensor's noise (a variance given as a sigma? "
+                             "wrong units?)", f"sigma {least:.3g} against the rig's {np.min(sigmas):.3g}")
             base = gtsam.noiseModel.Gaussian.Covariance(cov)
         else:
             base = gtsam.noiseModel.Diagonal.Sigmas(np.atleast_1d(np.asarray(sigmas, dtype=float)))

@@ -19,6 +19,25 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _out_dir(out: Path) -> None:
+    """Fail before the work when the output folder cannot be made."""
+    for p in (out, *out.parents):
+        if p.exists() and not p.is_dir():
+            _fail(f"--out {out}: {p} is a file, not a folder")
+
+
+def _sensor_table(res) -> None:
+    from rich.table import Table
+    t = Table(title="readings per sensor")
+    for c in ("sensor", "received", "accepted", "rejected", "reasons"):
+        t.add_column(c, justify="right" if c in ("received", "accepted", "rejected") else "left")
+    for sid, (n, rej) in sorted(res.per_sensor().items()):
+        bad = sum(rej.values())
+        t.add_row(sid, str(n), str(max(n - bad, 0)) if n else "", str(bad),
+                  "; ".join(f"{r} ({k})" for r, k in sorted(rej.items(), key=lambda x: -x[1])))
+    console.print(t)
+
+
 def _sensor_list(s: Optional[str]):
     return None if not s else [x.strip() for x in s.split(",") if x.strip()]
 
@@ -35,6 +54,10 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
              seed: Optional[int] = typer.Option(None, help="override the scenario's seed"),
              duration: Optional[float] = typer.Option(None, help="override the route's duration, s")):
     """Simulate a scenario: writes measurements.parquet, rig.yaml and truth.tum."""
+    import math
+    if duration is not None and not (math.isfinite(duration) and 0 < duration <= 86400):
+        _fail(f"--duration must be a number of seconds in (0, 86400] (got {duration})")
+    _out_dir(out)
     from .rig import RigError
     from .sim.scenario import load_scenario, simulate as sim
     try:
@@ -57,11 +80,14 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
 def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argument(..., help="measurement log"),
         out: Path = typer.Option(Path("out/run"), help="output folder"),
         smoother: Optional[str] = typer.Option(None, help="fixed (fixed-lag, bounded; the rig's default) "
-                                               "or full (whole history: the offline answer)")):
+                                               "or full (whole history: the offline answer)"),
+        max_rejected: float = typer.Option(0.5, help="exit 1 when a sensor loses more than this share "
+                                           "of its readings")):
     """Run the estimator on a log: writes estimate.tum (smoothed) and solutions.txt (per update)."""
     kinds = {None: None, "fixed": "fixed_lag", "fixed_lag": "fixed_lag", "full": "full"}
     if smoother not in kinds:
         _fail(f"--smoother must be fixed or full (got {smoother!r})")
+    _out_dir(out)
     from .evaluation.trajectory_io import write_solutions, write_tum
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
@@ -71,6 +97,8 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         ms = sort_by_arrival(read_log(log))
     except (RigError, LogFormatError, OSError) as e:
         _fail(str(e))
+    if not ms:
+        _fail(f"{log}: the log has no readings")
     try:
         res = run_estimator(r, ms, progress=True, smoother=kinds[smoother])
     except ValueError as e:   # a rig the estimator refuses (a lag shorter than a latency)
@@ -83,7 +111,12 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s "
                   f"(real-time factor {rt:.1f}); wrote {out}/estimate.tum, {out}/solutions.txt")
     if res.rejections:
-        console.print(f"rejected: {json.dumps(res.rejections)}")
+        _sensor_table(res)
+    lossy = res.lossy_sensors(max_rejected)
+    if lossy:
+        console.print(f"[red]error:[/red] {', '.join(lossy)} lost more than {max_rejected:.0%} of the readings "
+                      "(see the reasons above)")
+        raise typer.Exit(1)
 
 
 @app.command("eval")

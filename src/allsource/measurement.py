@@ -96,15 +96,24 @@ def iter_log(path: str | Path) -> Iterator[Measurement]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"measurement log not found: {path}")
+    if path.is_dir():
+        raise LogFormatError(f"{path}: a folder, not a measurement log (.parquet or .csv)")
     if path.suffix == ".csv":
         yield from _read_csv(path)
         return
+    if path.suffix in (".yaml", ".yml"):
+        raise LogFormatError(f"{path}: a YAML file, not a measurement log (RIG and LOG in the wrong order?)")
     try:
         table = pq.read_table(path)
-    except pa.ArrowInvalid as e:
-        raise LogFormatError(f"{path}: not a Parquet measurement log ({e})") from e
+    except (pa.ArrowInvalid, OSError) as e:
+        hint = "" if path.suffix == ".parquet" else " (a log is .parquet or .csv)"
+        raise LogFormatError(f"{path}: not a Parquet measurement log{hint}: {e}") from e
     meta = table.schema.metadata or {}
-    version = int(meta.get(_VERSION_KEY, b"0"))
+    raw = meta.get(_VERSION_KEY, b"0")
+    try:
+        version = int(raw)
+    except ValueError:
+        raise LogFormatError(f"{path}: log version {raw.decode(errors='replace')!r} is not a number") from None
     if version != LOG_VERSION:
         raise LogFormatError(f"{path}: log version {version}, this reader reads {LOG_VERSION}")
     missing = {"sensor_id", "t_valid", "t_arrival", "value"} - set(table.column_names)
@@ -139,19 +148,41 @@ def _write_csv(path: Path, ms: list[Measurement]) -> None:
 
 
 def _read_csv(path: Path) -> Iterator[Measurement]:
-    with open(path, newline="") as f:
-        rows = csv.reader(line for line in f if not line.startswith("#"))
-        header = next(rows, None)
-        if header is None or [h.strip() for h in header[:4]] != _CSV_HEADER[:4]:
-            raise LogFormatError(f"{path}: CSV header must start with {','.join(_CSV_HEADER[:4])}")
-        for lineno, row in enumerate(rows, start=2):
-            if not row:
-                continue
-            try:
-                cov = row[4].split() if len(row) > 4 and row[4].strip() else None
-                yield Measurement(row[0].strip(), float(row[1]),
-                                  float(row[2]) if row[2].strip() else float(row[1]),
-                                  np.array([float(x) for x in row[3].split()]),
-                                  None if cov is None else np.array([float(x) for x in cov]))
-            except (ValueError, IndexError) as e:
-                raise LogFormatError(f"{path}: line {lineno}: {e}") from e
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            yield from _csv_rows(path, f)
+    except UnicodeDecodeError as e:
+        raise LogFormatError(f"{path}: not UTF-8 text (byte {e.object[e.start:e.start + 1]!r} at offset "
+                             f"{e.start}): a binary file given as a CSV log?") from None
+    except csv.Error as e:   # an unclosed quote runs into the field size limit
+        raise LogFormatError(f"{path}: malformed CSV ({e}): an unclosed quote?") from None
+
+
+def _csv_rows(path: Path, f) -> Iterator[Measurement]:
+    # comment lines are skipped, but the line numbers are the file's
+    numbered = ((i, line) for i, line in enumerate(f, start=1) if not line.startswith("#"))
+    current = [0]
+
+    def lines():
+        for i, line in numbered:
+            current[0] = i
+            yield line
+    rows = csv.reader(lines())
+    header = next(rows, None)
+    if header is None or [h.strip() for h in header[:4]] != _CSV_HEADER[:4]:
+        raise LogFormatError(f"{path}: CSV header must start with {','.join(_CSV_HEADER[:4])}")
+    for row in rows:
+        if not row:
+            continue
+        lineno = current[0]
+        if len(row) < 4:
+            raise LogFormatError(f"{path}: line {lineno}: {len(row)} fields, expected at least 4 "
+                                 f"({','.join(_CSV_HEADER[:4])})")
+        try:
+            cov = row[4].split() if len(row) > 4 and row[4].strip() else None
+            yield Measurement(row[0].strip(), float(row[1]),
+                              float(row[2]) if row[2].strip() else float(row[1]),
+                              np.array([float(x) for x in row[3].split()]),
+                              None if cov is None else np.array([float(x) for x in cov]))
+        except ValueError as e:
+            raise LogFormatError(f"{path}: line {lineno}: {e}") from None

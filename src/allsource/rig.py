@@ -103,8 +103,10 @@ class EstimatorConfig(_Strict):
         "marginalized (bounded cost and memory, for live runs); full: iSAM2 keeps the whole history")
     lag_s: float = Field(10.0, gt=0, description="fixed-lag window, s: at least the largest sensor latency "
                          "+ state_interval_s + one output period (see docs/architecture.md)")
-    output_rate_hz: float = Field(1.0, gt=0)
-    state_interval_s: float = Field(1.0, gt=0, description="new state if no non-IMU reading for this long")
+    # bounded: each update costs a solve, each state a variable (1e6 Hz ran for minutes)
+    output_rate_hz: float = Field(1.0, gt=0, le=100, description="periodic updates per second (at most 100)")
+    state_interval_s: float = Field(1.0, ge=0.01, description="new state if no non-IMU reading for this long "
+                                    "(at least 0.01 s)")
     state_merge_s: float = Field(1e-6, ge=0, description="readings closer than this share a state")
     # the bridge (velocity x dt) leaves out the acceleration: 1 cm at 1 m/s^2 over 0.15 s. Measured
     # on Scenario 2's 1 Hz states with a 10 Hz magnetometer, 60 s: RMS +0.5 % at 0.15 s, +3.6 % at 0.5 s
@@ -112,6 +114,23 @@ class EstimatorConfig(_Strict):
                                    "nearest state uses one within this much (else it gets its own); "
                                    "it is attached once the data horizon is this far past it")
     max_delay_s: float = Field(10.0, gt=0, description="readings older than clock - this are rejected")
+    # the innovation gate (core/innovation.py). 6 sigma: an estimator a few times overconfident
+    # (NEES 5-10 after a long aiding loss) still takes its readings; KITTI's GPS fixes, with the
+    # data set's optimistic IMU noise, reach 37 sigma: held 2 s, not refused
+    innovation_gate_sigmas: float | None = Field(
+        6.0, gt=0, description="a reading on one state's pose/velocity beyond this many sigmas of the "
+        "predicted state (scaled by the sensor's recent median) is held until the sensor's next reading "
+        "decides: refused if that one passes, taken if it fails too or after innovation_gate_hold_s "
+        "(None: no gate)")
+    innovation_gate_hold_s: float = Field(2.0, gt=0, description="longest wait for that decision")
+    innovation_refuse_sigmas: float | None = Field(
+        100.0, gt=0, description="beyond this many sigmas a reading is refused at once (None: never)")
+    innovation_gate_reopen: int = Field(
+        5, ge=0, description="after this many readings of one sensor in a row are refused at once, the "
+        "next is taken (the estimate is then the likelier one to be wrong)")
+    max_distance_m: float = Field(
+        1e6, gt=0, description="position readings farther than this from the rig origin are refused "
+        "(ECEF or unconverted values)")
     clock_confirm_s: float = Field(
         2.0, gt=0, description="a reading arriving more than this after the clock waits until a later "
         "reading (or advance()) confirms its time, and is refused if two later ones arrived well before "
@@ -130,6 +149,9 @@ class EstimatorConfig(_Strict):
     relinearize_other: float | None = Field(None, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
     relinearize_skip: int | None = Field(None, ge=1)
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
+    optimizer: Literal["gauss_newton", "dogleg"] = Field(
+        "gauss_newton", description="iSAM2's step: Gauss-Newton, or Powell's dogleg (a trust region: a "
+        "step that would increase the error is shortened)")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
     def resolved(self, smoother: str | None = None) -> "EstimatorConfig":
@@ -221,11 +243,18 @@ def parse_rig(data: dict, source: str = "<dict>") -> Rig:
 
 def load_rig(path: str | Path) -> Rig:
     path = Path(path)
+    if path.suffix in (".parquet", ".csv"):
+        raise RigError(f"{path}: a measurement log, not a rig (RIG and LOG in the wrong order?)")
+    if path.is_dir():
+        raise RigError(f"{path}: a folder, not a rig YAML file")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise RigError(f"rig file not found: {path}") from None
-    except (OSError, UnicodeError) as e:
+    except UnicodeError:
+        raise RigError(f"cannot read rig {path}: not UTF-8 text (a binary file? RIG and LOG in the "
+                       "wrong order?)") from None
+    except OSError as e:
         raise RigError(f"cannot read rig {path}: {e}") from None
     except yaml.YAMLError as e:
         raise RigError(f"invalid rig {path}: not YAML ({e})") from None

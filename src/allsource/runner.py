@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .core.estimator import Estimator, Solution
+from .core.input_gate import sensor_key
 from .measurement import Measurement
 from .rig import Rig
 
@@ -20,6 +22,19 @@ class RunResult:
     wall_s: float
     n_measurements: int
     estimator: Estimator = field(repr=False)
+    received: dict = field(default_factory=dict)   # sensor id -> readings in the stream
+
+    def per_sensor(self) -> dict[str, tuple[int, dict[str, int]]]:
+        """Sensor id -> (readings received, {reason: readings rejected})."""
+        out = {sid: (n, {}) for sid, n in self.received.items()}
+        for (sid, reason), n in self.estimator.rejections.items():
+            out.setdefault(sid, (0, {}))[1][reason] = n
+        return out
+
+    def lossy_sensors(self, max_share: float) -> list[str]:
+        """Sensors of the stream that lost more than max_share of their readings."""
+        return [sid for sid, (n, rej) in self.per_sensor().items()
+                if n and sum(rej.values()) > max_share * n]
 
     @property
     def update_walls(self) -> np.ndarray:
@@ -64,6 +79,7 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         if bar is not None:
             bar.stop()
     wall = time.perf_counter() - t0
+    received = Counter(sensor_key(m.sensor_id) for m in measurements)
     return RunResult([s for s in est.solutions if s is not None], est.trajectory(),
                      {f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}, wall,
-                     len(measurements), est)
+                     len(measurements), est, dict(received))

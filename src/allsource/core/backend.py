@@ -90,7 +90,12 @@ def isam2_params(cfg, thresholds: gtsam.ISAM2ThresholdMap, reuse_slots: bool) ->
     p.relinearizeSkip = cfg.relinearize_skip
     p.setFactorization(cfg.factorization)
     p.enablePartialRelinearizationCheck = True
-    p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(cfg.wildfire_threshold))
+    if getattr(cfg, "optimizer", "gauss_newton") == "dogleg":
+        d = gtsam.ISAM2DoglegParams()
+        d.setWildfireThreshold(cfg.wildfire_threshold)
+        p.setOptimizationParams(d)
+    else:
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(cfg.wildfire_threshold))
     # a bounded graph frees slots all the time; without reuse its slot vector grows forever
     p.findUnusedFactorSlots = reuse_slots
     return p

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import gtsam
@@ -28,6 +28,7 @@ from ..factors.custom import callbacks
 from ..measurement import Measurement
 from ..rig import Rig, SensorConfig
 from ..sensors.registry import SensorRegistry, default_registry
+from . import innovation
 from .backend import Backend, isam2_params, make_backend, read_value
 from .constant_velocity import ConstantVelocityModel
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
@@ -115,6 +116,11 @@ class Estimator:
         self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
         self._cutoff: float | None = None   # the current update's cutoff, once known
         self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
+        self._gated: dict[str, list] = {}   # sensor -> its readings in a row beyond the innovation gate
+        self.gate_overruled: Counter[str] = Counter()   # readings the gate held, then took
+        self._nis: dict[str, deque] = {}   # sensor -> chi-square per dof of its recent readings
+        self._refused_in_a_row: dict[str, int] = {}   # sensor -> readings refused far beyond the gate
+        self._pred_cache: dict[int, tuple] = {}   # state index -> gate prediction, this update's
         self._held: list | None = None   # [reading far ahead of the clock, readings since that contradict it]
         self.graph.create_first_state(rig.initial)
 
@@ -373,9 +379,109 @@ class Estimator:
             return
         for t in plugin.times(m):  # create or insert the states first (a split may be needed)
             self.graph.state_at(t)
-        ctx = _Context(self, plugin)
-        for f in plugin.factors(m, ctx):
+        self._add_factors(m, plugin, _Context(self, plugin))
+
+    def _add_factors(self, m: Measurement, plugin: SensorPlugin, ctx: "_Context") -> None:
+        factors = list(plugin.factors(m, ctx))
+        if plugin.gaussian and self._gate(m, factors):
+            return
+        for f in factors:
             ctx.add_factor(f, m.t_valid)
+
+    def _gate(self, m: Measurement, factors: list) -> bool:
+        """The innovation gate (core/innovation.py). True: the reading is not
+        added now (refused, or held)."""
+        sig = self.cfg.innovation_gate_sigmas
+        if sig is None or not factors:
+            return False
+        s = next((self.graph.by_index.get(gtsam.Symbol(k).index()) for k in factors[0].keys()
+                  if chr(gtsam.Symbol(k).chr()) == "x"), None)
+        if s is None or not innovation.gateable(factors, s.pose, s.vel):
+            return False
+        pred = self._predicted(s)
+        if pred is None:
+            return False
+        x, dof = innovation.chi_square(factors, pred[0], pred[1], s.pose, s.vel)
+        sid = m.sensor_id
+        recent = self._nis.setdefault(sid, deque(maxlen=innovation.HISTORY))
+        recent.append(x / dof)
+        bound = innovation.bound(sig, dof, recent)
+        held = self._gated.setdefault(sid, [])
+        if x <= bound:
+            self._refused_in_a_row[sid] = 0
+            # the estimate agrees with this reading: a held one still beyond the bound was the
+            # odd one out; one within it (the bound grew) is taken
+            for hm, fs, hx, hdof in self._gated.pop(sid):
+                b = innovation.bound(sig, hdof, recent)
+                if hx <= b:
+                    self._take_held(hm, fs)
+                else:
+                    self.gate.reject(hm, "beyond the innovation gate", f"chi-square {hx:.4g} with {hdof} dof, bound {b:.3g}")
+            return False
+        far = self.cfg.innovation_refuse_sigmas
+        if far is not None and x > innovation.bound(far, dof, recent) \
+                and self._refused_in_a_row.get(sid, 0) < self.cfg.innovation_gate_reopen:
+            self._refused_in_a_row[sid] = self._refused_in_a_row.get(sid, 0) + 1
+            self.gate.reject(m, "far beyond the innovation gate", f"chi-square {x:.4g} with {dof} dof")
+            return True
+        rate = self.plugins[sid].config.rate_hz
+        if rate and 1.0 / rate > self.cfg.innovation_gate_hold_s:
+            return False   # no next reading can come in time to decide: holding would only delay it
+        if held:   # two in a row disagree with the estimate: the estimate is the likelier culprit
+            log.info("%s: two readings in a row beyond the innovation gate: taking them", sid)
+            for hm, fs, _, _ in self._gated.pop(sid):
+                self._take_held(hm, fs)
+            self.gate_overruled[sid] += 1
+            return False
+        held.append((m, factors, x, dof))
+        return True
+
+    def _take_held(self, m: Measurement, factors: list) -> None:
+        """Add a reading the gate held, after all."""
+        self.gate_overruled[m.sensor_id] += 1
+        ctx = _Context(self, self.plugins[m.sensor_id])
+        for f in factors:
+            ctx.add_factor(f, m.t_valid)
+
+    def _release_gated(self, before: float) -> None:
+        """Held readings valid before `before` are taken (their wait is over, or
+        their state would leave the window)."""
+        for sid in [k for k, h in self._gated.items() if h and h[0][0].t_valid < before]:
+            held = self._gated.pop(sid)
+            if sid in self.plugins and sid in self.active:
+                for hm, fs, _, _ in held:
+                    self._take_held(hm, fs)
+            else:
+                for hm, *_ in held:
+                    self.gate.reject(hm, "sensor removed while the innovation gate held it")
+
+    def _predicted(self, s: StateKeys):
+        """(values of s's pose and velocity, their 9x9 covariance in the tangent
+        space) for the gate, or None when there is no cheap one."""
+        hit = self._pred_cache.get(s.index)
+        if hit is not None:
+            return hit
+        try:
+            if s.pose in self.graph.committed:
+                pose, vel, _ = self._read_state(s)
+                P = self.backend.joint_marginal_covariance([s.pose, s.vel])
+            else:
+                latest = self._latest_solved()
+                if latest is None or s.t < latest.t:
+                    return None
+                pr = self.predict(s.t)
+                pose, vel = pr.pose, pr.velocity
+                Ti = np.eye(9)
+                Ti[3:6, 3:6] = pose.rotation().matrix().T   # navigation-frame position -> body
+                P = Ti @ pr.covariance @ Ti.T
+        except Exception:   # no prediction: the reading goes ungated, never lost
+            log.debug("no prediction for the innovation gate at state %d", s.index, exc_info=True)
+            return None
+        v = gtsam.Values()
+        v.insert(s.pose, pose)
+        v.insert(s.vel, np.asarray(vel, float))
+        self._pred_cache[s.index] = (v, P)
+        return v, P
 
     def _attach_deferred(self, horizon: float) -> None:
         """Attach the deferred readings (sensors that use the nearest state) whose
@@ -393,9 +499,8 @@ class Estimator:
 
     def _attach(self, m: Measurement) -> None:
         s = self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s) or self.graph.state_at(m.t_valid)
-        ctx = _Context(self, self.plugins[m.sensor_id], (m.t_valid, s))
-        for f in self.plugins[m.sensor_id].factors(m, ctx):
-            ctx.add_factor(f, m.t_valid)
+        plugin = self.plugins[m.sensor_id]
+        self._add_factors(m, plugin, _Context(self, plugin, (m.t_valid, s)))
 
     # ------------------------------------------------------------------ updates
     def _tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
@@ -411,6 +516,12 @@ class Estimator:
         self.graph.build_segments(math.inf if final else horizon, self.motion_id in self.active, until)
         cutoff = None if self.smoother == "full" or final else horizon - self.cfg.lag_s
         self._cutoff = cutoff   # plugins may ask which states this update marginalizes
+        wait = horizon - self.cfg.innovation_gate_hold_s
+        if final:
+            wait = math.inf
+        elif cutoff is not None:   # and before the next update's cutoff passes them
+            wait = max(wait, cutoff + 1.0 / self.cfg.output_rate_hz)
+        self._release_gated(wait)
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
             self._hook(sid, "before_update", _Context(self, self.plugins[sid]), horizon)
         self._commit(cutoff)
@@ -469,6 +580,7 @@ class Estimator:
             self.book.committed(handles, res.slots)
             g.committed.update(new_keys)
             self._joint = None
+            self._pred_cache.clear()
             if self.records is not None:
                 self.records.append(UpdateRecord(graph, values, removed, stamps, cutoff))
             if res.marginalized:
@@ -539,6 +651,7 @@ class Estimator:
             self.book.recommitted(old + attempt, slots[:len(old) + len(attempt)])
             g.committed.update(new.keys())
             self._joint = None
+            self._pred_cache.clear()
             self.rebuilds += 1
             log.warning("backend rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))
             return

@@ -17,7 +17,7 @@ from collections import Counter, deque
 import numpy as np
 
 from ..measurement import Measurement
-from .state_graph import Reject
+from ..api import Reject
 
 log = logging.getLogger("allsource.core.estimator")
 
@@ -95,7 +95,9 @@ class InputGate:
             if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
                 raise Reject("bad covariance size or value")
             C = c.reshape(v.size, v.size)
-            ev = np.linalg.eigvalsh(C) if np.allclose(C, C.T) else np.zeros(1)
+            # relative: an absolute tolerance passes any asymmetry among small entries
+            scale = float(np.abs(C).max())
+            ev = np.linalg.eigvalsh(C) if np.abs(C - C.T).max() <= 1e-9 * scale else np.zeros(1)
             if ev.min() <= 0:
                 raise Reject("covariance not symmetric positive definite")
             # a sigma below 1e-9 (in the value's units) or a condition number above 1e12

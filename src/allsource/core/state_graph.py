@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from ..api import MotionModel, SensorPlugin, StateKeys
+from ..api import Reject, MotionModel, SensorPlugin, StateKeys
 from .factor_book import FactorBook, FactorHandle
 from .timeline import SegmentChain, Timeline
 
@@ -47,8 +47,6 @@ def relinearize_thresholds(cfg) -> gtsam.ISAM2ThresholdMap:
 _AWAITING = None   # a motion segment whose factors are not built yet
 
 
-class Reject(Exception):
-    """A reading refused; the message is its counted reason."""
 
 
 @dataclass

@@ -21,6 +21,13 @@ class GpsSensor(SensorPlugin):
     Noise = GpsNoise
     value_size = 3
 
+    def check(self, m):
+        d = float(np.linalg.norm(m.value))
+        if d > self.rig.estimator.max_distance_m:
+            hint = " (ECEF coordinates given as ENU?)" if 6.2e6 < d < 6.5e6 else ""
+            return f"position {d:.4g} m from the rig origin, beyond max_distance_m{hint}"
+        return None
+
     def factors(self, m, ctx):
         s = ctx.state(m.t_valid)
         n = self.noise

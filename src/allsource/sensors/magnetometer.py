@@ -29,6 +29,7 @@ class MagnetometerSensor(SensorPlugin):
     type_name = "magnetometer"
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = MagnetometerNoise
+    gaussian = False   # a mixture over the map's peaks: it bounds its own influence
     value_size = None
     # 10 Hz fixes would triple the states of a camera rig; the nearest state, bridged by its
     # velocity, gives the same answer (paper III-C makes a state per reading: attach: own_state)
