@@ -15,7 +15,7 @@ console = Console(width=max(Console().width, 110))
 
 
 def _fail(msg: str) -> None:
-    console.print(f"[red]error:[/red] {msg}")
+    console.print(f"[red]error:[/red] {msg}", soft_wrap=True, markup=True, highlight=False)   # one line
     raise typer.Exit(2)
 
 

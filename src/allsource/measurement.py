@@ -175,6 +175,9 @@ def _csv_rows(path: Path, f) -> Iterator[Measurement]:
         if not row:
             continue
         lineno = current[0]
+        if any("\n" in x for x in row):
+            raise LogFormatError(f"{path}: line {lineno}: a quoted field runs over several lines "
+                                 "(an unclosed quote?)")
         if len(row) < 4:
             raise LogFormatError(f"{path}: line {lineno}: {len(row)} fields, expected at least 4 "
                                  f"({','.join(_CSV_HEADER[:4])})")
