@@ -1,6 +1,8 @@
 """The fixed-lag backend: bounded state, the whole trajectory kept, readings older
 than the window rejected with their own reason, prediction between updates."""
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -78,3 +80,33 @@ def test_predict_propagates_the_imu_between_updates(sim120):
     assert np.all(np.linalg.eigvalsh(p.covariance) > 0)
     with pytest.raises(ValueError, match="before the latest solved state"):
         est.predict(last.t - 1.0)
+
+
+def test_smart_factors_do_not_freeze_the_window_poses():
+    """iSAM2's fixed-lag smoother never relinearizes a variable of a marginal
+    factor again. A smart factor marginalized whole would tie every pose that
+    saw its track into the marginal (cameras scenario, seed 16: all 41 poses of
+    the window frozen at 136 s, then divergence); trimmed at the window edge,
+    only the state after the leaving one is (the IMU chain's separator)."""
+    import gtsam
+    from allsource.experiments.features import _set_selection
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("cameras")
+    sc = _set_selection(sc.model_copy(update={"seed": 16, "route": sc.route.model_copy(
+        update={"duration_s": 40.0})}), False)
+    res = simulate(sc)
+    est = Estimator(res.rig)
+    worst, n = 0, 0
+    logging.disable(logging.CRITICAL)
+    try:
+        for m in res.measurements:
+            if est.process(m):
+                frozen = est.backend.frozen()
+                worst = max(worst, sum(chr(gtsam.Symbol(k).chr()) == "x" for k in frozen))
+                n += 1
+    finally:
+        logging.disable(logging.NOTSET)
+    trimmed = sum(p.engine.dropped_observations for p in est.plugins.values() if hasattr(p, "engine"))
+    assert n >= 35
+    assert worst <= 2, worst        # untrimmed: 7 in these 40 s (measured)
+    assert trimmed > 0

@@ -78,6 +78,9 @@ class Backend(Protocol):
     def marginal_factors(self) -> list[gtsam.NonlinearFactor]:
         """The factors marginalization made (they belong to no sensor)."""
 
+    def frozen(self) -> set[int]:
+        """Variables of marginal factors: iSAM2 never relinearizes them again."""
+
     def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 stamps: dict[int, float]) -> list[int]:
         """Start afresh from these factors (a failed update may have left the
@@ -151,6 +154,9 @@ class FullHistoryBackend(_Isam2Readout):
     def marginal_factors(self) -> list:
         return []
 
+    def frozen(self) -> set[int]:
+        return set()
+
     def rebuild(self, graph, values, stamps) -> list[int]:
         isam = gtsam.ISAM2(self.params)
         res = isam.update(graph, values)
@@ -175,6 +181,7 @@ class FixedLagBackend(_Isam2Readout):
         # (its newest stamp - its lag), so the keys it will drop can be named here
         self._stamps: dict[int, float] = {}
         self._newest = -np.inf
+        self._frozen: set[int] | None = None
 
     def _lag(self, stamps, cutoff) -> tuple[float, float, float]:
         newest = max([self._newest, *stamps.values()])
@@ -200,6 +207,7 @@ class FixedLagBackend(_Isam2Readout):
         self._smoother.setSmootherLag(lag)
         self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
         self._isam = self._smoother.getISAM2()
+        self._frozen = None
         self._stamps.update(stamps)
         self._newest = max([self._newest, *stamps.values()])
         for k in gone:
@@ -207,6 +215,11 @@ class FixedLagBackend(_Isam2Readout):
         res = self._smoother.getISAM2Result()
         return UpdateResult([int(s) for s in res.getNewFactorsIndices()], gone, edge,
                             res.getVariablesRelinearized())
+
+    def frozen(self) -> set[int]:
+        if self._frozen is None:
+            self._frozen = set(self._isam.getFixedVariables())
+        return self._frozen
 
     def marginal_factors(self) -> list:
         # we add no LinearContainerFactor ourselves: each one is a marginal

@@ -69,14 +69,14 @@ class MaturityParams(BaseModel):
         10.0, gt=0, description="smart-factor outlier rejection, in sigmas (None: off; a poor initial "
         "guess, e.g. an unknown gyro bias, makes every track look like an outlier)")
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
-    # None by default: dropping is faster (Scenario 1 seed 21, 10 kept: update p50 131 ms against
-    # 216 ms, RMS 0.97 m against 1.03 m) but in seed 23 the weaker window let the magnetometer's
-    # mixture lock onto a wrong peak when its map came back at 240 s (RMS 364 m; 132 m with 20
-    # kept, 15 m with 30, 0.92 m keeping all). docs/cameras.md
+    # None by default (all keep them): dropping loses what those observations held, which one
+    # camera cannot spare (IMU + front camera, Scenario 1, 90 s: RMS 151 m with 0 against 6.9 m).
+    # A landmark that keeps them joins the marginal, and iSAM2's fixed-lag smoother never
+    # relinearizes a variable of a marginal factor again (docs/cameras.md: the open problem)
     marginal_landmarks: int | None = Field(
         None, ge=0, description="fixed lag: landmarks that stay and keep the observations of the states that "
         "leave, per update and camera (the most observed first); the others lose them (None: all keep "
-        "them). Each one kept joins the marginal, which every later update re-eliminates")
+        "them). Each one kept joins the marginal, and every later update re-eliminates it")
 
 
 @dataclass
@@ -135,6 +135,7 @@ class MaturityEngine:
         self._held: dict[int, tuple] = {}   # state index -> (state, tracks with a projection factor on it)
         self._K_inv = np.linalg.inv(cam.K.K())
         self._rot_cache: dict[int, list] = {}
+        self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
 
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track, obs=None):
@@ -287,6 +288,30 @@ class MaturityEngine:
             else:
                 self._stage3(tr, ctx)
         self._keep_sparse(ctx)
+        self._trim_smart(ctx)
+
+    def _trim_smart(self, ctx) -> None:
+        """Before the oldest states leave the window: a smart factor that also
+        sees states that stay loses the leaving states' observations (rebuilt
+        without them). Marginalized whole, it would tie every state that stays
+        and saw the track into the marginal, and iSAM2 never relinearizes a
+        variable of a marginal factor again: all poses of the window frozen
+        where they were (the cameras scenario, seed 16: diverged at 136 s). The
+        leaving observation of each such track is lost."""
+        for uid, tr in list(self._smart.items()):
+            if tr.stage != 1 or tr.smart is None or not ctx.live(tr.smart):
+                del self._smart[uid]
+                continue
+            leave = [o for o in tr.smart_obs if ctx.leaving(o.state)]
+            if not leave or len(leave) == len(tr.smart_obs):
+                continue
+            ctx.remove_factor(tr.smart)
+            for o in leave:
+                o.consumed = True
+                self.dropped_observations += 1
+            keep = [o for o in tr.smart_obs if not o.consumed]
+            tr.smart = ctx.add_factor(self.smart_factor(tr, keep)) if len(keep) >= 2 or self.cam.stereo else None
+            tr.smart_size, tr.smart_obs = (len(keep), keep) if tr.smart is not None else (0, [])
 
     def _keep_sparse(self, ctx) -> None:
         """Before the oldest states leave the window: a landmark that stays
@@ -360,6 +385,7 @@ class MaturityEngine:
             ctx.remove_factor(tr.smart)
         tr.smart = ctx.add_factor(self.smart_factor(tr, usable))
         tr.smart_size, tr.smart_obs = n_used, usable
+        self._smart[tr.uid] = tr
 
     def _anchor_prior(self, anchor, key: int, body: gtsam.Pose3, pt: np.ndarray):
         rng = float(np.linalg.norm(pt - body.translation()))
