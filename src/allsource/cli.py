@@ -82,7 +82,9 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         smoother: Optional[str] = typer.Option(None, help="fixed (fixed-lag, bounded; the rig's default) "
                                                "or full (whole history: the offline answer)"),
         max_rejected: float = typer.Option(0.5, help="exit 1 when a sensor loses more than this share "
-                                           "of its readings")):
+                                           "of its readings"),
+        checks: bool = typer.Option(True, help="check the log against the rig first (time base, rates, "
+                                    "IMU units and axes, geodetic GPS): refuse on an error")):
     """Run the estimator on a log: writes estimate.tum (smoothed) and solutions.txt (per update)."""
     kinds = {None: None, "fixed": "fixed_lag", "fixed_lag": "fixed_lag", "full": "full"}
     if smoother not in kinds:
@@ -99,6 +101,14 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         _fail(str(e))
     if not ms:
         _fail(f"{log}: the log has no readings")
+    if checks:
+        from .sanity import check_stream
+        found = check_stream(r, ms)
+        for f in found:
+            console.print(f"[{'red' if f.level == 'error' else 'yellow'}]{f}[/]", soft_wrap=True, highlight=False)
+        if any(f.level == "error" for f in found):
+            console.print(f"{log} does not fit {rig} (see above); --no-checks runs it anyway", soft_wrap=True)
+            raise typer.Exit(2)
     try:
         res = run_estimator(r, ms, progress=True, smoother=kinds[smoother])
     except ValueError as e:   # a rig the estimator refuses (a lag shorter than a latency)
