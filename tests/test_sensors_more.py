@@ -455,3 +455,31 @@ def test_gnss_plugged_in_mid_run_with_robust_loss():
     t, d = e["t"], np.linalg.norm(e["pos"], axis=1)
     assert d[(t > 95) & (t < 100)].min() > 50.0
     assert rms(e["pos"][t > 110]) <= 5.0
+
+
+def test_receiver_clock_steps_are_repaired():
+    """A consumer receiver steers its clock in whole milliseconds: every
+    pseudo-range of an epoch jumps by the same c * 1 ms (300 km). Two steps
+    (+1 ms at 30 s, -2 ms at 60 s) are found and taken out: the RMS is the
+    clean run's; without the repair the run is lost."""
+    from allsource.sensors.pseudorange import MS_M
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
+    res = simulate(scenario([pr], duration_s=90.0, seed=11))
+    steps = [(30.0, 1), (60.0, -2)]
+
+    def stepped(m):
+        if m.sensor_id != "pr":
+            return m
+        k = sum(n for t, n in steps if m.t_valid >= t)
+        return Measurement.make("pr", m.t_valid, np.r_[m.value[0] + k * MS_M, m.value[1:]], m.t_arrival)
+
+    ms = [stepped(m) for m in res.measurements]
+    _, clean = run(res, ["imu", "pr"])
+    est, rep = run(res, ["imu", "pr"], measurements=ms)
+    p = est.plugins["pr"]
+    assert [(round(t), k) for t, k in p.clock_jumps] == [(30, 1), (60, -2)]
+    assert rms(rep["pos"]) <= 1.02 * rms(clean["pos"]), (rms(rep["pos"]), rms(clean["pos"]))
+    off = res.rig.model_copy(update={"sensors": [s.model_copy(update={"noise": {**s.noise, "clock_jump_tolerance_m": None}})
+                                                 if s.id == "pr" else s for s in res.rig.sensors]})
+    _, raw = run(dataclasses.replace(res, rig=off), ["imu", "pr"], measurements=ms)
+    assert rms(raw["pos"]) > 10 * rms(clean["pos"]), rms(raw["pos"])

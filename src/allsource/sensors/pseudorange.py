@@ -77,6 +77,19 @@ class _ClockUser:
     def _init_clock(self):
         self._last: tuple[float, int] | None = None
 
+    def _predicted_clock(self, ctx, t: float) -> float | None:
+        """Clock bias (m) at t from the last block seen and its drift, if solved."""
+        if self._last is None:
+            return None
+        tl, kl = self._last
+        c = ctx.value(kl)
+        if c is None:
+            return None
+        c = np.asarray(c, float).reshape(-1)
+        if c[0] == 0.0:
+            return None
+        return float(c[0] + c[1] * (t - tl))
+
     def _warm_start(self, ctx, key: int, t: float, own: dict[int, float]) -> None:
         v = ctx.value(key)
         if v is None:
@@ -106,6 +119,13 @@ class _ClockUser:
 
 class PseudorangeNoise(ClockNoise):
     sigma_m: float = Field(3.0, gt=0, description="pseudo-range noise, m")
+    clock_jump_tolerance_m: float | None = Field(
+        3000.0, gt=0, description="a receiver clock step: a reading whose residual against the predicted "
+        "clock is a whole number of milliseconds (c * 1 ms = 299.79 km) to within this is repaired, and "
+        "the step applied to the readings after it (None: no repair)")
+
+
+MS_M = 299_792.458   # c * 1 ms: consumer receivers steer their clock in steps of whole milliseconds
 
 
 class PseudorangeSensor(SensorPlugin, _ClockUser):
@@ -118,6 +138,27 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         super().__init__(config, rig)
         self._arm = np.asarray(config.extrinsic.translation, float)
         self._init_clock()
+        self.clock_jumps: list[tuple[float, int]] = []   # (time, whole milliseconds) of each step
+        self._epoch = None   # (the previous epoch's state, the current epoch's)
+
+    def _jump_at(self, t: float) -> float:
+        """The receiver clock steps (m) up to time t, repaired."""
+        return MS_M * sum(k for tj, k in self.clock_jumps if tj <= t)
+
+    def _detect_jump(self, t: float, residual: float) -> None:
+        """The first reading of an epoch whose residual against the clock
+        predicted from the last block is a whole, non-zero number of
+        milliseconds: every satellite of the epoch moved by it, as a receiver
+        steering its clock makes them. The step is recorded (an event) and
+        taken out of the readings from t on; a single satellite so far off by
+        chance would have to land within the tolerance of a multiple of 300 km."""
+        tol = self.noise.clock_jump_tolerance_m
+        if tol is None or any(tj == t for tj, _ in self.clock_jumps):
+            return
+        k = int(round(residual / MS_M))
+        if k != 0 and abs(residual - k * MS_M) < tol:
+            self.clock_jumps.append((t, k))
+            log.warning("%s: receiver clock step of %d ms at t=%.3f, repaired", self.id, k, t)
 
     def check(self, m):
         if np.linalg.norm(m.value[1:4]) < _MIN_SAT_RANGE_M:
@@ -135,6 +176,17 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         rho, sat = float(m.value[0]), m.value[1:4]
         est = ctx.estimate(s)
         p = est[0].transformFrom(self._arm) if est else np.asarray(self.rig.initial.position, float)
+        # the step test needs the antenna within a few km: this state's estimate, or the last
+        # solved epoch's (a new state is not initialised until its motion segment is built)
+        if self._epoch is None or s.t > self._epoch[1].t:
+            self._epoch = (self._epoch[1] if self._epoch else None, s)   # (previous epoch's state, this one's)
+        prev = self._epoch[0]
+        near = est or (ctx.estimate(prev) if prev is not None and prev.t < s.t else None)
+        predicted = self._predicted_clock(ctx, s.t)
+        if predicted is not None and near is not None:
+            pn = near[0].transformFrom(self._arm)
+            self._detect_jump(m.t_valid, rho - self._jump_at(m.t_valid) - float(np.linalg.norm(sat - pn)) - predicted)
+        rho -= self._jump_at(m.t_valid)
         self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
         noise = self.noise_model([_sigma_from(m, self.noise.sigma_m)])
         return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, noise)]
