@@ -13,30 +13,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from allsource.contract import KINDS, RIG, T_END, good_stream, violations
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import parse_rig
 
-RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
-       "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
-                   {"id": "gps", "type": "gps", "rate_hz": 1},
-                   {"id": "baro", "type": "barometer", "rate_hz": 5}]}
-T_END = 6.0
-
-
 def _good(t_end=T_END, t_first=0.01, odometer=False):
-    """A standing IMU at 100 Hz from t_first and GPS fixes at 1 Hz at the origin
-    (and odometer readings of zero speed at 1 Hz)."""
-    ms = []
-    k0 = int(round(t_first * 100))
-    for k in range(k0, int(t_end * 100) + 1):
-        t = k / 100
-        ms.append(M.make("imu", t, [0, 0, 9.81, 0, 0, 0]))
-        if (k - k0) % 100 == 0:
-            ms.append(M.make("gps", t, [0.0, 0.0, 0.0]))
-        if odometer and (k - k0) % 100 == 50:
-            ms.append(M.make("odo", t, [0.0]))
-    return ms
+    return good_stream(t_end, t_first, odometer)
 
 
 def _run(ms, rig=None):
@@ -107,12 +90,22 @@ def test_one_reading_stamped_in_the_future_loses_no_other_reading(clean, lead):
 
 
 def test_a_reading_after_a_real_gap_is_taken_once_its_time_is_confirmed():
-    # a GPS-only stretch with a 10 s silence: the fix after it waits for the next one
-    ms = [m for m in _good(t_end=20.0) if m.sensor_id == "gps" or m.t_valid < 5.0]
+    # the IMU stops at 5 s, the GPS goes silent for 10 s: the fixes after the gap wait until
+    # three of them at the GPS's rate confirm the new time (no other sensor is there to)
+    ms = [m for m in _good(t_end=25.0) if m.sensor_id == "gps" or m.t_valid < 5.0]
     ms = [m for m in ms if not 8.0 < m.t_valid < 18.0]
     est = _run(ms)
     assert not est.rejections
-    assert max(s.t for s in est.solutions) >= 19.0
+    assert max(s.t for s in est.solutions) >= 24.0
+
+
+def test_two_wrongly_stamped_copies_do_not_confirm_each_other(clean):
+    ms = _good()
+    bad = M.make("gps", 3.0 + 4.0, [0.0, 0.0, 0.0])
+    ms[300:300] = [bad, bad]
+    est = _run(ms)
+    assert sum(est.rejections.values()) == 2
+    np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
 
 
 def test_a_held_reading_confirmed_by_advance_is_taken():
@@ -167,47 +160,18 @@ def test_rejection_reasons_are_categories_with_a_capped_sample():
 
 # ---------------------------------------------------------------- the contract, by property
 
-def _junk(kind: str, t: float, lead: float):
-    """One bad reading of a kind, valid time t (a good reading's)."""
-    return {
-        "nan_time": M("gps", math.nan, t, np.zeros(3)),
-        "none_time": M("gps", None, t, np.zeros(3)),
-        "list_id": M(["gps"], t, t, np.zeros(3)),
-        "unknown_sensor": M.make("lidar", t, [0.0, 0.0, 0.0]),
-        "complex": M("gps", t, t, np.array([1j, 0, 0])),
-        "nan_value": M.make("gps", t, [math.nan, 0, 0]),
-        "huge_value": M.make("gps", t, [1e300, 0, 0]),
-        "wrong_size": M.make("gps", t, [0.0, 0.0]),
-        "two_d": M("gps", t, t, np.zeros((1, 3))),
-        "bad_cov": M.make("gps", t, [0.0, 0, 0], covariance=-np.eye(3)),
-        "valid_after_arrival": M.make("gps", t + 1.0, [0.0, 0, 0], t_arrival=t),
-        "too_old": M.make("gps", t - 50.0, [0.0, 0, 0], t_arrival=t),
-        "too_old_late_stamp": M.make("gps", t - 50.0, [0.0, 0, 0], t_arrival=t + lead),
-        "future": M.make("gps", t + lead, [0.0, 0, 0]),
-        "imu_range": M.make("imu", t, [500.0, 0, 9.81, 0, 0, 0]),
-        "baro_range": M.make("baro", t, [1e7]),
-        "wrong_clock": M.make("gps", t, [0.0, 0, 0], t_arrival=1.7e9),
-    }[kind]
+GOOD = good_stream()
 
 
-KINDS = ["nan_time", "none_time", "list_id", "unknown_sensor", "complex", "nan_value", "huge_value",
-         "wrong_size", "two_d", "bad_cov", "valid_after_arrival", "too_old", "too_old_late_stamp",
-         "future", "imu_range", "baro_range", "wrong_clock"]
-GOOD = _good()
-
-
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(KINDS), st.integers(1, len(GOOD) - 1),
-                          st.floats(3.0, 500.0)), min_size=1, max_size=12))
-def test_junk_mixed_into_a_stream_is_rejected_and_costs_no_good_reading(clean, junk):
-    ms = list(GOOD)
-    for kind, i, lead in sorted(junk, key=lambda j: -j[1]):   # from the back: indices stay valid
-        ms.insert(i, _junk(kind, GOOD[i - 1].t_arrival, lead))
-    est = _run(ms)                                            # no exception escapes
-    assert sum(est.rejections.values()) == len(junk), dict(est.rejections)   # each one refused
-    assert not est.failed_updates
-    assert len(est.solutions) == len(clean.solutions)       # no good reading lost
-    np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
+                          st.floats(3.0, 500.0)), min_size=1, max_size=12),
+       st.one_of(st.none(), st.tuples(st.integers(50, 300), st.integers(301, 550))),
+       st.sets(st.integers(1, len(GOOD) - 1), max_size=5))
+def test_junk_mixed_into_a_stream_is_rejected_and_costs_no_good_reading(clean, junk, plug, advances):
+    # no exception escapes, each junk reading is counted, no good reading is lost, and the
+    # answer is the clean run's (with the same plug events) to 1e-9 m (allsource/contract.py)
+    assert violations(GOOD, junk, plug, advances, clean) == []
 
 
 # ---------------------------------------------------------------- Cholesky survives what QR does
@@ -278,15 +242,16 @@ def test_a_value_that_would_poison_the_estimate_is_refused(bad, reason):
 
 
 def test_readings_held_by_the_gate_are_all_taken_when_it_reopens():
-    # a gate no fix can pass (its bound is ~1e-20): each run of five held fixes ends with the
-    # sixth, and all six go in (a held reading is refused only when a later one passes).
-    # Nothing is lost: the answer is the ungated one
+    # a gate no fix can pass (its bound is ~1e-20): each held fix goes in with the next, which
+    # fails too (two in a row: the estimate is the likelier culprit), the last one at the end.
+    # A held reading is refused only when a later one passes. Nothing is lost: the answer is
+    # the ungated one
     rng = np.random.default_rng(3)
     ms = [M.make("gps", m.t_valid, rng.normal(0, 0.5, 3)) if m.sensor_id == "gps" else m
-          for m in _good(t_end=13.0)]   # 13 fixes: the first ungated (nothing solved yet), 2 x 6
+          for m in _good(t_end=13.0)]   # 13 fixes, all gated (the first against the prior)
     ungated = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": None}})
     est = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": 1e-9}})
-    assert est.gate_overruled["gps"] == 12 and not est.rejections
+    assert est.gate_overruled["gps"] == 13 and not est.rejections
     # the same fixes, added late (they left the fixed-lag window linearized elsewhere): within
     # 2 cm of the ungated answer; with the held fixes lost it is 0.5 m off
     one_fix = _run([m for m in ms if m.sensor_id != "gps" or m.t_valid < 1.0])

@@ -197,10 +197,20 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
           smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
           delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
-          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)")):
+          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)"),
+          contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
+                                       "with junk (allsource/contract.py); exit 1 on a violation")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if contract:
+        from .contract import run_contract
+        rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2, default=str))
+        console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
+                      f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
+        raise typer.Exit(1 if rep["violating_streams"] else 0)
     from .bench import run_bench
     kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
              "both": ("fixed_lag", "full")}

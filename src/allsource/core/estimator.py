@@ -121,7 +121,8 @@ class Estimator:
         self._nis: dict[str, deque] = {}   # sensor -> chi-square per dof of its recent readings
         self._refused_in_a_row: dict[str, int] = {}   # sensor -> readings refused far beyond the gate
         self._pred_cache: dict[int, tuple] = {}   # state index -> gate prediction, this update's
-        self._held: list | None = None   # [reading far ahead of the clock, readings since that contradict it]
+        self._held: list[Measurement] = []   # readings far ahead of the clock, until confirmed
+        self._contradicted = 0   # readings since that arrived well before them
         self.graph.create_first_state(rig.initial)
 
     # ------------------------------------------------------------------ views
@@ -275,34 +276,60 @@ class Estimator:
         except Exception as e:  # a value numpy cannot read, say
             self.gate.reject(m, f"unreadable reading ({type(e).__name__})", str(e))
             return []
-        sols = self._release_held(m.t_arrival, by_reading=True)
+        sols = self._release_held(m)
         if m.t_arrival > self.gate.clock + self.cfg.clock_confirm_s:
             # one reading must not move the clock far ahead of the others (a wrong stamp
-            # would make every other sensor's readings "going backwards"): it waits until a
-            # later one, or advance(), confirms its time
-            if self._held is not None:
-                self.gate.reject(self._held[0], self._AHEAD)
-            self._held = [m, 0]
+            # would make every other sensor's readings "going backwards"): it waits until
+            # another sensor, or advance(), confirms its time (_release_held)
+            self._held.append(m)
             return sols
         return sols + self._take(m)
 
     _AHEAD = "arrival time ahead of the other readings' (a wrong clock?)"
 
-    def _release_held(self, t: float, by_reading: bool) -> list[Solution]:
-        """A held reading is taken once something arrives at about its time, and
-        refused once two readings after it arrived well before it."""
-        if self._held is None:
-            return []
+    def _release_held(self, m: Measurement | None, t: float | None = None) -> list[Solution]:
+        """The readings held ahead of the clock (in arrival order) are taken once
+        their time is confirmed: by a reading of another sensor that arrives at
+        about their time, by advance(t), by the held sensor itself when it is
+        the only active one, or by three of its readings in a row at its own
+        rate (a sensor that resumed alone after a gap). They are refused once
+        two readings arrived well before them (the other sensors' clock goes on
+        where it was)."""
         h = self._held
-        if t >= h[0].t_arrival - self.cfg.clock_confirm_s:
-            self._held = None
-            return self._take(h[0])
-        if by_reading:
-            h[1] += 1
-            if h[1] >= 2:
-                self._held = None
-                self.gate.reject(h[0], self._AHEAD)
-        return []
+        if not h:
+            return []
+        first = h[0]
+        tol = self.cfg.clock_confirm_s
+        if m is None:   # advance(t)
+            ok = t >= first.t_arrival - tol
+        elif m.t_arrival < first.t_arrival - tol:
+            self._contradicted += 1
+            if self._contradicted >= 2:
+                for x in h:
+                    self.gate.reject(x, self._AHEAD)
+                self._held, self._contradicted = [], 0
+            return []
+        elif m.sensor_id != first.sensor_id and all(x.sensor_id == first.sensor_id for x in h):
+            ok = True
+        elif self.active == {first.sensor_id} and m.t_valid > first.t_valid:
+            ok = True
+        else:
+            ok = self._steady(h + [m])
+        if not ok:
+            return []
+        self._held, self._contradicted = [], 0
+        sols = []
+        for x in h:
+            sols += self._take(x)
+        return sols
+
+    def _steady(self, ms: list[Measurement]) -> bool:
+        """Three or more readings of one sensor at about its rate, in order."""
+        if len(ms) < 3 or len({x.sensor_id for x in ms}) != 1 or ms[0].sensor_id not in self.plugins:
+            return False
+        period = 1.0 / self.plugins[ms[0].sensor_id].config.rate_hz
+        gaps = np.diff([x.t_valid for x in ms])
+        return bool(np.all(gaps > 0.5 * period) and np.all(gaps < 1.5 * period))
 
     def _take(self, m: Measurement) -> list[Solution]:
         sols: list[Solution] = []
@@ -345,7 +372,7 @@ class Estimator:
                 f"advance({t:.6g}) is {t - self.gate.clock:.6g} s past the clock ({self.gate.clock:.6g} s), "
                 f"more than max_clock_jump_s ({self.cfg.max_clock_jump_s:g} s): a Unix or millisecond "
                 "time among times since start? Advance in steps across a real gap that long")
-        sols = self._release_held(t, by_reading=False)
+        sols = self._release_held(None, t)
         sols += self._ticks_before(t, inclusive=True)
         self.gate.clock = max(self.gate.clock, t)
         return sols
@@ -404,8 +431,8 @@ class Estimator:
         x, dof = innovation.chi_square(factors, pred[0], pred[1], s.pose, s.vel)
         sid = m.sensor_id
         recent = self._nis.setdefault(sid, deque(maxlen=innovation.HISTORY))
+        bound = innovation.bound(sig, dof, recent)   # from the readings before this one
         recent.append(x / dof)
-        bound = innovation.bound(sig, dof, recent)
         held = self._gated.setdefault(sid, [])
         if x <= bound:
             self._refused_in_a_row[sid] = 0
@@ -467,13 +494,16 @@ class Estimator:
                 P = self.backend.joint_marginal_covariance([s.pose, s.vel])
             else:
                 latest = self._latest_solved()
-                if latest is None or s.t < latest.t:
+                if latest is None:   # before the first update: from the first state's prior
+                    pose, vel, P = self._predicted_from_prior(s.t)
+                elif s.t < latest.t:
                     return None
-                pr = self.predict(s.t)
-                pose, vel = pr.pose, pr.velocity
-                Ti = np.eye(9)
-                Ti[3:6, 3:6] = pose.rotation().matrix().T   # navigation-frame position -> body
-                P = Ti @ pr.covariance @ Ti.T
+                else:
+                    pr = self.predict(s.t)
+                    pose, vel = pr.pose, pr.velocity
+                    Ti = np.eye(9)
+                    Ti[3:6, 3:6] = pose.rotation().matrix().T   # navigation-frame position -> body
+                    P = Ti @ pr.covariance @ Ti.T
         except Exception:   # no prediction: the reading goes ungated, never lost
             log.debug("no prediction for the innovation gate at state %d", s.index, exc_info=True)
             return None
@@ -482,6 +512,25 @@ class Estimator:
         v.insert(s.vel, np.asarray(vel, float))
         self._pred_cache[s.index] = (v, P)
         return v, P
+
+    def _predicted_from_prior(self, t: float):
+        """Pose, velocity and tangent-space covariance at t, propagated from the
+        first state's prior (the gate's prediction before anything is solved)."""
+        ini = self.rig.initial
+        first = self.graph.timeline.first
+        pose, vel = self.graph.pending[first.pose], np.asarray(self.graph.pending[first.vel], float)
+        sig = np.r_[np.full(3, math.radians(ini.rotation_sigma_deg)), np.full(3, ini.position_sigma_m),
+                    np.full(3, ini.velocity_sigma_mps)]
+        P0 = np.diag(sig ** 2)
+        T = np.eye(9)
+        T[3:6, 3:6] = pose.rotation().matrix()
+        b = self.graph.pending.get(first.bias) if first.bias is not None else None
+        p, v, F, Q = self.motion.propagate(pose, vel, b if b is not None else gtsam.imuBias.ConstantBias(),
+                                           first.t, t)
+        Pn = F @ (T @ P0 @ T.T) @ F.T + Q
+        Ti = np.eye(9)
+        Ti[3:6, 3:6] = p.rotation().matrix().T
+        return p, v, Ti @ Pn @ Ti.T
 
     def _attach_deferred(self, horizon: float) -> None:
         """Attach the deferred readings (sensors that use the nearest state) whose
@@ -687,9 +736,9 @@ class Estimator:
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
         time of validity seen, commit everything and iterate."""
-        if self._held is not None:   # nothing came to confirm its time
-            self.gate.reject(self._held[0], self._AHEAD)
-            self._held = None
+        for x in self._held:   # nothing came to confirm their time
+            self.gate.reject(x, self._AHEAD)
+        self._held = []
         end = self._last_valid
         sols = []
         if self.smoother != "full":

@@ -28,22 +28,33 @@ from scipy import stats
 
 
 HISTORY = 20   # readings of a sensor whose median chi-square scales its bound
+MIN_HISTORY = 5
 
 
 def bound(sigmas: float, dof: int, recent) -> float:
     """The gate's chi-square bound for a reading of `dof` dimensions: the
     n-sigma bound, scaled by the median chi-square per dof of the sensor's
-    recent readings when that is above 1. An estimator that is overconfident
-    for every reading of a sensor (an IMU noise set too low) is not
-    something a single reading can be an outlier from: only a reading far
-    out of line with the sensor's own recent innovations is."""
-    scale = max(1.0, float(np.median(recent))) if len(recent) else 1.0
+    previous readings when that is above 1 (once there are MIN_HISTORY of
+    them). An estimator that is overconfident for every reading of a sensor
+    (an IMU noise set too low) is not something a single reading can be an
+    outlier from: only a reading far out of line with the sensor's own recent
+    innovations is."""
+    scale = max(1.0, float(np.median(recent))) if len(recent) >= MIN_HISTORY else 1.0
     return threshold(sigmas, dof) * scale
 
 
 def threshold(sigmas: float, dof: int) -> float:
     """Chi-square bound with the two-sided probability of `sigmas` in one dimension."""
-    return float(stats.chi2.isf(2 * stats.norm.sf(sigmas), dof))
+    x = float(stats.chi2.isf(2 * stats.norm.sf(sigmas), dof))
+    if math.isfinite(x):
+        return x
+    # beyond ~38 sigma the tail probability underflows: solve the tail's asymptotic form
+    # log Q(d/2, x/2) ~ (d/2 - 1) log(x/2) - x/2 - log Gamma(d/2) for x
+    target = math.log(2.0) + float(stats.norm.logsf(sigmas))
+    x = sigmas * sigmas
+    for _ in range(50):
+        x = 2.0 * ((dof / 2 - 1) * math.log(x / 2) - math.lgamma(dof / 2) - target)
+    return x
 
 
 def gateable(factors, pose_key: int, vel_key: int) -> bool:
