@@ -120,3 +120,22 @@ def test_advance_runs_updates_when_sensors_fall_silent(demo):
     assert [round(s.t, 6) for s in sols] == [10.0, 10.0, 11.0, 12.0, 13.0, 14.0]
     var = [np.trace(s.position_cov) for s in sols[1:]]
     assert all(b > a for a, b in zip(var, var[1:]))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_covariance_covers_a_120s_aiding_loss(demo, seed):
+    """IMU + GPS, the GPS out from 150 to 270 s: over the outage and the first
+    fixes after it the 3-sigma bound covers the error on each axis and the NEES
+    stays near its 3 (measured: seeds 1-3 NEES 0.96 / 0.62 / 3.32, cover 100 %;
+    over seeds 1-10 in docs/benchmarks.md). The simulator draws the IMU exactly
+    as the estimator models it (white noise, bias random walk, initial bias
+    from the prior), so the bound is the model's own."""
+    sim = simulate(demo.model_copy(update={"seed": seed}), ["imu", "gps"])
+    gps = sim.rig.sensor("gps")
+    ev = [(150.0, lambda e: e.remove_sensor("gps")), (270.0, lambda e: e.add_sensor(gps))]
+    res = run(sim.rig, sim.measurements, schedule=ev)
+    t, p, R, C = res.online()
+    w = (t > 150) & (t < 275)
+    st = error_stats(t[w], p[w], Reference.from_truth(sim.truth), R[w], C[w])
+    assert st.nees_mean < 4.0, st
+    assert min(st.coverage_3sigma) >= 0.95, st

@@ -273,3 +273,17 @@ def test_a_lone_gated_reading_is_taken_before_it_would_leave_the_window():
     ms.insert(i, M.make("gps", ms[i - 1].t_valid, [30.0, 0, 0]))
     est = _run(ms)
     assert est.gate_overruled["gps"] == 1 and not est.rejections
+
+
+def test_a_refused_copy_does_not_make_the_good_reading_a_duplicate(clean):
+    # found by `allsource bench --contract`: a fix refused for its covariance, with the same
+    # time and value as the good fix after it, was remembered, and the good one was then
+    # refused as its duplicate
+    ms = _good()
+    i = next(i for i, m in enumerate(ms) if m.sensor_id == "gps" and m.t_valid > 2.0)
+    g = ms[i]
+    ms.insert(i, M.make("gps", g.t_valid, g.value, covariance=np.eye(3) * 1e-16))
+    est = _run(ms)
+    assert list(est.rejections) == [("gps", "covariance far below the sensor's noise (a variance given "
+                                             "as a sigma? wrong units?)")]
+    np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)

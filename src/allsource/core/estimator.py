@@ -403,10 +403,12 @@ class Estimator:
         self.gate.check_duplicate(m)
         if m.sensor_id in self._nearest:   # attached once every state near it is known
             self._deferred.append(m)
+            self.gate.remember(m)
             return
         for t in plugin.times(m):  # create or insert the states first (a split may be needed)
             self.graph.state_at(t)
         self._add_factors(m, plugin, _Context(self, plugin))
+        self.gate.remember(m)   # after its factors: a refused reading's copy is not a duplicate
 
     def _add_factors(self, m: Measurement, plugin: SensorPlugin, ctx: "_Context") -> None:
         factors = list(plugin.factors(m, ctx))

@@ -112,16 +112,21 @@ class InputGate:
 
     def check_duplicate(self, m: Measurement) -> None:
         """The same reading twice (a re-sent message) would count its information
-        twice. Kept for max_delay_s of arrival time: an older copy is rejected anyway."""
+        twice. Kept for max_delay_s of arrival time: an older copy is rejected anyway.
+        Only readings taken are remembered (`remember`): a copy of a refused one is
+        not a duplicate."""
         seen = self._seen.get(m.sensor_id)
         if seen is None:
             seen = self._seen[m.sensor_id] = (set(), deque())
         keys, order = seen
         while order and order[0][0] < self.clock - self.cfg.max_delay_s:
             keys.discard(order.popleft()[1])
-        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
-        if k in keys:
+        if (float(m.t_valid), np.asarray(m.value, float).tobytes()) in keys:
             raise Reject("duplicate reading (same time and value)")
+
+    def remember(self, m: Measurement) -> None:
+        keys, order = self._seen[m.sensor_id]
+        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
         keys.add(k)
         order.append((m.t_arrival, k))
 
