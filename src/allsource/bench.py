@@ -211,3 +211,35 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                     "overhead: the estimator's CPU over bench_raw.py's hand-written GTSAM loop building the "
                     "same graph with the same backend and readout (demo sensors only), alternated in-process")
     return out
+
+
+def run_outage(seeds: int = 10, t_out: float = 150.0, length_s: float = 120.0, echo=None) -> dict:
+    """Consistency over an aiding loss: the demo's IMU + GPS, the GPS out for
+    length_s from t_out, seeds 1..seeds. Per seed and pooled: mean NEES and
+    3-sigma coverage per axis over the outage and 5 s after it."""
+    from .evaluation.metrics import Reference, error_stats, position_errors
+    from .runner import run
+    from .sim.scenario import load_scenario, simulate
+    sc = load_scenario("demo")
+    rows, pool_e, pool_s = [], [], []
+    for seed in range(1, seeds + 1):
+        sim = simulate(sc.model_copy(update={"seed": seed}), ["imu", "gps"])
+        gps = sim.rig.sensor("gps")
+        ev = [(t_out, lambda e: e.remove_sensor("gps")), (t_out + length_s, lambda e: e.add_sensor(gps))]
+        res = run(sim.rig, sim.measurements, schedule=ev)
+        t, p, R, C = res.online()
+        ref = Reference.from_truth(sim.truth)
+        w = (t > t_out) & (t < t_out + length_s + 5)
+        st = error_stats(t[w], p[w], ref, R[w], C[w])
+        e = np.abs(position_errors(t[w], p[w], ref))
+        s = np.sqrt(np.einsum("nii->ni", C[w]))
+        pool_e.append(e)
+        pool_s.append(s)
+        rows.append({"seed": seed, "nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma),
+                     "max_error_m": float(e.max()), "max_error_over_sigma": float((e / s).max())})
+        if echo:
+            echo(f"outage seed {seed}: NEES {st.nees_mean:.2f}, cover {np.round(st.coverage_3sigma, 2)}")
+    E, S = np.vstack(pool_e), np.vstack(pool_s)
+    return {"seeds": rows, "mean_nees": float(np.mean([r["nees"] for r in rows])),
+            "pooled_coverage_3sigma": (E <= 3 * S).mean(axis=0).tolist(),
+            "outage": [t_out, t_out + length_s]}

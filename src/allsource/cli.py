@@ -199,7 +199,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
           real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)"),
           contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
-                                       "with junk (allsource/contract.py); exit 1 on a violation")):
+                                       "with junk (allsource/contract.py); exit 1 on a violation"),
+          outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
+                                     "seeds of the demo (IMU + GPS)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
@@ -211,6 +213,14 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
+    if outage:
+        from .bench import run_outage
+        rep = run_outage(outage, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
+                      f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
+        return
     from .bench import run_bench
     kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
              "both": ("fixed_lag", "full")}
