@@ -39,7 +39,7 @@ def test_bad_inputs_give_clear_errors(tmp_path):
     log = tmp_path / "log.csv"
     log.write_text("sensor_id,t_valid,t_arrival,value\ng,1,1,0 0 0\n")
     r = runner.invoke(app, ["run", str(bad), str(log)])
-    assert r.exit_code == 2 and "sensors.0.rate_hz" in r.output
+    assert r.exit_code == 2 and "sensors.0 (g).rate_hz" in r.output
     r = runner.invoke(app, ["simulate", "no_such_scenario", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "no scenario" in r.output
 

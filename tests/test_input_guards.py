@@ -4,6 +4,7 @@ Each is a counted rejection or a clear error, and the good readings around
 it give the same answer as without it."""
 
 import logging
+import re
 
 import numpy as np
 import pytest
@@ -138,16 +139,16 @@ def test_add_sensor_with_a_known_id_and_another_config_is_an_error():
 @pytest.mark.parametrize("patch,where", [
     ({"initial": {"position": [float("nan"), 0, 0]}}, "initial.position"),
     ({"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": float("inf")}}, "origin.alt_m"),
-    ({"sensors": [{"id": "imu", "type": "imu", "rate_hz": float("inf")}]}, "sensors.0.rate_hz"),
+    ({"sensors": [{"id": "imu", "type": "imu", "rate_hz": float("inf")}]}, "sensors.0 (imu).rate_hz"),
     ({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1, "noise": {"sigma_h": float("inf")}}]},
-     "sensors.0.noise.sigma_h"),
+     "sensors.0 (g).noise.sigma_h"),
     ({"sensors": [{"id": "c", "type": "camera", "rate_hz": 4, "params": {"units": "pixels"}}]},
      "pixel units need params.intrinsics"),
 ])
 def test_bad_rig_values_are_errors_at_load(tmp_path, patch, where):
     f = tmp_path / "rig.yaml"
     f.write_text(yaml.safe_dump({**RIG, **patch}))
-    with pytest.raises(RigError, match=where.replace(".", r"\.")):
+    with pytest.raises(RigError, match=re.escape(where)):
         load_rig(f)
 
 

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 import yaml
 
@@ -25,12 +27,12 @@ def test_good_rig_round_trip(tmp_path):
 @pytest.mark.parametrize("mutate, field, reason", [
     (lambda d: d["sensors"][0].update(rate_hz=-1), "sensors.0.rate_hz", "greater than 0"),
     (lambda d: d["sensors"][1].update(type="sonar"), "sensors.1.type", "unknown sensor type 'sonar'"),
-    (lambda d: d["sensors"][1]["noise"].update(sigma=3), "sensors.1.noise.sigma", "Extra inputs"),
+    (lambda d: d["sensors"][1]["noise"].update(sigma=3), "sensors.1.noise.sigma", "unknown key 'sigma'"),
     (lambda d: d["sensors"][1]["noise"].update(sigma_h=-3), "sensors.1.noise.sigma_h", "greater than 0"),
     (lambda d: d["sensors"][1].update(id="imu"), "(top level)", "appears twice"),
     (lambda d: d["sensors"][1]["robust"].update(kind="l7"), "sensors.1.robust.kind", "Input should be"),
     (lambda d: d.update(estimator={"output_rate_hz": 0}), "estimator.output_rate_hz", "greater than 0"),
-    (lambda d: d.update(colour="red"), "colour", "Extra inputs"),
+    (lambda d: d.update(colour="red"), "colour", "unknown key 'colour'"),
 ])
 def test_invalid_rig_names_field_and_reason(mutate, field, reason):
     import copy
@@ -38,7 +40,9 @@ def test_invalid_rig_names_field_and_reason(mutate, field, reason):
     mutate(d)
     with pytest.raises(RigError) as e:
         parse_rig(d)
-    assert field in str(e.value) and reason in str(e.value)
+    # a sensor's entry carries its id: sensors.1 (gps).noise.sigma
+    plain = re.sub(r"(sensors\.\d+) \([^)]*\)", r"\1", str(e.value))
+    assert field in plain and reason in str(e.value), str(e.value)
 
 
 def test_malformed_yaml(tmp_path):

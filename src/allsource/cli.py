@@ -42,8 +42,23 @@ def _sensor_list(s: Optional[str]):
     return None if not s else [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        def v(name):
+            try:
+                return version(name)
+            except PackageNotFoundError:
+                return "unknown"
+        console.print(f"allsource {v('allsource')} (gtsam {v('gtsam')})")
+        raise typer.Exit()
+
+
 @app.callback()
-def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every rejection reason")):
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every rejection reason"),
+          version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")):
     logging.basicConfig(level=logging.INFO if verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
 
 
@@ -132,26 +147,47 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
 @app.command("eval")
 def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per update) or a TUM file"),
              truth: Path = typer.Argument(..., help="ground truth, TUM"),
-             out: Optional[Path] = typer.Option(None, help="folder for the error plot")):
-    """Errors of an estimate against ground truth (same frame, associated by time)."""
+             out: Optional[Path] = typer.Option(None, help="folder for the error plot"),
+             align: str = typer.Option("none", help="none (same frame), se3, sim3 or posyaw (translation + yaw) "
+                                       "before the absolute trajectory error"),
+             max_diff: float = typer.Option(0.01, help="largest time difference of an associated pair, s")):
+    """Errors of an estimate against ground truth, associated by time; with --align,
+    the absolute trajectory error after the best-fit alignment (as evo_ape -a)."""
+    from .evaluation.align import EvaluationError, ate
     from .evaluation.metrics import Reference, error_stats, position_errors
     from .evaluation.plots import plot_error_bounds
     from .evaluation.report import stats_table
     from .evaluation.trajectory_io import read_solutions, read_tum
+    if align not in ("none", "se3", "sim3", "posyaw"):
+        _fail(f"--align must be none, se3, sim3 or posyaw (got {align!r})")
     try:
-        ref = Reference(*read_tum(truth))
+        tt, pt, Rt = read_tum(truth)
+        ref = Reference(tt, pt, Rt)
         try:
             t, p, R, C = read_solutions(estimate)
         except ValueError:
             t, p, R = read_tum(estimate)
             C = None
-        st = error_stats(t, p, ref, R, C)
-    except (OSError, ValueError, IndexError) as e:
+        best, _, _ = ate(t, p, tt, pt, "se3", max_diff)
+        res, al, _ = ate(t, p, tt, pt, align, max_diff)
+        st = error_stats(t, p, ref, R, C) if align == "none" else None
+    except (OSError, ValueError, IndexError, EvaluationError) as e:
         _fail(f"cannot evaluate {estimate} against {truth}: {e}")
-    console.print(stats_table({estimate.name: st}))
-    if out is not None and C is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        plot_error_bounds(out / "position_error.png", t, position_errors(t, p, ref), C, estimate.name)
+    if st is not None:
+        console.print(stats_table({estimate.name: st}))
+    console.print(f"ATE ({res.alignment}): RMS {res.rms_m:.3f} m, median {res.median_m:.3f} m, "
+                  f"p90 {res.p90_m:.3f} m, max {res.max_m:.3f} m over {res.n} pairs", soft_wrap=True)
+    if align == "none" and best.rms_m < 0.5 * res.rms_m:
+        console.print(f"[yellow]warning:[/yellow] the best-fit SE(3) alignment ({best.alignment}) brings the "
+                      f"RMS from {res.rms_m:.3f} to {best.rms_m:.3f} m: estimate and truth in different "
+                      "frames? Try --align se3", soft_wrap=True, highlight=False)
+    if out is not None:
+        if C is None:
+            console.print(f"[yellow]warning:[/yellow] {estimate.name} has no covariance: no error-bound plot "
+                          "(solutions.txt has one)", soft_wrap=True, highlight=False)
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            plot_error_bounds(out / "position_error.png", t, position_errors(t, p, ref), C, estimate.name)
 
 
 @app.command()

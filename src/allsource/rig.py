@@ -9,6 +9,9 @@ frame (body -> sensor). Sensor-type-specific noise parameters live under
 
 from __future__ import annotations
 
+import difflib
+import typing
+
 from pathlib import Path
 from typing import Literal
 
@@ -206,11 +209,57 @@ class Rig(_Strict):
         return self.model_copy(update={"sensors": [s for s in self.sensors if s.id in ids]})
 
 
-def _format_errors(e: ValidationError, source: str) -> str:
+def _model_at(model, loc) -> type[BaseModel] | None:
+    """The pydantic model a location inside the rig refers to (None: not a model)."""
+    cur = model
+    for part in loc:
+        if cur is None:
+            return None
+        if isinstance(part, int):
+            continue   # a list item: the list's element type was taken with its field
+        f = cur.model_fields.get(part) if isinstance(cur, type) and issubclass(cur, BaseModel) else None
+        if f is None:
+            return None
+        cur = _inner_model(f.annotation)
+    return cur if isinstance(cur, type) and issubclass(cur, BaseModel) else None
+
+
+def _inner_model(ann):
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    for a in typing.get_args(ann):
+        m = _inner_model(a)
+        if m is not None:
+            return m
+    return None
+
+
+def _where(loc, data) -> str:
+    """A location with the sensor's id: sensors.2 (gps).noise.sigma."""
+    parts = []
+    for i, p in enumerate(loc):
+        parts.append(str(p))
+        if i == 1 and loc[0] == "sensors" and isinstance(p, int) and isinstance(data, dict):
+            sensors = data.get("sensors")
+            if isinstance(sensors, list) and p < len(sensors) and isinstance(sensors[p], dict) \
+                    and "id" in sensors[p]:
+                parts[-1] += f" ({sensors[p]['id']})"
+    return ".".join(parts) or "(top level)"
+
+
+def _format_errors(e: ValidationError, source: str, data=None, model=None) -> str:
     lines = []
     for err in e.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        lines.append(f"  {loc}: {err['msg']}")
+        loc = tuple(err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden" and loc:
+            owner = _model_at(model or Rig, loc[:-1])
+            if owner is not None:
+                valid = sorted(owner.model_fields)
+                close = difflib.get_close_matches(str(loc[-1]), valid, n=1, cutoff=0.6)
+                hint = f"did you mean {close[0]!r}? " if close else ""
+                msg = f"unknown key {loc[-1]!r} ({hint}valid: {', '.join(valid)})"
+        lines.append(f"  {_where(loc, data)}: {msg}")
     return f"invalid rig {source}:\n" + "\n".join(lines)
 
 
@@ -220,7 +269,7 @@ def parse_rig(data: dict, source: str = "<dict>") -> Rig:
     try:
         rig = Rig.model_validate(data)
     except ValidationError as e:
-        raise RigError(_format_errors(e, source)) from None
+        raise RigError(_format_errors(e, source, data)) from None
     # type-specific validation by the plugins (noise parameters, value sizes)
     from .sensors.registry import default_registry
     reg = default_registry()
@@ -228,12 +277,15 @@ def parse_rig(data: dict, source: str = "<dict>") -> Rig:
         try:
             reg.get(s.type)
         except KeyError:
-            raise RigError(f"invalid rig {source}:\n  sensors.{i}.type: unknown sensor type "
-                           f"{s.type!r} (known: {', '.join(reg.names())})") from None
+            close = difflib.get_close_matches(s.type, reg.names(), n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}).type: unknown sensor type "
+                           f"{s.type!r} ({hint}known: {', '.join(reg.names())})") from None
         try:
             reg.get(s.type).validate_noise(s.noise)
         except ValidationError as e:
-            raise RigError(_format_errors(e, source).replace("\n  ", f"\n  sensors.{i}.noise.")) from None
+            raise RigError(_format_errors(e, source, model=reg.get(s.type).Noise).replace(
+                "\n  ", f"\n  sensors.{i} ({s.id}).noise.")) from None
         try:  # the plugin checks its params when built: build it once here, not mid-run
             reg.get(s.type)(s, rig)
         except ValueError as e:

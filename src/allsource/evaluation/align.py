@@ -13,12 +13,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 
-AlignKind = Literal["none", "se3", "sim3"]
+AlignKind = Literal["none", "se3", "sim3", "posyaw"]
 
 
 class EvaluationError(ValueError):
@@ -74,6 +75,9 @@ class Alignment:
         if self.kind == "none":
             return "none (estimate and reference in the same frame)"
         s = f", scale {self.scale:.4f}" if self.kind == "sim3" else ""
+        if self.kind == "posyaw":
+            return (f"position + yaw (rotation {np.degrees(_angle(self.R)):.2f} deg about the vertical, "
+                    f"translation {np.linalg.norm(self.t):.2f} m)")
         return (f"{self.kind.upper()} Umeyama (rotation {np.degrees(_angle(self.R)):.2f} deg, "
                 f"translation {np.linalg.norm(self.t):.2f} m{s})")
 
@@ -113,6 +117,23 @@ def umeyama(src, dst, with_scale: bool = False) -> Alignment:
     return Alignment("sim3" if with_scale else "se3", R, t, scale)
 
 
+def posyaw(src, dst) -> Alignment:
+    """Least-squares translation and rotation about the vertical (the 4 degrees
+    of freedom a visual-inertial or IMU-aided estimate cannot observe, with
+    gravity fixing roll and pitch): a 2D Procrustes on x, y and the mean z."""
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    if src.shape != dst.shape or len(src) < 2:
+        raise EvaluationError(f"posyaw needs two (N,3) arrays of 2 or more points, got {src.shape}, {dst.shape}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src[:, :2] - mu_s[:2], dst[:, :2] - mu_d[:2]
+    c = float(np.sum(xs[:, 0] * xd[:, 0] + xs[:, 1] * xd[:, 1]))
+    d = float(np.sum(xs[:, 0] * xd[:, 1] - xs[:, 1] * xd[:, 0]))
+    yaw = math.atan2(d, c)
+    R = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    return Alignment("posyaw", R, mu_d - R @ mu_s)
+
+
 @dataclass
 class AteResult:
     n: int
@@ -149,8 +170,10 @@ def ate(t_est, p_est, t_ref, p_ref, align: AlignKind = "se3", max_diff: float = 
         al = Alignment.identity()
     elif align in ("se3", "sim3"):
         al = umeyama(a, b, with_scale=(align == "sim3"))
+    elif align == "posyaw":
+        al = posyaw(a, b)
     else:
-        raise EvaluationError(f"unknown alignment {align!r} (none, se3, sim3)")
+        raise EvaluationError(f"unknown alignment {align!r} (none, se3, sim3, posyaw)")
     d = np.linalg.norm(al.apply(a) - b, axis=1)
     rms, mean, med, p90, mx = _stats(d)
     return AteResult(len(d), rms, mean, med, p90, mx, al.describe(), al.kind, max_diff), al, (ie, ir)

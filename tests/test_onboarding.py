@@ -1,0 +1,70 @@
+"""A new user's first steps: the version, rig errors that say what was meant and
+where, and evaluation of an estimate in another frame."""
+
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from allsource.cli import app
+from allsource.evaluation.align import ate, posyaw
+from allsource.evaluation.trajectory_io import write_tum
+from allsource.rig import RigError, parse_rig
+
+runner = CliRunner()
+
+
+def test_version():
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.startswith("allsource ") and "gtsam 4.3" in r.output
+
+
+@pytest.mark.parametrize("rig,where,meant", [
+    ({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1, "nosie": {}}]}, "sensors.0 (g).nosie", "'noise'"),
+    ({"estimator": {"lag": 5}, "sensors": []}, "estimator.lag", "'lag_s'"),
+    ({"sensors": [{"id": "g", "type": "gsp", "rate_hz": 1}]}, "sensors.0 (g).type", "'gps'"),
+    ({"sensors": [{"id": "imu0", "type": "imu", "rate_hz": 100, "noise": {"accel_noise_dens": 1e-3}}]},
+     "sensors.0 (imu0).noise.accel_noise_dens", "'accel_noise_density'"),
+    ({"initial": {"pos_sigma": 1.0}}, "initial.pos_sigma", "'position_sigma_m'"),
+])
+def test_an_unknown_key_names_the_sensor_and_the_key_meant(rig, where, meant):
+    with pytest.raises(RigError) as e:
+        parse_rig(rig)
+    assert f"{where}:" in str(e.value) and f"did you mean {meant}?" in str(e.value), str(e.value)
+
+
+def _yawed(p, yaw, shift):
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return p @ R.T + shift
+
+
+def test_posyaw_recovers_a_yaw_and_a_shift():
+    rng = np.random.default_rng(0)
+    p = np.cumsum(rng.normal(0, 1, (200, 3)), axis=0)
+    q = _yawed(p, 0.7, np.array([5.0, -3.0, 2.0]))
+    al = posyaw(p, q)
+    np.testing.assert_allclose(al.apply(p), q, atol=1e-9)
+    # with a roll in it, posyaw leaves the residual SE(3) removes
+    t = np.arange(200.0)
+    r_yaw, _, _ = ate(t, p, t, q, "posyaw")
+    assert r_yaw.rms_m < 1e-9
+
+
+def test_eval_aligns_an_estimate_in_another_frame(tmp_path):
+    t = np.arange(0.0, 100.0)
+    truth = np.c_[10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t]
+    est = _yawed(truth, math.radians(95), np.array([100.0, 50.0, 0.0]))
+    I = np.tile(np.eye(3), (len(t), 1, 1))
+    write_tum(tmp_path / "truth.tum", t, truth, I)
+    write_tum(tmp_path / "est.tum", t, est, I)
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum")])
+    assert r.exit_code == 0, r.output
+    assert "different frames? Try --align se3" in " ".join(r.output.split())
+    for kind in ("se3", "posyaw"):
+        r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--align", kind])
+        assert r.exit_code == 0, r.output
+        assert "ATE" in r.output and "RMS 0.000 m" in r.output, r.output
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--align", "yaw"])
+    assert r.exit_code == 2 and "--align must be" in r.output
