@@ -68,3 +68,29 @@ def test_eval_aligns_an_estimate_in_another_frame(tmp_path):
         assert "ATE" in r.output and "RMS 0.000 m" in r.output, r.output
     r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--align", "yaw"])
     assert r.exit_code == 2 and "--align must be" in r.output
+
+
+def test_rig_template_is_a_valid_rig_with_every_key_explained(tmp_path):
+    import yaml
+    from allsource.rig import load_rig
+    r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(tmp_path / "rig.yaml")])
+    assert r.exit_code == 0, r.output
+    text = (tmp_path / "rig.yaml").read_text()
+    rig = load_rig(tmp_path / "rig.yaml")
+    assert [s.id for s in rig.sensors] == ["imu", "gps1", "odometer", "gps2"]
+    from allsource.sensors.imu import ImuNoiseParams
+    assert rig.sensor("imu").noise["gyro_noise_density"] == ImuNoiseParams().gyro_noise_density
+    assert "lag_s: 10.0  # fixed-lag window" in text and "innovation_gate_sigmas: 6.0  #" in text
+    assert set(yaml.safe_load(text)["estimator"]) == set(type(rig.estimator).model_fields)
+    r = runner.invoke(app, ["rig", "template", "imu,sonar"])
+    assert r.exit_code == 2 and "unknown sensor type(s) sonar" in r.output
+
+
+def test_rig_schema_describes_the_rig():
+    import json
+    r = runner.invoke(app, ["rig", "schema"])
+    assert r.exit_code == 0
+    s = json.loads(r.output)
+    assert s["title"] == "allsource rig" and {"sensors", "estimator", "initial", "origin"} <= set(s["properties"])
+    est = s["$defs"]["EstimatorConfig"]["properties"]
+    assert est["lag_s"]["default"] == 10.0 and "description" in est["lag_s"]

@@ -99,13 +99,16 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         max_rejected: float = typer.Option(0.5, help="exit 1 when a sensor loses more than this share "
                                            "of its readings"),
         checks: bool = typer.Option(True, help="check the log against the rig first (time base, rates, "
-                                    "IMU units and axes, geodetic GPS): refuse on an error")):
-    """Run the estimator on a log: writes estimate.tum (smoothed) and solutions.txt (per update)."""
+                                    "IMU units and axes, geodetic GPS): refuse on an error"),
+        full_covariance: bool = typer.Option(False, help="report the 9x9 rotation-position-velocity "
+                                             "covariance of each solution (solutions.csv)")):
+    """Run the estimator on a log: writes estimate.tum and estimate.kitti (smoothed), online.tum,
+    solutions.csv (per update, named columns) and solutions.txt (what `eval` reads)."""
     kinds = {None: None, "fixed": "fixed_lag", "fixed_lag": "fixed_lag", "full": "full"}
     if smoother not in kinds:
         _fail(f"--smoother must be fixed or full (got {smoother!r})")
     _out_dir(out)
-    from .evaluation.trajectory_io import write_solutions, write_tum
+    from .evaluation.trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
     from .runner import run as run_estimator
@@ -124,6 +127,8 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         if any(f.level == "error" for f in found):
             console.print(f"{log} does not fit {rig} (see above); --no-checks runs it anyway", soft_wrap=True)
             raise typer.Exit(2)
+    if full_covariance:
+        r = r.model_copy(update={"estimator": r.estimator.model_copy(update={"solution_covariance": "full"})})
     try:
         res = run_estimator(r, ms, progress=True, smoother=kinds[smoother])
     except ValueError as e:   # a rig the estimator refuses (a lag shorter than a latency)
@@ -131,10 +136,15 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     out.mkdir(parents=True, exist_ok=True)
     ts, ps, Rs = res.smoothed()
     write_tum(out / "estimate.tum", ts, ps, Rs)
+    write_kitti(out / "estimate.kitti", ps, Rs)
+    to, po, Ro, _ = res.online()
+    write_tum(out / "online.tum", to, po, Ro)
     write_solutions(out / "solutions.txt", res.solutions)
+    write_solutions_csv(out / "solutions.csv", res.solutions)
     rt = (ms[-1].t_arrival - ms[0].t_arrival) / res.wall_s if ms else 0.0
     console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s "
-                  f"(real-time factor {rt:.1f}); wrote {out}/estimate.tum, {out}/solutions.txt")
+                  f"(real-time factor {rt:.1f}); wrote {out}/: estimate.tum, estimate.kitti (smoothed), "
+                  "online.tum, solutions.csv, solutions.txt (per update)", soft_wrap=True)
     if res.rejections:
         _sensor_table(res)
     lossy = res.lossy_sensors(max_rejected)
@@ -274,6 +284,39 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     out.write_text(json.dumps(report, indent=2))
     console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
     console.print(f"wrote {out}")
+
+
+rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True)
+app.add_typer(rig_app, name="rig")
+
+
+@rig_app.command("template")
+def rig_template(types: str = typer.Argument(..., help="comma-separated sensor types, e.g. imu,gps,odometer"),
+                 out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
+    """A rig with one sensor per type, every key at its default, each explained."""
+    from .rig_template import template
+    try:
+        text = template(_sensor_list(types) or [])
+    except ValueError as e:
+        _fail(str(e))
+    if out is None:
+        print(text, end="")
+    else:
+        _out_dir(out.parent)
+        out.write_text(text)
+        console.print(f"wrote {out}")
+
+
+@rig_app.command("schema")
+def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
+    """The rig's JSON Schema (for editor completion, e.g. the YAML language server)."""
+    from .rig_template import schema
+    text = json.dumps(schema(), indent=2)
+    if out is None:
+        print(text)
+    else:
+        out.write_text(text)
+        console.print(f"wrote {out}")
 
 
 def _mount_optional() -> None:

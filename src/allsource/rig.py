@@ -152,6 +152,9 @@ class EstimatorConfig(_Strict):
     relinearize_other: float | None = Field(None, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
     relinearize_skip: int | None = Field(None, ge=1)
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
+    solution_covariance: Literal["position", "full"] = Field(
+        "position", description="covariance reported with each solution: the position block, or the full "
+        "9x9 of rotation, position and velocity (one joint marginal per update more)")
     optimizer: Literal["gauss_newton", "dogleg"] = Field(
         "gauss_newton", description="iSAM2's step: Gauss-Newton, or Powell's dogleg (a trust region: a "
         "step that would increase the error is shortened)")

@@ -50,6 +50,9 @@ class Solution:
     wall_s: float            # time the update took
     cpu_s: float = 0.0       # main-thread CPU time of the update
     callbacks: int = 0       # Python CustomFactor evaluations it made
+    # 9x9 [rotation (body), position, velocity (navigation frame)], with
+    # estimator.solution_covariance: full (else None: the position block only)
+    covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -723,9 +726,16 @@ class Estimator:
         s = self._latest_solved()
         if s is None:
             return None
+        full = None
         try:
             pose, vel, _ = self._read_state(s)
-            cov = self.position_covariance(s)
+            if self.cfg.solution_covariance == "full":
+                T = np.eye(9)
+                T[3:6, 3:6] = pose.rotation().matrix()   # Pose3's translation error is in the body frame
+                full = T @ self.backend.joint_marginal_covariance([s.pose, s.vel]) @ T.T
+                cov = full[3:6, 3:6]
+            else:
+                cov = self.position_covariance(s)
         except (RuntimeError, IndexError) as e:
             # a backend left without the state (every rebuild failed) or with an indeterminate
             # system: no solution this time, and the failure is on record
@@ -733,7 +743,7 @@ class Estimator:
             log.error("no solution at t=%.3f: reading state %d failed: %s", t_update, s.index,
                       str(e).strip().splitlines()[0:1])
             return None
-        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), cov, 0.0)
+        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), cov, 0.0, covariance=full)
 
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last

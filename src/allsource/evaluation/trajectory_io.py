@@ -1,4 +1,7 @@
-"""Trajectory files in TUM format: `t x y z qx qy qz qw` per line."""
+"""Trajectory files: TUM (`t x y z qx qy qz qw` per line, read by evo), KITTI
+(the 3x4 pose matrix, row-major, per line), and the per-update solutions as a
+CSV with named columns (pose, velocity, covariance) and as the 21-column text
+file `allsource eval` reads."""
 
 from __future__ import annotations
 
@@ -44,3 +47,41 @@ def read_solutions(path: str | Path):
     if d.shape[1] != 21:
         raise ValueError(f"{path}: solution lines have 21 columns ({_SOL_HEADER}), found {d.shape[1]}")
     return d[:, 0], d[:, 2:5], Rotation.from_quat(d[:, 5:9]).as_matrix(), d[:, 12:21].reshape(-1, 3, 3)
+
+
+def write_kitti(path: str | Path, p, R) -> Path:
+    """KITTI odometry format: the 3x4 [R | p] of each pose, row-major, 12 numbers a line."""
+    path = Path(path)
+    R = np.asarray(R, float)
+    p = np.asarray(p, float)
+    rows = np.concatenate([R, p[:, :, None]], axis=2).reshape(len(p), 12)
+    np.savetxt(path, rows, fmt="%.9e")
+    return path
+
+
+_NAMES9 = ["rx", "ry", "rz", "x", "y", "z", "vx", "vy", "vz"]
+
+
+def write_solutions_csv(path: str | Path, solutions) -> Path:
+    """Per-update solutions with named columns: t (the state's time), t_update,
+    position x y z (m), quaternion qx qy qz qw, velocity vx vy vz (m/s, navigation
+    frame) and the covariance's upper triangle, cov_a_b: of the position alone,
+    or with estimator.solution_covariance: full, of rotation (rad, body frame),
+    position and velocity."""
+    import csv
+    path = Path(path)
+    sols = list(solutions)
+    full = bool(sols) and all(s.covariance is not None for s in sols)
+    names = _NAMES9 if full else _NAMES9[3:6]
+    pairs = [(i, j) for i in range(len(names)) for j in range(i, len(names))]
+    header = ["t", "t_update", "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz"] + \
+        [f"cov_{names[i]}_{names[j]}" for i, j in pairs]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for s in sols:
+            q = Rotation.from_matrix(s.pose.rotation().matrix()).as_quat()
+            C = s.covariance if full else s.position_cov
+            w.writerow([repr(float(x)) for x in np.r_[s.t, s.t_update, s.pose.translation(), q, s.velocity,
+                                                       [C[i, j] for i, j in pairs]]])
+    return path
