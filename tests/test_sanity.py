@@ -77,3 +77,32 @@ def test_the_cli_refuses_a_log_with_an_error_unless_told(tmp_path):
     log = write_log(tmp_path / "ms.parquet", _stream(t_end=6.0, scale_t=1000.0))
     r = CliRunner().invoke(app, ["run", str(rig), str(log), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "milliseconds?" in r.output and "--no-checks" in r.output, r.output
+
+
+def test_geodetic_fixes_are_converted_at_the_origin():
+    """The same drive with its fixes as latitude/longitude/altitude (params.frame:
+    geodetic) gives the ENU answer (pymap3d at rig.origin), and without an origin
+    the first fix sets it."""
+    import pymap3d
+    from allsource.core.estimator import Estimator
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("demo")
+    sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})}), ["imu", "gps"])
+    o = sim.rig.origin
+
+    def geo(m):
+        if m.sensor_id != "gps":
+            return m
+        return M.make("gps", m.t_valid, pymap3d.enu2geodetic(*m.value, o.lat_deg, o.lon_deg, o.alt_m), m.t_arrival)
+
+    ms = [geo(m) for m in sim.measurements]
+    rig_geo = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"params": {"frame": "geodetic"}})
+                                                     if s.id == "gps" else s for s in sim.rig.sensors]})
+    assert not _errors(check_stream(rig_geo, ms))
+    assert any("geodetic values given as ENU" in f.message for f in _errors(check_stream(sim.rig, ms)))
+    enu = Estimator(sim.rig)
+    enu.run(sim.measurements)
+    g = Estimator(rig_geo)
+    g.run(ms)
+    assert not g.rejections
+    np.testing.assert_allclose(g.solutions[-1].pose.translation(), enu.solutions[-1].pose.translation(), atol=1e-6)

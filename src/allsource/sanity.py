@@ -127,7 +127,7 @@ def _imu(rig: Rig, cfg, ms) -> list[Finding]:
 
 
 def _gps(rig: Rig, cfg, ms) -> list[Finding]:
-    if rig.origin is None or not ms:
+    if rig.origin is None or not ms or (cfg.params or {}).get("frame") == "geodetic":
         return []
     v = np.array([m.value for m in ms if np.size(m.value) == 3], float)
     if not len(v):
@@ -137,7 +137,7 @@ def _gps(rig: Rig, cfg, ms) -> list[Finding]:
     if near.all():
         return [Finding("error", cfg.id, f"fixes like ({v[0, 0]:.5g}, {v[0, 1]:.5g}, {v[0, 2]:.4g}) next to the "
                         f"rig origin's latitude/longitude ({o.lat_deg:g}, {o.lon_deg:g}): geodetic values given "
-                        "as ENU metres? Convert them at rig.origin (pymap3d.geodetic2enu)")]
+                        "as ENU metres? Set the sensor's params: {frame: geodetic}")]
     return []
 
 
