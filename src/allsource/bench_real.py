@@ -229,10 +229,11 @@ def cases(quick: bool = False):
     ]
 
 
-def run_real_bench(out_md: str | Path | None = "docs/benchmarks.md", only: list[str] | None = None,
+def run_real_bench(out_md: str | Path | None = None, only: list[str] | None = None,
                    quick: bool = False, command: str | None = None, kitti_example: bool = True,
                    selection_case: bool = True) -> dict:
-    """Run every available case; write the markdown table; return a JSON-able dict."""
+    """Run every available case; write the markdown table to out_md if given (never into
+    docs/ unasked); return a JSON-able dict."""
     from .datasets.paths import DatasetNotFound
     results, skipped = [], []
     for label, name, kw, align, dims, delta, post in cases(quick):

@@ -243,7 +243,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
           smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
           delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
-          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (docs/benchmarks.md)"),
+          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (in the JSON)"),
+          real_md: Optional[Path] = typer.Option(None, help="with --real: also write the real-data table "
+                                                 "(markdown) here"),
           contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
                                        "with junk (allsource/contract.py); exit 1 on a violation"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
@@ -279,7 +281,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
             from .bench_real import run_real_bench
         except ImportError as e:
             _fail(f"real-data benchmark not available: {e}")
-        report["real"] = run_real_bench()
+        report["real"] = run_real_bench(out_md=real_md)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))

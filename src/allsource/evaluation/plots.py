@@ -5,10 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
 
 from .metrics import Reference  # noqa: E402
@@ -16,7 +13,8 @@ from .metrics import Reference  # noqa: E402
 
 def plot_trajectory(path, ref: Reference, tracks: dict[str, np.ndarray], title: str = "") -> Path:
     """Top view (east-north) of the reference and each estimated track (N,3)."""
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig = Figure(figsize=(7, 7))
+    ax = fig.subplots()
     ax.plot(ref.p[:, 0], ref.p[:, 1], "b-", lw=2, label="ground truth")
     for (name, p), c in zip(tracks.items(), ["r", "g", "m", "c", "k"]):
         ax.plot(p[:, 0], p[:, 1], c + "-", lw=1, label=name)
@@ -28,7 +26,6 @@ def plot_trajectory(path, ref: Reference, tracks: dict[str, np.ndarray], title: 
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)
 
 
@@ -37,7 +34,8 @@ def plot_error_bounds(path, t, err, cov, title: str = "", drift=None) -> Path:
     `drift`, if given, is (t_window_end, slope, intercept) of a fitted 3-sigma
     line, drawn in green like the paper's Fig. 5."""
     sig3 = 3 * np.sqrt(np.einsum("nii->ni", cov))
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig = Figure(figsize=(9, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     for i, (ax, name) in enumerate(zip(axes, ["east", "north", "up"])):
         ax.plot(t, err[:, i], "b-", lw=1, label="error")
         ax.plot(t, sig3[:, i], "r-", lw=1, label="3 sigma")
@@ -52,5 +50,4 @@ def plot_error_bounds(path, t, err, cov, title: str = "", drift=None) -> Path:
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)

@@ -6,10 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
 
 
@@ -18,7 +15,8 @@ def plot_feature_selection(path, frames, update_times: dict[str, tuple], camera:
     """frames: FrameRecords (t, available, selected) of one camera with selection on;
     update_times: label -> (t_update array, wall seconds array); rms: label -> 3D RMS (m)."""
     t = np.array([f.t for f in frames])
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    fig = Figure(figsize=(9, 6.5))
+    (a1, a2) = fig.subplots(2, 1, sharex=True)
     a1.plot(t, [f.available for f in frames], "b-", lw=1, label="available")
     # frames that are not keyframes (standing still) use nothing: the line joins the keyframes
     kf = [f for f in frames if getattr(f, "keyframe", True)]
@@ -36,5 +34,4 @@ def plot_feature_selection(path, frames, update_times: dict[str, tuple], camera:
     a2.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)

@@ -54,15 +54,14 @@ def format_tree(rows: list[dict], short: dict | None = None) -> str:
 
 def draw_tree(rows: list[dict], path: str | Path, short: dict | None = None, title: str = "") -> Path:
     """Levels top to bottom, nodes left to right, the max-index node highlighted."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     path = Path(path)
     levels = sorted({r["level"] for r in rows})
     by_level = {lv: [r for r in rows if r["level"] == lv] for lv in levels}
     width = max(len(v) for v in by_level.values())
-    fig, ax = plt.subplots(figsize=(5.2 * width, 1.45 * len(levels) + 0.8))
+    fig = Figure(figsize=(5.2 * width, 1.45 * len(levels) + 0.8))
+    ax = fig.subplots()
     pos = {}
     for lv in levels:
         nodes = by_level[lv]
@@ -95,7 +94,6 @@ def draw_tree(rows: list[dict], path: str | Path, short: dict | None = None, tit
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

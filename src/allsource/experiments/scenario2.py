@@ -67,13 +67,12 @@ def run_live(res, max_sensors: int, cfg: SelectionConfig) -> dict:
 
 
 def draw_timeline(sc: Scenario, runs: list[dict], path, short=SHORT) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     ids = [s.id for s in sc.sensors]
     end = sc.route.duration_s
-    fig, axes = plt.subplots(len(runs) + 1, 1, figsize=(11, 2.9 * len(runs) + 2.2), sharex=True,
+    fig = Figure(figsize=(11, 2.9 * len(runs) + 2.2))
+    axes = fig.subplots(len(runs) + 1, 1, sharex=True,
                              gridspec_kw={"height_ratios": [3] * len(runs) + [1.3]})
     for ax, r in zip(axes, runs):
         live = r["live"]
@@ -110,7 +109,6 @@ def draw_timeline(sc: Scenario, runs: list[dict], path, short=SHORT) -> Path:
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
