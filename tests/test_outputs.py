@@ -40,3 +40,19 @@ def test_run_writes_tum_kitti_online_and_a_named_csv(tmp_path):
                    for a in "xyz"])
     np.testing.assert_allclose(Cp, C[-1], rtol=1e-6, atol=1e-12)
     assert all(float(last[f"cov_{n}_{n}"]) > 0 for n in ("rx", "ry", "rz", "x", "y", "z", "vx", "vy", "vz"))
+
+
+def test_plot_a_run_against_its_truth(tmp_path):
+    r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "20",
+                            "--sensors", "imu,gps"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["run", str(tmp_path / "sim" / "rig.yaml"), str(tmp_path / "sim" / "measurements.parquet"),
+                            "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["plot", str(tmp_path / "run" / "solutions.txt"), "--ref", str(tmp_path / "sim" / "truth.tum"),
+                            "--out", str(tmp_path / "p")])
+    assert r.exit_code == 0, r.output
+    for name in ("trajectory.png", "position_error.png"):
+        assert (tmp_path / "p" / name).stat().st_size > 10_000
+    r = runner.invoke(app, ["plot", str(tmp_path / "run" / "estimate.tum"), "--out", str(tmp_path / "q")])
+    assert r.exit_code == 0 and (tmp_path / "q" / "trajectory.png").exists(), r.output

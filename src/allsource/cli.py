@@ -201,6 +201,41 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
 
 
 @app.command()
+def plot(estimate: Path = typer.Argument(..., help="TUM file or solutions.txt"),
+         ref: Optional[Path] = typer.Option(None, help="reference trajectory (TUM)"),
+         align: str = typer.Option("none", help="with --ref: none, se3, sim3 or posyaw before plotting"),
+         out: Path = typer.Option(Path("out/plot"), help="output folder")):
+    """Plot a trajectory (top view), against a reference if given; with a
+    solutions.txt and a reference, also the error with its 3-sigma bounds."""
+    from .evaluation.align import EvaluationError, ate
+    from .evaluation.metrics import Reference, position_errors
+    from .evaluation.plots import plot_error_bounds, plot_trajectory
+    from .evaluation.trajectory_io import read_solutions, read_tum
+    _out_dir(out)
+    try:
+        try:
+            t, p, R, C = read_solutions(estimate)
+        except ValueError:
+            t, p, R = read_tum(estimate)
+            C = None
+        reference = None
+        if ref is not None:
+            reference = Reference(*read_tum(ref))
+            if align != "none":
+                _, al, _ = ate(t, p, reference.t, reference.p, align, 0.05)
+                p = al.apply(p)
+    except (OSError, ValueError, IndexError, EvaluationError) as e:
+        _fail(f"cannot plot {estimate}: {e}")
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [plot_trajectory(out / "trajectory.png", reference, {estimate.name: p}, estimate.name)]
+    if reference is not None and C is not None and align == "none":
+        paths.append(plot_error_bounds(out / "position_error.png", t, position_errors(t, p, reference), C,
+                                       estimate.name))
+    for q in paths:
+        console.print(f"wrote {q}")
+
+
+@app.command()
 def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)")):
     """Simulate, run and evaluate the built-in demo scenario; prints a table, writes plots."""

@@ -11,11 +11,12 @@ import numpy as np  # noqa: E402
 from .metrics import Reference  # noqa: E402
 
 
-def plot_trajectory(path, ref: Reference, tracks: dict[str, np.ndarray], title: str = "") -> Path:
-    """Top view (east-north) of the reference and each estimated track (N,3)."""
+def plot_trajectory(path, ref: Reference | None, tracks: dict[str, np.ndarray], title: str = "") -> Path:
+    """Top view (east-north) of the reference (if any) and each estimated track (N,3)."""
     fig = Figure(figsize=(7, 7))
     ax = fig.subplots()
-    ax.plot(ref.p[:, 0], ref.p[:, 1], "b-", lw=2, label="ground truth")
+    if ref is not None:
+        ax.plot(ref.p[:, 0], ref.p[:, 1], "b-", lw=2, label="ground truth")
     for (name, p), c in zip(tracks.items(), ["r", "g", "m", "c", "k"]):
         ax.plot(p[:, 0], p[:, 1], c + "-", lw=1, label=name)
     ax.set_xlabel("east (m)")
