@@ -287,3 +287,16 @@ def test_a_refused_copy_does_not_make_the_good_reading_a_duplicate(clean):
     assert list(est.rejections) == [("gps", "covariance far below the sensor's noise (a variance given "
                                              "as a sigma? wrong units?)")]
     np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
+
+
+def test_a_per_reading_variance_may_be_one_number_or_a_diagonal():
+    # a pseudo-range needed 16 entries, a Doppler 49, although only [0, 0] is used
+    def with_cov(c):
+        return [M.make("gps", m.t_valid, m.value, covariance=c) if m.sensor_id == "gps" else m for m in _good()]
+    full = _run(with_cov(np.eye(3) * 9.0))
+    for c in ([9.0], [9.0, 9.0, 9.0]):
+        est = _run(with_cov(c))
+        assert not est.rejections
+        np.testing.assert_allclose(_final(est), _final(full), atol=1e-12)
+    est = _run(with_cov([9.0, 9.0]))
+    assert list(est.rejections) == [("gps", "bad covariance size or value")]

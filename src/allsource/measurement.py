@@ -27,7 +27,8 @@ class Measurement:
     t_valid is the time the reading describes; t_arrival is when it reached
     the estimator (t_arrival >= t_valid). The layout of `value` is defined by
     the sensor type (see docs/sensors.md). `covariance`, when given, replaces
-    the rig's noise for this reading (row-major, len(value)**2 entries).
+    the rig's noise for this reading: row-major len(value)**2 entries, or
+    len(value) (a diagonal), or 1 (one variance for every component).
     """
 
     sensor_id: str
@@ -45,10 +46,19 @@ class Measurement:
                            float(t_valid if t_arrival is None else t_arrival), v, c)
 
     def covariance_matrix(self) -> np.ndarray | None:
+        """The reading's covariance as an n x n matrix: given in full (n*n entries),
+        as a diagonal (n entries) or as one variance for every component (1 entry)."""
         if self.covariance is None:
             return None
         n = len(self.value)
-        return self.covariance.reshape(n, n)
+        c = np.asarray(self.covariance, float).reshape(-1)
+        if c.size == n * n:
+            return c.reshape(n, n)
+        if c.size == n:
+            return np.diag(c)
+        if c.size == 1:
+            return np.eye(n) * c[0]
+        raise ValueError(f"covariance of {c.size} entries for a value of {n} (give {n * n}, {n} or 1)")
 
 
 _SCHEMA = pa.schema([

@@ -92,9 +92,9 @@ class InputGate:
             c = np.asarray(m.covariance)
             if c.dtype.kind not in "fiu":
                 raise Reject("covariance must be real numbers", f"dtype {c.dtype}")
-            if c.size != v.size ** 2 or not np.all(np.isfinite(c)):
+            if c.size not in (v.size ** 2, v.size, 1) or not np.all(np.isfinite(c)):
                 raise Reject("bad covariance size or value")
-            C = c.reshape(v.size, v.size)
+            C = m.covariance_matrix()
             # relative: an absolute tolerance passes any asymmetry among small entries
             scale = float(np.abs(C).max())
             ev = np.linalg.eigvalsh(C) if np.abs(C - C.T).max() <= 1e-9 * scale else np.zeros(1)
