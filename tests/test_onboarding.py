@@ -94,3 +94,25 @@ def test_rig_schema_describes_the_rig():
     assert s["title"] == "allsource rig" and {"sensors", "estimator", "initial", "origin"} <= set(s["properties"])
     est = s["$defs"]["EstimatorConfig"]["properties"]
     assert est["lag_s"]["default"] == 10.0 and "description" in est["lag_s"]
+
+
+def test_eval_takes_position_only_truth_and_reports_horizontal_vertical_and_per_axis_nees(tmp_path):
+    r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "30",
+                            "--sensors", "imu,gps"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["run", str(tmp_path / "sim" / "rig.yaml"), str(tmp_path / "sim" / "measurements.parquet"),
+                            "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    d = np.loadtxt(tmp_path / "sim" / "truth.tum", comments="#", ndmin=2)
+    np.savetxt(tmp_path / "pos.txt", d[:, :4])              # t x y z only
+    r = runner.invoke(app, ["eval", str(tmp_path / "run" / "solutions.txt"), str(tmp_path / "pos.txt")])
+    assert r.exit_code == 0, r.output
+    assert "horiz. m" in r.output and "vert. m" in r.output and "NEES E/N/U" in r.output
+    assert "rot RMS" not in r.output                          # no orientation in the truth
+    from allsource.evaluation.metrics import Reference, error_stats
+    from allsource.evaluation.trajectory_io import read_solutions
+    t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
+    st = error_stats(t, p, Reference(d[:, 0], d[:, 1:4]), R, C)
+    assert st.rot_rms_deg is None
+    assert st.horizontal_rms_m ** 2 + st.vertical_rms_m ** 2 == pytest.approx(st.rms_m ** 2)
+    assert sum(st.nees_axes) == pytest.approx(st.nees_mean, rel=0.5)   # the diagonal part of the NEES

@@ -19,16 +19,18 @@ class Reference:
     """A ground-truth trajectory, interpolated at any time inside it."""
     t: np.ndarray
     p: np.ndarray
-    R: np.ndarray
+    R: np.ndarray | None = None   # None: position-only truth (no orientation figures)
 
     def __post_init__(self):
-        self._slerp = Slerp(self.t, Rotation.from_matrix(self.R))
+        self._slerp = None if self.R is None else Slerp(self.t, Rotation.from_matrix(self.R))
 
     def position(self, ts) -> np.ndarray:
         ts = np.asarray(ts)
         return np.column_stack([np.interp(ts, self.t, self.p[:, i]) for i in range(3)])
 
     def rotation(self, ts) -> np.ndarray:
+        if self._slerp is None:
+            raise ValueError("the reference has no orientation (position-only truth)")
         return self._slerp(np.clip(ts, self.t[0], self.t[-1])).as_matrix()
 
     @staticmethod
@@ -47,6 +49,9 @@ class ErrorStats:
     coverage_3sigma: tuple[float, float, float] | None = None  # east, north, up
     nees_mean: float | None = None
     nees_bounds: tuple[float, float] | None = None  # 95 % interval of the mean
+    horizontal_rms_m: float | None = None
+    vertical_rms_m: float | None = None
+    nees_axes: tuple[float, float, float] | None = None   # mean e_i^2 / sigma_i^2 (1 is ideal)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -66,7 +71,9 @@ def error_stats(t, p, ref: Reference, R=None, cov=None) -> ErrorStats:
     d = np.linalg.norm(e, axis=1)
     st = ErrorStats(len(d), float(np.sqrt(np.mean(d ** 2))), float(np.median(d)),
                     float(np.percentile(d, 90)), float(d.max()))
-    if R is not None:
+    st.horizontal_rms_m = float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
+    st.vertical_rms_m = float(np.sqrt(np.mean(e[:, 2] ** 2)))
+    if R is not None and ref.R is not None:
         Rr = ref.rotation(t)
         dR = np.einsum("nji,njk->nik", Rr, np.asarray(R)[inside])
         ang = np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1))
@@ -75,6 +82,7 @@ def error_stats(t, p, ref: Reference, R=None, cov=None) -> ErrorStats:
         C = np.asarray(cov)[inside]
         sig = np.sqrt(np.einsum("nii->ni", C))
         st.coverage_3sigma = tuple(float(x) for x in np.mean(np.abs(e) <= 3 * sig, axis=0))
+        st.nees_axes = tuple(float(x) for x in np.mean((e / sig) ** 2, axis=0))
         nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
         st.nees_mean = float(nees.mean())
         n = len(nees)

@@ -19,16 +19,25 @@ def evaluate_run(result, ref: Reference) -> dict[str, ErrorStats]:
 def stats_table(stats: dict[str, ErrorStats], title: str = "accuracy"):
     from rich.table import Table
     tab = Table(title=title)
-    for col in ["solution", "n", "RMS m", "median m", "p90 m", "max m", "rot RMS °",
-                "3σ cover E/N/U", "NEES"]:
+    rot_any = any(s.rot_rms_deg is not None for s in stats.values())
+    cols = ["solution", "n", "RMS m", "horiz. m", "vert. m", "median m", "p90 m", "max m"] + \
+        (["rot RMS °"] if rot_any else []) + ["3σ cover E/N/U", "NEES", "NEES E/N/U"]
+    for col in cols:
         tab.add_column(col, justify="right")
     for name, s in stats.items():
         cov = "-" if s.coverage_3sigma is None else "/".join(f"{100 * x:.0f}" for x in s.coverage_3sigma) + " %"
         nees = "-" if s.nees_mean is None else f"{s.nees_mean:.2f}"
-        rot = "-" if s.rot_rms_deg is None else f"{s.rot_rms_deg:.2f}"
-        tab.add_row(name, str(s.n), f"{s.rms_m:.2f}", f"{s.median_m:.2f}", f"{s.p90_m:.2f}",
-                    f"{s.max_m:.2f}", rot, cov, nees)
+        axes = "-" if s.nees_axes is None else "/".join(f"{x:.2f}" for x in s.nees_axes)
+        row = [name, str(s.n), f"{s.rms_m:.2f}", _f(s.horizontal_rms_m), _f(s.vertical_rms_m),
+               f"{s.median_m:.2f}", f"{s.p90_m:.2f}", f"{s.max_m:.2f}"]
+        if rot_any:
+            row.append("-" if s.rot_rms_deg is None else f"{s.rot_rms_deg:.2f}")
+        tab.add_row(*row, cov, nees, axes)
     return tab
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def write_plots(out: Path, result, ref: Reference, title: str) -> list[Path]:

@@ -20,10 +20,13 @@ def write_tum(path: str | Path, t, p, R) -> Path:
 
 
 def read_tum(path: str | Path):
-    """Returns (t, p (N,3), R (N,3,3))."""
+    """Returns (t, p (N,3), R (N,3,3)); R is None for a position-only file
+    (4 columns: t x y z)."""
     d = np.loadtxt(path, comments="#", ndmin=2)
+    if d.shape[1] == 4:
+        return d[:, 0], d[:, 1:4], None
     if d.shape[1] != 8:
-        raise ValueError(f"{path}: TUM lines have 8 columns, found {d.shape[1]}")
+        raise ValueError(f"{path}: TUM lines have 8 columns (or 4 for positions only), found {d.shape[1]}")
     return d[:, 0], d[:, 1:4], Rotation.from_quat(d[:, 4:8]).as_matrix()
 
 
