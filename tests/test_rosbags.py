@@ -169,3 +169,19 @@ def test_every_sensor_message_type(tmp_path):
     assert by["baro"][0].value[0] == 101000.0
     assert np.allclose(by["r1"][0].value, [2.5, 1.0, 2.0, 3.0])
     assert by["speed"][0].value[0] == 1.5
+
+
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
+def test_bag_info_lists_topics_with_counts_and_rates(shared_data):
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    from allsource.ros.bags import bag_info
+    d = bag_info(shared_data / "rosbags/nav2_turtlebot.mcap")
+    odom = d["topics"]["/odom"]
+    assert odom["type"] == "nav_msgs/msg/Odometry" and odom["count"] == 2639 and odom["supported"]
+    assert 25 < odom["rate_hz"] < 30 and 95 < d["duration_s"] < 100
+    assert not d["topics"]["/tf"]["supported"] and d["topics"]["/tf_static"]["rate_hz"] is None
+    r = CliRunner().invoke(app, ["bag", "info", str(shared_data / "rosbags/nav2_turtlebot.mcap")])
+    assert r.exit_code == 0 and "/amcl_pose" in r.output and "2639" in r.output, r.output
+    r = CliRunner().invoke(app, ["bag", "info", str(shared_data / "no_such.bag")])
+    assert r.exit_code == 2 and "bag not found" in r.output

@@ -323,6 +323,32 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     console.print(f"wrote {out}")
 
 
+bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)
+app.add_typer(bag_app, name="bag")
+
+
+@bag_app.command("info")
+def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder")):
+    """Topics, message types, counts, rates and the time span of a bag."""
+    from rich.table import Table
+    try:
+        from .ros.bags import BagError, bag_info as info
+    except ImportError as e:
+        _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
+    try:
+        d = info(bag)
+    except BagError as e:
+        _fail(str(e))
+    t = Table(title=f"{bag.name}: {d['duration_s']:.1f} s from {d['start_s']:.3f} (receive time)")
+    for c in ("topic", "type", "messages", "rate Hz", "from s", "to s", "readable"):
+        t.add_column(c, justify="left" if c in ("topic", "type") else "right")
+    for name, x in sorted(d["topics"].items()):
+        t.add_row(name, x["type"], str(x["count"]), "-" if x["rate_hz"] is None else f"{x['rate_hz']:.2f}",
+                  "-" if x["first_s"] is None else f"{x['first_s'] - d['start_s']:.2f}",
+                  "-" if x["last_s"] is None else f"{x['last_s'] - d['start_s']:.2f}", "yes" if x["supported"] else "")
+    console.print(t)
+
+
 rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True)
 app.add_typer(rig_app, name="rig")
 

@@ -341,3 +341,34 @@ def rig_for(result: BagResult, mapping: BagMapping | dict | str | Path, name: st
     if result.origin is not None:
         data["origin"] = result.origin.model_dump()
     return parse_rig(data, name)
+
+
+def bag_info(path: str | Path) -> dict:
+    """Topics of a ROS 1 or ROS 2 bag: type, message count, rate and time span
+    (bag receive times), for writing a topic mapping."""
+    from rosbags.highlevel import AnyReader
+
+    p = Path(path)
+    if not p.exists():
+        raise BagError(f"bag not found: {p}")
+    try:
+        with AnyReader([p]) as reader:
+            t0, t1 = reader.start_time * 1e-9, reader.end_time * 1e-9
+            topics = {}
+            for c in reader.connections:
+                d = topics.setdefault(c.topic, {"type": c.msgtype, "count": 0, "first_s": None, "last_s": None})
+                d["count"] += c.msgcount
+            for c, t, _ in reader.messages():
+                d = topics[c.topic]
+                ts = t * 1e-9
+                d["first_s"] = ts if d["first_s"] is None else min(d["first_s"], ts)
+                d["last_s"] = ts if d["last_s"] is None else max(d["last_s"], ts)
+    except BagError:
+        raise
+    except Exception as e:  # rosbags raises its own types for unreadable files
+        raise BagError(f"cannot open {p}: {type(e).__name__}: {e}") from None
+    for d in topics.values():
+        span = (d["last_s"] - d["first_s"]) if d["count"] > 1 else 0.0
+        d["rate_hz"] = (d["count"] - 1) / span if span > 0 else None
+        d["supported"] = d["type"] in _ACCEPTS
+    return {"path": str(p), "start_s": t0, "end_s": t1, "duration_s": t1 - t0, "topics": topics}
