@@ -231,7 +231,7 @@ def cases(quick: bool = False):
 
 def run_real_bench(out_md: str | Path | None = None, only: list[str] | None = None,
                    quick: bool = False, command: str | None = None, kitti_example: bool = True,
-                   selection_case: bool = True) -> dict:
+                   selection_case: bool = True, echo=None) -> dict:
     """Run every available case; write the markdown table to out_md if given (never into
     docs/ unasked); return a JSON-able dict."""
     from .datasets.paths import DatasetNotFound
@@ -239,9 +239,13 @@ def run_real_bench(out_md: str | Path | None = None, only: list[str] | None = No
     for label, name, kw, align, dims, delta, post in cases(quick):
         if only and name not in only and label not in only:
             continue
+        if echo:
+            echo(f"real data: {label} ...")
         try:
             results.append(_case(label, name, kw, align, dims, delta, post))
             log.info("%s: ATE %.3f m in %.1f s", label, results[-1].ate_rms_m, results[-1].run_s)
+            if echo:
+                echo(f"real data: {label}: ATE {results[-1].ate_rms_m:.3f} m in {results[-1].run_s:.1f} s")
         except (DatasetNotFound, FileNotFoundError) as e:
             skipped.append({"case": label, "reason": str(e)})
         except Exception as e:  # one broken case must not hide the others

@@ -316,7 +316,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
             from .bench_real import run_real_bench
         except ImportError as e:
             _fail(f"real-data benchmark not available: {e}")
-        report["real"] = run_real_bench(out_md=real_md)
+        report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
