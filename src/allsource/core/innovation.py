@@ -20,6 +20,7 @@ refused at once, unless `reopen` were refused in a row.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import gtsam
@@ -43,6 +44,7 @@ def bound(sigmas: float, dof: int, recent) -> float:
     return threshold(sigmas, dof) * scale
 
 
+@functools.lru_cache(maxsize=256)
 def threshold(sigmas: float, dof: int) -> float:
     """Chi-square bound with the two-sided probability of `sigmas` in one dimension."""
     x = float(stats.chi2.isf(2 * stats.norm.sf(sigmas), dof))

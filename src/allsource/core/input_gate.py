@@ -40,6 +40,9 @@ def sensor_key(sensor_id) -> str:
 
 
 def _is_time(x) -> bool:
+    t = type(x)
+    if t is float or t is int:   # the common case first: this runs for every reading
+        return True
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 

@@ -124,6 +124,7 @@ class ImuMotionModel:
         self.bias0 = gtsam.imuBias.ConstantBias()
         self.samples = ImuSamples()
         self._cache: dict[tuple[float, float], gtsam.PreintegratedCombinedMeasurements] = {}
+        self._prop: tuple | None = None   # (ta, tb, preintegration, reusable) of the last propagate()
         # over a hole in the samples: constant velocity, the bias held by its random walk
         self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad,
                                             (noise.accel_bias_rw, noise.gyro_bias_rw))
@@ -156,8 +157,16 @@ class ImuMotionModel:
             del self._cache[k]
 
     def propagate(self, pose, vel, bias, ta: float, tb: float):
-        """Preintegrate the samples after ta (the last one held to tb)."""
-        pim = self._integrate(ta, tb)
+        """Preintegrate the samples after ta (the last one held to tb). Predictions
+        from the same ta to later and later times (the innovation gate's, predict())
+        extend one preintegration instead of redoing it."""
+        c = self._prop
+        if c is not None and c[0] == ta and c[1] <= tb and c[3]:
+            pim = self._integrate(c[1], tb, c[2]) if tb > c[1] else c[2]
+        else:
+            pim = self._integrate(ta, tb)
+        # reusable only if no sample was held past the data (later samples would change it)
+        self._prop = (ta, tb, pim, tb <= self.samples.last_time)
         nav = pim.predict(gtsam.NavState(pose, vel), bias)
         R = pose.rotation().matrix()
         dR = pim.deltaRij().matrix()
@@ -199,9 +208,11 @@ class ImuMotionModel:
             pim = self._cache[key] = self._integrate(a.t, b.t)
         return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.bias, b.bias, pim)])
 
-    def _integrate(self, ta: float, tb: float):
+    def _integrate(self, ta: float, tb: float, pim=None):
+        """Preintegrate [ta, tb] (into `pim` when given: it continues one that ends at ta)."""
         # the last sample holds until tb (a tail, or a prediction past the data)
-        pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias0)
+        if pim is None:
+            pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias0)
         t, v = self.samples.t, self.samples.v
         n = len(t)
         k = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
