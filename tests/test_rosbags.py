@@ -185,3 +185,34 @@ def test_bag_info_lists_topics_with_counts_and_rates(shared_data):
     assert r.exit_code == 0 and "/amcl_pose" in r.output and "2639" in r.output, r.output
     r = CliRunner().invoke(app, ["bag", "info", str(shared_data / "no_such.bag")])
     assert r.exit_code == 2 and "bag not found" in r.output
+
+
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
+def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path):
+    """`allsource bag convert --truth-topic`: log, rig and truth from the bag, the
+    initial state at amcl's first pose (before: pinned at the origin facing east,
+    80 deg of heading error). Measured: first solution 0.8 deg and 0.03 m from amcl,
+    online RMS 1.80 m over the run (the odometer's speed alone does not hold the
+    heading while the robot turns on the spot: a twist odometer is issue 18's)."""
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    from allsource.evaluation.metrics import Reference
+    from allsource.evaluation.trajectory_io import read_solutions, read_tum
+    from allsource.rig import load_rig
+    from scipy.spatial.transform import Rotation
+    (tmp_path / "map.yaml").write_text(ROS2_MAP)
+    bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
+    r = CliRunner().invoke(app, ["bag", "convert", str(bag), "--map", str(tmp_path / "map.yaml"),
+                                 "--truth-topic", "/amcl_pose", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    rig = load_rig(tmp_path / "b" / "rig.yaml")
+    tt, pt, Rt = read_tum(tmp_path / "b" / "truth.tum")
+    np.testing.assert_allclose(rig.initial.position, pt[0], atol=1e-6)
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "b" / "rig.yaml"), str(tmp_path / "b" / "measurements.parquet"),
+                                 "--out", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    t, p, R, _ = read_solutions(tmp_path / "r" / "solutions.txt")
+    ref = Reference(tt, pt, Rt)
+    assert np.degrees(Rotation.from_matrix(ref.rotation(t[:1])[0].T @ R[0]).magnitude()) < 5.0
+    assert np.linalg.norm(p[0] - ref.position(t[:1])[0]) < 0.5
+    assert np.sqrt(np.mean(np.sum((p - ref.position(t)) ** 2, axis=1))) < 3.0

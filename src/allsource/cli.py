@@ -349,6 +349,35 @@ def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag fo
     console.print(t)
 
 
+@bag_app.command("convert")
+def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder"),
+                map: Path = typer.Option(..., "--map", help="topic mapping YAML (docs/datasets.md)"),
+                truth_topic: Optional[str] = typer.Option(None, help="a pose topic to write as truth.tum; "
+                                                          "its first pose is the initial state"),
+                out: Path = typer.Option(Path("out/bag"), help="output folder")):
+    """A bag as a measurement log, a starting rig and (with --truth-topic) a truth file."""
+    try:
+        from .ros.bags import BagError, convert
+    except ImportError as e:
+        _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
+    from .evaluation.trajectory_io import write_tum
+    from .measurement import write_log
+    from .rig import RigError, dump_rig
+    _out_dir(out)
+    try:
+        res, rig, truth = convert(bag, map, truth_topic, bag.stem)
+    except (BagError, RigError) as e:
+        _fail(str(e))
+    out.mkdir(parents=True, exist_ok=True)
+    write_log(out / "measurements.parquet", res.measurements)
+    dump_rig(rig, out / "rig.yaml")
+    if truth is not None:
+        write_tum(out / "truth.tum", *truth)
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items()))
+    console.print(f"{bag.name}: {len(res.measurements)} readings ({counts}); wrote {out}/measurements.parquet, "
+                  f"{out}/rig.yaml" + (f", {out}/truth.tum" if truth is not None else ""), soft_wrap=True)
+
+
 rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True)
 app.add_typer(rig_app, name="rig")
 

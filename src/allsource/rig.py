@@ -87,6 +87,9 @@ class InitialState(_Strict):
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     position_sigma_m: float = Field(0.5, gt=0)
     rotation_sigma_deg: float = Field(1.0, gt=0)
+    yaw_sigma_deg: float | None = Field(None, gt=0, description="heading sigma when it differs from "
+                                        "rotation_sigma_deg (a robot that knows its roll and pitch, not "
+                                        "where it faces: 180)")
     velocity_sigma_mps: float = Field(0.2, gt=0)
     accel_bias_sigma: float = Field(0.1, gt=0)
     gyro_bias_sigma: float = Field(0.005, gt=0)

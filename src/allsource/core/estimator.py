@@ -524,7 +524,9 @@ class Estimator:
         ini = self.rig.initial
         first = self.graph.timeline.first
         pose, vel = self.graph.pending[first.pose], np.asarray(self.graph.pending[first.vel], float)
-        sig = np.r_[np.full(3, math.radians(ini.rotation_sigma_deg)), np.full(3, ini.position_sigma_m),
+        rs = math.radians(ini.rotation_sigma_deg)
+        ys = math.radians(ini.yaw_sigma_deg) if ini.yaw_sigma_deg is not None else rs
+        sig = np.r_[rs, rs, ys, np.full(3, ini.position_sigma_m),
                     np.full(3, ini.velocity_sigma_mps)]
         P0 = np.diag(sig ** 2)
         T = np.eye(9)

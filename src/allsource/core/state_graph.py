@@ -130,8 +130,9 @@ class StateGraph:
         r = np.radians(initial.rpy_deg)
         pose = gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(initial.position, float))
         vel = np.asarray(initial.velocity, float)
-        pn = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, math.radians(initial.rotation_sigma_deg)),
-                                                    np.full(3, initial.position_sigma_m)])
+        rs = math.radians(initial.rotation_sigma_deg)
+        ys = math.radians(initial.yaw_sigma_deg) if initial.yaw_sigma_deg is not None else rs
+        pn = gtsam.noiseModel.Diagonal.Sigmas(np.r_[rs, rs, ys, np.full(3, initial.position_sigma_m)])
         self.book.add(gtsam.PriorFactorPose3(s.pose, pose, pn), "prior")
         self.book.add(gtsam.PriorFactorVector(s.vel, vel, gtsam.noiseModel.Isotropic.Sigma(
             3, initial.velocity_sigma_mps)), "prior")

@@ -372,3 +372,36 @@ def bag_info(path: str | Path) -> dict:
         d["rate_hz"] = (d["count"] - 1) / span if span > 0 else None
         d["supported"] = d["type"] in _ACCEPTS
     return {"path": str(p), "start_s": t0, "end_s": t1, "duration_s": t1 - t0, "topics": topics}
+
+
+def convert(path: str | Path, mapping, truth_topic: str | None = None, name: str = "rosbag"):
+    """A bag as (measurements, rig, truth or None). The initial state comes from
+    the truth topic's first pose when one is named (position and heading), else
+    from the first position fix with a loose heading (180 deg): the rig does not
+    pin the robot at the origin facing east."""
+    from ..rig import parse_rig
+    res = read_bag(path, mapping)
+    rig = rig_for(res, mapping, name)
+    data = rig.model_dump(mode="json")
+    ini = data["initial"]
+    truth = None
+    if truth_topic is not None:
+        t, p, R = read_poses(path, truth_topic)
+        if len(t) == 0:
+            raise BagError(f"{truth_topic}: no poses")
+        truth = (t, p, R)
+        i = int(np.searchsorted(t, ini["t"]))
+        i = min(i, len(t) - 1)
+        from scipy.spatial.transform import Rotation
+        ini["position"] = [float(x) for x in p[i]]
+        ini["rpy_deg"] = [float(x) for x in Rotation.from_matrix(R[i]).as_euler("xyz", degrees=True)]
+        ini["t"] = float(max(ini["t"], t[i]))
+    else:
+        m = load_mapping(mapping) if not isinstance(mapping, BagMapping) else mapping
+        fixes = {tm.sensor for tm in m.topics.values() if tm.type == "gps"}
+        first = next((x for x in res.measurements if x.sensor_id in fixes), None)
+        if first is not None:
+            ini["position"] = [float(x) for x in first.value[:3]]
+        ini["yaw_sigma_deg"] = 180.0
+    res.measurements = [x for x in res.measurements if x.t_valid >= ini["t"]]
+    return res, parse_rig(data, name), truth
