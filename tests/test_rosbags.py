@@ -188,19 +188,21 @@ def test_bag_info_lists_topics_with_counts_and_rates(shared_data):
 
 
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
-def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path):
+@pytest.mark.parametrize("odometer,rms_max,rot_max", [("odometer", 3.0, None), ("planar_odometer", 0.6, 8.0)])
+def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path, odometer, rms_max, rot_max):
     """`allsource bag convert --truth-topic`: log, rig and truth from the bag, the
     initial state at amcl's first pose (before: pinned at the origin facing east,
     80 deg of heading error). Measured: first solution 0.8 deg and 0.03 m from amcl,
-    online RMS 1.80 m over the run (the odometer's speed alone does not hold the
-    heading while the robot turns on the spot: a twist odometer is issue 18's)."""
+    online RMS 1.80 m over the run with the speed odometer (its speed alone does not
+    hold the heading while the robot turns on the spot), 0.33 m and 3.6 deg RMS with
+    the twist odometer (vx, vy, wz) on the same /odom."""
     from typer.testing import CliRunner
     from allsource.cli import app
     from allsource.evaluation.metrics import Reference
     from allsource.evaluation.trajectory_io import read_solutions, read_tum
     from allsource.rig import load_rig
     from scipy.spatial.transform import Rotation
-    (tmp_path / "map.yaml").write_text(ROS2_MAP)
+    (tmp_path / "map.yaml").write_text(ROS2_MAP.replace("type: odometer", f"type: {odometer}"))
     bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
     r = CliRunner().invoke(app, ["bag", "convert", str(bag), "--map", str(tmp_path / "map.yaml"),
                                  "--truth-topic", "/amcl_pose", "--out", str(tmp_path / "b")])
@@ -215,4 +217,7 @@ def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path):
     ref = Reference(tt, pt, Rt)
     assert np.degrees(Rotation.from_matrix(ref.rotation(t[:1])[0].T @ R[0]).magnitude()) < 5.0
     assert np.linalg.norm(p[0] - ref.position(t[:1])[0]) < 0.5
-    assert np.sqrt(np.mean(np.sum((p - ref.position(t)) ** 2, axis=1))) < 3.0
+    assert np.sqrt(np.mean(np.sum((p - ref.position(t)) ** 2, axis=1))) < rms_max
+    if rot_max is not None:
+        ang = [np.degrees(Rotation.from_matrix(a.T @ b).magnitude()) for a, b in zip(ref.rotation(t), R)]
+        assert np.sqrt(np.mean(np.square(ang))) < rot_max

@@ -63,8 +63,8 @@ _ACCEPTS = {
     "sensor_msgs/msg/MagneticField": {"compass"},
     "sensor_msgs/msg/FluidPressure": {"barometer"},
     "sensor_msgs/msg/Range": {"ranging"},
-    "nav_msgs/msg/Odometry": {"odometer", "gps", "compass", "lidar2d"},
-    "geometry_msgs/msg/TwistStamped": {"odometer"},
+    "nav_msgs/msg/Odometry": {"odometer", "planar_odometer", "gps", "compass", "lidar2d"},
+    "geometry_msgs/msg/TwistStamped": {"odometer", "planar_odometer"},
     "geometry_msgs/msg/PoseStamped": {"gps", "compass", "lidar2d"},
     "geometry_msgs/msg/PoseWithCovarianceStamped": {"gps", "compass", "lidar2d"},
 }
@@ -77,7 +77,7 @@ class BagError(ValueError):
 class TopicMap(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sensor: str = Field(min_length=1)
-    type: Literal["imu", "gps", "compass", "barometer", "ranging", "odometer", "lidar2d"]
+    type: Literal["imu", "gps", "compass", "barometer", "ranging", "odometer", "planar_odometer", "lidar2d"]
     beacon: tuple[float, float, float] | None = None
     declination_deg: float = 0.0
 
@@ -196,6 +196,14 @@ class _Converter:
                 return "ranging needs `beacon: [x, y, z]` in the mapping"
             cov = None
             return [r, *tm.beacon], cov
+        if kind == "planar_odometer":
+            tw = msg.twist.twist if msgtype == "nav_msgs/msg/Odometry" else msg.twist
+            cov = None
+            if msgtype == "nav_msgs/msg/Odometry":
+                c6 = np.asarray(msg.twist.covariance, float).reshape(6, 6)
+                d = np.array([c6[0, 0], c6[1, 1], c6[5, 5]])
+                cov = np.diag(d) if np.all(d > 0) else None
+            return [tw.linear.x, tw.linear.y, tw.angular.z], cov
         if kind == "odometer":
             tw = msg.twist.twist if msgtype == "nav_msgs/msg/Odometry" else msg.twist
             cov = None

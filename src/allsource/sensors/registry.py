@@ -18,6 +18,7 @@ _BUILTINS = {
     "barometer": "allsource.sensors.barometer:BarometerSensor",
     "compass": "allsource.sensors.compass:CompassSensor",
     "odometer": "allsource.sensors.odometer:OdometerSensor",
+    "planar_odometer": "allsource.sensors.planar_odometer:PlanarOdometerSensor",
     "pseudorange": "allsource.sensors.pseudorange:PseudorangeSensor",
     "delta_range": "allsource.sensors.pseudorange:DeltaRangeSensor",
     "tdoa": "allsource.sensors.tdoa:TdoaSensor",

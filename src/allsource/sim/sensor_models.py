@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import Callable, Literal
 
+import math
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -144,6 +146,28 @@ def _odometer(truth, cfg, sim, rig, rng):
     for ti in t:
         R, _, v = truth.at(ti)
         vals.append([scale * (R_bs[:, 0] @ (R.T @ v)) + rng.normal(0, n.sigma_mps)])
+    return _emit(cfg, sim, rng, t, vals)
+
+
+@sensor_model("planar_odometer")
+def _planar_odometer(truth, cfg, sim, rig, rng):
+    """The mean twist over each interval, as wheel odometry reports it: the log of
+    the ground-plane relative pose from the previous reading, over dt."""
+    import gtsam
+    n = _noise(cfg)
+    t = sample_times(truth, cfg, sim)
+    vals, prev = [], None
+
+    def pose2(ti):
+        R, p, _ = truth.at(ti)
+        return gtsam.Pose2(p[0], p[1], math.atan2(R[1, 0], R[0, 0]))
+    for ti in t:
+        tp = prev if prev is not None else ti - 1.0 / cfg.rate_hz
+        dt = ti - tp
+        xi = gtsam.Pose2.Logmap(pose2(tp).between(pose2(ti))) / dt
+        vals.append([xi[0] + rng.normal(0, n.sigma_v_mps), xi[1] + rng.normal(0, n.sigma_v_mps),
+                     xi[2] + rng.normal(0, n.sigma_wz_radps)])
+        prev = ti
     return _emit(cfg, sim, rng, t, vals)
 
 
