@@ -250,3 +250,27 @@ def test_selection_on_comma2k19_sensors(shared_data):
     # with GNSS the predicted drift is ~0 (measured |drift| < 0.03 m/s); the IMU alone drifts (38 m/s)
     drift = {tuple(n["sensors"]): n["drift_mps"] for level in lv for n in level}
     assert drift[("imu",)] > 1.0 and abs(drift[("imu", "gnss")]) < 0.1
+
+
+@pytest.mark.needs_data("librsf_ranging_m3500/M3500_heavy-tailed_Input.txt")
+def test_m3500_heavy_tailed_ranges_need_a_robust_loss(shared_data):
+    """libRSF's M3500, heavy-tailed ranges, the first 600 s: planar twist odometry
+    (earlier-frame steps) + ranges with their own variances, no IMU. A Cauchy loss
+    gives 2D RMS 0.23 m online (measured 0.227; libRSF's adaptive mixture reaches
+    0.23 m ATE over the whole set), plain least squares several times that
+    (measured 0.99 m): the symmetric Gaussian cannot take the tails."""
+    from allsource.core.estimator import Estimator
+    from allsource.datasets.librsf import load_m3500
+    from allsource.evaluation.metrics import Reference, error_stats
+    out = {}
+    for robust in (None, "cauchy"):
+        ds = load_m3500("heavy-tailed", shared_data / "librsf_ranging_m3500", robust=robust, duration_s=600)
+        assert [s.type for s in ds.rig.sensors] == ["planar_odometer", "ranging"]
+        est = Estimator(ds.rig)
+        est.run(ds.measurements)
+        sols = [s for s in est.solutions if s is not None]
+        assert len(sols) >= 599 and not est.failed_updates
+        st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference(ds.truth.t, ds.truth.p))
+        out[robust] = st.horizontal_rms_m
+    assert out["cauchy"] < 0.35, out
+    assert out[None] > 2.5 * out["cauchy"], out

@@ -15,6 +15,7 @@ def _loaders():
     from .comma2k19 import load_comma2k19
     from .euroc import load_euroc
     from .kitti import load_kitti
+    from .librsf import load_m3500
     from .plaza import load_plaza
     return {
         "kitti00": (load_kitti, {}, "KITTI 00: IMU 100 Hz + GPS (every 10th fix), gtsam example protocol"),
@@ -22,6 +23,10 @@ def _loaders():
         "plaza1": (load_plaza, {"which": 1}, "Plaza 1: wheel odometry 5 Hz + ranges to 4 beacons"),
         "plaza2": (load_plaza, {"which": 2}, "Plaza 2: wheel odometry 10 Hz + ranges to 4 beacons"),
         "comma2k19": (load_comma2k19, {}, "comma2k19 example: IMU, magnetometer, CAN speed, u-blox fixes"),
+        "m3500_heavy_tailed": (load_m3500, {"kind": "heavy-tailed"}, "libRSF M3500: planar twist odometry + "
+                               "ranges with heavy-tailed errors"),
+        "m3500_multimodal": (load_m3500, {"kind": "multimodal"}, "libRSF M3500, multimodal range errors"),
+        "m3500_skewed": (load_m3500, {"kind": "skewed"}, "libRSF M3500, skewed range errors"),
     }
 
 
