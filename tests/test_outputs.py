@@ -56,3 +56,23 @@ def test_plot_a_run_against_its_truth(tmp_path):
         assert (tmp_path / "p" / name).stat().st_size > 10_000
     r = runner.invoke(app, ["plot", str(tmp_path / "run" / "estimate.tum"), "--out", str(tmp_path / "q")])
     assert r.exit_code == 0 and (tmp_path / "q" / "trajectory.png").exists(), r.output
+
+
+def test_live_reads_json_lines_and_writes_solutions_and_predictions(tmp_path):
+    import json
+    from allsource.contract import RIG, good_stream
+    from allsource.rig import dump_rig, parse_rig
+    rig = dump_rig(parse_rig(RIG), tmp_path / "rig.yaml")
+    lines = [json.dumps({"sensor": m.sensor_id, "t": m.t_valid, "value": m.value.tolist()})
+             for m in good_stream(t_end=3.0)]
+    lines.insert(150, "{not json")                                    # reported, skipped
+    lines.insert(160, json.dumps({"sensor": "gps", "t": "x", "value": [0, 0, 0]}))   # rejected, counted
+    lines.append(json.dumps({"advance": 4.0}))
+    r = runner.invoke(app, ["live", str(rig), "--predict"], input="\n".join(lines) + "\n")
+    assert r.exit_code == 0, r.output
+    out = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    sols = [d for d in out if d["type"] == "solution"]
+    preds = [d for d in out if d["type"] == "prediction"]
+    assert len(sols) >= 3 and len(preds) > 100
+    assert all(abs(x) < 0.1 for x in sols[-1]["position"]) and len(sols[-1]["quaternion_xyzw"]) == 4
+    assert "line 151: skipped" in r.stderr and "time must be a real number" in r.stderr

@@ -323,6 +323,66 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     console.print(f"wrote {out}")
 
 
+@app.command()
+def live(rig: Path = typer.Argument(..., help="rig YAML"),
+         predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time")):
+    """Drive the estimator from any robot stack without ROS: JSON lines on stdin, one per
+    reading ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}) or
+    {"advance": t}; JSON lines on stdout, one per solution ({"type": "solution", "t", "t_update",
+    "position", "quaternion_xyzw", "velocity", "position_cov"}), and with --predict one per
+    IMU reading ({"type": "prediction", ...}). A malformed line is reported on stderr and skipped.
+    End of input finishes the run; the rejection counts go to stderr."""
+    import sys
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+    from .core.estimator import Estimator
+    from .measurement import Measurement
+    from .rig import RigError, load_rig
+    try:
+        est = Estimator(load_rig(rig))
+    except (RigError, ValueError) as e:
+        _fail(str(e))
+
+    def emit(kind, t, pose, vel, cov, extra=None):
+        d = {"type": kind, "t": t, "position": [float(x) for x in pose.translation()],
+             "quaternion_xyzw": [float(x) for x in Rotation.from_matrix(pose.rotation().matrix()).as_quat()],
+             "velocity": [float(x) for x in np.asarray(vel)], "position_cov": np.asarray(cov).round(12).tolist()}
+        d.update(extra or {})
+        sys.stdout.write(json.dumps(d) + "\n")
+
+    imu_ids = {s.id for s in est.rig.sensors if s.type == "imu"}
+    for n, line in enumerate(sys.stdin, start=1):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            d = json.loads(line)
+            if "advance" in d:
+                sols = est.advance(float(d["advance"]))
+            else:
+                m = Measurement(d["sensor"], d["t"], d.get("t_arrival", d["t"]),
+                                np.asarray(d["value"], dtype=float),
+                                None if d.get("cov") is None else np.asarray(d["cov"], dtype=float).reshape(-1))
+                sols = est.process(m)
+        except (ValueError, KeyError, TypeError) as e:
+            sys.stderr.write(f"line {n}: skipped: {type(e).__name__}: {e}\n")
+            continue
+        for s in sols:
+            emit("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update})
+        if predict and "sensor" in d and d["sensor"] in imu_ids:
+            try:
+                pr = est.predict(float(d["t"]))
+            except (RuntimeError, ValueError):
+                continue
+            emit("prediction", pr.t, pr.pose, pr.velocity, pr.covariance[3:6, 3:6])
+        sys.stdout.flush()
+    for s in est.finish():
+        emit("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update})
+    if est.rejections:
+        sys.stderr.write("rejected: " + json.dumps({f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}) + "\n")
+
+
 bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)
 app.add_typer(bag_app, name="bag")
 
