@@ -221,3 +221,22 @@ def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path, odo
     if rot_max is not None:
         ang = [np.degrees(Rotation.from_matrix(a.T @ b).magnitude()) for a, b in zip(ref.rotation(t), R)]
         assert np.sqrt(np.mean(np.square(ang))) < rot_max
+
+
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
+def test_bag_template_and_one_topic_feeding_two_sensors(shared_data, tmp_path):
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    from allsource.ros.bags import load_mapping, read_bag
+    bag = shared_data / "rosbags" / "nav2_turtlebot.mcap"
+    r = CliRunner().invoke(app, ["bag", "template", str(bag), "--out", str(tmp_path / "map.yaml")])
+    assert r.exit_code == 0, r.output
+    m = load_mapping(tmp_path / "map.yaml")
+    assert m.topics["/odom"].type == "planar_odometer" and m.topics["/amcl_pose"].type == "gps"
+    assert "/tf" not in m.topics                     # not readable: a comment in the template
+    # /odom as a twist odometer and, from the same messages, its pose as a heading
+    two = {"topics": {"/odom": [{"sensor": "wheel", "type": "planar_odometer"},
+                                {"sensor": "odom_heading", "type": "compass"}],
+                      "/amcl_pose": {"sensor": "amcl", "type": "gps"}}}
+    res = read_bag(bag, two)
+    assert res.counts == {"wheel": 2639, "odom_heading": 2639, "amcl": 135}

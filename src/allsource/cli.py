@@ -409,6 +409,25 @@ def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag fo
     console.print(t)
 
 
+@bag_app.command("template")
+def bag_template(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder"),
+                 out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
+    """A topic mapping for `bag convert`: each readable topic with its likely sensor type."""
+    try:
+        from .ros.bags import BagError, mapping_template
+    except ImportError as e:
+        _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
+    try:
+        text = mapping_template(bag)
+    except BagError as e:
+        _fail(str(e))
+    if out is None:
+        print(text, end="")
+    else:
+        out.write_text(text)
+        console.print(f"wrote {out}")
+
+
 @bag_app.command("convert")
 def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder"),
                 map: Path = typer.Option(..., "--map", help="topic mapping YAML (docs/datasets.md)"),

@@ -94,7 +94,16 @@ class BagMapping(BaseModel):
     origin: Origin | None = None
     time: Literal["header", "bag"] = "header"
     same_clock_s: float = Field(10.0, gt=0)
-    topics: dict[str, TopicMap]
+    # a topic feeds one sensor, or several (a list: an Odometry's twist as an odometer and
+    # its pose as a fix)
+    topics: dict[str, TopicMap | list[TopicMap]]
+
+    def feeds(self, topic: str) -> list[TopicMap]:
+        tm = self.topics[topic]
+        return tm if isinstance(tm, list) else [tm]
+
+    def all(self) -> list[TopicMap]:
+        return [tm for t in self.topics for tm in self.feeds(t)]
 
 
 def load_mapping(src: str | Path | dict) -> BagMapping:
@@ -261,18 +270,18 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
         missing = [t for t in m.topics if t not in in_bag]
         if missing:
             raise BagError(f"topics {missing} not in the bag (it has {sorted(in_bag)})")
-        for topic, tm in m.topics.items():
+        for topic in m.topics:
             mt = in_bag[topic]
             if mt not in _ACCEPTS:
                 raise BagError(f"{topic}: message type {mt} is not supported "
                                f"(supported: {', '.join(sorted(MSG_TYPES))})")
-            if tm.type not in _ACCEPTS[mt]:
-                raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
-                               f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
+            for tm in m.feeds(topic):
+                if tm.type not in _ACCEPTS[mt]:
+                    raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
+                                   f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
         conns = [c for c in reader.connections if c.topic in m.topics]
         for conn, t_bag_ns, raw in reader.messages(connections=conns):
             topic = conn.topic
-            tm = m.topics[topic]
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as e:
@@ -284,18 +293,19 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
             same_clock = 0.0 <= t_bag - t_valid <= m.same_clock_s
             t_arr = t_bag if same_clock else t_valid
             res.arrival_clock.setdefault(topic, "bag" if same_clock else "stamp")
-            out = conv(topic, conn.msgtype, msg, t_valid, tm)
-            if isinstance(out, str):
-                res.rejections[(topic, out)] += 1
-                continue
-            value, cov = out
-            v = np.asarray(value, float)
-            if not np.all(np.isfinite(v)):
-                res.rejections[(topic, "non-finite value")] += 1
-                continue
-            res.measurements.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr,
-                                                     covariance=cov))
-            res.counts[tm.sensor] += 1
+            for tm in m.feeds(topic):
+                out = conv(topic + "#" + tm.sensor, conn.msgtype, msg, t_valid, tm)
+                if isinstance(out, str):
+                    res.rejections[(topic, out)] += 1
+                    continue
+                value, cov = out
+                v = np.asarray(value, float)
+                if not np.all(np.isfinite(v)):
+                    res.rejections[(topic, "non-finite value")] += 1
+                    continue
+                res.measurements.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr,
+                                                         covariance=cov))
+                res.counts[tm.sensor] += 1
     finally:
         reader_cm.__exit__(None, None, None)
     res.measurements = sort_by_arrival(res.measurements)
@@ -337,7 +347,7 @@ def rig_for(result: BagResult, mapping: BagMapping | dict | str | Path, name: st
     for meas in result.measurements:
         by_sensor.setdefault(meas.sensor_id, []).append(meas.t_valid)
     sensors, seen = [], set()
-    for tm in m.topics.values():
+    for tm in m.all():
         if tm.sensor in seen:
             continue
         seen.add(tm.sensor)
@@ -406,10 +416,38 @@ def convert(path: str | Path, mapping, truth_topic: str | None = None, name: str
         ini["t"] = float(max(ini["t"], t[i]))
     else:
         m = load_mapping(mapping) if not isinstance(mapping, BagMapping) else mapping
-        fixes = {tm.sensor for tm in m.topics.values() if tm.type == "gps"}
+        fixes = {tm.sensor for tm in m.all() if tm.type == "gps"}
         first = next((x for x in res.measurements if x.sensor_id in fixes), None)
         if first is not None:
             ini["position"] = [float(x) for x in first.value[:3]]
         ini["yaw_sigma_deg"] = 180.0
     res.measurements = [x for x in res.measurements if x.t_valid >= ini["t"]]
     return res, parse_rig(data, name), truth
+
+
+# the sensor type a message most likely feeds, for a mapping template
+_SUGGEST = {"sensor_msgs/msg/Imu": "imu", "sensor_msgs/msg/NavSatFix": "gps",
+            "sensor_msgs/msg/MagneticField": "compass", "sensor_msgs/msg/FluidPressure": "barometer",
+            "sensor_msgs/msg/Range": "ranging", "nav_msgs/msg/Odometry": "planar_odometer",
+            "geometry_msgs/msg/TwistStamped": "planar_odometer", "geometry_msgs/msg/PoseStamped": "gps",
+            "geometry_msgs/msg/PoseWithCovarianceStamped": "gps"}
+
+
+def mapping_template(path: str | Path) -> str:
+    """A topic mapping YAML for a bag: each readable topic with the sensor type its
+    message most likely feeds (the alternatives in a comment), to edit."""
+    info = bag_info(path)
+    lines = ["# allsource bag mapping (docs/datasets.md): keep the topics you want, check each type",
+             "time: header        # header: the message stamps; bag: the bag's receive times", "topics:"]
+    for topic, d in sorted(info["topics"].items()):
+        if not d["supported"]:
+            lines.append(f"  # {topic}: {d['type']} is not read")
+            continue
+        sid = topic.strip("/").replace("/", "_") or "sensor"
+        kind = _SUGGEST.get(d["type"], sorted(_ACCEPTS[d["type"]])[0])
+        extra = ", beacon: [0.0, 0.0, 0.0]" if kind == "ranging" else ""
+        alt = ", ".join(sorted(_ACCEPTS[d["type"]] - {kind}))
+        rate = f"{d['rate_hz']:.1f} Hz" if d["rate_hz"] else "one message"
+        lines.append(f"  {topic}: {{sensor: {sid}, type: {kind}{extra}}}   # {d['type']}, {d['count']} "
+                     f"messages, {rate}" + (f"; also: {alt}" if alt else ""))
+    return "\n".join(lines) + "\n"
