@@ -240,3 +240,16 @@ def test_bag_template_and_one_topic_feeding_two_sensors(shared_data, tmp_path):
                       "/amcl_pose": {"sensor": "amcl", "type": "gps"}}}
     res = read_bag(bag, two)
     assert res.counts == {"wheel": 2639, "odom_heading": 2639, "amcl": 135}
+
+
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
+def test_extrinsics_come_from_tf_static(shared_data):
+    from allsource.ros.bags import _extrinsic, read_bag
+    res = read_bag(shared_data / "rosbags" / "nav2_turtlebot.mcap", ROS2_MAP)
+    assert res.frames == {"wheel": "base_link", "amcl": "map"}
+    # base_link -> shell_link (z 0.0942) -> rplidar_link (-0.04, 0, 0.098715), the lidar turned 90 deg
+    ext = _extrinsic(res.static_tf, "base_link", "rplidar_link")
+    np.testing.assert_allclose(ext["translation"], [-0.04, 0.0, 0.192915], atol=1e-9)
+    np.testing.assert_allclose(ext["rpy_deg"], [0.0, 0.0, 90.0], atol=1e-6)
+    assert _extrinsic(res.static_tf, "base_link", "base_link") is None      # the body itself
+    assert _extrinsic(res.static_tf, "base_link", "map") is None            # a world frame: no chain

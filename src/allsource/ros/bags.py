@@ -94,6 +94,8 @@ class BagMapping(BaseModel):
     origin: Origin | None = None
     time: Literal["header", "bag"] = "header"
     same_clock_s: float = Field(10.0, gt=0)
+    base_frame: str = Field("base_link", description="the body frame: sensor extrinsics come from "
+                            "/tf_static as the transform from it to each message's frame")
     # a topic feeds one sensor, or several (a list: an Odometry's twist as an odometer and
     # its pose as a fix)
     topics: dict[str, TopicMap | list[TopicMap]]
@@ -139,6 +141,8 @@ class BagResult:
     topics: dict[str, str] = field(default_factory=dict)   # topic -> message type in the bag
     origin: Origin | None = None
     arrival_clock: dict[str, str] = field(default_factory=dict)  # topic -> "bag" | "stamp"
+    frames: dict[str, str] = field(default_factory=dict)       # sensor id -> its messages' frame
+    static_tf: dict[str, tuple] = field(default_factory=dict)  # child frame -> (parent, translation, quat xyzw)
 
 
 def _stamp(msg) -> float | None:
@@ -279,6 +283,14 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
                 if tm.type not in _ACCEPTS[mt]:
                     raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
                                    f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
+        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == "/tf_static"]):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception:   # an unreadable /tf_static costs the extrinsics only
+                continue
+            for tr in msg.transforms:
+                tt, q = tr.transform.translation, tr.transform.rotation
+                res.static_tf[tr.child_frame_id] = (tr.header.frame_id, (tt.x, tt.y, tt.z), (q.x, q.y, q.z, q.w))
         conns = [c for c in reader.connections if c.topic in m.topics]
         for conn, t_bag_ns, raw in reader.messages(connections=conns):
             topic = conn.topic
@@ -293,7 +305,9 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
             same_clock = 0.0 <= t_bag - t_valid <= m.same_clock_s
             t_arr = t_bag if same_clock else t_valid
             res.arrival_clock.setdefault(topic, "bag" if same_clock else "stamp")
+            frame = getattr(msg, "child_frame_id", "") or getattr(getattr(msg, "header", None), "frame_id", "")
             for tm in m.feeds(topic):
+                res.frames.setdefault(tm.sensor, frame)
                 out = conv(topic + "#" + tm.sensor, conn.msgtype, msg, t_valid, tm)
                 if isinstance(out, str):
                     res.rejections[(topic, out)] += 1
@@ -353,7 +367,11 @@ def rig_for(result: BagResult, mapping: BagMapping | dict | str | Path, name: st
         seen.add(tm.sensor)
         ts = np.asarray(by_sensor.get(tm.sensor, []))
         rate = (len(ts) - 1) / float(ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 1.0
-        sensors.append({"id": tm.sensor, "type": tm.type, "rate_hz": rate})
+        cfg = {"id": tm.sensor, "type": tm.type, "rate_hz": rate}
+        ext = _extrinsic(result.static_tf, m.base_frame, result.frames.get(tm.sensor, ""))
+        if ext is not None:
+            cfg["extrinsic"] = ext
+        sensors.append(cfg)
     t0 = min((x.t_valid for x in result.measurements), default=0.0)
     data = {"name": name, "initial": {"t": t0}, "sensors": sensors}
     if result.origin is not None:
@@ -451,3 +469,23 @@ def mapping_template(path: str | Path) -> str:
         lines.append(f"  {topic}: {{sensor: {sid}, type: {kind}{extra}}}   # {d['type']}, {d['count']} "
                      f"messages, {rate}" + (f"; also: {alt}" if alt else ""))
     return "\n".join(lines) + "\n"
+
+
+def _extrinsic(tf: dict, base: str, frame: str) -> dict | None:
+    """The rig extrinsic (translation, rpy_deg) of `frame` in `base` from the static
+    transforms, or None when /tf_static has no chain from it to base."""
+    from scipy.spatial.transform import Rotation
+    if not frame or frame == base or not tf:
+        return None
+    R, t = np.eye(3), np.zeros(3)
+    cur, seen = frame, set()
+    while cur != base:   # walk up to base, composing parent <- child
+        if cur not in tf or cur in seen:
+            return None
+        seen.add(cur)
+        parent, tr, q = tf[cur]
+        Rp = Rotation.from_quat(q).as_matrix()
+        R, t = Rp @ R, Rp @ t + np.asarray(tr, float)
+        cur = parent
+    rpy = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    return {"translation": [float(x) for x in t], "rpy_deg": [float(x) for x in rpy]}
