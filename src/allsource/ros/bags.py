@@ -283,12 +283,14 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
                 if tm.type not in _ACCEPTS[mt]:
                     raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
                                    f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
-        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == "/tf_static"]):
+        tf_conns = [c for c in reader.connections if c.topic == "/tf_static"]
+        # (an empty connection list would mean every connection to rosbags)
+        for conn, _, raw in (reader.messages(connections=tf_conns) if tf_conns else ()):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception:   # an unreadable /tf_static costs the extrinsics only
                 continue
-            for tr in msg.transforms:
+            for tr in getattr(msg, "transforms", ()):
                 tt, q = tr.transform.translation, tr.transform.rotation
                 res.static_tf[tr.child_frame_id] = (tr.header.frame_id, (tt.x, tt.y, tt.z), (q.x, q.y, q.z, q.w))
         conns = [c for c in reader.connections if c.topic in m.topics]
