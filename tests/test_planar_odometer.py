@@ -17,19 +17,32 @@ GPS = {"id": "gps", "type": "gps", "rate_hz": 1, "noise": {"sigma_h": 2.0}}
 @pytest.fixture(scope="module")
 def drive():
     sc = scenario([PODO, GPS], duration_s=120.0, seed=11)
-    # a flat city: the odometer holds the robot to its plane (the demo's 3 m hills pitch 1.5 deg)
-    return simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"hill_amplitude_m": 0.0})}))
+    # a flat city: the odometer holds the robot to its plane (the demo's 3 m hills pitch 1.5 deg);
+    # without an IMU the constant-velocity model's white acceleration must allow the car's
+    # turns (the default 0.5 m/s^2/sqrt(Hz) fought them: 27 m off against a 2 m sigma)
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"hill_amplitude_m": 0.0}),
+                               "estimator": sc.estimator.model_copy(update={"cv_accel_sigma": 3.0})})
+    return simulate(sc)
 
 
 def test_twist_odometry_and_gps_without_an_imu(drive):
     """GPS + the twist odometer, no IMU, 120 s of a flat city drive: RMS 0.83 m,
-    95 % of the headings within 1.4 deg (measured), real-time factor about 70:
+    95 % of the headings within 1.3 deg (measured), real-time factor about 75:
     the heading comes from the turn rate, which the speed-only odometer lacks."""
     est, e = run(drive, ["podo", "gps"])
     assert not est.rejections and not est.failed_updates
     assert rms(e["pos"]) < 1.2, rms(e["pos"])
     yaw = np.degrees(np.abs(e["rot"][:, 2]))
     assert np.percentile(yaw, 95) < 3.0, yaw.max()
+
+
+def test_dead_reckoning_is_covered_by_its_covariance(drive):
+    """The twist odometer alone after 120 s (780 m): the error is inside 3 sigma
+    (measured 6.7 m against sigmas 1.6 / 4.1 m east / north)."""
+    est, e = run(drive, ["podo"])
+    sig = np.sqrt(np.diag(est.solutions[-1].position_cov))
+    assert np.all(np.abs(e["pos"][-1]) <= 3 * sig), (e["pos"][-1], sig)
+    assert np.linalg.norm(e["pos"][-1]) < 20.0
 
 
 def test_integration_is_the_arc_of_a_constant_twist():
