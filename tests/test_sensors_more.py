@@ -505,3 +505,20 @@ def test_gps_outliers_with_the_default_innovation_gate(seed):
     assert rms(e["pos"]) <= 1.5 * r_clean, (rms(e["pos"]), r_clean)
     refused = sum(n for (sid, why), n in est.rejections.items() if "innovation gate" in why)
     assert refused <= len(moved) and refused >= len(moved) - 1, (dict(est.rejections), len(moved))
+
+
+def test_redescending_losses_get_tight_relinearization_on_either_backend():
+    """With the full history's 1 m / skip 10, Cauchy on libRSF's heavy-tailed ranges
+    gave 28.4 m instead of 0.207 m (docs/sensors.md): a rig with a redescending loss
+    or a mixture gets the fixed-lag thresholds on either backend; Huber keeps the defaults."""
+    from allsource.rig import parse_rig
+
+    def cfg(kind, smoother):
+        rig = parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1,
+                                      "robust": {"kind": kind, "threshold": 2.0}}]})
+        return Estimator(rig, smoother=smoother).cfg
+    for kind in ("cauchy", "dcs"):
+        c = cfg(kind, "full")
+        assert (c.relinearize_translation_m, c.relinearize_skip) == (0.05, 1)
+    c = cfg("huber", "full")
+    assert (c.relinearize_translation_m, c.relinearize_skip) == (1.0, 10)

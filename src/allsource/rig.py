@@ -163,9 +163,13 @@ class EstimatorConfig(_Strict):
         "step that would increase the error is shortened)")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
-    def resolved(self, smoother: str | None = None) -> "EstimatorConfig":
-        """A copy with the relinearization settings left at None filled in for `smoother`."""
-        d = RELINEARIZE_DEFAULTS[smoother or self.smoother]
+    def resolved(self, smoother: str | None = None, robust: bool = False) -> "EstimatorConfig":
+        """A copy with the relinearization settings left at None filled in for `smoother`.
+        `robust`: a sensor has a robust loss or a mixture, whose weights change with the
+        estimate: those need the tight thresholds whatever the backend (with the full
+        history's 1 m and skip 10, Cauchy on libRSF's heavy-tailed ranges gave 28.4 m
+        instead of 0.207 m)."""
+        d = RELINEARIZE_DEFAULTS["fixed_lag" if robust else (smoother or self.smoother)]
         return self.model_copy(update={k: v for k, v in d.items() if getattr(self, k) is None})
 
     # constant-velocity process model (used when the rig has no IMU)

@@ -84,7 +84,11 @@ class Estimator:
                  smoother: str | None = None):
         self.rig = rig
         self.smoother = smoother or rig.estimator.smoother
-        self.cfg = cfg = rig.estimator.resolved(self.smoother)
+        # redescending losses and mixtures: their weights change with the estimate (Huber's
+        # and Fair's do not switch a reading off, and keep the backend's defaults)
+        robust = any((sc.robust is not None and sc.robust.kind not in ("huber", "fair"))
+                     or (sc.params or {}).get("mixture") is not None for sc in rig.sensors)
+        self.cfg = cfg = rig.estimator.resolved(self.smoother, robust)
         self.registry = registry or default_registry()
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
         self.active: set[str] = set()
