@@ -174,6 +174,8 @@ class SensorPlugin:
     type_name: ClassVar[str]
     info: ClassVar[SensorInfo]
     Noise: ClassVar[type[NoiseParams]] = NoiseParams
+    # the type's `params` model (None: the plugin reads config.params itself)
+    Params: ClassVar[type[BaseModel] | None] = None
     value_size: ClassVar[int | None] = None  # None: variable length, checked by `check`
     # how a reading meets the timeline: "own_state" (paper III-C: a state at its time) or
     # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
@@ -187,6 +189,11 @@ class SensorPlugin:
         self.config = config
         self.rig = rig
         self.noise = self.validate_noise(config.noise)
+        if self.Params is not None:
+            try:
+                self.params = self.Params.model_validate(config.params or {})
+            except ValueError as e:   # pydantic's ValidationError is one
+                raise ValueError(f"params: {e}") from None
 
     @property
     def id(self) -> str:

@@ -26,6 +26,16 @@ def _out_dir(out: Path) -> None:
             _fail(f"--out {out}: {p} is a file, not a folder")
 
 
+def _emit(text: str, out: Optional[Path]) -> None:
+    """Print a generated file, or write it to `out`."""
+    if out is None:
+        print(text, end="" if text.endswith("\n") else "\n")
+    else:
+        _out_dir(out.parent)
+        out.write_text(text)
+        console.print(f"wrote {out}")
+
+
 def _sensor_table(res) -> None:
     from rich.table import Table
     t = Table(title="readings per sensor")
@@ -421,11 +431,7 @@ def bag_template(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 ba
         text = mapping_template(bag)
     except BagError as e:
         _fail(str(e))
-    if out is None:
-        print(text, end="")
-    else:
-        out.write_text(text)
-        console.print(f"wrote {out}")
+    _emit(text, out)
 
 
 @bag_app.command("convert")
@@ -470,24 +476,14 @@ def rig_template(types: str = typer.Argument(..., help="comma-separated sensor t
         text = template(_sensor_list(types) or [])
     except ValueError as e:
         _fail(str(e))
-    if out is None:
-        print(text, end="")
-    else:
-        _out_dir(out.parent)
-        out.write_text(text)
-        console.print(f"wrote {out}")
+    _emit(text, out)
 
 
 @rig_app.command("schema")
 def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
     """The rig's JSON Schema (for editor completion, e.g. the YAML language server)."""
     from .rig_template import schema
-    text = json.dumps(schema(), indent=2)
-    if out is None:
-        print(text)
-    else:
-        out.write_text(text)
-        console.print(f"wrote {out}")
+    _emit(json.dumps(schema(), indent=2), out)
 
 
 def _mount_optional() -> None:

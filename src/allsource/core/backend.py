@@ -93,7 +93,7 @@ def isam2_params(cfg, thresholds: gtsam.ISAM2ThresholdMap, reuse_slots: bool) ->
     p.relinearizeSkip = cfg.relinearize_skip
     p.setFactorization(cfg.factorization)
     p.enablePartialRelinearizationCheck = True
-    if getattr(cfg, "optimizer", "gauss_newton") == "dogleg":
+    if cfg.optimizer == "dogleg":
         d = gtsam.ISAM2DoglegParams()
         d.setWildfireThreshold(cfg.wildfire_threshold)
         p.setOptimizationParams(d)

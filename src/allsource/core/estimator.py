@@ -32,7 +32,7 @@ from . import innovation
 from .backend import Backend, isam2_params, make_backend, read_value
 from .constant_velocity import ConstantVelocityModel
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
-from .input_gate import InputGate, _is_time, category
+from .input_gate import InputGate, category, is_time
 from .state_graph import AUX_CHARS, DIM_OF, Reject, StateGraph, relinearize_thresholds
 
 log = logging.getLogger(__name__)
@@ -372,7 +372,7 @@ class Estimator:
     def advance(self, t: float) -> list[Solution]:
         """Move the arrival clock to t without a reading (a live loop calls this
         at the output rate, so updates happen even when sensors fall silent)."""
-        if not _is_time(t) or not math.isfinite(t):
+        if not is_time(t) or not math.isfinite(t):
             raise ValueError(f"advance({t!r}): the time must be a finite number of seconds")
         if t > self.gate.clock + self.cfg.max_clock_jump_s:
             raise ValueError(
@@ -395,8 +395,7 @@ class Estimator:
         return sols
 
     def _accept(self, m: Measurement) -> None:
-        plugin = self.plugins[m.sensor_id]
-        self.gate.check_age(m)
+        plugin = self.plugins[m.sensor_id]   # checked on its own in process(): value, age, type
         first = self.graph.timeline.first
         if m.t_valid < first.t - self.cfg.state_merge_s:
             raise Reject("older than the fixed-lag window" if self.graph.edge > -math.inf
@@ -450,7 +449,7 @@ class Estimator:
             for hm, fs, hx, hdof in self._gated.pop(sid):
                 b = innovation.bound(sig, hdof, recent)
                 if hx <= b:
-                    self._take_held(hm, fs)
+                    self._take_gated(hm, fs)
                 else:
                     self.gate.reject(hm, "beyond the innovation gate", f"chi-square {hx:.4g} with {hdof} dof, bound {b:.3g}")
             return False
@@ -466,13 +465,13 @@ class Estimator:
         if held:   # two in a row disagree with the estimate: the estimate is the likelier culprit
             log.info("%s: two readings in a row beyond the innovation gate: taking them", sid)
             for hm, fs, _, _ in self._gated.pop(sid):
-                self._take_held(hm, fs)
+                self._take_gated(hm, fs)
             self.gate_overruled[sid] += 1
             return False
         held.append((m, factors, x, dof))
         return True
 
-    def _take_held(self, m: Measurement, factors: list) -> None:
+    def _take_gated(self, m: Measurement, factors: list) -> None:
         """Add a reading the gate held, after all."""
         self.gate_overruled[m.sensor_id] += 1
         ctx = _Context(self, self.plugins[m.sensor_id])
@@ -486,7 +485,7 @@ class Estimator:
             held = self._gated.pop(sid)
             if sid in self.plugins and sid in self.active:
                 for hm, fs, _, _ in held:
-                    self._take_held(hm, fs)
+                    self._take_gated(hm, fs)
             else:
                 for hm, *_ in held:
                     self.gate.reject(hm, "sensor removed while the innovation gate held it")

@@ -39,7 +39,7 @@ def sensor_key(sensor_id) -> str:
     return sensor_id if isinstance(sensor_id, str) else "<invalid sensor id>"
 
 
-def _is_time(x) -> bool:
+def is_time(x) -> bool:
     t = type(x)
     if t is float or t is int:   # the common case first: this runs for every reading
         return True
@@ -59,7 +59,7 @@ class InputGate:
         """The checks of a reading's arrival time against the clock."""
         if not isinstance(m.sensor_id, str):
             raise Reject("sensor id must be a string", f"got {type(m.sensor_id).__name__}")
-        if not (_is_time(m.t_arrival) and _is_time(m.t_valid)):
+        if not (is_time(m.t_arrival) and is_time(m.t_valid)):
             raise Reject("time must be a real number",
                          f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
         if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
@@ -142,7 +142,7 @@ class InputGate:
         k = (sensor, reason)
         self.rejections[k] += 1
         if self.rejections[k] <= EXAMPLES_PER_REASON:
-            t = float(t) if _is_time(t) else math.nan
+            t = float(t) if is_time(t) else math.nan
             # a detail that is the reason with its values (category()) stands alone
             msg = reason if not detail else detail if category(detail) == reason else f"{reason}: {detail}"
             self.examples.setdefault(k, []).append((t, msg))

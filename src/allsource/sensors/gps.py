@@ -35,14 +35,11 @@ class GpsSensor(SensorPlugin):
     type_name = "gps"
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = GpsNoise
+    Params = GpsParams
     value_size = 3
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
-        try:
-            self.params = GpsParams.model_validate(config.params or {})
-        except Exception as e:
-            raise ValueError(f"params: {e}") from None
         o = rig.origin
         self._origin = None if o is None else (o.lat_deg, o.lon_deg, o.alt_m)
 

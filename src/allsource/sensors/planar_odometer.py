@@ -47,14 +47,11 @@ class PlanarOdometerSensor(SensorPlugin):
     type_name = "planar_odometer"
     info = SensorInfo("binary", "differential", ("speed", "yaw"), 3)
     Noise = PlanarOdometerNoise
+    Params = PlanarOdometerParams
     value_size = 3
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
-        try:
-            self.params = PlanarOdometerParams.model_validate(config.params or {})
-        except Exception as e:
-            raise ValueError(f"params: {e}") from None
         self._times: list[float] = []   # valid times of the readings taken, in order
 
     def check(self, m):
