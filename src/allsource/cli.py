@@ -111,13 +111,17 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         checks: bool = typer.Option(True, help="check the log against the rig first (time base, rates, "
                                     "IMU units and axes, geodetic GPS): refuse on an error"),
         full_covariance: bool = typer.Option(False, help="report the 9x9 rotation-position-velocity "
-                                             "covariance of each solution (solutions.csv)")):
+                                             "covariance of each solution (solutions.csv)"),
+        select: bool = typer.Option(False, help="live sensor selection (the rig's selection: block): "
+                                    "re-selects as sensors come, go or degrade")):
     """Run the estimator on a log: writes estimate.tum and estimate.kitti (smoothed), online.tum,
-    solutions.csv (per update, named columns) and solutions.txt (what `eval` reads)."""
+    solutions.csv (per update, named columns), solutions.txt (what `eval` reads) and run.json
+    (per-sensor counts, update latency, selections: what `report` reads)."""
     kinds = {None: None, "fixed": "fixed_lag", "fixed_lag": "fixed_lag", "full": "full"}
     if smoother not in kinds:
         _fail(f"--smoother must be fixed or full (got {smoother!r})")
     _out_dir(out)
+    from .evaluation.run_record import run_record, write_run_record
     from .evaluation.trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
@@ -140,8 +144,8 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     if full_covariance:
         r = r.model_copy(update={"estimator": r.estimator.model_copy(update={"solution_covariance": "full"})})
     try:
-        res = run_estimator(r, ms, progress=True, smoother=kinds[smoother])
-    except ValueError as e:   # a rig the estimator refuses (a lag shorter than a latency)
+        res = run_estimator(r, ms, progress=True, smoother=kinds[smoother], select=select)
+    except (ValueError, RigError) as e:   # a rig the estimator refuses (a lag shorter than a latency)
         _fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
     ts, ps, Rs = res.smoothed()
@@ -151,10 +155,16 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     write_tum(out / "online.tum", to, po, Ro)
     write_solutions(out / "solutions.txt", res.solutions)
     write_solutions_csv(out / "solutions.csv", res.solutions)
+    write_run_record(out / "run.json", run_record(res, r, rig_file=str(rig), log_file=str(log),
+                                                 smoother=res.estimator.smoother))
     rt = (ms[-1].t_arrival - ms[0].t_arrival) / res.wall_s if ms else 0.0
     console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s "
                   f"(real-time factor {rt:.1f}); wrote {out}/: estimate.tum, estimate.kitti (smoothed), "
-                  "online.tum, solutions.csv, solutions.txt (per update)", soft_wrap=True)
+                  "online.tum, solutions.csv, solutions.txt (per update), run.json; "
+                  f"`allsource report {out}` makes the HTML page", soft_wrap=True)
+    for rs in res.reselections:
+        console.print(f"selection at {rs.t:.1f} s ({', '.join(e.kind for e in rs.trigger)}): "
+                      f"{{{', '.join(rs.chosen)}}}", soft_wrap=True)
     if res.rejections:
         _sensor_table(res)
     lossy = res.lossy_sensors(max_rejected)
@@ -246,12 +256,32 @@ def plot(estimate: Path = typer.Argument(..., help="TUM file or solutions.txt"),
 
 
 @app.command()
+def report(run_dir: Path = typer.Argument(..., help="the --out folder of `allsource run` (or `demo`)"),
+           truth: Optional[Path] = typer.Option(None, help="ground truth, TUM (default: RUN_DIR/truth.tum "
+                                                "when there is one)"),
+           out: Optional[Path] = typer.Option(None, help="HTML file to write (default: RUN_DIR/report.html)"),
+           title: Optional[str] = typer.Option(None, help="page title")):
+    """One self-contained HTML page of a run (works offline): the trajectory from above, the error
+    with its 3-sigma bounds per axis and the NEES (with a truth), each sensor's accepted and rejected
+    readings, the update latency, and the ternary tree of each selection (`run --select`)."""
+    from .evaluation.html_report import ReportError, write_report
+    if truth is not None and not truth.is_file():
+        _fail(f"{truth}: no such truth file")
+    try:
+        path = write_report(run_dir, out, truth, title)
+    except (ReportError, OSError) as e:
+        _fail(str(e))
+    console.print(f"wrote {path}")
+
+
+@app.command()
 def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)")):
     """Simulate, run and evaluate the built-in demo scenario; prints a table, writes plots."""
     from .evaluation.metrics import Reference
     from .evaluation.report import evaluate_run, stats_table, write_plots
-    from .evaluation.trajectory_io import write_solutions, write_tum
+    from .evaluation.run_record import run_record, write_run_record
+    from .evaluation.trajectory_io import write_solutions, write_solutions_csv, write_tum
     from .runner import run as run_estimator
     from .sim.scenario import load_scenario, simulate as sim
     sc = load_scenario("demo")
@@ -270,9 +300,17 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
     ts, ps, Rs = run_res.smoothed()
     write_tum(out / "estimate.tum", ts, ps, Rs)
     write_solutions(out / "solutions.txt", run_res.solutions)
+    write_solutions_csv(out / "solutions.csv", run_res.solutions)
+    write_run_record(out / "run.json", run_record(run_res, res.rig, scenario="demo",
+                                                  smoother=run_res.estimator.smoother))
     for p in write_plots(out, run_res, ref, "demo"):
         console.print(f"  plot: {p}")
     (out / "metrics.json").write_text(json.dumps({k: v.as_dict() for k, v in stats.items()}, indent=2))
+    try:
+        from .evaluation.html_report import write_report
+        console.print(f"  report: {write_report(out, title='allsource demo')}")
+    except ImportError:   # plotly is not installed
+        console.print("  (no HTML report: plotly is not installed)")
 
 
 def _pct(a, q):

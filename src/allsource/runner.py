@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .core.estimator import Estimator, Solution
-from .core.input_gate import sensor_key
+from .core.input_gate import NOT_ACTIVE, sensor_key
 from .measurement import Measurement
 from .rig import Rig
 
@@ -23,6 +23,7 @@ class RunResult:
     n_measurements: int
     estimator: Estimator = field(repr=False)
     received: dict = field(default_factory=dict)   # sensor id -> readings in the stream
+    reselections: list = field(default_factory=list)  # with select=True: the live selector's
 
     def per_sensor(self) -> dict[str, tuple[int, dict[str, int]]]:
         """Sensor id -> (readings received, {reason: readings rejected})."""
@@ -32,9 +33,11 @@ class RunResult:
         return out
 
     def lossy_sensors(self, max_share: float) -> list[str]:
-        """Sensors of the stream that lost more than max_share of their readings."""
+        """Sensors of the stream that lost more than max_share of their readings
+        (readings of a sensor switched off on purpose, by the selection or the
+        caller, are not lost)."""
         return [sid for sid, (n, rej) in self.per_sensor().items()
-                if n and sum(rej.values()) > max_share * n]
+                if n and sum(v for k, v in rej.items() if k != NOT_ACTIVE) > max_share * n]
 
     @property
     def update_walls(self) -> np.ndarray:
@@ -53,12 +56,19 @@ class RunResult:
 
 
 def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
-        record: bool = False, schedule=None, smoother: str | None = None, registry=None) -> RunResult:
+        record: bool = False, schedule=None, smoother: str | None = None, registry=None,
+        select: bool = False) -> RunResult:
     """Process the stream in arrival order. `schedule` is an optional list of
     (t_arrival, callable(estimator)) events, e.g. unplugging a sensor;
     `smoother` overrides the rig's (fixed_lag or full); `registry` a custom
-    SensorRegistry."""
+    SensorRegistry; `select` runs the live selection (the rig's `selection:`
+    block), which switches the active sensors as they come, go or degrade."""
     est = Estimator(rig, registry=registry, record=record, smoother=smoother)
+    feed = est
+    if select:
+        from .selection.config import SelectionConfig
+        from .selection.policy import LiveSelector
+        feed = LiveSelector(est, SelectionConfig.from_rig(rig))
     events = sorted(schedule or [], key=lambda e: e[0])
     t0 = time.perf_counter()
     bar = None
@@ -71,9 +81,11 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         for i, m in enumerate(measurements):
             while events and events[0][0] <= m.t_arrival:
                 events.pop(0)[1](est)
-            est.process(m)
+            feed.process(m)
             if bar is not None and i % 2000 == 0:
                 bar.update(task, completed=i)
+        if select:
+            feed.close()
         est.finish()
     finally:
         if bar is not None:
@@ -82,4 +94,4 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
     received = Counter(sensor_key(m.sensor_id) for m in measurements)
     return RunResult([s for s in est.solutions if s is not None], est.trajectory(),
                      {f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}, wall,
-                     len(measurements), est, dict(received))
+                     len(measurements), est, dict(received), feed.reselections if select else [])

@@ -23,6 +23,7 @@ log = logging.getLogger("allsource.core.estimator")
 
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
+NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
 VALUE_LIMIT = 1e12
 EXAMPLES_PER_REASON = 3   # readings kept as examples of each (sensor, reason)
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
@@ -77,7 +78,7 @@ class InputGate:
         if plugin is None:
             raise Reject("unknown sensor")
         if not active:
-            raise Reject("sensor not active")
+            raise Reject(NOT_ACTIVE)
         if m.t_valid > m.t_arrival + 1e-9:
             raise Reject("valid after its arrival")
         v = np.asarray(m.value)

@@ -88,3 +88,25 @@ def write_solutions_csv(path: str | Path, solutions) -> Path:
             w.writerow([repr(float(x)) for x in np.r_[s.t, s.t_update, s.pose.translation(), q, s.velocity,
                                                        [C[i, j] for i, j in pairs]]])
     return path
+
+
+def read_solutions_csv(path: str | Path):
+    """solutions.csv back as arrays: (t, p (N,3), R (N,3,3), v (N,3), C (N,3,3)
+    position covariance, C9 (N,9,9) or None when the file has the position block only)."""
+    d = np.genfromtxt(path, delimiter=",", names=True, ndmin=1)
+    cols = d.dtype.names or ()
+    need = ["t", "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz"]
+    missing = [c for c in need if c not in cols]
+    if missing:
+        raise ValueError(f"{path}: not a solutions.csv (missing columns {', '.join(missing)})")
+    col = lambda *names: np.column_stack([np.atleast_1d(d[n]) for n in names])  # noqa: E731
+    t = np.atleast_1d(d["t"])
+    full = "cov_rx_rx" in cols
+    names = _NAMES9 if full else _NAMES9[3:6]
+    C = np.zeros((len(t), len(names), len(names)))
+    for i in range(len(names)):
+        for j in range(i, len(names)):
+            C[:, i, j] = C[:, j, i] = np.atleast_1d(d[f"cov_{names[i]}_{names[j]}"])
+    R = Rotation.from_quat(col("qx", "qy", "qz", "qw")).as_matrix()
+    return (t, col("x", "y", "z"), R, col("vx", "vy", "vz"), C[:, 3:6, 3:6] if full else C,
+            C if full else None)

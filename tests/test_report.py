@@ -1,0 +1,143 @@
+"""`allsource report`: the run record, the HTML page, and the page in a real
+headless Chromium (no console error, every figure drawn, the plotted error
+equal to estimate minus truth computed here)."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from allsource.cli import app
+from allsource.evaluation.trajectory_io import read_solutions_csv, read_tum
+from allsource.measurement import read_log
+
+runner = CliRunner()
+
+
+def _ok(args):
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    return r.output
+
+
+@pytest.fixture(scope="module")
+def selection_run(tmp_path_factory):
+    """60 s of the demo with a 3-sensor budget, run with live selection."""
+    d = tmp_path_factory.mktemp("report")
+    _ok(["simulate", "demo", "--duration", 60, "--seed", 5, "--out", d / "sim"])
+    rig = yaml.safe_load((d / "sim" / "rig.yaml").read_text())
+    rig["selection"] = {"window_s": 15.0, "budget": {"max_sensors": 3}}
+    (d / "rig.yaml").write_text(yaml.safe_dump(rig))
+    _ok(["run", d / "rig.yaml", d / "sim" / "measurements.parquet", "--out", d / "run", "--select"])
+    out = _ok(["report", d / "run", "--truth", d / "sim" / "truth.tum"])
+    assert "report.html" in out
+    return d
+
+
+def test_run_record_counts_and_selection_tree(selection_run):
+    d = selection_run
+    rec = json.loads((d / "run" / "run.json").read_text())
+    ms = read_log(d / "sim" / "measurements.parquet")
+    for sid in {m.sensor_id for m in ms}:
+        assert rec["per_sensor"][sid]["received"] == sum(m.sensor_id == sid for m in ms)
+    t = read_solutions_csv(d / "run" / "solutions.csv")[0]
+    assert len(rec["updates"]["cpu_ms"]) == len(t) == 60
+    np.testing.assert_allclose(rec["updates"]["t"], t, atol=1e-9)
+    assert all(c >= 0 for c in rec["updates"]["cpu_ms"])
+    sel = rec["selections"][0]
+    assert sel["t"] == pytest.approx(15.0) and sel["trigger"] == ["start"]
+    tree = sel["tree"]
+    assert tree["ranking"][0] == "imu" and len(tree["levels"]) == len(tree["ranking"])
+    chosen = [n for lv in tree["levels"] for n in lv if n["chosen"]]
+    # the budget is 3 sensors: the chosen node is on level 3, and it has the
+    # largest index of level 3's nodes (indices within 1 % tie, the lower drift wins)
+    assert len(chosen) == 1 and len(chosen[0]["sensors"]) == 3 and chosen[0]["sensors"] == sel["chosen"]
+    lv3 = [n for n in tree["levels"][2] if n["ok"]]
+    assert len(lv3) >= 2 and chosen[0]["index"] >= 0.99 * max(n["index"] for n in lv3)
+    assert all(not n["within_budget"] for lv in tree["levels"][3:] for n in lv)
+
+
+def test_report_page_holds_every_figure(selection_run):
+    page = (selection_run / "run" / "report.html").read_text()
+    for key in ("trajectory", "error", "nees", "sensors", "latency", "tree0"):
+        assert f'data-report-figure="{key}"' in page
+    # self-contained: plotly.js is inside, nothing is loaded from elsewhere
+    assert "<script src" not in page and "<link" not in page and len(page) > 3_000_000
+
+
+def test_report_without_truth_or_record(tmp_path, selection_run):
+    run = tmp_path / "run"
+    shutil.copytree(selection_run / "run", run)
+    (run / "run.json").unlink()
+    (run / "report.html").unlink()
+    _ok(["report", run])
+    page = (run / "report.html").read_text()
+    assert 'data-report-figure="trajectory"' in page and 'data-report-figure="error"' not in page
+    assert "no ground truth" in page and "no run.json" in page
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda d: d / "nothing", "not a folder"),
+    (lambda d: d, "no solutions.csv"),
+    (lambda d: (d / "solutions.csv").write_text("a,b\n1,2\n") and d, "missing columns"),
+])
+def test_report_errors_are_one_line(tmp_path, make, words):
+    r = runner.invoke(app, ["report", str(make(tmp_path))])
+    assert r.exit_code == 2 and words in r.output and "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) == 1
+
+
+def _chromium() -> str | None:
+    for c in (os.environ.get("ALLSOURCE_CHROMIUM"), shutil.which("chromium"), shutil.which("chromium-browser"),
+              shutil.which("google-chrome")):
+        if c:
+            return c
+    return None
+
+
+def test_report_in_headless_chromium(selection_run, tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no Chromium on this machine (Debian: apt-get install chromium; or set ALLSOURCE_CHROMIUM)")
+    d = selection_run
+    page_path = (d / "run" / "report.html").resolve()
+    errors = []
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+            "--disable-sync", "--no-first-run"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(page_path.as_uri())
+            keys = json.loads(page.locator("body").get_attribute("data-figures"))
+            assert keys == ["trajectory", "error", "nees", "sensors", "latency", "tree0"]
+            page.wait_for_function(f"document.querySelectorAll('.js-plotly-plot .main-svg').length >= {len(keys)}",
+                                   timeout=30000)
+            drawn = page.evaluate("""() => Array.from(document.querySelectorAll('[data-report-figure]')).map(d => {
+                const gd = d.querySelector('.js-plotly-plot');
+                return [d.dataset.reportFigure, gd ? gd._fullData.length : 0,
+                        d.querySelectorAll('path.js-line, path.point, g.trace.bars path').length];})""")
+            east = page.evaluate("() => { const gd = document.getElementById('fig-error');"
+                                 " const tr = gd._fullData.filter(t => t.name === 'online error')[0];"
+                                 " return [Array.from(tr.x), Array.from(tr.y)]; }")
+            page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
+        finally:
+            browser.close()
+    assert errors == []
+    for key, traces, marks in drawn:
+        assert traces >= 1 and marks >= 1, (key, traces, marks)
+    # the plotted east error is the online estimate minus the truth, computed independently
+    t, p, *_ = read_solutions_csv(d / "run" / "solutions.csv")
+    tt, pt, _ = read_tum(d / "sim" / "truth.tum")
+    e = p[:, 0] - np.interp(t, tt, pt[:, 0])
+    inside = (t >= tt[0]) & (t <= tt[-1])
+    np.testing.assert_allclose(east[0], t[inside], atol=1e-9)
+    np.testing.assert_allclose(east[1], e[inside], atol=1e-9)
+    assert (tmp_path / "report.png").stat().st_size > 50_000
