@@ -188,14 +188,14 @@ def test_bag_info_lists_topics_with_counts_and_rates(shared_data):
 
 
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
-@pytest.mark.parametrize("odometer,rms_max,rot_max", [("odometer", 3.0, None), ("planar_odometer", 0.6, 8.0)])
+@pytest.mark.parametrize("odometer,rms_max,rot_max", [("odometer", 0.6, None), ("planar_odometer", 0.3, 5.0)])
 def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path, odometer, rms_max, rot_max):
     """`allsource bag convert --truth-topic`: log, rig and truth from the bag, the
     initial state at amcl's first pose (before: pinned at the origin facing east,
-    80 deg of heading error). Measured: first solution 0.8 deg and 0.03 m from amcl,
-    online RMS 1.80 m over the run with the speed odometer (its speed alone does not
-    hold the heading while the robot turns on the spot), 0.33 m and 3.6 deg RMS with
-    the twist odometer (vx, vy, wz) on the same /odom."""
+    80 deg of heading error), amcl's fixes with their own covariance. Measured: online
+    RMS 0.35 m with the speed odometer (but 68 deg of heading: its speed alone does not
+    hold the heading while the robot turns on the spot), 0.24 m and 3.7 deg with the
+    twist odometer (vx, vy, wz) on the same /odom."""
     from typer.testing import CliRunner
     from allsource.cli import app
     from allsource.evaluation.metrics import Reference
@@ -253,3 +253,22 @@ def test_extrinsics_come_from_tf_static(shared_data):
     np.testing.assert_allclose(ext["rpy_deg"], [0.0, 0.0, 90.0], atol=1e-6)
     assert _extrinsic(res.static_tf, "base_link", "base_link") is None      # the body itself
     assert _extrinsic(res.static_tf, "base_link", "map") is None            # a world frame: no chain
+
+
+def test_a_2d_localizers_covariance_is_kept_with_its_plane():
+    """amcl fills x-y and leaves z at zero: kept, z as certain as x-y (before, the
+    whole covariance fell back to the rig's 2 m default); a covariance that is
+    not one (zero, singular x-y, non-finite) gives the rig's noise."""
+    from allsource.ros.bags import _position_cov
+    c6 = np.zeros((6, 6))
+    c6[:2, :2] = [[0.09, 0.01], [0.01, 0.04]]
+    np.testing.assert_allclose(_position_cov(c6), [[0.09, 0.01, 0], [0.01, 0.04, 0], [0, 0, 0.09]])
+    full = np.diag([1.0, 2.0, 3.0, 0, 0, 0])
+    np.testing.assert_allclose(_position_cov(full), np.diag([1.0, 2.0, 3.0]))
+    assert _position_cov(np.zeros((6, 6))) is None and _position_cov(None) is None
+    bad = c6.copy()
+    bad[0, 0] = np.nan
+    assert _position_cov(bad) is None
+    bad = c6.copy()
+    bad[:2, :2] = [[1.0, 1.0], [1.0, 1.0]]
+    assert _position_cov(bad) is None

@@ -207,6 +207,10 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
         console.print(stats_table({estimate.name: st}))
     console.print(f"ATE ({res.alignment}): RMS {res.rms_m:.3f} m, median {res.median_m:.3f} m, "
                   f"p90 {res.p90_m:.3f} m, max {res.max_m:.3f} m over {res.n} pairs", soft_wrap=True)
+    if res.n < 0.5 * len(t):
+        console.print(f"[yellow]note:[/yellow] only {res.n} of {len(t)} estimate times have a reference "
+                      f"within --max-diff {max_diff:g} s (the table above interpolates the reference at "
+                      "every time; raise --max-diff for more ATE pairs)", soft_wrap=True, highlight=False)
     if align == "none" and best.rms_m < 0.5 * res.rms_m:
         console.print(f"[yellow]warning:[/yellow] the best-fit SE(3) alignment ({best.alignment}) brings the "
                       f"RMS from {res.rms_m:.3f} to {best.rms_m:.3f} m: estimate and truth in different "

@@ -173,7 +173,9 @@ class EstimatorConfig(_Strict):
         return self.model_copy(update={k: v for k, v in d.items() if getattr(self, k) is None})
 
     # constant-velocity process model (used when the rig has no IMU)
-    cv_accel_sigma: float = Field(0.5, gt=0, description="white-acceleration density, m/s^2/sqrt(Hz)")
+    cv_accel_sigma: float = Field(2.0, gt=0, description=(
+        "white-acceleration density of the motion model without an IMU, m/s^2/sqrt(Hz): a ground robot's "
+        "accelerations (0.5 fought a car's turns and made dead reckoning overconfident)"))
     cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")
 
 

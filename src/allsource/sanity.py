@@ -38,7 +38,7 @@ def check_stream(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
     out: list[Finding] = []
     t0 = min(m.t_valid for m in measurements[:1000])
     dt0 = t0 - rig.initial.t
-    if t0 > 1e8:
+    if t0 > 1e8 and abs(dt0) > rig.estimator.max_clock_jump_s:   # Unix times against a rig that starts at 0
         out.append(Finding("error", "", f"the first reading is at t={t0:.6g} s: Unix times? Times are seconds "
                            f"on the rig's clock (initial.t = {rig.initial.t:g} s)"))
         return out

@@ -166,6 +166,22 @@ def _pose_of(msg, msgtype: str):
     raise BagError(f"{msgtype} has no pose")
 
 
+def _position_cov(cov6):
+    """The position block of a pose covariance, or None when it is not one.
+    A 2D localizer (amcl, slam_toolbox) fills x-y and leaves z at zero: its z
+    is the map's plane, an assumption rather than an exact figure, so z gets
+    the larger x-y variance instead of the whole message falling back to the
+    rig's default noise."""
+    if cov6 is None:
+        return None
+    c = np.array(cov6[:3, :3], float)
+    if not np.all(np.isfinite(c)):
+        return None
+    if c[2, 2] <= 0 and not c[2, :2].any() and np.all(np.linalg.eigvalsh(c[:2, :2]) > 0):
+        c[2, 2] = max(c[0, 0], c[1, 1])
+    return c if np.all(np.linalg.eigvalsh(c) > 0) else None
+
+
 class _Converter:
     def __init__(self, mapping: BagMapping):
         self.map = mapping
@@ -226,10 +242,7 @@ class _Converter:
             return [tw.linear.x], cov
         pos, q, cov6 = _pose_of(msg, msgtype)
         if kind == "gps":
-            cov = None
-            if cov6 is not None and np.all(np.linalg.eigvalsh(cov6[:3, :3]) > 0):
-                cov = cov6[:3, :3]
-            return [pos.x, pos.y, pos.z], cov
+            return [pos.x, pos.y, pos.z], _position_cov(cov6)
         if kind == "compass":
             cov = None
             if cov6 is not None and cov6[5, 5] > 0:

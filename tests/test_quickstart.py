@@ -1,0 +1,126 @@
+"""docs/quickstart.md works as written: every command of its bash blocks runs,
+in order, in an empty folder, with the files of its `yaml file=...` blocks
+written where they appear; then the results are checked against the truth.
+The ROS bag part needs ../shared/data/rosbags."""
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from allsource.cli import app
+from allsource.evaluation.align import ate
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.evaluation.trajectory_io import read_solutions, read_tum
+
+ROOT = Path(__file__).parent.parent
+DOC = ROOT / "docs" / "quickstart.md"
+BLOCK = re.compile(r"```(\w+)([^\n]*)\n(.*?)```", re.S)
+
+
+def _steps(text: str):
+    """(kind, arg, body) of each block: ('run', command) or ('file', path, content)."""
+    for lang, info, body in BLOCK.findall(text):
+        if lang == "bash":
+            for line in body.splitlines():
+                cmd = line.split("#")[0].strip()
+                if cmd and not cmd.startswith("python3 -m pip"):
+                    yield "run", cmd, None
+        elif "file=" in info:
+            yield "file", info.split("file=")[1].strip(), body
+
+
+def _run_part(text: str, cwd: Path) -> list[str]:
+    outputs = []
+    for kind, arg, body in _steps(text):
+        if kind == "file":
+            (cwd / arg).write_text(body)
+            continue
+        words = shlex.split(arg)
+        if words[0] == "allsource":
+            r = CliRunner().invoke(app, words[1:])
+            assert r.exit_code == 0, f"{arg}\n{r.output}"
+            outputs.append(r.output)
+        elif words[0] == "python3" and words[1].startswith("examples/"):
+            p = subprocess.run([sys.executable, str(ROOT / words[1]), *words[2:]], cwd=cwd,
+                               capture_output=True, text=True, timeout=300)
+            assert p.returncode == 0, f"{arg}\n{p.stdout}\n{p.stderr}"
+            outputs.append(p.stdout)
+        else:
+            raise AssertionError(f"docs/quickstart.md runs a command the test does not know: {arg}")
+    return outputs
+
+
+def _parts():
+    text = DOC.read_text()
+    own, bag = text.split("## 4.")
+    return own, bag
+
+
+@pytest.fixture(scope="module")
+def own_robot(tmp_path_factory):
+    d = tmp_path_factory.mktemp("quickstart")
+    import os
+    old = os.getcwd()
+    os.chdir(d)
+    try:
+        _run_part(_parts()[0], d)
+    finally:
+        os.chdir(old)
+    return d
+
+
+def test_quickstart_own_robot_from_the_template_to_the_report(own_robot):
+    d = own_robot / "mine"
+    t, p, R, C = read_solutions(d / "run" / "solutions.txt")
+    tt, pt, Rt = read_tum(d / "truth.tum")
+    st = error_stats(t, p, Reference(tt, pt, Rt), R, C)
+    # 2 m GNSS sigma, IMU and wheel speed: below the fixes' own error, and honest
+    assert len(t) >= 119 and st.rms_m < 1.5 and min(st.coverage_3sigma) >= 0.95, st
+    assert (d / "plots" / "trajectory.png").exists() and (d / "run" / "report.html").stat().st_size > 3e6
+
+
+def test_geodetic_log_equals_the_enu_log(own_robot, tmp_path):
+    """The same readings with the fixes as ENU metres and the rig's GPS in its
+    default (enu) frame: the same trajectory to 1e-6 m."""
+    r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart_log.py"), "--out", str(tmp_path),
+                        "--enu"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rig = yaml.safe_load((own_robot / "mine" / "rig.yaml").read_text())
+    gps = next(s for s in rig["sensors"] if s["id"] == "gps")
+    assert gps.pop("params") == {"frame": "geodetic"}
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
+    res = CliRunner().invoke(app, ["run", str(tmp_path / "rig.yaml"), str(tmp_path / "log.csv"),
+                                   "--out", str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    _, pg, _ = read_tum(own_robot / "mine" / "run" / "estimate.tum")
+    _, pe, _ = read_tum(tmp_path / "run" / "estimate.tum")
+    assert pg.shape == pe.shape and np.abs(pg - pe).max() < 1e-6
+
+
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap", "rosbags/ROS_example.bag")
+def test_quickstart_ros_bags(shared_data, tmp_path, monkeypatch):
+    for name in ("nav2_turtlebot.mcap", "ROS_example.bag"):
+        (tmp_path / name).symlink_to(shared_data / "rosbags" / name)
+    monkeypatch.chdir(tmp_path)
+    _run_part(_parts()[1], tmp_path)
+    # TurtleBot: the online solution against amcl, interpolated at each update
+    t, p, R, C = read_solutions(tmp_path / "bag" / "run" / "solutions.txt")
+    tt, pt, Rt = read_tum(tmp_path / "bag" / "truth.tum")
+    st = error_stats(t, p, Reference(tt, pt, Rt), R, C)
+    assert st.rms_m <= 0.3 and st.rot_rms_deg < 5.0, st
+    # evo's example bag: two SLAM estimates fused; aligned ATE no worse than the
+    # worse input and within 5 % of the better (each estimate read from the bag here)
+    from allsource.ros.bags import read_poses
+    bag = tmp_path / "ROS_example.bag"
+    tg, pg, _ = read_poses(bag, "groundtruth")
+    inputs = [ate(*read_poses(bag, top)[:2], tg, pg, "se3", 0.1)[0].rms_m for top in ("ORB-SLAM", "S-PTAM")]
+    te, pe, _ = read_tum(tmp_path / "bag1" / "run" / "estimate.tum")
+    fused = ate(te, pe, tg, pg, "se3", 0.1)[0].rms_m
+    assert fused <= max(inputs) and fused <= 1.05 * min(inputs), (fused, inputs)
