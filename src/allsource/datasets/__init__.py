@@ -17,6 +17,7 @@ def _loaders():
     from .kitti import load_kitti
     from .librsf import load_m3500
     from .plaza import load_plaza
+    from .rinex import load_urbannav_tst
     return {
         "kitti00": (load_kitti, {}, "KITTI 00: IMU 100 Hz + GPS (every 10th fix), gtsam example protocol"),
         "euroc_v101": (load_euroc, {}, "EuRoC V1_01_easy 30 s: IMU 200 Hz + monocular feature tracks 20 Hz"),
@@ -27,6 +28,10 @@ def _loaders():
                                "ranges with heavy-tailed errors"),
         "m3500_multimodal": (load_m3500, {"kind": "multimodal"}, "libRSF M3500, multimodal range errors"),
         "m3500_skewed": (load_m3500, {"kind": "skewed"}, "libRSF M3500, skewed range errors"),
+        "urbannav_tst2": (load_urbannav_tst, {}, "UrbanNav TST 2020: static u-blox in an urban canyon, RINEX "
+                          "(GPS, GLONASS, Galileo, BeiDou pseudo-ranges + Doppler), surveyed point"),
+        "urbannav_tst2_mixture": (load_urbannav_tst, {"mixture": True}, "UrbanNav TST 2020 with the adaptive "
+                                  "mixture on the pseudo-ranges"),
     }
 
 

@@ -13,14 +13,15 @@ from ..rig import Rig, dump_rig
 
 @dataclass
 class GroundTruth:
-    """Reference trajectory: times (N,), positions (N,3), rotations (N,3,3).
+    """Reference trajectory: times (N,), positions (N,3), rotations (N,3,3)
+    (None: position-only truth, written as a 4-column TUM file).
 
     `frame` says what it is the pose of and in which frame; `same_frame` is
     True when it is expressed in the rig's navigation frame (no alignment is
     needed to compare), False when an SE(3) alignment must be estimated."""
     t: np.ndarray
     p: np.ndarray
-    R: np.ndarray
+    R: np.ndarray | None
     frame: str = ""
     same_frame: bool = False
 

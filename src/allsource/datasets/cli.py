@@ -51,3 +51,40 @@ def convert(name: str = typer.Argument(..., help="data set name (see `allsource 
         raise typer.Exit(1)
     for k, p in paths.items():
         console.print(f"{k}: {p}")
+
+
+@app.command()
+def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
+          nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
+          out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+          truth: Path = typer.Option(None, help="truth CSV: GPS seconds of week, latitude, longitude, height "
+                                     "(a second time column, as UrbanNav's, is skipped)"),
+          mixture: bool = typer.Option(False, help="the adaptive Gaussian mixture on the pseudo-ranges"),
+          doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
+          elevation_mask: float = typer.Option(15.0, help="degrees"),
+          cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
+    """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
+    Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
+    import numpy as np
+    from ..gnss.rinex import RinexError
+    from ..gnss.solve import Settings
+    from .base import write_dataset
+    from .rinex import load_rinex
+    lla, t_range = None, None
+    try:
+        if truth is not None:
+            d = np.loadtxt(truth, delimiter=",", ndmin=2)
+            if d.shape[1] not in (4, 5):
+                raise ValueError(f"{truth}: 4 columns (tow, lat, lon, height) expected, found {d.shape[1]}")
+            lla = np.column_stack([d[:, 0], d[:, -3:]])
+            t_range = (float(lla[0, 0]), float(lla[-1, 0]))
+        ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
+                        doppler=doppler, name=obs.stem, mixture=True if mixture else None)
+        paths = write_dataset(ds, out)
+    except (RinexError, ValueError, OSError) as e:
+        console.print(f"[red]{e}[/red]")
+        raise typer.Exit(2)
+    for n in ds.notes:
+        console.print(n)
+    for k, p in paths.items():
+        console.print(f"{k}: {p}")

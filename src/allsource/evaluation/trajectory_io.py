@@ -12,7 +12,11 @@ from scipy.spatial.transform import Rotation
 
 
 def write_tum(path: str | Path, t, p, R) -> Path:
+    """R None: a position-only file (t x y z), which read_tum and evo read too."""
     path = Path(path)
+    if R is None:
+        np.savetxt(path, np.column_stack([np.asarray(t), np.asarray(p)]), fmt="%.9f", header="t x y z")
+        return path
     q = Rotation.from_matrix(np.asarray(R)).as_quat()  # x y z w
     data = np.column_stack([np.asarray(t), np.asarray(p), q])
     np.savetxt(path, data, fmt="%.9f", header="t x y z qx qy qz qw")

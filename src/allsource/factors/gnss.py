@@ -96,6 +96,35 @@ def pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, nois
     return custom_factor(noise, [pose_key, clock_key], err)
 
 
+def mixture_pseudorange_error(pose: gtsam.Pose3, clock: np.ndarray, sat: np.ndarray, rho: float, arm: np.ndarray,
+                              sigma: float, mix, jacobians=None, g=None) -> np.ndarray:
+    """The pseudo-range residual under a scalar Gaussian mixture on
+    z = (rho - predicted) / sigma (the reading's own sigma; a component with a
+    positive mean is a signal that came the long way, NLOS): one row per
+    component, sqrt(g_k) (z - mu_k) / s_k with the sign of predicted - rho,
+    the responsibilities g_k held constant in the Jacobian (EM's M-step)."""
+    jac = None if jacobians is None else [None, None]
+    e = pseudorange_error(pose, clock, sat, rho, arm, jac)[0]
+    z = -e / sigma
+    g = mix.weights(z) if g is None else g
+    sq = np.sqrt(g) / mix.sigma
+    res = -sq * (z - mix.mu)
+    if jacobians is not None:
+        jacobians[0] = np.outer(sq / sigma, jac[0][0])
+        jacobians[1] = np.outer(sq / sigma, jac[1][0])
+    return res
+
+
+def mixture_pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, sigma: float, mix):
+    sat, arm = np.asarray(sat, float), np.asarray(arm, float)
+
+    def err(this, values, jac):
+        k = this.keys()
+        return mixture_pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, sigma, mix, jac)
+
+    return custom_factor(gtsam.noiseModel.Unit.Create(mix.k), [pose_key, clock_key], err)
+
+
 def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, sat, sat_vel, arm,
                       noise, omega=None) -> gtsam.CustomFactor:
     sat, sat_vel, arm = (np.asarray(x, float) for x in (sat, sat_vel, arm))

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 _LOG2PI = np.log(2 * np.pi)
 
@@ -67,3 +68,72 @@ class ScalarMixture:
             mu = (g * e[:, None]).sum(axis=0) / n
             s = np.sqrt(np.maximum((g * (e[:, None] - mu) ** 2).sum(axis=0) / n, min_sigma ** 2))
         return ScalarMixture(np.maximum(w, 1e-6) / np.maximum(w, 1e-6).sum(), mu, s, self.kind)
+
+
+class MixtureParams(BaseModel):
+    """`params.mixture` of a sensor with a scalar residual (ranging: in metres;
+    pseudorange: in units of each reading's sigma)."""
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["sum", "max"] = "sum"
+    components: list[tuple[float, float, float]] = Field(
+        default_factory=lambda: [(0.7, 0.0, 0.3), (0.3, 1.0, 3.0)],
+        description="initial (weight, mean, sigma) of each component; a positive mean is a biased "
+        "(non-line-of-sight) one")
+    adapt: bool = Field(True, description="refit the components by EM to the sensor's recent residuals")
+    window: int = Field(500, ge=20, description="residuals the refit uses")
+    every: int = Field(100, ge=1, description="readings between refits")
+    min_sigma: float = Field(1e-3, gt=0, description=(
+        "smallest component sigma a refit may give: residuals of a fitted graph understate the noise "
+        "(the estimate absorbs part of it, and errors correlated in time look like precision)"))
+
+    def mixture(self) -> ScalarMixture:
+        c = np.array(self.components, float)
+        if c.ndim != 2 or c.shape[1] != 3 or np.any(c[:, 0] <= 0) or np.any(c[:, 2] <= 0):
+            raise ValueError("components are (weight > 0, mean, sigma > 0) triples")
+        return ScalarMixture(c[:, 0] / c[:, 0].sum(), c[:, 1], c[:, 2], self.kind)
+
+
+class AdaptiveMixture:
+    """A sensor's mixture and its self-tuning: residuals of solved readings
+    go in (`add`), and every `every` of them, once half a window is there,
+    the components are refitted by EM in place (the factors made before
+    share the object and take the new components at their next linearization)."""
+
+    def __init__(self, cfg: MixtureParams):
+        from collections import deque
+        self.cfg = cfg
+        self.mixture = cfg.mixture()
+        self.residuals: deque = deque(maxlen=cfg.window)
+        self.since_fit = 0
+        self.refits = 0
+
+    def add(self, r: float) -> None:
+        self.residuals.append(float(r))
+        self.since_fit += 1
+
+    def maybe_refit(self) -> bool:
+        c = self.cfg
+        if not (c.adapt and self.since_fit >= c.every and len(self.residuals) >= c.window // 2):
+            return False
+        new = self.mixture.fit(np.array(self.residuals), min_sigma=c.min_sigma)
+        self.mixture.w, self.mixture.mu, self.mixture.sigma = new.w, new.mu, new.sigma
+        self.since_fit = 0
+        self.refits += 1
+        return True
+
+
+def parse_mixture(params: dict | None, defaults: dict | None = None) -> AdaptiveMixture | None:
+    """The sensor's `params.mixture` (None: no mixture; true or {}: the
+    defaults, a sensor type's own over MixtureParams'), or ValueError naming the problem."""
+    raw = (params or {}).get("mixture")
+    if raw is None or raw is False:
+        return None
+    if raw is True:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ValueError(f"params.mixture: a mapping of settings or true, got {raw!r}")
+    raw = {**(defaults or {}), **raw}
+    try:
+        return AdaptiveMixture(MixtureParams.model_validate(raw))
+    except Exception as e:  # noqa: BLE001 - pydantic's or ours: one message
+        raise ValueError(f"params.mixture: {e}") from None

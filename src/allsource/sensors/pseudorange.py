@@ -24,6 +24,11 @@ rig, it keeps a clock block of its own (with its own clock noise settings)
 and says so in the log.
 
 Both wrap their noise in the rig's robust loss (multipath and NLOS outliers).
+A pseudo-range sensor can instead take `params.mixture` (noise/scalar_mixture.py):
+the residual, in units of each reading's sigma, as a Gaussian mixture whose
+components (default: a line-of-sight (0.8, 0, 1) and a biased NLOS (0.2, 2, 5),
+none narrower than the reading's own sigma) are refitted by EM to the sensor's
+own recent residuals as the run goes.
 A reading's `covariance`, when given, must be len(value)^2 long; only its
 [0, 0] entry (the range or rate variance) is used, the satellite data being
 taken as exact.
@@ -37,7 +42,9 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..factors.gnss import clock_between_factor, pseudorange_factor, range_rate_factor
+from ..factors.gnss import (clock_between_factor, mixture_pseudorange_factor, pseudorange_factor,
+                           range_rate_factor)
+from ..noise.scalar_mixture import parse_mixture
 from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
 
 log = logging.getLogger(__name__)
@@ -125,6 +132,10 @@ class PseudorangeNoise(ClockNoise):
         "the step applied to the readings after it (None: no repair)")
 
 
+# in units of each reading's sigma: a line-of-sight and a biased (NLOS) component; the
+# reading's stated sigma is a floor (on UrbanNav a free refit shrank it to 0.13 and the
+# 3-sigma coverage to 40-67 %: residuals of a fitted graph understate errors correlated in time)
+DEFAULT_MIXTURE = {"components": [(0.8, 0.0, 1.0), (0.2, 2.0, 5.0)], "min_sigma": 1.0}
 MS_M = 299_792.458   # c * 1 ms: consumer receivers steer their clock in steps of whole milliseconds
 
 
@@ -140,6 +151,8 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         self._init_clock()
         self.clock_jumps: list[tuple[float, int]] = []   # (time, whole milliseconds) of each step
         self._epoch = None   # (the previous epoch's state, the current epoch's)
+        self.adaptive = parse_mixture(config.params, DEFAULT_MIXTURE)
+        self._pending: list = []   # (state, clock key, rho, sat, sigma) until the state is solved
 
     def _jump_at(self, t: float) -> float:
         """The receiver clock steps (m) up to time t, repaired."""
@@ -188,8 +201,28 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
             self._detect_jump(m.t_valid, rho - self._jump_at(m.t_valid) - float(np.linalg.norm(sat - pn)) - predicted)
         rho -= self._jump_at(m.t_valid)
         self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
-        noise = self.noise_model([_sigma_from(m, self.noise.sigma_m)])
-        return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, noise)]
+        sigma = _sigma_from(m, self.noise.sigma_m)
+        if self.adaptive is not None:
+            self._pending.append((s, kc, rho, np.asarray(sat, float), sigma))
+            return [mixture_pseudorange_factor(s.pose, kc, rho, sat, self._arm, sigma, self.adaptive.mixture)]
+        return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, self.noise_model([sigma]))]
+
+    def before_update(self, ctx, horizon: float) -> None:
+        """Whitened residuals of the readings whose states are solved; refit the mixture."""
+        if self.adaptive is None:
+            return
+        keep = []
+        for s, kc, rho, sat, sigma in self._pending:
+            est = ctx.estimate(s) if ctx.in_window(s) else None
+            clk = ctx.value(kc) if est is not None else None
+            if est is None or clk is None:
+                if ctx.in_window(s):
+                    keep.append((s, kc, rho, sat, sigma))
+                continue
+            pa = est[0].transformFrom(self._arm)
+            self.adaptive.add((rho - float(np.linalg.norm(sat - pa)) - float(np.ravel(clk)[0])) / sigma)
+        self._pending = keep
+        self.adaptive.maybe_refit()
 
 
 class DeltaRangeNoise(ClockNoise):

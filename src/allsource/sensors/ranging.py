@@ -11,34 +11,18 @@ both ends as variables. A reading's covariance (4x4) contributes only its
 
 from __future__ import annotations
 
-from collections import deque
-from typing import Literal
-
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from ..api import NoiseParams, SensorInfo, SensorPlugin
 from ..factors.mixture_range import mixture_range_factor
-from ..noise.scalar_mixture import ScalarMixture
+from ..noise.scalar_mixture import parse_mixture
 
 
 class RangingNoise(NoiseParams):
     sigma_m: float = Field(0.5, gt=0, description="range noise, m")
     beacon_sigma_m: float = Field(1e-3, gt=0, description="prior sigma of a beacon position, m")
-
-
-class RangeMixture(BaseModel):
-    """`params.mixture`: the range residual as a Gaussian mixture (noise/scalar_mixture.py)."""
-    model_config = ConfigDict(extra="forbid")
-    kind: Literal["sum", "max"] = "sum"
-    components: list[tuple[float, float, float]] = Field(
-        default_factory=lambda: [(0.7, 0.0, 0.3), (0.3, 1.0, 3.0)],
-        description="initial (weight, mean m, sigma m) of each component; a positive mean is a "
-        "biased (non-line-of-sight) one")
-    adapt: bool = Field(True, description="refit the components by EM to the sensor's recent residuals")
-    window: int = Field(500, ge=20, description="residuals the refit uses")
-    every: int = Field(100, ge=1, description="readings between refits")
 
 
 class RangingSensor(SensorPlugin):
@@ -52,18 +36,11 @@ class RangingSensor(SensorPlugin):
         self._T_bs = config.extrinsic.pose3()
         self._plain = np.allclose(config.extrinsic.translation, 0) and np.allclose(config.extrinsic.rpy_deg, 0)
         self._beacons: dict[tuple, int] = {}
-        mix = (config.params or {}).get("mixture")
-        try:
-            self._mix_cfg = RangeMixture.model_validate(mix) if mix is not None else None
-        except Exception as e:
-            raise ValueError(f"params.mixture: {e}") from None
-        if self._mix_cfg is not None:
-            c = np.array(self._mix_cfg.components, float)
-            self.mixture = ScalarMixture(c[:, 0] / c[:, 0].sum(), c[:, 1], c[:, 2], self._mix_cfg.kind)
-            self._residuals: deque = deque(maxlen=self._mix_cfg.window)
+        self.adaptive = parse_mixture(config.params)
+        self._mix_cfg = None if self.adaptive is None else self.adaptive.cfg
+        if self.adaptive is not None:
+            self.mixture = self.adaptive.mixture
             self._pending: list = []   # (state, range, beacon) until the state is solved
-            self._since_fit = 0
-            self.refits = 0
 
     def check(self, m):
         if not 0.0 <= m.value[0] < 1e7:
@@ -116,13 +93,10 @@ class RangingSensor(SensorPlugin):
                     keep.append((s, r, b))
                 continue
             pa = est[0].translation() + est[0].rotation().matrix() @ arm
-            self._residuals.append(r - float(np.linalg.norm(pa - b)))
-            self._since_fit += 1
+            self.adaptive.add(r - float(np.linalg.norm(pa - b)))
         self._pending = keep
-        cfg = self._mix_cfg
-        if cfg.adapt and self._since_fit >= cfg.every and len(self._residuals) >= cfg.window // 2:
-            new = self.mixture.fit(np.array(self._residuals))
-            # in place: the factors made before share this object and take the new components
-            self.mixture.w, self.mixture.mu, self.mixture.sigma = new.w, new.mu, new.sigma
-            self._since_fit = 0
-            self.refits += 1
+        self.adaptive.maybe_refit()
+
+    @property
+    def refits(self) -> int:
+        return 0 if self.adaptive is None else self.adaptive.refits

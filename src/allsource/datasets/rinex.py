@@ -1,0 +1,155 @@
+"""Raw GNSS from RINEX (observations + broadcast navigation, optional truth)
+into a measurement log and a rig.
+
+Each satellite's corrected code range becomes a `pseudorange` reading of
+the sensor `pr_<system>` (one receiver clock per constellation: its
+inter-system bias is that clock's difference), its Doppler a
+`delta_range` reading of `dr_<system>` on the same clock's drift. Each
+reading carries its own variance (elevation and C/N0 weighting,
+gnss/corrections.py). The per-epoch weighted least-squares fix is kept as
+the floor (`wls` in Dataset.extra, written as wls.csv).
+
+Times are GPS seconds of the week (the receiver's epochs). The clock priors
+fit real receivers: a consumer receiver's clock runs free by milliseconds
+(UrbanNav's u-blox: 3.8 ms, drifting 199 m/s), so the bias prior is 1e7 m
+and the drift prior 1000 m/s (the factors are linear in the clock, so a
+wide prior costs nothing). Its frequency wanders as a TCXO's does (h_-2 about
+2e-20: 0.2 m/s/sqrt(s)); the simulator's default, 0.01, held UrbanNav's clock
+so stiffly that its misfit went into the height: 98 m 3D RMS against 6.3 m.
+
+The UrbanNav TST 2020 set (`urbannav_tst2`): a static u-blox receiver in
+Tsim Sha Tsui, its surveyed point as truth over GPS seconds 270149-270305.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+
+from ..gnss.rinex import read_nav, read_obs
+from ..gnss.solve import Settings, solve_epoch
+from ..measurement import Measurement
+from ..rig import Origin, parse_rig
+from ..sensors.gnss_frames import delta_range_value, ecef_to_nav, pseudorange_value
+from .base import Dataset, GroundTruth
+from .paths import shared_data_dir
+
+SYSTEM_NAMES = {"G": "GPS", "R": "GLONASS", "E": "Galileo", "C": "BeiDou", "J": "QZSS"}
+
+
+def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
+               doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None) -> Dataset:
+    """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
+    `t_range`: (first, last) GPS tow to keep; `obs`: already read observations;
+    `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one)."""
+    st = settings or Settings()
+    if obs is None:
+        obs = read_obs(obs_path, st.systems, tlim=None if t_range is None else _gps_window(obs_path, t_range))
+    ephs, iono = read_nav(nav_paths)
+    iono_coef = iono.get("GPS")
+    tows = np.array([obs.tow(i) for i in range(len(obs.t))])
+    keep = np.ones(len(tows), bool) if t_range is None else \
+        (tows >= t_range[0] - 0.5) & (tows <= t_range[1] + 0.5)
+    if not keep.any():
+        raise ValueError(f"no epoch of {obs_path} in GPS seconds {t_range}")
+    if truth_lla is not None:
+        origin = Origin(lat_deg=float(truth_lla[0, 1]), lon_deg=float(truth_lla[0, 2]), alt_m=float(truth_lla[0, 3]))
+    elif obs.approx_ecef is not None:
+        lat, lon, h = pymap3d.ecef2geodetic(*obs.approx_ecef)
+        origin = Origin(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(h))
+    else:
+        origin = None
+    ms, wls_t, wls_p, wls_c, systems = [], [], [], [], set()
+    x = obs.approx_ecef
+    for i in np.flatnonzero(keep):
+        recs, fix = solve_epoch(obs, i, ephs, iono_coef, st, x)
+        if fix is None:
+            continue
+        x = fix.ecef
+        if origin is None:
+            lat, lon, h = pymap3d.ecef2geodetic(*x)
+            origin = Origin(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(h))
+        t = float(tows[i])
+        wls_t.append(t)
+        wls_p.append(ecef_to_nav(x, origin))
+        R = _enu_rotation(origin)
+        wls_c.append(R @ fix.cov @ R.T)
+        for r in recs:
+            systems.add(r.system)
+            ms.append(Measurement.make(f"pr_{r.system}", t, pseudorange_value(r.rho_m, r.sat_ecef, x, origin),
+                                       covariance=[r.sigma_m ** 2]))
+            if doppler and np.isfinite(r.rate_mps):
+                ms.append(Measurement.make(f"dr_{r.system}", t,
+                                           delta_range_value(r.rate_mps, r.sat_ecef, r.sat_vel, x, origin),
+                                           covariance=[st.doppler_sigma_mps ** 2]))
+    if not wls_t:
+        raise ValueError(f"{obs_path}: no epoch had enough satellites for a fix")
+    wls_t, wls_p, wls_c = np.array(wls_t), np.array(wls_p), np.array(wls_c)
+    rate = 1.0 / max(float(np.median(np.diff(wls_t))), 1e-3) if len(wls_t) > 1 else 1.0
+    clock = {"clock_bias_prior_m": 1e7, "clock_drift_prior_mps": 1000.0, "clock_drift_rw": 0.2}
+    sensors = []
+    for s in sorted(systems):
+        sensors.append({"id": f"pr_{s}", "type": "pseudorange", "rate_hz": rate,
+                        "noise": {"sigma_m": st.sigma0_m, **clock},
+                        "params": {} if not mixture else {"mixture": {} if mixture is True else mixture}})
+        if doppler:
+            sensors.append({"id": f"dr_{s}", "type": "delta_range", "rate_hz": rate,
+                            "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "params": {"clock": f"pr_{s}"}})
+    sig0 = float(np.sqrt(np.max(np.linalg.eigvalsh(wls_c[0]))))
+    rig = parse_rig({
+        "name": name, "origin": origin.model_dump(),
+        "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0},
+        "initial": {"t": float(wls_t[0]), "position": [float(v) for v in wls_p[0]],
+                    "position_sigma_m": max(3 * sig0, 10.0), "rotation_sigma_deg": 5.0, "yaw_sigma_deg": 180.0,
+                    "velocity_sigma_mps": 2.0},
+        "sensors": sensors}, name)
+    if truth_lla is not None:
+        tt = truth_lla[:, 0]
+        pt = np.array([ecef_to_nav(pymap3d.geodetic2ecef(*row[1:4]), origin) for row in truth_lla])
+    else:
+        tt, pt = wls_t, np.full_like(wls_p, np.nan)
+    truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)", same_frame=True)
+    used = ", ".join(SYSTEM_NAMES.get(s, s) for s in sorted(systems))
+    return Dataset(name, rig, ms, truth, notes=[f"{len(wls_t)} epochs, systems {used}",
+                                                 "wls: the per-epoch weighted least-squares fix"],
+                   extra={"wls": (wls_t, wls_p), "wls_cov": wls_c})
+
+
+def _gps_window(obs_path, t_range):
+    """GPS seconds of week -> datetime64 bounds in the observation file's week
+    (from its TIME OF FIRST OBS header line)."""
+    from ..gnss.rinex import GPS_EPOCH, RinexError
+    with open(obs_path, errors="replace") as f:
+        for ln in f:
+            if "TIME OF FIRST OBS" in ln:
+                y, mo, d, h, mi = (int(v) for v in ln.split()[:5])
+                first = np.datetime64(f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}")
+                break
+            if "END OF HEADER" in ln:
+                raise RinexError(f"{obs_path}: no TIME OF FIRST OBS in the header: give no time range")
+    week = (first - GPS_EPOCH) // np.timedelta64(604800, "s")
+    start = GPS_EPOCH + np.timedelta64(int(week) * 604800, "s")
+    return (start + np.timedelta64(int(np.floor(t_range[0] - 1)), "s"),
+            start + np.timedelta64(int(np.ceil(t_range[1] + 1)), "s"))
+
+
+def _enu_rotation(o: Origin) -> np.ndarray:
+    lat, lon = np.radians(o.lat_deg), np.radians(o.lon_deg)
+    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+
+
+def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None) -> Dataset:
+    folder = Path(folder) if folder is not None else shared_data_dir() / "urbannav_tst2"
+    from .paths import require
+    obs_path = require(folder / "2020_06_03_TST_03.obs", "UrbanNav TST observations")
+    navs = [require(folder / f"hksc155c.20{k}", "UrbanNav TST navigation") for k in "nglb"]
+    gt = np.loadtxt(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), delimiter=",", ndmin=2)
+    truth = np.column_stack([gt[:, 0], gt[:, 2:5]])
+    return load_rinex(obs_path, navs, truth, (float(gt[0, 0]), float(gt[-1, 0])), doppler=doppler,
+                      name="urbannav_tst2", obs=obs, mixture=mixture)
+
+
+__all__ = ["load_rinex", "load_urbannav_tst"]

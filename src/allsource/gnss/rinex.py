@@ -1,0 +1,256 @@
+"""RINEX observation and navigation files into plain arrays: per epoch the
+code pseudorange, Doppler and C/N0 of each satellite's single-frequency
+signal (read with georinex), and the broadcast messages as ephemeris
+objects. RINEX 3 navigation records are read here, field by field: georinex
+1.16 returns NaN for every BeiDou record whose last line omits the two
+spare fields (as the Hong Kong SatRef files do); RINEX 2 navigation files go
+through georinex.
+
+Signals read: GPS, Galileo, QZSS and GLONASS C1C/D1C/S1C, BeiDou C1I/D1I/S1I
+(B1I). Another signal can be asked for per system (`signals`).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .ephemeris import Ephemerides, Glonass, Kepler
+
+GPS_EPOCH = np.datetime64("1980-01-06T00:00:00")
+BDT_EPOCH = np.datetime64("2006-01-01T00:00:00")
+# GPS - UTC leap seconds from each date on
+LEAP_SECONDS = [(np.datetime64("2012-07-01"), 16), (np.datetime64("2015-07-01"), 17),
+                (np.datetime64("2017-01-01"), 18)]
+SIGNALS = {"G": "1C", "E": "1C", "J": "1C", "R": "1C", "C": "1I"}
+WAVELENGTH_L1 = 299_792_458.0 / 1575.42e6
+FREQ = {"G": 1575.42e6, "E": 1575.42e6, "J": 1575.42e6, "C": 1561.098e6}
+
+
+class RinexError(ValueError):
+    """A RINEX file that cannot be used."""
+
+
+def _load(path: Path, **kw):
+    try:
+        import georinex
+    except ImportError:
+        raise RinexError("reading RINEX observation files needs georinex: pip install 'allsource[gnss]'") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")    # georinex's xarray merge FutureWarnings
+        try:
+            return georinex.load(str(path), **kw)
+        except Exception as e:  # noqa: BLE001 - georinex raises many kinds; name the file
+            raise RinexError(f"{path}: cannot read as RINEX ({type(e).__name__}: {e})") from e
+
+
+def gps_seconds(t: np.ndarray) -> np.ndarray:
+    """datetime64 (GPS time) -> seconds since the GPS epoch."""
+    return (np.asarray(t, "datetime64[ns]") - GPS_EPOCH).astype("timedelta64[ns]").astype(np.int64) * 1e-9
+
+
+def leap_seconds(t) -> int:
+    n = 0
+    for day, k in LEAP_SECONDS:
+        if np.datetime64(t) >= day:
+            n = k
+    return n
+
+
+def glonass_frequency(channel: int) -> float:
+    return 1602e6 + channel * 0.5625e6
+
+
+@dataclass
+class Observations:
+    """Per epoch (GPS seconds since the GPS epoch) and satellite: code (m),
+    Doppler (Hz), C/N0 (dB-Hz); NaN where not observed."""
+    t: np.ndarray          # (N,)
+    sv: list[str]          # (M,)
+    code: np.ndarray       # (N, M)
+    doppler: np.ndarray
+    cn0: np.ndarray
+    approx_ecef: np.ndarray | None   # the header's APPROX POSITION XYZ
+
+    @property
+    def week(self) -> int:
+        return int(self.t[0] // 604800)
+
+    def tow(self, i: int) -> float:
+        return float(self.t[i] - 604800 * (self.t[i] // 604800))
+
+
+def read_obs(path: str | Path, systems: str = "GREC", signals: dict | None = None, tlim=None) -> Observations:
+    """`tlim`: (first, last) datetime64 GPS time to read (georinex skips the rest)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RinexError(f"{path}: no such observation file")
+    sig = {**SIGNALS, **(signals or {})}
+    meas = sorted({f"{k}{sig[s]}" for s in systems for k in "CDS"})
+    kw = {} if tlim is None else {"tlim": tuple(np.datetime64(t, "us").astype(object) for t in tlim)}
+    ds = _load(path, use=list(systems), meas=meas, **kw)
+    if ds.sizes.get("time", 0) == 0:
+        raise RinexError(f"{path}: no observation epoch" + ("" if tlim is None else f" in {tlim[0]} .. {tlim[1]}"))
+    if ds.attrs.get("rinextype") != "obs":
+        raise RinexError(f"{path}: not an observation file (RINEX type {ds.attrs.get('rinextype')!r})")
+    if ds.attrs.get("time_system", "GPS") not in ("GPS", None, ""):
+        raise RinexError(f"{path}: epochs in {ds.attrs['time_system']} time; only GPS time is read")
+    sv = [str(s) for s in ds.sv.values]
+    n, m = ds.sizes["time"], len(sv)
+    out = {k: np.full((n, m), np.nan) for k in "CDS"}
+    for j, s in enumerate(sv):
+        code = sig.get(s[0])
+        for k in "CDS":
+            name = f"{k}{code}"
+            if code is not None and name in ds:
+                out[k][:, j] = ds[name].sel(sv=s).values
+    pos = ds.attrs.get("position")
+    approx = None if pos is None or not np.any(pos) else np.asarray(pos, float)
+    return Observations(gps_seconds(ds.time.values), sv, out["C"], out["D"], out["S"], approx)
+
+
+def _tow(dt64, epoch) -> float:
+    s = (np.datetime64(dt64, "ns") - epoch).astype("timedelta64[ns]").astype(np.int64) * 1e-9
+    return float(s % 604800.0)
+
+
+def _ok(x) -> bool:
+    return x is not None and math.isfinite(float(x))
+
+
+# RINEX 3 navigation record fields after the three clock terms, per system
+_ORBIT = ["Crs", "DeltaN", "M0", "Cuc", "Eccentricity", "Cus", "sqrtA", "Toe", "Cic", "Omega0", "Cis", "Io",
+          "Crc", "omega", "OmegaDot", "IDOT"]
+NAV3_FIELDS = {
+    "G": ["IODE", *_ORBIT, "CodesL2", "GPSWeek", "L2Pflag", "SVacc", "health", "TGD", "IODC", "TransTime",
+          "FitIntvl"],
+    "E": ["IODnav", *_ORBIT, "DataSrc", "GALWeek", "spare0", "SISA", "health", "BGDe5a", "BGDe5b", "TransTime"],
+    "C": ["AODE", *_ORBIT, "spare0", "BDTWeek", "spare1", "SVacc", "SatH1", "TGD1", "TGD2", "TransTime", "AODC"],
+    "R": ["X", "dX", "dX2", "health", "Y", "dY", "dY2", "FreqNum", "Z", "dZ", "dZ2", "AgeOpInfo"],
+}
+NAV3_FIELDS["J"] = NAV3_FIELDS["G"]
+_CLOCK = {"R": ["SVclockBias", "SVrelFreqBias", "MessageFrameTime"]}
+_ORBIT_LINES = {"G": 7, "J": 7, "E": 7, "C": 7, "R": 3, "S": 3, "I": 7}
+
+
+def _num(field: str) -> float:
+    f = field.strip().replace("D", "E").replace("d", "e")
+    return float(f) if f else math.nan
+
+
+def _nav3_records(path: Path):
+    """(sv, epoch datetime64, {field: value}) of each record of a RINEX 3 navigation file."""
+    lines = path.read_text(errors="replace").splitlines()
+    try:
+        i = next(k for k, ln in enumerate(lines) if "END OF HEADER" in ln) + 1
+    except StopIteration:
+        raise RinexError(f"{path}: no END OF HEADER") from None
+    header = lines[:i]
+    iono = {}
+    for ln in header:
+        if "IONOSPHERIC CORR" in ln:
+            key = {"GPSA": "GPS", "GPSB": "GPS", "GAL ": "GAL", "BDSA": "BDS", "BDSB": "BDS"}.get(ln[:4])
+            if key:
+                iono.setdefault(key, []).extend(_num(ln[5 + 12 * j:5 + 12 * (j + 1)]) for j in range(4))
+    out = []
+    while i < len(lines):
+        ln = lines[i]
+        sys = ln[:1]
+        if not ln.strip() or sys not in _ORBIT_LINES:
+            i += 1
+            continue
+        n = _ORBIT_LINES[sys]
+        try:
+            y, mo, d, h, mi, sec = (int(ln[4:8]), int(ln[9:11]), int(ln[12:14]), int(ln[15:17]),
+                                    int(ln[18:20]), int(float(ln[21:23])))
+            epoch = np.datetime64(f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}:{sec:02d}")
+        except ValueError:
+            raise RinexError(f"{path}:{i + 1}: not a navigation record: {ln.strip()[:40]!r}") from None
+        vals = [_num(ln[23 + 19 * j:23 + 19 * (j + 1)]) for j in range(3)]
+        for ln2 in lines[i + 1:i + 1 + n]:
+            vals += [_num(ln2[4 + 19 * j:4 + 19 * (j + 1)]) for j in range(4)]
+        names = _CLOCK.get(sys, ["SVclockBias", "SVclockDrift", "SVclockDriftRate"]) + NAV3_FIELDS.get(sys, [])
+        row = dict(zip(names, vals))
+        if sys == "R":   # the file's km, km/s, km/s^2 -> SI (as georinex gives them)
+            for k in ("X", "Y", "Z", "dX", "dY", "dZ", "dX2", "dY2", "dZ2"):
+                row[k] = row.get(k, math.nan) * 1e3
+        out.append((f"{sys}{int(ln[1:3]):02d}", epoch, row))
+        i += 1 + n
+    return out, {k: np.asarray(v) for k, v in iono.items()}
+
+
+def read_nav(paths) -> tuple[Ephemerides, dict]:
+    """Broadcast messages of every file (GPS, GLONASS, Galileo, BeiDou, mixed)
+    and the ionosphere parameters the headers carry ({'GPS': 8 Klobuchar
+    coefficients, ...})."""
+    msgs, iono = [], {}
+    for p in map(Path, paths):
+        if not p.is_file():
+            raise RinexError(f"{p}: no such navigation file")
+        head = p.read_text(errors="replace")[:80]
+        if head[:9].strip().startswith("3"):
+            recs, io = _nav3_records(p)
+            iono.update(io)
+            for sv, t, row in recs:
+                m = _message(sv, t, row) if _ok(row.get("SVclockBias")) else None
+                if m is not None:
+                    msgs.append(m)
+            continue
+        ds = _load(p)
+        if ds.attrs.get("rinextype") != "nav":
+            raise RinexError(f"{p}: not a navigation file (RINEX type {ds.attrs.get('rinextype')!r})")
+        for k, v in ds.attrs.items():
+            if k.startswith("ionospheric_corr_"):
+                iono[k.split("_")[-1]] = np.asarray(v, float)
+        for s in map(str, ds.sv.values):
+            sub = ds.sel(sv=s)
+            for i, t in enumerate(sub.time.values):
+                row = {k: float(sub[k].values[i]) for k in sub.data_vars
+                       if np.issubdtype(sub[k].dtype, np.number)}
+                if not _ok(row.get("SVclockBias")):
+                    continue
+                m = _message(s, t, row)
+                if m is not None:
+                    msgs.append(m)
+    if not msgs:
+        raise RinexError(f"no usable broadcast message in {', '.join(map(str, paths))}")
+    return Ephemerides(msgs), iono
+
+
+def _message(sv: str, t, r: dict):
+    sys = sv[0]
+    if sys == "R":
+        if not all(_ok(r.get(k)) for k in ("X", "Y", "Z", "dX", "dY", "dZ")):
+            return None
+        tb = _tow(np.datetime64(t, "ns") + np.timedelta64(leap_seconds(t), "s"), GPS_EPOCH)
+        return Glonass(sv, tb, np.array([r["X"], r["Y"], r["Z"]]), np.array([r["dX"], r["dY"], r["dZ"]]),
+                       np.array([r.get("dX2", 0.0), r.get("dY2", 0.0), r.get("dZ2", 0.0)]),
+                       r["SVclockBias"], r.get("SVrelFreqBias", 0.0), int(r.get("FreqNum", 0)),
+                       r.get("health", 0.0) == 0)
+    if sys not in ("G", "E", "C", "J"):
+        return None
+    need = ("sqrtA", "Eccentricity", "Io", "Omega0", "omega", "M0", "Toe")
+    if not all(_ok(r.get(k)) for k in need):
+        return None
+    if sys == "E":
+        src = int(r.get("DataSrc", 1))
+        if not src & 1:          # F/NAV (E5a): the E1 user takes the I/NAV message
+            return None
+        gd, healthy = r.get("BGDe5b", 0.0), int(r.get("health", 0)) == 0
+    elif sys == "C":
+        gd, healthy = r.get("TGD1", 0.0), r.get("SatH1", 0.0) == 0
+    else:
+        gd, healthy = r.get("TGD", 0.0), r.get("health", 0.0) == 0
+    toc = _tow(t, BDT_EPOCH if sys == "C" else GPS_EPOCH)
+    return Kepler(sv if sys != "J" else sv, toc, r["Toe"], r["SVclockBias"], r.get("SVclockDrift", 0.0),
+                  r.get("SVclockDriftRate", 0.0), r["sqrtA"], r["Eccentricity"], r["Io"], r["Omega0"],
+                  r["omega"], r["M0"], r.get("DeltaN", 0.0), r.get("OmegaDot", 0.0), r.get("IDOT", 0.0),
+                  r.get("Cuc", 0.0), r.get("Cus", 0.0), r.get("Crc", 0.0), r.get("Crs", 0.0),
+                  r.get("Cic", 0.0), r.get("Cis", 0.0), gd if _ok(gd) else 0.0, healthy)
+
+
+__all__ = ["Observations", "RinexError", "gps_seconds", "read_nav", "read_obs"]

@@ -1,0 +1,157 @@
+"""Per-epoch satellite records and the weighted least-squares fix.
+
+For each observed satellite of an epoch: the transmit time (receive time
+minus the code range over c, minus the satellite clock), the satellite's
+ECEF position, velocity and clock there, its elevation and azimuth from the
+receiver, the corrected range (code + c dt_sv - ionosphere - troposphere),
+the range rate from the Doppler, and the range's sigma. The weighted
+least-squares fix (position and one receiver clock per constellation) is the
+floor every fused solution is compared with; its records also seed the
+receiver position the corrections need.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+
+from .corrections import code_sigma_m, klobuchar_m, saastamoinen_m
+from .ephemeris import C_LIGHT, Ephemerides, satellite_velocity
+from .rinex import FREQ, Observations, glonass_frequency
+from ..sensors.gnss_frames import sagnac_corrected
+
+
+@dataclass
+class SatRecord:
+    sv: str
+    rho_m: float            # corrected pseudorange
+    sat_ecef: np.ndarray    # at transmit time, Earth-fixed frame of transmit time
+    sat_vel: np.ndarray
+    rate_mps: float         # pseudorange rate from the Doppler (NaN when none)
+    el_rad: float
+    az_rad: float
+    cn0: float
+    sigma_m: float
+    iono_m: float
+    trop_m: float
+
+    @property
+    def system(self) -> str:
+        return self.sv[0]
+
+
+@dataclass
+class Settings:
+    elevation_mask_deg: float = 15.0
+    cn0_mask: float = 20.0
+    sigma0_m: float = 3.0           # code sigma at zenith and cn0_ref
+    cn0_ref: float = 45.0
+    doppler_sigma_mps: float = 0.5
+    systems: str = "GREC"
+
+
+def _freq(eph, sv: str) -> float:
+    if sv[0] == "R":
+        return glonass_frequency(eph.channel)
+    return FREQ.get(sv[0], FREQ["G"])
+
+
+def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ecef, st: Settings,
+                  apply_mask: bool = True) -> list[SatRecord]:
+    tow = obs.tow(i)
+    lat, lon, h = pymap3d.ecef2geodetic(*rx_ecef, deg=False) if np.linalg.norm(rx_ecef) > 1e6 else (0.0, 0.0, 0.0)
+    out = []
+    for j, sv in enumerate(obs.sv):
+        code, cn0 = obs.code[i, j], obs.cn0[i, j]
+        if sv[0] not in st.systems or not math.isfinite(code) or code < 1e7 or code > 5e7:
+            continue
+        if apply_mask and math.isfinite(cn0) and cn0 < st.cn0_mask:
+            continue
+        eph = ephs.pick(sv, tow)
+        if eph is None:
+            continue
+        t_tx = tow - code / C_LIGHT
+        dts = eph.clock(t_tx)
+        dts = eph.clock(t_tx - dts)
+        t_tx -= dts
+        sat = eph.position(t_tx)
+        vel = satellite_velocity(eph, t_tx)
+        if np.linalg.norm(rx_ecef) > 1e6:
+            s_rx, _ = sagnac_corrected(sat, rx_ecef)
+            az, el, _ = pymap3d.ecef2aer(*s_rx, lat, lon, h, deg=False)
+        else:
+            az, el = 0.0, math.pi / 2
+        if apply_mask and el < math.radians(st.elevation_mask_deg):
+            continue
+        f = _freq(eph, sv)
+        io = klobuchar_m(iono_coef, lat, lon, el, az, tow, f) if el > 0 else 0.0
+        tr = saastamoinen_m(lat, h, el) if np.linalg.norm(rx_ecef) > 1e6 else 0.0
+        dop = obs.doppler[i, j]
+        rate = -C_LIGHT / f * dop if math.isfinite(dop) else math.nan
+        out.append(SatRecord(sv, code + C_LIGHT * dts - io - tr, sat, vel, rate, float(el), float(az),
+                             float(cn0), code_sigma_m(el, cn0, st.sigma0_m, st.cn0_ref), io, tr))
+    return out
+
+
+@dataclass
+class Fix:
+    ecef: np.ndarray
+    cov: np.ndarray            # 3x3, ECEF
+    clocks: dict[str, float]   # system -> c * clock offset, m
+    n_sats: int
+    residuals: np.ndarray
+
+
+def wls_fix(recs: list[SatRecord], x0=None, iterations: int = 10) -> Fix | None:
+    """Weighted least squares on [position, one clock per system]; None with
+    fewer satellites than unknowns."""
+    systems = sorted({r.system for r in recs})
+    n = 3 + len(systems)
+    if len(recs) < n:
+        return None
+    x = np.zeros(n)
+    x[:3] = np.zeros(3) if x0 is None else x0
+    w = np.array([1 / r.sigma_m for r in recs])
+    for _ in range(iterations):
+        H = np.zeros((len(recs), n))
+        res = np.zeros(len(recs))
+        for k, r in enumerate(recs):
+            sat, _ = sagnac_corrected(r.sat_ecef, x[:3]) if np.linalg.norm(x[:3]) > 1e6 else (r.sat_ecef, None)
+            d = sat - x[:3]
+            rng = np.linalg.norm(d)
+            c = 3 + systems.index(r.system)
+            res[k] = r.rho_m - (rng + x[c])
+            H[k, :3] = -d / rng
+            H[k, c] = 1.0
+        dx, *_ = np.linalg.lstsq(H * w[:, None], res * w, rcond=None)
+        x += dx
+        if np.linalg.norm(dx[:3]) < 1e-4:
+            break
+    Hw = H * w[:, None]
+    try:
+        cov = np.linalg.inv(Hw.T @ Hw)[:3, :3]
+    except np.linalg.LinAlgError:
+        return None
+    return Fix(x[:3].copy(), cov, {s: float(x[3 + i]) for i, s in enumerate(systems)}, len(recs), res)
+
+
+def solve_epoch(obs: Observations, i: int, ephs, iono, st: Settings, x0=None):
+    """The records of epoch i with corrections at the receiver, and its fix:
+    a first unmasked, uncorrected pass finds the receiver when x0 is unknown."""
+    if x0 is None or np.linalg.norm(x0) < 1e6:
+        rough = wls_fix(epoch_records(obs, i, ephs, None, np.zeros(3), st, apply_mask=False))
+        if rough is None:
+            return [], None
+        x0 = rough.ecef
+    recs = epoch_records(obs, i, ephs, iono, x0, st)
+    fix = wls_fix(recs, x0)
+    if fix is not None and np.linalg.norm(fix.ecef - x0) > 100:   # corrections at the better place
+        recs = epoch_records(obs, i, ephs, iono, fix.ecef, st)
+        fix = wls_fix(recs, fix.ecef)
+    return recs, fix
+
+
+__all__ = ["Fix", "SatRecord", "Settings", "epoch_records", "solve_epoch", "wls_fix"]

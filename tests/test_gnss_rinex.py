@@ -1,0 +1,175 @@
+"""Raw GNSS from RINEX: broadcast ephemerides, corrections, the weighted
+least-squares floor, the converter and the fused solution on UrbanNav TST
+(static u-blox receiver in a Hong Kong urban canyon, surveyed truth)."""
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from allsource.factors.gnss import mixture_pseudorange_error
+from allsource.gnss.corrections import klobuchar_m, saastamoinen_m
+from allsource.gnss.ephemeris import KEPLER_CONSTANTS, Kepler
+from allsource.gnss.rinex import RinexError, read_nav, read_obs
+from allsource.noise.scalar_mixture import ScalarMixture, parse_mixture
+from conftest import numerical_jacobians
+
+DATA = "urbannav_tst2"
+NAVS = [f"hksc155c.20{k}" for k in "nglb"]
+
+
+def test_mixture_pseudorange_jacobians_match_numerical_ones():
+    mix = ScalarMixture(np.array([0.8, 0.2]), np.array([0.0, 2.0]), np.array([1.0, 5.0]))
+    pose = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, -0.1, 0.2), np.array([1.0, -2.0, 0.5]))
+    clock = np.array([120.0, 3.0])
+    sat = np.array([120.0, -90.0, 210.0])   # near: central differences of a 2e7 m range lose 7 digits
+    arm = np.array([0.2, 0.1, 0.3])
+    rho = float(np.linalg.norm(sat - pose.transformFrom(arm))) + 120.0 + 7.0   # 7 m long: NLOS-like
+    g = mix.weights(7.0 / 3.0)
+    J = [None, None]
+    mixture_pseudorange_error(pose, clock, sat, rho, arm, 3.0, mix, J, g)
+    num = numerical_jacobians(lambda p, c: mixture_pseudorange_error(p, c, sat, rho, arm, 3.0, mix, None, g),
+                              [pose, clock])
+    np.testing.assert_allclose(J[0], num[0], atol=1e-6)
+    np.testing.assert_allclose(J[1], num[1], atol=1e-6)
+
+
+def test_mixture_settings_are_checked():
+    assert parse_mixture({}) is None and parse_mixture({"mixture": False}) is None
+    m = parse_mixture({"mixture": True}, {"min_sigma": 1.0})
+    assert m.cfg.min_sigma == 1.0 and m.mixture.k == 2
+    with pytest.raises(ValueError, match="params.mixture"):
+        parse_mixture({"mixture": {"kind": "median"}})
+    with pytest.raises(ValueError, match="params.mixture"):
+        parse_mixture({"mixture": {"components": [(0.5, 0.0, -1.0)]}})
+
+
+def test_kepler_orbit_closes_after_one_period():
+    """A circular orbit without corrections: radius A, and after one period the
+    same inertial point, i.e. the ECEF point turned by the Earth's rotation."""
+    mu, we = KEPLER_CONSTANTS["G"]
+    a = 26_560e3
+    k = Kepler("G01", 0.0, 0.0, 0, 0, 0, math.sqrt(a), 0.0, 0.96, 1.0, 0.5, 0.3, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, True)
+    T = 2 * math.pi * math.sqrt(a ** 3 / mu)
+    p0, p1 = k.position(0.0), k.position(T)
+    assert np.linalg.norm(p0) == pytest.approx(a, rel=1e-12)
+    c, s = math.cos(-we * T), math.sin(-we * T)
+    np.testing.assert_allclose(p1, [c * p0[0] - s * p0[1], s * p0[0] + c * p0[1], p0[2]], atol=1e-3)
+    assert k.clock(100.0) == 0.0
+
+
+def test_atmosphere_corrections_have_their_known_size():
+    # Saastamoinen: about 2.4 m at zenith at sea level, 1/sin(el) lower down
+    z = saastamoinen_m(math.radians(22.3), 0.0, math.pi / 2)
+    assert 2.3 < z < 2.6
+    assert saastamoinen_m(math.radians(22.3), 0.0, math.radians(15)) == pytest.approx(z / math.sin(math.radians(15)),
+                                                                                       rel=1e-9)
+    # Klobuchar: 5 ns (1.5 m) at night at zenith, more by day; 1/f^2 to another frequency
+    coef = np.array([6.5193e-09, 2.2352e-08, -5.9605e-08, -1.1921e-07, 8.6016e+04, 9.8304e+04, -6.5536e+04,
+                     -5.2429e+05])
+    lat, lon = math.radians(22.3), math.radians(114.18)
+    night = klobuchar_m(coef, lat, lon, math.pi / 2, 0.0, (2 * 3600 - 7.6 * 3600) % 86400)
+    day = klobuchar_m(coef, lat, lon, math.pi / 2, 0.0, (14 * 3600 - 7.6 * 3600) % 86400)
+    assert night == pytest.approx(299_792_458.0 * 5e-9 * (1 + 16 * 0.03 ** 3), rel=1e-9) and day > 2 * night
+    assert klobuchar_m(coef, lat, lon, 0.5, 1.0, 3e4, 1561.098e6) == pytest.approx(
+        klobuchar_m(coef, lat, lon, 0.5, 1.0, 3e4) * (1575.42 / 1561.098) ** 2, rel=1e-12)
+    assert klobuchar_m(None, lat, lon, 0.5, 1.0, 3e4) == 0.0
+
+
+def test_bad_rinex_files_are_named(tmp_path):
+    (tmp_path / "x.obs").write_text("not a rinex file\n")
+    with pytest.raises(RinexError, match="x.obs"):
+        read_obs(tmp_path / "x.obs")
+    with pytest.raises(RinexError, match="no such"):
+        read_obs(tmp_path / "none.obs")
+    (tmp_path / "x.20n").write_text("     3.02           N: GNSS NAV DATA    G: GPS              RINEX VERSION / TYPE\n")
+    with pytest.raises(RinexError, match="END OF HEADER"):
+        read_nav([tmp_path / "x.20n"])
+
+
+@pytest.mark.needs_data(*[f"{DATA}/{n}" for n in NAVS])
+def test_consecutive_broadcast_messages_agree(shared_data):
+    """Each system's message propagated to the next message's reference time
+    lands where that one says: Keplerian fits within metres over up to 2 h,
+    GLONASS integrated over 30 min within 5 m; clocks within 1 m."""
+    eph, iono = read_nav([shared_data / DATA / n for n in NAVS])
+    assert set(iono) >= {"GPS"} and len(iono["GPS"]) == 8
+    for sys, lim in (("G", 2.0), ("E", 1.0), ("C", 5.0), ("R", 5.0)):
+        dp, dc = [], []
+        for sv, ms in eph.by_sv.items():
+            ms = [m for m in ms if m.healthy and sv[0] == sys]
+            for a, b in zip(ms, ms[1:]):
+                t, gap = b.reference_tow(), b.reference_tow() - a.reference_tow()
+                if 1 < gap <= (1800 if sys == "R" else 7200):
+                    dp.append(np.linalg.norm(a.position(t) - b.position(t)))
+                    dc.append(abs(a.clock(t) - b.clock(t)) * 299_792_458.0)
+        assert len(dp) >= 5, sys
+        assert np.median(dp) < lim and np.median(dc) < 1.0, (sys, np.median(dp), np.median(dc))
+
+
+@pytest.fixture(scope="module")
+def urbannav():
+    from conftest import SHARED_DATA
+    folder = SHARED_DATA / DATA
+    if not (folder / "2020_06_03_TST_03.obs").exists():
+        pytest.skip(f"real data {folder} is absent")
+    from allsource.datasets.rinex import load_urbannav_tst
+    return {mix: load_urbannav_tst(folder, mixture=mix) for mix in (None, True)}
+
+
+def _errors(t, p, ref_t, ref_p):
+    e = p - np.column_stack([np.interp(t, ref_t, ref_p[:, i]) for i in range(3)])
+    return e, np.linalg.norm(e[:, :2], axis=1), np.linalg.norm(e, axis=1)
+
+
+def test_urbannav_wls_floor_and_fused_solutions(urbannav):
+    """Against the surveyed point: the per-epoch WLS fix (the floor), the graph
+    with pseudo-ranges and Doppler (Gaussian), and with the adaptive mixture.
+    Measured: 2D RMS 3.74 / 3.71 / 3.21 m, 3D 8.19 / 6.32 / 4.75 m; 3-sigma
+    coverage of each horizontal axis 98-100 %."""
+    from allsource.runner import run
+    g = urbannav[None]
+    tw, pw = g.extra["wls"]
+    _, hw, dw = _errors(tw, pw, g.truth.t, g.truth.p)
+    assert len(tw) == 157 and np.sqrt(np.mean(hw ** 2)) < 5.0      # the WLS floor itself
+    sensors = {s.id for s in g.rig.sensors}
+    assert sensors == {f"{k}_{s}" for k in ("pr", "dr") for s in "CEGR"}
+    out = {}
+    for mix, ds in urbannav.items():
+        res = run(ds.rig, ds.measurements)
+        assert not res.rejections, res.rejections
+        t, p, _, C = res.online()
+        e, h, d = _errors(t, p, ds.truth.t, ds.truth.p)
+        sig = np.sqrt(np.einsum("nii->ni", C))
+        out[mix] = (np.sqrt(np.mean(h ** 2)), np.sqrt(np.mean(d ** 2)), np.mean(np.abs(e) <= 3 * sig, axis=0))
+    (h_g, d_g, cov_g), (h_m, d_m, cov_m) = out[None], out[True]
+    rms_w = np.sqrt(np.mean(dw ** 2))
+    assert h_g <= 1.02 * np.sqrt(np.mean(hw ** 2)) and d_g < 0.9 * rms_w     # fusing beats the floor in 3D
+    assert h_m < 0.9 * h_g and d_m < 0.85 * d_g                               # the mixture beats Gaussian
+    assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
+
+
+@pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
+def test_dataset_rinex_command(shared_data, tmp_path):
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    from allsource.evaluation.trajectory_io import read_tum
+    from allsource.rig import load_rig
+    d = shared_data / DATA
+    navs = [a for n in NAVS for a in ("--nav", str(d / n))]
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--truth",
+                                 str(d / "groundTruth_TST.csv"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    rig = load_rig(tmp_path / "o" / "rig.yaml")
+    pr = [s for s in rig.sensors if s.type == "pseudorange"]
+    # priors that fit a free-running receiver clock (UrbanNav's: 3.8 ms, 199 m/s)
+    assert pr and all(s.noise["clock_bias_prior_m"] >= 1e7 and s.noise["clock_drift_prior_mps"] >= 1000 for s in pr)
+    t, p, R = read_tum(tmp_path / "o" / "truth.tum")
+    assert R is None and len(t) == 157 and np.abs(p).max() < 1e-6     # the surveyed point is the origin
+    w = np.loadtxt(tmp_path / "o" / "wls.csv", delimiter=",")
+    assert w.shape == (157, 4) and np.sqrt(np.mean(np.sum(w[:, 1:3] ** 2, axis=1))) < 5.0
+    (tmp_path / "bad.csv").write_text("1,2\n")
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--truth",
+                                 str(tmp_path / "bad.csv"), "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "4 columns" in r.output
