@@ -123,6 +123,22 @@ def test_pseudorange_nlos_outliers_robust_loss():
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 15x
 
 
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_pseudorange_mixture_on_clean_and_nlos_data(seed):
+    """The adaptive mixture (params.mixture: true) on simulated pseudo-ranges:
+    on clean data no worse than the Gaussian (measured 2.52/1.75/1.99 against
+    2.56/1.74/1.92 m), with 5 % NLOS delays of 50-500 m near the clean figure
+    (3.77/2.30/2.80 m) where plain least squares gives 37-44 m."""
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
+    out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
+    mix = {"params": {"mixture": True}}
+    r = {k: rms(run(simulate(scenario([cfg], duration_s=90.0, seed=seed)), ["imu", "pr"])[1]["pos"])
+         for k, cfg in [("clean", pr), ("clean_mix", {**pr, **mix}), ("nlos", {**pr, "sim": out}),
+                        ("nlos_mix", {**pr, "sim": out, **mix})]}
+    assert r["clean_mix"] <= 1.05 * r["clean"], r
+    assert r["nlos_mix"] <= 1.6 * r["clean"] and r["nlos_mix"] < 0.15 * r["nlos"], r
+
+
 def test_magnetometer_converges_to_the_true_peak(drive):
     """IMU + odometer + magnetometer (20 peaks, 19 false within +-200 m):
     RMS 1.15 m measured (<= 5 m required); never captured by a false peak

@@ -336,7 +336,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
                                        "with junk (allsource/contract.py); exit 1 on a violation"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
-                                     "seeds of the demo (IMU + GPS)")):
+                                     "seeds of the demo (IMU + GPS)"),
+          gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
+                                    "adaptive mixture)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
@@ -348,6 +350,16 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
+    if gnss:
+        from .bench_real import run_gnss_bench
+        try:
+            rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
+        except FileNotFoundError as e:   # DatasetNotFound
+            _fail(str(e))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"wrote {out}")
+        return
     if outage:
         from .bench import run_outage
         rep = run_outage(outage, echo=lambda s: console.print(s))
