@@ -4,6 +4,7 @@ per-update CSV with named columns and, asked for, the full covariance."""
 import csv
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from allsource.cli import app
@@ -75,4 +76,57 @@ def test_live_reads_json_lines_and_writes_solutions_and_predictions(tmp_path):
     preds = [d for d in out if d["type"] == "prediction"]
     assert len(sols) >= 3 and len(preds) > 100
     assert all(abs(x) < 0.1 for x in sols[-1]["position"]) and len(sols[-1]["quaternion_xyzw"]) == 4
-    assert "line 151: skipped" in r.stderr and "time must be a real number" in r.stderr
+    assert "line 151: skipped" in r.stderr and any(d["type"] == "error" and d["line"] == 151 for d in out)
+    assert out[-1]["type"] == "rejections" and any("time must be a real number" in k for k in out[-1]["counts"])
+
+
+@pytest.mark.parametrize("kind", ["unix", "tcp"])
+def test_live_over_a_local_socket(tmp_path, kind):
+    """The same JSON lines over a Unix socket or TCP on 127.0.0.1: the answers come
+    back on the connection, a bad line gets an error object, and the run equals
+    the stdin one (the final position to 1e-9 m)."""
+    import json
+    import socket
+    import threading
+    from allsource.contract import RIG, good_stream
+    from allsource.core.estimator import Estimator
+    from allsource.live import run_lines, serve
+    from allsource.rig import parse_rig
+    stream = [json.dumps({"sensor": m.sensor_id, "t": m.t_valid, "value": m.value.tolist()})
+              for m in good_stream(t_end=3.0)]
+    stream.insert(100, "[1, 2]")
+    ref = []
+    run_lines(Estimator(parse_rig(RIG)), stream, ref.append, errors=lambda s: None)
+    where, err = [], []
+    addr = 0 if kind == "tcp" else str(tmp_path / "live.sock")
+    th = threading.Thread(target=lambda: _serve_catch(serve, Estimator(parse_rig(RIG)), addr, where.append, err))
+    th.start()
+    for _ in range(200):
+        if where or err:
+            break
+        threading.Event().wait(0.05)
+    assert where, err
+    c = socket.create_connection(("127.0.0.1", where[0])) if kind == "tcp" else socket.socket(socket.AF_UNIX)
+    if kind == "unix":
+        c.connect(where[0])
+    with c, c.makefile("r") as rd:
+        c.sendall(("\n".join(stream) + "\n").encode())
+        c.shutdown(socket.SHUT_WR)
+        got = [json.loads(x) for x in rd]
+    th.join(30)
+    assert not th.is_alive() and not err
+    assert [d["type"] for d in got] == [d["type"] for d in ref]
+    assert got[0]["type"] == "error" or any(d["type"] == "error" and d["line"] == 101 for d in got)
+    sol = [d for d in got if d["type"] == "solution"]
+    sol_ref = [d for d in ref if d["type"] == "solution"]
+    assert len(sol) >= 3 and np.allclose(sol[-1]["position"], sol_ref[-1]["position"], atol=1e-9)
+    assert got[-1]["type"] == "rejections"
+    if kind == "unix":
+        assert not (tmp_path / "live.sock").exists()   # removed when the session ends
+
+
+def _serve_catch(serve, est, addr, ready, err):
+    try:
+        serve(est, addr, ready=ready)
+    except Exception as e:  # noqa: BLE001 - reported to the test thread
+        err.append(repr(e))

@@ -389,62 +389,37 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
 
 @app.command()
 def live(rig: Path = typer.Argument(..., help="rig YAML"),
-         predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time")):
-    """Drive the estimator from any robot stack without ROS: JSON lines on stdin, one per
-    reading ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}) or
-    {"advance": t}; JSON lines on stdout, one per solution ({"type": "solution", "t", "t_update",
-    "position", "quaternion_xyzw", "velocity", "position_cov"}), and with --predict one per
-    IMU reading ({"type": "prediction", ...}). A malformed line is reported on stderr and skipped.
-    End of input finishes the run; the rejection counts go to stderr."""
+         predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time"),
+         socket_path: Optional[Path] = typer.Option(None, "--socket", help="serve one client on this Unix socket "
+                                                    "instead of stdin/stdout"),
+         tcp: Optional[int] = typer.Option(None, help="serve one client on this TCP port of 127.0.0.1 instead")):
+    """Drive the estimator from any robot stack without ROS: JSON lines in, one per reading
+    ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}) or {"advance": t};
+    JSON lines out, one per solution ({"type": "solution", "t", "t_update", "position",
+    "quaternion_xyzw", "velocity", "position_cov"}) and with --predict one per IMU reading
+    ({"type": "prediction", ...}). A malformed line is answered with {"type": "error"} (and on
+    stderr) and skipped. The end of the input finishes the run; then {"type": "rejections"}."""
     import sys
-
-    import numpy as np
-    from scipy.spatial.transform import Rotation
     from .core.estimator import Estimator
-    from .measurement import Measurement
+    from .live import run_lines, serve
     from .rig import RigError, load_rig
+    if socket_path is not None and tcp is not None:
+        _fail("--socket or --tcp, not both")
     try:
         est = Estimator(load_rig(rig))
     except (RigError, ValueError) as e:
         _fail(str(e))
-
-    def emit(kind, t, pose, vel, cov, extra=None):
-        d = {"type": kind, "t": t, "position": [float(x) for x in pose.translation()],
-             "quaternion_xyzw": [float(x) for x in Rotation.from_matrix(pose.rotation().matrix()).as_quat()],
-             "velocity": [float(x) for x in np.asarray(vel)], "position_cov": np.asarray(cov).round(12).tolist()}
-        d.update(extra or {})
-        sys.stdout.write(json.dumps(d) + "\n")
-
-    imu_ids = {s.id for s in est.rig.sensors if s.type == "imu"}
-    for n, line in enumerate(sys.stdin, start=1):
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            d = json.loads(line)
-            if "advance" in d:
-                sols = est.advance(float(d["advance"]))
-            else:
-                m = Measurement(d["sensor"], d["t"], d.get("t_arrival", d["t"]),
-                                np.asarray(d["value"], dtype=float),
-                                None if d.get("cov") is None else np.asarray(d["cov"], dtype=float).reshape(-1))
-                sols = est.process(m)
-        except (ValueError, KeyError, TypeError) as e:
-            sys.stderr.write(f"line {n}: skipped: {type(e).__name__}: {e}\n")
-            continue
-        for s in sols:
-            emit("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update})
-        if predict and "sensor" in d and d["sensor"] in imu_ids:
-            try:
-                pr = est.predict(float(d["t"]))
-            except (RuntimeError, ValueError):
-                continue
-            emit("prediction", pr.t, pr.pose, pr.velocity, pr.covariance[3:6, 3:6])
-        sys.stdout.flush()
-    for s in est.finish():
-        emit("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update})
-    if est.rejections:
-        sys.stderr.write("rejected: " + json.dumps({f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}) + "\n")
+    if socket_path is None and tcp is None:
+        def write(d):
+            sys.stdout.write(json.dumps(d) + "\n")
+            sys.stdout.flush()
+        run_lines(est, sys.stdin, write, predict)
+        return
+    try:
+        serve(est, tcp if tcp is not None else str(socket_path), predict,
+              ready=lambda where: sys.stderr.write(f"listening on {where}\n"))
+    except (OSError, ValueError) as e:
+        _fail(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
 
 
 bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)
