@@ -15,7 +15,8 @@ console = Console(width=max(Console().width, 110))
 
 
 def _fail(msg: str) -> None:
-    console.print(f"[red]error:[/red] {msg}", soft_wrap=True, markup=True, highlight=False)   # one line
+    from rich.markup import escape
+    console.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)   # one line
     raise typer.Exit(2)
 
 
@@ -113,7 +114,12 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         full_covariance: bool = typer.Option(False, help="report the 9x9 rotation-position-velocity "
                                              "covariance of each solution (solutions.csv)"),
         select: bool = typer.Option(False, help="live sensor selection (the rig's selection: block): "
-                                    "re-selects as sensors come, go or degrade")):
+                                    "re-selects as sensors come, go or degrade"),
+        mcap: Optional[Path] = typer.Option(None, help="also write the solutions as a Foxglove MCAP file "
+                                            "(the foxglove extra)"),
+        foxglove_port: Optional[int] = typer.Option(None, help="serve the solutions to Foxglove on this "
+                                                    "WebSocket port while the run goes"),
+        rerun: Optional[Path] = typer.Option(None, help="also write a Rerun recording (.rrd; the rerun extra)")):
     """Run the estimator on a log: writes estimate.tum and estimate.kitti (smoothed), online.tum,
     solutions.csv (per update, named columns), solutions.txt (what `eval` reads) and run.json
     (per-sensor counts, update latency, selections: what `report` reads)."""
@@ -144,7 +150,12 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     if full_covariance:
         r = r.model_copy(update={"estimator": r.estimator.model_copy(update={"solution_covariance": "full"})})
     try:
-        res = run_estimator(r, ms, progress=True, smoother=kinds[smoother], select=select)
+        from .viz import SinkError, make_sinks
+        sinks = make_sinks(r, mcap, foxglove_port, rerun)
+    except SinkError as e:
+        _fail(str(e))
+    try:
+        res = run_estimator(r, ms, progress=True, smoother=kinds[smoother], select=select, sinks=sinks)
     except (ValueError, RigError) as e:   # a rig the estimator refuses (a lag shorter than a latency)
         _fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
@@ -392,7 +403,9 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
          predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time"),
          socket_path: Optional[Path] = typer.Option(None, "--socket", help="serve one client on this Unix socket "
                                                     "instead of stdin/stdout"),
-         tcp: Optional[int] = typer.Option(None, help="serve one client on this TCP port of 127.0.0.1 instead")):
+         tcp: Optional[int] = typer.Option(None, help="serve one client on this TCP port of 127.0.0.1 instead"),
+         foxglove_port: Optional[int] = typer.Option(None, help="also serve the solutions to Foxglove on this "
+                                                     "WebSocket port (the foxglove extra)")):
     """Drive the estimator from any robot stack without ROS: JSON lines in, one per reading
     ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}) or {"advance": t};
     JSON lines out, one per solution ({"type": "solution", "t", "t_update", "position",
@@ -405,21 +418,27 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
     from .rig import RigError, load_rig
     if socket_path is not None and tcp is not None:
         _fail("--socket or --tcp, not both")
+    from .viz import SinkError, make_sinks
     try:
         est = Estimator(load_rig(rig))
-    except (RigError, ValueError) as e:
+        sinks = make_sinks(est.rig, foxglove_port=foxglove_port)
+    except (RigError, ValueError, SinkError) as e:
         _fail(str(e))
-    if socket_path is None and tcp is None:
-        def write(d):
-            sys.stdout.write(json.dumps(d) + "\n")
-            sys.stdout.flush()
-        run_lines(est, sys.stdin, write, predict)
-        return
     try:
-        serve(est, tcp if tcp is not None else str(socket_path), predict,
-              ready=lambda where: sys.stderr.write(f"listening on {where}\n"))
-    except (OSError, ValueError) as e:
-        _fail(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
+        if socket_path is None and tcp is None:
+            def write(d):
+                sys.stdout.write(json.dumps(d) + "\n")
+                sys.stdout.flush()
+            run_lines(est, sys.stdin, write, predict, sinks=sinks)
+            return
+        try:
+            serve(est, tcp if tcp is not None else str(socket_path), predict,
+                  ready=lambda where: sys.stderr.write(f"listening on {where}\n"), sinks=sinks)
+        except (OSError, ValueError) as e:
+            _fail(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
+    finally:
+        for sk in sinks:
+            sk.close()
 
 
 bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)

@@ -37,8 +37,9 @@ def _solution(kind: str, t: float, pose, vel, cov, extra=None) -> dict:
 
 
 def run_lines(est, lines: Iterable[str], write: Callable[[dict], None], predict: bool = False,
-              errors: Callable[[str], None] = lambda s: sys.stderr.write(s + "\n")) -> None:
-    """Feed the estimator line by line, writing what it produces."""
+              errors: Callable[[str], None] = lambda s: sys.stderr.write(s + "\n"), sinks=()) -> None:
+    """Feed the estimator line by line, writing what it produces (and giving
+    each solution to the viewers in `sinks`, viz.py)."""
     imu_ids = {s.id for s in est.rig.sensors if s.type == "imu"}
     for n, line in enumerate(lines, start=1):
         line = line.strip()
@@ -62,6 +63,8 @@ def run_lines(est, lines: Iterable[str], write: Callable[[dict], None], predict:
             continue
         for s in sols:
             write(_solution("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update}))
+            for sk in sinks:
+                sk.solution(s)
         if predict and d.get("sensor") in imu_ids:
             try:
                 pr = est.predict(float(d["t"]))
@@ -70,10 +73,13 @@ def run_lines(est, lines: Iterable[str], write: Callable[[dict], None], predict:
             write(_solution("prediction", pr.t, pr.pose, pr.velocity, pr.covariance[3:6, 3:6]))
     for s in est.finish():
         write(_solution("solution", s.t, s.pose, s.velocity, s.position_cov, {"t_update": s.t_update}))
+        for sk in sinks:
+            sk.solution(s)
     write({"type": "rejections", "counts": {f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}})
 
 
-def serve(est, address: str | int, predict: bool = False, ready: Callable[[object], None] | None = None) -> None:
+def serve(est, address: str | int, predict: bool = False, ready: Callable[[object], None] | None = None,
+          sinks=()) -> None:
     """One client session on a Unix socket (a path) or a TCP port on 127.0.0.1
     (an int; 0 picks a free one). `ready(address)` is called once listening."""
     if isinstance(address, int):
@@ -100,7 +106,7 @@ def serve(est, address: str | int, predict: bool = False, ready: Callable[[objec
                 wr.write(json.dumps(d) + "\n")
                 wr.flush()
             try:
-                run_lines(est, rd, write, predict)
+                run_lines(est, rd, write, predict, sinks=sinks)
             except (BrokenPipeError, ConnectionResetError):
                 pass   # the client went away: nothing left to answer
     finally:

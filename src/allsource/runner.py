@@ -57,12 +57,13 @@ class RunResult:
 
 def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         record: bool = False, schedule=None, smoother: str | None = None, registry=None,
-        select: bool = False) -> RunResult:
+        select: bool = False, sinks=()) -> RunResult:
     """Process the stream in arrival order. `schedule` is an optional list of
     (t_arrival, callable(estimator)) events, e.g. unplugging a sensor;
     `smoother` overrides the rig's (fixed_lag or full); `registry` a custom
     SensorRegistry; `select` runs the live selection (the rig's `selection:`
-    block), which switches the active sensors as they come, go or degrade."""
+    block), which switches the active sensors as they come, go or degrade;
+    `sinks` (viz.py) are given each solution as it is made."""
     est = Estimator(rig, registry=registry, record=record, smoother=smoother)
     feed = est
     if select:
@@ -81,13 +82,19 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         for i, m in enumerate(measurements):
             while events and events[0][0] <= m.t_arrival:
                 events.pop(0)[1](est)
-            feed.process(m)
+            for sol in feed.process(m) or ():
+                for sk in sinks if sol is not None else ():
+                    sk.solution(sol)
             if bar is not None and i % 2000 == 0:
                 bar.update(task, completed=i)
         if select:
             feed.close()
-        est.finish()
+        for sol in est.finish() or ():
+            for sk in sinks if sol is not None else ():
+                sk.solution(sol)
     finally:
+        for sk in sinks:
+            sk.close()
         if bar is not None:
             bar.stop()
     wall = time.perf_counter() - t0
