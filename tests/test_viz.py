@@ -83,4 +83,7 @@ def test_run_writes_a_rerun_recording(sim, tmp_path):
     r = runner.invoke(app, ["run", str(sim / "sim" / "rig.yaml"), str(sim / "sim" / "measurements.parquet"),
                             "--out", str(tmp_path / "run"), "--rerun", str(tmp_path / "run.rrd")])
     assert r.exit_code == 0, r.output
-    assert (tmp_path / "run.rrd").stat().st_size > 10_000
+    data = (tmp_path / "run.rrd").read_bytes()
+    # a Rerun file (magic RRF2) holding the logged entities
+    assert data[:4] == b"RRF2" and len(data) > 10_000
+    assert all(name.encode() in data for name in ("enu/pose", "enu/path", "update/cpu_ms"))
