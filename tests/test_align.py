@@ -154,3 +154,35 @@ def test_ate_matches_evo_on_a_ros_bag(shared_data):
     assert ours.n == len(ie)
     assert ours.rms_m == pytest.approx(ape["rmse"], rel=1e-9)
     assert ours.median_m == pytest.approx(ape["median"], rel=1e-9)
+
+
+@pytest.mark.needs_data("kitti00")
+def test_eval_align_se3_on_kitti00_equals_evo_ape(shared_data, gtsam_data, tmp_path):
+    """`allsource eval --align se3` on KITTI 00 (converted and run from the CLI)
+    against evo_ape -a on the same two TUM files, through evo's own reader,
+    association and Umeyama alignment: equal to 1e-6 m."""
+    pytest.importorskip("evo", reason="evo is not installed (pip install .[test-evo])")
+    import json
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    run = CliRunner()
+    r = run.invoke(app, ["dataset", "convert", "kitti00", "--out", str(tmp_path / "k")])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(app, ["run", str(tmp_path / "k" / "rig.yaml"), str(tmp_path / "k" / "measurements.parquet"),
+                         "--out", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    est, ref = tmp_path / "r" / "estimate.tum", tmp_path / "k" / "truth.tum"
+    r = run.invoke(app, ["eval", str(est), str(ref), "--align", "se3", "--json", str(tmp_path / "e.json")])
+    assert r.exit_code == 0, r.output
+    ours = json.loads((tmp_path / "e.json").read_text())["ate"]
+    tr, te = file_interface.read_tum_trajectory_file(str(ref)), file_interface.read_tum_trajectory_file(str(est))
+    tr, te = sync.associate_trajectories(tr, te, max_diff=0.01)
+    te.align(tr, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((tr, te))
+    st = ape.get_all_statistics()
+    assert ours["n"] == len(tr.timestamps) >= 50   # the states within 0.01 s of a truth pose
+    assert abs(ours["rms_m"] - st["rmse"]) < 1e-6 and abs(ours["median_m"] - st["median"]) < 1e-6
+    assert abs(ours["max_m"] - st["max"]) < 1e-6

@@ -191,7 +191,9 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
              out: Optional[Path] = typer.Option(None, help="folder for the error plot"),
              align: str = typer.Option("none", help="none (same frame), se3, sim3 or posyaw (translation + yaw) "
                                        "before the absolute trajectory error"),
-             max_diff: float = typer.Option(0.01, help="largest time difference of an associated pair, s")):
+             max_diff: float = typer.Option(0.01, help="largest time difference of an associated pair, s"),
+             json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures, at full "
+                                                     "precision, as JSON")):
     """Errors of an estimate against ground truth, associated by time; with --align,
     the absolute trajectory error after the best-fit alignment (as evo_ape -a)."""
     from .evaluation.align import EvaluationError, ate
@@ -226,6 +228,11 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
         console.print(f"[yellow]warning:[/yellow] the best-fit SE(3) alignment ({best.alignment}) brings the "
                       f"RMS from {res.rms_m:.3f} to {best.rms_m:.3f} m: estimate and truth in different "
                       "frames? Try --align se3", soft_wrap=True, highlight=False)
+    if json_out is not None:
+        json_out.write_text(json.dumps({"ate": {"alignment": res.alignment, "align": align, "n": res.n,
+                                                "rms_m": res.rms_m, "median_m": res.median_m, "p90_m": res.p90_m,
+                                                "max_m": res.max_m},
+                                        "stats": None if st is None else st.as_dict()}, indent=2))
     if out is not None:
         if C is None:
             console.print(f"[yellow]warning:[/yellow] {estimate.name} has no covariance: no error-bound plot "

@@ -49,7 +49,7 @@ sensors:
       image_size: [640, 480]
       # min_mature 30 and keyframe_min_features 0 (frames within the budget may be skipped too):
       # the figures of docs/selection.md were measured with them; the defaults (the budget of
-      # 100 for both) are more accurate on the cameras scenario (docs/cameras.md)
+      # 100 for both) are more accurate on the cameras scenario (CHANGELOG.md, measurement history)
       selection: {enabled: true, max_stage1: 100, min_mature: 30, keyframe_min_features: 0}
     cost: {power_w: 2.0, compute: 5.0}
   - <<: *cam

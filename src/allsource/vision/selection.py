@@ -26,7 +26,7 @@ every frame is one; standing still, one a second is. A frame within the
 budget is always used: skipping it saves little, and a camera that sees
 little (a stop facing an empty corner, the side cameras at a stop) loses
 what it has (180 s, seeds 11-13: RMS ratio 1.07 against 1.24 when such
-frames were skipped, at about the same time ratio; docs/cameras.md).
+frames were skipped, at about the same time ratio; CHANGELOG.md, measurement history).
 """
 
 from __future__ import annotations
