@@ -126,8 +126,8 @@ def _errors(t, p, ref_t, ref_p):
 def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     """Against the surveyed point: the per-epoch WLS fix (the floor), the graph
     with pseudo-ranges and Doppler (Gaussian), and with the adaptive mixture.
-    Measured: 2D RMS 3.74 / 3.71 / 3.21 m, 3D 8.19 / 6.32 / 4.75 m; 3-sigma
-    coverage of each horizontal axis 98-100 %."""
+    Measured: 2D RMS 3.74 / 3.71 / 3.25 m, 3D 8.19 / 6.32 / 4.68 m; 3-sigma
+    coverage of each horizontal axis 96-100 %."""
     from allsource.runner import run
     g = urbannav[None]
     tw, pw = g.extra["wls"]

@@ -126,9 +126,9 @@ def test_pseudorange_nlos_outliers_robust_loss():
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_pseudorange_mixture_on_clean_and_nlos_data(seed):
     """The adaptive mixture (params.mixture: true) on simulated pseudo-ranges:
-    on clean data no worse than the Gaussian (measured 2.52/1.75/1.99 against
+    on clean data no worse than the Gaussian (measured 2.51/1.74/1.99 against
     2.56/1.74/1.92 m), with 5 % NLOS delays of 50-500 m near the clean figure
-    (3.77/2.30/2.80 m) where plain least squares gives 37-44 m."""
+    (3.89/2.33/2.78 m) where plain least squares gives 37-44 m."""
     pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
     out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
     mix = {"params": {"mixture": True}}

@@ -54,8 +54,10 @@ class ScalarMixture:
         g = np.exp(lg - lg.max())
         return g / g.sum()
 
-    def fit(self, e, iterations: int = 30, min_sigma: float = 1e-3) -> "ScalarMixture":
-        """EM from this mixture as the start; returns the refitted one (same kind)."""
+    def fit(self, e, iterations: int = 30, min_sigma: float = 1e-3, zero_first: bool = False,
+            max_first_sigma: float | None = None) -> "ScalarMixture":
+        """EM from this mixture as the start; returns the refitted one (same kind).
+        zero_first: the first component's mean stays 0 (an unbiased core)."""
         e = np.asarray(e, float)
         w, mu, s = self.w.copy(), self.mu.copy(), self.sigma.copy()
         for _ in range(iterations):
@@ -66,7 +68,11 @@ class ScalarMixture:
             n = g.sum(axis=0) + 1e-12
             w = n / n.sum()
             mu = (g * e[:, None]).sum(axis=0) / n
+            if zero_first:
+                mu[0] = 0.0
             s = np.sqrt(np.maximum((g * (e[:, None] - mu) ** 2).sum(axis=0) / n, min_sigma ** 2))
+            if max_first_sigma is not None:
+                s[0] = min(s[0], max_first_sigma)
         return ScalarMixture(np.maximum(w, 1e-6) / np.maximum(w, 1e-6).sum(), mu, s, self.kind)
 
 
@@ -82,6 +88,11 @@ class MixtureParams(BaseModel):
     adapt: bool = Field(True, description="refit the components by EM to the sensor's recent residuals")
     window: int = Field(500, ge=20, description="residuals the refit uses")
     every: int = Field(100, ge=1, description="readings between refits")
+    zero_core: bool = Field(True, description=(
+        "keep the first component's mean at 0 in the refits: the line-of-sight core of an unbiased "
+        "sensor (learning from residuals against its own estimate, a free core mean drifts)"))
+    max_core_sigma: float | None = Field(None, gt=0, description=(
+        "largest sigma of the first (core) component in the refits (None: free)"))
     min_sigma: float = Field(1e-3, gt=0, description=(
         "smallest component sigma a refit may give: residuals of a fitted graph understate the noise "
         "(the estimate absorbs part of it, and errors correlated in time look like precision)"))
@@ -115,7 +126,8 @@ class AdaptiveMixture:
         c = self.cfg
         if not (c.adapt and self.since_fit >= c.every and len(self.residuals) >= c.window // 2):
             return False
-        new = self.mixture.fit(np.array(self.residuals), min_sigma=c.min_sigma)
+        new = self.mixture.fit(np.array(self.residuals), min_sigma=c.min_sigma, zero_first=c.zero_core,
+                               max_first_sigma=c.max_core_sigma)
         self.mixture.w, self.mixture.mu, self.mixture.sigma = new.w, new.mu, new.sigma
         self.since_fit = 0
         self.refits += 1
