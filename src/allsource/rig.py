@@ -177,6 +177,18 @@ class EstimatorConfig(_Strict):
         "white-acceleration density of the motion model without an IMU, m/s^2/sqrt(Hz): a ground robot's "
         "accelerations (0.5 fought a car's turns and made dead reckoning overconfident)"))
     cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")
+    planar: "Planar | None" = Field(None, description=(
+        "ground robots and 2D data: every state's height, roll and pitch held by a soft prior (None: off)"))
+
+
+class Planar(_Strict):
+    """`estimator.planar`: the plane the robot moves on."""
+    z_m: float = Field(0.0, description="height of the plane in the navigation frame, m")
+    z_sigma_m: float = Field(0.01, gt=0, description="how far each state may leave the plane, m")
+    tilt_sigma_deg: float = Field(0.1, gt=0, description="roll and pitch sigma about level, deg")
+
+
+EstimatorConfig.model_rebuild()
 
 
 class Rig(_Strict):

@@ -22,6 +22,7 @@ import gtsam
 import numpy as np
 
 from ..api import Reject, MotionModel, SensorPlugin, StateKeys
+from ..factors.planar import plane_factor
 from .factor_book import FactorBook, FactorHandle
 from .timeline import SegmentChain, Timeline
 
@@ -89,6 +90,10 @@ class StateGraph:
         for k in (s.pose, s.vel, s.bias):
             if k is not None:
                 self.stamps[k] = t
+        pl = getattr(self.cfg, "planar", None)
+        if pl is not None:   # the rig's plane on every state (ground robots, 2D data)
+            self.book.add(plane_factor(s.pose, pl.z_m, pl.z_sigma_m, math.radians(pl.tilt_sigma_deg)), "planar",
+                          t=t)
         return s
 
     def new_key(self, dim: int = 3, t: float | None = None, persistent: bool = False) -> int:

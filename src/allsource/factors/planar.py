@@ -63,3 +63,30 @@ def planar_between_factor(key_i: int, key_j: int, meas, noise, body_T_sensor: gt
         return planar_between_error(values.atPose3(k[0]), values.atPose3(k[1]), meas, R_bs, t_bs, jac)
 
     return custom_factor(noise, [key_i, key_j], err)
+
+
+def plane_error(pose: gtsam.Pose3, z0: float, jacobians=None) -> np.ndarray:
+    """e = [n_x, n_y, z - z0]: the body z axis n = R e_z tilted out of the
+    vertical, and the height off the plane; x, y and yaw are free, whatever
+    the heading (a Pose3 prior with loose x, y and yaw sigmas couples yaw into
+    the tilt through its chart). Right perturbation: dn/dw = -R [e_z]x,
+    dz/dt = (R row 2)."""
+    R = pose.rotation().matrix()
+    e = np.array([R[0, 2], R[1, 2], pose.translation()[2] - z0])
+    if jacobians is not None:
+        dn = -R @ _skew(np.array([0.0, 0.0, 1.0]))
+        J = np.zeros((3, 6))
+        J[:2, :3] = dn[:2]
+        J[2, 3:] = R[2]
+        jacobians[0] = J
+    return e
+
+
+def plane_factor(pose_key: int, z0: float, z_sigma: float, tilt_sigma_rad: float):
+    """The soft plane of estimator.planar on one state's pose (a Python factor:
+    GTSAM's wheel has no attitude-only prior on a Pose3)."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt_sigma_rad, tilt_sigma_rad, z_sigma]))
+
+    def err(this, values, jac):
+        return plane_error(values.atPose3(this.keys()[0]), z0, jac)
+    return custom_factor(noise, [pose_key], err)
