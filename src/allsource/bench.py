@@ -19,6 +19,7 @@ import numpy as np
 
 from .core.backend import isam2_params, make_backend
 from .core.estimator import Estimator
+from .progress import progress_bar
 from .core.state_graph import relinearize_thresholds
 from .sim.delivery import with_latency
 from .sim.scenario import load_scenario, simulate
@@ -148,8 +149,8 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         # recording every update's graph grows memory with the run: long runs are timed and
         # measured without it, and the replay ratio comes from a recorded first 600 s
         long_run = duration > 1800
-        r = timed_run(sim.rig, sim.measurements, sm, record=not long_run,
-                      progress=(lambda t: echo(f"  {sm} t = {t:.0f} s")) if echo else None)
+        with progress_bar(f"{sm} ({sc.name}, {duration:.0f} s)", duration, enabled=echo is not None) as bar:
+            r = timed_run(sim.rig, sim.measurements, sm, record=not long_run, progress=bar)
         est = r.pop("estimator")
         t, cpu = r["t"], r["cpu"]
         sols = est.solutions

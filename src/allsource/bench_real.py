@@ -18,6 +18,8 @@ import logging
 import platform
 import sys
 import time
+
+from .progress import progress_bar
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -229,28 +231,33 @@ def cases(quick: bool = False):
     ]
 
 
+def _one_case(label, name, kw, align, dims, delta, post, results, skipped, echo) -> None:
+    from .datasets.paths import DatasetNotFound
+    if echo:
+        echo(f"real data: {label} ...")
+    try:
+        results.append(_case(label, name, kw, align, dims, delta, post))
+        log.info("%s: ATE %.3f m in %.1f s", label, results[-1].ate_rms_m, results[-1].run_s)
+        if echo:
+            echo(f"real data: {label}: ATE {results[-1].ate_rms_m:.3f} m in {results[-1].run_s:.1f} s")
+    except (DatasetNotFound, FileNotFoundError) as e:
+        skipped.append({"case": label, "reason": str(e)})
+    except Exception as e:  # one broken case must not hide the others
+        log.exception("case %s failed", label)
+        skipped.append({"case": label, "reason": f"failed: {type(e).__name__}: {e}"})
+
+
 def run_real_bench(out_md: str | Path | None = None, only: list[str] | None = None,
                    quick: bool = False, command: str | None = None, kitti_example: bool = True,
                    selection_case: bool = True, echo=None) -> dict:
     """Run every available case; write the markdown table to out_md if given (never into
     docs/ unasked); return a JSON-able dict."""
-    from .datasets.paths import DatasetNotFound
     results, skipped = [], []
-    for label, name, kw, align, dims, delta, post in cases(quick):
-        if only and name not in only and label not in only:
-            continue
-        if echo:
-            echo(f"real data: {label} ...")
-        try:
-            results.append(_case(label, name, kw, align, dims, delta, post))
-            log.info("%s: ATE %.3f m in %.1f s", label, results[-1].ate_rms_m, results[-1].run_s)
-            if echo:
-                echo(f"real data: {label}: ATE {results[-1].ate_rms_m:.3f} m in {results[-1].run_s:.1f} s")
-        except (DatasetNotFound, FileNotFoundError) as e:
-            skipped.append({"case": label, "reason": str(e)})
-        except Exception as e:  # one broken case must not hide the others
-            log.exception("case %s failed", label)
-            skipped.append({"case": label, "reason": f"failed: {type(e).__name__}: {e}"})
+    todo = [c for c in cases(quick) if not only or c[1] in only or c[0] in only]
+    with progress_bar("real data sets", len(todo), enabled=echo is not None) as bar:
+        for i, (label, name, kw, align, dims, delta, post) in enumerate(todo):
+            bar(i)
+            _one_case(label, name, kw, align, dims, delta, post, results, skipped, echo)
     example = gtsam_kitti_example() if kitti_example and (not only or "kitti00" in only) else None
     selection = None
     if selection_case and (not only or "comma2k19" in only):
