@@ -336,7 +336,7 @@ def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
 
 
 def test_features_experiment_runs_and_plots_fig8(tmp_path):
-    # the long comparison is a script (python -m allsource.experiments.features); here a tiny case
+    # the long comparison is a script (allsource experiment features); here a tiny case
     from allsource.experiments.features import run
     s = run(duration=6.0, cap=50, out=tmp_path)
     assert (tmp_path / "fig8_features.png").stat().st_size > 10_000

@@ -99,5 +99,49 @@ def speedup(workers: int = typer.Option(3, min=1, help="processes for the candid
     parallel_speedup(workers=workers, echo=typer.echo)
 
 
+
+@app.command("features")
+def features_cmd(duration: float = typer.Option(180.0, help="s of the route"),
+                 cap: int = typer.Option(100, help="features a frame the selection keeps"),
+                 scenario: str = typer.Option("cameras", help="built-in scenario or YAML file (scenario1: all "
+                                              "7 sensors, the paper's Fig. 8)"),
+                 out: Optional[Path] = typer.Option(None, help="folder for the runs"),
+                 seeds: Optional[str] = typer.Option(None, help="comma-separated seeds: the ratios over several "
+                                                     "draws (needs --out)"),
+                 selection: list[str] = typer.Option([], help="NAME=VALUE selection setting of the selection "
+                                                     "run (e.g. min_mature=40); repeatable"),
+                 tracker: list[str] = typer.Option([], help="NAME=VALUE simulated-camera sim.truth setting for "
+                                                   "all runs (e.g. tracks_moving=150); repeatable")):
+    """Measurement selection on the cameras (paper Fig. 8): RMS and update-time ratios with and
+    without it."""
+    import json
+    from . import features
+    try:
+        seed_list = None if seeds is None else _seed_list(seeds)
+        sel, trk = features.check_settings(scenario, selection, tracker, seed_list, out)
+    except (ValueError, typer.BadParameter) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    _quiet()
+    if seed_list is not None:
+        features.run_seeds(duration, seed_list, cap, out, scenario, selection=sel, tracker=trk)
+        return
+    typer.echo(json.dumps(features.run(duration, cap, out, scenario, selection=sel, tracker=trk), indent=2))
+
+
+@app.command("euroc-vio")
+def euroc_vio_cmd(features: Optional[Path] = typer.Option(None, help="feature-track CSV (default: the shared "
+                                                          "data's)"),
+                  gt: Optional[Path] = typer.Option(None, help="ground truth (default: the shared data's)"),
+                  imu_only: bool = typer.Option(False, help="the IMU alone, for the baseline"),
+                  frame_step: int = typer.Option(4, min=1, help="use every n-th camera frame (4: 5 Hz, near the "
+                                                 "paper's 4 Hz cameras)")):
+    """EuRoC V1_01_easy, first 30 s, IMU + monocular features: ATE and the stage counts."""
+    import json
+    from .euroc_vio import run
+    typer.echo(json.dumps(run(None if features is None else str(features), None if gt is None else str(gt),
+                              ("imu",) if imu_only else ("imu", "cam0"), frame_step=frame_step), indent=2))
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -2,7 +2,7 @@
 wheel's Data/eqvio_processed_30s.csv), ATE against the Vicon ground truth
 (../shared/data/euroc_v101/V101_gt.txt) after SE(3) alignment.
 
-    python -m allsource.experiments.euroc_vio [--frame-step 4] [--imu-only]
+    allsource experiment euroc-vio [--frame-step 4] [--imu-only]
 
 The file is read by datasets/euroc.py: IMU rows -> `imu` readings
 [ax ay az gx gy gz], feature rows -> `cam0` readings [track_id, u, v] in
@@ -12,8 +12,6 @@ frame) and the noise come from the file's `meta` rows.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 from pathlib import Path
 
@@ -112,19 +110,3 @@ def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None,
             "duration_s": float(t_est[-1] - t_est[0]),
             "static_gyro_bias": None if bg is None else [float(x) for x in bg],
             "t_start_s": float(t_start)}
-
-
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--features", default=None)
-    ap.add_argument("--gt", default=None)
-    ap.add_argument("--imu-only", action="store_true")
-    ap.add_argument("--frame-step", type=int, default=4,
-                    help="use every n-th camera frame (4: 5 Hz, near the paper's 4 Hz cameras)")
-    a = ap.parse_args(argv)
-    print(json.dumps(run(a.features, a.gt, ("imu",) if a.imu_only else ("imu", "cam0"),
-                         frame_step=a.frame_step), indent=2))
-
-
-if __name__ == "__main__":
-    main()

@@ -1,11 +1,11 @@
 """Camera experiments on the `cameras` scenario (paper Fig. 8):
 IMU alone, IMU + three cameras without and with maturity-based selection.
 
-    python -m allsource.experiments.features --duration 180 --out out/features
-    python -m allsource.experiments.features --duration 420 --seeds 11,12,13 --out out/features
+    allsource experiment features --duration 180 --out out/features
+    allsource experiment features --duration 420 --seeds 11,12,13 --out out/features
 
-    python -m allsource.experiments.features --seeds 12,13 --out DIR --selection min_mature=40
-    python -m allsource.experiments.features --seeds 12,13 --out DIR --tracker tracks_moving=150
+    allsource experiment features --seeds 12,13 --out DIR --selection min_mature=40
+    allsource experiment features --seeds 12,13 --out DIR --tracker tracks_moving=150
 
 prints the 3D RMS of the real-time (1 Hz) solution and the per-update time
 (CPU seconds of each periodic update, and of its iSAM2 commit alone: the
@@ -23,7 +23,6 @@ aggregated by one more call with all of them).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -238,66 +237,42 @@ def run_seeds(duration: float, seeds: list[int], cap: int = 100, out: str | Path
                           lambda res: aggregate(res, cap), format_aggregate, "features", echo)
 
 
-def _seed_list(text: str) -> list[int]:
-    from .seeds import parse_seeds
+def check_settings(scenario: str, selection_items: list[str], tracker_items: list[str],
+                   seeds: list[int] | None, out) -> tuple[dict, dict]:
+    """The experiment's settings, checked before any run (ValueError names the problem)."""
     try:
-        return parse_seeds(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=180.0)
-    ap.add_argument("--cap", type=int, default=100)
-    ap.add_argument("--scenario", default="cameras",
-                    help="built-in scenario or YAML file (scenario1: all 7 sensors, the paper's Fig. 8)")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--seeds", type=_seed_list, default=None,
-                    help="comma-separated seeds: judge the ratios over several draws (needs --out)")
-    ap.add_argument("--selection", action="append", default=[], metavar="NAME=VALUE",
-                    help="a selection setting of the selection run (e.g. min_mature=40); repeatable")
-    ap.add_argument("--tracker", action="append", default=[], metavar="NAME=VALUE",
-                    help="a simulated-camera sim.truth setting for all runs (e.g. tracks_moving=150)")
-    a = ap.parse_args(argv)
-    try:
-        load_draw(a.scenario)
-    except RigError as e:   # an unknown name or a malformed file: say so, no traceback
-        ap.error(str(e))
-    selection = _settings(ap, a.selection, "--selection")
+        load_draw(scenario)
+    except RigError as e:   # an unknown name or a malformed file
+        raise ValueError(str(e)) from None
+    selection = _settings(selection_items, "--selection")
     if {"enabled", "max_stage1"} & set(selection):
-        ap.error("--selection cannot set enabled or max_stage1: the runs are with and without "
-                 "selection, and the cap is --cap")
+        raise ValueError("--selection cannot set enabled or max_stage1: the runs are with and without "
+                         "selection, and the cap is --cap")
     try:
         SelectionParams.model_validate(selection)
     except ValidationError as e:
-        ap.error(f"--selection: {e}")
-    tracker = _settings(ap, a.tracker, "--tracker")
+        raise ValueError(f"--selection: {e}") from None
+    tracker = _settings(tracker_items, "--tracker")
     if set(tracker) - set(TRUTH_SETTINGS):
-        ap.error(f"--tracker: unknown settings {sorted(set(tracker) - set(TRUTH_SETTINGS))} "
-                 f"(known: {', '.join(TRUTH_SETTINGS)})")
+        raise ValueError(f"--tracker: unknown settings {sorted(set(tracker) - set(TRUTH_SETTINGS))} "
+                         f"(known: {', '.join(TRUTH_SETTINGS)})")
     bad = [k for k, v in tracker.items() if isinstance(v, bool) or not isinstance(v, (int, float))
            or not np.isfinite(v) or v < 0]
     if bad:
-        ap.error(f"--tracker: {', '.join(bad)} must be a non-negative number")
-    if a.seeds is not None:
-        if a.out is None:
-            ap.error("--seeds needs --out (each seed's runs are kept there)")
-        run_seeds(a.duration, a.seeds, a.cap, a.out, a.scenario, selection=selection, tracker=tracker)
-        return
-    print(json.dumps(run(a.duration, a.cap, a.out, a.scenario, selection=selection, tracker=tracker), indent=2))
+        raise ValueError(f"--tracker: {', '.join(bad)} must be a non-negative number")
+    if seeds is not None and out is None:
+        raise ValueError("--seeds needs --out (each seed's runs are kept there)")
+    return selection, tracker
 
 
-def _settings(ap, items: list[str], flag: str) -> dict:
+def _settings(items: list[str], flag: str) -> dict:
     """NAME=VALUE strings -> {name: value}, values read as YAML scalars (40, 0.5, null)."""
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
-            ap.error(f"{flag} {item!r}: expected NAME=VALUE")
+            raise ValueError(f"{flag} {item!r}: expected NAME=VALUE")
         out[name.strip()] = yaml.safe_load(value)
     return out
 
 
-if __name__ == "__main__":
-    main()
