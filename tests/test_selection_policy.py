@@ -153,3 +153,30 @@ def test_inline_and_background_choose_the_same():
     # not the times: an event that comes while the worker runs waits for it (how long
     # depends on the machine), and is answered on the window of that moment
     assert out[0] == out[1] and len(out[0]) == 2
+
+
+def test_a_slow_worker_leaves_no_event_unanswered(monkeypatch):
+    """A background re-selection that outlasts the rest of the stream (a loaded
+    machine): the event that came meanwhile is still answered, at close, and the
+    choices equal the inline run's. Before, it was dropped at the end of the stream."""
+    import allsource.selection.policy as pol
+    res = _sim(40.0, {"gps": [(0.0, 25.0)]})
+    out = []
+    for bg in (False, True):
+        if bg:
+            monkeypatch.setattr(pol, "_select_job", _slow_select_job)
+        est = Estimator(res.rig)
+        live = LiveSelector(est, SelectionConfig(budget=Budget(max_sensors=3), executor="serial", window_s=10.0),
+                            settle_s=5.0, background=bg)
+        live.run(res.measurements)
+        out.append([([e.kind for e in r.trigger], r.chosen) for r in live.reselections])
+    assert out[0] == out[1] and [k for k, _ in out[1]] == [["start"], ["offline"]]
+
+
+def _slow_select_job(*a):
+    """The worker's job, 4 s late: longer than the rest of the stream takes (module-level: pickled)."""
+    import time
+    from allsource.selection.select import select_sensors
+    time.sleep(4.0)
+    rig, window, config, available, t0, registry = a
+    return select_sensors(rig, window, config, available=available, t0=t0, registry=registry)

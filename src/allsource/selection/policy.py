@@ -107,15 +107,22 @@ class LiveSelector:
     def run(self, measurements):
         for m in measurements:
             self.process(m)
-        if self._running is not None:
-            self._collect(wait=True)
+        self.close()
         self.est.finish()
         return self.est.solutions
 
     def close(self) -> None:
-        """Wait for a background re-selection still running and apply it."""
-        if self._running is not None:
-            self._collect(wait=True)
+        """Wait for a background re-selection still running and apply it, then
+        answer the events that came due meanwhile: none is left unanswered at
+        the end of the stream, however long the worker took."""
+        while True:
+            if self._running is not None:
+                self._collect(wait=True)
+            due = [p for p in self._pending if p[0] <= self._clock]
+            if not due:
+                return
+            self._pending = [p for p in self._pending if p[0] > self._clock]
+            self.reselect(self._clock, [e for _, evs in due for e in evs])
 
     def set_budget(self, budget: Budget, t: float | None = None) -> None:
         """A budget change (e.g. a power shortage): re-select now."""
