@@ -186,3 +186,7 @@ def test_eval_align_se3_on_kitti00_equals_evo_ape(shared_data, gtsam_data, tmp_p
     assert ours["n"] == len(tr.timestamps) >= 50   # the states within 0.01 s of a truth pose
     assert abs(ours["rms_m"] - st["rmse"]) < 1e-6 and abs(ours["median_m"] - st["median"]) < 1e-6
     assert abs(ours["max_m"] - st["max"]) < 1e-6
+    # dataset convert recorded that KITTI's truth is in another frame: eval aligns by default
+    r = run.invoke(app, ["eval", str(est), str(ref), "--json", str(tmp_path / "d.json")])
+    dflt = json.loads((tmp_path / "d.json").read_text())["ate"]
+    assert r.exit_code == 0 and dflt["align"] == "se3" and dflt["rms_m"] == ours["rms_m"]

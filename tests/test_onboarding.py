@@ -116,3 +116,26 @@ def test_eval_takes_position_only_truth_and_reports_horizontal_vertical_and_per_
     assert st.rot_rms_deg is None
     assert st.horizontal_rms_m ** 2 + st.vertical_rms_m ** 2 == pytest.approx(st.rms_m ** 2)
     assert sum(st.nees_axes) == pytest.approx(st.nees_mean, rel=0.5)   # the diagonal part of the NEES
+
+
+def test_eval_takes_its_default_alignment_from_truth_json(tmp_path):
+    """dataset convert and the simulator record whether the truth shares the
+    rig's frame (truth.json); eval aligns by default only when it does not."""
+    import json
+    from allsource.evaluation.trajectory_io import write_truth_meta, write_tum
+    from scipy.spatial.transform import Rotation
+    t = np.arange(0, 60.0, 0.5)
+    p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])
+    R = np.tile(np.eye(3), (len(t), 1, 1))
+    write_tum(tmp_path / "truth.tum", t, p, R)
+    Ry = Rotation.from_euler("z", 40, degrees=True).as_matrix()
+    write_tum(tmp_path / "est.tum", t, p @ Ry.T + [5.0, -3.0, 1.0], R)
+    args = ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--json", str(tmp_path / "e.json")]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0 and json.loads((tmp_path / "e.json").read_text())["ate"]["align"] == "none"
+    write_truth_meta(tmp_path / "truth.tum", "a mocap frame", False)
+    r = runner.invoke(app, args)
+    ate = json.loads((tmp_path / "e.json").read_text())["ate"]
+    assert r.exit_code == 0 and ate["align"] == "se3" and ate["rms_m"] < 1e-6 and "--align se3" in r.output
+    r = runner.invoke(app, args + ["--align", "none"])     # asked for: obeyed
+    assert json.loads((tmp_path / "e.json").read_text())["ate"]["align"] == "none"

@@ -189,8 +189,9 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
 def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per update) or a TUM file"),
              truth: Path = typer.Argument(..., help="ground truth, TUM"),
              out: Optional[Path] = typer.Option(None, help="folder for the error plot"),
-             align: str = typer.Option("none", help="none (same frame), se3, sim3 or posyaw (translation + yaw) "
-                                       "before the absolute trajectory error"),
+             align: Optional[str] = typer.Option(None, help="none (same frame), se3, sim3 or posyaw (translation "
+                                                 "+ yaw) before the absolute trajectory error (default: what the "
+                                                 "truth's truth.json says, else none)"),
              max_diff: float = typer.Option(0.01, help="largest time difference of an associated pair, s"),
              json_out: Optional[Path] = typer.Option(None, "--json", help="also write the figures, at full "
                                                      "precision, as JSON")):
@@ -200,7 +201,13 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
     from .evaluation.metrics import Reference, error_stats, position_errors
     from .evaluation.plots import plot_error_bounds
     from .evaluation.report import stats_table
-    from .evaluation.trajectory_io import read_solutions, read_tum
+    from .evaluation.trajectory_io import read_solutions, read_truth_meta, read_tum
+    if align is None:
+        meta = read_truth_meta(truth)
+        align = "se3" if meta is not None and not meta["same_frame"] else "none"
+        if align == "se3":
+            console.print(f"{truth.with_suffix('.json').name}: the truth ({meta.get('frame', '?')}) is not in the "
+                          "rig's frame: --align se3", soft_wrap=True, highlight=False)
     if align not in ("none", "se3", "sim3", "posyaw"):
         _fail(f"--align must be none, se3, sim3 or posyaw (got {align!r})")
     try:
@@ -500,7 +507,7 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
         from .ros.bags import BagError, convert
     except ImportError as e:
         _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
-    from .evaluation.trajectory_io import write_tum
+    from .evaluation.trajectory_io import write_truth_meta, write_tum
     from .measurement import write_log
     from .rig import RigError, dump_rig
     _out_dir(out)
@@ -513,6 +520,8 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
     dump_rig(rig, out / "rig.yaml")
     if truth is not None:
         write_tum(out / "truth.tum", *truth)
+        # the rig starts at the truth topic's first pose: the estimate is in its frame
+        write_truth_meta(out / "truth.tum", f"{truth_topic} of {bag.name}", True)
     counts = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items()))
     console.print(f"{bag.name}: {len(res.measurements)} readings ({counts}); wrote {out}/measurements.parquet, "
                   f"{out}/rig.yaml" + (f", {out}/truth.tum" if truth is not None else ""), soft_wrap=True)

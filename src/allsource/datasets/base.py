@@ -55,7 +55,7 @@ def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
     """measurements.parquet, rig.yaml, truth.tum in out_dir, plus one CSV
     (t, x, y, z) per (times, positions) pair in ds.extra (e.g. KITTI's
     held-out fixes)."""
-    from ..evaluation.trajectory_io import write_tum
+    from ..evaluation.trajectory_io import write_truth_meta, write_tum
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {
@@ -63,6 +63,7 @@ def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
         "rig": dump_rig(ds.rig, out / "rig.yaml"),
         "truth": write_tum(out / "truth.tum", *ds.truth),
     }
+    paths["truth_meta"] = write_truth_meta(paths["truth"], ds.truth.frame, ds.truth.same_frame)
     for key, val in ds.extra.items():
         if (isinstance(val, tuple) and len(val) == 2 and np.ndim(val[0]) == 1
                 and np.shape(val[1]) == (len(val[0]), 3)):

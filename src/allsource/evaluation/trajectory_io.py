@@ -114,3 +114,28 @@ def read_solutions_csv(path: str | Path):
     R = Rotation.from_quat(col("qx", "qy", "qz", "qw")).as_matrix()
     return (t, col("x", "y", "z"), R, col("vx", "vy", "vz"), C[:, 3:6, 3:6] if full else C,
             C if full else None)
+
+
+def truth_meta_path(truth_tum: str | Path) -> Path:
+    return Path(truth_tum).with_suffix(".json")
+
+
+def write_truth_meta(truth_tum: str | Path, frame: str, same_frame: bool) -> Path:
+    """truth.json beside truth.tum: what the truth is the pose of, and whether an
+    estimate of the rig is in its frame (False: evaluate with an SE(3) alignment)."""
+    import json
+    p = truth_meta_path(truth_tum)
+    p.write_text(json.dumps({"frame": frame, "same_frame": bool(same_frame)}, indent=2) + "\n")
+    return p
+
+
+def read_truth_meta(truth_tum: str | Path) -> dict | None:
+    import json
+    p = truth_meta_path(truth_tum)
+    if not p.exists():
+        return None
+    try:
+        d = json.loads(p.read_text())
+    except ValueError:
+        return None
+    return d if isinstance(d, dict) and isinstance(d.get("same_frame"), bool) else None

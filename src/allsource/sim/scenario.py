@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..measurement import Measurement, sort_by_arrival, write_log
 from ..rig import EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, dump_rig, parse_rig
-from ..evaluation.trajectory_io import write_tum
+from ..evaluation.trajectory_io import write_truth_meta, write_tum
 from .sensor_models import SimSettings, simulate_sensor
 from .trajectory import CityRoute, Truth, simulate_route
 
@@ -53,6 +53,7 @@ class SimResult:
         paths = {"log": write_log(out / "measurements.parquet", self.measurements),
                  "rig": dump_rig(self.rig, out / "rig.yaml"),
                  "truth": write_tum(out / "truth.tum", self.truth.t, self.truth.p, self.truth.R)}
+        paths["truth_meta"] = write_truth_meta(paths["truth"], "the simulated body pose in the rig's frame", True)
         return paths
 
 
