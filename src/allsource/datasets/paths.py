@@ -1,8 +1,9 @@
 """Where the real data sets live by default (every loader also takes paths).
 
 - the gtsam wheel's example data: `<gtsam package>/Data`;
-- the larger shared folder: `$ALLSOURCE_DATA`, else `../shared/data` next to
-  the project (or the current directory).
+- the larger shared folder: `$ALLSOURCE_DATA`, else `shared/data` in the
+  current directory or its parent, else beside a source checkout the package
+  runs from (an installed package does not search above site-packages).
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ def shared_data_dir() -> Path:
     env = os.environ.get("ALLSOURCE_DATA")
     if env:
         return Path(env)
-    here = Path(__file__).resolve()
     candidates = [Path.cwd().parent / "shared" / "data", Path.cwd() / "shared" / "data"]
-    candidates += [p.parent / "shared" / "data" for p in here.parents]
+    checkout = Path(__file__).resolve().parents[3]     # src/allsource/datasets/paths.py -> the checkout
+    if (checkout / "pyproject.toml").is_file():
+        candidates.append(checkout.parent / "shared" / "data")
     for c in candidates:
         if c.is_dir():
             return c
