@@ -90,8 +90,10 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     # the same scenario only redoes the selection
     cache = RunCache(out / "full_runs.jsonl", RunCache.fingerprint_of(
         sc.model_dump_json(), len(res.measurements), res.measurements[-1].t_valid, res.truth.p[-1]))
-    runs = {frozenset(r.sensors): r
-            for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2), cache)}
+    from ..progress import progress_bar
+    with progress_bar(f"full runs of {len(subsets)} subsets", len(subsets)) as bar:
+        runs = {frozenset(r.sensors): r
+                for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2), cache, progress=bar)}
     full_time = time.perf_counter() - w
     echo(f"full runs of {len(subsets)} subsets: {full_time:.0f} s wall")
 

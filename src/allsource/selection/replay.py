@@ -64,27 +64,32 @@ def _one(sensors):
 
 
 def full_runs(rig, measurements, subsets, reference: Reference, workers: int = 2,
-              cache: "RunCache | None" = None) -> list[FullRun]:
+              cache: "RunCache | None" = None, progress=None) -> list[FullRun]:
     """Full runs of `subsets`, in their order. With a cache, runs found in it
     are not repeated and each finished run is stored at once, so a long
-    experiment that is stopped resumes where it was."""
+    experiment that is stopped resumes where it was. `progress(n)` is told
+    how many of the subsets are done."""
     subsets = [tuple(s) for s in subsets]
     done = {s: cache.get(s) for s in subsets} if cache is not None else {}
     todo = [s for s in subsets if done.get(s) is None]
+    tell = progress or (lambda n: None)
+    tell(len(subsets) - len(todo))
     if workers <= 1 or len(todo) <= 1:
-        for s in todo:
+        for i, s in enumerate(todo, start=1):
             done[s] = full_run(rig, measurements, s, reference)
             if cache is not None:
                 cache.put(done[s])
+            tell(len(subsets) - len(todo) + i)
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
         with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init,
                                  initargs=(rig, measurements, reference)) as ex:
             futs = {ex.submit(_one, s): s for s in todo}
-            for f in as_completed(futs):
+            for i, f in enumerate(as_completed(futs), start=1):
                 r = done[futs[f]] = f.result()
                 if cache is not None:
                     cache.put(r)
+                tell(len(subsets) - len(todo) + i)
     return [done[s] for s in subsets]
 
 
