@@ -152,6 +152,25 @@ def test_magnetometer_converges_to_the_true_peak(drive):
     assert m.value.size == 60
 
 
+def test_magnetometer_max_mixture_shares_the_e_step(drive):
+    """noise.mixture_kind: max (the most likely peak only, through the E-step every
+    mixture shares): a one-hot weight, and on the same drive it also stays on the
+    true peak (measured RMS within 10 % of the EM mixture's)."""
+    from allsource.noise.mixture import responsibilities
+    means = np.array([[0.0, 0, 0], [30.0, 0, 0], [0, 40.0, 0]])
+    L = np.eye(3) / 3.0
+    w = responsibilities(np.array([1.0, 0, 0]), means, L, np.full(3, 0.95 / 3), 0.05, 100.0, "max")
+    assert w.tolist() == [1.0, 0.0, 0.0]
+    res, _ = drive
+    _, e_sum = run(res, ["imu", "odom", "mag"])
+    rig = res.rig.model_copy(update={"sensors": [
+        s.model_copy(update={"noise": {**s.noise, "mixture_kind": "max"}}) if s.id == "mag" else s
+        for s in res.rig.sensors]})
+    _, e_max = run(dataclasses.replace(res, rig=rig), ["imu", "odom", "mag"])
+    assert np.linalg.norm(e_max["pos"], axis=1).max() < 10.0
+    assert rms(e_max["pos"]) <= 1.1 * rms(e_sum["pos"]) + 0.1
+
+
 def test_pseudorange_four_satellites():
     """Exactly the 4 highest satellites, sigma 2 m: RMS 3.88 m measured (<= 5 m)."""
     pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 2.0},

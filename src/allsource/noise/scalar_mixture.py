@@ -27,6 +27,20 @@ from pydantic import BaseModel, ConfigDict, Field
 _LOG2PI = np.log(2 * np.pi)
 
 
+def posterior_weights(log_terms, kind: Literal["sum", "max"] = "sum") -> np.ndarray:
+    """The E-step shared by every mixture here (this scalar one, the
+    magnetometer's position peaks): from unnormalised log densities
+    log w_k N_k, the responsibilities (sum) or the one-hot most likely
+    component (max: Olson and Agarwal's max-mixture)."""
+    lg = np.asarray(log_terms, float)
+    if kind == "max":
+        out = np.zeros(lg.shape[-1])
+        out[int(np.argmax(lg))] = 1.0
+        return out
+    g = np.exp(lg - lg.max())
+    return g / g.sum()
+
+
 @dataclass
 class ScalarMixture:
     w: np.ndarray
@@ -46,13 +60,7 @@ class ScalarMixture:
 
     def weights(self, e: float) -> np.ndarray:
         """Responsibilities (sum) or the one-hot most likely component (max) at e."""
-        lg = self.log_densities(e)[0]
-        if self.kind == "max":
-            out = np.zeros(self.k)
-            out[int(np.argmax(lg))] = 1.0
-            return out
-        g = np.exp(lg - lg.max())
-        return g / g.sum()
+        return posterior_weights(self.log_densities(e)[0], self.kind)
 
     def fit(self, e, iterations: int = 30, min_sigma: float = 1e-3, zero_first: bool = False,
             max_first_sigma: float | None = None) -> "ScalarMixture":

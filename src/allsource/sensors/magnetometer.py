@@ -10,6 +10,8 @@ first 3x3 block."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -23,6 +25,8 @@ class MagnetometerNoise(NoiseParams):
     null_weight: float = Field(0.05, ge=0, lt=1, description="prior probability that no peak is true")
     null_sigma_m: float = Field(100.0, gt=0, description="spread of the no-peak hypothesis, m")
     max_peaks: int = Field(20, ge=1)
+    mixture_kind: Literal["sum", "max"] = Field("sum", description=(
+        "sum: EM responsibilities over the peaks (the paper's); max: the most likely peak only"))
 
 
 class MagnetometerSensor(SensorPlugin):
@@ -52,5 +56,6 @@ class MagnetometerSensor(SensorPlugin):
         K = m.value.size // 3
         f = MixturePositionFactor(s.pose, m.value.reshape(K, 3), cov, self.noise_model(np.ones(3 * K)),
                                   arm=self.config.extrinsic.translation, null_weight=n.null_weight,
-                                  null_sigma=n.null_sigma_m, vel_key=s.vel if dt else None, dt=dt)
+                                  null_sigma=n.null_sigma_m, vel_key=s.vel if dt else None, dt=dt,
+                                  kind=n.mixture_kind)
         return [f.factor]
