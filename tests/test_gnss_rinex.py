@@ -173,3 +173,16 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--truth",
                                  str(tmp_path / "bad.csv"), "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "4 columns" in r.output
+
+
+@pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
+def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
+    """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture)."""
+    import json
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    r = CliRunner().invoke(app, ["bench", "--gnss", "--out", str(tmp_path / "g.json")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "g.json").read_text())
+    assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
+    assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < rep["wls"]["3d"]["rms_m"]

@@ -350,3 +350,42 @@ def markdown(report: dict) -> str:
     if report["skipped"]:
         lines += ["", "Skipped:"] + [f"- {s['case']}: {s['reason']}" for s in report["skipped"]]
     return "\n".join(lines) + "\n"
+
+
+def _gnss_errors(t, p, truth, C=None) -> dict:
+    e = p - np.column_stack([np.interp(t, truth.t, truth.p[:, i]) for i in range(3)])
+    h, d = np.linalg.norm(e[:, :2], axis=1), np.linalg.norm(e, axis=1)
+    out = {"epochs": int(len(t))}
+    for name, x in (("2d", h), ("3d", d)):
+        out[name] = {"rms_m": float(np.sqrt(np.mean(x ** 2))), "median_m": float(np.median(x)),
+                     "p95_m": float(np.percentile(x, 95))}
+    if C is not None:
+        sig = np.sqrt(np.einsum("nii->ni", np.asarray(C)))
+        out["cover_3sigma_enu"] = [float(c) for c in np.mean(np.abs(e) <= 3 * sig, axis=0)]
+    return out
+
+
+def run_gnss_bench(echo=print) -> dict:
+    """UrbanNav TST 2020 (static u-blox, urban canyon, surveyed point): the
+    per-epoch WLS fix, pseudo-ranges + Doppler with Gaussian noise, and with
+    the adaptive mixture; errors per epoch, 3-sigma coverage, real-time factor."""
+    from .datasets.rinex import load_urbannav_tst
+    from .runner import run
+    rep = {}
+    for label, mix in (("gaussian", None), ("mixture", True)):
+        ds = load_urbannav_tst(mixture=mix)
+        if "wls" not in rep:
+            tw, pw = ds.extra["wls"]
+            rep["wls"] = _gnss_errors(tw, pw, ds.truth, ds.extra["wls_cov"])
+        w = time.perf_counter()
+        res = run(ds.rig, ds.measurements)
+        wall = time.perf_counter() - w
+        t, p, _, C = res.online()
+        rep[label] = {**_gnss_errors(t, p, ds.truth, C), "real_time_factor": float((t[-1] - t[0]) / wall),
+                      "rejections": dict(res.rejections)}
+    for k, v in rep.items():
+        echo(f"{k}: 2D RMS {v['2d']['rms_m']:.2f} / median {v['2d']['median_m']:.2f} / p95 {v['2d']['p95_m']:.2f} m, "
+             f"3D {v['3d']['rms_m']:.2f} / {v['3d']['median_m']:.2f} / {v['3d']['p95_m']:.2f} m, 3-sigma cover "
+             f"E/N/U {' / '.join(f'{100 * c:.1f}' for c in v['cover_3sigma_enu'])} %"
+             + (f", real-time factor {v['real_time_factor']:.0f}" if "real_time_factor" in v else ""))
+    return rep

@@ -72,6 +72,12 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         feed = LiveSelector(est, SelectionConfig.from_rig(rig))
     events = sorted(schedule or [], key=lambda e: e[0])
     t0 = time.perf_counter()
+
+    def emit(sols) -> None:
+        for sol in sols or ():
+            if sol is not None:
+                for sk in sinks:
+                    sk.solution(sol)
     bar = None
     if progress:
         from rich.progress import Progress
@@ -82,16 +88,12 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         for i, m in enumerate(measurements):
             while events and events[0][0] <= m.t_arrival:
                 events.pop(0)[1](est)
-            for sol in feed.process(m) or ():
-                for sk in sinks if sol is not None else ():
-                    sk.solution(sol)
+            emit(feed.process(m))
             if bar is not None and i % 2000 == 0:
                 bar.update(task, completed=i)
         if select:
             feed.close()
-        for sol in est.finish() or ():
-            for sk in sinks if sol is not None else ():
-                sk.solution(sol)
+        emit(est.finish())
     finally:
         for sk in sinks:
             sk.close()

@@ -90,7 +90,7 @@ class StateGraph:
         for k in (s.pose, s.vel, s.bias):
             if k is not None:
                 self.stamps[k] = t
-        pl = getattr(self.cfg, "planar", None)
+        pl = self.cfg.planar
         if pl is not None:   # the rig's plane on every state (ground robots, 2D data)
             self.book.add(plane_factor(s.pose, pl.z_m, pl.z_sigma_m, math.radians(pl.tilt_sigma_deg)), "planar",
                           t=t)

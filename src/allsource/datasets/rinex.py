@@ -32,7 +32,7 @@ from ..gnss.rinex import read_nav, read_obs
 from ..gnss.solve import Settings, solve_epoch
 from ..measurement import Measurement
 from ..rig import Origin, parse_rig
-from ..sensors.gnss_frames import delta_range_value, ecef_to_nav, pseudorange_value
+from ..sensors.gnss_frames import delta_range_value, ecef_to_nav, ecef_vec_to_nav, pseudorange_value
 from .base import Dataset, GroundTruth
 from .paths import shared_data_dir
 
@@ -74,7 +74,7 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
         t = float(tows[i])
         wls_t.append(t)
         wls_p.append(ecef_to_nav(x, origin))
-        R = _enu_rotation(origin)
+        R = np.column_stack([ecef_vec_to_nav(u, origin) for u in np.eye(3)])   # ECEF -> ENU
         wls_c.append(R @ fix.cov @ R.T)
         for r in recs:
             systems.add(r.system)
@@ -133,12 +133,6 @@ def _gps_window(obs_path, t_range):
     start = GPS_EPOCH + np.timedelta64(int(week) * 604800, "s")
     return (start + np.timedelta64(int(np.floor(t_range[0] - 1)), "s"),
             start + np.timedelta64(int(np.ceil(t_range[1] + 1)), "s"))
-
-
-def _enu_rotation(o: Origin) -> np.ndarray:
-    lat, lon = np.radians(o.lat_deg), np.radians(o.lon_deg)
-    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
 
 
 def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None) -> Dataset:

@@ -224,6 +224,8 @@ def fig_tree(sel: dict):
         ns = [n for n in nodes if pick(n)]
         if not ns:
             return
+        if marker.get("color") == "index":   # coloured by the observability index
+            marker["color"] = [n["index"] for n in ns]
         fig.add_trace(go.Scatter(
             x=[pos[frozenset(n["sensors"])][0] for n in ns], y=[pos[frozenset(n["sensors"])][1] for n in ns],
             mode="markers+text", name=name, text=[_added(n) for n in ns], textposition="top center",
@@ -231,8 +233,7 @@ def fig_tree(sel: dict):
     idx = [n["index"] for n in nodes if n["index"] is not None]
     cmin, cmax = (min(idx), max(idx)) if idx else (0, 1)
     group("within budget", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is not None,
-          size=16, color=[n["index"] for n in nodes if n["within_budget"] and not n["chosen"]
-                          and n["index"] is not None], cmin=cmin, cmax=cmax, colorscale="Viridis",
+          size=16, color="index", cmin=cmin, cmax=cmax, colorscale="Viridis",
           colorbar=dict(title="index"), line=dict(color="#000", width=1))
     group("not judged (a superset fits) or failed", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is None,
           size=14, color="#ffffff", line=dict(color="#000", width=1))

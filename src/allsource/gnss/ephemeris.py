@@ -206,8 +206,5 @@ class Ephemerides:
         limit = 1800.0 if best.system == "R" else 4 * 3600.0
         return best if abs(wrap_week(tow_gps - best.reference_tow())) <= limit else None
 
-    def satellites(self) -> list[str]:
-        return sorted(self.by_sv)
-
 
 __all__ = ["C_LIGHT", "Ephemerides", "Glonass", "Kepler", "satellite_velocity", "wrap_week"]

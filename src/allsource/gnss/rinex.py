@@ -27,7 +27,6 @@ BDT_EPOCH = np.datetime64("2006-01-01T00:00:00")
 LEAP_SECONDS = [(np.datetime64("2012-07-01"), 16), (np.datetime64("2015-07-01"), 17),
                 (np.datetime64("2017-01-01"), 18)]
 SIGNALS = {"G": "1C", "E": "1C", "J": "1C", "R": "1C", "C": "1I"}
-WAVELENGTH_L1 = 299_792_458.0 / 1575.42e6
 FREQ = {"G": 1575.42e6, "E": 1575.42e6, "J": 1575.42e6, "C": 1561.098e6}
 
 
@@ -75,10 +74,6 @@ class Observations:
     doppler: np.ndarray
     cn0: np.ndarray
     approx_ecef: np.ndarray | None   # the header's APPROX POSITION XYZ
-
-    @property
-    def week(self) -> int:
-        return int(self.t[0] // 604800)
 
     def tow(self, i: int) -> float:
         return float(self.t[i] - 604800 * (self.t[i] // 604800))
@@ -246,7 +241,7 @@ def _message(sv: str, t, r: dict):
     else:
         gd, healthy = r.get("TGD", 0.0), r.get("health", 0.0) == 0
     toc = _tow(t, BDT_EPOCH if sys == "C" else GPS_EPOCH)
-    return Kepler(sv if sys != "J" else sv, toc, r["Toe"], r["SVclockBias"], r.get("SVclockDrift", 0.0),
+    return Kepler(sv, toc, r["Toe"], r["SVclockBias"], r.get("SVclockDrift", 0.0),
                   r.get("SVclockDriftRate", 0.0), r["sqrtA"], r["Eccentricity"], r["Io"], r["Omega0"],
                   r["omega"], r["M0"], r.get("DeltaN", 0.0), r.get("OmegaDot", 0.0), r.get("IDOT", 0.0),
                   r.get("Cuc", 0.0), r.get("Cus", 0.0), r.get("Crc", 0.0), r.get("Crs", 0.0),

@@ -18,6 +18,7 @@ goes, so the components follow the data (docs/sensors.md, ranging).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -113,18 +114,39 @@ class MixtureParams(BaseModel):
 
 
 class AdaptiveMixture:
-    """A sensor's mixture and its self-tuning: residuals of solved readings
-    go in (`add`), and every `every` of them, once half a window is there,
-    the components are refitted by EM in place (the factors made before
-    share the object and take the new components at their next linearization)."""
+    """A sensor's mixture and its self-tuning: a reading is held (`hold`) until
+    its state is solved, then its residual goes in (`learn`), and every
+    `every` residuals, once half a window is there, the components are refitted
+    by EM in place (the factors made before share the object and take the new
+    components at their next linearization)."""
 
     def __init__(self, cfg: MixtureParams):
-        from collections import deque
         self.cfg = cfg
         self.mixture = cfg.mixture()
         self.residuals: deque = deque(maxlen=cfg.window)
         self.since_fit = 0
         self.refits = 0
+        self.pending: list = []   # (state, data) of readings whose state is not solved yet
+
+    def hold(self, state, *data) -> None:
+        self.pending.append((state, data))
+
+    def learn(self, ctx, residual) -> None:
+        """Take the residuals of the held readings whose states are solved,
+        `residual((pose, velocity), *data)` (None: not solvable yet, kept); a
+        reading whose state left the window is dropped. Then refit if due."""
+        keep = []
+        for s, data in self.pending:
+            if not ctx.in_window(s):
+                continue
+            est = ctx.estimate(s)
+            r = None if est is None else residual(est, *data)
+            if r is None:
+                keep.append((s, data))
+            else:
+                self.add(r)
+        self.pending = keep
+        self.maybe_refit()
 
     def add(self, r: float) -> None:
         self.residuals.append(float(r))

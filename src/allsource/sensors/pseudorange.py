@@ -152,7 +152,6 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         self.clock_jumps: list[tuple[float, int]] = []   # (time, whole milliseconds) of each step
         self._epoch = None   # (the previous epoch's state, the current epoch's)
         self.adaptive = parse_mixture(config.params, DEFAULT_MIXTURE)
-        self._pending: list = []   # (state, clock key, rho, sat, sigma) until the state is solved
 
     def _jump_at(self, t: float) -> float:
         """The receiver clock steps (m) up to time t, repaired."""
@@ -203,7 +202,7 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
         sigma = _sigma_from(m, self.noise.sigma_m)
         if self.adaptive is not None:
-            self._pending.append((s, kc, rho, np.asarray(sat, float), sigma))
+            self.adaptive.hold(s, kc, rho, np.asarray(sat, float), sigma)
             return [mixture_pseudorange_factor(s.pose, kc, rho, sat, self._arm, sigma, self.adaptive.mixture)]
         return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, self.noise_model([sigma]))]
 
@@ -211,18 +210,13 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         """Whitened residuals of the readings whose states are solved; refit the mixture."""
         if self.adaptive is None:
             return
-        keep = []
-        for s, kc, rho, sat, sigma in self._pending:
-            est = ctx.estimate(s) if ctx.in_window(s) else None
-            clk = ctx.value(kc) if est is not None else None
-            if est is None or clk is None:
-                if ctx.in_window(s):
-                    keep.append((s, kc, rho, sat, sigma))
-                continue
-            pa = est[0].transformFrom(self._arm)
-            self.adaptive.add((rho - float(np.linalg.norm(sat - pa)) - float(np.ravel(clk)[0])) / sigma)
-        self._pending = keep
-        self.adaptive.maybe_refit()
+
+        def residual(est, kc, rho, sat, sigma):
+            clk = ctx.value(kc)
+            if clk is None:
+                return None
+            return (rho - float(np.linalg.norm(sat - est[0].transformFrom(self._arm))) - float(np.ravel(clk)[0])) / sigma
+        self.adaptive.learn(ctx, residual)
 
 
 class DeltaRangeNoise(ClockNoise):

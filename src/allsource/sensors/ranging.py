@@ -37,10 +37,6 @@ class RangingSensor(SensorPlugin):
         self._plain = np.allclose(config.extrinsic.translation, 0) and np.allclose(config.extrinsic.rpy_deg, 0)
         self._beacons: dict[tuple, int] = {}
         self.adaptive = parse_mixture(config.params)
-        self._mix_cfg = None if self.adaptive is None else self.adaptive.cfg
-        if self.adaptive is not None:
-            self.mixture = self.adaptive.mixture
-            self._pending: list = []   # (state, range, beacon) until the state is solved
 
     def check(self, m):
         if not 0.0 <= m.value[0] < 1e7:
@@ -65,10 +61,10 @@ class RangingSensor(SensorPlugin):
         sig = float(np.sqrt(c[0, 0])) if c is not None else self.noise.sigma_m
         noise = self.noise_model([sig])
         r = float(m.value[0])
-        if self._mix_cfg is not None:
-            self._learn(m, ctx, s, r)
+        if self.adaptive is not None:
+            self.adaptive.hold(s, r, np.asarray(m.value[1:4], float))
             out.append(mixture_range_factor(s.pose, kb, r, np.asarray(self.config.extrinsic.translation, float),
-                                            self.mixture))
+                                            self.adaptive.mixture))
             return out
         if self._plain:
             out.append(gtsam.RangeFactor3D(s.pose, kb, r, noise))
@@ -76,26 +72,16 @@ class RangingSensor(SensorPlugin):
             out.append(gtsam.RangeFactorWithTransform3D(s.pose, kb, r, noise, self._T_bs))
         return out
 
-    def _learn(self, m, ctx, s, r: float) -> None:
-        """Remember the reading; its residual is taken once its state is solved."""
-        self._pending.append((s, r, np.asarray(m.value[1:4], float)))
-
     def before_update(self, ctx, horizon: float) -> None:
         """Residuals of the readings whose states are solved; refit the mixture every so often."""
-        if self._mix_cfg is None:
+        if self.adaptive is None:
             return
         arm = np.asarray(self.config.extrinsic.translation, float)
-        keep = []
-        for s, r, b in self._pending:
-            est = ctx.estimate(s) if ctx.in_window(s) else None
-            if est is None:
-                if ctx.in_window(s):
-                    keep.append((s, r, b))
-                continue
-            pa = est[0].translation() + est[0].rotation().matrix() @ arm
-            self.adaptive.add(r - float(np.linalg.norm(pa - b)))
-        self._pending = keep
-        self.adaptive.maybe_refit()
+        self.adaptive.learn(ctx, lambda est, r, b: r - float(np.linalg.norm(est[0].transformFrom(arm) - b)))
+
+    @property
+    def mixture(self):
+        return None if self.adaptive is None else self.adaptive.mixture
 
     @property
     def refits(self) -> int:
