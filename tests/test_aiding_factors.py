@@ -10,7 +10,6 @@ from allsource.factors.gnss import (clock_between_error, clock_noise, pseudorang
 from allsource.factors.planar import planar_between_error
 from allsource.factors.tdoa import tdoa_error
 from allsource.factors.whitened import whitened_error, with_robust
-from allsource.noise.mixture import mixture_error
 from conftest import numerical_jacobians
 
 RNG = np.random.default_rng(17)
@@ -114,33 +113,6 @@ def test_planar_between_ignores_altitude_roll_pitch():
     b = gtsam.Pose3(gtsam.Rot3.Yaw(np.pi / 6), np.array([np.cos(np.pi / 6), np.sin(np.pi / 6), 0.4]))
     np.testing.assert_allclose(planar_between_error(a, b, np.array([1.0, 0, 0]), np.eye(3), np.zeros(3)),
                                0, atol=1e-12)
-
-
-@pytest.mark.parametrize("trial", range(3))
-def test_mixture_jacobian_with_weights_frozen(trial):
-    pose = _pose()
-    means = pose.translation() + RNG.normal(0, 5, (6, 3))
-    L = np.linalg.inv(np.linalg.cholesky(np.diag([4.0, 4.0, 9.0])))
-    w = RNG.dirichlet(np.ones(6))
-    arm = RNG.normal(0, 1, 3) if trial % 2 else np.zeros(3)
-    H = [None]
-    mixture_error(pose, means, L, arm, w, H)
-    _check(lambda p: mixture_error(p, means, L, arm, w), [pose], H)
-
-
-@pytest.mark.parametrize("trial", range(3))
-def test_mixture_jacobian_attached_to_the_nearest_state(trial):
-    """A reading dt after its state: p + R arm + v dt, Jacobians in pose and velocity."""
-    pose, vel, dt = _pose(), RNG.normal(0, 8, 3), float(RNG.uniform(-0.5, 0.5))
-    means = pose.translation() + RNG.normal(0, 5, (4, 3))
-    L = np.linalg.inv(np.linalg.cholesky(np.diag([4.0, 4.0, 9.0])))
-    w = RNG.dirichlet(np.ones(4))
-    arm = RNG.normal(0, 1, 3)
-    H = [None, None]
-    e = mixture_error(pose, means, L, arm, w, H, vel, dt)
-    _check(lambda p, v: mixture_error(p, means, L, arm, w, None, v, dt), [pose, vel], H)
-    # the bridged position is the sensor's position dt later at that velocity
-    np.testing.assert_allclose(e, mixture_error(pose, means - dt * vel, L, arm, w), atol=1e-9)
 
 
 def test_whitened_wrapper_matches_inner_factor():

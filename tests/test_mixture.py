@@ -1,9 +1,9 @@
-"""The Gaussian-mixture (EM) position factor of noise/mixture.py."""
+"""The Gaussian-mixture (EM) position readings of noise/mixture.py."""
 
 import gtsam
 import numpy as np
 
-from allsource.noise.mixture import MixturePositionFactor, responsibilities
+from allsource.noise.mixture import UpdateMixture, gaussian_equivalent, refresh_all, responsibilities
 
 L3 = np.eye(3) / 3.0  # 3 m peaks
 
@@ -21,16 +21,48 @@ def test_responsibilities_pick_the_peak_and_fall_back_to_null():
     assert abs(w.sum() - 1) < 1e-12
 
 
-def _solve(prior_mean, prior_sigma, peaks, init):
-    g = gtsam.NonlinearFactorGraph()
-    g.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(gtsam.Rot3(), prior_mean),
-                                 gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), prior_sigma])))
-    mix = MixturePositionFactor(1, peaks, np.eye(3) * 9.0, gtsam.noiseModel.Unit.Create(3 * len(peaks)))
-    g.add(mix.factor)
-    v = gtsam.Values(); v.insert(1, gtsam.Pose3(gtsam.Rot3(), init))
-    p = gtsam.LevenbergMarquardtParams(); p.setMaxIterations(50)
-    out = gtsam.LevenbergMarquardtOptimizer(g, v, p).optimize()
-    return out.atPose3(1).translation(), mix.weights
+def test_the_m_step_is_one_gaussian():
+    """sum_k w_k |p - mu_k|^2_S and W |p - m|^2_S differ by the same constant at every p."""
+    rng = np.random.default_rng(2)
+    means, w = rng.normal(0, 20, (6, 3)), rng.dirichlet(np.ones(6)) * 0.9
+    S_inv = np.linalg.inv(np.diag([4.0, 9.0, 16.0]))
+    W, m = gaussian_equivalent(w, means)
+    assert abs(W - 0.9) < 1e-12
+    gaps = [sum(wk * (p - mu) @ S_inv @ (p - mu) for wk, mu in zip(w, means)) - W * (p - m) @ S_inv @ (p - m)
+            for p in rng.normal(0, 50, (5, 3))]
+    np.testing.assert_allclose(gaps, gaps[0], rtol=1e-9)
+    assert gaussian_equivalent(np.zeros(6), means) == (0.0, None)
+
+
+def test_the_batched_e_step_is_the_single_one():
+    rng = np.random.default_rng(3)
+    mixes = [UpdateMixture(rng.normal(0, 30, (k, 3)), np.diag([9.0, 9.0, 25.0]), kind=kind)
+             for k, kind in [(5, "sum"), (5, "sum"), (3, "sum"), (5, "max")]]
+    P = np.array([m.means[0] for m in mixes]) + rng.normal(0, 2, (4, 3))   # near a peak: some weight
+    one = [responsibilities(p, m.means, m.L, m.prior, m.null_weight, m.null_sigma, m.kind) for m, p in zip(mixes, P)]
+    assert refresh_all(mixes, P) == [True] * 4
+    for m, w in zip(mixes, one):
+        np.testing.assert_allclose(m.weights, w, rtol=1e-12, atol=1e-300)
+    assert refresh_all(mixes, P) == [False] * 4     # the same estimate: nothing to replace
+
+
+def _solve(prior_mean, prior_sigma, peaks, init, steps: int = 30):
+    """EM as the magnetometer runs it: the E-step at the estimate, then the
+    M-step Gaussian (a GPSFactorArm) solved with the prior, until it settles."""
+    mix = UpdateMixture(peaks, np.eye(3) * 9.0)
+    p = np.asarray(init, float)
+    for _ in range(steps):
+        if not mix.take(responsibilities(p, mix.means, mix.L, mix.prior, mix.null_weight, mix.null_sigma),
+                        tol_sigma=1e-6, tol_weight=1e-6):
+            break
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(gtsam.Rot3(), prior_mean),
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), prior_sigma])))
+        if mix.center is not None:
+            g.add(gtsam.GPSFactorArm(1, mix.center, np.zeros(3), gtsam.noiseModel.Gaussian.Covariance(mix.cov / mix.W)))
+        v = gtsam.Values(); v.insert(1, gtsam.Pose3(gtsam.Rot3(), p))
+        p = gtsam.LevenbergMarquardtOptimizer(g, v).optimize().atPose3(1).translation()
+    return p, mix.weights
 
 
 def test_em_converges_to_the_peak_consistent_with_the_prior():

@@ -20,7 +20,7 @@ from allsource.measurement import Measurement
 from allsource.noise.robust import robust_names
 from allsource.rig import RigError, parse_rig
 from allsource.sensors.barometer import height_to_pressure_pa
-from allsource.api import StateKeys
+from allsource.api import SensorPlugin, StateKeys
 from allsource.sensors.registry import default_registry
 from allsource.sim.scenario import simulate
 
@@ -283,6 +283,7 @@ class FakeCtx:
         self.states: dict[float, StateKeys] = {}
         self.bias: dict[tuple, int] = {}
         self.n = 0
+        self.added: list = []
 
     def state(self, t):
         if t not in self.states:
@@ -320,6 +321,18 @@ class FakeCtx:
 
     def value(self, key):
         return self.py.get(key)
+
+    # plugins that make their factors at the update (before_update)
+    def add_factor(self, f, t=None):
+        self.added.append(f)
+        return f
+
+    def remove_factor(self, h):
+        if h is not None:
+            self.added.remove(h)
+
+    def in_window(self, s):
+        return True
 
 
 def _bad_readings(sid, alt0):
@@ -361,6 +374,9 @@ def _factor_error(type_name, robust):
         for t in plugin.times(m):
             ctx.state(t)
         factors = plugin.factors(m, ctx)  # the last reading's factors
+    if type(plugin).before_update is not SensorPlugin.before_update:   # made at the update
+        plugin.before_update(ctx, np.inf)
+        factors = ctx.added[-1:] or factors
     for (sid, _), k in ctx.bias.items():  # clocks back to zero: keep the residual
         if type_name in ("pseudorange", "delta_range"):
             ctx.values.update(k, np.zeros(2))
@@ -471,8 +487,10 @@ def test_plugins_put_their_factors_on_the_right_keys():
     assert [type(x).__name__ for x in b] == ["RangeFactor3D"]           # one beacon, one prior
     assert list(b[0].keys()) == [s2.pose, a[0].keys()[0]]
 
-    (f,) = P["mag"].factors(M("mag", 1.0, np.arange(12.0)), ctx)
-    assert list(f.keys()) == [s1.pose] and f.dim() == 12
+    assert P["mag"].factors(M("mag", 1.0, np.arange(12.0)), ctx) == []   # made at the update
+    P["mag"].before_update(ctx, np.inf)
+    (f,) = ctx.added[-1:]
+    assert isinstance(f, gtsam.GPSFactorArm) and list(f.keys()) == [s1.pose] and f.dim() == 3
     (f,) = P["incl"].factors(M("incl", 2.0, [0.01, -0.02]), ctx)
     assert list(f.keys()) == [s2.pose] and f.dim() == 2
 

@@ -143,8 +143,9 @@ class FactorContext(Protocol):
 
     # for plugins with a before_update(ctx, horizon) hook (called at each
     # periodic update, before the commit; cameras use it)
-    def add_factor(self, factor: gtsam.NonlinearFactor) -> Any:
-        """Add a factor now; returns a handle for remove_factor."""
+    def add_factor(self, factor: gtsam.NonlinearFactor, t: float | None = None) -> Any:
+        """Add a factor now (t: the time of validity of its reading); returns a
+        handle for remove_factor."""
 
     def remove_factor(self, handle: Any) -> None:
         """Remove a factor added with add_factor (also once committed)."""
@@ -155,6 +156,9 @@ class FactorContext(Protocol):
     def in_window(self, state: StateKeys) -> bool:
         """False once the state has been marginalized (fixed-lag backend): a
         new factor must not touch it."""
+
+    def holds(self, key: int) -> bool:
+        """False once a plugin variable (new_key) has been marginalized."""
 
     def leaving(self, state: StateKeys) -> bool:
         """True if the current update (in before_update) marginalizes the state."""

@@ -32,14 +32,14 @@ def posterior_weights(log_terms, kind: Literal["sum", "max"] = "sum") -> np.ndar
     """The E-step shared by every mixture here (this scalar one, the
     magnetometer's position peaks): from unnormalised log densities
     log w_k N_k, the responsibilities (sum) or the one-hot most likely
-    component (max: Olson and Agarwal's max-mixture)."""
+    component (max: Olson and Agarwal's max-mixture). Along the last axis."""
     lg = np.asarray(log_terms, float)
     if kind == "max":
-        out = np.zeros(lg.shape[-1])
-        out[int(np.argmax(lg))] = 1.0
+        out = np.zeros_like(lg)
+        np.put_along_axis(out, np.argmax(lg, axis=-1)[..., None], 1.0, axis=-1)
         return out
-    g = np.exp(lg - lg.max())
-    return g / g.sum()
+    g = np.exp(lg - lg.max(axis=-1, keepdims=True))
+    return g / g.sum(axis=-1, keepdims=True)
 
 
 @dataclass

@@ -2,20 +2,27 @@
 field with a pre-built map and reports up to 20 candidate positions (signal
 peaks), at most one of them true (paper III-B.6).
     value = [e_1, n_1, u_1, e_2, n_2, u_2, ...]   (K <= max_peaks candidates, m, navigation frame)
-of the sensor position (body origin + extrinsic translation). The factor is
+of the sensor position (body origin + extrinsic translation). Each reading is
 a Gaussian mixture over the candidates plus a "none is true" hypothesis,
-re-weighted at every linearisation (EM, noise/mixture.py). A reading's
-covariance (3K x 3K), when given, supplies the per-peak covariance from its
-first 3x3 block."""
+solved by EM (noise/mixture.py): at every periodic update the E-step weighs
+the peaks at the current estimate, and the M-step is the one Gaussian those
+weights make, held in the graph as a built-in GPSFactorArm (replaced when the
+weights change). A reading attached to a nearby state is bridged by that
+state's current velocity estimate (0.1 s x 0.05 m/s of velocity error is
+millimetres against the peaks' metres). A reading's covariance (3K x 3K),
+when given, supplies the per-peak covariance from its first 3x3 block."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
+import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..noise.mixture import MixturePositionFactor
+from ..noise.mixture import UpdateMixture, refresh_all
+from ..noise.robust import apply_robust
 from ..api import NoiseParams, SensorInfo, SensorPlugin
 
 
@@ -27,6 +34,15 @@ class MagnetometerNoise(NoiseParams):
     max_peaks: int = Field(20, ge=1)
     mixture_kind: Literal["sum", "max"] = Field("sum", description=(
         "sum: EM responsibilities over the peaks (the paper's); max: the most likely peak only"))
+
+
+@dataclass(eq=False)
+class _Fix:
+    state: object
+    dt: float                  # reading time - state time (nearest-state attachment)
+    t: float
+    mix: UpdateMixture
+    handle: object = None      # the Gaussian factor the graph holds for it now
 
 
 class MagnetometerSensor(SensorPlugin):
@@ -47,15 +63,46 @@ class MagnetometerSensor(SensorPlugin):
             return f"{n // 3} peaks (more than max_peaks={self.noise.max_peaks})"
         return None
 
+    def __init__(self, config, rig):
+        super().__init__(config, rig)
+        self._fixes: list[_Fix] = []
+        self._arm = np.asarray(config.extrinsic.translation, float)
+
     def factors(self, m, ctx):
-        s = ctx.state(m.t_valid)
-        dt = ctx.offset(m.t_valid)
+        """Only recorded: its factor is made at the update (before_update)."""
         n = self.noise
         c = m.covariance_matrix()
         cov = c[:3, :3] if c is not None else np.diag(np.square([n.sigma_h, n.sigma_h, n.sigma_v or n.sigma_h]))
         K = m.value.size // 3
-        f = MixturePositionFactor(s.pose, m.value.reshape(K, 3), cov, self.noise_model(np.ones(3 * K)),
-                                  arm=self.config.extrinsic.translation, null_weight=n.null_weight,
-                                  null_sigma=n.null_sigma_m, vel_key=s.vel if dt else None, dt=dt,
-                                  kind=n.mixture_kind)
-        return [f.factor]
+        mix = UpdateMixture(m.value.reshape(K, 3), cov, null_weight=n.null_weight, null_sigma=n.null_sigma_m,
+                            kind=n.mixture_kind)
+        self._fixes.append(_Fix(ctx.state(m.t_valid), ctx.offset(m.t_valid), m.t_valid, mix))
+        return []
+
+    def before_update(self, ctx, horizon: float) -> None:
+        """E-step of every reading in the window at the current estimate; a
+        reading whose weights changed gets its new Gaussian."""
+        self._fixes = [f for f in self._fixes if ctx.in_window(f.state)]
+        ready, pos, vels = [], [], []
+        for f in self._fixes:
+            est = ctx.estimate(f.state)
+            if est is not None:
+                vel = np.asarray(est[1], float)
+                ready.append(f)
+                pos.append(est[0].transformFrom(self._arm) + f.dt * vel)
+                vels.append(vel)
+        if not ready:
+            return
+        for f, vel, changed in zip(ready, vels, refresh_all([f.mix for f in ready], np.array(pos))):
+            if not changed:
+                continue
+            ctx.remove_factor(f.handle)
+            f.handle = None
+            if f.mix.center is not None:
+                f.handle = ctx.add_factor(gtsam.GPSFactorArm(
+                    f.state.pose, f.mix.center - f.dt * np.asarray(vel, float), self._arm,
+                    apply_robust(gtsam.noiseModel.Gaussian.Covariance(f.mix.cov / f.mix.W), self.config.robust)),
+                    t=f.t)
+
+    def purge(self, t: float) -> None:
+        self._fixes = [f for f in self._fixes if f.state.t >= t]

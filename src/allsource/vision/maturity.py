@@ -69,6 +69,11 @@ class MaturityParams(BaseModel):
         10.0, gt=0, description="smart-factor outlier rejection, in sigmas (None: off; a poor initial "
         "guess, e.g. an unknown gyro bias, makes every track look like an outlier)")
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
+    # a landmark variable ties every state that sees it: the window's cost grows with their number
+    # (Scenario 1, 3 cameras, 10 s window: 800 landmarks, 5,600 factors, 300 ms an update)
+    max_landmarks: int | None = Field(None, ge=0, description="landmark variables of this camera in the "
+                                      "window at most; a track that matures beyond it stays stage 1 (None: "
+                                      "no limit)")
     # None by default (all keep them): dropping loses what those observations held, which one
     # camera cannot spare (IMU + front camera, Scenario 1, 90 s: RMS 151 m with 0 against 6.9 m).
     # A landmark that keeps them joins the marginal, and iSAM2's fixed-lag smoother never
@@ -136,6 +141,7 @@ class MaturityEngine:
         self._K_inv = np.linalg.inv(cam.K.K())
         self._rot_cache: dict[int, list] = {}
         self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
+        self._landmarks: dict[int, Track] = {}   # tracks whose landmark the window holds (uid -> track)
 
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track, obs=None):
@@ -280,6 +286,9 @@ class MaturityEngine:
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
         self._rot_cache: dict[int, list] = {}
         self._checks_left = self.p.stage3_checks_per_update
+        for uid, tr in list(self._landmarks.items()):
+            if tr.landmark is None or not ctx.holds(tr.landmark):
+                del self._landmarks[uid]
         for tr in tracks:
             if tr.stage == 1:
                 self._stage1(tr, ctx)
@@ -370,7 +379,7 @@ class MaturityEngine:
             tr.smart, tr.smart_size, tr.smart_obs = None, 0, []
         # only a track the selection uses now may become a landmark: an unselected feature
         # must cost nothing, and a landmark variable is what the inference time is spent on
-        if self.p.stages >= 2 and any(o.used and not o.in_graph for o in tr.obs):
+        if self.p.stages >= 2 and self._room() and any(o.used and not o.in_graph for o in tr.obs):
             pt = self.triangulate(tr, ctx)
             if pt is not None:
                 self._promote(tr, pt, ctx)
@@ -386,6 +395,9 @@ class MaturityEngine:
         tr.smart = ctx.add_factor(self.smart_factor(tr, usable))
         tr.smart_size, tr.smart_obs = n_used, usable
         self._smart[tr.uid] = tr
+
+    def _room(self) -> bool:
+        return self.p.max_landmarks is None or len(self._landmarks) < self.p.max_landmarks
 
     def _anchor_prior(self, anchor, key: int, body: gtsam.Pose3, pt: np.ndarray):
         rng = float(np.linalg.norm(pt - body.translation()))
@@ -407,6 +419,7 @@ class MaturityEngine:
         anchor = next(o for o in tr.obs if o.used is not None and ctx.in_window(o.state)).state
         body, _ = ctx.estimate(anchor)
         tr.landmark = key
+        self._landmarks[tr.uid] = tr
         tr.prior = ctx.add_factor(self._anchor_prior(anchor, key, body, pt))
         tr.anchor = anchor
         tr.stage = 2
