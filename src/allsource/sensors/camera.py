@@ -137,10 +137,11 @@ class CameraSensor(SensorPlugin):
                 fs = FrameSelection(len(trs), 0, sum(tr.stage >= 2 for tr in trs), None)
             for tr, o, k in zip(trs, obs, keep):
                 o.used = bool(k)
+                tr.decided += 1
                 touched[id(tr)] = tr
             self.frame_log.append(FrameRecord(frame.t, fs.available, fs.selected,
                                               fs.available - fs.mature, fs.mature, fs.length_threshold, key))
-        self.engine.update(list(touched.values()), ctx)
+        self.engine.update(list(touched.values()), ctx, horizon - self.rig.estimator.lag_s)
 
     def purge(self, t: float) -> None:
         """Live tracks forget the observations whose state left the window."""

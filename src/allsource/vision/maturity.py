@@ -71,9 +71,9 @@ class MaturityParams(BaseModel):
     stages: int = Field(3, ge=1, le=3, description="highest stage used (1: smart factors only)")
     # a landmark variable ties every state that sees it: the window's cost grows with their number
     # (Scenario 1, 3 cameras, 10 s window: 800 landmarks, 5,600 factors, 300 ms an update)
-    max_landmarks: int | None = Field(None, ge=0, description="landmark variables of this camera in the "
-                                      "window at most; a track that matures beyond it stays stage 1 (None: "
-                                      "no limit)")
+    max_landmarks: int | None = Field(None, ge=0, description="landmark variables of this camera observed "
+                                      "within the fixed-lag window (lag_s, whatever the backend) at most; a "
+                                      "track that matures beyond it stays stage 1 (None: no limit)")
     # None by default (all keep them): dropping loses what those observations held, which one
     # camera cannot spare (IMU + front camera, Scenario 1, 90 s: RMS 151 m with 0 against 6.9 m).
     # A landmark that keeps them joins the marginal, and iSAM2's fixed-lag smoother never
@@ -141,7 +141,7 @@ class MaturityEngine:
         self._K_inv = np.linalg.inv(cam.K.K())
         self._rot_cache: dict[int, list] = {}
         self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
-        self._landmarks: dict[int, Track] = {}   # tracks whose landmark the window holds (uid -> track)
+        self._landmarks: dict[int, Track] = {}   # tracks with a landmark observed in the window (uid -> track)
 
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track, obs=None):
@@ -181,54 +181,57 @@ class MaturityEngine:
         if len(used) < p.stage2_min_observations:
             return None
         # bearing rays in the navigation frame: parallax from the widest pair with the first
-        # (from cached rotations: most tries end here, before any Pose3 is made)
-        rots, zs = [], []
+        # (from cached camera poses: most tries end here)
+        rots, centres, poses, zs = [], [], [], []
         for o in used:
-            Rs = self._camera_rotations(o.state, ctx)
-            if Rs is None:
+            cams = self._camera_frames(o.state, ctx)
+            if cams is None:
                 return None
-            for R, z in zip(Rs, self.cam.split(o.z)):
+            for (R, c, P), z in zip(cams, self.cam.split(o.z)):
                 rots.append(R)
+                centres.append(c)
+                poses.append(P)
                 zs.append(z)
-        uv1 = np.column_stack([np.asarray(zs), np.ones(len(zs))]) @ self._K_inv.T
-        rays = np.einsum("nij,nj->ni", np.asarray(rots), uv1)
+        R, C, Z = np.asarray(rots), np.asarray(centres), np.asarray(zs)
+        uv1 = np.column_stack([Z, np.ones(len(Z))]) @ self._K_inv.T
+        rays = np.einsum("nij,nj->ni", R, uv1)
         rays /= np.linalg.norm(rays, axis=1)[:, None]
         cosang = np.clip(rays @ rays[0], -1.0, 1.0)
         if np.degrees(np.arccos(cosang.min())) < p.stage2_min_parallax_deg and not self.cam.stereo:
             return None
-        poses = [P for o in used for P in self.cam.camera_poses(ctx.estimate(o.state)[0])]
         try:
-            pt = gtsam.triangulatePoint3(poses, self.cam.K, zs, 1e-9, True)
+            pt = np.asarray(gtsam.triangulatePoint3(poses, self.cam.K, zs, 1e-9, True), float)
         except RuntimeError:
             self.rejected_triangulations += 1
             return None
-        pt = np.asarray(pt, float)
-        if not np.all(np.isfinite(pt)):   # a degenerate set of rays: NaN would pass every check below
-            self.rejected_triangulations += 1
-            return None
-        errs = []
-        for P, z in zip(poses, zs):
-            pc = P.transformTo(pt)
-            if not (pc[2] >= p.min_depth_m and np.linalg.norm(pc) <= p.max_distance_m):
-                self.rejected_triangulations += 1
-                return None
-            uv = self.cam.K.K() @ (pc / pc[2])
-            errs.append(uv[:2] - z)
-        rms = np.sqrt(np.mean(np.sum(np.square(errs), axis=1)))
-        if not rms <= p.stage2_max_reprojection * self.cam.sigma:
+        if not self._fits(pt, R, C, Z):
             self.rejected_triangulations += 1
             return None
         return pt
 
-    def _camera_rotations(self, state, ctx):
-        """Navigation-frame rotation of each physical camera at a state (cached per update)."""
-        R = self._rot_cache.get(state.index)
-        if R is None:
+    def _fits(self, pt: np.ndarray, R: np.ndarray, C: np.ndarray, Z: np.ndarray) -> bool:
+        """A finite point in front of every camera within range, reprojecting to
+        within stage2_max_reprojection sigmas (RMS)."""
+        p = self.p
+        if not np.all(np.isfinite(pt)):   # a degenerate set of rays: NaN would pass every check below
+            return False
+        pc = np.matmul((pt[None] - C)[:, None, :], R)[:, 0]   # R^T (p - c): the point in each camera
+        if np.any(pc[:, 2] < p.min_depth_m) or np.any(np.linalg.norm(pc, axis=1) > p.max_distance_m):
+            return False
+        uv = (pc / pc[:, 2:3]) @ self.cam.K.K().T
+        rms = np.sqrt(np.mean(np.sum(np.square(uv[:, :2] - Z), axis=1)))
+        return bool(rms <= p.stage2_max_reprojection * self.cam.sigma)
+
+    def _camera_frames(self, state, ctx):
+        """(navigation-frame rotation, centre, pose) of each physical camera at a state (cached per update)."""
+        F = self._rot_cache.get(state.index)
+        if F is None:
             est = ctx.estimate(state)
             if est is None:
                 return None
-            R = self._rot_cache[state.index] = [P.rotation().matrix() for P in self.cam.camera_poses(est[0])]
-        return R
+            F = self._rot_cache[state.index] = [(P.rotation().matrix(), np.asarray(P.translation(), float), P)
+                                                for P in self.cam.camera_poses(est[0])]
+        return F
 
     def _stage3_ready(self, tr: Track, ctx) -> bool:
         thr2 = self.p.stage3_max_sigma_m ** 2
@@ -281,13 +284,15 @@ class MaturityEngine:
             return None
 
     # ------------------------------------------------------------------ per update
-    def update(self, tracks: list[Track], ctx) -> None:
-        """Bring the graph up to date with the tracks' used observations."""
+    def update(self, tracks: list[Track], ctx, since: float = -np.inf) -> None:
+        """Bring the graph up to date with the tracks' used observations.
+        `since`: the start of the window (a landmark last observed before it
+        no longer counts against max_landmarks)."""
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
         self._rot_cache: dict[int, list] = {}
         self._checks_left = self.p.stage3_checks_per_update
         for uid, tr in list(self._landmarks.items()):
-            if tr.landmark is None or not ctx.holds(tr.landmark):
+            if tr.landmark is None or not ctx.holds(tr.landmark) or tr.graph_t < since:
                 del self._landmarks[uid]
         for tr in tracks:
             if tr.stage == 1:
@@ -311,8 +316,10 @@ class MaturityEngine:
             if tr.stage != 1 or tr.smart is None or not ctx.live(tr.smart):
                 del self._smart[uid]
                 continue
+            if not ctx.leaving(tr.smart_obs[0].state):   # in time order: the oldest leaves first
+                continue
             leave = [o for o in tr.smart_obs if ctx.leaving(o.state)]
-            if not leave or len(leave) == len(tr.smart_obs):
+            if len(leave) == len(tr.smart_obs):
                 continue
             ctx.remove_factor(tr.smart)
             for o in leave:
@@ -367,10 +374,9 @@ class MaturityEngine:
                     tr.anchor = stay.state
 
     def _stage1(self, tr: Track, ctx) -> None:
-        n_decided = sum(1 for o in tr.obs if o.used is not None)
-        if n_decided == tr.decided_seen:
+        if tr.decided == tr.decided_seen:
             return
-        tr.decided_seen = n_decided
+        tr.decided_seen = tr.decided
         if tr.smart is not None and not ctx.live(tr.smart):
             # the fixed-lag window marginalized it (its oldest pose left): what it held is in
             # the marginal now, so its observations must not count again in a new one
@@ -438,6 +444,7 @@ class MaturityEngine:
     def _project(self, tr: Track, o, ctx) -> None:
         o.handle = ctx.add_factor(self.projection_factor(o, tr.landmark))
         o.in_graph = True
+        tr.graph_t = max(tr.graph_t, o.state.t)
         if self.p.marginal_landmarks is not None:   # what _keep_sparse looks at
             self._held.setdefault(o.state.index, (o.state, set()))[1].add(tr)
 

@@ -58,6 +58,11 @@ class SelectionParams(BaseModel):
         "saves little, and it drops what little vision there is (None: the frame's budget, max_total "
         "or else max_stage1)")
     keyframe_max_interval_s: float = Field(1.0, gt=0)
+    # a rate cap: at speed every frame has parallax, and each used frame costs a pose tied to
+    # every landmark in view
+    keyframe_min_interval_s: float | None = Field(
+        None, gt=0, description="a frame closer than this to the last used frame of the camera is not "
+        "used, whatever its parallax (None: no cap)")
 
     @property
     def budget(self) -> int:
@@ -79,18 +84,22 @@ def is_keyframe(params: SelectionParams, t: float, uv: dict, last: tuple | None,
     The median image motion of the shared tracks is the frame's parallax (with
     the rotation in it: a turn is worth a frame too); standing still it is
     the noise alone, about 1.7 sigma."""
-    if not params.enabled or params.keyframe_min_parallax_sigmas is None or last is None:
+    if not params.enabled or last is None:
+        return True
+    t0, uv0 = last
+    if params.keyframe_min_interval_s is not None and t - t0 < params.keyframe_min_interval_s - 1e-9:
+        return False
+    if params.keyframe_min_parallax_sigmas is None:
         return True
     floor = params.keyframe_min_features
     if len(uv) <= (floor if floor is not None else params.budget):
         return True
-    t0, uv0 = last
     if t - t0 >= params.keyframe_max_interval_s - 1e-9:
         return True
     common = [k for k in uv if k in uv0]
     if len(common) < params.keyframe_min_common:
         return True
-    moved = np.median([np.linalg.norm(uv[k] - uv0[k]) for k in common])
+    moved = np.median(np.linalg.norm(np.array([uv[k] for k in common]) - np.array([uv0[k] for k in common]), axis=1))
     return bool(moved >= params.keyframe_min_parallax_sigmas * sigma)
 
 

@@ -42,9 +42,11 @@ class Track:
     smart_size: int = 0             # used observations the smart factor holds
     smart_obs: list = field(default_factory=list)   # the observations it holds
     purged: int = 0                 # observations dropped once their state left the window
-    decided_seen: int = 0           # decided observations when stage 1 was last looked at
+    decided: int = 0                # observations whose frame was decided (used or not), purged included
+    decided_seen: int = 0           # `decided` when stage 1 was last looked at
     ended: bool = False
     next_check: int = 0             # in-graph observations at which to test stage 3 again
+    graph_t: float = -np.inf        # time of its newest observation with a landmark factor
 
     @property
     def length(self) -> int:
