@@ -131,6 +131,31 @@ def test_keyframes_skip_frames_taken_from_the_same_place():
     assert not is_keyframe(SelectionParams(max_stage1=99), 10.25, few, last, 1.0)
     assert not is_keyframe(SelectionParams(keyframe_min_features=0), 10.25, few, last, 1.0)
     assert is_keyframe(SelectionParams(max_stage1=50, max_total=100), 10.25, few, last, 1.0)
+    # a rate cap: within keyframe_min_interval_s of the last used frame nothing is used, parallax or not
+    capped = SelectionParams(keyframe_min_interval_s=0.5)
+    assert not is_keyframe(capped, 10.25, moved, last, 1.0) and not is_keyframe(capped, 10.25, few, last, 1.0)
+    assert is_keyframe(capped, 10.5, moved, last, 1.0) and not is_keyframe(capped, 10.5, still, last, 1.0)
+
+
+def test_the_landmark_budget_holds_at_every_update():
+    """maturity.max_landmarks: never more landmarks observed within the window than
+    the budget, per camera, while landmarks keep being made as old ones leave."""
+    from allsource.experiments.scenario1 import build_scenario1
+    res = simulate(build_scenario1(40.0, seed=21))
+    keep = ["imu", "cam_front", "compass", "lidar2d", "mag"]
+    rig = res.rig.with_sensors(keep)
+    rig = rig.model_copy(update={"sensors": [
+        s.model_copy(update={"params": {**s.params, "maturity": {"max_landmarks": 5}}}) if s.type == "camera" else s
+        for s in rig.sensors]})
+    est = Estimator(rig)
+    eng = est.plugins["cam_front"].engine
+    seen = []
+    for m in (m for m in res.measurements if m.sensor_id in keep):
+        if est.process(m):
+            seen.append(eng.landmarks_in_window)
+    est.finish()
+    assert max(seen) == 5, seen                 # the budget is used, never exceeded
+    assert eng.stage_counts[2] > 20             # and turned over (measured: 37 landmarks in 40 s)
 
 
 # ------------------------------------------------------------------ tracks
@@ -366,12 +391,22 @@ def test_imu_plus_one_camera_is_consistent():
     res = simulate(build_scenario1(90.0, seed=21))
     keep = {"imu", "cam_front"}
     rig = res.rig.with_sensors(sorted(keep))
-    rig = rig.model_copy(update={"sensors": [s.model_copy(update={"enabled": True}) for s in rig.sensors]})
+    # the camera's own defaults and a 10 s window: Scenario 1's real-time budgets (20 features,
+    # two frames a second, 5 s) are for the whole rig; a lone camera under them drifts away in
+    # the fixed-lag window (docs/benchmarks.md, the open problem)
+    def plain(s):
+        if s.type != "camera":
+            return s.model_copy(update={"enabled": True})
+        params = {k: v for k, v in s.params.items() if k not in ("selection", "maturity")}
+        params["selection"] = {"min_mature": 30, "keyframe_min_features": 0}
+        return s.model_copy(update={"enabled": True, "params": params})
+    rig = rig.model_copy(update={"sensors": [plain(s) for s in rig.sensors],
+                                 "estimator": rig.estimator.model_copy(update={"lag_s": 10.0})})
     est = Estimator(rig)
     sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
-    # measured: RMS 6.88 m, NEES 5.87 (3 is ideal), cover 90 / 100 / 100 % (the code of 14 Dec
+    # measured: RMS 7.01 m, NEES 5.33 (3 is ideal), cover 92 / 100 / 100 % (the code of 14 Dec
     # gave 6.92 m, 5.79, 90 %)
     assert st.rms_m < 9.0, st
     assert st.nees_mean < 8.0, st

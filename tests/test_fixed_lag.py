@@ -45,6 +45,23 @@ def test_fixed_lag_online_accuracy_matches_the_full_history(sim120):
     assert rms["fixed_lag"].nees_mean < 5.0
 
 
+def test_the_readout_is_the_window_marginal():
+    """The solution's covariance, read from the root of the Bayes tree the backend
+    orders the newest state into, equals the marginal of the window's whole graph
+    (its factors and marginals at their linearization point) computed afresh."""
+    import gtsam
+    from allsource.bench import _scenario
+    sim = simulate(_scenario("scenario1", 30.0, 21))   # seven sensors, cameras included
+    est = Estimator(sim.rig)
+    est.run([m for m in sim.measurements if m.t_arrival < 29.5])
+    s = est._latest_solved()
+    b = est.backend
+    ref = gtsam.Marginals(b.factors(), b.linearization_point()).marginalCovariance(s.pose)
+    got = b.marginal_covariance(s.pose)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-12)
+    assert est.solutions[-1].position_cov is not None
+
+
 def test_a_reading_older_than_the_window_is_rejected(sim120):
     rig = sim120.rig.model_copy(update={"estimator": sim120.rig.estimator.model_copy(update={"max_delay_s": 60.0})})
     est = Estimator(rig)

@@ -83,7 +83,7 @@ def replay(est: Estimator) -> float:
     c0 = time.thread_time()
     newest = None
     for r in est.records:
-        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff)
+        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff, r.last)
         for k in r.values.keys():
             if gtsam.Symbol(k).chr() == ord("x"):
                 newest = k if newest is None or gtsam.Symbol(k).index() > gtsam.Symbol(newest).index() else newest

@@ -17,6 +17,9 @@ origin: {lat_deg: 40.3487, lon_deg: -74.6590, alt_m: 30.0}
 estimator:
   output_rate_hz: 1.0
   state_interval_s: 1.0
+  # live: a 5 s window; the cameras' states and landmarks are most of it (10 s: the same
+  # RMS, 1.3x the update time; 3 s: worse in both, docs/benchmarks.md)
+  lag_s: 5.0
   relinearize_skip: 1
   # with the default 1 m the cameras' projections stay linearized where a pose
   # was first put, and one sensor more or less moved the 420 s RMS by 0.3 m
@@ -49,8 +52,12 @@ sensors:
       image_size: [640, 480]
       # min_mature 30 and keyframe_min_features 0 (frames within the budget may be skipped too):
       # the figures of docs/selection.md were measured with them; the defaults (the budget of
-      # 100 for both) are more accurate on the cameras scenario (CHANGELOG.md, measurement history)
-      selection: {enabled: true, max_stage1: 100, min_mature: 30, keyframe_min_features: 0}
+      # 100 for both) are more accurate on the cameras scenario (CHANGELOG.md, measurement history).
+      # Real time with three cameras at 1 Hz (docs/benchmarks.md): 20 features a frame, two
+      # frames a second, 20 landmark variables per camera in the window
+      selection: {enabled: true, max_stage1: 100, min_mature: 30, keyframe_min_features: 0,
+                  max_total: 20, keyframe_min_interval_s: 0.5}
+      maturity: {max_landmarks: 20}
     cost: {power_w: 2.0, compute: 5.0}
   - <<: *cam
     id: cam_left

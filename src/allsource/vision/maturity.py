@@ -143,6 +143,11 @@ class MaturityEngine:
         self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
         self._landmarks: dict[int, Track] = {}   # tracks with a landmark observed in the window (uid -> track)
 
+    @property
+    def landmarks_in_window(self) -> int:
+        """Landmarks counted against max_landmarks (as of the last update)."""
+        return len(self._landmarks)
+
     # ------------------------------------------------------------------ factors
     def smart_factor(self, track: Track, obs=None):
         # stereo: the left camera's rays only. GTSAM's stereo-capable smart factor (the rig
