@@ -406,7 +406,7 @@ def test_imu_plus_one_camera_is_consistent():
     sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
-    # measured: RMS 7.01 m, NEES 5.33 (3 is ideal), cover 92 / 100 / 100 % (the code of 14 Dec
+    # measured: RMS 6.79 m, NEES 5.52 (3 is ideal), cover 92 / 100 / 100 % (the code of 14 Dec
     # gave 6.92 m, 5.79, 90 %)
     assert st.rms_m < 9.0, st
     assert st.nees_mean < 8.0, st

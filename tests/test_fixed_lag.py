@@ -46,9 +46,9 @@ def test_fixed_lag_online_accuracy_matches_the_full_history(sim120):
 
 
 def test_the_readout_is_the_window_marginal():
-    """The solution's covariance, read from the root of the Bayes tree the backend
-    orders the newest state into, equals the marginal of the window's whole graph
-    (its factors and marginals at their linearization point) computed afresh."""
+    """The solution's covariance, read from iSAM2's Bayes tree, equals the marginal
+    of the window's whole graph (its factors and marginals at their linearization
+    point) computed afresh, with seven sensors, cameras included."""
     import gtsam
     from allsource.bench import _scenario
     sim = simulate(_scenario("scenario1", 30.0, 21))   # seven sensors, cameras included

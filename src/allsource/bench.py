@@ -83,7 +83,7 @@ def replay(est: Estimator) -> float:
     c0 = time.thread_time()
     newest = None
     for r in est.records:
-        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff, r.last)
+        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff)
         for k in r.values.keys():
             if gtsam.Symbol(k).chr() == ord("x"):
                 newest = k if newest is None or gtsam.Symbol(k).index() > gtsam.Symbol(newest).index() else newest
@@ -146,24 +146,21 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
     for sm in smoothers:
         if echo:
             echo(f"{sm}: running {duration:.0f} s of {sc.name}")
-        # recording every update's graph grows memory with the run: long runs are timed and
-        # measured without it, and the replay ratio comes from a recorded first 600 s
-        long_run = duration > 1800
+        # timed without recording: the records keep every factor of the run alive, and the
+        # garbage collector's passes over them land in the updates (Scenario 1: p50 +20 %). The
+        # replay ratio comes from a second, recorded run of the first 600 s at most
         with progress_bar(f"{sm} ({sc.name}, {duration:.0f} s)", duration, enabled=echo is not None) as bar:
-            r = timed_run(sim.rig, sim.measurements, sm, record=not long_run, progress=bar)
+            r = timed_run(sim.rig, sim.measurements, sm, record=False, progress=bar)
         est = r.pop("estimator")
         t, cpu = r["t"], r["cpu"]
         sols = est.solutions
         st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref,
                          None, [s.position_cov for s in sols])
         rss = np.array(r["rss"])
-        if long_run:
-            prefix = [m for m in sim.measurements if m.t_arrival <= 600.0]
-            rp = timed_run(sim.rig, prefix, sm, record=True)
-            replay_cpu, run_cpu = replay(rp["estimator"]), rp["cpu_s"]
-            del rp
-        else:
-            replay_cpu, run_cpu = replay(est), r["cpu_s"]
+        span = min(duration, 600.0)
+        rp = timed_run(sim.rig, [m for m in sim.measurements if m.t_arrival <= span], sm, record=True)
+        replay_cpu, run_cpu = replay(rp["estimator"]), rp["cpu_s"]
+        del rp
         run = {
             "update_cpu_ms": _stats_ms(cpu), "update_wall_ms": _stats_ms(r["upd_wall"]),
             "run_wall_s": r["wall_s"], "run_cpu_s": r["cpu_s"], "real_time_factor": duration / r["wall_s"],
@@ -173,7 +170,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             "rss_mb": [[float(a), float(b)] for a, b in rss],
             "online_rms_m": st.rms_m, "online_nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma),
             "replay_cpu_s": replay_cpu, "replay_ratio": run_cpu / replay_cpu if replay_cpu > 0 else None,
-            "replay_span_s": 600.0 if long_run else duration,
+            "replay_span_s": span,
             "failed_updates": len(est.failed_updates), "rejections": sum(est.rejections.values()),
         }
         if duration >= 1800:

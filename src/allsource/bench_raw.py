@@ -9,10 +9,9 @@ validity of a non-IMU reading (the barometer's 5 Hz makes one at least every
 second, so no fillers are needed), a CombinedImuFactor preintegrated from
 the raw samples (zero-order hold, at the prior bias) once the samples reach
 the next state, GPSFactorArm, BarometricFactor on a bias chain, the yaw and
-speed CustomFactors, the estimator's fixed-lag backend (iSAM2 with its
-ordering, core/backend.py) with the estimator's lag and relinearization
-settings, and at every update the newest pose, velocity and position
-covariance.
+speed CustomFactors, `gtsam.IncrementalFixedLagSmoother` with the
+estimator's lag and relinearization settings, and at every update the newest
+pose, velocity and position covariance.
 """
 
 from __future__ import annotations
@@ -24,7 +23,7 @@ import time
 import gtsam
 import numpy as np
 
-from .core.backend import FixedLagBackend, isam2_params
+from .core.backend import isam2_params
 from .core.state_graph import relinearize_thresholds
 from .factors.heading import yaw_factor
 from .factors.speed import speed_factor
@@ -63,7 +62,7 @@ def raw_demo_run(rig, measurements) -> dict:
     conv = gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1))
     alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
 
-    smoother = FixedLagBackend(isam2_params(cfg, relinearize_thresholds(cfg), True))
+    smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, isam2_params(cfg, relinearize_thresholds(cfg), True))
     ini = rig.initial
     r = np.radians(ini.rpy_deg)
     pose0 = gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(ini.position, float))
@@ -140,15 +139,16 @@ def raw_demo_run(rig, measurements) -> dict:
             for m in readings.pop(b, []):
                 sensor_factors(b, m)
             built = b
-        smoother.update(graph, values, stamps, [], times[built] - cfg.lag_s, (X(built), V(built), B(built)))
+        smoother.update(graph, values, stamps)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        pose = smoother.value(X(built), "calculateEstimatePose3")
-        vel = smoother.value(V(built), "calculateEstimateVector")
-        guess[built] = (pose, vel, smoother.value(B(built), "calculateEstimateConstantBias"))
+        isam = smoother.getISAM2()
+        pose = isam.calculateEstimatePose3(X(built))
+        vel = isam.calculateEstimateVector(V(built))
+        guess[built] = (pose, vel, isam.calculateEstimateConstantBias(B(built)))
         for k in [k for k in guess if k < built]:
             del guess[k]
         R = pose.rotation().matrix()
-        cov = R @ smoother.marginal_covariance(X(built))[3:, 3:] @ R.T
+        cov = R @ isam.marginalCovariance(X(built))[3:, 3:] @ R.T
         cpu.append(time.thread_time() - c0)
         sols.append((times[built], pose, vel, cov))
 

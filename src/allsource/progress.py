@@ -1,5 +1,8 @@
 """A progress bar with the time left, on stderr, for the commands that run
-longer than a few seconds (rich; nothing is drawn when stderr is not a terminal)."""
+longer than a few seconds (rich; nothing is drawn when stderr is not a terminal).
+It redraws only when the caller reports progress: rich's refresh thread would
+take the interpreter lock in the middle of the updates the bench times (10 %
+on Scenario 1's median update)."""
 
 from __future__ import annotations
 
@@ -9,16 +12,21 @@ from contextlib import contextmanager
 @contextmanager
 def progress_bar(description: str, total: float, enabled: bool = True):
     """Yields update(done): call it with the amount done so far (same unit as total)."""
-    if not enabled:
+    from rich.console import Console
+    console = Console(stderr=True)
+    if not enabled or not console.is_terminal:
         yield lambda done: None
         return
-    from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f} %"),
                   TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), transient=True,
-                  console=Console(stderr=True)) as p:
+                  console=console, auto_refresh=False) as p:
         task = p.add_task(description, total=max(total, 1e-9))
-        yield lambda done: p.update(task, completed=min(done, total))
+
+        def update(done):
+            p.update(task, completed=min(done, total))
+            p.refresh()
+        yield update
 
 
 __all__ = ["progress_bar"]

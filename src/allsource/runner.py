@@ -78,27 +78,21 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
             if sol is not None:
                 for sk in sinks:
                     sk.solution(sol)
-    bar = None
-    if progress:
-        from rich.progress import Progress
-        bar = Progress(transient=True)
-        bar.start()
-        task = bar.add_task("estimating", total=len(measurements))
+    from .progress import progress_bar   # redrawn only here: no thread inside the timed updates
     try:
-        for i, m in enumerate(measurements):
-            while events and events[0][0] <= m.t_arrival:
-                events.pop(0)[1](est)
-            emit(feed.process(m))
-            if bar is not None and i % 2000 == 0:
-                bar.update(task, completed=i)
+        with progress_bar("estimating", len(measurements), enabled=progress) as bar:
+            for i, m in enumerate(measurements):
+                while events and events[0][0] <= m.t_arrival:
+                    events.pop(0)[1](est)
+                emit(feed.process(m))
+                if i % 2000 == 0:
+                    bar(i)
         if select:
             feed.close()
         emit(est.finish())
     finally:
         for sk in sinks:
             sk.close()
-        if bar is not None:
-            bar.stop()
     wall = time.perf_counter() - t0
     received = Counter(sensor_key(m.sensor_id) for m in measurements)
     return RunResult([s for s in est.solutions if s is not None], est.trajectory(),

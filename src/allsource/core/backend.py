@@ -6,16 +6,10 @@ out. Two implementations:
 
 - `FullHistoryBackend`: iSAM2 over the whole run (every variable kept). The
   offline answer; its cost per update grows with the run.
-- `FixedLagBackend`: iSAM2 over a window, run the way
-  `gtsam.IncrementalFixedLagSmoother` runs it (the variables to leave are
-  eliminated first, then `ISAM2.marginalizeLeaves`): variables whose stamp
-  falls behind the cutoff the estimator passes are marginalized, their
-  factors becoming one linear factor on the variables they touched, so cost
-  and memory stay bounded. The default for live runs. It drives iSAM2
-  itself rather than through the wrapper class so that the ordering also
-  puts the state read out next last: its covariance, read at every update,
-  is then in the Bayes tree's root (with the wrapper's ordering it sat deep
-  in the tree, and reading it cost 4-14 ms an update on Scenario 1).
+- `FixedLagBackend`: `gtsam.IncrementalFixedLagSmoother` (iSAM2 inside).
+  Variables whose stamp falls behind the cutoff the estimator passes are
+  marginalized: their factors become one linear factor on the variables
+  they touched, so cost and memory stay bounded. The default for live runs.
 
 The estimator, not the smoother, chooses the cutoff (see `update`), so the
 variables marginalized at an update do not depend on which readings arrived
@@ -49,12 +43,9 @@ class Backend(Protocol):
     params: gtsam.ISAM2Params
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               stamps: dict[int, float], removed: list[int], cutoff: float | None = None,
-               last: tuple[int, ...] = ()) -> UpdateResult:
+               stamps: dict[int, float], removed: list[int], cutoff: float | None = None) -> UpdateResult:
         """Add factors and values (stamps: a time per new or refreshed key),
-        remove factor slots, solve; marginalize keys stamped before `cutoff`.
-        `last`: keys to eliminate last (the state read out next), for a
-        backend that orders its variables."""
+        remove factor slots, solve; marginalize keys stamped before `cutoff`."""
 
     def leaving(self, stamps: dict[int, float], cutoff: float | None) -> tuple[float, list[int]]:
         """(edge, keys) that an update with these new stamps and this cutoff
@@ -155,7 +146,7 @@ class FullHistoryBackend(_Isam2Readout):
     def leaving(self, stamps, cutoff):
         return -np.inf, []
 
-    def update(self, graph, values, stamps, removed, cutoff=None, last=()) -> UpdateResult:
+    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
         res = self._isam.update(graph, values, removed)
         return UpdateResult([int(s) for s in res.getNewFactorsIndices()], [], -np.inf,
                             res.getVariablesRelinearized())
@@ -174,8 +165,8 @@ class FullHistoryBackend(_Isam2Readout):
 
 
 class FixedLagBackend(_Isam2Readout):
-    """iSAM2 over a window: what the estimator's cutoff leaves behind is
-    marginalized (IncrementalFixedLagSmoother's method, with our ordering)."""
+    """gtsam.IncrementalFixedLagSmoother, marginalizing what the estimator's
+    cutoff leaves behind."""
 
     name = "fixed_lag"
 
@@ -184,21 +175,25 @@ class FixedLagBackend(_Isam2Readout):
         self._new()
 
     def _new(self) -> None:
-        self._isam = gtsam.ISAM2(self.params)
-        self._stamps: dict[int, float] = {}   # every key the window holds, with its stamp
+        self._smoother = gtsam.IncrementalFixedLagSmoother(1e9, self.params)
+        self._isam = self._smoother.getISAM2()
+        # our copy of the smoother's stamps: it marginalizes the keys stamped before
+        # (its newest stamp - its lag), so the keys it will drop can be named here
+        self._stamps: dict[int, float] = {}
         self._newest = -np.inf
         self._frozen: set[int] | None = None
 
-    def _edge(self, stamps, cutoff) -> tuple[float, float]:
+    def _lag(self, stamps, cutoff) -> tuple[float, float, float]:
         newest = max([self._newest, *stamps.values()])
         if newest == np.inf:
             raise ValueError("a variable stamped at infinity would marginalize every other one")
         if cutoff is None or not np.isfinite(newest):
-            return -np.inf, newest
-        return min(cutoff, newest), newest
+            return 1e9, -np.inf, newest
+        lag = max(newest - cutoff, 0.0)
+        return lag, newest - lag, newest     # the smoother computes exactly this double as its edge
 
     def leaving(self, stamps, cutoff):
-        edge, _ = self._edge(stamps, cutoff)
+        _, edge, _ = self._lag(stamps, cutoff)
         return edge, self._before(stamps, edge)
 
     def _before(self, stamps, edge) -> list[int]:
@@ -206,37 +201,18 @@ class FixedLagBackend(_Isam2Readout):
         old = [k for k, t in self._stamps.items() if t < edge and k not in stamps]
         return old + [k for k, t in stamps.items() if t < edge]
 
-    def update(self, graph, values, stamps, removed, cutoff=None, last=()) -> UpdateResult:
-        edge, newest = self._edge(stamps, cutoff)
+    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+        lag, edge, _ = self._lag(stamps, cutoff)
         gone = self._before(stamps, edge)
-        groups = extra = None
-        if gone or last:
-            # the keys that leave first (leaves of the tree, to marginalize), the state read out
-            # next last (its marginal is then the root's). Marking every key re-eliminates the
-            # whole window in that order, so whatever the tree was the leaving keys end up as
-            # leaves; with cameras iSAM2 re-eliminates all of it at every update anyway
-            group = dict.fromkeys(self._stamps, 1)
-            group.update(dict.fromkeys(stamps, 1))
-            group.update((k, 2) for k in last if k in group)
-            group.update(dict.fromkeys(gone, 0))
-            groups = gtsam.KeyGroupMap()
-            for k, g in group.items():
-                groups.insert2(k, g)    # insert2 keeps a key's first group: each key once
-            if gone:
-                extra = gtsam.KeyList()
-                for k in self._stamps:
-                    if k not in stamps:
-                        extra.push_back(k)
-        res = self._isam.update(graph, values, removed, groups, None, extra, False)  # may raise: copy after
-        self._stamps.update(stamps)
-        self._newest = newest
-        if gone:
-            leaves = gtsam.KeyList()
-            for k in gone:
-                leaves.push_back(k)
-                del self._stamps[k]
-            self._isam.marginalizeLeaves(leaves)
+        self._smoother.setSmootherLag(lag)
+        self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
+        self._isam = self._smoother.getISAM2()
         self._frozen = None
+        self._stamps.update(stamps)
+        self._newest = max([self._newest, *stamps.values()])
+        for k in gone:
+            del self._stamps[k]
+        res = self._smoother.getISAM2Result()
         return UpdateResult([int(s) for s in res.getNewFactorsIndices()], gone, edge,
                             res.getVariablesRelinearized())
 
@@ -247,7 +223,7 @@ class FixedLagBackend(_Isam2Readout):
 
     def marginal_factors(self) -> list:
         # we add no LinearContainerFactor ourselves: each one is a marginal
-        g = self._isam.getFactorsUnsafe()
+        g = self._smoother.getFactors()
         return [g.at(i) for i in range(g.size())
                 if g.exists(i) and isinstance(g.at(i), gtsam.LinearContainerFactor)]
 

@@ -77,7 +77,6 @@ class UpdateRecord:
     removed: list[int]
     stamps: dict
     cutoff: float | None
-    last: tuple = ()
 
 
 class Estimator:
@@ -613,9 +612,8 @@ class Estimator:
         edge, leaving = self.backend.leaving(stamps, cutoff)
         if graph.size() or removed or leaving:
             self._archive(leaving)
-            last = self._read_next(new_keys)
             try:
-                res = self.backend.update(graph, values, stamps, removed, cutoff, last)
+                res = self.backend.update(graph, values, stamps, removed, cutoff)
             except RuntimeError as e:
                 # the readings' checks should keep this from happening; if it does, no
                 # exception reaches the caller, and a caller judging a run (selection
@@ -643,7 +641,7 @@ class Estimator:
             self._joint = None
             self._pred_cache.clear()
             if self.records is not None:
-                self.records.append(UpdateRecord(graph, values, removed, stamps, cutoff, last))
+                self.records.append(UpdateRecord(graph, values, removed, stamps, cutoff))
             if res.marginalized:
                 for h in g.forget(res.marginalized, res.edge):
                     self.gate.rejections[(h.sensor or h.kind, "older than the fixed-lag window")] += 1
@@ -722,14 +720,6 @@ class Estimator:
         self.book.dropped(handles)
         for h in handles:
             self.gate.rejections[(h.kind, "dropped: iSAM2 update failed")] += 1
-
-    def _read_next(self, new_keys) -> tuple[int, ...]:
-        """The keys of the state the next solution reads (the newest solved one)."""
-        new = set(new_keys)
-        for s in reversed(self.graph.timeline):
-            if s.pose in self.graph.committed or s.pose in new:
-                return tuple(k for k in (s.pose, s.vel, s.bias) if k is not None)
-        return ()
 
     def _latest_solved(self) -> StateKeys | None:
         for s in reversed(self.graph.timeline):
