@@ -157,9 +157,6 @@ class FactorContext(Protocol):
         """False once the state has been marginalized (fixed-lag backend): a
         new factor must not touch it."""
 
-    def holds(self, key: int) -> bool:
-        """False once a plugin variable (new_key) has been marginalized."""
-
     def leaving(self, state: StateKeys) -> bool:
         """True if the current update (in before_update) marginalizes the state."""
 

@@ -924,9 +924,6 @@ class _Context:
     def in_window(self, state: StateKeys) -> bool:
         return self._est.graph.is_live(state.pose)
 
-    def holds(self, key: int) -> bool:
-        return self._est.graph.is_live(key)
-
     def leaving(self, state: StateKeys) -> bool:
         c = self._est._cutoff
         return c is not None and state.t < c

@@ -55,7 +55,8 @@ class UpdateMixture:
     current estimate) and whose M-step is a built-in Gaussian factor: no
     Python callback inside iSAM2, which copies the whole linearization point
     on every call (Scenario 1's 10 Hz magnetometer: a third of an update).
-    `refresh` says when the factor should be replaced."""
+    `take` says when the factor should be replaced; `refresh_all` runs the
+    E-step of many readings at once."""
 
     def __init__(self, means, cov: np.ndarray, prior=None, null_weight: float = 0.05,
                  null_sigma: float = 100.0, kind: str = "sum"):
@@ -70,11 +71,6 @@ class UpdateMixture:
         self.null_weight, self.null_sigma, self.kind = float(null_weight), float(null_sigma), kind
         self.weights = np.zeros(K)
         self.W, self.center = 0.0, None     # the Gaussian the graph holds now (W 0: none)
-
-    def refresh(self, p: np.ndarray) -> bool:
-        """E-step at sensor position p; True when the held Gaussian should change."""
-        return self.take(responsibilities(p, self.means, self.L, self.prior, self.null_weight, self.null_sigma,
-                                          self.kind))
 
     def take(self, weights: np.ndarray, tol_sigma: float = 0.05, tol_weight: float = 0.05) -> bool:
         """New E-step weights. True when the held Gaussian should change: its
@@ -93,8 +89,8 @@ class UpdateMixture:
 
 
 def refresh_all(mixes: list[UpdateMixture], positions: np.ndarray) -> list[bool]:
-    """UpdateMixture.refresh for many readings at once: one batched E-step per
-    group of equal shape and noise (a 10 Hz magnetometer holds 100 in a window)."""
+    """The E-step of many readings (each at its sensor position) and `take`: one
+    batched computation per group of equal shape and noise (a 10 Hz magnetometer holds 100 in a window)."""
     groups: dict[tuple, list[int]] = {}
     for i, mx in enumerate(mixes):
         groups.setdefault((len(mx.means), mx.cov.tobytes(), mx.null_weight, mx.null_sigma, mx.kind), []).append(i)

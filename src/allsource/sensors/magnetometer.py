@@ -82,9 +82,8 @@ class MagnetometerSensor(SensorPlugin):
     def before_update(self, ctx, horizon: float) -> None:
         """E-step of every reading in the window at the current estimate; a
         reading whose weights changed gets its new Gaussian."""
-        self._fixes = [f for f in self._fixes if ctx.in_window(f.state)]
         ready, pos, vels = [], [], []
-        for f in self._fixes:
+        for f in self._fixes:   # purge() keeps only those whose state is in the window
             est = ctx.estimate(f.state)
             if est is not None:
                 vel = np.asarray(est[1], float)
@@ -100,7 +99,7 @@ class MagnetometerSensor(SensorPlugin):
             f.handle = None
             if f.mix.center is not None:
                 f.handle = ctx.add_factor(gtsam.GPSFactorArm(
-                    f.state.pose, f.mix.center - f.dt * np.asarray(vel, float), self._arm,
+                    f.state.pose, f.mix.center - f.dt * vel, self._arm,
                     apply_robust(gtsam.noiseModel.Gaussian.Covariance(f.mix.cov / f.mix.W), self.config.robust)),
                     t=f.t)
 

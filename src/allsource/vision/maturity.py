@@ -139,7 +139,7 @@ class MaturityEngine:
         self.dropped_observations = 0   # of landmarks that stayed, from states that left (_keep_sparse)
         self._held: dict[int, tuple] = {}   # state index -> (state, tracks with a projection factor on it)
         self._K_inv = np.linalg.inv(cam.K.K())
-        self._rot_cache: dict[int, list] = {}
+        self._frames: dict[int, list] = {}
         self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
         self._landmarks: dict[int, Track] = {}   # tracks with a landmark observed in the window (uid -> track)
 
@@ -229,12 +229,12 @@ class MaturityEngine:
 
     def _camera_frames(self, state, ctx):
         """(navigation-frame rotation, centre, pose) of each physical camera at a state (cached per update)."""
-        F = self._rot_cache.get(state.index)
+        F = self._frames.get(state.index)
         if F is None:
             est = ctx.estimate(state)
             if est is None:
                 return None
-            F = self._rot_cache[state.index] = [(P.rotation().matrix(), np.asarray(P.translation(), float), P)
+            F = self._frames[state.index] = [(P.rotation().matrix(), np.asarray(P.translation(), float), P)
                                                 for P in self.cam.camera_poses(est[0])]
         return F
 
@@ -294,10 +294,11 @@ class MaturityEngine:
         `since`: the start of the window (a landmark last observed before it
         no longer counts against max_landmarks)."""
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
-        self._rot_cache: dict[int, list] = {}
+        self._frames: dict[int, list] = {}
         self._checks_left = self.p.stage3_checks_per_update
         for uid, tr in list(self._landmarks.items()):
-            if tr.landmark is None or not ctx.holds(tr.landmark) or tr.graph_t < since:
+            # observed last before the window's start: under the fixed lag it has left with it
+            if tr.landmark is None or tr.graph_t < since:
                 del self._landmarks[uid]
         for tr in tracks:
             if tr.stage == 1:
