@@ -185,6 +185,10 @@ class SensorPlugin:
     # False: the readings' factors are not Gaussian (a mixture), so the core's innovation
     # gate, a chi-square test, does not apply to them
     gaussian: ClassVar[bool] = True
+    # False: the rig's `mixture` (core/noise_mixtures.py) cannot wrap the type's factors; the
+    # note says why (no factor per reading, or a mixture of its own)
+    noise_mixture: ClassVar[bool] = True
+    noise_mixture_note: ClassVar[str] = ""
 
     def __init__(self, config: "SensorConfig", rig: "Rig"):
         self.config = config

@@ -140,6 +140,10 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
     duration = sim.truth.duration
     from .evaluation.metrics import Reference, error_stats
     ref = Reference.from_truth(sim.truth)
+    from .bench_raw import machine_anchor
+    anchor_before = machine_anchor()   # how fast the machine is now: read absolute figures against it
+    if echo:
+        echo(f"machine anchor (raw GTSAM IMU + GPS, fixed lag): p50 {anchor_before['update_cpu_p50_ms']:.2f} ms")
     out = {"scenario": sc.name, "seed": sc.seed, "sensors": [s.id for s in sim.rig.sensors],
            "duration_s": duration, "distance_km": sim.truth.distance() / 1000,
            "measurements": len(sim.measurements), "runs": {}}
@@ -201,13 +205,15 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                                                      r_d["estimator"].trajectory(batch=True)),
         }
     out["machine"] = {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                      "cpus": os.cpu_count()}
+                      "cpus": os.cpu_count(), "anchor_before": anchor_before, "anchor_after": machine_anchor()}
     out["notes"] = ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
                     "replay_ratio: whole-run CPU / CPU of a bare backend of the same kind fed the recorded "
                     "updates with the per-update readout (preintegration and factor building are ours); "
                     "rss_mb: [arrival time s, resident MB] through the run (includes the simulation); "
                     "overhead: the estimator's CPU over bench_raw.py's hand-written GTSAM loop building the "
-                    "same graph with the same backend and readout (demo sensors only), alternated in-process")
+                    "same graph with the same backend and readout (demo sensors only), alternated in-process; "
+                    "machine.anchor_*: bench_raw.machine_anchor's per-update CPU before and after the runs (the "
+                    "machine's speed then: issue 16 measured 0.50 ms)")
     return out
 
 

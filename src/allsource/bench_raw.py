@@ -165,3 +165,55 @@ def raw_demo_run(rig, measurements) -> dict:
                 times.append(m.t_valid)
             readings.setdefault(len(times) - 1, []).append(m)
     return {"cpu": np.array(cpu), "cpu_s": time.thread_time() - c_start, "solutions": sols, "smoother": smoother}
+
+
+def machine_anchor(states: int = 600, lag_s: float = 10.0) -> dict:
+    """A fixed raw-GTSAM workload that says how fast this machine is right now
+    (issue 16's anchor): IMU + GPS at 1 Hz on a straight drive, 100 Hz
+    preintegration, IncrementalFixedLagSmoother with a 10 s lag, and at every
+    update the newest pose and its covariance. Absolute figures of a run are
+    read against its per-update CPU, taken in the same process."""
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(9.81)
+    params.setAccelerometerCovariance(np.eye(3) * 1e-4)
+    params.setGyroscopeCovariance(np.eye(3) * 1e-6)
+    params.setIntegrationCovariance(np.eye(3) * 1e-8)
+    params.setBiasAccCovariance(np.eye(3) * 1e-6)
+    params.setBiasOmegaCovariance(np.eye(3) * 1e-8)
+    bias0 = gtsam.imuBias.ConstantBias()
+    isam = gtsam.ISAM2Params()
+    isam.relinearizeSkip = 1
+    smoother = gtsam.IncrementalFixedLagSmoother(lag_s, isam)
+    speed, acc, omega = 10.0, np.array([0.0, 0.0, 9.81]), np.zeros(3)
+    gps = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+    rng = np.random.default_rng(0)
+    graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    graph.add(gtsam.PriorFactorVector(V(0), np.array([speed, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    graph.add(gtsam.PriorFactorConstantBias(B(0), bias0, gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(V(0), np.array([speed, 0, 0]))
+    values.insert(B(0), bias0)
+    stamps.update({X(0): 0.0, V(0): 0.0, B(0): 0.0})
+    cpu = []
+    for i in range(1, states + 1):
+        c0 = time.thread_time()
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias0)
+        for _ in range(100):
+            pim.integrateMeasurement(acc, omega, 0.01)
+        graph.add(gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), pim))
+        graph.add(gtsam.GPSFactor(X(i), np.array([speed * i, 0, 0]) + rng.normal(0, 1, 3), gps))
+        values.insert(X(i), gtsam.Pose3(gtsam.Rot3(), np.array([speed * i, 0, 0])))
+        values.insert(V(i), np.array([speed, 0, 0]))
+        values.insert(B(i), bias0)
+        stamps.update({X(i): float(i), V(i): float(i), B(i): float(i)})
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for k, t in stamps.items():
+            ts.insert((k, t))
+        smoother.update(graph, values, ts)
+        smoother.calculateEstimate().atPose3(X(i))
+        smoother.getISAM2().marginalCovariance(X(i))
+        cpu.append(time.thread_time() - c0)
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+    x = 1e3 * np.asarray(cpu[states // 10:])
+    return {"states": states, "lag_s": lag_s, "update_cpu_p50_ms": float(np.median(x)),
+            "update_cpu_p99_ms": float(np.percentile(x, 99))}

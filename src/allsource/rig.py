@@ -64,6 +64,11 @@ class SensorConfig(_Strict):
     latency_s: float = Field(0.0, ge=0, description="upper bound of the arrival delay")
     noise: dict = Field(default_factory=dict)
     robust: RobustLoss | None = None
+    mixture: dict | bool | None = Field(None, description=(
+        "a Gaussian mixture on each row of the readings' whitened residual (units: the stated sigma), "
+        "its components refitted by EM to the sensor's own residuals as the run goes: weight, mean, "
+        "sigma of each (noise.scalar_mixture.MixtureParams; true: the defaults). Instead of `robust`; "
+        "ranging and pseudorange take params.mixture"))
     extrinsic: Extrinsic = Field(default_factory=Extrinsic)
     cost: Cost = Field(default_factory=Cost)
     enabled: bool = True
@@ -71,6 +76,16 @@ class SensorConfig(_Strict):
     attach: Literal["own_state", "nearest"] | None = Field(
         None, description="own_state: a navigation state per reading; nearest: the nearest existing "
         "state (high-rate aiding, e.g. the 10 Hz magnetometer); None: the sensor type's default")
+
+    @model_validator(mode="after")
+    def _one_noise_shape(self):
+        if self.mixture is not None and self.mixture is not False:
+            if self.robust is not None:
+                raise ValueError("robust and mixture are both set: a mixture already bounds what an "
+                                 "outlier can do; choose one")
+            from .noise.scalar_mixture import GENERIC_MIXTURE, make_mixture
+            make_mixture(self.mixture, GENERIC_MIXTURE)
+        return self
 
 
 class Origin(_Strict):

@@ -31,6 +31,7 @@ from ..sensors.registry import SensorRegistry, default_registry
 from . import innovation
 from .backend import Backend, isam2_params, make_backend, read_value
 from .constant_velocity import ConstantVelocityModel
+from .noise_mixtures import NoiseMixtures
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
 from .input_gate import InputGate, category, is_time
 from .state_graph import AUX_CHARS, DIM_OF, Reject, StateGraph, relinearize_thresholds
@@ -87,7 +88,8 @@ class Estimator:
         # redescending losses and mixtures: their weights change with the estimate (Huber's
         # and Fair's do not switch a reading off, and keep the backend's defaults)
         robust = any((sc.robust is not None and sc.robust.kind not in ("huber", "fair"))
-                     or (sc.params or {}).get("mixture") is not None for sc in rig.sensors)
+                     or (sc.params or {}).get("mixture") not in (None, False)
+                     or sc.mixture not in (None, False) for sc in rig.sensors)
         self.cfg = cfg = rig.estimator.resolved(self.smoother, robust)
         self.registry = registry or default_registry()
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
@@ -96,6 +98,7 @@ class Estimator:
         self._deferred: list[Measurement] = []       # their readings not attached yet
         self.motion_id: str | None = None
         self.motion = None
+        self.noise_mixtures = NoiseMixtures()        # the rig's `mixture` of each sensor that has one
         for sc in rig.sensors:
             self._make_plugin(sc)
         if self.motion is None:
@@ -179,6 +182,8 @@ class Estimator:
         if mode not in cls.attach_modes:
             raise ValueError(f"sensor {sc.id!r}: a {sc.type} cannot attach to the {mode!r} state "
                              f"(it can: {', '.join(cls.attach_modes)})")
+        if sc.mixture not in (None, False) and not cls.noise_mixture:
+            raise ValueError(f"sensor {sc.id!r}: a {sc.type} takes no `mixture` ({cls.noise_mixture_note})")
         plugin = cls(sc, self.rig)
         mm = plugin.motion_model()
         if mm is not None:
@@ -190,6 +195,7 @@ class Estimator:
                                  "with enabled: false and add it later")
             self.motion, self.motion_id = mm, sc.id
         self.plugins[sc.id] = plugin
+        self.noise_mixtures.add(sc.id, sc.mixture)
         if mode == "nearest":
             self._nearest.add(sc.id)
         if sc.enabled:
@@ -418,7 +424,9 @@ class Estimator:
 
     def _add_factors(self, m: Measurement, plugin: SensorPlugin, ctx: "_Context") -> None:
         factors = list(plugin.factors(m, ctx))
-        if plugin.gaussian and self._gate(m, factors):
+        if m.sensor_id in self.noise_mixtures:   # not one Gaussian: no chi-square gate
+            factors = self.noise_mixtures.wrap(m.sensor_id, m.t_valid, factors)
+        elif plugin.gaussian and self._gate(m, factors):
             return
         for f in factors:
             ctx.add_factor(f, m.t_valid)
@@ -584,6 +592,8 @@ class Estimator:
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
             self._hook(sid, "before_update", _Context(self, self.plugins[sid]), horizon)
         self._commit(cutoff)
+        if self.noise_mixtures.by_sensor and self.last_update is not None:
+            self.noise_mixtures.learn(self.backend.estimate(), self.graph.edge)
         sol = self._solution(t_update)
         if sol is not None:
             sol.wall_s, sol.cpu_s = time.perf_counter() - t0, time.thread_time() - c0

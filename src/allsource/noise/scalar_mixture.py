@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 _LOG2PI = np.log(2 * np.pi)
 
@@ -164,18 +164,31 @@ class AdaptiveMixture:
         return True
 
 
-def parse_mixture(params: dict | None, defaults: dict | None = None) -> AdaptiveMixture | None:
-    """The sensor's `params.mixture` (None: no mixture; true or {}: the
-    defaults, a sensor type's own over MixtureParams'), or ValueError naming the problem."""
-    raw = (params or {}).get("mixture")
+# the rig's `mixture` on any sensor type: in units of each residual row's stated sigma, an
+# unbiased core at that sigma (a floor for the refits) and a wide component whose mean the
+# refits may move (a skew the data shows)
+GENERIC_MIXTURE = {"components": [(0.8, 0.0, 1.0), (0.2, 0.0, 5.0)], "min_sigma": 1.0}
+
+
+def make_mixture(raw, defaults: dict | None = None, where: str = "mixture") -> AdaptiveMixture | None:
+    """A mixture setting (None or false: none; true or {}: the defaults, a
+    sensor type's own over MixtureParams'), or ValueError naming the problem."""
     if raw is None or raw is False:
         return None
     if raw is True:
         raw = {}
     if not isinstance(raw, dict):
-        raise ValueError(f"params.mixture: a mapping of settings or true, got {raw!r}")
+        raise ValueError(f"{where}: a mapping of settings or true, got {raw!r}")
     raw = {**(defaults or {}), **raw}
     try:
         return AdaptiveMixture(MixtureParams.model_validate(raw))
-    except Exception as e:  # noqa: BLE001 - pydantic's or ours: one message
-        raise ValueError(f"params.mixture: {e}") from None
+    except ValidationError as e:
+        raise ValueError(f"{where}: " + "; ".join(
+            f"{'.'.join(map(str, x['loc'])) or 'value'}: {x['msg']}" for x in e.errors())) from None
+    except ValueError as e:   # ours (components)
+        raise ValueError(f"{where}: {e}") from None
+
+
+def parse_mixture(params: dict | None, defaults: dict | None = None) -> AdaptiveMixture | None:
+    """The sensor's `params.mixture` (ranging, pseudorange: their own factors)."""
+    return make_mixture((params or {}).get("mixture"), defaults, "params.mixture")

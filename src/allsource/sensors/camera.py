@@ -67,6 +67,8 @@ class FrameRecord:
 
 
 class CameraSensor(SensorPlugin):
+    noise_mixture = False
+    noise_mixture_note = "its features become smart factors and landmarks per update, not a factor per reading"
     type_name = "camera"
     info = SensorInfo("extrinsic", "differential", ("pose",), 6)
     Noise = CameraNoise

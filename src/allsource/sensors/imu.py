@@ -239,6 +239,8 @@ def _skew(v):
 
 
 class ImuSensor(SensorPlugin):
+    noise_mixture = False
+    noise_mixture_note = "it is the motion model, not a reading's factor"
     type_name = "imu"
     info = SensorInfo("motion", "differential", ("rotation", "acceleration"), 6)
     Noise = ImuNoiseParams

@@ -46,6 +46,8 @@ class _Fix:
 
 
 class MagnetometerSensor(SensorPlugin):
+    noise_mixture = False
+    noise_mixture_note = "its map matching is a mixture over the map's peaks already (noise.mixture_kind)"
     type_name = "magnetometer"
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = MagnetometerNoise

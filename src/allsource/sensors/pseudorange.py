@@ -140,6 +140,8 @@ MS_M = 299_792.458   # c * 1 ms: consumer receivers steer their clock in steps o
 
 
 class PseudorangeSensor(SensorPlugin, _ClockUser):
+    noise_mixture = False
+    noise_mixture_note = "use params.mixture, in units of each reading's sigma"
     type_name = "pseudorange"
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = PseudorangeNoise

@@ -26,6 +26,8 @@ class RangingNoise(NoiseParams):
 
 
 class RangingSensor(SensorPlugin):
+    noise_mixture = False
+    noise_mixture_note = "use params.mixture: a range mixture in metres"
     type_name = "ranging"
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = RangingNoise
