@@ -62,13 +62,15 @@ def _factor_signature(est, values_by_time, baro_by_time):
     return sorted(out)
 
 
-@pytest.mark.parametrize("sensors,margin", [(["imu", "gps"], 1e-6), (["imu", "gps", "baro", "compass", "odom"], 3e-4)])
-def test_fixed_lag_in_order_and_delayed_agree(sensors, margin):
+@pytest.mark.parametrize("sensors", [["imu", "gps"], ["imu", "gps", "baro", "compass", "odom"]])
+def test_fixed_lag_in_order_and_delayed_agree(sensors):
     """The fixed-lag smoother commits nothing past the data horizon and finishes with the
     updates the latency allows, so each state leaves the window with the same data
-    whatever the arrival order. What is left is iSAM2's own approximation (wildfire,
-    relinearization) taking another path: measured 0.0 m for IMU + GPS, 6.0e-5 m with
-    five sensors over 60 s."""
+    whatever the arrival order. What is left is iSAM2 taking another path to it: each
+    state must leave at a converged linearization point, which the fixed lag's default
+    relinearization threshold of 1 cm gives (measured 0.0 m for IMU + GPS, 1.1e-9 m with
+    five sensors over 60 s; with 5 cm, 6.0e-5 m)."""
+    margin = 1e-6
     sim = simulate(_short(60), sensors)
     r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False))
     r_d = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True))

@@ -111,7 +111,7 @@ class InitialState(_Strict):
 
 
 RELINEARIZE_DEFAULTS = {
-    "fixed_lag": {"relinearize_rotation_rad": 0.005, "relinearize_translation_m": 0.05,
+    "fixed_lag": {"relinearize_rotation_rad": 0.005, "relinearize_translation_m": 0.01,
                   "relinearize_velocity_mps": 0.05, "relinearize_other": 0.05, "relinearize_skip": 1},
     "full": {"relinearize_rotation_rad": 0.02, "relinearize_translation_m": 1.0,
              "relinearize_velocity_mps": 0.2, "relinearize_other": 0.25, "relinearize_skip": 10},
