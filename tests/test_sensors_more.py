@@ -564,14 +564,16 @@ def test_redescending_losses_get_tight_relinearization_on_either_backend():
     """With the full history's 1 m / skip 10, Cauchy on libRSF's heavy-tailed ranges
     gave 28.4 m instead of 0.207 m (docs/sensors.md): a rig with a redescending loss
     or a mixture gets the fixed-lag thresholds on either backend; Huber keeps the defaults."""
-    from allsource.rig import parse_rig
+    from allsource.rig import RELINEARIZE_DEFAULTS, parse_rig
 
     def cfg(kind, smoother):
-        rig = parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1,
-                                      "robust": {"kind": kind, "threshold": 2.0}}]})
+        noise = {"mixture": True} if kind == "mixture" else {"robust": {"kind": kind, "threshold": 2.0}}
+        rig = parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1, **noise}]})
         return Estimator(rig, smoother=smoother).cfg
-    for kind in ("cauchy", "dcs"):
+    tight = RELINEARIZE_DEFAULTS["fixed_lag"]
+    assert tight["relinearize_translation_m"] <= 0.05
+    for kind in ("cauchy", "dcs", "mixture"):
         c = cfg(kind, "full")
-        assert (c.relinearize_translation_m, c.relinearize_skip) == (0.05, 1)
+        assert (c.relinearize_translation_m, c.relinearize_skip) == (tight["relinearize_translation_m"], 1)
     c = cfg("huber", "full")
     assert (c.relinearize_translation_m, c.relinearize_skip) == (1.0, 10)
