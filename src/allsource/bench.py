@@ -55,23 +55,36 @@ def _with_smoother(rig, smoother: str):
 
 
 def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_s: float = 60.0,
-              progress=None) -> dict:
-    """Run the stream through one estimator; per-update figures and memory over time."""
+              progress=None, anchor_every_s: float | None = None) -> dict:
+    """Run the stream through one estimator; per-update figures and memory over time.
+    `anchor_every_s`: also time the machine anchor between readings every so many
+    seconds of the stream (its time is left out of the run's), so that a long run's
+    windows can be compared on a machine whose speed drifts."""
+    from .bench_raw import machine_anchor
     est = Estimator(_with_smoother(rig, smoother), record=record)
     rss, next_rss = [], -np.inf
+    anchors, next_anchor, aside_wall, aside_cpu = [], -np.inf if anchor_every_s else np.inf, 0.0, 0.0
     w0, c0 = time.perf_counter(), time.thread_time()
     for i, m in enumerate(measurements):
         est.process(m)
         if m.t_arrival >= next_rss:
             rss.append((float(m.t_arrival), rss_mb()))
             next_rss = m.t_arrival + rss_every_s
+        if m.t_arrival >= next_anchor:
+            aw, ac = time.perf_counter(), time.thread_time()
+            anchors.append((float(m.t_arrival), machine_anchor(300)["update_cpu_p50_ms"]))
+            aside_wall += time.perf_counter() - aw
+            aside_cpu += time.thread_time() - ac
+            next_anchor = m.t_arrival + anchor_every_s
         if progress is not None and i % 5000 == 0:
             progress(m.t_arrival)
     est.finish()
     rss.append((float(est.clock), rss_mb()))
-    wall, cpu = time.perf_counter() - w0, time.thread_time() - c0
+    wall, cpu = time.perf_counter() - w0 - aside_wall, time.thread_time() - c0 - aside_cpu
+    if anchor_every_s:
+        anchors.append((float(est.clock), machine_anchor(300)["update_cpu_p50_ms"]))
     sols = est.solutions
-    return {"estimator": est, "wall_s": wall, "cpu_s": cpu, "rss": rss,
+    return {"estimator": est, "wall_s": wall, "cpu_s": cpu, "rss": rss, "anchors": anchors,
             "t": np.array([s.t_update for s in sols]), "cpu": np.array([s.cpu_s for s in sols]),
             "upd_wall": np.array([s.wall_s for s in sols]), "callbacks": np.array([s.callbacks for s in sols])}
 
@@ -154,7 +167,8 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         # garbage collector's passes over them land in the updates (Scenario 1: p50 +20 %). The
         # replay ratio comes from a second, recorded run of the first 600 s at most
         with progress_bar(f"{sm} ({sc.name}, {duration:.0f} s)", duration, enabled=echo is not None) as bar:
-            r = timed_run(sim.rig, sim.measurements, sm, record=False, progress=bar)
+            r = timed_run(sim.rig, sim.measurements, sm, record=False, progress=bar,
+                          anchor_every_s=300.0 if duration >= 1800 else None)
         est = r.pop("estimator")
         t, cpu = r["t"], r["cpu"]
         sols = est.solutions
@@ -178,8 +192,16 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             "failed_updates": len(est.failed_updates), "rejections": sum(est.rejections.values()),
         }
         if duration >= 1800:
-            run["p50_min5_15_ms"] = _window_p50(t, cpu, 300, 900)
-            run["p50_last10min_ms"] = _window_p50(t, cpu, duration - 600, duration + 1)
+            first, last = _window_p50(t, cpu, 300, 900), _window_p50(t, cpu, duration - 600, duration + 1)
+            run["p50_min5_15_ms"], run["p50_last10min_ms"] = first, last
+            run["p50_last10min_over_min5_15"] = last / first
+            # the same ratio with each window's p50 over the machine anchor timed beside it
+            # (between readings, every 5 minutes of the stream): the machine's drift taken out
+            an = np.array(r["anchors"])
+            a_first = float(np.median(an[(an[:, 0] >= 300) & (an[:, 0] <= 900), 1]))
+            a_last = float(np.median(an[an[:, 0] >= duration - 600, 1]))
+            run["anchor_p50_ms"] = [[float(x), float(y)] for x, y in an]
+            run["p50_last10min_over_min5_15_anchored"] = (last / a_last) / (first / a_first)
             sel = rss[:, 0] >= 1800
             if sel.any():
                 run["rss_growth_min30_to_end_mb"] = float(rss[-1, 1] - rss[sel][0, 1])

@@ -1,0 +1,30 @@
+"""The bench's own machinery (no timing assertions: speed belongs to the bench)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from allsource.bench import timed_run
+from allsource.bench_raw import machine_anchor
+from allsource.sim.scenario import load_scenario, simulate
+
+
+def test_machine_anchor_runs_the_fixed_loop():
+    a = machine_anchor(60)
+    assert a["states"] == 60 and a["lag_s"] == 10.0
+    assert 0 < a["update_cpu_p50_ms"] <= a["update_cpu_p99_ms"]
+
+
+def test_timed_run_takes_the_anchor_between_readings_and_leaves_it_out():
+    sc = load_scenario("demo")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})})
+    sim = simulate(sc, ["imu", "gps"])
+    plain = timed_run(sim.rig, sim.measurements, "fixed_lag")
+    anchored = timed_run(sim.rig, sim.measurements, "fixed_lag", anchor_every_s=10.0)
+    t = [x[0] for x in anchored["anchors"]]
+    # every 10 s of the stream from its first reading, and once after the run
+    assert plain["anchors"] == [] and np.allclose(t, [0.0, 10.0, 20.0, 30.0, anchored["estimator"].clock], atol=0.011)
+    # the anchor runs its own smoother: the estimate is the same as without it
+    pa = [s.pose.translation() for s in plain["estimator"].solutions]
+    pb = [s.pose.translation() for s in anchored["estimator"].solutions]
+    assert len(pa) == len(pb) and np.max(np.abs(np.array(pa) - np.array(pb))) == 0.0
