@@ -202,6 +202,14 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             a_last = float(np.median(an[an[:, 0] >= duration - 600, 1]))
             run["anchor_p50_ms"] = [[float(x), float(y)] for x, y in an]
             run["p50_last10min_over_min5_15_anchored"] = (last / a_last) / (first / a_first)
+            # the whole run in 10-minute windows from minute 5, and the line through them: a
+            # growth shows as a slope, a slow minute of the machine as one window off the line
+            lows = np.arange(300.0, duration - 599.0, 600.0)
+            p50s = np.array([_window_p50(t, cpu, lo, lo + 600) for lo in lows])
+            slope, icpt = np.polyfit(lows + 300, p50s, 1)
+            run["p50_per_10min_ms"] = [[float(lo), float(p)] for lo, p in zip(lows, p50s)]
+            run["p50_trend_ms_per_hour"] = float(slope * 3600)
+            run["p50_trend_end_over_start"] = float((icpt + slope * (lows[-1] + 300)) / (icpt + slope * (lows[0] + 300)))
             sel = rss[:, 0] >= 1800
             if sel.any():
                 run["rss_growth_min30_to_end_mb"] = float(rss[-1, 1] - rss[sel][0, 1])
