@@ -28,3 +28,15 @@ def test_timed_run_takes_the_anchor_between_readings_and_leaves_it_out():
     pa = [s.pose.translation() for s in plain["estimator"].solutions]
     pb = [s.pose.translation() for s in anchored["estimator"].solutions]
     assert len(pa) == len(pb) and np.max(np.abs(np.array(pa) - np.array(pb))) == 0.0
+
+
+def test_history_check_times_the_same_windows_from_a_late_start():
+    from allsource.bench import history_check
+    sc = load_scenario("demo")
+    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 80.0})})
+    sim = simulate(sc, ["imu", "gps"])
+    main = timed_run(sim.rig, sim.measurements, "fixed_lag")
+    h = history_check(sim, main, 20.0, window_s=20.0)
+    assert h["windows_s"] == [[40.0, 60.0], [60.0, 80.0]]
+    assert len(h["whole_p50_ms"]) == len(h["late_p50_ms"]) == 2
+    assert all(x > 0 for x in h["whole_p50_ms"] + h["late_p50_ms"]) and h["whole_over_late"] > 0

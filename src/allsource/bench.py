@@ -139,6 +139,35 @@ def _window_p50(t, cpu, lo, hi) -> float | None:
     return 1e3 * float(np.median(cpu[sel])) if sel.sum() >= 10 else None
 
 
+def history_check(sim, main_run: dict, start_s: float, window_s: float = 300.0) -> dict:
+    """Does an update cost more after a long history? The last windows of the
+    stream, timed in the run over the whole stream and in one that starts late
+    (at start_s, from the truth), alternated (the main run, late, whole, late):
+    the ratio of their p50s over the same 5-minute windows of the route. Unlike
+    a ratio of early to late windows, the route is the same on both sides."""
+    import gtsam
+    R, p, v = sim.truth.at(start_s)
+    ypr = gtsam.Rot3(R).ypr()
+    ini = sim.rig.initial.model_copy(update={"t": float(start_s), "position": tuple(map(float, p)),
+                                             "velocity": tuple(map(float, v)),
+                                             "rpy_deg": tuple(np.degrees([ypr[2], ypr[1], ypr[0]]))})
+    late_rig = sim.rig.model_copy(update={"initial": ini})
+    late_ms = [m for m in sim.measurements if m.t_valid > start_s + 1e-9]
+    end = float(main_run["t"].max())
+    lows = np.arange(start_s + window_s, end - window_s + 1.0, window_s)   # the late run's first window settles
+
+    def windows(r):
+        return np.array([_window_p50(r["t"], r["cpu"], lo, lo + window_s) for lo in lows])
+    whole = [windows(main_run)]
+    late = [windows(timed_run(late_rig, late_ms, "fixed_lag"))]
+    whole.append(windows(timed_run(sim.rig, sim.measurements, "fixed_lag")))
+    late.append(windows(timed_run(late_rig, late_ms, "fixed_lag")))
+    whole, late = np.mean(whole, axis=0), np.mean(late, axis=0)
+    return {"late_start_s": float(start_s), "windows_s": [[float(lo), float(lo + window_s)] for lo in lows],
+            "whole_p50_ms": whole.tolist(), "late_p50_ms": late.tolist(),
+            "whole_over_late": float(whole.mean() / late.mean())}
+
+
 def _max_diff(a, b) -> float:
     ta = {round(t, 6): p.translation() for t, p, _ in a}
     d = [np.linalg.norm(ta[round(t, 6)] - p.translation()) for t, p, _ in b if round(t, 6) in ta]
@@ -210,6 +239,10 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             run["p50_per_10min_ms"] = [[float(lo), float(p)] for lo, p in zip(lows, p50s)]
             run["p50_trend_ms_per_hour"] = float(slope * 3600)
             run["p50_trend_end_over_start"] = float((icpt + slope * (lows[-1] + 300)) / (icpt + slope * (lows[0] + 300)))
+            if sm == "fixed_lag":
+                if echo:
+                    echo(f"{sm}: the last 20 minutes again from a late start (history check)")
+                run["history_check"] = history_check(sim, r, duration - 1200.0)
             sel = rss[:, 0] >= 1800
             if sel.any():
                 run["rss_growth_min30_to_end_mb"] = float(rss[-1, 1] - rss[sel][0, 1])
@@ -243,7 +276,9 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                     "overhead: the estimator's CPU over bench_raw.py's hand-written GTSAM loop building the "
                     "same graph with the same backend and readout (demo sensors only), alternated in-process; "
                     "machine.anchor_*: bench_raw.machine_anchor's per-update CPU before and after the runs (the "
-                    "machine's speed then: issue 16 measured 0.50 ms)")
+                    "machine's speed then: issue 16 measured 0.50 ms); history_check (runs of 30 min or more): "
+                    "the last 20 minutes' p50 in the whole run over that of a run started 20 minutes before the "
+                    "end, the same windows of the route, alternated")
     return out
 
 
