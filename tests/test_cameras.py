@@ -140,7 +140,7 @@ def test_keyframes_skip_frames_taken_from_the_same_place():
 def test_the_landmark_budget_holds_at_every_update():
     """maturity.max_landmarks: never more landmarks observed within the window than
     the budget, per camera, while landmarks keep being made as old ones leave."""
-    from allsource.experiments.scenario1 import build_scenario1
+    from benchmarks.experiments.scenario1 import build_scenario1
     res = simulate(build_scenario1(40.0, seed=21))
     keep = ["imu", "cam_front", "compass", "lidar2d", "mag"]
     rig = res.rig.with_sensors(keep)
@@ -343,7 +343,7 @@ def test_invalid_camera_params_are_a_clear_error():
 # ------------------------------------------------------------------ real data
 @pytest.mark.needs_data("euroc_v101/V101_gt.txt")
 def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
-    from allsource.experiments.euroc_vio import run
+    from benchmarks.experiments.euroc_vio import run
     gt = shared_data / "euroc_v101" / "V101_gt.txt"
     feats = gtsam_data / "eqvio_processed_30s.csv"
     if not gt.exists() or not feats.exists():
@@ -362,7 +362,7 @@ def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
 
 def test_features_experiment_runs_and_plots_fig8(tmp_path):
     # the long comparison is a script (allsource experiment features); here a tiny case
-    from allsource.experiments.features import run
+    from benchmarks.experiments.features import run
     s = run(duration=6.0, cap=50, out=tmp_path)
     assert (tmp_path / "fig8_features.png").stat().st_size > 10_000
     assert (tmp_path / "features.json").exists()
@@ -387,7 +387,7 @@ def test_imu_plus_one_camera_is_consistent():
     centred on the current triangulation once summed to a position fix the data
     never gave (50 m: NEES 26, 3-sigma cover 19 % east); Scenario 1's route,
     where a lone camera drifts metres, shows it within 90 s."""
-    from allsource.experiments.scenario1 import build_scenario1
+    from benchmarks.experiments.scenario1 import build_scenario1
     res = simulate(build_scenario1(90.0, seed=21))
     keep = {"imu", "cam_front"}
     rig = res.rig.with_sensors(sorted(keep))
@@ -419,7 +419,7 @@ def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
     # run goes on to the end (measured, seed 11, 10 s: RMS 1.75 m against 1.83 m unfailed)
     import logging
 
-    from allsource.experiments.seeds import load_draw
+    from benchmarks.experiments.seeds import load_draw
 
     class FailFourth:
         def __init__(self, backend):

@@ -83,3 +83,18 @@ def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     ov = json.loads(out.read_text())["overhead"]
     assert ov["raw_cpu_s"] > 0 and ov["estimator_cpu_s"] > 0 and ov["whole_run_ratio"] > 0
     assert abs(ov["estimator_rms_m"] - ov["raw_rms_m"]) < 0.05 * ov["raw_rms_m"], ov
+
+
+def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
+    """benchmarks/ (experiments, real-data bench) is not installed: found from the
+    current directory or beside an editable install, else a clear error."""
+    import allsource.checkout as co
+    root = co.benchmarks_root()
+    assert root is not None and (root / "benchmarks" / "experiments" / "features.py").is_file()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(co, "__file__", str(tmp_path / "src" / "allsource" / "checkout.py"))
+    assert co.benchmarks_root() is None
+    r = runner.invoke(app, ["bench", "--gnss", "--out", str(tmp_path / "g.json")])
+    assert r.exit_code == 2 and "source checkout" in r.output, r.output
+    monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
+    assert co.benchmarks_root() == root

@@ -40,7 +40,7 @@ def test_kitti_clock_offset_is_the_best(shared_data, gtsam_data):
 def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
     """IMU + a GPS fix every 10th epoch; errors at the held-out fixes and against
     the KITTI ground truth; it runs to the end, at least 20x real time."""
-    from allsource.bench_real import _kitti_heldout, evaluate_run, CaseResult
+    from benchmarks.bench_real import _kitti_heldout, evaluate_run, CaseResult
     from allsource.datasets.kitti import load_kitti
     from allsource.runner import run
     ds = load_kitti(gtsam_data, shared_data)
@@ -67,7 +67,7 @@ def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
 
 def test_gtsam_kitti_example_fails_where_ours_runs(gtsam_data):
     """The claim of the issue about gtsam 4.3.0's own example."""
-    from allsource.bench_real import gtsam_kitti_example
+    from benchmarks.bench_real import gtsam_kitti_example
     out = gtsam_kitti_example()
     assert "Indeterminate" in out["status"] and "x21" in out["status"]
 
@@ -228,7 +228,7 @@ def test_unknown_dataset_and_missing_files(tmp_path):
 @pytest.mark.needs_data("comma2k19_example1")
 def test_real_bench_writes_the_table(shared_data, tmp_path):
     """The benchmark runs on a small case and writes its markdown (figures: docs/benchmarks.md)."""
-    from allsource.bench_real import run_real_bench
+    from benchmarks.bench_real import run_real_bench
     out = tmp_path / "benchmarks.md"
     rep = run_real_bench(out, only=["comma2k19"], quick=True, command="pytest", kitti_example=False,
                          selection_case=False)
@@ -243,7 +243,7 @@ def test_real_bench_writes_the_table(shared_data, tmp_path):
 @pytest.mark.needs_data("comma2k19_example1")
 def test_selection_on_comma2k19_sensors(shared_data):
     """The sensor selection (selection/) on the four real sensors, 3-sensor budget."""
-    from allsource.bench_real import comma_selection
+    from benchmarks.bench_real import comma_selection
     sel = comma_selection(max_sensors=3)
     lv = sel["levels"]
     assert [n["sensors"] for n in lv[0]] == [["imu"]] and len(lv[-1]) == 1

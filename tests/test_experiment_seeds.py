@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from allsource.experiments.seeds import aggregate, format_aggregate
+from benchmarks.experiments.seeds import aggregate, format_aggregate
 
 
 def _result(rms: dict, tree: list, picks: dict):
@@ -60,7 +60,7 @@ def test_aggregate_ignores_subsets_a_seed_could_not_run():
 
 
 def test_scenario2_aggregate_means_per_limit():
-    from allsource.experiments.seeds import aggregate_scenario2, format_aggregate_scenario2
+    from benchmarks.experiments.seeds import aggregate_scenario2, format_aggregate_scenario2
 
     def res(r8, r9, answered=True):
         ch = [{"t": 60.0, "kind": "online", "sensor": "rng", "reselected_at": 60.0 if answered else None}]
@@ -78,7 +78,7 @@ def test_scenario2_aggregate_means_per_limit():
 def test_run_over_seeds_runs_each_seed_in_its_folder_and_writes_the_aggregate(tmp_path):
     import json
 
-    from allsource.experiments.seeds import run_over_seeds
+    from benchmarks.experiments.seeds import run_over_seeds
     seen = []
 
     def one(folder, seed):
@@ -104,7 +104,7 @@ def _features_summary(imu, none, sel, t_none, t_sel, n_busy=10, busy_ratio=0.4):
 
 
 def test_features_aggregate_means_the_per_seed_ratios():
-    from allsource.experiments.features import aggregate as feat_aggregate, format_aggregate as feat_format
+    from benchmarks.experiments.features import aggregate as feat_aggregate, format_aggregate as feat_format
     # seed 1: 10 % worse, half the time; seed 2: 10 % better, 0.6 of the time
     res = {1: _features_summary(100.0, 2.0, 2.2, 0.4, 0.2), 2: _features_summary(50.0, 3.0, 2.7, 0.5, 0.3)}
     agg = feat_aggregate(res)
@@ -123,8 +123,8 @@ def test_features_aggregate_means_the_per_seed_ratios():
 def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tmp_path):
     import json
 
-    from allsource.experiments import features
-    from allsource.experiments.seeds import load_draw
+    from benchmarks.experiments import features
+    from benchmarks.experiments.seeds import load_draw
     sc = load_draw("cameras", 5.0, 12)
     stored = {"fingerprint": features._fingerprint(sc, 100), "marker": 1}
     (tmp_path / "features.json").write_text(json.dumps(stored))
@@ -150,8 +150,8 @@ def test_features_cli_rejects_bad_seed_lists():
 
 
 def test_features_selection_and_tracker_settings_reach_the_runs(tmp_path):
-    from allsource.experiments import features
-    from allsource.experiments.seeds import load_draw
+    from benchmarks.experiments import features
+    from benchmarks.experiments.seeds import load_draw
     s = features.run(4.0, 100, tmp_path, seed=12, selection={"min_mature": 20}, tracker={"tracks_moving": 30})
     assert s["front_camera_max_available"] <= 30      # the tracker setting: 90 features a frame by default
     assert s["selection_settings"] == {"min_mature": 20} and s["tracker_settings"] == {"tracks_moving": 30}
@@ -163,7 +163,7 @@ def test_features_selection_and_tracker_settings_reach_the_runs(tmp_path):
 
 
 def test_parse_seeds():
-    from allsource.experiments.seeds import parse_seeds
+    from benchmarks.experiments.seeds import parse_seeds
     assert parse_seeds("21, 22,23") == [21, 22, 23]
     for bad in ("1,x", "1,1", "", ","):
         with pytest.raises(ValueError):

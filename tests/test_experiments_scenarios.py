@@ -3,9 +3,9 @@ that validate, and the report helpers on a small selection."""
 
 import numpy as np
 
-from allsource.experiments.report import draw_tree, format_regret, format_tree, tree_rows
-from allsource.experiments.scenario1 import build_scenario1
-from allsource.experiments.scenario2 import build_scenario2, schedule_changes
+from benchmarks.experiments.report import draw_tree, format_regret, format_tree, tree_rows
+from benchmarks.experiments.scenario1 import build_scenario1
+from benchmarks.experiments.scenario2 import build_scenario2, schedule_changes
 from allsource.selection.config import SelectionConfig
 from allsource.selection.select import select_sensors
 from allsource.sim.scenario import load_scenario, make_rig, simulate

@@ -106,7 +106,7 @@ def test_smart_factors_do_not_freeze_the_window_poses():
     the window frozen at 136 s, then divergence); trimmed at the window edge,
     only the state after the leaving one is (the IMU chain's separator)."""
     import gtsam
-    from allsource.experiments.features import _set_selection
+    from benchmarks.experiments.features import _set_selection
     from allsource.sim.scenario import load_scenario, simulate
     sc = load_scenario("cameras")
     sc = _set_selection(sc.model_copy(update={"seed": 16, "route": sc.route.model_copy(

@@ -20,6 +20,15 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _benchmarks(module: str):
+    """`benchmarks.<module>` of the source checkout, or a clear error."""
+    from .checkout import NoCheckout, import_benchmarks
+    try:
+        return import_benchmarks(module)
+    except NoCheckout as e:
+        _fail(str(e))
+
+
 def _out_dir(out: Path) -> None:
     """Fail before the work when the output folder cannot be made."""
     for p in (out, *out.parents):
@@ -376,7 +385,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
     if gnss:
-        from .bench_real import run_gnss_bench
+        run_gnss_bench = _benchmarks("bench_real").run_gnss_bench
         try:
             rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
         except FileNotFoundError as e:   # DatasetNotFound
@@ -394,6 +403,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                       f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
         return
     from .bench import run_bench
+    run_real_bench = _benchmarks("bench_real").run_real_bench if real else None   # before hours of runs
     kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
              "both": ("fixed_lag", "full")}
     if smoother not in kinds:
@@ -401,10 +411,6 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     report = run_bench(scenario, _sensor_list(sensors), duration_s=duration, seed=seed,
                        smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
     if real:
-        try:
-            from .bench_real import run_real_bench
-        except ImportError as e:
-            _fail(f"real-data benchmark not available: {e}")
         report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
@@ -551,17 +557,23 @@ def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead
 
 
 def _mount_optional() -> None:
-    """Sub-commands that live with their modules."""
+    """Sub-commands that live with their modules; `experiment` with the source
+    checkout's benchmarks/ (not installed: allsource/checkout.py)."""
     import importlib
-    for name, mod in [("dataset", "allsource.datasets.cli"), ("experiment", "allsource.experiments.cli")]:
-        try:
-            sub = importlib.import_module(mod).app
-        except ModuleNotFoundError as e:
-            if e.name is not None and mod.startswith(e.name):
-                continue  # that part of the library is not there
-            logging.getLogger(__name__).warning("'allsource %s' unavailable: %s", name, e)
-            continue
-        app.add_typer(sub, name=name)
+    from .checkout import NoCheckout, import_benchmarks
+    try:
+        app.add_typer(importlib.import_module("allsource.datasets.cli").app, name="dataset")
+    except ModuleNotFoundError as e:
+        logging.getLogger(__name__).warning("'allsource dataset' unavailable: %s", e)
+    try:
+        app.add_typer(import_benchmarks("experiments.cli").app, name="experiment")
+    except NoCheckout as e:
+        why = str(e)
+
+        @app.command("experiment", context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+                     help="The paper's experiments (needs a source checkout).")
+        def experiment_unavailable():
+            _fail(why)
 
 
 _mount_optional()

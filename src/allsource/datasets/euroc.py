@@ -92,7 +92,7 @@ def standstill_end(ms: list[Measurement], window_s: float = 0.5, gyro_std: float
     in which every gyro axis and the accelerometer norm vary less than the
     thresholds (a grounded drone's rotors still shake it). (first time, None)
     when it does not start with at least two still windows. Same rule as the
-    camera experiment's (experiments/euroc_vio.py)."""
+    camera experiment's (benchmarks/experiments/euroc_vio.py)."""
     imu = np.array([[m.t_valid, *m.value] for m in ms if m.sensor_id == "imu"])
     if len(imu) < 20:
         return (ms[0].t_valid if ms else 0.0), None

@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluation.metrics import Reference
-from ..selection.baselines import all_subsets, greedy, oracle_window
-from ..selection.budget import Budget
-from ..selection.config import SelectionConfig
-from ..selection.replay import RunCache, full_runs
-from ..selection.select import choose, select_sensors
-from ..sim.scenario import Scenario, simulate
+from allsource.evaluation.metrics import Reference
+from allsource.selection.baselines import all_subsets, greedy, oracle_window
+from allsource.selection.budget import Budget
+from allsource.selection.config import SelectionConfig
+from allsource.selection.replay import RunCache, full_runs
+from allsource.selection.select import choose, select_sensors
+from allsource.sim.scenario import Scenario, simulate
 from .report import draw_tree, format_regret, format_tree, label, tree_rows
 from .seeds import aggregate, format_aggregate, load_draw, run_over_seeds
 
@@ -90,7 +90,7 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     # the same scenario only redoes the selection
     cache = RunCache(out / "full_runs.jsonl", RunCache.fingerprint_of(
         sc.model_dump_json(), len(res.measurements), res.measurements[-1].t_valid, res.truth.p[-1]))
-    from ..progress import progress_bar
+    from allsource.progress import progress_bar
     with progress_bar(f"full runs of {len(subsets)} subsets", len(subsets)) as bar:
         runs = {frozenset(r.sensors): r
                 for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2), cache, progress=bar)}

@@ -30,7 +30,7 @@ from .report import label
 
 def load_draw(name: str, duration_s: float | None = None, seed: int | None = None):
     """A scenario with its route length and seed (one draw) set where given."""
-    from ..sim.scenario import load_scenario
+    from allsource.sim.scenario import load_scenario
     sc = load_scenario(name)
     if duration_s is not None:
         sc.route.duration_s = float(duration_s)

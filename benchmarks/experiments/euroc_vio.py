@@ -18,10 +18,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from ..datasets.euroc import read_eqvio, read_ground_truth
-from ..datasets.euroc import standstill_end as initial_standstill
-from ..measurement import Measurement
-from ..rig import parse_rig
+from allsource.datasets.euroc import read_eqvio, read_ground_truth
+from allsource.datasets.euroc import standstill_end as initial_standstill
+from allsource.measurement import Measurement
+from allsource.rig import parse_rig
 
 # ADIS16448 figures from the EuRoC sensor sheet, inflated x2 for unmodelled effects
 _IMU_NOISE = {"accel_noise_density": 4.0e-3, "gyro_noise_density": 3.4e-4,
@@ -29,7 +29,7 @@ _IMU_NOISE = {"accel_noise_density": 4.0e-3, "gyro_noise_density": 3.4e-4,
 
 
 def default_paths() -> tuple[Path, Path]:
-    from ..datasets.paths import gtsam_data_dir, shared_data_dir
+    from allsource.datasets.paths import gtsam_data_dir, shared_data_dir
     return (gtsam_data_dir() / "eqvio_processed_30s.csv",
             shared_data_dir() / "euroc_v101" / "V101_gt.txt")
 
@@ -66,8 +66,8 @@ def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None
 def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None, selection=None,
         static_init: bool = True, frame_step: int = 1) -> dict:
     """frame_step > 1 keeps every n-th camera frame (a faster run)."""
-    from ..core.estimator import Estimator
-    from ..evaluation.align import ate
+    from allsource.core.estimator import Estimator
+    from allsource.evaluation.align import ate
     fc, gp = default_paths()
     features_csv = Path(features_csv or fc)
     gt_path = Path(gt_path or gp)

@@ -31,12 +31,12 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from ..core.estimator import Estimator
-from ..evaluation.metrics import Reference, error_stats
-from ..rig import RigError
-from ..sim.camera_models import TRUTH_SETTINGS
-from ..sim.scenario import simulate
-from ..vision.selection import SelectionParams
+from allsource.core.estimator import Estimator
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.rig import RigError
+from allsource.sim.camera_models import TRUTH_SETTINGS
+from allsource.sim.scenario import simulate
+from allsource.vision.selection import SelectionParams
 from .seeds import load_draw
 
 
@@ -118,7 +118,7 @@ _NO_SEL, _SEL = "IMU + cameras, no selection", "IMU + cameras, selection (cap {c
 def _fingerprint(sc, cap: int, selection: dict | None = None) -> str:
     import inspect
 
-    from ..selection.replay import RunCache
+    from allsource.selection.replay import RunCache
     # the settings, the package code a run executes (RunCache), and the part of this module
     # that makes a seed's figures (not its aggregation or printing)
     own = "".join(inspect.getsource(f) for f in (_set_selection, _set_tracker, _CpuTimedEstimator, run_one, run))
@@ -133,7 +133,7 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
     returned instead of running again. `selection`: settings of the selection
     run's SelectionParams beside the cap; `tracker`: the simulated cameras'
     sim.truth settings, for every run."""
-    from ..evaluation.vision_plots import plot_feature_selection
+    from allsource.evaluation.vision_plots import plot_feature_selection
     sc = _set_tracker(load_draw(scenario, duration, seed), tracker)
     fp = _fingerprint(sc, cap, selection)
     if reuse and out is not None and (Path(out) / "features.json").exists():

@@ -19,7 +19,7 @@ import platform
 import sys
 import time
 
-from .progress import progress_bar
+from allsource.progress import progress_bar
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,7 +58,7 @@ def _flat(p, dims: int):
 def evaluate_run(res, truth, align: str, dims: int = 3, rpe_delta_m: float | None = None):
     """(ATE of the smoothed trajectory, ATE of the per-update solutions or None,
     RPE string) for a runner.RunResult against a datasets GroundTruth."""
-    from .evaluation.align import EvaluationError, ate_interpolated, rpe_per_distance
+    from allsource.evaluation.align import EvaluationError, ate_interpolated, rpe_per_distance
     t, p, _ = res.smoothed()
     a, al = ate_interpolated(t, _flat(p, dims), truth.t, _flat(truth.p, dims), align)
     online = None
@@ -82,8 +82,8 @@ def evaluate_run(res, truth, align: str, dims: int = 3, rpe_delta_m: float | Non
 
 def _case(case: str, name: str, load_kw: dict, align: str, dims: int = 3, rpe_delta_m=None,
           post=None) -> CaseResult:
-    from . import datasets
-    from .runner import run
+    from allsource import datasets
+    from allsource.runner import run
     ds = datasets.load(name, **load_kw)
     res = run(ds.rig, ds.measurements)
     a, online, rpe = evaluate_run(res, ds.truth, align, dims, rpe_delta_m)
@@ -101,7 +101,7 @@ def _case(case: str, name: str, load_kw: dict, align: str, dims: int = 3, rpe_de
 def _kitti_heldout(cr: CaseResult, ds, res) -> None:
     """Error at the held-out GPS fixes (same frame as the estimate: no alignment),
     the estimate interpolated at their times (cubic Hermite with the velocities)."""
-    from .evaluation.align import interpolate_positions
+    from allsource.evaluation.align import interpolate_positions
     tr = res.trajectory
     t = np.array([x[0] for x in tr])
     p = np.array([x[1].translation() for x in tr])
@@ -117,7 +117,7 @@ def _kitti_heldout(cr: CaseResult, ds, res) -> None:
 
 def _comma_fixes(cr: CaseResult, ds, res) -> None:
     """The u-blox fixes alone against the same reference, same alignment kind."""
-    from .evaluation.align import ate_interpolated
+    from allsource.evaluation.align import ate_interpolated
     tf, pf = ds.extra["fixes"]
     kind = "se3" if cr.alignment.startswith("SE3") else "none"
     a, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, kind)
@@ -131,7 +131,7 @@ def _comma_fixes(cr: CaseResult, ds, res) -> None:
 
 def _plaza_after_calibration(cr: CaseResult, ds, res) -> None:
     """The error after the segment whose ground truth calibrated the ranges."""
-    from .evaluation.align import ate_interpolated
+    from allsource.evaluation.align import ate_interpolated
     t, p, _ = res.smoothed()
     after = t > ds.extra["t_calib_end"]
     if after.sum() >= 3 and ds.extra["t_calib_end"] > t[0]:
@@ -176,12 +176,12 @@ def comma_selection(max_sensors: int | None = 3, window_s: float = 20.0) -> dict
     ranking, the ternary tree with each node's observability index and predicted
     drift over the first window, the choice; then the chosen subset over the
     whole minute against the reference (SE(3)), beside all four sensors."""
-    from .datasets.comma2k19 import load_comma2k19
-    from .evaluation.align import ate_interpolated
-    from .runner import run
-    from .selection.budget import Budget
-    from .selection.config import SelectionConfig
-    from .selection.select import select_sensors
+    from allsource.datasets.comma2k19 import load_comma2k19
+    from allsource.evaluation.align import ate_interpolated
+    from allsource.runner import run
+    from allsource.selection.budget import Budget
+    from allsource.selection.config import SelectionConfig
+    from allsource.selection.select import select_sensors
     ds = load_comma2k19()
     cfg = SelectionConfig(window_s=window_s, executor="serial", budget=Budget(max_sensors=max_sensors))
     w = time.perf_counter()
@@ -232,7 +232,7 @@ def cases(quick: bool = False):
 
 
 def _one_case(label, name, kw, align, dims, delta, post, results, skipped, echo) -> None:
-    from .datasets.paths import DatasetNotFound
+    from allsource.datasets.paths import DatasetNotFound
     if echo:
         echo(f"real data: {label} ...")
     try:
@@ -369,8 +369,8 @@ def run_gnss_bench(echo=print) -> dict:
     """UrbanNav TST 2020 (static u-blox, urban canyon, surveyed point): the
     per-epoch WLS fix, pseudo-ranges + Doppler with Gaussian noise, and with
     the adaptive mixture; errors per epoch, 3-sigma coverage, real-time factor."""
-    from .datasets.rinex import load_urbannav_tst
-    from .runner import run
+    from allsource.datasets.rinex import load_urbannav_tst
+    from allsource.runner import run
     rep = {}
     for label, mix in (("gaussian", None), ("mixture", True)):
         ds = load_urbannav_tst(mixture=mix)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from ..selection.select import Selection
+from allsource.selection.select import Selection
 
 
 def label(sensors, short: dict | None = None) -> str:

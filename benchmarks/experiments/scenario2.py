@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.estimator import Estimator
-from ..evaluation.metrics import Reference, error_stats
-from ..selection.budget import Budget
-from ..selection.config import SelectionConfig
-from ..selection.policy import LiveSelector
-from ..sim.scenario import Scenario, simulate
+from allsource.core.estimator import Estimator
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.selection.budget import Budget
+from allsource.selection.config import SelectionConfig
+from allsource.selection.policy import LiveSelector
+from allsource.sim.scenario import Scenario, simulate
 from .report import label
 from .scenario1 import REPLAY_PARAMS
 from .seeds import aggregate_scenario2, format_aggregate_scenario2, load_draw, run_over_seeds
@@ -186,8 +186,8 @@ def time_initial_selection(max_sensors: int = 8, duration_s: float = 30.0, oracl
                            workers: int = 3, echo=print) -> dict:
     """Wall time of the initial selection (first window, sensors online at the
     start) by the tree and by the exhaustive oracle, on Scenario 2."""
-    from ..selection.baselines import oracle_window
-    from ..selection.select import select_sensors
+    from allsource.selection.baselines import oracle_window
+    from allsource.selection.select import select_sensors
     sc = build_scenario2(duration_s)
     res = simulate(sc)
     avail = [s.id for s in sc.sensors if any(a <= 0.0 < b for a, b in sc.schedule.get(s.id, [(0, 1e9)]))]
