@@ -40,3 +40,13 @@ def test_history_check_times_the_same_windows_from_a_late_start():
     assert h["windows_s"] == [[40.0, 60.0], [60.0, 80.0]]
     assert len(h["whole_p50_ms"]) == len(h["late_p50_ms"]) == 2
     assert all(x > 0 for x in h["whole_p50_ms"] + h["late_p50_ms"]) and h["whole_over_late"] > 0
+
+
+def test_reporting_passes_every_reading_and_reports_stream_time():
+    from types import SimpleNamespace
+
+    from allsource.progress import reporting
+    ms = [SimpleNamespace(t_arrival=0.5 * i) for i in range(10)]
+    seen = []
+    assert list(reporting(ms, seen.append, offset=100.0, every=4)) == ms
+    assert seen == [100.0, 102.0, 104.0]

@@ -91,11 +91,13 @@ class _CpuTimedEstimator(Estimator):
         return sol
 
 
-def run_one(sc, sensors=None) -> dict:
+def run_one(sc, sensors=None, label: str = "run") -> dict:
+    from allsource.progress import progress_bar, reporting
     res = simulate(sc, sensors)
     est = _CpuTimedEstimator(res.rig)
     t0 = time.perf_counter()
-    sols = [s for s in est.run(res.measurements) if s is not None]
+    with progress_bar(f"seed {sc.seed}: {label}", float(res.truth.t[-1])) as bar:
+        sols = [s for s in est.run(reporting(res.measurements, bar)) if s is not None]
     wall = time.perf_counter() - t0
     ref = Reference.from_truth(res.truth)
     t = np.array([s.t for s in sols])
@@ -141,9 +143,9 @@ def run(duration: float = 180.0, cap: int = 100, out: str | Path | None = None,
         if old.get("fingerprint") == fp:
             return old
     imu_id = next(s.id for s in sc.sensors if s.type == "imu")
-    runs = {"IMU alone": run_one(sc, [imu_id]),
-            _NO_SEL: run_one(_set_selection(sc, False)),
-            _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap, selection))}
+    runs = {"IMU alone": run_one(sc, [imu_id], label="IMU alone"),
+            _NO_SEL: run_one(_set_selection(sc, False), label="no selection"),
+            _SEL.format(cap=cap): run_one(_set_selection(sc, True, cap, selection), label="selection")}
     summary = {k: {kk: v for kk, v in r.items() if kk in ("rms_m", "p90_m", "max_m", "run_s",
                                                          "update_mean_s", "update_max_s", "isam_mean_s",
                                                          "stages", "n_measurements")}

@@ -53,10 +53,12 @@ def schedule_changes(sc: Scenario) -> list[tuple[float, str, str]]:
 
 
 def run_live(res, max_sensors: int, cfg: SelectionConfig) -> dict:
+    from allsource.progress import progress_bar, reporting
     est = Estimator(res.rig)
     live = LiveSelector(est, cfg.model_copy(update={"budget": Budget(max_sensors=max_sensors)}))
     w = time.perf_counter()
-    sols = [s for s in live.run(res.measurements) if s is not None]
+    with progress_bar(f"live run, at most {max_sensors} sensors", float(res.truth.t[-1])) as bar:
+        sols = [s for s in live.run(reporting(res.measurements, bar)) if s is not None]
     wall = time.perf_counter() - w
     ref = Reference.from_truth(res.truth)
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref,

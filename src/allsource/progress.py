@@ -29,4 +29,13 @@ def progress_bar(description: str, total: float, enabled: bool = True):
         yield update
 
 
-__all__ = ["progress_bar"]
+def reporting(measurements, update, offset: float = 0.0, every: int = 2000):
+    """The readings, in order, calling update(offset + arrival time) every
+    `every` of them: a stream's progress for progress_bar."""
+    for i, m in enumerate(measurements):
+        if i % every == 0:
+            update(offset + m.t_arrival)
+        yield m
+
+
+__all__ = ["progress_bar", "reporting"]
