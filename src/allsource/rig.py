@@ -77,9 +77,13 @@ class SensorConfig(_Strict):
         None, description="own_state: a navigation state per reading; nearest: the nearest existing "
         "state (high-rate aiding, e.g. the 10 Hz magnetometer); None: the sensor type's default")
 
+    @property
+    def has_mixture(self) -> bool:
+        return self.mixture is not None and self.mixture is not False
+
     @model_validator(mode="after")
     def _one_noise_shape(self):
-        if self.mixture is not None and self.mixture is not False:
+        if self.has_mixture:
             if self.robust is not None:
                 raise ValueError("robust and mixture are both set: a mixture already bounds what an "
                                  "outlier can do; choose one")

@@ -89,7 +89,7 @@ class Estimator:
         # and Fair's do not switch a reading off, and keep the backend's defaults)
         robust = any((sc.robust is not None and sc.robust.kind not in ("huber", "fair"))
                      or (sc.params or {}).get("mixture") not in (None, False)
-                     or sc.mixture not in (None, False) for sc in rig.sensors)
+                     or sc.has_mixture for sc in rig.sensors)
         self.cfg = cfg = rig.estimator.resolved(self.smoother, robust)
         self.registry = registry or default_registry()
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
@@ -182,7 +182,7 @@ class Estimator:
         if mode not in cls.attach_modes:
             raise ValueError(f"sensor {sc.id!r}: a {sc.type} cannot attach to the {mode!r} state "
                              f"(it can: {', '.join(cls.attach_modes)})")
-        if sc.mixture not in (None, False) and not cls.noise_mixture:
+        if sc.has_mixture and not cls.noise_mixture:
             raise ValueError(f"sensor {sc.id!r}: a {sc.type} takes no `mixture` ({cls.noise_mixture_note})")
         plugin = cls(sc, self.rig)
         mm = plugin.motion_model()
@@ -592,7 +592,7 @@ class Estimator:
         for sid in sorted(self.active):  # plugins that batch their readings (cameras) add factors now
             self._hook(sid, "before_update", _Context(self, self.plugins[sid]), horizon)
         self._commit(cutoff)
-        if self.noise_mixtures.by_sensor and self.last_update is not None:
+        if self.noise_mixtures.due() and self.last_update is not None:
             self.noise_mixtures.learn(self.backend.estimate(), self.graph.edge)
         sol = self._solution(t_update)
         if sol is not None:

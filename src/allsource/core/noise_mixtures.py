@@ -31,6 +31,10 @@ class NoiseMixtures:
     def __contains__(self, sensor_id: str) -> bool:
         return sensor_id in self.by_sensor
 
+    def due(self) -> bool:
+        """Readings wait for their residuals (only those of self-tuning mixtures are kept)."""
+        return any(self._pending.values())
+
     def wrap(self, sensor_id: str, t: float, factors: list) -> list:
         """The reading's factors with the sensor's mixture on them. A factor
         that is not a NoiseModelFactor (a smart factor) cannot take one."""
@@ -39,7 +43,8 @@ class NoiseMixtures:
         for f in factors:
             if not isinstance(f, gtsam.NoiseModelFactor):
                 raise TypeError(f"sensor {sensor_id!r}: a {type(f).__name__} cannot take a noise mixture")
-            self._pending[sensor_id].append((t, f))
+            if mix.cfg.adapt:   # a fixed mixture learns nothing from its residuals
+                self._pending[sensor_id].append((t, f))
             out.append(with_mixture(f, mix.mixture))
         return out
 
