@@ -160,7 +160,7 @@ def test_the_landmark_budget_holds_at_every_update():
 
 # ------------------------------------------------------------------ tracks
 def _state(i, t):
-    return StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i), None)
+    return StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i))
 
 
 def test_track_store_continuity_and_reused_ids():

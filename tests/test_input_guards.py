@@ -116,7 +116,7 @@ def test_failed_add_sensor_leaves_the_estimator_unchanged(clean):
     rig = {**RIG, "sensors": RIG["sensors"][1:]}          # no IMU
     est = Estimator(parse_rig(rig))
     imu = parse_rig(RIG).sensor("imu")
-    with pytest.raises(ValueError, match="IMU cannot be plugged in after start"):
+    with pytest.raises(ValueError, match=r"motion source \(imu\) cannot be plugged in after start"):
         est.add_sensor(imu)
     assert "imu" not in est.plugins and est.motion_id is None
     with _quiet():

@@ -288,7 +288,7 @@ class FakeCtx:
     def state(self, t):
         if t not in self.states:
             i = len(self.states)
-            s = StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i), None)
+            s = StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i))
             self.states[t] = s
             self.insert_value(s.pose, gtsam.Pose3())
             self.insert_value(s.vel, np.zeros(3))

@@ -47,7 +47,7 @@ def test_noise_free_imu_reproduces_the_truth():
     for t, f, w in zip(tr.t, tr.specific_force, tr.gyro):
         m.add_sample(t, f, w)
     pose0 = gtsam.Pose3(gtsam.Rot3(tr.R[0]), tr.p[0])
-    pose, vel, _, _ = m.propagate(pose0, tr.v[0], gtsam.imuBias.ConstantBias(), 0.0, 25.0)
+    pose, vel, _, _ = m.propagate(pose0, tr.v[0], (gtsam.imuBias.ConstantBias(),), 0.0, 25.0)
     R, p, v = tr.at(25.0)
     # measured: 0.28 mm and 0.16 mm/s after 25 s and 176 m (GTSAM's step differs from ours at second order)
     assert np.linalg.norm(pose.translation() - p) < 1e-3

@@ -48,12 +48,48 @@ class SensorInfo:
 
 @dataclass(frozen=True)
 class StateKeys:
-    """Keys of one navigation state. `bias` is the IMU bias (None without IMU)."""
+    """Keys of one navigation state: pose, velocity, and `motion`, the keys of
+    the variables its motion model declares (in the order of
+    `MotionModel.variables`; the IMU's bias, none with constant velocity)."""
     index: int
     t: float
     pose: int
     vel: int
-    bias: int | None
+    motion: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class StateVariable:
+    """A variable every state carries beyond pose and velocity, declared by the
+    motion model (the IMU's bias).
+
+    `symbol`: the character of its keys (not one the core uses for poses,
+    velocities or plugin variables); `dim`: its tangent dimension;
+    `threshold(cfg)`: iSAM2's relinearization threshold, a `dim`-vector, for a
+    resolved EstimatorConfig; `value_type`: GTSAM's name of its type, which
+    reads it (`Values.at<type>`, `calculateEstimate<type>`); `initial`: its
+    value on the first state (a new state starts from the one before);
+    `prior(key, initial)`: its prior on the first state (`initial`: the rig's
+    InitialState); `between(k_a, k_b, dt)`: a factor that carries it from one
+    state to the next where the model's own factors do not (constant velocity
+    bridging a hole in the data).
+    """
+    symbol: str
+    dim: int
+    threshold: Callable[[Any], np.ndarray]
+    value_type: str
+    initial: Any
+    prior: Callable[[int, Any], gtsam.NonlinearFactor]
+    between: Callable[[int, int, float], gtsam.NonlinearFactor]
+
+    def read(self, values: gtsam.Values, key: int):
+        """Its value in `values`."""
+        return getattr(values, "at" + self.value_type)(key)
+
+    @property
+    def getter(self) -> str:
+        """The name of the smoother's typed reader of it."""
+        return "calculateEstimate" + self.value_type
 
 
 @dataclass(frozen=True)
@@ -74,22 +110,21 @@ class Segment(Protocol):
 
     factors: list
 
-    def predict(self, pose: gtsam.Pose3, vel: np.ndarray, bias) -> tuple[gtsam.Pose3, np.ndarray]:
-        """State b from state a's estimate (the new state's initial value)."""
+    def predict(self, pose: gtsam.Pose3, vel: np.ndarray, own: tuple) -> tuple[gtsam.Pose3, np.ndarray]:
+        """State b from state a's estimate (the new state's initial value);
+        `own`: state a's values of the model's declared variables."""
 
 
 class MotionModel(Protocol):
     """Constraints between two arbitrary state times (fuse's motion-model role).
 
     The state graph owns the chain of segments; a late reading splits one by
-    asking for two. `has_bias`: the states carry a 6-D IMU bias variable.
+    asking for two. `variables`: what each state carries beyond pose and
+    velocity (the IMU's bias); the state graph makes their keys, their initial
+    values and priors, and their relinearization thresholds.
     """
 
-    has_bias: bool
-
-    def first_state(self, s: StateKeys, initial) -> tuple[list, dict]:
-        """Factors and values the first state needs beyond the pose and
-        velocity priors (the bias prior); `initial` is the rig's InitialState."""
+    variables: tuple[StateVariable, ...]
 
     def segment(self, a: StateKeys, b: StateKeys, horizon: float, live: bool) -> Segment | None:
         """The segment a -> b, or None while its data may still arrive (no
@@ -101,11 +136,12 @@ class MotionModel(Protocol):
     def purge(self, t: float) -> None:
         """No segment will start before t again: drop the data before it."""
 
-    def propagate(self, pose: gtsam.Pose3, vel: np.ndarray, bias, ta: float, tb: float):
-        """(pose, velocity, F, Q) at tb from the state at ta with the data up
-        to now (Estimator.predict). F (9x9) maps an error of the state at ta to
-        one at tb and Q (9x9) is the noise added, both in [rotation (body
-        frame), position, velocity (navigation frame)]."""
+    def propagate(self, pose: gtsam.Pose3, vel: np.ndarray, own: tuple, ta: float, tb: float):
+        """(pose, velocity, F, Q) at tb from the state at ta (`own`: its values
+        of the declared variables) with the data up to now (Estimator.predict).
+        F (9x9) maps an error of the state at ta to one at tb and Q (9x9) is the
+        noise added, both in [rotation (body frame), position, velocity
+        (navigation frame)]."""
 
 
 class FactorContext(Protocol):

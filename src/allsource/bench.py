@@ -92,7 +92,8 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
 def replay(est: Estimator) -> float:
     """Main-thread CPU of feeding the recorded updates to a bare backend of the
     same kind, with the same per-update readout (latest pose and its marginal)."""
-    b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg), est.smoother != "full"))
+    b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
+                                                est.smoother != "full"))
     c0 = time.thread_time()
     newest = None
     for r in est.records:

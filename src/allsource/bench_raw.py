@@ -27,7 +27,7 @@ from .core.backend import isam2_params
 from .core.state_graph import relinearize_thresholds
 from .factors.heading import yaw_factor
 from .factors.speed import speed_factor
-from .sensors.imu import ImuNoiseParams, preintegration_params
+from .sensors.imu import ImuNoiseParams, bias_variable, preintegration_params
 
 
 def X(i):
@@ -51,7 +51,8 @@ def raw_demo_run(rig, measurements) -> dict:
     order, no latency) through the hand-written loop."""
     cfg = rig.estimator.resolved("fixed_lag")
     sc = {s.id: s for s in rig.sensors}
-    params = preintegration_params(ImuNoiseParams.model_validate(sc["imu"].noise))
+    imu_noise = ImuNoiseParams.model_validate(sc["imu"].noise)
+    params = preintegration_params(imu_noise)
     bias0 = gtsam.imuBias.ConstantBias()
     n = {k: sc[k].noise for k in ("gps", "baro", "compass", "odom")}
     gps_arm = np.asarray(sc["gps"].extrinsic.translation, float)
@@ -62,7 +63,8 @@ def raw_demo_run(rig, measurements) -> dict:
     conv = gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1))
     alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
 
-    smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, isam2_params(cfg, relinearize_thresholds(cfg), True))
+    smoother = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, isam2_params(
+        cfg, relinearize_thresholds(cfg, (bias_variable(imu_noise),)), True))
     ini = rig.initial
     r = np.radians(ini.rpy_deg)
     pose0 = gtsam.Pose3(gtsam.Rot3.Ypr(r[2], r[1], r[0]), np.asarray(ini.position, float))

@@ -10,6 +10,7 @@ frame (body -> sensor). Sensor-type-specific noise parameters live under
 from __future__ import annotations
 
 import difflib
+import math
 import typing
 
 from pathlib import Path
@@ -199,12 +200,22 @@ class EstimatorConfig(_Strict):
     planar: "Planar | None" = Field(None, description=(
         "ground robots and 2D data: every state's height, roll and pitch held by a soft prior (None: off)"))
 
+    def state_constraints(self) -> list:
+        """What the estimator puts on every state it makes: callables from the
+        state's keys to a factor (the plane, when set)."""
+        return [self.planar.factor] if self.planar is not None else []
+
 
 class Planar(_Strict):
     """`estimator.planar`: the plane the robot moves on."""
     z_m: float = Field(0.0, description="height of the plane in the navigation frame, m")
     z_sigma_m: float = Field(0.01, gt=0, description="how far each state may leave the plane, m")
     tilt_sigma_deg: float = Field(0.1, gt=0, description="roll and pitch sigma about level, deg")
+
+    def factor(self, s):
+        """The plane on one state's pose (`s`: its StateKeys)."""
+        from .factors.planar import plane_factor
+        return plane_factor(s.pose, self.z_m, self.z_sigma_m, math.radians(self.tilt_sigma_deg))
 
 
 EstimatorConfig.model_rebuild()

@@ -30,7 +30,7 @@ from ..rig import Rig, SensorConfig
 from ..sensors.registry import SensorRegistry, default_registry
 from . import innovation
 from .backend import Backend, isam2_params, make_backend, read_value
-from .constant_velocity import ConstantVelocityModel
+from ..motion.constant_velocity import ConstantVelocityModel
 from .noise_mixtures import NoiseMixtures
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
 from .input_gate import InputGate, category, is_time
@@ -106,10 +106,11 @@ class Estimator:
         self._check_lag()
 
         self.book = FactorBook()
-        self.graph = StateGraph(cfg, self.motion, self.book)
+        self.graph = StateGraph(cfg, self.motion, self.book, cfg.state_constraints())
         self.graph.estimate_of = self._read_state
         self.gate = InputGate(cfg, rig.initial.t)
-        self.backend: Backend = make_backend(self.smoother, isam2_params(cfg, relinearize_thresholds(cfg),
+        thresholds = relinearize_thresholds(cfg, self.motion.variables)
+        self.backend: Backend = make_backend(self.smoother, isam2_params(cfg, thresholds,
                                                                          reuse_slots=self.smoother != "full"))
         self.solutions: list[Solution] = []
         self.records: list[UpdateRecord] | None = [] if record else None
@@ -188,11 +189,11 @@ class Estimator:
         mm = plugin.motion_model()
         if mm is not None:
             if self.motion_id is not None:
-                raise ValueError(f"sensor {sc.id!r}: only one motion source (IMU) is supported, "
-                                 f"{self.motion_id!r} is already one")
-            if running:  # the states made so far have no IMU bias variable
-                raise ValueError("an IMU cannot be plugged in after start: declare it in the rig "
-                                 "with enabled: false and add it later")
+                raise ValueError(f"sensor {sc.id!r}: only one motion source is supported; "
+                                 f"{self.motion_id!r} already provides one")
+            if running:  # the states made so far lack its model's variables
+                raise ValueError(f"a motion source ({sc.type}) cannot be plugged in after start: declare it "
+                                 "in the rig with enabled: false and add it later")
             self.motion, self.motion_id = mm, sc.id
         self.plugins[sc.id] = plugin
         self.noise_mixtures.add(sc.id, sc.mixture)
@@ -251,7 +252,7 @@ class Estimator:
         try:
             pose = b.value(s.pose, "calculateEstimatePose3")
             vel = b.value(s.vel, "calculateEstimateVector")
-            bias = b.value(s.bias, "calculateEstimateConstantBias") if s.bias is not None else None
+            own = tuple(b.value(k, var.getter) for var, k in zip(self.motion.variables, s.motion))
         except RuntimeError as e:
             # iSAM2 took the update but cannot back-substitute (an indeterminate system that
             # QR only finds when solving): carry on from the linearization point, and
@@ -261,8 +262,8 @@ class Estimator:
                 log.error("state %d cannot be solved: %s", s.index, self._indeterminate)
             lp = b.linearization_point()
             pose, vel = lp.atPose3(s.pose), lp.atVector(s.vel)
-            bias = lp.atConstantBias(s.bias) if s.bias is not None else None
-        return pose, vel, bias
+            own = tuple(var.read(lp, k) for var, k in zip(self.motion.variables, s.motion))
+        return pose, vel, own
 
     def bias_key(self, plugin: SensorPlugin, s: StateKeys) -> int:
         return self.graph.bias_key(plugin, s)
@@ -542,9 +543,8 @@ class Estimator:
         P0 = np.diag(sig ** 2)
         T = np.eye(9)
         T[3:6, 3:6] = pose.rotation().matrix()
-        b = self.graph.pending.get(first.bias) if first.bias is not None else None
-        p, v, F, Q = self.motion.propagate(pose, vel, b if b is not None else gtsam.imuBias.ConstantBias(),
-                                           first.t, t)
+        own = tuple(self.graph.pending[k] for k in first.motion)
+        p, v, F, Q = self.motion.propagate(pose, vel, own, first.t, t)
         Pn = F @ (T @ P0 @ T.T) @ F.T + Q
         Ti = np.eye(9)
         Ti[3:6, 3:6] = p.rotation().matrix().T
@@ -635,7 +635,8 @@ class Estimator:
                     # Cholesky squares the condition number: what fails it, QR solves. Go on with
                     # QR from here (rebuilt with this update's factors, so no reading is lost)
                     self.backend.params = isam2_params(   # the rebuild makes a new one with these
-                        self.cfg.model_copy(update={"factorization": "QR"}), relinearize_thresholds(self.cfg),
+                        self.cfg.model_copy(update={"factorization": "QR"}),
+                        relinearize_thresholds(self.cfg, self.motion.variables),
                         reuse_slots=self.smoother != "full")
                     self.factorization_fallbacks += 1
                     log.warning("switched the backend from Cholesky to QR")
@@ -787,15 +788,14 @@ class Estimator:
         if t < s.t:
             raise ValueError(f"predict({t:.3f}) is before the latest solved state ({s.t:.3f} s): "
                              "read the solution or the trajectory instead")
-        pose, vel, bias = self._read_state(s)
+        pose, vel, own = self._read_state(s)
         if self._joint is None or self._joint[0] != s.index:
             P = self.backend.joint_marginal_covariance([s.pose, s.vel])
             T = np.eye(9)
             T[3:6, 3:6] = pose.rotation().matrix()   # Pose3 translation error is in the body frame
             self._joint = (s.index, T @ P @ T.T)
         P = self._joint[1]
-        b = bias if bias is not None else gtsam.imuBias.ConstantBias()
-        p, v, F, Q = self.motion.propagate(pose, np.asarray(vel), b, s.t, t)
+        p, v, F, Q = self.motion.propagate(pose, np.asarray(vel), own, s.t, t)
         return Prediction(t, p, np.asarray(v), F @ P @ F.T + Q, s.t)
 
     # ------------------------------------------------------------------ results

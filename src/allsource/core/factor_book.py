@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 
-STRUCTURAL = ("prior", "motion", "bias", "planar")   # the factors that keep the states solvable
+STRUCTURAL = ("prior", "motion", "bias", "constraint")   # the factors that keep the states solvable
 
 
 @dataclass(eq=False)

@@ -1,10 +1,13 @@
 """The states and the variables around them (the role of fuse's TimestampManager).
 
-- keys: pose, velocity and IMU bias of each state, plugin-owned variables
-  (sensor biases, landmarks) with one symbol character per dimension;
+- keys: pose, velocity and the motion model's declared variables (the
+  IMU's bias) of each state, plugin-owned variables (sensor biases,
+  landmarks) with one symbol character per dimension;
 - the timeline of states, and the motion segments between consecutive
   states: a state inserted inside a segment (a late reading, paper III-C)
   removes it and asks the motion model for two;
+- the state constraints it is handed (factors on every state: the rig's
+  plane);
 - fillers: a state every `state_interval_s` where no reading made one;
 - bias chains: a sensor's own bias block on the states with its readings,
   linked by the block's random walk;
@@ -21,26 +24,38 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from ..api import Reject, MotionModel, SensorPlugin, StateKeys
-from ..factors.planar import plane_factor
+from ..api import Reject, MotionModel, SensorPlugin, StateKeys, StateVariable
 from .factor_book import FactorBook, FactorHandle
 from .timeline import SegmentChain, Timeline
 
 _X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose
 _V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity
-_B = lambda i: gtsam.symbol("b", i)  # noqa: E731  IMU bias
 # plugin-owned variables get a symbol character per dimension, so iSAM2 can
 # hold one relinearization threshold vector per character
 AUX_CHARS = {1: "h", 2: "k", 3: "l", 4: "m", 5: "n", 6: "o", 7: "q", 8: "r", 9: "s"}
 DIM_OF = {c: d for d, c in AUX_CHARS.items()}
 
 
-def relinearize_thresholds(cfg) -> gtsam.ISAM2ThresholdMap:
-    """iSAM2's relinearization thresholds per key character (a resolved EstimatorConfig)."""
+def check_variables(variables: tuple[StateVariable, ...]) -> None:
+    """A motion model's declared variables each need a key character of their own."""
+    taken = {"x", "v", *AUX_CHARS.values()}
+    for var in variables:
+        if len(var.symbol) != 1 or var.symbol in taken:
+            raise ValueError(f"motion model variable {var.symbol!r}: the key character must be one character "
+                             f"other than {', '.join(sorted(taken))} (the state's and plugins' keys)")
+        if var.dim < 1:
+            raise ValueError(f"motion model variable {var.symbol!r}: dimension {var.dim} (at least 1)")
+        taken.add(var.symbol)
+
+
+def relinearize_thresholds(cfg, variables: tuple[StateVariable, ...]) -> gtsam.ISAM2ThresholdMap:
+    """iSAM2's relinearization thresholds per key character (a resolved
+    EstimatorConfig; `variables`: the motion model's)."""
     m = gtsam.ISAM2ThresholdMap()
     m.insert(("x", np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)]))
     m.insert(("v", np.full(3, cfg.relinearize_velocity_mps)))
-    m.insert(("b", np.r_[np.full(3, 0.1 * cfg.relinearize_other), np.full(3, 0.01 * cfg.relinearize_other)]))
+    for var in variables:
+        m.insert((var.symbol, np.asarray(var.threshold(cfg), float)))
     for dim, ch in AUX_CHARS.items():
         m.insert((ch, np.full(dim, cfg.relinearize_other)))
     return m
@@ -59,10 +74,13 @@ class _BiasChain:
 
 
 class StateGraph:
-    def __init__(self, cfg, motion: MotionModel, book: FactorBook):
+    def __init__(self, cfg, motion: MotionModel, book: FactorBook, constraints=()):
+        """`constraints`: callables that each give a factor for a new state's keys."""
+        check_variables(motion.variables)
         self.cfg = cfg
         self.motion = motion
         self.book = book
+        self.constraints = tuple(constraints)
         self.timeline = Timeline(cfg.state_merge_s)
         self.segments: dict[tuple[int, int], list[FactorHandle] | None] = {}
         self.awaiting: set[tuple[int, int]] = set()
@@ -78,22 +96,19 @@ class StateGraph:
         self._n_states = 0
         self._n_aux = 0
         self._filler_cursor = 0.0
-        self.estimate_of = None   # callable(state) -> (pose, vel, bias) for committed states
+        self.estimate_of = None   # callable(state) -> (pose, vel, own values) for committed states
         self.horizon = -math.inf  # the data horizon of the current update
 
     # ------------------------------------------------------------------ keys
     def _new_state_keys(self, t: float) -> StateKeys:
         i = self._n_states
         self._n_states += 1
-        s = StateKeys(i, t, _X(i), _V(i), _B(i) if self.motion.has_bias else None)
+        s = StateKeys(i, t, _X(i), _V(i), tuple(gtsam.symbol(var.symbol, i) for var in self.motion.variables))
         self.by_index[i] = s
-        for k in (s.pose, s.vel, s.bias):
-            if k is not None:
-                self.stamps[k] = t
-        pl = self.cfg.planar
-        if pl is not None:   # the rig's plane on every state (ground robots, 2D data)
-            self.book.add(plane_factor(s.pose, pl.z_m, pl.z_sigma_m, math.radians(pl.tilt_sigma_deg)), "planar",
-                          t=t)
+        for k in (s.pose, s.vel, *s.motion):
+            self.stamps[k] = t
+        for constraint in self.constraints:
+            self.book.add(constraint(s), "constraint", t=t)
         return s
 
     def new_key(self, dim: int = 3, t: float | None = None, persistent: bool = False) -> int:
@@ -143,10 +158,9 @@ class StateGraph:
             3, initial.velocity_sigma_mps)), "prior")
         self.pending[s.pose] = pose
         self.pending[s.vel] = vel
-        factors, values = self.motion.first_state(s, initial)
-        for f in factors:
-            self.book.add(f, "prior")
-        self.pending.update(values)
+        for var, k in zip(self.motion.variables, s.motion):
+            self.book.add(var.prior(k, initial), "prior")
+            self.pending[k] = var.initial
         return s
 
     def state_at(self, t: float) -> StateKeys:
@@ -185,11 +199,10 @@ class StateGraph:
         return self.ready(s.pose)
 
     def estimate(self, s: StateKeys):
-        """Current pose, velocity and IMU bias of a ready state."""
+        """Current pose, velocity and values of the motion model's variables of a ready state."""
         if s.pose in self.committed:
             return self.estimate_of(s)
-        bias = self.pending.get(s.bias) if s.bias is not None else None
-        return self.pending[s.pose], self.pending[s.vel], bias
+        return self.pending[s.pose], self.pending[s.vel], tuple(self.pending[k] for k in s.motion)
 
     def build_segments(self, horizon: float, live: bool, until: float = math.inf) -> None:
         """Build the awaiting motion segments whose data is complete, up to the
@@ -206,12 +219,11 @@ class StateGraph:
             self.segments[(ia, ib)] = [self.book.add(f, "motion") for f in seg.factors]
             self.awaiting.discard((ia, ib))
             if not self.state_ready(b):
-                pose, vel, bias = self.estimate(a)
-                p, v = seg.predict(pose, vel, bias if bias is not None else gtsam.imuBias.ConstantBias())
+                pose, vel, own = self.estimate(a)
+                p, v = seg.predict(pose, vel, own)
                 self.pending[b.pose] = p
                 self.pending[b.vel] = np.asarray(v)
-                if b.bias is not None:
-                    self.pending[b.bias] = bias
+                self.pending.update(zip(b.motion, own))   # carried forward from a
 
     def make_fillers(self, horizon: float) -> None:
         """A state every state_interval_s where no reading made one, decided only
@@ -311,7 +323,7 @@ class StateGraph:
         self.edge = max(self.edge, edge)
         dropped = self.timeline.drop_while(lambda s: s.t < edge or s.pose in keys)
         for s in dropped:   # with the states not committed yet (their values never came)
-            keys.update(k for k in (s.pose, s.vel, s.bias) if k is not None)
+            keys.update((s.pose, s.vel, *s.motion))
         keys.update(k for k, t in self.stamps.items() if t < edge and k not in self.committed)
         for k in keys:
             self.stamps.pop(k, None)

@@ -3,7 +3,8 @@
 
 The plugin provides the estimator's MotionModel: CombinedImuFactor between
 any two state times, preintegrated from the buffered raw samples, and
-constant velocity over a hole in them. Samples and preintegrations older
+constant velocity over a hole in them. Its states carry the bias, a
+variable it declares (`bias_variable`). Samples and preintegrations older
 than the estimator's window are purged.
 """
 
@@ -16,8 +17,8 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..api import NoiseParams, SensorInfo, SensorPlugin, StateKeys
-from ..core.constant_velocity import ConstantVelocityModel
+from ..api import NoiseParams, SensorInfo, SensorPlugin, StateKeys, StateVariable
+from ..motion.constant_velocity import ConstantVelocityModel
 
 
 class ImuNoiseParams(NoiseParams):
@@ -96,13 +97,34 @@ def preintegration_params(noise: "ImuNoiseParams", body_P_sensor: gtsam.Pose3 | 
     return p
 
 
+def bias_variable(noise: "ImuNoiseParams") -> StateVariable:
+    """The bias [accel, gyro] every state carries: zero to begin with, under the
+    rig's initial bias sigmas, and held by its random walk alone where
+    constant velocity bridges a hole in the samples."""
+    zero = gtsam.imuBias.ConstantBias()
+
+    def threshold(cfg):
+        return np.r_[np.full(3, 0.1 * cfg.relinearize_other), np.full(3, 0.01 * cfg.relinearize_other)]
+
+    def prior(key, initial):
+        return gtsam.PriorFactorConstantBias(key, zero, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, initial.accel_bias_sigma), np.full(3, initial.gyro_bias_sigma)]))
+
+    def between(ka, kb, dt):
+        s = np.sqrt(max(dt, 1e-6))
+        return gtsam.BetweenFactorConstantBias(ka, kb, zero, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, noise.accel_bias_rw * s), np.full(3, noise.gyro_bias_rw * s)]))
+
+    return StateVariable("b", 6, threshold, "ConstantBias", zero, prior, between)
+
+
 @dataclass
 class _ImuSegment:
     pim: gtsam.PreintegratedCombinedMeasurements
     factors: list
 
-    def predict(self, pose, vel, bias):
-        nav = self.pim.predict(gtsam.NavState(pose, vel), bias)
+    def predict(self, pose, vel, own):
+        nav = self.pim.predict(gtsam.NavState(pose, vel), own[0])
         return nav.pose(), np.asarray(nav.velocity())
 
 
@@ -115,26 +137,19 @@ class ImuMotionModel:
     the same factor; GTSAM's first-order bias correction handles the rest.
     """
 
-    has_bias = True
-
     def __init__(self, noise: ImuNoiseParams, body_P_sensor: gtsam.Pose3 | None, cv_accel_sigma: float,
                  cv_rot_sigma_rad: float):
         self.params = preintegration_params(noise, body_P_sensor)
         self.noise = noise
-        self.bias0 = gtsam.imuBias.ConstantBias()
+        self.variables = (bias_variable(noise),)
+        self.bias0 = self.variables[0].initial
         self.samples = ImuSamples()
         self._cache: dict[tuple[float, float], gtsam.PreintegratedCombinedMeasurements] = {}
         self._prop: tuple | None = None   # (ta, tb, preintegration, reusable) of the last propagate()
         # over a hole in the samples: constant velocity, the bias held by its random walk
-        self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad,
-                                            (noise.accel_bias_rw, noise.gyro_bias_rw))
+        self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad, self.variables)
 
     # --- MotionModel -------------------------------------------------------
-    def first_state(self, s: StateKeys, initial) -> tuple[list, dict]:
-        prior = gtsam.PriorFactorConstantBias(s.bias, self.bias0, gtsam.noiseModel.Diagonal.Sigmas(
-            np.r_[np.full(3, initial.accel_bias_sigma), np.full(3, initial.gyro_bias_sigma)]))
-        return [prior], {s.bias: self.bias0}
-
     def segment(self, a: StateKeys, b: StateKeys, horizon: float, live: bool):
         if self.bridges(a.t, b.t):
             return self._imu_segment(a, b)
@@ -156,7 +171,7 @@ class ImuMotionModel:
         for k in [k for k in self._cache if k[0] < t]:
             del self._cache[k]
 
-    def propagate(self, pose, vel, bias, ta: float, tb: float):
+    def propagate(self, pose, vel, own, ta: float, tb: float):
         """Preintegrate the samples after ta (the last one held to tb). Predictions
         from the same ta to later and later times (the innovation gate's, predict())
         extend one preintegration instead of redoing it."""
@@ -167,7 +182,7 @@ class ImuMotionModel:
             pim = self._integrate(ta, tb)
         # reusable only if no sample was held past the data (later samples would change it)
         self._prop = (ta, tb, pim, tb <= self.samples.last_time)
-        nav = pim.predict(gtsam.NavState(pose, vel), bias)
+        nav = pim.predict(gtsam.NavState(pose, vel), own[0])
         R = pose.rotation().matrix()
         dR = pim.deltaRij().matrix()
         dt = tb - ta
@@ -206,7 +221,7 @@ class ImuMotionModel:
         pim = self._cache.get(key)
         if pim is None:
             pim = self._cache[key] = self._integrate(a.t, b.t)
-        return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.bias, b.bias, pim)])
+        return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.motion[0], b.motion[0], pim)])
 
     def _integrate(self, ta: float, tb: float, pim=None):
         """Preintegrate [ta, tb] (into `pim` when given: it continues one that ends at ta)."""

@@ -1,9 +1,9 @@
 """Constant-velocity motion model: the core's default when no sensor
-provides one (no IMU), and the IMU's bridge over a hole in its samples.
+provides one (no IMU), and a motion source's bridge over a hole in its data.
 
 White-noise acceleration and a rotation random walk between any two state
-times. With `bias_rw` the states carry an IMU bias, held by its random walk
-alone.
+times. Bridging for another model, it carries that model's declared
+variables across the hole with the factor each declares (`between`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from ..api import StateKeys
+from ..api import StateKeys, StateVariable
 from ..factors.motion import constant_velocity_factor, cv_noise
 
 
@@ -22,30 +22,21 @@ class _Segment:
     factors: list
     dt: float
 
-    def predict(self, pose, vel, bias):
+    def predict(self, pose, vel, own):
         return ConstantVelocityModel.extrapolate(pose, vel, self.dt)
 
 
 class ConstantVelocityModel:
-    def __init__(self, accel_density: float, rot_density_rad: float,
-                 bias_rw: tuple[float, float] | None = None):
+    def __init__(self, accel_density: float, rot_density_rad: float, carried: tuple[StateVariable, ...] = ()):
         self.accel_density = accel_density
         self.rot_density = rot_density_rad
-        self.bias_rw = bias_rw            # (accel, gyro) densities when the states carry an IMU bias
-        self.has_bias = bias_rw is not None
-
-    def first_state(self, s: StateKeys, initial) -> tuple[list, dict]:
-        return [], {}
+        # the variables of the model it bridges for (the states carry them)
+        self.variables = tuple(carried)
 
     def factors(self, a: StateKeys, b: StateKeys) -> list:
         dt = b.t - a.t
         fs = [constant_velocity_factor(a.pose, a.vel, b.pose, b.vel, dt, self.accel_density, self.rot_density)]
-        if a.bias is not None and b.bias is not None:
-            ra, rg = self.bias_rw or (1e-3, 1e-4)
-            s = np.sqrt(max(dt, 1e-6))
-            fs.append(gtsam.BetweenFactorConstantBias(
-                a.bias, b.bias, gtsam.imuBias.ConstantBias(),
-                gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, ra * s), np.full(3, rg * s)])))
+        fs += [var.between(ka, kb, dt) for var, ka, kb in zip(self.variables, a.motion, b.motion)]
         return fs
 
     def segment(self, a: StateKeys, b: StateKeys, horizon: float, live: bool) -> _Segment:
@@ -62,7 +53,7 @@ class ConstantVelocityModel:
         vel = np.asarray(vel, float)
         return gtsam.Pose3(pose.rotation(), pose.translation() + vel * dt), vel
 
-    def propagate(self, pose, vel, bias, ta: float, tb: float):
+    def propagate(self, pose, vel, own, ta: float, tb: float):
         dt = max(tb - ta, 0.0)
         p, v = self.extrapolate(pose, vel, dt)
         F = np.eye(9)
