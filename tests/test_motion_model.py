@@ -14,7 +14,7 @@ import allsource.sensors.registry as registry
 from allsource.api import NoiseParams, SensorInfo, SensorPlugin, StateKeys, StateVariable
 from allsource.core.estimator import Estimator
 from allsource.core.factor_book import FactorBook
-from allsource.core.state_graph import AUX_CHARS, StateGraph
+from allsource.core.state_graph import AUX_CHARS, StateGraph, relinearize_thresholds
 from allsource.measurement import Measurement
 from allsource.motion import constant_velocity
 from allsource.motion.constant_velocity import ConstantVelocityModel
@@ -176,12 +176,17 @@ def test_constant_velocity_carries_any_declared_variable():
 
 @pytest.mark.parametrize("symbol", ["x", "v", "h", "bb"])
 def test_a_declared_key_character_must_be_free(symbol):
-    class Model(ConstantVelocityModel):
-        pass
     var = scale_variable()
-    model = Model(2.0, 0.1, (StateVariable(symbol, 1, var.threshold, "Double", 1.0, var.prior, var.between),))
+    model = ConstantVelocityModel(2.0, 0.1, (StateVariable(symbol, 1, var.threshold, "Double", 1.0, var.prior, var.between),))
     with pytest.raises(ValueError, match="key character"):
         StateGraph(EstimatorConfig().resolved("fixed_lag"), model, FactorBook())
+
+
+def test_a_declared_threshold_has_the_variable_s_dimension():
+    var = scale_variable()
+    bad = StateVariable("c", 2, var.threshold, "Double", 1.0, var.prior, var.between)
+    with pytest.raises(ValueError, match=r"threshold of shape \(1,\) for dimension 2"):
+        relinearize_thresholds(EstimatorConfig().resolved("fixed_lag"), (bad,))
 
 
 def test_the_rig_plane_is_a_state_constraint():

@@ -55,7 +55,11 @@ def relinearize_thresholds(cfg, variables: tuple[StateVariable, ...]) -> gtsam.I
     m.insert(("x", np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)]))
     m.insert(("v", np.full(3, cfg.relinearize_velocity_mps)))
     for var in variables:
-        m.insert((var.symbol, np.asarray(var.threshold(cfg), float)))
+        th = np.asarray(var.threshold(cfg), float)
+        if th.shape != (var.dim,):
+            raise ValueError(f"motion model variable {var.symbol!r}: a threshold of shape {th.shape} "
+                             f"for dimension {var.dim}")
+        m.insert((var.symbol, th))
     for dim, ch in AUX_CHARS.items():
         m.insert((ch, np.full(dim, cfg.relinearize_other)))
     return m
