@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 from allsource.core.estimator import Estimator
-from allsource.evaluation.trajectory_io import write_solutions_csv, write_tum
+from allsource.trajectory_io import write_solutions_csv, write_tum
 from allsource.measurement import Measurement, read_log, sort_by_arrival, write_log
 from allsource.rig import parse_rig
 from allsource.rig_template import template

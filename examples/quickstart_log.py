@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pymap3d
 
-from allsource.evaluation.trajectory_io import write_tum
+from allsource.trajectory_io import write_tum
 from allsource.measurement import Measurement, write_log
 from allsource.sim.scenario import load_scenario, simulate
 

@@ -141,7 +141,7 @@ def test_sagnac_correction_matches_the_closed_form():
     to first order (tens of metres), and the ENU conversion keeps ranges."""
     import pymap3d
     from allsource.rig import Origin
-    from allsource.sensors.gnss_frames import C_LIGHT, OMEGA_E, ecef_to_nav, pseudorange_value, sagnac_corrected
+    from allsource.geodesy import C_LIGHT, OMEGA_E, ecef_to_nav, pseudorange_value, sagnac_corrected
     origin = Origin(lat_deg=40.3487, lon_deg=-74.659, alt_m=30.0)
     rx = np.array(pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m))
     sat = np.array([-1.2e7, -1.9e7, 1.4e7])

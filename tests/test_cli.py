@@ -26,7 +26,7 @@ def test_simulate_run_eval(tmp_path):
     assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
     # the files the CLI wrote give the figure it printed: measured 1.32 m RMS, 100 % 3-sigma cover
     from allsource.evaluation.metrics import Reference, error_stats
-    from allsource.evaluation.trajectory_io import read_solutions, read_tum
+    from allsource.trajectory_io import read_solutions, read_tum
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
     st = error_stats(t, p, Reference(*read_tum(tmp_path / "sim" / "truth.tum")), R, C)
     assert st.n == 40 and st.rms_m < 2.0, st

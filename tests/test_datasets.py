@@ -180,12 +180,12 @@ def test_euroc_reader(shared_data, gtsam_data):
 # ------------------------------------------------------------------ convert / CLI
 def test_convert_writes_log_rig_and_truth(gtsam_data, tmp_path):
     from allsource.datasets import convert, load
-    from allsource.evaluation.trajectory_io import read_tum
+    from allsource.trajectory_io import read_tum
     from allsource.measurement import read_log
     from allsource.rig import load_rig
     paths = convert("plaza2", tmp_path, duration_s=100.0)
     assert sorted(paths) == ["measurements", "rig", "truth", "truth_meta"]  # Plaza has no (t, p) extras
-    from allsource.evaluation.trajectory_io import read_truth_meta
+    from allsource.trajectory_io import read_truth_meta
     assert read_truth_meta(paths["truth"])["same_frame"] is True     # Plaza's truth is in the rig's frame
     ds = load("plaza2", duration_s=100.0)
     ms = read_log(paths["measurements"])

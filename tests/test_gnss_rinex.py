@@ -154,7 +154,7 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
 def test_dataset_rinex_command(shared_data, tmp_path):
     from typer.testing import CliRunner
     from allsource.cli import app
-    from allsource.evaluation.trajectory_io import read_tum
+    from allsource.trajectory_io import read_tum
     from allsource.rig import load_rig
     d = shared_data / DATA
     navs = [a for n in NAVS for a in ("--nav", str(d / n))]

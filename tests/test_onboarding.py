@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from allsource.cli import app
 from allsource.evaluation.align import ate, posyaw
-from allsource.evaluation.trajectory_io import write_tum
+from allsource.trajectory_io import write_tum
 from allsource.rig import RigError, parse_rig
 
 runner = CliRunner()
@@ -110,7 +110,7 @@ def test_eval_takes_position_only_truth_and_reports_horizontal_vertical_and_per_
     assert "horiz. m" in r.output and "vert. m" in r.output and "NEES E/N/U" in r.output
     assert "rot RMS" not in r.output                          # no orientation in the truth
     from allsource.evaluation.metrics import Reference, error_stats
-    from allsource.evaluation.trajectory_io import read_solutions
+    from allsource.trajectory_io import read_solutions
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
     st = error_stats(t, p, Reference(d[:, 0], d[:, 1:4]), R, C)
     assert st.rot_rms_deg is None
@@ -122,7 +122,7 @@ def test_eval_takes_its_default_alignment_from_truth_json(tmp_path):
     """dataset convert and the simulator record whether the truth shares the
     rig's frame (truth.json); eval aligns by default only when it does not."""
     import json
-    from allsource.evaluation.trajectory_io import write_truth_meta, write_tum
+    from allsource.trajectory_io import write_truth_meta, write_tum
     from scipy.spatial.transform import Rotation
     t = np.arange(0, 60.0, 0.5)
     p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])

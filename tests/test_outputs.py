@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from allsource.cli import app
-from allsource.evaluation.trajectory_io import read_solutions, read_tum
+from allsource.trajectory_io import read_solutions, read_tum
 
 runner = CliRunner()
 

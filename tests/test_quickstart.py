@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from allsource.cli import app
 from allsource.evaluation.align import ate
 from allsource.evaluation.metrics import Reference, error_stats
-from allsource.evaluation.trajectory_io import read_solutions, read_tum
+from allsource.trajectory_io import read_solutions, read_tum
 
 ROOT = Path(__file__).parent.parent
 DOC = ROOT / "docs" / "quickstart.md"

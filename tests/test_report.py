@@ -12,7 +12,7 @@ import yaml
 from typer.testing import CliRunner
 
 from allsource.cli import app
-from allsource.evaluation.trajectory_io import read_solutions_csv, read_tum
+from allsource.trajectory_io import read_solutions_csv, read_tum
 from allsource.measurement import read_log
 
 runner = CliRunner()

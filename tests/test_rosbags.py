@@ -199,7 +199,7 @@ def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path, odo
     from typer.testing import CliRunner
     from allsource.cli import app
     from allsource.evaluation.metrics import Reference
-    from allsource.evaluation.trajectory_io import read_solutions, read_tum
+    from allsource.trajectory_io import read_solutions, read_tum
     from allsource.rig import load_rig
     from scipy.spatial.transform import Rotation
     (tmp_path / "map.yaml").write_text(ROS2_MAP.replace("type: odometer", f"type: {odometer}"))

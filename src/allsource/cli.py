@@ -137,10 +137,10 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         _fail(f"--smoother must be fixed or full (got {smoother!r})")
     _out_dir(out)
     from .evaluation.run_record import run_record, write_run_record
-    from .evaluation.trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
     from .runner import run as run_estimator
+    from .trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     try:
         r = load_rig(rig)
         ms = sort_by_arrival(read_log(log))
@@ -210,7 +210,7 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
     from .evaluation.metrics import Reference, error_stats, position_errors
     from .evaluation.plots import plot_error_bounds
     from .evaluation.report import stats_table
-    from .evaluation.trajectory_io import read_solutions, read_truth_meta, read_tum
+    from .trajectory_io import read_solutions, read_truth_meta, read_tum
     if align is None:
         meta = read_truth_meta(truth)
         align = "se3" if meta is not None and not meta["same_frame"] else "none"
@@ -268,7 +268,7 @@ def plot(estimate: Path = typer.Argument(..., help="TUM file or solutions.txt"),
     from .evaluation.align import EvaluationError, ate
     from .evaluation.metrics import Reference, position_errors
     from .evaluation.plots import plot_error_bounds, plot_trajectory
-    from .evaluation.trajectory_io import read_solutions, read_tum
+    from .trajectory_io import read_solutions, read_tum
     _out_dir(out)
     try:
         try:
@@ -319,9 +319,9 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
     from .evaluation.metrics import Reference
     from .evaluation.report import evaluate_run, stats_table, write_plots
     from .evaluation.run_record import run_record, write_run_record
-    from .evaluation.trajectory_io import write_solutions, write_solutions_csv, write_tum
     from .runner import run as run_estimator
     from .sim.scenario import load_scenario, simulate as sim
+    from .trajectory_io import write_solutions, write_solutions_csv, write_tum
     sc = load_scenario("demo")
     res = sim(sc, _sensor_list(sensors))
     res.write(out)
@@ -513,9 +513,9 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
         from .ros.bags import BagError, convert
     except ImportError as e:
         _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
-    from .evaluation.trajectory_io import write_truth_meta, write_tum
     from .measurement import write_log
     from .rig import RigError, dump_rig
+    from .trajectory_io import write_truth_meta, write_tum
     _out_dir(out)
     try:
         res, rig, truth = convert(bag, map, truth_topic, bag.stem)

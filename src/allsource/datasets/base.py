@@ -55,7 +55,7 @@ def write_dataset(ds: Dataset, out_dir: str | Path) -> dict[str, Path]:
     """measurements.parquet, rig.yaml, truth.tum in out_dir, plus one CSV
     (t, x, y, z) per (times, positions) pair in ds.extra (e.g. KITTI's
     held-out fixes)."""
-    from ..evaluation.trajectory_io import write_truth_meta, write_tum
+    from ..trajectory_io import write_truth_meta, write_tum
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {

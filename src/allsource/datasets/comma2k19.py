@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geodesy import enu_from_ecef_rotation
 from ..measurement import Measurement
 from ..rig import parse_rig
 from .base import Dataset, GroundTruth
@@ -60,13 +61,6 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
     q = np.asarray(q, float)
     return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
-
-
-def enu_from_ecef_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
-    la, lo = math.radians(lat_deg), math.radians(lon_deg)
-    return np.array([[-math.sin(lo), math.cos(lo), 0.0],
-                     [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
-                     [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)]])
 
 
 def _moving_mean(t, x, window_s):

@@ -81,7 +81,7 @@ def read_eqvio(path: str | Path) -> tuple[dict[str, str], list[Measurement], flo
 
 
 def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from ..evaluation.trajectory_io import read_tum
+    from ..trajectory_io import read_tum
     return read_tum(require(Path(path), "EuRoC ground truth"))
 
 

@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 import pymap3d
 
+from ..geodesy import delta_range_value, ecef_to_nav, enu_from_ecef_rotation, pseudorange_value
 from ..gnss.rinex import read_nav, read_obs
 from ..gnss.solve import Settings, solve_epoch
 from ..measurement import Measurement
 from ..rig import Origin, parse_rig
-from ..sensors.gnss_frames import delta_range_value, ecef_to_nav, ecef_vec_to_nav, pseudorange_value
 from .base import Dataset, GroundTruth
 from .paths import shared_data_dir
 
@@ -74,7 +74,7 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
         t = float(tows[i])
         wls_t.append(t)
         wls_p.append(ecef_to_nav(x, origin))
-        R = np.column_stack([ecef_vec_to_nav(u, origin) for u in np.eye(3)])   # ECEF -> ENU
+        R = enu_from_ecef_rotation(origin.lat_deg, origin.lon_deg)
         wls_c.append(R @ fix.cov @ R.T)
         for r in recs:
             systems.add(r.system)

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
+from ..trajectory_io import read_solutions_csv, read_tum
 from .metrics import Reference, error_stats, position_errors
 from .run_record import read_run_record
-from .trajectory_io import read_solutions_csv, read_tum
 
 # one colour per role, the same in every figure
 TRUTH, ONLINE, SMOOTHED, BOUND = "#444444", "#d62728", "#1f77b4", "rgba(31,119,180,0.18)"

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
+from ..geodesy import sagnac_corrected
 from .corrections import code_sigma_m, klobuchar_m, saastamoinen_m
 from .ephemeris import C_LIGHT, Ephemerides, satellite_velocity
 from .rinex import FREQ, Observations, glonass_frequency
-from ..sensors.gnss_frames import sagnac_corrected
 
 
 @dataclass

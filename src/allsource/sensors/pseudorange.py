@@ -5,7 +5,7 @@ Pseudo-range, type "pseudorange". One reading per satellite:
 the pseudo-range (m, satellite clock, ionosphere and troposphere already
 corrected) and the satellite position in the navigation frame at transmit
 time (m; the source applies the Earth-rotation correction when it converts
-from ECEF, see sensors/gnss_frames.py). The receiver clock is this sensor's
+from ECEF, see geodesy.py). The receiver clock is this sensor's
 bias block, one per state with a reading: [bias_m, drift_mps] (c * clock offset, c * clock rate),
 chained by the two-state clock model (white frequency noise `clock_bias_rw`,
 random-walk frequency noise `clock_drift_rw`).

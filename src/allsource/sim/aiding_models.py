@@ -10,7 +10,7 @@ Stand-ins, documented because they are simplifications:
   local ENU frame of the origin (latitude from the rig's origin, 45 deg
   without one). The Earth does not rotate under it, so there is no Sagnac
   term to correct: a real source must apply it when it converts ECEF
-  satellite positions (sensors/gnss_frames.py). No ionosphere/troposphere,
+  satellite positions (geodesy.py). No ionosphere/troposphere,
   no satellite clock error (taken as corrected). The receiver clock is a
   two-state random process (bias, drift) started from the clock sensor's
   priors (clock_bias_prior_m, clock_drift_prior_mps) and driven by its

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..measurement import Measurement, sort_by_arrival, write_log
 from ..rig import EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, dump_rig, parse_rig
-from ..evaluation.trajectory_io import write_truth_meta, write_tum
+from ..trajectory_io import write_truth_meta, write_tum
 from .sensor_models import SimSettings, simulate_sensor
 from .trajectory import CityRoute, Truth, simulate_route
 

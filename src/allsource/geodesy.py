@@ -1,15 +1,17 @@
-"""From ECEF satellite data to the pseudo-range / delta-range readings.
+"""Geodesy: the rig's ENU navigation frame against ECEF, and GNSS geometry.
 
-Satellite positions come in ECEF at transmit time; the receiver measures in
-ECEF at receive time. During the ~70 ms of flight the Earth turns by
-w_E * tau, so the satellite position must be rotated about z by that angle
-before it is compared with the receiver (the Sagnac or Earth-rotation
-correction, up to ~30 m on the range). Then it is expressed in the rig's
-ENU navigation frame (pymap3d). Sources (dataset converters, ROS bags) use
-these helpers to build the values documented in sensors/pseudorange.py.
+The frame changes are pymap3d's at the rig Origin. Satellite positions come in
+ECEF at transmit time; the receiver measures in ECEF at receive time. During
+the ~70 ms of flight the Earth turns by w_E * tau, so the satellite position
+must be rotated about z by that angle before it is compared with the receiver
+(the Sagnac or Earth-rotation correction, up to ~30 m on the range). Sources
+(dataset converters, ROS bags) build the pseudo-range and delta-range values
+documented in sensors/pseudorange.py with these helpers.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pymap3d
@@ -42,6 +44,14 @@ def ecef_to_nav(p_ecef, origin) -> np.ndarray:
 
 def ecef_vec_to_nav(v_ecef, origin) -> np.ndarray:
     return np.array(pymap3d.ecef2enuv(*np.asarray(v_ecef, float), origin.lat_deg, origin.lon_deg))
+
+
+def enu_from_ecef_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """The rotation R with v_enu = R @ v_ecef at that latitude and longitude."""
+    la, lo = math.radians(lat_deg), math.radians(lon_deg)
+    return np.array([[-math.sin(lo), math.cos(lo), 0.0],
+                     [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
+                     [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)]])
 
 
 def pseudorange_value(rho_m: float, sat_ecef, rx_ecef, origin) -> np.ndarray:
