@@ -8,6 +8,7 @@ from benchmarks.experiments.scenario1 import build_scenario1
 from benchmarks.experiments.scenario2 import build_scenario2, schedule_changes
 from allsource.selection.config import SelectionConfig
 from allsource.selection.select import select_sensors
+from allsource.sensors.registry import default_registry
 from allsource.sim.scenario import load_scenario, make_rig, simulate
 
 
@@ -18,14 +19,14 @@ def test_scenario1_file():
     assert rates == {"imu": ("imu", 100), "cam_front": ("camera", 4), "cam_left": ("camera", 4),
                      "cam_right": ("camera", 4), "lidar2d": ("lidar2d", 1), "compass": ("compass", 1),
                      "mag": ("magnetometer", 10)}
-    make_rig(sc, sc.initial)      # every sensor type is registered and its noise validates
+    make_rig(sc, sc.initial, default_registry())      # every sensor type is registered and its noise validates
 
 
 def test_scenario2_file_and_schedule():
     sc = build_scenario2()
     assert sc.route.duration_s == 426 and len(sc.sensors) == 11
     assert len({s.type for s in sc.sensors}) == 9
-    make_rig(sc, sc.initial)
+    make_rig(sc, sc.initial, default_registry())
     ch = schedule_changes(sc)
     assert ch == [(60.0, "online", "ranging"), (110.0, "offline", "delta_range"), (120.0, "online", "cam_b"),
                   (250.0, "offline", "ranging"), (250.0, "online", "cam_c"), (300.0, "offline", "mag")]

@@ -13,6 +13,7 @@ import yaml
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import RigError, load_rig, parse_rig
+from allsource.sensors.registry import default_registry
 
 RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
        "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
@@ -149,7 +150,7 @@ def test_bad_rig_values_are_errors_at_load(tmp_path, patch, where):
     f = tmp_path / "rig.yaml"
     f.write_text(yaml.safe_dump({**RIG, **patch}))
     with pytest.raises(RigError, match=re.escape(where)):
-        load_rig(f)
+        load_rig(f, default_registry())
 
 
 def test_unreadable_rig_file_is_a_rig_error(tmp_path):

@@ -11,6 +11,7 @@ from allsource.cli import app
 from allsource.evaluation.align import ate, posyaw
 from allsource.trajectory_io import write_tum
 from allsource.rig import RigError, parse_rig
+from allsource.sensors.registry import default_registry
 
 runner = CliRunner()
 
@@ -30,7 +31,7 @@ def test_version():
 ])
 def test_an_unknown_key_names_the_sensor_and_the_key_meant(rig, where, meant):
     with pytest.raises(RigError) as e:
-        parse_rig(rig)
+        parse_rig(rig, registry=default_registry())
     assert f"{where}:" in str(e.value) and f"did you mean {meant}?" in str(e.value), str(e.value)
 
 
@@ -76,7 +77,7 @@ def test_rig_template_is_a_valid_rig_with_every_key_explained(tmp_path):
     r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(tmp_path / "rig.yaml")])
     assert r.exit_code == 0, r.output
     text = (tmp_path / "rig.yaml").read_text()
-    rig = load_rig(tmp_path / "rig.yaml")
+    rig = load_rig(tmp_path / "rig.yaml", default_registry())
     assert [s.id for s in rig.sensors] == ["imu", "gps1", "odometer", "gps2"]
     from allsource.sensors.imu import ImuNoiseParams
     assert rig.sensor("imu").noise["gyro_noise_density"] == ImuNoiseParams().gyro_noise_density

@@ -45,12 +45,10 @@ def test_entry_point_plugin_from_outside(tmp_path, monkeypatch):
     cls = reg.get("laser_altimeter")
     assert cls.__module__ == "my_altimeter"
 
-    # the default registry used by the rig validator must see it too
-    import allsource.sensors.registry as r
-    monkeypatch.setattr(r, "_DEFAULT", reg)
+    # the rig validator checks it against the registry it is given
     rig = parse_rig({"sensors": [{"id": "alt", "type": "laser_altimeter", "rate_hz": 1,
                                   "noise": {"sigma_m": 0.2}}],
-                     "initial": {"position_sigma_m": 5.0}})
+                     "initial": {"position_sigma_m": 5.0}}, registry=reg)
     est = Estimator(rig, registry=reg)
     for k in range(1, 6):
         est.process(Measurement.make("alt", float(k), [10.0]))

@@ -4,6 +4,7 @@ import pytest
 import yaml
 
 from allsource.rig import RigError, dump_rig, load_rig, parse_rig
+from allsource.sensors.registry import default_registry
 
 GOOD = {
     "name": "t",
@@ -17,10 +18,10 @@ GOOD = {
 
 
 def test_good_rig_round_trip(tmp_path):
-    rig = parse_rig(GOOD)
+    rig = parse_rig(GOOD, registry=default_registry())
     assert rig.sensor("gps").noise == {"sigma_h": 1.5}
     assert rig.estimator.output_rate_hz == 1.0 and rig.estimator.state_interval_s == 1.0
-    back = load_rig(dump_rig(rig, tmp_path / "rig.yaml"))
+    back = load_rig(dump_rig(rig, tmp_path / "rig.yaml"), default_registry())
     assert back == rig
 
 
@@ -39,7 +40,7 @@ def test_invalid_rig_names_field_and_reason(mutate, field, reason):
     d = copy.deepcopy(GOOD)
     mutate(d)
     with pytest.raises(RigError) as e:
-        parse_rig(d)
+        parse_rig(d, registry=default_registry())
     # a sensor's entry carries its id: sensors.1 (gps).noise.sigma
     plain = re.sub(r"(sensors\.\d+) \([^)]*\)", r"\1", str(e.value))
     assert field in plain and reason in str(e.value), str(e.value)

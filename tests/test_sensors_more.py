@@ -421,7 +421,8 @@ def test_delta_range_clock_must_name_a_pseudorange_sensor():
     # the plugins are built once when the rig is read: the error comes at load, not mid-run
     with pytest.raises(RigError, match=r"sensors\.1 \(dr\): .*not a pseudorange"):
         parse_rig({"sensors": [{"id": "g", "type": "gps", "rate_hz": 1},
-                               {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]})
+                               {"id": "dr", "type": "delta_range", "rate_hz": 1, "params": {"clock": "g"}}]},
+                  registry=default_registry())
 
 
 # ------------------------------------------------------------------ simulator options

@@ -94,6 +94,7 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
         _fail(f"--duration must be a number of seconds in (0, 86400] (got {duration})")
     _out_dir(out)
     from .rig import RigError
+    from .sensors.registry import default_registry
     from .sim.scenario import load_scenario, simulate as sim
     try:
         sc = load_scenario(scenario)
@@ -101,7 +102,7 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
             sc = sc.model_copy(update={"seed": seed})
         if duration is not None:
             sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration})})
-        res = sim(sc, _sensor_list(sensors))
+        res = sim(sc, _sensor_list(sensors), default_registry())
     except (RigError, ValueError) as e:
         _fail(str(e))
     paths = res.write(out)
@@ -140,9 +141,10 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
     from .runner import run as run_estimator
+    from .sensors.registry import default_registry
     from .trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     try:
-        r = load_rig(rig)
+        r = load_rig(rig, default_registry())
         ms = sort_by_arrival(read_log(log))
     except (RigError, LogFormatError, OSError) as e:
         _fail(str(e))
@@ -436,11 +438,12 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
     from .core.estimator import Estimator
     from .live import run_lines, serve
     from .rig import RigError, load_rig
+    from .sensors.registry import default_registry
     if socket_path is not None and tcp is not None:
         _fail("--socket or --tcp, not both")
     from .viz import SinkError, make_sinks
     try:
-        est = Estimator(load_rig(rig))
+        est = Estimator(load_rig(rig, default_registry()))
         sinks = make_sinks(est.rig, foxglove_port=foxglove_port)
     except (RigError, ValueError, SinkError) as e:
         _fail(str(e))

@@ -4,7 +4,9 @@ YAML validated with pydantic. Conventions: the navigation frame is a local
 ENU tangent plane at `origin`; the body frame is the IMU frame (x forward,
 y left, z up); a sensor's `extrinsic` is the pose of the sensor in the body
 frame (body -> sensor). Sensor-type-specific noise parameters live under
-`noise` and are validated by that type's plugin (see sensors/).
+`noise` and are validated by that type's plugin, looked up in the sensor
+registry the caller passes (`registry=`; without one, only the rig's own
+structure is checked).
 """
 
 from __future__ import annotations
@@ -13,11 +15,14 @@ import difflib
 import typing
 
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+if TYPE_CHECKING:
+    from .api import SensorPlugin
 
 RIG_VERSION = 1
 
@@ -306,37 +311,49 @@ def _format_errors(e: ValidationError, source: str, data=None, model=None) -> st
     return f"invalid rig {source}:\n" + "\n".join(lines)
 
 
-def parse_rig(data: dict, source: str = "<dict>") -> Rig:
+class SensorTypes(Protocol):
+    """The sensor types a rig is checked against (sensors/registry.py's SensorRegistry)."""
+
+    def names(self) -> list[str]: ...
+
+    def get(self, type_name: str) -> type[SensorPlugin]: ...
+
+
+def parse_rig(data: dict, source: str = "<dict>", registry: SensorTypes | None = None) -> Rig:
+    """The rig of a mapping; with `registry`, each sensor's type-specific part is checked too."""
     if not isinstance(data, dict):
         raise RigError(f"invalid rig {source}: the top level must be a mapping")
     try:
         rig = Rig.model_validate(data)
     except ValidationError as e:
         raise RigError(_format_errors(e, source, data)) from None
-    # type-specific validation by the plugins (noise parameters, value sizes)
-    from .sensors.registry import default_registry
-    reg = default_registry()
-    for i, s in enumerate(rig.sensors):
-        try:
-            reg.get(s.type)
-        except KeyError:
-            close = difflib.get_close_matches(s.type, reg.names(), n=1)
-            hint = f"did you mean {close[0]!r}? " if close else ""
-            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}).type: unknown sensor type "
-                           f"{s.type!r} ({hint}known: {', '.join(reg.names())})") from None
-        try:
-            reg.get(s.type).validate_noise(s.noise)
-        except ValidationError as e:
-            raise RigError(_format_errors(e, source, model=reg.get(s.type).Noise).replace(
-                "\n  ", f"\n  sensors.{i} ({s.id}).noise.")) from None
-        try:  # the plugin checks its params when built: build it once here, not mid-run
-            reg.get(s.type)(s, rig)
-        except ValueError as e:
-            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}): {e}") from None
+    if registry is not None:
+        check_types(rig, registry, source)
     return rig
 
 
-def load_rig(path: str | Path) -> Rig:
+def check_types(rig: Rig, registry: SensorTypes, source: str = "<dict>") -> None:
+    """Type-specific validation by the plugins (known type, noise parameters, params)."""
+    for i, s in enumerate(rig.sensors):
+        try:
+            registry.get(s.type)
+        except KeyError:
+            close = difflib.get_close_matches(s.type, registry.names(), n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}).type: unknown sensor type "
+                           f"{s.type!r} ({hint}known: {', '.join(registry.names())})") from None
+        try:
+            registry.get(s.type).validate_noise(s.noise)
+        except ValidationError as e:
+            raise RigError(_format_errors(e, source, model=registry.get(s.type).Noise).replace(
+                "\n  ", f"\n  sensors.{i} ({s.id}).noise.")) from None
+        try:  # the plugin checks its params when built: build it once here, not mid-run
+            registry.get(s.type)(s, rig)
+        except ValueError as e:
+            raise RigError(f"invalid rig {source}:\n  sensors.{i} ({s.id}): {e}") from None
+
+
+def load_rig(path: str | Path, registry: SensorTypes | None = None) -> Rig:
     path = Path(path)
     if path.suffix in (".parquet", ".csv"):
         raise RigError(f"{path}: a measurement log, not a rig (RIG and LOG in the wrong order?)")
@@ -353,7 +370,7 @@ def load_rig(path: str | Path) -> Rig:
         raise RigError(f"cannot read rig {path}: {e}") from None
     except yaml.YAMLError as e:
         raise RigError(f"invalid rig {path}: not YAML ({e})") from None
-    return parse_rig(data, str(path))
+    return parse_rig(data, str(path), registry)
 
 
 def dump_rig(rig: Rig, path: str | Path) -> Path:

@@ -33,7 +33,7 @@ def template(types: list[str]) -> str:
             "estimator": EstimatorConfig().model_dump(mode="json"),
             "sensors": sensors}
     try:
-        parse_rig(data, "template")
+        parse_rig(data, "template", reg)
         note = ""
     except Exception as e:   # a type that needs params (a camera's intrinsics) says what
         note = "# before use: " + str(e).replace("\n", "\n#   ") + "\n"

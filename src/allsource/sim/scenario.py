@@ -17,7 +17,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..measurement import Measurement, sort_by_arrival, write_log
-from ..rig import EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, dump_rig, parse_rig
+from ..rig import (EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, SensorTypes, dump_rig,
+                   parse_rig)
 from ..trajectory_io import write_truth_meta, write_tum
 from .sensor_models import SimSettings, simulate_sensor
 from .trajectory import CityRoute, Truth, simulate_route
@@ -98,19 +99,21 @@ def _initial_prior(sc: Scenario, truth: Truth, rng: np.random.Generator) -> Init
     })
 
 
-def make_rig(sc: Scenario, initial: InitialState) -> Rig:
+def make_rig(sc: Scenario, initial: InitialState, registry: SensorTypes | None = None) -> Rig:
+    """The scenario's rig; with `registry`, its sensor types are checked too."""
     data = {"name": sc.name, "origin": sc.origin.model_dump() if sc.origin else None,
             "estimator": sc.estimator.model_dump(), "initial": initial.model_dump(),
             "sensors": [s.model_dump(exclude={"sim"}) for s in sc.sensors]}
-    return parse_rig(data, f"scenario {sc.name}")
+    return parse_rig(data, f"scenario {sc.name}", registry)
 
 
-def simulate(sc: Scenario, sensors: list[str] | None = None) -> SimResult:
-    """Simulate the scenario (optionally only some of its sensors)."""
+def simulate(sc: Scenario, sensors: list[str] | None = None, registry: SensorTypes | None = None) -> SimResult:
+    """Simulate the scenario (optionally only some of its sensors); `registry`: check the sensor
+    types against it first."""
     rng = np.random.default_rng(sc.seed)
     truth = simulate_route(sc.route, rng)
     initial = _initial_prior(sc, truth, rng)
-    rig = make_rig(sc, initial)
+    rig = make_rig(sc, initial, registry)
     ms: list[Measurement] = []
     for s in sc.sensors:
         # one stream per sensor, seeded by its position in the file: adding a
