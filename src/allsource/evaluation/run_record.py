@@ -17,40 +17,16 @@ from pathlib import Path
 FORMAT = "allsource-run/1"
 
 
-def _num(x) -> float | None:
+def finite_or_none(x) -> float | None:
+    """A number for JSON: NaN and infinities are null."""
     x = float(x)
     return x if math.isfinite(x) else None
 
 
-def selection_tree(sel, rig) -> dict:
-    """A Selection as plain data: the ranking and each level's nodes."""
-    from ..selection.budget import subset_cost, within_budget
-    chosen = frozenset(sel.chosen)
-    levels = []
-    for lv in sel.levels:
-        nodes = []
-        for n in lv:
-            ev = sel.evals.get(n.key)
-            cost = subset_cost(rig, n.sensors)
-            nodes.append({
-                "sensors": list(n.sensors), "parents": [list(p) for p in n.parents],
-                "evaluated": ev is not None, "ok": bool(ev is not None and ev.ok),
-                "index": None if ev is None else _num(ev.index),
-                "drift_mps": None if ev is None else _num(ev.drift_mps),
-                "error": None if ev is None else ev.error,
-                "within_budget": bool(within_budget(rig, n.sensors, sel.config.budget)),
-                "power_w": float(cost.power_w), "compute": float(cost.compute),
-                "chosen": n.key == chosen})
-        levels.append(nodes)
-    return {"t0": float(sel.t0), "ranking": [r.id for r in sel.ranking], "levels": levels,
-            "chosen": list(sel.chosen), "reason": sel.reason, "summary": sel.summary(),
-            "budget": sel.config.budget.describe(),
-            "drift_requirement_mps": sel.config.drift_requirement_mps}
-
-
 def run_record(res, rig, **about) -> dict:
     """The record of a RunResult (runner.run) on `rig`; `about` adds free
-    fields (the rig and log paths, the smoother)."""
+    fields (the rig and log paths, the smoother). Each of its re-selections
+    gives its own entry as plain data (`as_record(rig)`, selection/policy.py)."""
     sols = res.solutions
     per = {sid: {"received": int(n), "rejected": {k: int(v) for k, v in rej.items()}}
            for sid, (n, rej) in res.per_sensor().items()}
@@ -65,17 +41,13 @@ def run_record(res, rig, **about) -> dict:
         "format": FORMAT, "allsource": version, **about,
         "sensors": [{"id": s.id, "type": s.type, "rate_hz": s.rate_hz} for s in rig.sensors],
         "n_readings": int(res.n_measurements), "wall_s": float(res.wall_s),
-        "real_time_factor": _num(span / res.wall_s) if res.wall_s > 0 and span > 0 else None,
+        "real_time_factor": finite_or_none(span / res.wall_s) if res.wall_s > 0 and span > 0 else None,
         "per_sensor": per,
         "updates": {"t": [float(s.t) for s in sols], "t_update": [float(s.t_update) for s in sols],
                     "cpu_ms": [1e3 * float(s.cpu_s) for s in sols],
                     "wall_ms": [1e3 * float(s.wall_s) for s in sols],
                     "callbacks": [int(s.callbacks) for s in sols]},
-        "selections": [{"t": float(r.t), "trigger": [f"{e.kind} {e.sensor_id or ''}".strip() for e in r.trigger],
-                        "available": list(r.available), "chosen": list(r.chosen), "wall_s": float(r.wall_s),
-                        "applied_t": None if r.applied_t is None else float(r.applied_t),
-                        "tree": None if r.selection is None else selection_tree(r.selection, rig)}
-                       for r in res.reselections],
+        "selections": [r.as_record(rig) for r in res.reselections],
     }
     return rec
 
@@ -94,4 +66,4 @@ def read_run_record(path: str | Path) -> dict:
     return rec
 
 
-__all__ = ["FORMAT", "read_run_record", "run_record", "selection_tree", "write_run_record"]
+__all__ = ["FORMAT", "finite_or_none", "read_run_record", "run_record", "write_run_record"]

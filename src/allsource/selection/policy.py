@@ -54,6 +54,13 @@ class Reselection:
     applied_t: float | None = None   # arrival time of the update it was applied before
     updates_meanwhile: int = 0       # periodic updates the estimator made while it ran (background)
 
+    def as_record(self, rig) -> dict:
+        """The re-selection as plain data (run.json), with its tree."""
+        return {"t": float(self.t), "trigger": [f"{e.kind} {e.sensor_id or ''}".strip() for e in self.trigger],
+                "available": list(self.available), "chosen": list(self.chosen), "wall_s": float(self.wall_s),
+                "applied_t": None if self.applied_t is None else float(self.applied_t),
+                "tree": None if self.selection is None else self.selection.as_record(rig)}
+
 
 def _select_job(rig, window, config, available, t0, registry):
     """A re-selection in the worker process."""

@@ -9,6 +9,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+from ..evaluation.run_record import finite_or_none
 from .budget import Budget, subset_cost, within_budget
 from .config import SelectionConfig
 from .evaluate import NodeEval
@@ -54,6 +55,30 @@ class Selection:
             if ev:
                 out[lv[0].level] = choose(ev, None)[0]
         return out
+
+    def as_record(self, rig) -> dict:
+        """The selection as plain data (run.json): the ranking and each level's nodes."""
+        chosen = frozenset(self.chosen)
+        levels = []
+        for lv in self.levels:
+            nodes = []
+            for n in lv:
+                ev = self.evals.get(n.key)
+                cost = subset_cost(rig, n.sensors)
+                nodes.append({
+                    "sensors": list(n.sensors), "parents": [list(p) for p in n.parents],
+                    "evaluated": ev is not None, "ok": bool(ev is not None and ev.ok),
+                    "index": None if ev is None else finite_or_none(ev.index),
+                    "drift_mps": None if ev is None else finite_or_none(ev.drift_mps),
+                    "error": None if ev is None else ev.error,
+                    "within_budget": bool(within_budget(rig, n.sensors, self.config.budget)),
+                    "power_w": float(cost.power_w), "compute": float(cost.compute),
+                    "chosen": n.key == chosen})
+            levels.append(nodes)
+        return {"t0": float(self.t0), "ranking": [r.id for r in self.ranking], "levels": levels,
+                "chosen": list(self.chosen), "reason": self.reason, "summary": self.summary(),
+                "budget": self.config.budget.describe(),
+                "drift_requirement_mps": self.config.drift_requirement_mps}
 
     def summary(self) -> str:
         req = self.config.drift_requirement_mps
