@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from allsource.bench import timed_run
-from allsource.bench_raw import machine_anchor
 from allsource.sim.scenario import load_scenario, simulate
+from benchmarks.bench import timed_run
+from benchmarks.bench_raw import machine_anchor
 
 
 def test_machine_anchor_runs_the_fixed_loop():
@@ -31,7 +31,7 @@ def test_timed_run_takes_the_anchor_between_readings_and_leaves_it_out():
 
 
 def test_history_check_times_the_same_windows_from_a_late_start():
-    from allsource.bench import history_check
+    from benchmarks.bench import history_check
     sc = load_scenario("demo")
     sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 80.0})})
     sim = simulate(sc, ["imu", "gps"])

@@ -86,15 +86,16 @@ def test_bench_overhead_against_the_hand_written_loop(tmp_path):
 
 
 def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
-    """benchmarks/ (experiments, real-data bench) is not installed: found from the
-    current directory or beside an editable install, else a clear error."""
-    import allsource.checkout as co
-    root = co.benchmarks_root()
+    """benchmarks/ (the bench, experiments, real-data bench) is not installed: found from
+    the current directory or beside an editable install, else a clear error."""
+    import allsource.cli as cli
+    root = cli._checkout()
     assert root is not None and (root / "benchmarks" / "experiments" / "features.py").is_file()
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(co, "__file__", str(tmp_path / "src" / "allsource" / "checkout.py"))
-    assert co.benchmarks_root() is None
-    r = runner.invoke(app, ["bench", "--gnss", "--out", str(tmp_path / "g.json")])
-    assert r.exit_code == 2 and "source checkout" in r.output, r.output
+    monkeypatch.setattr(cli, "__file__", str(tmp_path / "src" / "allsource" / "cli.py"))
+    assert cli._checkout() is None
+    for cmd in (["bench", "--gnss", "--out", str(tmp_path / "g.json")], ["experiment", "scenario1"]):
+        r = runner.invoke(app, cmd)
+        assert r.exit_code == 2 and "source checkout" in r.output, r.output
     monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
-    assert co.benchmarks_root() == root
+    assert cli._checkout() == root

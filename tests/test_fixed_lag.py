@@ -50,7 +50,7 @@ def test_the_readout_is_the_window_marginal():
     of the window's whole graph (its factors and marginals at their linearization
     point) computed afresh, with seven sensors, cameras included."""
     import gtsam
-    from allsource.bench import _scenario
+    from benchmarks.bench import _scenario
     sim = simulate(_scenario("scenario1", 30.0, 21))   # seven sensors, cameras included
     est = Estimator(sim.rig)
     est.run([m for m in sim.measurements if m.t_arrival < 29.5])

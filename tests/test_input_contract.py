@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from allsource.contract import KINDS, RIG, T_END, good_stream, violations
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import parse_rig
+from benchmarks.contract import KINDS, RIG, T_END, good_stream, violations
 
 def _good(t_end=T_END, t_first=0.01, odometer=False):
     return good_stream(t_end, t_first, odometer)
@@ -170,7 +170,7 @@ GOOD = good_stream()
        st.sets(st.integers(1, len(GOOD) - 1), max_size=5))
 def test_junk_mixed_into_a_stream_is_rejected_and_costs_no_good_reading(clean, junk, plug, advances):
     # no exception escapes, each junk reading is counted, no good reading is lost, and the
-    # answer is the clean run's (with the same plug events) to 1e-9 m (allsource/contract.py)
+    # answer is the clean run's (with the same plug events) to 1e-9 m (benchmarks/contract.py)
     assert violations(GOOD, junk, plug, advances, clean) == []
 
 

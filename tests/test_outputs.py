@@ -61,7 +61,7 @@ def test_plot_a_run_against_its_truth(tmp_path):
 
 def test_live_reads_json_lines_and_writes_solutions_and_predictions(tmp_path):
     import json
-    from allsource.contract import RIG, good_stream
+    from benchmarks.contract import RIG, good_stream
     from allsource.rig import dump_rig, parse_rig
     rig = dump_rig(parse_rig(RIG), tmp_path / "rig.yaml")
     lines = [json.dumps({"sensor": m.sensor_id, "t": m.t_valid, "value": m.value.tolist()})
@@ -88,7 +88,7 @@ def test_live_over_a_local_socket(tmp_path, kind):
     import json
     import socket
     import threading
-    from allsource.contract import RIG, good_stream
+    from benchmarks.contract import RIG, good_stream
     from allsource.core.estimator import Estimator
     from allsource.live import run_lines, serve
     from allsource.rig import parse_rig

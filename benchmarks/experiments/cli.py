@@ -1,5 +1,6 @@
-"""`allsource experiment ...`: the paper's two experiments (a typer sub-app;
-the main CLI mounts it). Thin: every command is one library call."""
+"""`allsource experiment ...`: the paper's two experiments (the installed CLI
+runs it as `python -m benchmarks.experiments.cli` in the source checkout).
+Thin: every command is one library call."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from typing import Optional
 
 import typer
 
-app = typer.Typer(help="The paper's experiments on the simulator (section V).", no_args_is_help=True)
+app = typer.Typer(help="The paper's experiments on the simulator (section V).", no_args_is_help=True,
+                  add_completion=False)
 
 
 def _quiet():
@@ -144,4 +146,4 @@ def euroc_vio_cmd(features: Optional[Path] = typer.Option(None, help="feature-tr
 
 
 if __name__ == "__main__":  # pragma: no cover
-    app()
+    app(prog_name="allsource experiment")

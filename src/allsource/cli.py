@@ -20,13 +20,51 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _benchmarks(module: str):
-    """`benchmarks.<module>` of the source checkout, or a clear error."""
-    from .checkout import NoCheckout, import_benchmarks
+def _checkout() -> Path | None:
+    """The source checkout that holds benchmarks/ (not installed): the current
+    directory or a parent, or the one this package runs from (an editable install)."""
+    here = Path.cwd().resolve()
+    for c in (here, *here.parents, Path(__file__).resolve().parents[2]):
+        if (c / "benchmarks" / "__init__.py").is_file() and (c / "pyproject.toml").is_file():
+            return c
+    return None
+
+
+def _run_in_checkout(module: str, args: list[str]) -> None:
+    """`python -m benchmarks.<module> ARGS` in a process of its own, the checkout
+    importable there; its output and exit code are the command's."""
+    import os
+    import subprocess
+    import sys
+    root = _checkout()
+    if root is None:
+        _fail("this command runs the benchmarks/ folder of a source checkout: run it from "
+              "a clone of the repository (git clone ...; cd allsource)")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
+    cmd = [sys.executable, "-P", "-m", f"benchmarks.{module}", *args]   # -P: the checkout's, not the cwd's
     try:
-        return import_benchmarks(module)
-    except NoCheckout as e:
-        _fail(str(e))
+        sys.stdout.fileno(), sys.stderr.fileno()
+        inherit = True
+    except (AttributeError, OSError, ValueError):   # captured streams (a test runner, a notebook)
+        inherit = False
+    if inherit:
+        sys.stdout.flush()
+        code = subprocess.run(cmd, env=env).returncode
+    else:
+        import threading
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        err = threading.Thread(target=lambda: sys.stderr.writelines(p.stderr))
+        err.start()
+        for line in p.stdout:
+            sys.stdout.write(line)
+        err.join()
+        code = p.wait()
+    raise typer.Exit(code)
+
+
+# the commands run in the checkout take every argument as it is, --help included
+_PASS_THROUGH = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
 
 
 def _out_dir(out: Path) -> None:
@@ -358,66 +396,13 @@ def _pct(a, q):
     return np.percentile(a, q) if len(a) else float("nan")
 
 
-@app.command()
-def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
-          scenario: str = typer.Option("demo", help="scenario to run: demo, scenario1, cameras, ... or a YAML file"),
-          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
-          duration: Optional[float] = typer.Option(None, help="set the route to this many seconds"),
-          seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
-          smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
-          delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
-          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (in the JSON)"),
-          real_md: Optional[Path] = typer.Option(None, help="with --real: also write the real-data table "
-                                                 "(markdown) here"),
-          contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
-                                       "with junk (allsource/contract.py); exit 1 on a violation"),
-          outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
-                                     "seeds of the demo (IMU + GPS)"),
-          gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
-                                    "adaptive mixture)")):
+@app.command(context_settings=_PASS_THROUGH, add_help_option=False)
+def bench(ctx: typer.Context):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
-    memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
-    GTSAM loop (demo), delayed/in-order. Writes JSON."""
-    if contract:
-        from .contract import run_contract
-        rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2, default=str))
-        console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
-                      f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
-        raise typer.Exit(1 if rep["violating_streams"] else 0)
-    if gnss:
-        run_gnss_bench = _benchmarks("bench_real").run_gnss_bench
-        try:
-            rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
-        except FileNotFoundError as e:   # DatasetNotFound
-            _fail(str(e))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
-        console.print(f"wrote {out}")
-        return
-    if outage:
-        from .bench import run_outage
-        rep = run_outage(outage, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
-        console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
-                      f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
-        return
-    from .bench import run_bench
-    run_real_bench = _benchmarks("bench_real").run_real_bench if real else None   # before hours of runs
-    kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
-             "both": ("fixed_lag", "full")}
-    if smoother not in kinds:
-        _fail(f"--smoother must be fixed, full or both (got {smoother!r})")
-    report = run_bench(scenario, _sensor_list(sensors), duration_s=duration, seed=seed,
-                       smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
-    if real:
-        report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
-    console.print(f"wrote {out}")
+    memory over time, replay ratio, overhead against a hand-written GTSAM loop, delayed against
+    in-order; --contract, --outage, --real, --gnss (`allsource bench --help`). Runs the source
+    checkout's benchmarks/."""
+    _run_in_checkout("cli", ctx.args)
 
 
 @app.command()
@@ -559,24 +544,20 @@ def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead
     _emit(json.dumps(schema(), indent=2), out)
 
 
+@app.command(context_settings=_PASS_THROUGH, add_help_option=False)
+def experiment(ctx: typer.Context):
+    """The paper's experiments (`allsource experiment --help`). Runs the source checkout's
+    benchmarks/."""
+    _run_in_checkout("experiments.cli", ctx.args)
+
+
 def _mount_optional() -> None:
-    """Sub-commands that live with their modules; `experiment` with the source
-    checkout's benchmarks/ (not installed: allsource/checkout.py)."""
+    """Sub-commands that live with their modules."""
     import importlib
-    from .checkout import NoCheckout, import_benchmarks
     try:
         app.add_typer(importlib.import_module("allsource.datasets.cli").app, name="dataset")
     except ModuleNotFoundError as e:
         logging.getLogger(__name__).warning("'allsource dataset' unavailable: %s", e)
-    try:
-        app.add_typer(import_benchmarks("experiments.cli").app, name="experiment")
-    except NoCheckout as e:
-        why = str(e)
-
-        @app.command("experiment", context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
-                     help="The paper's experiments (needs a source checkout).")
-        def experiment_unavailable():
-            _fail(why)
 
 
 _mount_optional()

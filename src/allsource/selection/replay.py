@@ -114,7 +114,7 @@ class RunCache:
 
     # code a full run does not execute: changing how the selection ranks, or
     # how an experiment reports, must not throw away hours of full runs
-    _NOT_RUN = ("selection/", "cli.py", "checkout.py", "bench.py", "bench_raw.py", "ros/")
+    _NOT_RUN = ("selection/", "cli.py", "ros/")
 
     @classmethod
     def fingerprint_of(cls, *parts) -> str:

@@ -23,11 +23,11 @@ import time
 import gtsam
 import numpy as np
 
-from .core.backend import isam2_params
-from .core.state_graph import relinearize_thresholds
-from .factors.heading import yaw_factor
-from .factors.speed import speed_factor
-from .sensors.imu import ImuNoiseParams, preintegration_params
+from allsource.core.backend import isam2_params
+from allsource.core.state_graph import relinearize_thresholds
+from allsource.factors.heading import yaw_factor
+from allsource.factors.speed import speed_factor
+from allsource.sensors.imu import ImuNoiseParams, preintegration_params
 
 
 def X(i):

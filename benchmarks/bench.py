@@ -17,12 +17,12 @@ import time
 import gtsam
 import numpy as np
 
-from .core.backend import isam2_params, make_backend
-from .core.estimator import Estimator
-from .progress import progress_bar
-from .core.state_graph import relinearize_thresholds
-from .sim.delivery import with_latency
-from .sim.scenario import load_scenario, simulate
+from allsource.core.backend import isam2_params, make_backend
+from allsource.core.estimator import Estimator
+from allsource.core.state_graph import relinearize_thresholds
+from allsource.progress import progress_bar
+from allsource.sim.delivery import with_latency
+from allsource.sim.scenario import load_scenario, simulate
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -116,7 +116,7 @@ def overhead(rig, measurements, ref, repeats: int = 2) -> dict:
     """Whole-run and per-update CPU of the estimator over the hand-written GTSAM
     loop on the same readings, alternated in this process (medians of `repeats`)."""
     from .bench_raw import raw_demo_run
-    from .evaluation.metrics import error_stats
+    from allsource.evaluation.metrics import error_stats
     est_cpu, raw_cpu, est_p50, raw_p50 = [], [], [], []
     for _ in range(repeats):
         e = timed_run(rig, measurements, "fixed_lag")
@@ -180,7 +180,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
     sc = _scenario(scenario, duration_s, seed)
     sim = simulate(sc, sensors)
     duration = sim.truth.duration
-    from .evaluation.metrics import Reference, error_stats
+    from allsource.evaluation.metrics import Reference, error_stats
     ref = Reference.from_truth(sim.truth)
     from .bench_raw import machine_anchor
     anchor_before = machine_anchor()   # how fast the machine is now: read absolute figures against it
@@ -286,9 +286,9 @@ def run_outage(seeds: int = 10, t_out: float = 150.0, length_s: float = 120.0, e
     """Consistency over an aiding loss: the demo's IMU + GPS, the GPS out for
     length_s from t_out, seeds 1..seeds. Per seed and pooled: mean NEES and
     3-sigma coverage per axis over the outage and 5 s after it."""
-    from .evaluation.metrics import Reference, error_stats, position_errors
-    from .runner import run
-    from .sim.scenario import load_scenario, simulate
+    from allsource.evaluation.metrics import Reference, error_stats, position_errors
+    from allsource.runner import run
+    from allsource.sim.scenario import load_scenario, simulate
     sc = load_scenario("demo")
     rows, pool_e, pool_s = [], [], []
     for seed in range(1, seeds + 1):

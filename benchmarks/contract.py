@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from .core.estimator import Estimator
-from .measurement import Measurement as M
-from .rig import parse_rig
+from allsource.core.estimator import Estimator
+from allsource.measurement import Measurement as M
+from allsource.rig import parse_rig
 
 RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
        "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},

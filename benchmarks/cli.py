@@ -1,0 +1,92 @@
+"""`allsource bench ...`: the command line of the bench (the installed CLI
+runs it as `python -m benchmarks.cli` in the source checkout). Thin: every
+mode is one call into bench.py, contract.py or bench_real.py."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+app = typer.Typer(add_completion=False)
+console = Console(width=max(Console().width, 110))
+
+
+def _fail(msg: str) -> None:
+    console.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)
+    raise typer.Exit(2)
+
+
+def _sensor_list(s: Optional[str]):
+    return None if not s else [x.strip() for x in s.split(",") if x.strip()]
+
+
+@app.command()
+def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
+          scenario: str = typer.Option("demo", help="scenario to run: demo, scenario1, cameras, ... or a YAML file"),
+          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
+          duration: Optional[float] = typer.Option(None, help="set the route to this many seconds"),
+          seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
+          smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
+          delayed: bool = typer.Option(True, help="also time in-order against delayed delivery"),
+          real: bool = typer.Option(False, "--real", help="also benchmark the real data sets (in the JSON)"),
+          real_md: Optional[Path] = typer.Option(None, help="with --real: also write the real-data table "
+                                                 "(markdown) here"),
+          contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
+                                       "with junk (benchmarks/contract.py); exit 1 on a violation"),
+          outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
+                                     "seeds of the demo (IMU + GPS)"),
+          gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
+                                    "adaptive mixture)")):
+    """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
+    memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
+    GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if contract:
+        from .contract import run_contract
+        rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2, default=str))
+        console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
+                      f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
+        raise typer.Exit(1 if rep["violating_streams"] else 0)
+    if gnss:
+        from .bench_real import run_gnss_bench
+        try:
+            rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
+        except FileNotFoundError as e:   # DatasetNotFound
+            _fail(str(e))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"wrote {out}")
+        return
+    if outage:
+        from .bench import run_outage
+        rep = run_outage(outage, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
+                      f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
+        return
+    from .bench import run_bench
+    if real:
+        from .bench_real import run_real_bench   # before the hours of runs
+    kinds = {"fixed": ("fixed_lag",), "fixed_lag": ("fixed_lag",), "full": ("full",),
+             "both": ("fixed_lag", "full")}
+    if smoother not in kinds:
+        _fail(f"--smoother must be fixed, full or both (got {smoother!r})")
+    report = run_bench(scenario, _sensor_list(sensors), duration_s=duration, seed=seed,
+                       smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
+    if real:
+        report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
+    console.print(f"wrote {out}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app(prog_name="allsource bench")
