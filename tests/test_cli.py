@@ -65,11 +65,15 @@ def test_bench_tiny(tmp_path):
 
 
 def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
-    for bad, why in (("21,21", "distinct"), ("21,x", "integers"), ("", "distinct")):
-        r = runner.invoke(app, ["experiment", "scenario1", "--seeds", bad, "--out", str(tmp_path)])
+    from benchmarks.experiments.cli import app as experiments
+    for bad, why in (("21,x", "integers"), ("", "distinct")):
+        r = runner.invoke(experiments, ["scenario1", "--seeds", bad, "--out", str(tmp_path)])
         assert r.exit_code == 2 and why in r.output, r.output
-    r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
+    r = runner.invoke(experiments, ["scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--seed" in r.output
+    # `allsource experiment` runs it in the checkout: the arguments, output and exit code pass through
+    r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "21,21", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "distinct" in r.output, r.output
 
 
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):

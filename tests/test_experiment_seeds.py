@@ -138,14 +138,14 @@ def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tm
 
 def test_features_cli_rejects_bad_seed_lists():
     from typer.testing import CliRunner
-    from allsource.cli import app
+    from benchmarks.experiments.cli import app
     for bad in (["--seeds", "1,x", "--out", "o"], ["--seeds", "1,1", "--out", "o"], ["--seeds", "3"],
                 ["--scenario", "no_such_scenario", "--seeds", "3", "--out", "o"],
                 ["--selection", "min_mature=abc"], ["--selection", "no_such_setting=1"],
                 ["--selection", "min_mature"], ["--selection", "enabled=false"],
                 ["--tracker", "no_such_setting=1"], ["--tracker", "tracks_moving=many"],
                 ["--tracker", "tracks_moving=-5"], ["--tracker", "tracks_moving=.nan"]):
-        r = CliRunner().invoke(app, ["experiment", "features", *bad])
+        r = CliRunner().invoke(app, ["features", *bad])
         assert r.exit_code == 2 and "Traceback" not in r.output, (bad, r.output)   # before any run
 
 
