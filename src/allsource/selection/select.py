@@ -5,7 +5,6 @@ within budget when none does)."""
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
