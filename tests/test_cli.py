@@ -26,7 +26,7 @@ def test_simulate_run_eval(tmp_path):
     assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
     # the files the CLI wrote give the figure it printed: measured 1.32 m RMS, 100 % 3-sigma cover
     from allsource.evaluation.metrics import Reference, error_stats
-    from allsource.evaluation.trajectory_io import read_solutions, read_tum
+    from allsource.trajectory_io import read_solutions, read_tum
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
     st = error_stats(t, p, Reference(*read_tum(tmp_path / "sim" / "truth.tum")), R, C)
     assert st.n == 40 and st.rms_m < 2.0, st
@@ -65,11 +65,15 @@ def test_bench_tiny(tmp_path):
 
 
 def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
-    for bad, why in (("21,21", "distinct"), ("21,x", "integers"), ("", "distinct")):
-        r = runner.invoke(app, ["experiment", "scenario1", "--seeds", bad, "--out", str(tmp_path)])
+    from benchmarks.experiments.cli import app as experiments
+    for bad, why in (("21,x", "integers"), ("", "distinct")):
+        r = runner.invoke(experiments, ["scenario1", "--seeds", bad, "--out", str(tmp_path)])
         assert r.exit_code == 2 and why in r.output, r.output
-    r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
+    r = runner.invoke(experiments, ["scenario1", "--seeds", "1,2", "--seed", "3", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--seed" in r.output
+    # `allsource experiment` runs it in the checkout: the arguments, output and exit code pass through
+    r = runner.invoke(app, ["experiment", "scenario1", "--seeds", "21,21", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "distinct" in r.output, r.output
 
 
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):
@@ -86,15 +90,16 @@ def test_bench_overhead_against_the_hand_written_loop(tmp_path):
 
 
 def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
-    """benchmarks/ (experiments, real-data bench) is not installed: found from the
-    current directory or beside an editable install, else a clear error."""
-    import allsource.checkout as co
-    root = co.benchmarks_root()
+    """benchmarks/ (the bench, experiments, real-data bench) is not installed: found from
+    the current directory or beside an editable install, else a clear error."""
+    import allsource.cli as cli
+    root = cli._checkout()
     assert root is not None and (root / "benchmarks" / "experiments" / "features.py").is_file()
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(co, "__file__", str(tmp_path / "src" / "allsource" / "checkout.py"))
-    assert co.benchmarks_root() is None
-    r = runner.invoke(app, ["bench", "--gnss", "--out", str(tmp_path / "g.json")])
-    assert r.exit_code == 2 and "source checkout" in r.output, r.output
+    monkeypatch.setattr(cli, "__file__", str(tmp_path / "src" / "allsource" / "cli.py"))
+    assert cli._checkout() is None
+    for cmd in (["bench", "--gnss", "--out", str(tmp_path / "g.json")], ["experiment", "scenario1"]):
+        r = runner.invoke(app, cmd)
+        assert r.exit_code == 2 and "source checkout" in r.output, r.output
     monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
-    assert co.benchmarks_root() == root
+    assert cli._checkout() == root

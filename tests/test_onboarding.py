@@ -9,8 +9,9 @@ from typer.testing import CliRunner
 
 from allsource.cli import app
 from allsource.evaluation.align import ate, posyaw
-from allsource.evaluation.trajectory_io import write_tum
+from allsource.trajectory_io import write_tum
 from allsource.rig import RigError, parse_rig
+from allsource.sensors.registry import default_registry
 
 runner = CliRunner()
 
@@ -30,7 +31,7 @@ def test_version():
 ])
 def test_an_unknown_key_names_the_sensor_and_the_key_meant(rig, where, meant):
     with pytest.raises(RigError) as e:
-        parse_rig(rig)
+        parse_rig(rig, registry=default_registry())
     assert f"{where}:" in str(e.value) and f"did you mean {meant}?" in str(e.value), str(e.value)
 
 
@@ -76,7 +77,7 @@ def test_rig_template_is_a_valid_rig_with_every_key_explained(tmp_path):
     r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(tmp_path / "rig.yaml")])
     assert r.exit_code == 0, r.output
     text = (tmp_path / "rig.yaml").read_text()
-    rig = load_rig(tmp_path / "rig.yaml")
+    rig = load_rig(tmp_path / "rig.yaml", default_registry())
     assert [s.id for s in rig.sensors] == ["imu", "gps1", "odometer", "gps2"]
     from allsource.sensors.imu import ImuNoiseParams
     assert rig.sensor("imu").noise["gyro_noise_density"] == ImuNoiseParams().gyro_noise_density
@@ -110,7 +111,7 @@ def test_eval_takes_position_only_truth_and_reports_horizontal_vertical_and_per_
     assert "horiz. m" in r.output and "vert. m" in r.output and "NEES E/N/U" in r.output
     assert "rot RMS" not in r.output                          # no orientation in the truth
     from allsource.evaluation.metrics import Reference, error_stats
-    from allsource.evaluation.trajectory_io import read_solutions
+    from allsource.trajectory_io import read_solutions
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
     st = error_stats(t, p, Reference(d[:, 0], d[:, 1:4]), R, C)
     assert st.rot_rms_deg is None
@@ -122,7 +123,7 @@ def test_eval_takes_its_default_alignment_from_truth_json(tmp_path):
     """dataset convert and the simulator record whether the truth shares the
     rig's frame (truth.json); eval aligns by default only when it does not."""
     import json
-    from allsource.evaluation.trajectory_io import write_truth_meta, write_tum
+    from allsource.trajectory_io import write_truth_meta, write_tum
     from scipy.spatial.transform import Rotation
     t = np.arange(0, 60.0, 0.5)
     p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])
