@@ -26,7 +26,6 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "allsource"
 # (test_temporary_allowances_are_still_needed says when).
 TEMPORARY_ALLOWED = {
     ("core/estimator.py", "sensors"),
-    ("sensors/imu.py", "core"),
     ("sim/sensor_models.py", "sensors"),
     ("sim/camera_models.py", "sensors"),
 }
