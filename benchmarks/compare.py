@@ -85,7 +85,8 @@ def cpu_ms(cpu_s) -> dict:
 
 def cost_ratio(base: list[dict], head: list[dict]) -> dict:
     """Per-round {"p50", "p99", "anchor"} (ms) of each tree: the head's median
-    over rounds over the base's, raw and with each round over its anchor."""
+    over rounds over the base's, raw and with each round over its anchor (the
+    mean of the anchor timed before and after the round, in its process)."""
     def med(rows, key, anchored=False):
         return float(np.median([r[key] / r["anchor"] if anchored else r[key] for r in rows]))
     return {"base_p50_ms": [r["p50"] for r in base], "head_p50_ms": [r["p50"] for r in head],
@@ -178,6 +179,8 @@ def compare(base_rev: str, head: str | None = None, rounds: int = 3, duration_s:
             for t in trees:
                 echo(f"round {i + 1} of {rounds}: {t.label} ({t.short}), the demo and Scenario 1")
                 r = run_worker(t, "online", duration_s, contract_n)
+                if not i:
+                    echo(f"  allsource from {r['allsource_file']}")
                 runs[t.label].append(r)
                 anchors.append({"tree": t.label, "job": f"online round {i + 1}",
                                 "before_ms": r["anchor_before_ms"], "after_ms": r["anchor_after_ms"]})
@@ -204,7 +207,8 @@ def compare(base_rev: str, head: str | None = None, rounds: int = 3, duration_s:
         out["online"][name] = c
         checks.append(verdict(f"{name}: online positions", c["max_dp_m"],
                               f"<= {ONLINE_TOL_M:g} m, same update times", online_passes(c)))
-        per_round = {k: [dict(cpu_ms(x["workloads"][name]["cpu_s"]), anchor=x["anchor_before_ms"]) for x in v]
+        per_round = {k: [dict(cpu_ms(x["workloads"][name]["cpu_s"]),
+                              anchor=(x["anchor_before_ms"] + x["anchor_after_ms"]) / 2) for x in v]
                      for k, v in runs.items()}
         out["cost"][name] = cost = cost_ratio(per_round["base"], per_round["head"])
         checks.append(verdict(f"{name}: per-update CPU p50, head / base", cost["p50_ratio"],
@@ -239,7 +243,7 @@ def summary(res: dict) -> str:
         lines.append(f"  per-update CPU p50 ms base {' '.join(f'{x:.2f}' for x in cost['base_p50_ms'])}, "
                      f"head {' '.join(f'{x:.2f}' for x in cost['head_p50_ms'])}: ratio {cost['p50_ratio']:.3f} "
                      f"(anchored {cost['p50_ratio_anchored']:.3f}; p99 {cost['p99_ratio']:.3f})")
-    an = [a["before_ms"] for a in res["machine"]["anchor_p50_ms"]] + [a["after_ms"] for a in res["machine"]["anchor_p50_ms"]]
+    an = [a[k] for a in res["machine"]["anchor_p50_ms"] for k in ("before_ms", "after_ms")]
     lines.append(f"machine anchor p50 {min(an):.2f}-{max(an):.2f} ms over the processes")
     for c in res["checks"]:
         lines.append(f"{'pass' if c['pass'] else 'FAIL'}  {c['check']}: {c['value']:.4g} ({c['threshold']})")
