@@ -170,64 +170,73 @@ def run_worker(tree: Tree, job: str, duration_s: float | None, contract_n: int) 
     return res
 
 
-def compare(base_rev: str, head: str | None = None, rounds: int = 3, duration_s: float | None = None,
-            contract_n: int = CONTRACT_STREAMS, echo=lambda s: None) -> dict:
-    with checked_out(base_rev, head) as trees:
-        runs = {t.label: [] for t in trees}
-        anchors = []
-        for i in range(rounds):
-            for t in trees:
-                echo(f"round {i + 1} of {rounds}: {t.label} ({t.short}), the demo and Scenario 1")
-                r = run_worker(t, "online", duration_s, contract_n)
-                if not i:
-                    echo(f"  allsource from {r['allsource_file']}")
-                runs[t.label].append(r)
-                anchors.append({"tree": t.label, "job": f"online round {i + 1}",
-                                "before_ms": r["anchor_before_ms"], "after_ms": r["anchor_after_ms"]})
-        chk = {}
+def run_trees(trees: tuple[Tree, Tree], rounds: int, duration_s: float | None, contract_n: int, echo) -> dict:
+    """The online runs, alternated between the trees round by round, then each
+    tree's delayed-delivery and contract checks: {label: {"online": [...], "checks": ...}}."""
+    runs = {t.label: {"online": []} for t in trees}
+    for i in range(rounds):
         for t in trees:
-            echo(f"{t.label}: in-order against delayed delivery, the contract on {contract_n} streams")
-            chk[t.label] = r = run_worker(t, "checks", duration_s, contract_n)
-            anchors.append({"tree": t.label, "job": "checks",
-                            "before_ms": r["anchor_before_ms"], "after_ms": r["anchor_after_ms"]})
-        base, head_tree = trees
-    out = {"base": {"rev": base.rev, "commit": base.commit, "dirty": base.dirty},
-           "head": {"rev": head_tree.rev, "commit": head_tree.commit, "dirty": head_tree.dirty},
-           "rounds": rounds, "duration_s": duration_s, "online": {}, "cost": {}, "delayed": {}, "contract": {},
-           "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                       "cpus": os.cpu_count(), "anchor_module": runs["base"][0]["anchor_module"],
-                       "anchor_p50_ms": anchors}}
+            echo(f"round {i + 1} of {rounds}: {t.label} ({t.short}), the demo and Scenario 1")
+            runs[t.label]["online"].append(r := run_worker(t, "online", duration_s, contract_n))
+            if not i:
+                echo(f"  allsource from {r['allsource_file']}")
+    for t in trees:
+        echo(f"{t.label}: in-order against delayed delivery, the contract on {contract_n} streams")
+        runs[t.label]["checks"] = run_worker(t, "checks", duration_s, contract_n)
+    return runs
+
+
+def _anchors(r: dict) -> dict:
+    return {"module": r["anchor_module"], "before_ms": r["anchor_before_ms"], "after_ms": r["anchor_after_ms"]}
+
+
+def evaluate(runs: dict, contract_n: int) -> dict:
+    """The figures and the checks of run_trees' output."""
+    out = {"online": {}, "cost": {}, "delayed": {}, "contract": {},
+           "anchor_p50_ms": {k: {"online": [_anchors(x) for x in v["online"]], "checks": _anchors(v["checks"])}
+                             for k, v in runs.items()}}
     checks = []
-    for name in runs["base"][0]["workloads"]:
-        sols = {k: [x["workloads"][name] for x in v] for k, v in runs.items()}
-        c = compare_online(sols["base"][0], sols["head"][0])
+    for name in runs["base"]["online"][0]["workloads"]:
+        sols = {k: [x["workloads"][name] for x in v["online"]] for k, v in runs.items()}
+        out["online"][name] = c = compare_online(sols["base"][0], sols["head"][0])
         # each tree against its own first round: a run that is not repeatable shows here
         c["repeat_max_dp_m"] = {k: max([compare_online(v[0], x)["max_dp_m"] for x in v[1:]], default=0.0)
                                 for k, v in sols.items()}
-        out["online"][name] = c
         checks.append(verdict(f"{name}: online positions", c["max_dp_m"],
                               f"<= {ONLINE_TOL_M:g} m, same update times", online_passes(c)))
-        per_round = {k: [dict(cpu_ms(x["workloads"][name]["cpu_s"]),
-                              anchor=(x["anchor_before_ms"] + x["anchor_after_ms"]) / 2) for x in v]
-                     for k, v in runs.items()}
+        per_round = {k: [dict(cpu_ms(s["cpu_s"]), anchor=(x["anchor_before_ms"] + x["anchor_after_ms"]) / 2)
+                         for s, x in zip(sols[k], v["online"])] for k, v in runs.items()}
         out["cost"][name] = cost = cost_ratio(per_round["base"], per_round["head"])
         checks.append(verdict(f"{name}: per-update CPU p50, head / base", cost["p50_ratio"],
                               f"<= {COST_LIMIT}", cost["p50_ratio"] <= COST_LIMIT))
-    for k, r in chk.items():
-        d = r["delayed"]
+    for k, v in runs.items():
+        d = v["checks"]["delayed"]
         out["delayed"][k] = dd = dict(trajectory_difference(d["in_order"], d["delayed"]), sensors=d["sensors"],
                                       max_latency_s=d["max_latency_s"],
                                       rejections=[d["in_order"]["rejections"], d["delayed"]["rejections"]])
         checks.append(verdict(f"{k}: in-order against delayed", dd["max_dp_m"],
                               f"<= {DELAYED_TOL_M:g} m, same states",
                               dd["same_states"] and dd["max_dp_m"] <= DELAYED_TOL_M))
-        c = r["contract"]
+        c = v["checks"]["contract"]
         out["contract"][k] = {key: c[key] for key in ("module", "streams", "junk_readings", "violating_streams",
                                                       "examples", "wall_s")}
         checks.append(verdict(f"{k}: contract, violating streams", c["violating_streams"],
                               f"0 of {contract_n}", c["violating_streams"] == 0 and c["streams"] == contract_n))
     out["checks"] = checks
     out["pass"] = all(c["pass"] for c in checks)
+    return out
+
+
+def compare(base_rev: str, head: str | None = None, rounds: int = 3, duration_s: float | None = None,
+            contract_n: int = CONTRACT_STREAMS, echo=lambda s: None) -> dict:
+    """Check out the trees, run them and evaluate (see the module's doc)."""
+    with checked_out(base_rev, head) as trees:
+        runs = run_trees(trees, rounds, duration_s, contract_n, echo)
+    out = {t.label: {"rev": t.rev, "commit": t.commit, "dirty": t.dirty} for t in trees}
+    out.update({"rounds": rounds, "duration_s": duration_s,
+                "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                            "processor": platform.processor() or platform.machine()}})
+    out.update(evaluate(runs, contract_n))
     return out
 
 
@@ -243,7 +252,8 @@ def summary(res: dict) -> str:
         lines.append(f"  per-update CPU p50 ms base {' '.join(f'{x:.2f}' for x in cost['base_p50_ms'])}, "
                      f"head {' '.join(f'{x:.2f}' for x in cost['head_p50_ms'])}: ratio {cost['p50_ratio']:.3f} "
                      f"(anchored {cost['p50_ratio_anchored']:.3f}; p99 {cost['p99_ratio']:.3f})")
-    an = [a[k] for a in res["machine"]["anchor_p50_ms"] for k in ("before_ms", "after_ms")]
+    an = [a[k] for v in res["anchor_p50_ms"].values() for a in [*v["online"], v["checks"]]
+          for k in ("before_ms", "after_ms")]
     lines.append(f"machine anchor p50 {min(an):.2f}-{max(an):.2f} ms over the processes")
     for c in res["checks"]:
         lines.append(f"{'pass' if c['pass'] else 'FAIL'}  {c['check']}: {c['value']:.4g} ({c['threshold']})")

@@ -6,8 +6,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from benchmarks.compare import (COST_LIMIT, ROOT, compare, compare_online, cost_ratio, online_passes,
-                                trajectory_difference)
+from benchmarks.compare import (COST_LIMIT, ROOT, compare, compare_online, cost_ratio, evaluate,
+                                online_passes, trajectory_difference)
 
 
 def _solutions(n=50, seed=3):
@@ -68,6 +68,37 @@ def test_cost_ratio_is_of_the_medians_over_rounds():
     assert r["base_p50_ms"] == [10.0, 30.0, 12.0] and r["p50_ratio"] <= COST_LIMIT
 
 
+def _worker_outputs(cpu_ms, dp_delayed=0.0, violating=0):
+    """What one tree's workers return (compare_worker.py), made up."""
+    sol = {k: np.asarray(v).tolist() for k, v in _solutions().items()}
+    anchor = {"anchor_module": "anchor", "anchor_before_ms": 0.5, "anchor_after_ms": 0.5}
+    online = [dict(anchor, workloads={"demo": dict(sol, cpu_s=[1e-3 * ms] * 50)}) for ms in cpu_ms]
+    traj = {"t": [0.0, 1.0], "p": [[0.0, 0, 0], [1.0, 0, 0]]}
+    late = {"t": [0.0, 1.0], "p": [[0.0, 0, 0], [1.0, 0, dp_delayed]]}
+    checks = dict(anchor, delayed={"sensors": ["imu", "gps"], "max_latency_s": 2.0,
+                                   "in_order": dict(traj, rejections=0), "delayed": dict(late, rejections=0)},
+                  contract={"module": "contract", "streams": 10, "junk_readings": 40,
+                            "violating_streams": violating, "examples": [], "wall_s": 1.0})
+    return {"online": online, "checks": checks}
+
+
+def _verdicts(res):
+    return {c["check"]: c["pass"] for c in res["checks"]}
+
+
+def test_evaluate_passes_only_when_every_check_does():
+    res = evaluate({"base": _worker_outputs([5.0, 6.0]), "head": _worker_outputs([5.1, 6.2])}, 10)
+    assert res["pass"] and res["online"]["demo"]["max_dp_m"] == 0.0
+    assert res["cost"]["demo"]["p50_ratio"] == pytest.approx(5.65 / 5.5)
+    assert len(res["checks"]) == 6
+    res = evaluate({"base": _worker_outputs([5.0, 6.0]),
+                    "head": _worker_outputs([5.8, 6.0], dp_delayed=2e-6, violating=1)}, 10)
+    assert not res["pass"]
+    assert _verdicts(res) == {"demo: online positions": True, "demo: per-update CPU p50, head / base": False,
+                              "base: in-order against delayed": True, "base: contract, violating streams": True,
+                              "head: in-order against delayed": False, "head: contract, violating streams": False}
+
+
 @pytest.mark.slow
 def test_this_checkout_against_itself():
     """HEAD against itself (two checkouts) on 20 s of both routes: the same code
@@ -78,7 +109,7 @@ def test_this_checkout_against_itself():
     for name in ("demo", "scenario1"):
         c = res["online"][name]
         assert c["same_times"] and c["updates"][0] >= 19 and c["max_dp_m"] == 0.0 and c["max_dcov_m2"] == 0.0
-    assert {c["check"]: c["pass"] for c in res["checks"] if "CPU" not in c["check"]} == {
+    assert {k: v for k, v in _verdicts(res).items() if "CPU" not in k} == {
         "demo: online positions": True, "scenario1: online positions": True,
         "base: in-order against delayed": True, "base: contract, violating streams": True,
         "head: in-order against delayed": True, "head: contract, violating streams": True}
