@@ -102,7 +102,9 @@ def test_evaluate_passes_only_when_every_check_does():
 @pytest.mark.slow
 def test_this_checkout_against_itself():
     """HEAD against itself (two checkouts) on 20 s of both routes: the same code
-    gives the very same solutions, and every check but the (timing) cost one passes."""
+    gives the very same solutions, and every check but the (timing) cost one passes.
+    (Over the whole of Scenario 1, two processes of the same code were seen to
+    differ by 6e-11 m from t = 91 s on: this is exact only on a short run.)"""
     res = compare("HEAD", "HEAD", rounds=1, duration_s=20.0, contract_n=5)
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
     assert res["base"]["commit"] == res["head"]["commit"] == head.strip()
