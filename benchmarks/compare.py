@@ -16,9 +16,11 @@ its `benchmarks/`) on the path. The checks:
   batch trajectories within 1e-6 m, in each tree;
 - the input contract on 1000 random streams: none violating, in each tree.
 
-Writes every figure, each check's verdict and both trees' commits as JSON
-(default benchmarks/results/<date>-compare-<base>-<head>.json), a summary on
-stderr, and exits 1 when a check fails.
+Also recorded: each tree's own differences between its rounds, and the
+machine anchor (`bench_raw.machine_anchor`, the tree's) before and after
+each process. Writes every figure, each check's verdict and both trees'
+commits as JSON (default benchmarks/results/<date>-compare-<base>-<head>.json),
+a summary on stderr, and exits 1 when a check fails.
 """
 
 from __future__ import annotations
@@ -272,9 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, help="shorten both routes to this many seconds")
     ap.add_argument("--contract", type=int, default=CONTRACT_STREAMS, help="random streams for the contract")
     a = ap.parse_args(argv)
-    rounds = 1 if a.quick else a.rounds
-    if rounds < 1 or (not a.quick and rounds < 2):
+    if not a.quick and a.rounds < 2:
         ap.error("--rounds must be at least 2 (or --quick for one)")
+    rounds = 1 if a.quick else a.rounds
 
     def echo(s):
         print(s, file=sys.stderr, flush=True)
