@@ -197,6 +197,9 @@ def evaluate(runs: dict, contract_n: int) -> dict:
     out = {"online": {}, "cost": {}, "delayed": {}, "contract": {},
            "anchor_p50_ms": {k: {"online": [_anchors(x) for x in v["online"]], "checks": _anchors(v["checks"])}
                              for k, v in runs.items()}}
+    an = [a[k] for v in out["anchor_p50_ms"].values() for a in [*v["online"], v["checks"]]
+          for k in ("before_ms", "after_ms")]
+    out["anchor_range_ms"] = [min(an), max(an)]
     checks = []
     for name in runs["base"]["online"][0]["workloads"]:
         sols = {k: [x["workloads"][name] for x in v["online"]] for k, v in runs.items()}
@@ -254,9 +257,9 @@ def summary(res: dict) -> str:
         lines.append(f"  per-update CPU p50 ms base {' '.join(f'{x:.2f}' for x in cost['base_p50_ms'])}, "
                      f"head {' '.join(f'{x:.2f}' for x in cost['head_p50_ms'])}: ratio {cost['p50_ratio']:.3f} "
                      f"(anchored {cost['p50_ratio_anchored']:.3f}; p99 {cost['p99_ratio']:.3f})")
-    an = [a[k] for v in res["anchor_p50_ms"].values() for a in [*v["online"], v["checks"]]
-          for k in ("before_ms", "after_ms")]
-    lines.append(f"machine anchor p50 {min(an):.2f}-{max(an):.2f} ms over the processes")
+    lo, hi = res["anchor_range_ms"]
+    lines.append(f"machine anchor p50 {lo:.2f}-{hi:.2f} ms over the processes: the machine's speed varied "
+                 f"{hi / lo:.2f}x during the run, which bounds what a cost ratio can tell")
     for c in res["checks"]:
         lines.append(f"{'pass' if c['pass'] else 'FAIL'}  {c['check']}: {c['value']:.4g} ({c['threshold']})")
     n_ok = sum(c["pass"] for c in res["checks"])

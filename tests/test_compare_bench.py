@@ -90,7 +90,7 @@ def test_evaluate_passes_only_when_every_check_does():
     res = evaluate({"base": _worker_outputs([5.0, 6.0]), "head": _worker_outputs([5.1, 6.2])}, 10)
     assert res["pass"] and res["online"]["demo"]["max_dp_m"] == 0.0
     assert res["cost"]["demo"]["p50_ratio"] == pytest.approx(5.65 / 5.5)
-    assert len(res["checks"]) == 6
+    assert len(res["checks"]) == 6 and res["anchor_range_ms"] == [0.5, 0.5]
     res = evaluate({"base": _worker_outputs([5.0, 6.0]),
                     "head": _worker_outputs([5.8, 6.0], dp_delayed=2e-6, violating=1)}, 10)
     assert not res["pass"]
