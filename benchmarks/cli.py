@@ -1,6 +1,6 @@
 """`allsource bench ...`: the command line of the bench (the installed CLI
 runs it as `python -m benchmarks.cli` in the source checkout). Thin: every
-mode is one call into bench.py, contract.py or bench_real.py."""
+mode is one call into bench.py, contract.py, compare.py or bench_real.py."""
 
 from __future__ import annotations
 
@@ -41,10 +41,16 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
                                      "seeds of the demo (IMU + GPS)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
-                                    "adaptive mixture)")):
+                                    "adaptive mixture)"),
+          against: Optional[str] = typer.Option(None, help="instead: figures unchanged against this git revision "
+                                                "(benchmarks/compare.py: online positions, delayed delivery, "
+                                                "contract, per-update cost); JSON under benchmarks/results/")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if against:
+        from .compare import main as compare_main
+        raise typer.Exit(compare_main([against]))
     if contract:
         from .contract import run_contract
         rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
