@@ -3,7 +3,7 @@
 import numpy as np
 
 from allsource.sim.scenario import load_scenario, simulate
-from allsource.sim.sensor_models import SimSettings
+from allsource.sim_api import SimSettings
 
 
 def _short(seconds=60, **sensor_sim):

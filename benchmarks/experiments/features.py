@@ -34,7 +34,7 @@ from pydantic import ValidationError
 from allsource.core.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.rig import RigError
-from allsource.sim.camera_models import TRUTH_SETTINGS
+from allsource.sensors.camera_sim import TRUTH_SETTINGS
 from allsource.sim.scenario import simulate
 from allsource.vision.selection import SelectionParams
 from .seeds import load_draw

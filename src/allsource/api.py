@@ -168,6 +168,33 @@ class NoiseParams(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+class RosContext(Protocol):
+    """What the bag converter offers a type's message conversion: one per
+    mapped topic and sensor."""
+
+    options: BaseModel | None   # the topic entry's own keys (RosMapping.options), validated
+    memory: dict                # kept from one message of the topic to the next (relative poses)
+
+    def local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        """ENU position (m) of a geodetic one at the mapping's origin; without
+        an origin in the mapping, the first fix sets it."""
+
+
+@dataclass(frozen=True)
+class RosMapping:
+    """How ROS messages feed a sensor type (allsource.ros.bags).
+
+    `convert(msgtype, msg, t_valid, ctx)` returns (value, covariance or None),
+    or the reason the message is refused (a string, counted per topic).
+    """
+    messages: tuple[str, ...]         # the message types it takes, e.g. "sensor_msgs/msg/Imu"
+    convert: Callable[[str, Any, float, RosContext], Any]
+    suggested: tuple[str, ...] = ()   # of those, the ones a mapping template offers it for
+    options: type[BaseModel] | None = None   # keys a topic entry may add (a beacon's position)
+    template_keys: str = ""           # what the mapping template writes of them, to edit
+    starts_position: bool = False     # value[:3] is the body position: the first is the run's start
+
+
 class SensorPlugin:
     """Base class of a sensor type. Subclasses set the class attributes and
     implement `factors` (and, for a motion source, `motion_model`)."""
@@ -189,6 +216,15 @@ class SensorPlugin:
     # note says why (no factor per reading, or a mixture of its own)
     noise_mixture: ClassVar[bool] = True
     noise_mixture_note: ClassVar[str] = ""
+    # What the rest of allsource takes from the type's module, each optional:
+    # - simulate(truth, config, sim, rig, rng), a classmethod: the simulator model, the type's
+    #   readings (a list of Measurement) along the ground truth (allsource.sim_api has its
+    #   types and helpers); None: `allsource simulate` cannot drive the type
+    simulate: ClassVar[Callable[..., list] | None] = None
+    # the rig template's typical rate, Hz (the template says to set the real one); None: no entry
+    template_rate_hz: ClassVar[float | None] = None
+    # how ROS messages feed the type; None: it cannot be read from a bag
+    ros: ClassVar[RosMapping | None] = None
 
     def __init__(self, config: "SensorConfig", rig: "Rig"):
         self.config = config

@@ -1,6 +1,8 @@
 """Barometer. Value: [pressure_pa]. GTSAM's BarometricFactor with the
 barometer's own bias block (metres of height), carried only on states with
-barometer readings and linked by a random walk (paper III-B)."""
+barometer readings and linked by a random walk (paper III-B). From a bag: a
+FluidPressure. Simulated: the standard atmosphere at the true height, plus a
+random-walk bias (its start from sim.truth bias_m) and white noise."""
 
 from __future__ import annotations
 
@@ -8,7 +10,9 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+from ..api import BiasBlock, NoiseParams, RosMapping, SensorInfo, SensorPlugin
+from ..sim_api import emit, sample_times
+from . import ros_msgs
 
 
 class BaroNoise(NoiseParams):
@@ -17,11 +21,17 @@ class BaroNoise(NoiseParams):
     bias_rw: float = Field(0.01, gt=0, description="bias random walk, m/sqrt(s)")
 
 
+def _from_ros(msgtype, msg, t, ctx):
+    return [msg.fluid_pressure], None
+
+
 class BarometerSensor(SensorPlugin):
     type_name = "barometer"
     info = SensorInfo("unary", "global", ("altitude",), 1)
     Noise = BaroNoise
     value_size = 1
+    template_rate_hz = 5.0
+    ros = RosMapping((ros_msgs.FLUID_PRESSURE,), _from_ros, suggested=(ros_msgs.FLUID_PRESSURE,))
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -48,6 +58,18 @@ class BarometerSensor(SensorPlugin):
         kb = ctx.bias_key(self.id, s)
         h = self._conv.heightOut(m.value[0] / 1000.0) - self._alt0
         return [gtsam.BarometricFactor(s.pose, kb, self._conv.baroOut(h), self.noise_model([self.noise.sigma_m], m))]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        t = sample_times(truth, cfg, sim)
+        alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
+        b0 = float(sim.truth.get("bias_m", rng.normal(0, 2.0)))
+        dts = np.diff(t, prepend=t[0] if len(t) else 0.0)
+        bias = b0 + np.cumsum(rng.normal(0, 1, len(t)) * n.bias_rw * np.sqrt(dts))
+        vals = [[height_to_pressure_pa(alt0 + truth.at(ti)[1][2] + b + rng.normal(0, n.sigma_m))]
+                for ti, b in zip(t, bias)]
+        return emit(cfg, sim, rng, t, vals)
 
 
 def height_to_pressure_pa(h_asl: float) -> float:

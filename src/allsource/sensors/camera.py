@@ -13,6 +13,7 @@ A reading only records the observation (factors() returns nothing); at each
 periodic update, before the commit, `before_update` decides the complete
 frames (measurement selection, vision/selection.py) and brings the factors
 up to date (3-stage maturity, vision/maturity.py). See docs/cameras.md.
+Simulated: feature tracks of landmarks on the route's facades (camera_sim.py).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from ..vision.maturity import CameraModel, MaturityEngine, MaturityParams
 from ..vision.selection import FrameSelection, SelectionParams, is_keyframe, select
 from ..vision.tracks import TrackStore
 from ..api import NoiseParams, SensorInfo, SensorPlugin
+from . import camera_sim
 
 
 class CameraNoise(NoiseParams):
@@ -73,6 +75,7 @@ class CameraSensor(SensorPlugin):
     info = SensorInfo("extrinsic", "differential", ("pose",), 6)
     Noise = CameraNoise
     value_size = 3
+    template_rate_hz = 4.0
     _stereo = False
 
     def __init__(self, config, rig):
@@ -100,6 +103,11 @@ class CameraSensor(SensorPlugin):
     @classmethod
     def validate_noise(cls, noise):
         return cls.Noise.model_validate(noise or {})
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        params = CameraParams.model_validate(cfg.params or {})
+        return camera_sim.simulate(truth, cfg, sim, rng, params, cls.validate_noise(cfg.noise), cls._stereo)
 
     # ------------------------------------------------------------------ readings
     def check(self, m):

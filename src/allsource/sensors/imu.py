@@ -16,8 +16,10 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..api import NoiseParams, SensorInfo, SensorPlugin, StateKeys
+from ..api import NoiseParams, RosMapping, SensorInfo, SensorPlugin, StateKeys
 from ..core.constant_velocity import ConstantVelocityModel
+from ..sim_api import emit
+from . import ros_msgs
 
 
 class ImuNoiseParams(NoiseParams):
@@ -234,6 +236,11 @@ class ImuMotionModel:
         return pim
 
 
+def _from_ros(msgtype, msg, t, ctx):
+    a, g = msg.linear_acceleration, msg.angular_velocity
+    return [a.x, a.y, a.z, g.x, g.y, g.z], None
+
+
 def _skew(v):
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
@@ -245,6 +252,8 @@ class ImuSensor(SensorPlugin):
     info = SensorInfo("motion", "differential", ("rotation", "acceleration"), 6)
     Noise = ImuNoiseParams
     value_size = 6
+    template_rate_hz = 100.0
+    ros = RosMapping((ros_msgs.IMU,), _from_ros, suggested=(ros_msgs.IMU,))
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -269,3 +278,25 @@ class ImuSensor(SensorPlugin):
 
     def ingest(self, m) -> None:
         self._model.add_sample(m.t_valid, m.value)
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        """At the truth's own rate: white noise and random-walk biases, the initial
+        biases from sim.truth (accel_bias, gyro_bias) or the rig's initial sigmas."""
+        n = cls.validate_noise(cfg.noise)
+        rate = cfg.rate_hz
+        if abs(rate - 1.0 / np.median(np.diff(truth.t))) > 1e-6:
+            raise ValueError(f"IMU {cfg.id!r}: rate {rate} Hz must equal the truth rate")
+        N = len(truth.t)
+        dt = 1.0 / rate
+        ini = rig.initial
+        ba0 = np.asarray(sim.truth.get("accel_bias", rng.normal(0, ini.accel_bias_sigma, 3)), float)
+        bg0 = np.asarray(sim.truth.get("gyro_bias", rng.normal(0, ini.gyro_bias_sigma, 3)), float)
+        ba = ba0 + np.cumsum(rng.normal(0, n.accel_bias_rw * np.sqrt(dt), (N, 3)), axis=0)
+        bg = bg0 + np.cumsum(rng.normal(0, n.gyro_bias_rw * np.sqrt(dt), (N, 3)), axis=0)
+        acc = truth.specific_force + ba + rng.normal(0, n.accel_noise_density * np.sqrt(rate), (N, 3))
+        gyr = truth.gyro + bg + rng.normal(0, n.gyro_noise_density * np.sqrt(rate), (N, 3))
+        keep = np.ones(N, bool)
+        for a, b in sim.dropouts:
+            keep &= ~((truth.t >= a) & (truth.t < b))
+        return emit(cfg, sim, rng, truth.t[keep], np.hstack([acc, gyr])[keep])

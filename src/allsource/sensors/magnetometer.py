@@ -10,7 +10,12 @@ weights make, held in the graph as a built-in GPSFactorArm (replaced when the
 weights change). A reading attached to a nearby state is bridged by that
 state's current velocity estimate (0.1 s x 0.05 m/s of velocity error is
 millimetres against the peaks' metres). A reading's covariance (3K x 3K),
-when given, supplies the per-peak covariance from its first 3x3 block."""
+when given, supplies the per-peak covariance from its first 3x3 block.
+
+Simulated: n_peaks (sim.truth, 20) candidates per reading, the true one (with
+probability p_true, default 1) at the true sensor position plus the peak
+noise, the others uniform within +-spread_m (200) horizontally and
++-spread_v_m (5) vertically around it, in random order."""
 
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ from pydantic import Field
 from ..noise.mixture import UpdateMixture, refresh_all
 from ..noise.robust import apply_robust
 from ..api import NoiseParams, SensorInfo, SensorPlugin
+from ..sim_api import emit, sample_times, sensor_pose
 
 
 class MagnetometerNoise(NoiseParams):
@@ -53,6 +59,7 @@ class MagnetometerSensor(SensorPlugin):
     Noise = MagnetometerNoise
     gaussian = False   # a mixture over the map's peaks: it bounds its own influence
     value_size = None
+    template_rate_hz = 10.0
     # 10 Hz fixes would triple the states of a camera rig; the nearest state, bridged by its
     # velocity, gives the same answer (paper III-C makes a state per reading: attach: own_state)
     attach_modes = ("nearest", "own_state")
@@ -107,3 +114,21 @@ class MagnetometerSensor(SensorPlugin):
 
     def purge(self, t: float) -> None:
         self._fixes = [f for f in self._fixes if f.state.t >= t]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        k = int(sim.truth.get("n_peaks", 20))
+        spread = float(sim.truth.get("spread_m", 200.0))
+        spread_v = float(sim.truth.get("spread_v_m", 5.0))
+        p_true = float(sim.truth.get("p_true", 1.0))
+        sig = np.array([n.sigma_h, n.sigma_h, n.sigma_v or n.sigma_h])
+        ts, vals = [], []
+        for ti in sample_times(truth, cfg, sim):
+            ps = sensor_pose(truth, cfg, ti)[4]
+            peaks = ps + rng.uniform(-1, 1, (k, 3)) * np.array([spread, spread, spread_v])
+            if rng.random() < p_true:
+                peaks[0] = ps + rng.normal(0, 1, 3) * sig
+            ts.append(ti)
+            vals.append(peaks[rng.permutation(k)].reshape(-1))
+        return emit(cfg, sim, rng, np.asarray(ts), np.asarray(vals).reshape(len(ts), 3 * k))

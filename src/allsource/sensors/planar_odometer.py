@@ -11,7 +11,12 @@ The factor is GTSAM's BetweenFactorPose3 (C++, no Python callback): x, y and yaw
 from the twist's noise times dt, and the motion out of the ground plane (z,
 roll, pitch) held tight per step, so a robot with no IMU stays on
 its plane (`planar_sigma_m`, `planar_sigma_rad`). A reading's covariance (3x3, diagonal or one variance) is of
-(vx, vy, wz); its diagonal is used."""
+(vx, vy, wz); its diagonal is used.
+
+From a bag: the twist of an Odometry (its covariance's vx, vy, wz diagonal) or
+a TwistStamped. Simulated: the mean twist over each interval, as wheel
+odometry reports it (the log of the ground-plane relative pose from the
+previous reading, over dt), plus white noise."""
 
 from __future__ import annotations
 
@@ -22,8 +27,10 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..api import SIGMA_FLOOR_RATIO, NoiseParams, Reject, SensorInfo, SensorPlugin
+from ..api import SIGMA_FLOOR_RATIO, NoiseParams, Reject, RosMapping, SensorInfo, SensorPlugin
 from ..noise.robust import apply_robust
+from ..sim_api import emit, sample_times
+from . import ros_msgs
 
 
 class PlanarOdometerNoise(NoiseParams):
@@ -43,12 +50,23 @@ class PlanarOdometerParams(BaseModel):
     integration: Literal["exp", "earlier_frame"] = "exp"
 
 
+def _from_ros(msgtype, msg, t, ctx):
+    tw, c6 = ros_msgs.twist_of(msg, msgtype)
+    cov = None
+    if c6 is not None:
+        d = np.array([c6[0, 0], c6[1, 1], c6[5, 5]])
+        cov = np.diag(d) if np.all(d > 0) else None
+    return [tw.linear.x, tw.linear.y, tw.angular.z], cov
+
+
 class PlanarOdometerSensor(SensorPlugin):
     type_name = "planar_odometer"
     info = SensorInfo("binary", "differential", ("speed", "yaw"), 3)
     Noise = PlanarOdometerNoise
     Params = PlanarOdometerParams
     value_size = 3
+    template_rate_hz = 1.0
+    ros = RosMapping(ros_msgs.TWISTS, _from_ros, suggested=ros_msgs.TWISTS)
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -104,3 +122,21 @@ class PlanarOdometerSensor(SensorPlugin):
             np.r_[pr, pr, sv[2] * dt, sv[0] * dt, sv[1] * dt, pz]), self.config.robust)
         rel = gtsam.Pose3(gtsam.Rot3.Rz(dyaw), np.array([dx, dy, 0.0]))
         return [gtsam.BetweenFactorPose3(si.pose, sj.pose, rel, model)]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        t = sample_times(truth, cfg, sim)
+        vals, prev = [], None
+
+        def pose2(ti):
+            R, p, _ = truth.at(ti)
+            return gtsam.Pose2(p[0], p[1], math.atan2(R[1, 0], R[0, 0]))
+        for ti in t:
+            tp = prev if prev is not None else ti - 1.0 / cfg.rate_hz
+            dt = ti - tp
+            xi = gtsam.Pose2.Logmap(pose2(tp).between(pose2(ti))) / dt
+            vals.append([xi[0] + rng.normal(0, n.sigma_v_mps), xi[1] + rng.normal(0, n.sigma_v_mps),
+                         xi[2] + rng.normal(0, n.sigma_wz_radps)])
+            prev = ti
+        return emit(cfg, sim, rng, t, vals)

@@ -12,6 +12,10 @@ is already estimated; observations made before that are held back and added
 together then (a plane seen only once adds no information). A reading's 5x5
 covariance, when given, supplies sigma of the normal (entry [1, 1], rad^2)
 and of the distance ([4, 4], m^2).
+
+Simulated: the facades of the city blocks of the route (sim.truth.block_m,
+default 180, street_half_width_m 10), seen within max_range_m (40) from the
+street side; vertical planes only, so they say nothing about altitude.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from pydantic import Field
 
 from ..factors.whitened import with_robust
 from ..api import NoiseParams, SensorInfo, SensorPlugin
+from ..sim_api import emit, sample_times
 
 
 class PlanesNoise(NoiseParams):
@@ -31,11 +36,33 @@ class PlanesNoise(NoiseParams):
     sigma_d_m: float = Field(0.05, gt=0, description="plane distance noise, m")
 
 
+def _facades_near(p, block, half_w, max_range):
+    """(id, unit normal, d) of facades within max_range of p whose outside faces p."""
+    out = []
+    i0, j0 = int(math.floor(p[0] / block)), int(math.floor(p[1] / block))
+    for i in range(i0 - 1, i0 + 2):
+        for j in range(j0 - 1, j0 + 2):
+            x0, x1 = i * block + half_w, (i + 1) * block - half_w
+            y0, y1 = j * block + half_w, (j + 1) * block - half_w
+            sides = [(0, np.array([-1.0, 0, 0]), x0, (y0, y1)), (1, np.array([1.0, 0, 0]), x1, (y0, y1)),
+                     (2, np.array([0, -1.0, 0]), y0, (x0, x1)), (3, np.array([0, 1.0, 0]), y1, (x0, x1))]
+            for k, nrm, c, (lo, hi) in sides:
+                ax = 0 if k < 2 else 1
+                dist = (p[ax] - c) * nrm[ax]          # distance in front of the facade
+                along = p[1 - ax]
+                gap = max(lo - along, 0.0, along - hi)
+                if dist > 0 and math.hypot(dist, gap) <= max_range:
+                    pid = ((i + 1000) * 4000 + (j + 1000)) * 4 + k
+                    out.append((pid, nrm, -c * nrm[ax]))  # n . x + d = 0 on the facade
+    return out
+
+
 class PlanesSensor(SensorPlugin):
     type_name = "planes"
     info = SensorInfo("binary", "differential", ("rotation", "position"), 6)  # paper Fig. 2
     Noise = PlanesNoise
     value_size = 5
+    template_rate_hz = 1.0
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -90,3 +117,22 @@ class PlanesSensor(SensorPlugin):
         horizon = t - self.rig.estimator.max_delay_s
         for pid in [p for p, w in self._waiting.items() if w[-1][0].t < horizon]:
             del self._waiting[pid]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        block = float(sim.truth.get("block_m", 180.0))
+        half_w = float(sim.truth.get("street_half_width_m", 10.0))
+        max_r = float(sim.truth.get("max_range_m", 40.0))
+        T_bs = cfg.extrinsic.pose3()
+        ts, vals = [], []
+        for ti in sample_times(truth, cfg, sim):
+            R, p, _ = truth.at(ti)
+            T_ns = gtsam.Pose3(gtsam.Rot3(R), p).compose(T_bs)
+            for pid, nrm, d in _facades_near(T_ns.translation(), block, half_w, max_r):
+                z = gtsam.OrientedPlane3(gtsam.Unit3(nrm), d).transform(T_ns)
+                nz = (gtsam.Rot3.Expmap(rng.normal(0, math.radians(n.sigma_normal_deg), 3)).matrix()
+                      @ z.normal().point3())
+                ts.append(ti)
+                vals.append([pid, *nz, z.distance() + rng.normal(0, n.sigma_d_m)])
+        return emit(cfg, sim, rng, np.asarray(ts), np.asarray(vals).reshape(-1, 5))

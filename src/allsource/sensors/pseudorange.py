@@ -32,6 +32,15 @@ own recent residuals as the run goes.
 A reading's `covariance`, when given, must be len(value)^2 long; only its
 [0, 0] entry (the range or rate variance) is used, the satellite data being
 taken as exact.
+
+Simulated (the sky: gnss_sim.py): the satellites of a circular-orbit
+constellation above the elevation mask, sim.truth satellites (int: the N
+highest, default 8; or a list of numbers 0..23) and elevation_mask_deg (10);
+the receiver clock of the clock sensor (a delta-range's `params.clock`, else
+its own), shared by every model that names it; outlier_rate / outlier_m [lo,
+hi] gives exactly that fraction of the pseudo-ranges a positive NLOS delay
+lo..hi. A delta-range sensor with a lever arm also reports the true body
+angular rate (for w x arm).
 """
 
 from __future__ import annotations
@@ -46,6 +55,8 @@ from ..factors.gnss import (clock_between_factor, mixture_pseudorange_factor, ps
                            range_rate_factor)
 from ..noise.scalar_mixture import parse_mixture
 from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+from ..sim_api import body_rate, emit, sample_times, scalar_outliers
+from . import gnss_sim
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +157,7 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = PseudorangeNoise
     value_size = 4
+    template_rate_hz = 1.0
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -221,6 +233,21 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         self.adaptive.learn(ctx, residual)
 
 
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        clock = gnss_sim.clock_truth(truth, cfg.id, n)
+        ts, vals = [], []
+        for ti, pa, _, _, ids, sp, _ in gnss_sim.epochs(truth, sample_times(truth, cfg, sim), cfg, sim, rig):
+            for i in ids:
+                rho = np.linalg.norm(sp[i] - pa) + clock.bias(ti) + rng.normal(0, n.sigma_m)
+                ts.append(ti)
+                vals.append(np.r_[rho, sp[i]])
+        vals = np.asarray(vals).reshape(-1, 4)
+        vals[:, 0] += scalar_outliers(len(vals), sim, rng)
+        return emit(cfg, sim, rng, np.asarray(ts), vals)
+
+
 class DeltaRangeNoise(ClockNoise):
     sigma_mps: float = Field(0.05, gt=0, description="range-rate noise, m/s")
 
@@ -230,6 +257,7 @@ class DeltaRangeSensor(SensorPlugin, _ClockUser):
     info = SensorInfo("unary", "differential", ("speed",), 1)
     Noise = DeltaRangeNoise
     value_size = None  # 7, or 10 with the angular rate
+    template_rate_hz = 1.0
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -274,3 +302,26 @@ class DeltaRangeSensor(SensorPlugin, _ClockUser):
         noise = self.noise_model([_sigma_from(m, self.noise.sigma_mps)])
         omega = m.value[7:10] if m.value.size == 10 else None
         return [range_rate_factor(s.pose, s.vel, kc, rate, sat, sat_v, self._arm, noise, omega)]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        clock_cfg, clock_noise = cfg, n
+        cid = (cfg.params or {}).get("clock")
+        if cid is not None and cid in {s.id for s in rig.sensors} and rig.sensor(cid).type == "pseudorange":
+            clock_cfg = rig.sensor(cid)
+            clock_noise = PseudorangeSensor.validate_noise(clock_cfg.noise)
+        clock = gnss_sim.clock_truth(truth, clock_cfg.id, clock_noise)
+        R_arm = np.asarray(cfg.extrinsic.translation, float)
+        with_rate = bool(np.any(R_arm != 0))
+        ts, vals = [], []
+        for ti, pa, R, v, ids, sp, sv in gnss_sim.epochs(truth, sample_times(truth, cfg, sim), cfg, sim, rig):
+            w = body_rate(truth, ti)
+            va = v + R @ np.cross(w, R_arm)
+            for i in ids:
+                u = (sp[i] - pa) / np.linalg.norm(sp[i] - pa)
+                rate = u @ (sv[i] - va) + clock.drift(ti) + rng.normal(0, n.sigma_mps)
+                ts.append(ti)
+                # with a lever arm the front end passes the gyro rate along (for w x arm)
+                vals.append(np.r_[rate, sp[i], sv[i], w] if with_rate else np.r_[rate, sp[i], sv[i]])
+        return emit(cfg, sim, rng, np.asarray(ts), np.asarray(vals).reshape(-1, 10 if with_rate else 7))

@@ -7,15 +7,26 @@ GTSAM's RangeFactor3D / RangeFactorWithTransform3D (Pose3 to Point3): each
 beacon is a variable owned by this plugin, made once per beacon position and
 pinned by a tight prior (`beacon_sigma_m`), since GTSAM's range factors take
 both ends as variables. A reading's covariance (4x4) contributes only its
-[0, 0] entry."""
+[0, 0] entry.
+
+From a bag: a Range, with the beacon's position from the topic's entry
+(`beacon: [x, y, z]`); a range outside [min_range, max_range] is refused,
+counted. Simulated: beacons at sim.truth.beacons (default four at the corners
+of a 1 km square around the origin, 20 m up), within sim.truth.max_range_m
+(5 km); sim.truth outlier_rate / outlier_m [lo, hi] gives exactly that
+fraction of the readings a positive NLOS delay lo..hi."""
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
-from ..api import NoiseParams, SensorInfo, SensorPlugin
+from ..api import NoiseParams, RosMapping, SensorInfo, SensorPlugin
+from ..sim_api import beacons, emit, sample_times, scalar_outliers, sensor_pose
+from . import ros_msgs
 from ..factors.mixture_range import mixture_range_factor
 from ..noise.scalar_mixture import parse_mixture
 
@@ -25,6 +36,20 @@ class RangingNoise(NoiseParams):
     beacon_sigma_m: float = Field(1e-3, gt=0, description="prior sigma of a beacon position, m")
 
 
+class RangingRosOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    beacon: tuple[float, float, float] | None = Field(None, description="the beacon's position, m")
+
+
+def _from_ros(msgtype, msg, t, ctx):
+    r = float(msg.range)
+    if not (msg.min_range <= r <= msg.max_range) or not math.isfinite(r):
+        return "range outside [min_range, max_range]"
+    if ctx.options.beacon is None:
+        return "ranging needs `beacon: [x, y, z]` in the mapping"
+    return [r, *ctx.options.beacon], None
+
+
 class RangingSensor(SensorPlugin):
     noise_mixture = False
     noise_mixture_note = "use params.mixture: a range mixture in metres"
@@ -32,6 +57,9 @@ class RangingSensor(SensorPlugin):
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = RangingNoise
     value_size = 4
+    template_rate_hz = 1.0
+    ros = RosMapping((ros_msgs.RANGE,), _from_ros, suggested=(ros_msgs.RANGE,), options=RangingRosOptions,
+                     template_keys="beacon: [0.0, 0.0, 0.0]")
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -88,3 +116,20 @@ class RangingSensor(SensorPlugin):
     @property
     def refits(self) -> int:
         return 0 if self.adaptive is None else self.adaptive.refits
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        bs = beacons(sim)
+        max_r = float(sim.truth.get("max_range_m", 5000.0))
+        ts, vals = [], []
+        for ti in sample_times(truth, cfg, sim):
+            ps = sensor_pose(truth, cfg, ti)[4]
+            for b in bs:
+                r = np.linalg.norm(b - ps)
+                if r <= max_r:
+                    ts.append(ti)
+                    vals.append(np.r_[r + rng.normal(0, n.sigma_m), b])
+        vals = np.asarray(vals).reshape(-1, 4)
+        vals[:, 0] += scalar_outliers(len(vals), sim, rng)
+        return emit(cfg, sim, rng, np.asarray(ts), vals)

@@ -1,37 +1,22 @@
-"""Sensor-type registry: built-ins plus third-party plugins found through the
-`allsource.sensors` entry point (each entry names a SensorPlugin subclass)."""
+"""Sensor-type registry. Every type is found through the `allsource.sensors`
+entry point, each entry naming a SensorPlugin subclass: the built-in types
+through allsource's own (pyproject.toml), a third-party type through its
+package's. The class carries everything of its type: the factors, and where
+it has them its simulator model, rig-template entry and bag mapping."""
 
 from __future__ import annotations
 
 import importlib
 import logging
 from importlib.metadata import entry_points
+from typing import Callable
 
-from ..api import SensorPlugin
+from ..api import RosMapping, SensorPlugin
 
 log = logging.getLogger(__name__)
 
-# type name -> "module:Class"; imported lazily so the registry stays cheap
-_BUILTINS = {
-    "imu": "allsource.sensors.imu:ImuSensor",
-    "gps": "allsource.sensors.gps:GpsSensor",
-    "barometer": "allsource.sensors.barometer:BarometerSensor",
-    "compass": "allsource.sensors.compass:CompassSensor",
-    "odometer": "allsource.sensors.odometer:OdometerSensor",
-    "planar_odometer": "allsource.sensors.planar_odometer:PlanarOdometerSensor",
-    "pseudorange": "allsource.sensors.pseudorange:PseudorangeSensor",
-    "delta_range": "allsource.sensors.pseudorange:DeltaRangeSensor",
-    "tdoa": "allsource.sensors.tdoa:TdoaSensor",
-    "lidar2d": "allsource.sensors.lidar2d:Lidar2dSensor",
-    "planes": "allsource.sensors.planes:PlanesSensor",
-    "magnetometer": "allsource.sensors.magnetometer:MagnetometerSensor",
-    "ranging": "allsource.sensors.ranging:RangingSensor",
-    "inclinometer": "allsource.sensors.inclinometer:InclinometerSensor",
-    "camera": "allsource.sensors.camera:CameraSensor",
-    "stereo_camera": "allsource.sensors.camera:StereoCameraSensor",
-}
-
 ENTRY_POINT_GROUP = "allsource.sensors"
+_OWN_DISTRIBUTION = "allsource"
 
 
 def _load(target: str) -> type[SensorPlugin]:
@@ -39,12 +24,24 @@ def _load(target: str) -> type[SensorPlugin]:
     return getattr(importlib.import_module(module), name)
 
 
+def _is_own(ep) -> bool:
+    return ep.dist is not None and ep.dist.name == _OWN_DISTRIBUTION
+
+
 class SensorRegistry:
+    """`discover`: the types of the entry points; False: none, register() them."""
+
     def __init__(self, discover: bool = True):
-        self._targets: dict[str, str] = dict(_BUILTINS)
+        self._targets: dict[str, str] = {}   # type name -> "module:Class", imported when asked for
         self._classes: dict[str, type[SensorPlugin]] = {}
         if discover:
-            for ep in entry_points(group=ENTRY_POINT_GROUP):
+            found = entry_points(group=ENTRY_POINT_GROUP)
+            if not found:
+                raise RuntimeError(f"no sensor types: nothing is registered under the {ENTRY_POINT_GROUP!r} "
+                                   "entry points, so allsource runs from a tree that was never installed "
+                                   "(run `pip install -e .` in it)")
+            # allsource's own first: a plugin of the same name replaces the built-in type
+            for ep in sorted(found, key=lambda ep: not _is_own(ep)):
                 if ep.name in self._targets:
                     log.warning("sensor plugin %r from %s shadows an existing type", ep.name, ep.value)
                 self._targets[ep.name] = ep.value
@@ -64,10 +61,46 @@ class SensorRegistry:
         if type_name not in self._classes:
             target = self._targets[type_name]  # KeyError for unknown types
             cls = _load(target)
-            if not issubclass(cls, SensorPlugin):
+            if not (isinstance(cls, type) and issubclass(cls, SensorPlugin)):
                 raise TypeError(f"entry point {type_name!r} -> {target} is not a SensorPlugin")
             self._classes[type_name] = cls
         return self._classes[type_name]
+
+    def _known(self, type_name: str) -> type[SensorPlugin]:
+        try:
+            return self.get(type_name)
+        except KeyError:
+            raise ValueError(f"unknown sensor type {type_name!r} (known: {', '.join(self.names())})") from None
+
+    def simulator(self, type_name: str) -> Callable[..., list]:
+        """The type's simulator model (SensorPlugin.simulate)."""
+        model = self._known(type_name).simulate
+        if model is None:
+            raise ValueError(f"sensor type {type_name!r} has no simulator model")
+        return model
+
+    def template_rate(self, type_name: str) -> float:
+        """The type's typical rate for the rig template (SensorPlugin.template_rate_hz)."""
+        rate = self._known(type_name).template_rate_hz
+        if rate is None:
+            raise ValueError(f"sensor type {type_name!r} has no rig-template entry")
+        return rate
+
+    def ros(self, type_name: str) -> RosMapping:
+        """How ROS messages feed the type (SensorPlugin.ros)."""
+        mapping = self._known(type_name).ros
+        if mapping is None:
+            raise ValueError(f"sensor type {type_name!r} has no bag mapping (it cannot be read from a bag)")
+        return mapping
+
+    def ros_types(self) -> dict[str, RosMapping]:
+        """Every type that has a bag mapping, by name."""
+        out = {}
+        for t in self.names():
+            mapping = self.get(t).ros
+            if mapping is not None:
+                out[t] = mapping
+        return out
 
 
 _DEFAULT: SensorRegistry | None = None

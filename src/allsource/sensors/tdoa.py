@@ -4,7 +4,11 @@ known positions, given as a range difference. One reading per pair:
 range_diff_m = c * (t_arrival_from_b1 - t_arrival_from_b2) = |b1 - p| - |b2 - p|
 (m), beacon positions in the navigation frame (m), p the receiver antenna
 (body origin + extrinsic translation). The beacons are taken as exact; a
-reading's covariance (7x7) contributes only its [0, 0] entry."""
+reading's covariance (7x7) contributes only its [0, 0] entry.
+
+Simulated: beacons as for ranging (sim.truth.beacons, max_range_m), every
+beacon paired with the first; sim.truth outlier_rate / outlier_m [lo, hi]
+offsets exactly that fraction of the readings by lo..hi, of random sign."""
 
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ from pydantic import Field
 
 from ..factors.tdoa import tdoa_factor
 from ..api import NoiseParams, SensorInfo, SensorPlugin
+from ..sim_api import beacons, emit, sample_times, scalar_outliers
 
 
 class TdoaNoise(NoiseParams):
@@ -24,6 +29,7 @@ class TdoaSensor(SensorPlugin):
     info = SensorInfo("unary", "global", ("position",), 3)
     Noise = TdoaNoise
     value_size = 7
+    template_rate_hz = 1.0
 
     def check(self, m):
         b1, b2 = m.value[1:4], m.value[4:7]
@@ -41,3 +47,26 @@ class TdoaSensor(SensorPlugin):
         arm = np.asarray(self.config.extrinsic.translation, float)
         return [tdoa_factor(s.pose, m.value[1:4], m.value[4:7], float(m.value[0]), arm,
                             self.noise_model([sig]))]
+
+    @classmethod
+    def simulate(cls, truth, cfg, sim, rig, rng):
+        n = cls.validate_noise(cfg.noise)
+        bs = beacons(sim)
+        if len(bs) < 2:
+            raise ValueError(f"TDOA sensor {cfg.id!r}: needs at least two beacons")
+        max_r = float(sim.truth.get("max_range_m", 5000.0))
+        arm = np.asarray(cfg.extrinsic.translation, float)
+        ts, vals = [], []
+        for ti in sample_times(truth, cfg, sim):
+            R, p, _ = truth.at(ti)
+            pa = p + R @ arm
+            r = np.linalg.norm(bs - pa, axis=1)
+            if r[0] > max_r:
+                continue
+            for k in range(1, len(bs)):
+                if r[k] <= max_r:
+                    ts.append(ti)
+                    vals.append(np.r_[r[0] - r[k] + rng.normal(0, n.sigma_m), bs[0], bs[k]])
+        vals = np.asarray(vals).reshape(-1, 7)
+        vals[:, 0] += scalar_outliers(len(vals), sim, rng, positive=False)
+        return emit(cfg, sim, rng, np.asarray(ts), vals)

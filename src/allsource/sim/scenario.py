@@ -19,7 +19,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from ..measurement import Measurement, sort_by_arrival, write_log
 from ..rig import EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, dump_rig, parse_rig
 from ..evaluation.trajectory_io import write_truth_meta, write_tum
-from .sensor_models import SimSettings, simulate_sensor
+from ..sensors.registry import default_registry
+from ..sim_api import SimSettings
 from .trajectory import CityRoute, Truth, simulate_route
 
 
@@ -111,6 +112,7 @@ def simulate(sc: Scenario, sensors: list[str] | None = None) -> SimResult:
     truth = simulate_route(sc.route, rng)
     initial = _initial_prior(sc, truth, rng)
     rig = make_rig(sc, initial)
+    registry = default_registry()
     ms: list[Measurement] = []
     for s in sc.sensors:
         # one stream per sensor, seeded by its position in the file: adding a
@@ -126,7 +128,8 @@ def simulate(sc: Scenario, sensors: list[str] | None = None) -> SimResult:
                 t = max(t, b)
             off.append((t, float(truth.t[-1]) + 1.0))
             sim = sim.model_copy(update={"dropouts": list(sim.dropouts) + off})
-        ms.extend(simulate_sensor(truth, rig.sensor(s.id), sim, rig, srng))
+        # each type's own model (SensorPlugin.simulate)
+        ms.extend(registry.simulator(s.type)(truth, rig.sensor(s.id), sim, rig, srng))
     if sensors is not None:
         rig = rig.with_sensors(sensors)
         keep = set(sensors)

@@ -1,4 +1,4 @@
-"""Simulated feature-tracking cameras (mono and stereo).
+"""The simulated world and feature tracker of the camera types (camera.py).
 
 The world: landmarks on the building facades along the driven streets (both
 sides, `street_half_width_m` from the path, up to `facade_height_m` high),
@@ -24,8 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..measurement import Measurement
-from ..sensors.camera import CameraParams
-from .sensor_models import _arrivals, sample_times, sensor_model
+from ..sim_api import arrivals, sample_times
 
 _WORLD_DEFAULTS = {"landmarks_per_m": 3.0, "street_half_width_m": 10.0, "facade_height_m": 15.0,
                    "world_seed": 0, "extend_m": 80.0}
@@ -115,10 +114,8 @@ def _project(K, pc):
                             fy * pc[:, 1] / pc[:, 2] + cy])
 
 
-def _simulate(truth, cfg, sim, rig, rng, stereo: bool):
-    from ..sensors.registry import default_registry
-    params = CameraParams.model_validate(cfg.params or {})
-    noise = default_registry().get(cfg.type).validate_noise(cfg.noise)
+def simulate(truth, cfg, sim, rng, params, noise, stereo: bool) -> list[Measurement]:
+    """The feature tracks of a camera with these CameraParams and CameraNoise."""
     opts = {**_WORLD_DEFAULTS, **{k: v for k, v in sim.truth.items() if k in _WORLD_DEFAULTS}}
     trk = {**_TRACKER, **{k: v for k, v in sim.truth.items() if k in _TRACKER}}
     unknown = set(sim.truth) - set(TRUTH_SETTINGS)
@@ -141,12 +138,12 @@ def _simulate(truth, cfg, sim, rig, rng, stereo: bool):
     ext = cfg.extrinsic.pose3()
     R_bc, t_bc = ext.rotation().matrix(), ext.translation()
     times = sample_times(truth, cfg, sim)
-    arrivals = _arrivals(times, cfg, sim, rng)
+    arrival = arrivals(times, cfg, sim, rng)
     tracked: dict[int, list] = {}  # landmark -> [track id, age]
     next_id = 0
     out: list[Measurement] = []
     max_turn = np.radians(trk["occlusion_turn_deg"])
-    for t, ta in zip(times, arrivals):
+    for t, ta in zip(times, arrival):
         R, p, v = truth.at(float(t))
         R_wc, t_wc = R @ R_bc, p + R @ t_bc
         idx = world.candidates(world.arc(float(t), truth), trk["max_range_m"], max_turn)
@@ -189,12 +186,3 @@ def _simulate(truth, cfg, sim, rig, rng, stereo: bool):
             out.append(Measurement(cfg.id, float(t), float(ta), np.asarray(val, float)))
     return out
 
-
-@sensor_model("camera")
-def _camera(truth, cfg, sim, rig, rng):
-    return _simulate(truth, cfg, sim, rig, rng, stereo=False)
-
-
-@sensor_model("stereo_camera")
-def _stereo_camera(truth, cfg, sim, rig, rng):
-    return _simulate(truth, cfg, sim, rig, rng, stereo=True)
