@@ -8,10 +8,6 @@ import yaml
 from .rig import EstimatorConfig, InitialState, Rig, parse_rig
 from .sensors.registry import default_registry
 
-# typical rates; the template says to set the real one
-_RATES = {"imu": 100.0, "gps": 1.0, "odometer": 10.0, "barometer": 5.0, "compass": 1.0, "camera": 4.0,
-          "stereo_camera": 4.0, "magnetometer": 10.0, "lidar2d": 1.0, "pseudorange": 1.0, "delta_range": 1.0}
-
 
 def template(types: list[str]) -> str:
     """YAML text of a rig with one sensor per type (ids: the type, numbered when repeated)."""
@@ -24,7 +20,8 @@ def template(types: list[str]) -> str:
     for t in types:
         count[t] = count.get(t, 0) + 1
         sid = t if types.count(t) == 1 else f"{t}{count[t]}"
-        sensors.append({"id": sid, "type": t, "rate_hz": _RATES.get(t, 1.0),
+        # the type's typical rate (SensorPlugin.template_rate_hz); the template says to set the real one
+        sensors.append({"id": sid, "type": t, "rate_hz": reg.template_rate(t),
                         "noise": reg.get(t).Noise().model_dump(mode="json"),
                         "extrinsic": {"translation": [0.0, 0.0, 0.0], "rpy_deg": [0.0, 0.0, 0.0]}})
     data = {"version": 1, "name": "my_robot",
