@@ -92,7 +92,7 @@ def test_a_custom_registry_reaches_the_selection_and_its_workers():
     sc = load_scenario("demo")
     sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 25.0})})
     sim = simulate(sc, ["imu", "gps", "baro"])
-    reg = SensorRegistry(discover=False)
+    reg = SensorRegistry()   # the entry points' types, and one more
     reg.register(RenamedGps)
     rig = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"type": "renamed_gps"}) if s.id == "gps"
                                                  else s for s in sim.rig.sensors]})

@@ -14,21 +14,11 @@ A mapping file (YAML) says which topic feeds which sensor of the rig:
       /cmd_twist: {sensor: speed, type: odometer}
       /amcl_pose: {sensor: amcl, type: gps}           # or compass (its yaw), lidar2d
 
-Messages and what each sensor type takes from them (body frame = the
-message's frame, REP-103 forward-left-up):
-- sensor_msgs/Imu -> imu [ax ay az gx gy gz];
-- sensor_msgs/NavSatFix -> gps [e n u] (pymap3d, at `origin`); fixes with
-  status < 0 (no fix) or NaN are rejected and counted; a known
-  position_covariance (type > 0) becomes the reading's covariance;
-- sensor_msgs/MagneticField -> compass [yaw] assuming a level sensor:
-  yaw = 90 deg - declination - atan2(By, Bx);
-- sensor_msgs/FluidPressure -> barometer [pressure Pa];
-- sensor_msgs/Range -> ranging [range, beacon x y z] (beacon from the mapping);
-  readings outside [min_range, max_range] are rejected and counted;
-- nav_msgs/Odometry, geometry_msgs/TwistStamped -> odometer [twist.linear.x];
-- nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped -> gps [x y z]
-  (the pose covariance's position block), compass [yaw], or lidar2d
-  [t_prev, dx, dy, dyaw] between consecutive messages.
+Which messages feed which sensor type, and what each takes from them, is the
+type's own bag mapping (`SensorPlugin.ros`, in its module, found through the
+sensor registry); a topic entry's keys beyond `sensor` and `type` are the
+type's options (a ranging beacon's position, a compass's declination). Body
+frame = the message's frame, REP-103 forward-left-up.
 
 Times: t_valid is the header stamp (or the bag's receive time with
 `time: bag`); t_arrival is the receive time when both are on one clock
@@ -37,7 +27,6 @@ Times: t_valid is the header stamp (or the bag's receive time with
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,41 +34,61 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
+from ..api import RosMapping
 from ..measurement import Measurement, sort_by_arrival
-
-MSG_TYPES = {
-    "sensor_msgs/msg/Imu", "sensor_msgs/msg/NavSatFix", "sensor_msgs/msg/MagneticField",
-    "sensor_msgs/msg/FluidPressure", "sensor_msgs/msg/Range", "nav_msgs/msg/Odometry",
-    "geometry_msgs/msg/TwistStamped", "geometry_msgs/msg/PoseStamped",
-    "geometry_msgs/msg/PoseWithCovarianceStamped",
-}
-
-# which sensor types each message can feed
-_ACCEPTS = {
-    "sensor_msgs/msg/Imu": {"imu"},
-    "sensor_msgs/msg/NavSatFix": {"gps"},
-    "sensor_msgs/msg/MagneticField": {"compass"},
-    "sensor_msgs/msg/FluidPressure": {"barometer"},
-    "sensor_msgs/msg/Range": {"ranging"},
-    "nav_msgs/msg/Odometry": {"odometer", "planar_odometer", "gps", "compass", "lidar2d"},
-    "geometry_msgs/msg/TwistStamped": {"odometer", "planar_odometer"},
-    "geometry_msgs/msg/PoseStamped": {"gps", "compass", "lidar2d"},
-    "geometry_msgs/msg/PoseWithCovarianceStamped": {"gps", "compass", "lidar2d"},
-}
+from ..sensors.registry import default_registry
+from ..sensors.ros_msgs import pose_of
 
 
 class BagError(ValueError):
     """A bag or mapping that cannot be converted; the message says why."""
 
 
+def _ros_types() -> dict[str, RosMapping]:
+    return default_registry().ros_types()
+
+
+def _accepts() -> dict[str, set[str]]:
+    """Message type -> the sensor types it can feed."""
+    out: dict[str, set[str]] = {}
+    for t, r in _ros_types().items():
+        for mt in r.messages:
+            out.setdefault(mt, set()).add(t)
+    return out
+
+
 class TopicMap(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    """One sensor a topic feeds; keys beyond `sensor` and `type` are the type's
+    options (RosMapping.options)."""
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     sensor: str = Field(min_length=1)
-    type: Literal["imu", "gps", "compass", "barometer", "ranging", "odometer", "planar_odometer", "lidar2d"]
-    beacon: tuple[float, float, float] | None = None
-    declination_deg: float = 0.0
+    type: str
+    _options: BaseModel | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _type_and_options(self):
+        ros = _ros_types()
+        if self.type not in ros:
+            raise ValueError(f"sensor type {self.type!r} cannot be read from a bag "
+                             f"(types that can: {', '.join(sorted(ros))})")
+        extra = dict(self.model_extra or {})
+        model = ros[self.type].options
+        if model is None:
+            if extra:
+                raise ValueError(f"a {self.type} sensor takes no options (got {', '.join(sorted(extra))})")
+            return self
+        try:
+            self._options = model.model_validate(extra)
+        except ValidationError as e:
+            raise ValueError("; ".join(f"{'.'.join(map(str, er['loc']))}: {er['msg']}"
+                                       for er in e.errors())) from None
+        return self
+
+    @property
+    def options(self) -> BaseModel | None:
+        return self._options
 
 
 class Origin(BaseModel):
@@ -152,115 +161,37 @@ def _stamp(msg) -> float | None:
     return float(h.stamp.sec) + 1e-9 * float(h.stamp.nanosec)
 
 
-def _yaw(q) -> float:
-    x, y, z, w = q.x, q.y, q.z, q.w
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+class _TopicContext:
+    """The RosContext of one mapped topic and sensor."""
 
+    def __init__(self, converter: "_Converter", options: BaseModel | None):
+        self._converter = converter
+        self.options = options
+        self.memory: dict = {}
 
-def _pose_of(msg, msgtype: str):
-    """(position, orientation quaternion msg, 6x6 covariance or None)."""
-    if msgtype == "geometry_msgs/msg/PoseStamped":
-        return msg.pose.position, msg.pose.orientation, None
-    if msgtype in ("geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry"):
-        return msg.pose.pose.position, msg.pose.pose.orientation, np.asarray(msg.pose.covariance, float).reshape(6, 6)
-    raise BagError(f"{msgtype} has no pose")
-
-
-def _position_cov(cov6):
-    """The position block of a pose covariance, or None when it is not one.
-    A 2D localizer (amcl, slam_toolbox) fills x-y and leaves z at zero: its z
-    is the map's plane, an assumption rather than an exact figure, so z gets
-    the larger x-y variance instead of the whole message falling back to the
-    rig's default noise."""
-    if cov6 is None:
-        return None
-    c = np.array(cov6[:3, :3], float)
-    if not np.all(np.isfinite(c)):
-        return None
-    if c[2, 2] <= 0 and not c[2, :2].any() and np.all(np.linalg.eigvalsh(c[:2, :2]) > 0):
-        c[2, 2] = max(c[0, 0], c[1, 1])
-    return c if np.all(np.linalg.eigvalsh(c) > 0) else None
+    def local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        return self._converter.local(lat_deg, lon_deg, alt_m)
 
 
 class _Converter:
     def __init__(self, mapping: BagMapping):
-        self.map = mapping
         self.origin = mapping.origin
-        self.prev_pose: dict[str, tuple[float, float, float, float]] = {}
+        self._ros = _ros_types()
+        self._contexts: dict[str, _TopicContext] = {}
+
+    def local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        import pymap3d as pm
+        if self.origin is None:
+            self.origin = Origin(lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m)
+        o = self.origin
+        return np.array(pm.geodetic2enu(lat_deg, lon_deg, alt_m, o.lat_deg, o.lon_deg, o.alt_m), float)
 
     def __call__(self, topic: str, msgtype: str, msg, t: float, tm: TopicMap):
-        """(value, covariance) or a rejection reason string."""
-        kind = tm.type
-        if msgtype == "sensor_msgs/msg/Imu":
-            a, g = msg.linear_acceleration, msg.angular_velocity
-            return [a.x, a.y, a.z, g.x, g.y, g.z], None
-        if msgtype == "sensor_msgs/msg/NavSatFix":
-            if msg.status.status < 0:
-                return "no fix (status < 0)"
-            lla = (msg.latitude, msg.longitude, msg.altitude)
-            if not all(math.isfinite(v) for v in lla):
-                return "non-finite fix"
-            import pymap3d as pm
-            if self.origin is None:
-                self.origin = Origin(lat_deg=lla[0], lon_deg=lla[1], alt_m=lla[2])
-            o = self.origin
-            enu = pm.geodetic2enu(*lla, o.lat_deg, o.lon_deg, o.alt_m)
-            cov = None
-            if msg.position_covariance_type > 0:
-                cov = np.asarray(msg.position_covariance, float).reshape(3, 3)
-            return list(enu), cov
-        if msgtype == "sensor_msgs/msg/MagneticField":
-            f = msg.magnetic_field
-            if math.hypot(f.x, f.y) <= 0:
-                return "no horizontal field"
-            yaw = math.radians(90.0 - tm.declination_deg) - math.atan2(f.y, f.x)
-            return [math.atan2(math.sin(yaw), math.cos(yaw))], None
-        if msgtype == "sensor_msgs/msg/FluidPressure":
-            return [msg.fluid_pressure], None
-        if msgtype == "sensor_msgs/msg/Range":
-            r = float(msg.range)
-            if not (msg.min_range <= r <= msg.max_range) or not math.isfinite(r):
-                return "range outside [min_range, max_range]"
-            if tm.beacon is None:
-                return "ranging needs `beacon: [x, y, z]` in the mapping"
-            cov = None
-            return [r, *tm.beacon], cov
-        if kind == "planar_odometer":
-            tw = msg.twist.twist if msgtype == "nav_msgs/msg/Odometry" else msg.twist
-            cov = None
-            if msgtype == "nav_msgs/msg/Odometry":
-                c6 = np.asarray(msg.twist.covariance, float).reshape(6, 6)
-                d = np.array([c6[0, 0], c6[1, 1], c6[5, 5]])
-                cov = np.diag(d) if np.all(d > 0) else None
-            return [tw.linear.x, tw.linear.y, tw.angular.z], cov
-        if kind == "odometer":
-            tw = msg.twist.twist if msgtype == "nav_msgs/msg/Odometry" else msg.twist
-            cov = None
-            if msgtype == "nav_msgs/msg/Odometry":
-                c = float(np.asarray(msg.twist.covariance, float)[0])
-                cov = np.array([[c]]) if c > 0 else None
-            return [tw.linear.x], cov
-        pos, q, cov6 = _pose_of(msg, msgtype)
-        if kind == "gps":
-            return [pos.x, pos.y, pos.z], _position_cov(cov6)
-        if kind == "compass":
-            cov = None
-            if cov6 is not None and cov6[5, 5] > 0:
-                cov = np.array([[cov6[5, 5]]])
-            return [_yaw(q)], cov
-        if kind == "lidar2d":
-            cur = (t, pos.x, pos.y, _yaw(q))
-            prev = self.prev_pose.get(topic)
-            self.prev_pose[topic] = cur
-            if prev is None:
-                return "first pose (no relative pose yet)"
-            if not cur[0] > prev[0]:
-                return "pose stamp not after the previous one"
-            c, s = math.cos(prev[3]), math.sin(prev[3])
-            dx, dy = cur[1] - prev[1], cur[2] - prev[2]
-            dyaw = math.atan2(math.sin(cur[3] - prev[3]), math.cos(cur[3] - prev[3]))
-            return [prev[0], c * dx + s * dy, -s * dx + c * dy, dyaw], None
-        return f"{msgtype} cannot feed a {kind} sensor"
+        """(value, covariance) or a rejection reason string, by the type's own mapping."""
+        ctx = self._contexts.get(topic)
+        if ctx is None:
+            ctx = self._contexts[topic] = _TopicContext(self, tm.options)
+        return self._ros[tm.type].convert(msgtype, msg, t, ctx)
 
 
 def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -> BagResult:
@@ -287,15 +218,16 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
         missing = [t for t in m.topics if t not in in_bag]
         if missing:
             raise BagError(f"topics {missing} not in the bag (it has {sorted(in_bag)})")
+        accepts = _accepts()
         for topic in m.topics:
             mt = in_bag[topic]
-            if mt not in _ACCEPTS:
+            if mt not in accepts:
                 raise BagError(f"{topic}: message type {mt} is not supported "
-                               f"(supported: {', '.join(sorted(MSG_TYPES))})")
+                               f"(supported: {', '.join(sorted(accepts))})")
             for tm in m.feeds(topic):
-                if tm.type not in _ACCEPTS[mt]:
+                if tm.type not in accepts[mt]:
                     raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
-                                   f"(it can feed {', '.join(sorted(_ACCEPTS[mt]))})")
+                                   f"(it can feed {', '.join(sorted(accepts[mt]))})")
         tf_conns = [c for c in reader.connections if c.topic == "/tf_static"]
         # (an empty connection list would mean every connection to rosbags)
         for conn, _, raw in (reader.messages(connections=tf_conns) if tf_conns else ()):
@@ -357,7 +289,10 @@ def read_poses(path: str | Path, topic: str, use_bag_time: bool = False):
             raise BagError(f"topic {topic!r} not in {p} (it has {sorted({c.topic for c in reader.connections})})")
         for conn, t_bag_ns, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            pos, q, _ = _pose_of(msg, conn.msgtype)
+            try:
+                pos, q, _ = pose_of(msg, conn.msgtype)
+            except ValueError as e:
+                raise BagError(f"{topic}: {e}") from None
             st = _stamp(msg)
             ts.append(t_bag_ns * 1e-9 if use_bag_time or not st else st)
             ps.append((pos.x, pos.y, pos.z))
@@ -418,10 +353,11 @@ def bag_info(path: str | Path) -> dict:
         raise
     except Exception as e:  # rosbags raises its own types for unreadable files
         raise BagError(f"cannot open {p}: {type(e).__name__}: {e}") from None
+    accepts = _accepts()
     for d in topics.values():
         span = (d["last_s"] - d["first_s"]) if d["count"] > 1 else 0.0
         d["rate_hz"] = (d["count"] - 1) / span if span > 0 else None
-        d["supported"] = d["type"] in _ACCEPTS
+        d["supported"] = d["type"] in accepts
     return {"path": str(p), "start_s": t0, "end_s": t1, "duration_s": t1 - t0, "topics": topics}
 
 
@@ -449,7 +385,8 @@ def convert(path: str | Path, mapping, truth_topic: str | None = None, name: str
         ini["t"] = float(max(ini["t"], t[i]))
     else:
         m = load_mapping(mapping) if not isinstance(mapping, BagMapping) else mapping
-        fixes = {tm.sensor for tm in m.all() if tm.type == "gps"}
+        ros = _ros_types()
+        fixes = {tm.sensor for tm in m.all() if ros[tm.type].starts_position}
         first = next((x for x in res.measurements if x.sensor_id in fixes), None)
         if first is not None:
             ini["position"] = [float(x) for x in first.value[:3]]
@@ -458,18 +395,11 @@ def convert(path: str | Path, mapping, truth_topic: str | None = None, name: str
     return res, parse_rig(data, name), truth
 
 
-# the sensor type a message most likely feeds, for a mapping template
-_SUGGEST = {"sensor_msgs/msg/Imu": "imu", "sensor_msgs/msg/NavSatFix": "gps",
-            "sensor_msgs/msg/MagneticField": "compass", "sensor_msgs/msg/FluidPressure": "barometer",
-            "sensor_msgs/msg/Range": "ranging", "nav_msgs/msg/Odometry": "planar_odometer",
-            "geometry_msgs/msg/TwistStamped": "planar_odometer", "geometry_msgs/msg/PoseStamped": "gps",
-            "geometry_msgs/msg/PoseWithCovarianceStamped": "gps"}
-
-
 def mapping_template(path: str | Path) -> str:
     """A topic mapping YAML for a bag: each readable topic with the sensor type its
     message most likely feeds (the alternatives in a comment), to edit."""
     info = bag_info(path)
+    ros, accepts = _ros_types(), _accepts()
     lines = ["# allsource bag mapping (docs/datasets.md): keep the topics you want, check each type",
              "time: header        # header: the message stamps; bag: the bag's receive times", "topics:"]
     for topic, d in sorted(info["topics"].items()):
@@ -477,9 +407,10 @@ def mapping_template(path: str | Path) -> str:
             lines.append(f"  # {topic}: {d['type']} is not read")
             continue
         sid = topic.strip("/").replace("/", "_") or "sensor"
-        kind = _SUGGEST.get(d["type"], sorted(_ACCEPTS[d["type"]])[0])
-        extra = ", beacon: [0.0, 0.0, 0.0]" if kind == "ranging" else ""
-        alt = ", ".join(sorted(_ACCEPTS[d["type"]] - {kind}))
+        can = sorted(accepts[d["type"]])
+        kind = next((t for t in can if d["type"] in ros[t].suggested), can[0])
+        extra = f", {ros[kind].template_keys}" if ros[kind].template_keys else ""
+        alt = ", ".join(t for t in can if t != kind)
         rate = f"{d['rate_hz']:.1f} Hz" if d["rate_hz"] else "one message"
         lines.append(f"  {topic}: {{sensor: {sid}, type: {kind}{extra}}}   # {d['type']}, {d['count']} "
                      f"messages, {rate}" + (f"; also: {alt}" if alt else ""))
