@@ -5,6 +5,7 @@ import textwrap
 
 import pytest
 
+from allsource.api import SensorInfo, SensorPlugin
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.rig import parse_rig
@@ -107,3 +108,38 @@ def test_a_custom_registry_reaches_the_selection_and_its_workers():
     live = LiveSelector(est, cfg.model_copy(update={"executor": "serial"}), background=True)
     live.run(sim.measurements)
     assert live.reselections and live.reselections[0].chosen == ("imu", "gps")
+
+
+def test_without_any_entry_point_the_error_says_to_install(monkeypatch):
+    import allsource.sensors.registry as r
+    monkeypatch.setattr(r, "entry_points", lambda group: [])
+    with pytest.raises(RuntimeError, match=r"pip install -e \."):
+        SensorRegistry()
+
+
+class _Bare(SensorPlugin):
+    """A type with factors only: no simulator model, rig-template entry or bag mapping."""
+    type_name = "bare"
+    info = SensorInfo("unary", "global", ("position",), 3)
+
+
+def test_a_type_without_a_model_entry_or_mapping_is_a_clear_error(monkeypatch):
+    import allsource.sensors.registry as r
+    from allsource.rig_template import template
+    from allsource.ros.bags import BagError, load_mapping
+    from allsource.sim.scenario import Scenario, simulate
+    reg = SensorRegistry()
+    reg.register(_Bare)
+    monkeypatch.setattr(r, "_DEFAULT", reg)
+    sc = Scenario.model_validate({"name": "bare", "route": {"duration_s": 5.0},
+                                  "sensors": [{"id": "b", "type": "bare", "rate_hz": 1}]})
+    with pytest.raises(ValueError, match="sensor type 'bare' has no simulator model"):
+        simulate(sc)
+    with pytest.raises(ValueError, match="sensor type 'bare' has no rig-template entry"):
+        template(["imu", "bare"])
+    with pytest.raises(BagError, match="sensor type 'bare' cannot be read from a bag"):
+        load_mapping({"topics": {"/x": {"sensor": "b", "type": "bare"}}})
+    with pytest.raises(ValueError, match="sensor type 'bare' has no bag mapping"):
+        reg.ros("bare")
+    with pytest.raises(ValueError, match="unknown sensor type 'nope'"):
+        reg.simulator("nope")

@@ -82,8 +82,8 @@ class TopicMap(BaseModel):
         try:
             self._options = model.model_validate(extra)
         except ValidationError as e:
-            raise ValueError("; ".join(f"{'.'.join(map(str, er['loc']))}: {er['msg']}"
-                                       for er in e.errors())) from None
+            raise ValueError(f"{self.type} options: " + "; ".join(
+                f"{'.'.join(map(str, er['loc']))}: {er['msg']}" for er in e.errors())) from None
         return self
 
     @property
@@ -138,7 +138,9 @@ def load_mapping(src: str | Path | dict) -> BagMapping:
     try:
         return BagMapping.model_validate(data)
     except ValidationError as e:
-        lines = [f"  {'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors()]
+        # (a validator's own name in the location says nothing to the user)
+        lines = [f"  {'.'.join(str(x) for x in err['loc'] if 'function-' not in str(x))}: {err['msg']}"
+                 for err in e.errors()]
         raise BagError("invalid bag mapping:\n" + "\n".join(lines)) from None
 
 
