@@ -6,15 +6,19 @@ import numpy as np
 
 from ..measurement import Measurement, sort_by_arrival
 from ..rig import Rig
+from ..sensors.registry import default_registry
 
 
 def with_latency(rig: Rig, measurements: list[Measurement], max_latency_s: float, seed: int = 0,
                  sensors: list[str] | None = None, delayed: bool = True):
-    """The same readings, the chosen sensors (default: all but IMUs) arriving
+    """The same readings, the chosen sensors (default: all but the motion sources) arriving
     U(0, max_latency_s) after their validity time when `delayed`, at once
     otherwise. Both versions declare latency_s = max_latency_s in the rig so the
     estimator's decisions depend only on the data, not on the arrival order."""
-    ids = set(sensors) if sensors is not None else {s.id for s in rig.sensors if s.type != "imu"}
+    if sensors is None:
+        reg = default_registry()
+        sensors = [s.id for s in rig.sensors if reg.get(s.type).info.factor_class != "motion"]
+    ids = set(sensors)
     rig2 = rig.model_copy(update={"sensors": [
         s.model_copy(update={"latency_s": max_latency_s}) if s.id in ids else s for s in rig.sensors]})
     rng = np.random.default_rng(seed)
