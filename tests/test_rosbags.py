@@ -259,16 +259,16 @@ def test_a_2d_localizers_covariance_is_kept_with_its_plane():
     """amcl fills x-y and leaves z at zero: kept, z as certain as x-y (before, the
     whole covariance fell back to the rig's 2 m default); a covariance that is
     not one (zero, singular x-y, non-finite) gives the rig's noise."""
-    from allsource.sensors.ros_msgs import position_cov as _position_cov
+    from allsource.sensors.ros_msgs import position_cov
     c6 = np.zeros((6, 6))
     c6[:2, :2] = [[0.09, 0.01], [0.01, 0.04]]
-    np.testing.assert_allclose(_position_cov(c6), [[0.09, 0.01, 0], [0.01, 0.04, 0], [0, 0, 0.09]])
+    np.testing.assert_allclose(position_cov(c6), [[0.09, 0.01, 0], [0.01, 0.04, 0], [0, 0, 0.09]])
     full = np.diag([1.0, 2.0, 3.0, 0, 0, 0])
-    np.testing.assert_allclose(_position_cov(full), np.diag([1.0, 2.0, 3.0]))
-    assert _position_cov(np.zeros((6, 6))) is None and _position_cov(None) is None
+    np.testing.assert_allclose(position_cov(full), np.diag([1.0, 2.0, 3.0]))
+    assert position_cov(np.zeros((6, 6))) is None and position_cov(None) is None
     bad = c6.copy()
     bad[0, 0] = np.nan
-    assert _position_cov(bad) is None
+    assert position_cov(bad) is None
     bad = c6.copy()
     bad[:2, :2] = [[1.0, 1.0], [1.0, 1.0]]
-    assert _position_cov(bad) is None
+    assert position_cov(bad) is None
