@@ -8,7 +8,7 @@ from benchmarks.experiments.scenario1 import build_scenario1
 from benchmarks.experiments.scenario2 import build_scenario2, schedule_changes
 from allsource.selection.config import SelectionConfig
 from allsource.selection.select import select_sensors
-from allsource.sensors.registry import default_registry
+from allsource.registry import default_registry
 from allsource.sim.scenario import load_scenario, make_rig, simulate
 
 

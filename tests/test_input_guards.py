@@ -13,7 +13,7 @@ import yaml
 from allsource.core.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import RigError, load_rig, parse_rig
-from allsource.sensors.registry import default_registry
+from allsource.registry import default_registry
 
 RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
        "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},

@@ -18,18 +18,6 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "allsource"
 
-# TEMPORARY: import edges that the estimator, motion-model and simulator-model
-# changes of the same restructuring remove (the core's default registry, the IMU
-# plugin's constant-velocity model from the core, the simulator's sensor
-# imports). Keyed by (importing file under src/allsource, imported package);
-# delete each entry, and then this constant, once those changes are in
-# (test_temporary_allowances_are_still_needed says when).
-TEMPORARY_ALLOWED = {
-    ("core/estimator.py", "sensors"),
-    ("sim/sensor_models.py", "sensors"),
-    ("sim/camera_models.py", "sensors"),
-}
-
 # lower may not import higher; a new package or module gets its place here
 RANKS = {
     "allsource": 0,        # the package's __init__.py
@@ -37,6 +25,7 @@ RANKS = {
     "factors": 1,
     "api": 2,              # the types plugins see
     "rig": 3, "sim_api": 3,    # sim_api: the types a sensor's simulator model sees
+    "registry": 3,         # finds the sensor types through entry points; imports none of them
     "motion": 4, "vision": 4,
     "core": 5, "sensors": 5,
     "estimator": 6,        # the composition root: the default registry into core.Estimator
@@ -62,7 +51,7 @@ class Edge:
     file: str        # under the package root, e.g. "core/estimator.py"
     line: int
     src: str         # the importing package or module
-    target: str      # the module named, e.g. "allsource.sensors.registry" or "benchmarks.bench"
+    target: str      # the module named, e.g. "allsource.registry" or "benchmarks.bench"
     dst: str | None  # the imported package or module; None outside the package
 
     def __str__(self):
@@ -138,9 +127,9 @@ def units(root: Path = SRC) -> dict[str, str]:
     return out
 
 
-def checked(edges: list[Edge], allowed=frozenset()) -> list[Edge]:
+def checked(edges: list[Edge]) -> list[Edge]:
     """The edges inside the package that the checks apply to."""
-    return [e for e in edges if e.dst is not None and (e.file, e.dst) not in allowed]
+    return [e for e in edges if e.dst is not None]
 
 
 def upward(edges: list[Edge]) -> list[str]:
@@ -195,17 +184,17 @@ def test_every_package_and_module_has_a_rank():
 
 
 def test_no_upward_import():
-    bad = upward(checked(all_edges(), TEMPORARY_ALLOWED))
+    bad = upward(checked(all_edges()))
     assert not bad, "imports from a higher rank:\n" + "\n".join(bad)
 
 
 def test_no_import_circle():
-    bad = circles(checked(all_edges(), TEMPORARY_ALLOWED))
+    bad = circles(checked(all_edges()))
     assert not bad, "\n".join(bad)
 
 
 def test_the_pairs_ruled_out():
-    bad = ruled_out(checked(all_edges(), TEMPORARY_ALLOWED))
+    bad = ruled_out(checked(all_edges()))
     assert not bad, "\n".join(bad)
 
 
@@ -219,12 +208,6 @@ def test_the_installed_package_does_not_reach_into_the_checkout():
     assert not bad, "\n".join(bad)
 
 
-def test_temporary_allowances_are_still_needed():
-    used = {(e.file, e.dst) for e in all_edges()}
-    stale = sorted(TEMPORARY_ALLOWED - used)
-    assert not stale, f"no longer imported, delete from TEMPORARY_ALLOWED: {stale}"
-
-
 # ------------------------------------------------------------------ the checker itself
 @pytest.fixture
 def tree(tmp_path):
@@ -235,12 +218,11 @@ def tree(tmp_path):
     files = {
         "__init__.py": "",
         "api.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .rig import Rig\n",
-        "rig.py": "def f():\n    from .sensors.registry import default_registry\n",
+        "rig.py": "def f():\n    from .sensors.gps import GpsSensor\n",
         "core/__init__.py": "",
         "core/estimator.py": "from ..sensors import imu\nfrom .. import api\n",
         "sensors/__init__.py": "",
         "sensors/imu.py": "import allsource.core.estimator\n",
-        "sensors/registry.py": "from . import imu\n",
         "cli.py": "from benchmarks.bench import run_bench\n",
     }
     for name, text in files.items():
@@ -256,11 +238,8 @@ def test_the_checker_finds_upward_imports_circles_and_rules(tree):
         ("sensors/imu.py", 1, "core"), ("cli.py", 1, None)}
     inside = checked(edges)
     assert upward(inside) == [
-        "src/allsource/rig.py:2: rig imports allsource.sensors.registry: rig (rank 3) may not import "
+        "src/allsource/rig.py:2: rig imports allsource.sensors.gps: rig (rank 3) may not import "
         "sensors (rank 5)"]
     circle, = circles(inside)
     assert circle.startswith("import circle core <-> sensors:") and "sensors/imu.py:1" in circle
     assert len(ruled_out(inside)) == 2
-    # an allowance takes exactly its edge out
-    assert circles(checked(edges, {("sensors/imu.py", "core")})) == []
-    assert len(ruled_out(checked(edges, {("sensors/imu.py", "core")}))) == 1

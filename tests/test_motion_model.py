@@ -10,7 +10,7 @@ import gtsam
 import numpy as np
 import pytest
 
-import allsource.sensors.registry as registry
+import allsource.registry as registry
 from allsource.api import NoiseParams, SensorInfo, SensorPlugin, StateKeys, StateVariable
 from allsource.core.estimator import Estimator
 from allsource.core.factor_book import FactorBook
@@ -65,7 +65,7 @@ class ToyScale(SensorPlugin):
 
 @pytest.fixture
 def toy_registry(monkeypatch):
-    reg = registry.SensorRegistry(discover=False)
+    reg = registry.SensorRegistry()   # the built-in types (gps) and the toys
     reg.register(ToyMotion)
     reg.register(ToyScale)
     monkeypatch.setattr(registry, "_DEFAULT", reg)

@@ -11,7 +11,7 @@ from allsource.cli import app
 from allsource.evaluation.align import ate, posyaw
 from allsource.trajectory_io import write_tum
 from allsource.rig import RigError, parse_rig
-from allsource.sensors.registry import default_registry
+from allsource.registry import default_registry
 
 runner = CliRunner()
 

@@ -4,7 +4,7 @@ import pytest
 import yaml
 
 from allsource.rig import RigError, dump_rig, load_rig, parse_rig
-from allsource.sensors.registry import default_registry
+from allsource.registry import default_registry
 
 GOOD = {
     "name": "t",

@@ -10,7 +10,7 @@ from allsource.selection.config import SelectionConfig
 from allsource.selection.ranking import rank_sensors, score_sensors
 from allsource.api import SensorInfo, SensorPlugin
 from allsource.sensors.imu import ImuSensor
-from allsource.sensors.registry import SensorRegistry
+from allsource.registry import SensorRegistry
 
 
 class _Cam(SensorPlugin):

@@ -21,7 +21,7 @@ from allsource.noise.robust import robust_names
 from allsource.rig import RigError, parse_rig
 from allsource.sensors.barometer import height_to_pressure_pa
 from allsource.api import SensorPlugin, StateKeys
-from allsource.sensors.registry import default_registry
+from allsource.registry import default_registry
 from allsource.sim.scenario import simulate
 
 AIDING = {

@@ -132,7 +132,7 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
         _fail(f"--duration must be a number of seconds in (0, 86400] (got {duration})")
     _out_dir(out)
     from .rig import RigError
-    from .sensors.registry import default_registry
+    from .registry import default_registry
     from .sim.scenario import load_scenario, simulate as sim
     try:
         sc = load_scenario(scenario)
@@ -179,7 +179,7 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     from .measurement import LogFormatError, read_log, sort_by_arrival
     from .rig import RigError, load_rig
     from .runner import run as run_estimator
-    from .sensors.registry import default_registry
+    from .registry import default_registry
     from .trajectory_io import write_kitti, write_solutions, write_solutions_csv, write_tum
     try:
         r = load_rig(rig, default_registry())
@@ -423,7 +423,7 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
     from .core.estimator import Estimator
     from .live import run_lines, serve
     from .rig import RigError, load_rig
-    from .sensors.registry import default_registry
+    from .registry import default_registry
     if socket_path is not None and tcp is not None:
         _fail("--socket or --tcp, not both")
     from .viz import SinkError, make_sinks

@@ -323,7 +323,7 @@ def _format_errors(e: ValidationError, source: str, data=None, model=None) -> st
 
 
 class SensorTypes(Protocol):
-    """The sensor types a rig is checked against (sensors/registry.py's SensorRegistry)."""
+    """The sensor types a rig is checked against (registry.py's SensorRegistry)."""
 
     def names(self) -> list[str]: ...
 

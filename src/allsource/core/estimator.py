@@ -27,7 +27,7 @@ from ..api import SensorPlugin, StateKeys
 from ..factors.custom import callbacks
 from ..measurement import Measurement
 from ..rig import Rig, SensorConfig
-from ..sensors.registry import SensorRegistry, default_registry
+from ..registry import SensorRegistry, default_registry
 from . import innovation
 from .backend import Backend, isam2_params, make_backend, read_value
 from ..motion.constant_velocity import ConstantVelocityModel

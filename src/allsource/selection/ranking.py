@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..sensors.registry import SensorRegistry, default_registry
+from ..registry import SensorRegistry, default_registry
 
 QualityFn = Callable[[object, list, float], "float | None"]
 _QUALITY: dict[str, QualityFn] = {}

@@ -17,10 +17,11 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..measurement import Measurement, sort_by_arrival, write_log
+from ..registry import default_registry
 from ..rig import (EstimatorConfig, InitialState, Origin, Rig, RigError, SensorConfig, SensorTypes, dump_rig,
                    parse_rig)
+from ..sim_api import SimSettings
 from ..trajectory_io import write_truth_meta, write_tum
-from .sensor_models import SimSettings, simulate_sensor
 from .trajectory import CityRoute, Truth, simulate_route
 
 
@@ -113,6 +114,7 @@ def simulate(sc: Scenario, sensors: list[str] | None = None, registry: SensorTyp
     rng = np.random.default_rng(sc.seed)
     truth = simulate_route(sc.route, rng)
     initial = _initial_prior(sc, truth, rng)
+    registry = registry or default_registry()
     rig = make_rig(sc, initial, registry)
     ms: list[Measurement] = []
     for s in sc.sensors:
@@ -129,7 +131,8 @@ def simulate(sc: Scenario, sensors: list[str] | None = None, registry: SensorTyp
                 t = max(t, b)
             off.append((t, float(truth.t[-1]) + 1.0))
             sim = sim.model_copy(update={"dropouts": list(sim.dropouts) + off})
-        ms.extend(simulate_sensor(truth, rig.sensor(s.id), sim, rig, srng))
+        # each type's own model (SensorPlugin.simulate)
+        ms.extend(registry.simulator(s.type)(truth, rig.sensor(s.id), sim, rig, srng))
     if sensors is not None:
         rig = rig.with_sensors(sensors)
         keep = set(sensors)
