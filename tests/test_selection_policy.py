@@ -95,10 +95,11 @@ _GATE = None   # a multiprocessing Event the fake selection waits on (inherited 
 
 
 def _gated_select(rig, window, config, available, t0, registry):
-    """A selection that finishes only once the parent has made three more updates."""
+    """A selection that finishes only once the test sets the gate (when the
+    estimator has got to where the test wants it to be meanwhile)."""
     from allsource.selection.policy import _real_select_job
     if not _GATE.wait(60.0):
-        raise RuntimeError("the estimator never got to the updates it should make meanwhile")
+        raise RuntimeError("the estimator never got to where the test opens the gate")
     return _real_select_job(rig, window, config, available, t0, registry)
 
 
@@ -155,28 +156,35 @@ def test_inline_and_background_choose_the_same():
     assert out[0] == out[1] and len(out[0]) == 2
 
 
+@pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="needs fork")
 def test_a_slow_worker_leaves_no_event_unanswered(monkeypatch):
     """A background re-selection that outlasts the rest of the stream (a loaded
     machine): the event that came meanwhile is still answered, at close, and the
-    choices equal the inline run's. Before, it was dropped at the end of the stream."""
+    choices equal the inline run's. Before, it was dropped at the end of the stream.
+    The worker cannot finish before the whole stream has been fed: it waits for an
+    event the test sets only then."""
+    import multiprocessing as mp
+
     import allsource.selection.policy as pol
+    global _GATE
     res = _sim(40.0, {"gps": [(0.0, 25.0)]})
     out = []
     for bg in (False, True):
-        if bg:
-            monkeypatch.setattr(pol, "_select_job", _slow_select_job)
         est = Estimator(res.rig)
         live = LiveSelector(est, SelectionConfig(budget=Budget(max_sensors=3), executor="serial", window_s=10.0),
                             settle_s=5.0, background=bg)
-        live.run(res.measurements)
+        if bg:
+            _GATE = mp.get_context("fork").Event()
+            monkeypatch.setattr(pol, "_real_select_job", pol._select_job, raising=False)
+            monkeypatch.setattr(pol, "_select_job", _gated_select)
+            for m in res.measurements:
+                live.process(m)
+            assert live._running is not None     # the start's selection is still under way
+            _GATE.set()
+            live.close()
+            est.finish()
+        else:
+            live.run(res.measurements)
         out.append([([e.kind for e in r.trigger], r.chosen) for r in live.reselections])
     assert out[0] == out[1] and [k for k, _ in out[1]] == [["start"], ["offline"]]
 
-
-def _slow_select_job(*a):
-    """The worker's job, 4 s late: longer than the rest of the stream takes (module-level: pickled)."""
-    import time
-    from allsource.selection.select import select_sensors
-    time.sleep(4.0)
-    rig, window, config, available, t0, registry = a
-    return select_sensors(rig, window, config, available=available, t0=t0, registry=registry)
