@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import gtsam
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
+# the real data sets: $ALLSOURCE_DATA (as the library's loaders), else ../shared/data
+SHARED_DATA = Path(os.environ.get("ALLSOURCE_DATA") or ROOT.parent / "shared" / "data")
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 
 
@@ -19,9 +21,10 @@ def pytest_configure(config):
 
 @pytest.fixture
 def shared_data(request, monkeypatch) -> Path:
-    """../shared/data, or a skip with the reason when it (or a path the
-    test's `needs_data` marker names) is absent. Loaders that look the
-    folder up themselves are pointed at the same one."""
+    """The real data folder ($ALLSOURCE_DATA, else ../shared/data), or a skip
+    with the reason when it (or a path the test's `needs_data` marker names)
+    is absent. Loaders that look the folder up themselves are pointed at the
+    same one."""
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data folder {SHARED_DATA} is absent")
     marker = request.node.get_closest_marker("needs_data")
