@@ -113,6 +113,18 @@ def _kitti_heldout(cr: CaseResult, ds, res) -> None:
                                  "median_m": float(np.median(e)), "p90_m": float(np.percentile(e, 90)),
                                  "max_m": float(e.max())}
     cr.extra["runs_to_end"] = bool(t[-1] >= ds.truth.t[-1] - 2.0)
+    # the baseline the test compares with: a cubic spline through the used fixes; and
+    # every fix (used and held out) against the ground truth after SE(3)
+    from scipy.interpolate import CubicSpline
+    from allsource.evaluation.align import ate_interpolated
+    used = [x for x in ds.measurements if x.sensor_id == "gps"]
+    tu, pu = np.array([x.t_valid for x in used]), np.array([x.value[:3] for x in used])
+    inside = (th >= tu[0]) & (th <= tu[-1])
+    es = np.linalg.norm(CubicSpline(tu, pu)(th[inside]) - ph[inside], axis=1)
+    cr.extra["heldout_fixes"]["spline_through_used_rms_m"] = float(np.sqrt(np.mean(es ** 2)))
+    order = np.argsort(np.r_[tu, th])
+    cr.extra["fixes_vs_truth_rms_m"] = ate_interpolated(np.r_[tu, th][order], np.vstack([pu, ph])[order],
+                                                        ds.truth.t, ds.truth.p, "se3")[0].rms_m
 
 
 def _comma_fixes(cr: CaseResult, ds, res) -> None:
@@ -127,6 +139,9 @@ def _comma_fixes(cr: CaseResult, ds, res) -> None:
     f2, _ = ate_interpolated(t, _flat(p, 2), ds.truth.t, _flat(ds.truth.p, 2), kind)
     g2, _ = ate_interpolated(tf, _flat(pf, 2), ds.truth.t, _flat(ds.truth.p, 2), kind)
     cr.extra["horizontal"] = {"fused_rms_m": f2.rms_m, "fixes_rms_m": g2.rms_m}
+    yaw = [x.value[0] for x in ds.measurements if x.sensor_id == "compass"]
+    if yaw:
+        cr.extra["compass_median_yaw_deg"] = float(np.degrees(np.median(yaw)))
 
 
 def _plaza_after_calibration(cr: CaseResult, ds, res) -> None:
@@ -212,6 +227,7 @@ def comma_selection(max_sensors: int | None = 3, window_s: float = 20.0) -> dict
 def cases(quick: bool = False):
     """(case label, data set, loader kwargs, alignment, dims, rpe delta m, post)."""
     q = {"duration_s": 120.0} if quick else {}
+    m3500_s = 120.0 if quick else 600.0
     return [
         ("KITTI 00 IMU+GPS (1 fix in 10)", "kitti00", dict(q), "se3", 3, 100.0, _kitti_heldout),
         ("KITTI 00 IMU+GPS (1 fix in 10), IMU noise x2 accel, x5.7 gyro", "kitti00",
@@ -225,6 +241,11 @@ def cases(quick: bool = False):
         ("Plaza 2 odometry+ranges", "plaza2", dict(q), "none", 2, 10.0, _plaza_after_calibration),
         ("comma2k19 IMU+GNSS+speed+compass", "comma2k19", {}, "se3", 3, 100.0, _comma_fixes),
         ("comma2k19 IMU+GNSS+speed+compass (no alignment)", "comma2k19", {}, "none", 3, 100.0, _comma_fixes),
+        # the first 600 s, as tests/test_datasets.py runs it (plain least squares vs Cauchy)
+        (f"libRSF M3500 heavy-tailed ranges, first {m3500_s:.0f} s", "m3500_heavy_tailed",
+         {"duration_s": m3500_s}, "none", 2, 10.0, None),
+        (f"libRSF M3500 heavy-tailed ranges, first {m3500_s:.0f} s, Cauchy", "m3500_heavy_tailed",
+         {"duration_s": m3500_s, "robust": "cauchy"}, "none", 2, 10.0, None),
         ("EuRoC V1_01 IMU+camera (camera issue protocol: after the standstill, 5 Hz frames)", "euroc_v101",
          {"start": "after_standstill", "frame_step": 4, **({"duration_s": 10.0} if quick else {})},
          "se3", 3, 1.0, None),
@@ -305,16 +326,21 @@ def markdown(report: dict) -> str:
             h = ex["heldout_fixes"]
             lines.append(f"- {c['case']}: error at the {h['n']} held-out GPS fixes (no alignment): RMS "
                          f"{h['rms_m']:.3f} m, median {h['median_m']:.3f} m, p90 {h['p90_m']:.3f} m, max "
-                         f"{h['max_m']:.3f} m; runs to the end: {ex.get('runs_to_end')}.")
+                         f"{h['max_m']:.3f} m (a spline through the used fixes: RMS "
+                         f"{h['spline_through_used_rms_m']:.3f} m); runs to the end: {ex.get('runs_to_end')}; "
+                         f"every fix against the ground truth (SE(3)): RMS {ex['fixes_vs_truth_rms_m']:.3f} m.")
         if "gnss_fixes_alone" in ex:
             g = ex["gnss_fixes_alone"]
             lines.append(f"- {c['case']}: the u-blox fixes alone, same reference and alignment kind: "
                          f"RMS {g['rms_m']:.3f} m, median {g['median_m']:.3f} m, p90 {g['p90_m']:.3f} m "
-                         f"(fused: {c['ate_rms_m']:.3f} m).")
+                         f"(fused: {c['ate_rms_m']:.3f} m, {c['ate_rms_m'] / g['rms_m']:.2f} of it).")
         if "horizontal" in ex:
             h = ex["horizontal"]
             lines.append(f"- {c['case']}: horizontal only: fused {h['fused_rms_m']:.3f} m, fixes alone "
-                         f"{h['fixes_rms_m']:.3f} m.")
+                         f"{h['fixes_rms_m']:.3f} m ({h['fused_rms_m'] / h['fixes_rms_m']:.2f} of it).")
+        if "compass_median_yaw_deg" in ex:
+            lines.append(f"- {c['case']}: the calibrated compass's median ENU yaw: "
+                         f"{ex['compass_median_yaw_deg']:.1f} deg.")
         if "after_calibration" in ex:
             h = ex["after_calibration"]
             lines.append(f"- {c['case']}: after the range-calibration segment (t > {h['t_from']:.0f} s): "

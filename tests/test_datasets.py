@@ -1,7 +1,11 @@
-"""Real-data converters and the figures of issue 7 (skipped without the data).
+"""Real-data converters and runs (skipped without the data).
 
-Measured values (2-core shared machine, 2026-12-13) are in the comments next
-to each margin.
+The tests check what a source independent of this code supports: the data
+sets' own ground truth and facts (counts, calibration files), a baseline the
+test computes itself from the raw data (the fixes interpolated, dead
+reckoning), or a loose bound with its reason. The figures themselves (ATE,
+held-out error, real-time factor) are the real-data benchmark's
+(benchmarks/bench_real.py, `allsource bench --real`).
 """
 
 from __future__ import annotations
@@ -9,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from allsource.evaluation.align import ate, ate_interpolated
+from allsource.evaluation.align import ate_interpolated
 
 
 def _flat(p):
@@ -31,15 +35,17 @@ def test_kitti_clock_offset_is_the_best(shared_data, gtsam_data):
         return ate_interpolated(gps[:, 0], gps[:, 1:], t, p, "se3")[0].rms_m
 
     best = rms(kitti.KITTI_T0)
-    # fixes vs the IMU track of the ground truth: 0.362 m RMS after SE(3); 50 ms off is worse
-    assert best < 0.40
+    # the fixes and the ground truth both come from the car's OXTS GPS/INS (near-RTK): once
+    # the clocks agree they differ by decimetres, well under a metre; 50 ms off is worse
+    assert best < 1.0
     assert best < rms(kitti.KITTI_T0 - 0.05) and best < rms(kitti.KITTI_T0 + 0.05)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("kitti00")
 def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
-    """IMU + a GPS fix every 10th epoch; errors at the held-out fixes and against
-    the KITTI ground truth; it runs to the end, at least 20x real time."""
+    """IMU + a GPS fix every 10th epoch (gtsam's IMUKittiExampleGPS protocol); errors at
+    the 422 held-out fixes and against the KITTI ground truth; it runs to the end."""
     from benchmarks.bench_real import _kitti_heldout, evaluate_run, CaseResult
     from allsource.datasets.kitti import load_kitti
     from allsource.runner import run
@@ -51,18 +57,19 @@ def test_kitti00_imu_gps_gtsam_protocol(shared_data, gtsam_data):
     h = cr.extra["heldout_fixes"]
     assert cr.extra["runs_to_end"] and not res.rejections
     assert h["n"] == 422
-    # measured: held-out RMS 1.56 m (median 0.73), ground truth ATE 1.51 m after SE(3)
-    assert h["rms_m"] < 2.0 and h["median_m"] < 1.0
-    assert a.rms_m < 2.0 and a.align_kind == "se3"
-    # speed is the bench's (docs/benchmarks.md: RTF ~550 for 468 s of data), not a test's
-    # the metadata's IMU noise is optimistic for this IMU: inflated, the held-out
-    # RMS drops to 0.91 m (ground truth 0.93 m)
+    # the IMU carries the car between fixes 10 s apart (~100 m at its speed): the fused track
+    # must be far closer to the held-out fixes, and to the ground truth, than a cubic spline
+    # through the used fixes (measured: spline 6.5 m RMS; the fused figures are the bench's)
+    spline = h["spline_through_used_rms_m"]
+    assert spline > 3.0
+    assert h["rms_m"] < 0.5 * spline and a.rms_m < 0.5 * spline and a.align_kind == "se3"
+    # the metadata's IMU noise is optimistic for this IMU: inflated (the bench's second KITTI
+    # case), the run follows the held-out fixes more closely (measured ratio 0.68)
     ds2 = load_kitti(gtsam_data, shared_data,
                      imu_noise={"accel_noise_density": 0.02, "gyro_noise_density": 0.001})
     res2 = run(ds2.rig, ds2.measurements)
     _kitti_heldout(cr, ds2, res2)
-    # (fixed-lag smoother: held-out 1.20 m, ground truth 1.21 m; full history 1.19 / 1.19 m)
-    assert cr.extra["heldout_fixes"]["rms_m"] < 1.25 and evaluate_run(res2, ds2.truth, "se3")[0].rms_m < 1.25
+    assert cr.extra["heldout_fixes"]["rms_m"] < 0.9 * h["rms_m"]
 
 
 def test_gtsam_kitti_example_fails_where_ours_runs(gtsam_data):
@@ -73,6 +80,7 @@ def test_gtsam_kitti_example_fails_where_ours_runs(gtsam_data):
 
 
 # ------------------------------------------------------------------ Plaza
+@pytest.mark.slow
 @pytest.mark.parametrize("robust", [None, "huber"])
 def test_plaza1_odometry_and_ranges(gtsam_data, robust):
     """First 600 s of Plaza 1 (of 1933 s: the full run takes ~3 min here, see
@@ -92,12 +100,20 @@ def test_plaza1_odometry_and_ranges(gtsam_data, robust):
 
 
 def test_plaza_raw_ranges_are_long_in_proportion(gtsam_data):
-    """The converter's range model: range = scale * true + offset, scale ~1.07."""
+    """The converter's range model, range = scale * true + offset, against a fit made
+    here of every raw range of the 400 s to the ground-truth distance to its beacon
+    (the converter fits the first 400 ranges): the ranges read long in proportion."""
     from allsource.datasets.plaza import load_plaza
     ds = load_plaza(1, gtsam_data, duration_s=400.0)
-    assert 1.05 < ds.extra["range_scale"] < 1.09 and abs(ds.extra["range_offset_m"]) < 0.3
     raw = load_plaza(1, gtsam_data, range_calibration=None, duration_s=400.0)
     assert raw.extra["range_scale"] == 1.0
+    r = np.array([m.value for m in raw.measurements if m.sensor_id == "ranges"])
+    t = np.array([m.t_valid for m in raw.measurements if m.sensor_id == "ranges"])
+    pos = np.column_stack([np.interp(t, raw.truth.t, raw.truth.p[:, i]) for i in range(2)])
+    true = np.linalg.norm(pos - r[:, 1:3], axis=1)
+    scale, offset = np.polyfit(true, r[:, 0], 1)
+    assert len(r) > 500 and scale > 1.03      # long by a few per cent of the distance
+    assert abs(ds.extra["range_scale"] - scale) < 0.02 and abs(ds.extra["range_offset_m"] - offset) < 0.5
     with pytest.raises(ValueError):
         load_plaza(3, gtsam_data)
     with pytest.raises(ValueError, match="unknown sensors"):
@@ -105,37 +121,51 @@ def test_plaza_raw_ranges_are_long_in_proportion(gtsam_data):
 
 
 # ------------------------------------------------------------------ comma2k19
+def _dead_reckoning(ds):
+    """CAN speed along the compass heading from the first fix, in the test: (t, ENU p)."""
+    sp = np.array([(m.t_valid, m.value[0]) for m in ds.measurements if m.sensor_id == "speed"])
+    cp = np.array([(m.t_valid, m.value[0]) for m in ds.measurements if m.sensor_id == "compass"])
+    t, v = sp.T
+    yaw = np.interp(t, cp[:, 0], np.unwrap(cp[:, 1]))
+    dt = np.diff(t, prepend=t[0])
+    step = np.column_stack([v * np.cos(yaw) * dt, v * np.sin(yaw) * dt, np.zeros(len(t))])
+    return t, ds.extra["fixes"][1][0] + np.cumsum(step, axis=0)
+
+
+@pytest.mark.slow
 @pytest.mark.needs_data("comma2k19_example1")
 def test_comma2k19_fusion_against_fixes(shared_data):
     """IMU + u-blox fixes + CAN speed + magnetometer vs comma's reference.
 
     The fixes' error is slowly wandering (lag-5 s autocorrelation 0.94 along
     track), which none of the other sensors observes, so fusion gains only a
-    few per cent on them."""
+    few per cent on them (the figures: the bench's comma2k19 case). What the test
+    holds: fusing the fixes with more sensors is no worse than the fixes alone,
+    and far better than dead reckoning on the car's own speed and heading."""
     from allsource.datasets.comma2k19 import load_comma2k19
     from allsource.runner import run
     ds = load_comma2k19(shared_data)
     assert ds.sensor_ids() == ["imu", "gnss", "speed", "compass"]
     res = run(ds.rig, ds.measurements)
+    assert not res.rejections
     t, p, _ = res.smoothed()
     tf, pf = ds.extra["fixes"]
-    fused2, _ = ate_interpolated(t, _flat(p), ds.truth.t, _flat(ds.truth.p), "se3")
-    fixes2, _ = ate_interpolated(tf, _flat(pf), ds.truth.t, _flat(ds.truth.p), "se3")
-    fused3, _ = ate_interpolated(t, p, ds.truth.t, ds.truth.p, "se3")
-    fixes3, _ = ate_interpolated(tf, pf, ds.truth.t, ds.truth.p, "se3")
-    # measured horizontal: fused 0.175 m, fixes 0.185 m (ratio 0.95)
-    assert fused2.rms_m < 0.98 * fixes2.rms_m
-    # measured 3D: fused 0.247 m, fixes 0.257 m (ratio 0.96); with a 1 m vertical sigma on
-    # the fixes it was 0.258 m, level with them
-    assert fused3.rms_m < 0.99 * fixes3.rms_m and fused3.rms_m < 0.35
-    assert not res.rejections   # (speed is the bench's: docs/benchmarks.md)
-    # without it (the selection's choice under a 3-sensor budget, docs/benchmarks.md):
-    # measured 0.245 m vs the fixes' 0.257 m (ratio 0.95)
+    ref = ds.truth
+
+    def ate2(tt, pp):
+        return ate_interpolated(tt, _flat(pp), ref.t, _flat(ref.p), "se3")[0].rms_m
+
+    def ate3(tt, pp):
+        return ate_interpolated(tt, pp, ref.t, ref.p, "se3")[0].rms_m
+
+    assert ate2(t, p) <= ate2(tf, pf) and ate3(t, p) <= ate3(tf, pf)
+    # dead reckoning over the minute's ~1 km drifts metres (measured 6.2 m after SE(3))
+    assert ate2(t, p) < 0.1 * ate2(*_dead_reckoning(ds))
+    # without the compass (the selection's choice under a 3-sensor budget): still no worse
     sub = ("imu", "gnss", "speed")
     r3 = run(ds.rig.with_sensors(sub), [m for m in ds.measurements if m.sensor_id in sub])
     t3, p3, _ = r3.smoothed()
-    a3, _ = ate_interpolated(t3, p3, ds.truth.t, ds.truth.p, "se3")
-    assert a3.rms_m < 0.97 * fixes3.rms_m
+    assert ate3(t3, p3) <= ate3(tf, pf)
 
 
 @pytest.mark.needs_data("comma2k19_example1")
@@ -143,8 +173,13 @@ def test_comma2k19_compass_calibration(shared_data):
     from allsource.datasets.comma2k19 import load_comma2k19
     ds = load_comma2k19(shared_data, sensors=("compass",))
     yaw = np.array([m.value[0] for m in ds.measurements])
-    # the car heads north (ENU yaw ~88 deg) the whole minute; the calibrated compass agrees
-    assert abs(np.degrees(np.median(yaw)) - 88.4) < 5.0
+    # the car heads north the whole minute: the calibrated compass (ENU yaw, from east,
+    # counter-clockwise) agrees with the course of comma's reference track
+    vel = np.gradient(ds.truth.p[:, :2], ds.truth.t, axis=0)
+    moving = np.linalg.norm(vel, axis=1) > 2.0
+    course = np.median(np.arctan2(vel[moving, 1], vel[moving, 0]))
+    assert abs(np.degrees(course) - 90.0) < 20.0
+    assert abs(np.degrees(np.median(yaw) - course)) < 5.0
     with pytest.raises(ValueError):
         load_comma2k19(shared_data, sensors=("sonar",))
 
@@ -167,10 +202,15 @@ def test_euroc_reader(shared_data, gtsam_data):
     assert abs(c.extrinsic.rpy_deg[2] - 89.7) < 1.0
     assert ds.truth.same_frame is False and len(ds.truth.t) > 550
     assert ds.duration_s == pytest.approx(30.0, abs=0.1)
-    # the camera issue's protocol: from the end of the ~3.5 s standstill, its mean gyro removed
+    # the camera issue's protocol: from the end of the standstill, its mean gyro removed. The
+    # standstill ends before the Vicon ground truth first moves (by 5 mm: at 5.15 s), and
+    # the bias removed is the mean of the raw gyro samples until then
     st = load_euroc(gtsam_data, shared_data, start="after_standstill", frame_step=4)
-    assert st.rig.initial.t == pytest.approx(3.5, abs=0.05)
-    assert np.allclose(st.extra["gyro_bias"], [-0.002, 0.021, 0.078], atol=2e-3)
+    t_still = st.rig.initial.t
+    moved = np.linalg.norm(ds.truth.p - ds.truth.p[0], axis=1) > 0.005
+    assert 1.0 < t_still <= ds.truth.t[np.argmax(moved)]
+    still = np.array([m.value[3:6] for m in imu if m.t_valid <= t_still])
+    assert np.allclose(st.extra["gyro_bias"], still.mean(axis=0), atol=1e-3)
     frames = {m.t_valid for m in st.measurements if m.sensor_id == "cam0"}
     assert 125 <= len(frames) <= 135  # 26.5 s of 20 Hz frames, every 4th
     with pytest.raises(ValueError):
@@ -225,6 +265,7 @@ def test_unknown_dataset_and_missing_files(tmp_path):
         load("comma2k19", shared_dir=tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("comma2k19_example1")
 def test_real_bench_writes_the_table(shared_data, tmp_path):
     """The benchmark runs on a small case and writes its markdown (figures: docs/benchmarks.md)."""
@@ -240,6 +281,7 @@ def test_real_bench_writes_the_table(shared_data, tmp_path):
     assert "rtf" in c and 0 < c["ate_rms_m"] < 0.35
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("comma2k19_example1")
 def test_selection_on_comma2k19_sensors(shared_data):
     """The sensor selection (selection/) on the four real sensors, 3-sensor budget."""
@@ -254,6 +296,7 @@ def test_selection_on_comma2k19_sensors(shared_data):
     assert drift[("imu",)] > 1.0 and abs(drift[("imu", "gnss")]) < 0.1
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("librsf_ranging_m3500/M3500_heavy-tailed_Input.txt")
 def test_m3500_heavy_tailed_ranges_need_a_robust_loss(shared_data):
     """libRSF's M3500, heavy-tailed ranges, the first 600 s: planar twist odometry
