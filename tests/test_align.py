@@ -156,6 +156,7 @@ def test_ate_matches_evo_on_a_ros_bag(shared_data):
     assert ours.median_m == pytest.approx(ape["median"], rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("kitti00")
 def test_eval_align_se3_on_kitti00_equals_evo_ape(shared_data, gtsam_data, tmp_path):
     """`allsource eval --align se3` on KITTI 00 (converted and run from the CLI)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from allsource.bench import timed_run
 from allsource.bench_raw import machine_anchor
@@ -15,6 +16,7 @@ def test_machine_anchor_runs_the_fixed_loop():
     assert 0 < a["update_cpu_p50_ms"] <= a["update_cpu_p99_ms"]
 
 
+@pytest.mark.slow
 def test_timed_run_takes_the_anchor_between_readings_and_leaves_it_out():
     sc = load_scenario("demo")
     sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})})
@@ -30,6 +32,7 @@ def test_timed_run_takes_the_anchor_between_readings_and_leaves_it_out():
     assert len(pa) == len(pb) and np.max(np.abs(np.array(pa) - np.array(pb))) == 0.0
 
 
+@pytest.mark.slow
 def test_history_check_times_the_same_windows_from_a_late_start():
     from allsource.bench import history_check
     sc = load_scenario("demo")

@@ -137,6 +137,7 @@ def test_keyframes_skip_frames_taken_from_the_same_place():
     assert is_keyframe(capped, 10.5, moved, last, 1.0) and not is_keyframe(capped, 10.5, still, last, 1.0)
 
 
+@pytest.mark.slow
 def test_the_landmark_budget_holds_at_every_update():
     """maturity.max_landmarks: never more landmarks observed within the window than
     the budget, per camera, while landmarks keep being made as old ones leave."""
@@ -225,6 +226,7 @@ def runs_30s():
     return imu_rms, cam_rms, est
 
 
+@pytest.mark.slow
 def test_cameras_beat_imu_alone(runs_30s):
     imu_rms, cam_rms, est = runs_30s
     # real-time (1 Hz) solution, measured (seed 11, 30 s): IMU alone 15.9 m, IMU + 3 cameras
@@ -234,6 +236,7 @@ def test_cameras_beat_imu_alone(runs_30s):
     assert not est.rejections
 
 
+@pytest.mark.slow
 def test_tracks_reach_stage_2_and_factors_are_in_the_graph(runs_30s):
     _, _, est = runs_30s
     front = est.plugins["cam_front"]
@@ -256,6 +259,7 @@ def test_stage_3_relative_criterion_adds_pose_only_factors():
     assert rms < 3.5, rms   # measured 2.45 m (IMU alone over these 12 s: 2.3 m)
 
 
+@pytest.mark.slow
 def test_selection_caps_stage1_features_when_stopped(runs_30s):
     # the car stops at ~24 s: the tracker gives 260 features while still; the cap is 100
     _, _, est = runs_30s
@@ -300,6 +304,7 @@ def test_features_the_selection_never_uses_get_no_landmark():
     assert cam.engine.stage_counts[2] > 20      # the used ones do mature (measured 116)
 
 
+@pytest.mark.slow
 def test_stereo_camera_beats_imu_alone():
     sc = load_scenario("cameras")
     sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 15.0})})
@@ -341,6 +346,7 @@ def test_invalid_camera_params_are_a_clear_error():
 
 
 # ------------------------------------------------------------------ real data
+@pytest.mark.slow
 @pytest.mark.needs_data("euroc_v101/V101_gt.txt")
 def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
     from benchmarks.experiments.euroc_vio import run
@@ -360,6 +366,7 @@ def test_euroc_v101_imu_plus_monocular_features_ate(shared_data, gtsam_data):
     assert r["stages"][3] > 20      # measured 43: the 1 cm initial prior lets marginals get small
 
 
+@pytest.mark.slow
 def test_features_experiment_runs_and_plots_fig8(tmp_path):
     # the long comparison is a script (allsource experiment features); here a tiny case
     from benchmarks.experiments.features import run
@@ -382,6 +389,7 @@ def test_features_experiment_runs_and_plots_fig8(tmp_path):
         assert 0 < s[k]["isam_mean_s"] < s[k]["update_mean_s"], s[k]   # the commit is part of the update
 
 
+@pytest.mark.slow
 def test_imu_plus_one_camera_is_consistent():
     """The position covariance must cover the error. Absolute landmark priors
     centred on the current triangulation once summed to a position fix the data
@@ -413,6 +421,7 @@ def test_imu_plus_one_camera_is_consistent():
     assert min(st.coverage_3sigma) >= 0.9, st
 
 
+@pytest.mark.slow
 def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
     # iSAM2 raising once mid-run (as on an indeterminate system): the rebuild drops that
     # update's camera factors, the cameras later replace smart factors it dropped, and the

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from allsource.cli import app
@@ -10,6 +11,7 @@ from allsource.cli import app
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_simulate_run_eval(tmp_path):
     r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "40",
                             "--sensors", "imu,gps,baro"])
@@ -44,6 +46,7 @@ def test_bad_inputs_give_clear_errors(tmp_path):
     assert r.exit_code == 2 and "no scenario" in r.output
 
 
+@pytest.mark.slow
 def test_bench_tiny(tmp_path):
     out = tmp_path / "bench.json"
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "20", "--sensors", "imu,gps"])
@@ -72,6 +75,7 @@ def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
     assert r.exit_code == 2 and "--seed" in r.output
 
 
+@pytest.mark.slow
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     """On the demo's five sensors the bench runs bench_raw.py's hand-written GTSAM loop too.
     It builds the same graph (same factor types and window), so it gives the same answer:

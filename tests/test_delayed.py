@@ -62,7 +62,8 @@ def _factor_signature(est, values_by_time, baro_by_time):
     return sorted(out)
 
 
-@pytest.mark.parametrize("sensors", [["imu", "gps"], ["imu", "gps", "baro", "compass", "odom"]])
+@pytest.mark.parametrize("sensors", [["imu", "gps"],
+                                     pytest.param(["imu", "gps", "baro", "compass", "odom"], marks=pytest.mark.slow)])
 def test_fixed_lag_in_order_and_delayed_agree(sensors):
     """The fixed-lag smoother commits nothing past the data horizon and finishes with the
     updates the latency allows, so each state leaves the window with the same data
@@ -81,6 +82,7 @@ def test_fixed_lag_in_order_and_delayed_agree(sensors):
     assert max(np.linalg.norm(a[t] - b[t]) for t in a) < margin
 
 
+@pytest.mark.slow
 def test_in_order_and_delayed_agree_with_imu():
     sim = simulate(_short(60), ["imu", "gps", "baro", "compass", "odom"])
     r_in = run(*_full(with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False)))

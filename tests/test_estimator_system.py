@@ -20,6 +20,7 @@ def imu_gps(demo):
     return sim, run(sim.rig, sim.measurements)
 
 
+@pytest.mark.slow
 def test_imu_gps_accuracy_and_consistency(imu_gps):
     sim, res = imu_gps
     t, p, R, C = res.online()
@@ -34,6 +35,7 @@ def test_imu_gps_accuracy_and_consistency(imu_gps):
     assert not res.rejections
 
 
+@pytest.mark.slow
 def test_imu_alone_drifts_inside_its_bound(demo):
     sim = simulate(demo, ["imu"])
     res = run(sim.rig, sim.measurements)
@@ -47,6 +49,7 @@ def test_imu_alone_drifts_inside_its_bound(demo):
     assert min(st.coverage_3sigma) >= 0.95
 
 
+@pytest.mark.slow
 def test_gps_unplugged_for_60s_then_back(demo):
     sim = simulate(demo, ["imu", "gps"])
     gps_cfg = sim.rig.sensor("gps")
@@ -63,6 +66,7 @@ def test_gps_unplugged_for_60s_then_back(demo):
     assert err[back].max() < 3.0
 
 
+@pytest.mark.slow
 def test_bad_input_is_counted_and_the_run_goes_on(demo):
     sim = simulate(demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 60})}),
                    ["imu", "gps", "baro"])
@@ -90,6 +94,7 @@ def test_bad_input_is_counted_and_the_run_goes_on(demo):
     assert st.n >= 58 and st.rms_m < 3.0  # measured 1.34 m, as without the bad readings
 
 
+@pytest.mark.slow
 def test_sensor_plugged_in_while_running(demo):
     sc = demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 80})})
     sim = simulate(sc, ["imu", "gps", "baro"])
@@ -122,6 +127,7 @@ def test_advance_runs_updates_when_sensors_fall_silent(demo):
     assert all(b > a for a, b in zip(var, var[1:]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_the_covariance_covers_a_120s_aiding_loss(demo, seed):
     """IMU + GPS, the GPS out from 150 to 270 s: over the outage and the first

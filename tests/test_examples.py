@@ -15,6 +15,7 @@ def _load(name):
     return mod
 
 
+@pytest.mark.slow
 def test_own_robot_example(tmp_path):
     path = Path(__file__).parent.parent / "examples" / "own_robot.py"
     spec = importlib.util.spec_from_file_location("own_robot", path)
@@ -26,6 +27,7 @@ def test_own_robot_example(tmp_path):
     assert (tmp_path / "online.tum").exists() and (tmp_path / "solutions.csv").exists()
 
 
+@pytest.mark.slow
 def test_plug_and_play_example():
     """GPS unplugged from 80 to 160 s, the odometer plugged in at 120 s: the error
     grows without the fixes and comes back with them; every reading of an

@@ -120,6 +120,7 @@ def test_features_aggregate_means_the_per_seed_ratios():
     assert "0.550" in text and "seeds meeting both: 0 of 2" in text
 
 
+@pytest.mark.slow
 def test_features_seed_results_are_reused_only_for_the_same_code_and_settings(tmp_path):
     import json
 
@@ -149,6 +150,7 @@ def test_features_cli_rejects_bad_seed_lists():
         assert r.exit_code == 2 and "Traceback" not in r.output, (bad, r.output)   # before any run
 
 
+@pytest.mark.slow
 def test_features_selection_and_tracker_settings_reach_the_runs(tmp_path):
     from benchmarks.experiments import features
     from benchmarks.experiments.seeds import load_draw

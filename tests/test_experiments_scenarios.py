@@ -2,6 +2,7 @@
 that validate, and the report helpers on a small selection."""
 
 import numpy as np
+import pytest
 
 from benchmarks.experiments.report import draw_tree, format_regret, format_tree, tree_rows
 from benchmarks.experiments.scenario1 import build_scenario1
@@ -36,6 +37,7 @@ def test_scenario2_file_and_schedule():
     assert schedule_changes(short) == [(60.0, "online", "ranging")]
 
 
+@pytest.mark.slow
 def test_report_on_small_tree(tmp_path):
     sc = load_scenario("demo")
     sc.route.duration_s = 25.0

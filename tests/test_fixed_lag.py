@@ -20,6 +20,7 @@ def sim120():
     return simulate(sc, ["imu", "gps", "baro", "compass", "odom"])
 
 
+@pytest.mark.slow
 def test_window_stays_bounded_and_the_trajectory_is_whole(sim120):
     res = run(sim120.rig, sim120.measurements)
     est = res.estimator
@@ -33,6 +34,7 @@ def test_window_stays_bounded_and_the_trajectory_is_whole(sim120):
     assert t == sorted(t)
 
 
+@pytest.mark.slow
 def test_fixed_lag_online_accuracy_matches_the_full_history(sim120):
     ref = Reference.from_truth(sim120.truth)
     rms = {}
@@ -45,6 +47,7 @@ def test_fixed_lag_online_accuracy_matches_the_full_history(sim120):
     assert rms["fixed_lag"].nees_mean < 5.0
 
 
+@pytest.mark.slow
 def test_the_readout_is_the_window_marginal():
     """The solution's covariance, read from iSAM2's Bayes tree, equals the marginal
     of the window's whole graph (its factors and marginals at their linearization
@@ -99,6 +102,7 @@ def test_predict_propagates_the_imu_between_updates(sim120):
         est.predict(last.t - 1.0)
 
 
+@pytest.mark.slow
 def test_smart_factors_do_not_freeze_the_window_poses():
     """iSAM2's fixed-lag smoother never relinearizes a variable of a marginal
     factor again. A smart factor marginalized whole would tie every pose that

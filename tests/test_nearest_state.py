@@ -29,6 +29,7 @@ def _online(est, truth):
                        None, [s.position_cov for s in sols])
 
 
+@pytest.mark.slow
 def test_magnetometer_costs_no_state_and_gives_the_same_answer():
     sim = _sim()
     near = Estimator(sim.rig)
@@ -47,6 +48,7 @@ def test_magnetometer_costs_no_state_and_gives_the_same_answer():
     assert abs(a.nees_mean - b.nees_mean) < 0.5, (a, b)
 
 
+@pytest.mark.slow
 def test_nearest_attachment_does_not_depend_on_the_arrival_order():
     """A reading waits until every state within nearest_state_s of it is known."""
     sim = _sim(40.0)

@@ -84,6 +84,7 @@ def _pushed_up(res, seed, rate=0.2, lo=5.0, hi=20.0):
     return out
 
 
+@pytest.mark.slow
 def test_adaptive_mixture_on_gps_beats_gaussian_and_cauchy_on_skewed_errors():
     seed, dur = 11, 300.0
     res = {k: simulate(scenario([{**GPS, **extra}], duration_s=dur, seed=seed))
@@ -108,6 +109,7 @@ def test_adaptive_mixture_on_gps_beats_gaussian_and_cauchy_on_skewed_errors():
     assert mx["means"][0] == 0.0 and mx["sigmas"][0] >= 1.0   # the unbiased core at the stated sigma
 
 
+@pytest.mark.slow
 def test_mixture_costs_nothing_on_clean_data():
     seed, dur = 11, 300.0
     plain = rms(run(simulate(scenario([GPS], duration_s=dur, seed=seed)), ["imu", "gps"])[1]["pos"])

@@ -52,6 +52,7 @@ def test_posyaw_recovers_a_yaw_and_a_shift():
     assert r_yaw.rms_m < 1e-9
 
 
+@pytest.mark.slow
 def test_eval_aligns_an_estimate_in_another_frame(tmp_path):
     t = np.arange(0.0, 100.0)
     truth = np.c_[10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t]
@@ -96,6 +97,7 @@ def test_rig_schema_describes_the_rig():
     assert est["lag_s"]["default"] == 10.0 and "description" in est["lag_s"]
 
 
+@pytest.mark.slow
 def test_eval_takes_position_only_truth_and_reports_horizontal_vertical_and_per_axis_nees(tmp_path):
     r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "30",
                             "--sensors", "imu,gps"])

@@ -13,6 +13,7 @@ from allsource.evaluation.trajectory_io import read_solutions, read_tum
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_run_writes_tum_kitti_online_and_a_named_csv(tmp_path):
     r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "30",
                             "--sensors", "imu,gps"])
@@ -43,6 +44,7 @@ def test_run_writes_tum_kitti_online_and_a_named_csv(tmp_path):
     assert all(float(last[f"cov_{n}_{n}"]) > 0 for n in ("rx", "ry", "rz", "x", "y", "z", "vx", "vy", "vz"))
 
 
+@pytest.mark.slow
 def test_plot_a_run_against_its_truth(tmp_path):
     r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "20",
                             "--sensors", "imu,gps"])

@@ -31,6 +31,7 @@ def test_the_setting_is_checked():
         parse_rig({"estimator": {"planar": {"z_sigma_m": -1}}, "sensors": [{"id": "gps", "type": "gps", "rate_hz": 1}]})
 
 
+@pytest.mark.slow
 def test_a_ground_robot_without_an_imu_stays_on_its_plane():
     """GPS + wheel speed + compass, no IMU, a flat 120 s drive: without the plane
     height and tilt are free (measured vertical RMS 1.74 m, roll/pitch up to 75 deg,

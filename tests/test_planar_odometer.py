@@ -25,6 +25,7 @@ def drive():
     return simulate(sc)
 
 
+@pytest.mark.slow
 def test_twist_odometry_and_gps_without_an_imu(drive):
     """GPS + the twist odometer, no IMU, 120 s of a flat city drive: RMS 0.83 m,
     95 % of the headings within 1.3 deg (measured), real-time factor about 75:
@@ -36,6 +37,7 @@ def test_twist_odometry_and_gps_without_an_imu(drive):
     assert np.percentile(yaw, 95) < 3.0, yaw.max()
 
 
+@pytest.mark.slow
 def test_dead_reckoning_is_covered_by_its_covariance(drive):
     """The twist odometer alone after 120 s (780 m): the error is inside 3 sigma
     (measured 6.7 m against sigmas 1.6 / 4.1 m east / north)."""

@@ -76,6 +76,7 @@ def own_robot(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_quickstart_own_robot_from_the_template_to_the_report(own_robot):
     d = own_robot / "mine"
     t, p, R, C = read_solutions(d / "run" / "solutions.txt")
@@ -86,6 +87,7 @@ def test_quickstart_own_robot_from_the_template_to_the_report(own_robot):
     assert (d / "plots" / "trajectory.png").exists() and (d / "run" / "report.html").stat().st_size > 3e6
 
 
+@pytest.mark.slow
 def test_geodetic_log_equals_the_enu_log(own_robot, tmp_path):
     """The same readings with the fixes as ENU metres and the rig's GPS in its
     default (enu) frame: the same trajectory to 1e-6 m."""

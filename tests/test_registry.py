@@ -83,6 +83,7 @@ class RenamedGps(GpsSensor):
     type_name = "renamed_gps"
 
 
+@pytest.mark.slow
 def test_a_custom_registry_reaches_the_selection_and_its_workers():
     from allsource.selection.budget import Budget
     from allsource.selection.config import SelectionConfig

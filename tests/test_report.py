@@ -38,6 +38,7 @@ def selection_run(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_run_record_counts_and_selection_tree(selection_run):
     d = selection_run
     rec = json.loads((d / "run" / "run.json").read_text())
@@ -61,6 +62,7 @@ def test_run_record_counts_and_selection_tree(selection_run):
     assert all(not n["within_budget"] for lv in tree["levels"][3:] for n in lv)
 
 
+@pytest.mark.slow
 def test_report_page_holds_every_figure(selection_run):
     page = (selection_run / "run" / "report.html").read_text()
     for key in ("trajectory", "error", "nees", "sensors", "latency", "tree0"):
@@ -69,6 +71,7 @@ def test_report_page_holds_every_figure(selection_run):
     assert "<script src" not in page and "<link" not in page and len(page) > 3_000_000
 
 
+@pytest.mark.slow
 def test_report_without_truth_or_record(tmp_path, selection_run):
     run = tmp_path / "run"
     shutil.copytree(selection_run / "run", run)
@@ -99,6 +102,7 @@ def _chromium() -> str | None:
     return None
 
 
+@pytest.mark.slow
 def test_report_in_headless_chromium(selection_run, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
     exe = _chromium()

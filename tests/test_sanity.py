@@ -68,6 +68,7 @@ def test_a_rate_off_from_the_rig_is_a_warning():
     assert "measured rate" in found[0].message
 
 
+@pytest.mark.slow
 def test_the_cli_refuses_a_log_with_an_error_unless_told(tmp_path):
     from typer.testing import CliRunner
     from allsource.cli import app

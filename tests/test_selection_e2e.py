@@ -21,6 +21,7 @@ def demo():
     return simulate(sc)
 
 
+@pytest.mark.slow
 def test_selection_with_count_budget(demo):
     cfg = SelectionConfig(budget=Budget(max_sensors=3), drift_requirement_mps=0.15, executor="serial")
     sel = select_sensors(demo.rig, demo.measurements, cfg, evaluate_all=True)
@@ -91,6 +92,7 @@ def test_ray_requested_but_absent(demo):
         evaluate_many(demo.rig, demo.measurements, [("imu",), ("imu", "gps")], SelectionConfig(executor="ray"))
 
 
+@pytest.mark.slow
 def test_baselines_agree_with_tree_on_small_rig(demo):
     cfg = SelectionConfig(budget=Budget(max_sensors=3), drift_requirement_mps=0.15, executor="serial")
     orc = oracle_window(demo.rig, demo.measurements, cfg)

@@ -142,6 +142,7 @@ def test_background_reselection_keeps_the_updates_going(monkeypatch):
     assert ticks == sorted(set(ticks)) and len(ticks) >= 59
 
 
+@pytest.mark.slow
 def test_inline_and_background_choose_the_same():
     res = _sim(40.0, {"gps": [(0.0, 25.0)]})
     out = []
@@ -156,6 +157,7 @@ def test_inline_and_background_choose_the_same():
     assert out[0] == out[1] and len(out[0]) == 2
 
 
+@pytest.mark.slow
 @pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="needs fork")
 def test_a_slow_worker_leaves_no_event_unanswered(monkeypatch):
     """A background re-selection that outlasts the rest of the stream (a loaded

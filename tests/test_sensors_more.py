@@ -79,6 +79,7 @@ def test_adding_the_sensor_to_imu_lowers_the_error_it_observes(drive, sid, what,
     assert with_it < 2.0 * measured_with, f"{what} with {sid}: {with_it:.3f} (measured {measured})"
 
 
+@pytest.mark.slow
 def test_gps_outliers_robust_loss():
     """5 % of the GPS fixes (5 of 91, simulator option outlier_rate) moved
     50-500 m: with a Cauchy loss the RMS stays within 1.5x the clean-data RMS
@@ -106,6 +107,7 @@ def test_gps_outliers_robust_loss():
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 16x
 
 
+@pytest.mark.slow
 def test_pseudorange_nlos_outliers_robust_loss():
     """5 % of the pseudo-ranges delayed 50-500 m (NLOS): Cauchy keeps the RMS
     near the clean one (measured 2.89 vs 2.52 m), plain least squares does
@@ -123,6 +125,7 @@ def test_pseudorange_nlos_outliers_robust_loss():
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 15x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_pseudorange_mixture_on_clean_and_nlos_data(seed):
     """The adaptive mixture (params.mixture: true) on simulated pseudo-ranges:
@@ -200,6 +203,7 @@ def test_pseudorange_single_satellite_still_helps(drive):
     assert rms(e["pos"] @ u) < 0.4 * rms(imu_only["pos"] @ u)
 
 
+@pytest.mark.slow
 def test_delta_range_shares_the_pseudorange_clock(drive):
     """With params.clock the delta-range factors sit on the pseudo-range's
     clock blocks (no clock chain of its own), and together they beat either."""
@@ -510,6 +514,7 @@ def test_gnss_plugged_in_mid_run_with_robust_loss():
     assert rms(e["pos"][t > 110]) <= 5.0
 
 
+@pytest.mark.slow
 def test_receiver_clock_steps_are_repaired():
     """A consumer receiver steers its clock in whole milliseconds: every
     pseudo-range of an epoch jumps by the same c * 1 ms (300 km). Two steps
@@ -538,6 +543,7 @@ def test_receiver_clock_steps_are_repaired():
     assert rms(raw["pos"]) > 10 * rms(clean["pos"]), rms(raw["pos"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_gps_outliers_with_the_default_innovation_gate(seed):
     """5 % of the fixes moved 50-500 m, no robust loss: the innovation gate alone

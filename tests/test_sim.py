@@ -1,6 +1,7 @@
 """The simulator: deterministic, realistic, and honest about what it emits."""
 
 import numpy as np
+import pytest
 
 from allsource.sim.scenario import load_scenario, simulate
 from allsource.sim.sensor_models import SimSettings
@@ -15,6 +16,7 @@ def _short(seconds=60, **sensor_sim):
     return sc
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed():
     a, b = simulate(_short()), simulate(_short())
     assert len(a.measurements) == len(b.measurements)
@@ -24,6 +26,7 @@ def test_deterministic_for_a_seed():
     assert not np.array_equal(a.truth.p, c.truth.p)
 
 
+@pytest.mark.slow
 def test_demo_route_is_a_city_drive():
     sim = simulate(load_scenario("demo"), ["imu"])
     tr = sim.truth

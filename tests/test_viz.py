@@ -21,6 +21,7 @@ def sim(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_run_writes_a_foxglove_mcap(sim, tmp_path):
     pytest.importorskip("foxglove", reason="foxglove-sdk is not installed (pip install 'allsource[foxglove]')")
     reader = pytest.importorskip("mcap.reader", reason="the mcap reader is not installed (pip install mcap)")
@@ -78,6 +79,7 @@ def test_missing_extras_are_named(sim, tmp_path, monkeypatch):
         assert r.exit_code == 2 and f"allsource[{word}]" in r.output, r.output
 
 
+@pytest.mark.slow
 def test_run_writes_a_rerun_recording(sim, tmp_path):
     pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'allsource[rerun]')")
     r = runner.invoke(app, ["run", str(sim / "sim" / "rig.yaml"), str(sim / "sim" / "measurements.parquet"),
