@@ -39,6 +39,7 @@ def test_plug_and_play_example():
     assert r["predictions"] >= 900          # 4 Hz over 240 s, from the first solution on
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_ros_bag_example(shared_data, tmp_path):
     """The library walk-through gives the CLI's figure on the TurtleBot bag

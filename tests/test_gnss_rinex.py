@@ -123,6 +123,7 @@ def _errors(t, p, ref_t, ref_p):
     return e, np.linalg.norm(e[:, :2], axis=1), np.linalg.norm(e, axis=1)
 
 
+@pytest.mark.slow
 def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     """Against the surveyed point: the per-epoch WLS fix (the floor), the graph
     with pseudo-ranges and Doppler (Gaussian), and with the adaptive mixture.
@@ -150,6 +151,7 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
 def test_dataset_rinex_command(shared_data, tmp_path):
     from typer.testing import CliRunner
@@ -175,6 +177,7 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     assert r.exit_code == 2 and "4 columns" in r.output
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture)."""
