@@ -42,6 +42,7 @@ def test_em_recovers_a_biased_component():
     assert fit.sigma[i] == pytest.approx(1.5, abs=0.1) and fit.sigma[1 - i] == pytest.approx(0.2, abs=0.02)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("librsf_ranging_m3500/M3500_skewed_Input.txt")
 def test_m3500_skewed_ranges_with_the_adaptive_mixture(shared_data):
     """The skewed set's first 600 s: the mixture fitted to the run's own residuals finds

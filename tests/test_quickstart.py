@@ -1,7 +1,7 @@
 """docs/quickstart.md works as written: every command of its bash blocks runs,
 in order, in an empty folder, with the files of its `yaml file=...` blocks
 written where they appear; then the results are checked against the truth.
-The ROS bag part needs ../shared/data/rosbags."""
+The ROS bag part (one test per bag) needs the real data folder's rosbags/."""
 
 import re
 import shlex
@@ -36,9 +36,11 @@ def _steps(text: str):
             yield "file", info.split("file=")[1].strip(), body
 
 
-def _run_part(text: str, cwd: Path) -> list[str]:
+def _run_part(text: str, cwd: Path, keep=lambda arg: True) -> list[str]:
     outputs = []
     for kind, arg, body in _steps(text):
+        if not keep(arg):
+            continue
         if kind == "file":
             (cwd / arg).write_text(body)
             continue
@@ -106,17 +108,32 @@ def test_geodetic_log_equals_the_enu_log(own_robot, tmp_path):
     assert pg.shape == pe.shape and np.abs(pg - pe).max() < 1e-6
 
 
-@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap", "rosbags/ROS_example.bag")
-def test_quickstart_ros_bags(shared_data, tmp_path, monkeypatch):
-    for name in ("nav2_turtlebot.mcap", "ROS_example.bag"):
-        (tmp_path / name).symlink_to(shared_data / "rosbags" / name)
+def _ros1_step(arg: str) -> bool:
+    """A step of the ROS 1 walk-through (evo's example bag) rather than the TurtleBot's."""
+    return any(w in arg for w in ("ROS_example", "bag1", "map1"))
+
+
+def _bag_part(shared_data, tmp_path, monkeypatch, name, keep):
+    (tmp_path / name).symlink_to(shared_data / "rosbags" / name)
     monkeypatch.chdir(tmp_path)
-    _run_part(_parts()[1], tmp_path)
+    _run_part(_parts()[1], tmp_path, keep)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
+def test_quickstart_ros2_bag(shared_data, tmp_path, monkeypatch):
+    _bag_part(shared_data, tmp_path, monkeypatch, "nav2_turtlebot.mcap", lambda arg: not _ros1_step(arg))
     # TurtleBot: the online solution against amcl, interpolated at each update
     t, p, R, C = read_solutions(tmp_path / "bag" / "run" / "solutions.txt")
     tt, pt, Rt = read_tum(tmp_path / "bag" / "truth.tum")
     st = error_stats(t, p, Reference(tt, pt, Rt), R, C)
     assert st.rms_m <= 0.3 and st.rot_rms_deg < 5.0, st
+
+
+@pytest.mark.slow
+@pytest.mark.needs_data("rosbags/ROS_example.bag")
+def test_quickstart_ros1_bag_of_two_slam_estimates(shared_data, tmp_path, monkeypatch):
+    _bag_part(shared_data, tmp_path, monkeypatch, "ROS_example.bag", _ros1_step)
     # evo's example bag: two SLAM estimates fused; aligned ATE no worse than the
     # worse input and within 5 % of the better (each estimate read from the bag here)
     from allsource.ros.bags import read_poses
