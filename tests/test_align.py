@@ -138,6 +138,7 @@ def test_ate_and_rpe_match_evo_on_a_synthetic_trajectory():
     assert r.rms_m == pytest.approx(rpe["rmse"], rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("rosbags/ROS_example.bag")
 def test_ate_matches_evo_on_a_ros_bag(shared_data):
     """S-PTAM against the ground truth of the ROS 1 example bag (real data)."""

@@ -18,6 +18,7 @@ topics:
 """
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("rosbags/ROS_example.bag")
 def test_ros1_pose_topics(shared_data):
     bag = shared_data / "rosbags" / "ROS_example.bag"
@@ -187,6 +188,7 @@ def test_bag_info_lists_topics_with_counts_and_rates(shared_data):
     assert r.exit_code == 2 and "bag not found" in r.output
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 @pytest.mark.parametrize("odometer,rms_max,rot_max", [("odometer", 0.6, None), ("planar_odometer", 0.3, 5.0)])
 def test_bag_convert_starts_from_the_first_truth_pose(shared_data, tmp_path, odometer, rms_max, rot_max):
