@@ -304,6 +304,18 @@ def test_features_the_selection_never_uses_get_no_landmark():
     assert cam.engine.stage_counts[2] > 20      # the used ones do mature (measured 116)
 
 
+def test_fig8_figure_of_a_short_camera_run(tmp_path):
+    """The features figure (paper Fig. 8) from a real frame log and update times."""
+    from allsource.evaluation.vision_plots import plot_feature_selection
+    sc, ids = _scenario(4.0, ("cam_front",))
+    rms, est = _run(sc, ids)
+    log = est.plugins["cam_front"].frame_log
+    times = {"IMU + front camera": ([s.t_update for s in est.solutions], [s.wall_s for s in est.solutions])}
+    assert len(log) >= 16 and len(times["IMU + front camera"][0]) >= 4
+    png = plot_feature_selection(tmp_path / "fig8.png", log, times, "cam_front", {"IMU + front camera": rms})
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 10_000
+
+
 @pytest.mark.slow
 def test_stereo_camera_beats_imu_alone():
     sc = load_scenario("cameras")

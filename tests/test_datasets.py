@@ -296,6 +296,26 @@ def test_selection_on_comma2k19_sensors(shared_data):
     assert drift[("imu",)] > 1.0 and abs(drift[("imu", "gnss")]) < 0.1
 
 
+@pytest.mark.needs_data("librsf_ranging_m3500/M3500_heavy-tailed_Input.txt")
+def test_m3500_reader_keeps_every_reading_of_the_window_with_its_variance(shared_data):
+    """The first 60 s: one reading per odom2 / range2 line of the file in the window
+    (counted here from the text), each with the variance the file gives it."""
+    from allsource.datasets.librsf import load_m3500
+    folder = shared_data / "librsf_ranging_m3500"
+    ds = load_m3500("heavy-tailed", folder, duration_s=60)
+    t0 = ds.truth.t[0]
+    rows = [line.split() for line in (folder / "M3500_heavy-tailed_Input.txt").read_text().splitlines()]
+    window = [r for r in rows if r and r[0] in ("odom2", "range2") and t0 < float(r[1]) <= t0 + 60]
+    by = {k: [m for m in ds.measurements if m.sensor_id == k] for k in ("odometry", "ranges")}
+    assert len(by["odometry"]) == sum(r[0] == "odom2" for r in window) >= 59
+    assert len(by["ranges"]) == sum(r[0] == "range2" for r in window) > 0
+    first = next(r for r in window if r[0] == "range2")
+    m = by["ranges"][0]
+    assert m.value[0] == pytest.approx(float(first[2]))
+    assert m.covariance_matrix()[0, 0] == pytest.approx(float(first[3]))
+    assert [s.type for s in ds.rig.sensors] == ["planar_odometer", "ranging"]
+
+
 @pytest.mark.slow
 @pytest.mark.needs_data("librsf_ranging_m3500/M3500_heavy-tailed_Input.txt")
 def test_m3500_heavy_tailed_ranges_need_a_robust_loss(shared_data):

@@ -189,3 +189,32 @@ def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     rep = json.loads((tmp_path / "g.json").read_text())
     assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
     assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < rep["wls"]["3d"]["rms_m"]
+
+
+def test_wls_fix_recovers_the_receiver_and_one_clock_per_system():
+    """Exact pseudo-ranges of eight satellites (GPS and Galileo, Earth rotation during
+    the signal's flight included) to a receiver in Hong Kong, with a different receiver
+    clock per system: the weighted least squares from the Earth's centre finds them."""
+    import pymap3d
+    from allsource.gnss.solve import SatRecord, wls_fix
+    from allsource.sensors.gnss_frames import sagnac_corrected
+    rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
+    up = rx / np.linalg.norm(rx)
+    east = np.cross([0.0, 0.0, 1.0], up)
+    east /= np.linalg.norm(east)
+    north = np.cross(up, east)
+    clocks = {"G": 1234.5, "E": -321.0}
+    recs = []
+    for k, (az, el) in enumerate([(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]):
+        a, e = np.radians(az), np.radians(el)
+        los = np.cos(e) * (np.sin(a) * east + np.cos(a) * north) + np.sin(e) * up
+        sat = rx + 2.2e7 * los
+        system = "GE"[k % 2]
+        rho = np.linalg.norm(sagnac_corrected(sat, rx)[0] - rx) + clocks[system]
+        recs.append(SatRecord(f"{system}{k + 1:02d}", rho, sat, np.zeros(3), np.nan, e, a, 45.0, 3.0, 0.0, 0.0))
+    fix = wls_fix(recs)
+    assert fix is not None and fix.n_sats == 8
+    np.testing.assert_allclose(fix.ecef, rx, atol=1e-3)
+    assert fix.clocks == pytest.approx(clocks, abs=1e-3)
+    assert np.all(np.linalg.eigvalsh(fix.cov) > 0) and np.abs(fix.residuals).max() < 1e-3
+    assert wls_fix(recs[:4]) is None          # five unknowns (position and two clocks), four ranges

@@ -145,3 +145,18 @@ def test_report_in_headless_chromium(selection_run, tmp_path):
     np.testing.assert_allclose(east[0], t[inside], atol=1e-9)
     np.testing.assert_allclose(east[1], e[inside], atol=1e-9)
     assert (tmp_path / "report.png").stat().st_size > 50_000
+
+
+def test_report_and_plots_of_a_short_run(tmp_path):
+    """10 s of the demo, no selection: the page holds the run's figures (no tree), and
+    `plot` draws the trajectory and the error with its bounds."""
+    _ok(["simulate", "demo", "--duration", 10, "--sensors", "imu,gps,baro", "--out", tmp_path / "sim"])
+    _ok(["run", tmp_path / "sim" / "rig.yaml", tmp_path / "sim" / "measurements.parquet", "--out", tmp_path / "run"])
+    _ok(["report", tmp_path / "run", "--truth", tmp_path / "sim" / "truth.tum"])
+    page = (tmp_path / "run" / "report.html").read_text()
+    for key in ("trajectory", "error", "nees", "sensors", "latency"):
+        assert f'data-report-figure="{key}"' in page
+    assert 'data-report-figure="tree0"' not in page
+    _ok(["plot", tmp_path / "run" / "solutions.txt", "--ref", tmp_path / "sim" / "truth.tum", "--out", tmp_path / "p"])
+    for name in ("trajectory.png", "position_error.png"):
+        assert (tmp_path / "p" / name).read_bytes()[:4] == b"\x89PNG"
