@@ -67,6 +67,20 @@ def test_bench_tiny(tmp_path):
     assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
 
 
+def test_bench_of_a_few_seconds(tmp_path):
+    """The bench end to end on 5 s of IMU + GPS, fixed lag only: every update timed and
+    replayed, the machine's anchor taken (the figures belong to the bench, not here)."""
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "5", "--sensors", "imu,gps",
+                            "--smoother", "fixed", "--no-delayed"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert set(rep["runs"]) == {"fixed_lag"} and "delayed" not in rep and rep["machine"]["anchor_before"]
+    run = rep["runs"]["fixed_lag"]
+    assert run["updates"] == 5 and run["failed_updates"] == 0 and run["rejections"] == 0
+    assert 0 < run["update_cpu_ms"]["p50"] <= run["update_cpu_ms"]["max"] and run["replay_ratio"] > 1.0
+
+
 def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
     for bad, why in (("21,21", "distinct"), ("21,x", "integers"), ("", "distinct")):
         r = runner.invoke(app, ["experiment", "scenario1", "--seeds", bad, "--out", str(tmp_path)])
