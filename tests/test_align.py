@@ -138,6 +138,7 @@ def test_ate_and_rpe_match_evo_on_a_synthetic_trajectory():
     assert r.rms_m == pytest.approx(rpe["rmse"], rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("rosbags/ROS_example.bag")
 def test_ate_matches_evo_on_a_ros_bag(shared_data):
     """S-PTAM against the ground truth of the ROS 1 example bag (real data)."""
@@ -156,6 +157,7 @@ def test_ate_matches_evo_on_a_ros_bag(shared_data):
     assert ours.median_m == pytest.approx(ape["median"], rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data("kitti00")
 def test_eval_align_se3_on_kitti00_equals_evo_ape(shared_data, gtsam_data, tmp_path):
     """`allsource eval --align se3` on KITTI 00 (converted and run from the CLI)

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from allsource.cli import app
@@ -10,6 +11,7 @@ from allsource.cli import app
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_simulate_run_eval(tmp_path):
     r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "40",
                             "--sensors", "imu,gps,baro"])
@@ -44,6 +46,7 @@ def test_bad_inputs_give_clear_errors(tmp_path):
     assert r.exit_code == 2 and "no scenario" in r.output
 
 
+@pytest.mark.slow
 def test_bench_tiny(tmp_path):
     out = tmp_path / "bench.json"
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "20", "--sensors", "imu,gps"])
@@ -64,6 +67,20 @@ def test_bench_tiny(tmp_path):
     assert rep["delayed"]["max_trajectory_difference_m"] < 1e-6
 
 
+def test_bench_of_a_few_seconds(tmp_path):
+    """The bench end to end on 5 s of IMU + GPS, fixed lag only: every update timed and
+    replayed, the machine's anchor taken (the figures belong to the bench, not here)."""
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "5", "--sensors", "imu,gps",
+                            "--smoother", "fixed", "--no-delayed"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    assert set(rep["runs"]) == {"fixed_lag"} and "delayed" not in rep and rep["machine"]["anchor_before"]
+    run = rep["runs"]["fixed_lag"]
+    assert run["updates"] == 5 and run["failed_updates"] == 0 and run["rejections"] == 0
+    assert 0 < run["update_cpu_ms"]["p50"] <= run["update_cpu_ms"]["max"] and run["replay_ratio"] > 1.0
+
+
 def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
     from benchmarks.experiments.cli import app as experiments
     for bad, why in (("21,x", "integers"), ("", "distinct")):
@@ -76,6 +93,7 @@ def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
     assert r.exit_code == 2 and "distinct" in r.output, r.output
 
 
+@pytest.mark.slow
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     """On the demo's five sensors the bench runs bench_raw.py's hand-written GTSAM loop too.
     It builds the same graph (same factor types and window), so it gives the same answer:

@@ -123,6 +123,7 @@ def _errors(t, p, ref_t, ref_p):
     return e, np.linalg.norm(e[:, :2], axis=1), np.linalg.norm(e, axis=1)
 
 
+@pytest.mark.slow
 def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     """Against the surveyed point: the per-epoch WLS fix (the floor), the graph
     with pseudo-ranges and Doppler (Gaussian), and with the adaptive mixture.
@@ -150,6 +151,7 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
 def test_dataset_rinex_command(shared_data, tmp_path):
     from typer.testing import CliRunner
@@ -175,6 +177,7 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     assert r.exit_code == 2 and "4 columns" in r.output
 
 
+@pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture)."""
@@ -186,3 +189,32 @@ def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     rep = json.loads((tmp_path / "g.json").read_text())
     assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
     assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < rep["wls"]["3d"]["rms_m"]
+
+
+def test_wls_fix_recovers_the_receiver_and_one_clock_per_system():
+    """Exact pseudo-ranges of eight satellites (GPS and Galileo, Earth rotation during
+    the signal's flight included) to a receiver in Hong Kong, with a different receiver
+    clock per system: the weighted least squares from the Earth's centre finds them."""
+    import pymap3d
+    from allsource.gnss.solve import SatRecord, wls_fix
+    from allsource.sensors.gnss_frames import sagnac_corrected
+    rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
+    up = rx / np.linalg.norm(rx)
+    east = np.cross([0.0, 0.0, 1.0], up)
+    east /= np.linalg.norm(east)
+    north = np.cross(up, east)
+    clocks = {"G": 1234.5, "E": -321.0}
+    recs = []
+    for k, (az, el) in enumerate([(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]):
+        a, e = np.radians(az), np.radians(el)
+        los = np.cos(e) * (np.sin(a) * east + np.cos(a) * north) + np.sin(e) * up
+        sat = rx + 2.2e7 * los
+        system = "GE"[k % 2]
+        rho = np.linalg.norm(sagnac_corrected(sat, rx)[0] - rx) + clocks[system]
+        recs.append(SatRecord(f"{system}{k + 1:02d}", rho, sat, np.zeros(3), np.nan, e, a, 45.0, 3.0, 0.0, 0.0))
+    fix = wls_fix(recs)
+    assert fix is not None and fix.n_sats == 8
+    np.testing.assert_allclose(fix.ecef, rx, atol=1e-3)
+    assert fix.clocks == pytest.approx(clocks, abs=1e-3)
+    assert np.all(np.linalg.eigvalsh(fix.cov) > 0) and np.abs(fix.residuals).max() < 1e-3
+    assert wls_fix(recs[:4]) is None          # five unknowns (position and two clocks), four ranges
