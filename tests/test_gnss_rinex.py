@@ -197,7 +197,7 @@ def test_wls_fix_recovers_the_receiver_and_one_clock_per_system():
     clock per system: the weighted least squares from the Earth's centre finds them."""
     import pymap3d
     from allsource.gnss.solve import SatRecord, wls_fix
-    from allsource.sensors.gnss_frames import sagnac_corrected
+    from allsource.geodesy import sagnac_corrected
     rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
     up = rx / np.linalg.norm(rx)
     east = np.cross([0.0, 0.0, 1.0], up)
