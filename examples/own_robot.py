@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.trajectory_io import write_solutions_csv, write_tum
 from allsource.measurement import Measurement, read_log, sort_by_arrival, write_log
 from allsource.rig import parse_rig

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference
 from allsource.sim.scenario import load_scenario, simulate
 

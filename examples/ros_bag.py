@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.evaluation.trajectory_io import write_tum
 from allsource.ros.bags import bag_info, convert, mapping_template

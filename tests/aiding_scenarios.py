@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference
 from allsource.sim.scenario import Scenario, load_scenario, simulate
 

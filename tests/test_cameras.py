@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.factors.fixed_projection import fixed_projection_error, fixed_stereo_error
 from allsource.measurement import Measurement

@@ -261,7 +261,7 @@ def test_m3500_heavy_tailed_ranges_need_a_robust_loss(shared_data):
     gives 2D RMS 0.23 m online (measured 0.227; libRSF's adaptive mixture reaches
     0.23 m ATE over the whole set), plain least squares several times that
     (measured 0.99 m): the symmetric Gaussian cannot take the tails."""
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     from allsource.datasets.librsf import load_m3500
     from allsource.evaluation.metrics import Reference, error_stats
     out = {}

@@ -5,7 +5,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement, sort_by_arrival
 from allsource.runner import run
 from allsource.sim.delivery import with_latency

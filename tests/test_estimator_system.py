@@ -104,7 +104,7 @@ def test_sensor_plugged_in_while_running(demo):
 
 
 def test_advance_runs_updates_when_sensors_fall_silent(demo):
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     sc = demo.model_copy(update={"route": demo.route.model_copy(update={"duration_s": 20})})
     sim = simulate(sc, ["imu", "gps"])
     est = Estimator(sim.rig)

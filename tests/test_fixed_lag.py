@@ -6,7 +6,7 @@ import logging
 import numpy as np
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.measurement import Measurement
 from allsource.runner import run
@@ -54,7 +54,7 @@ def test_the_readout_is_the_window_marginal():
     sim = simulate(_scenario("scenario1", 30.0, 21))   # seven sensors, cameras included
     est = Estimator(sim.rig)
     est.run([m for m in sim.measurements if m.t_arrival < 29.5])
-    s = est._latest_solved()
+    s = est.solver.latest_solved()
     b = est.backend
     ref = gtsam.Marginals(b.factors(), b.linearization_point()).marginalCovariance(s.pose)
     got = b.marginal_covariance(s.pose)

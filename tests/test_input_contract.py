@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from allsource.contract import KINDS, RIG, T_END, good_stream, violations
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import parse_rig
 
@@ -154,7 +154,7 @@ def test_rejection_reasons_are_categories_with_a_capped_sample():
     assert len(est.rejections) == 1
     (key, n), = est.rejections.items()
     assert n == 40 and "#" in key[1]
-    ex = est.gate.examples[key]
+    ex = est.intake.ledger.examples[key]
     assert len(ex) == 3 and all("Pa out of range" in msg and "#" not in msg for _, msg in ex)
 
 
@@ -237,7 +237,7 @@ def test_a_value_that_would_poison_the_estimate_is_refused(bad, reason):
     est = _run(ms, ODO_RIG)
     assert sum(est.rejections.values()) == 1
     (sid, why), = est.rejections
-    assert sid == bad.sensor_id and reason in est.gate.examples[(sid, why)][0][1], est.gate.examples
+    assert sid == bad.sensor_id and reason in est.intake.ledger.examples[(sid, why)][0][1], est.intake.ledger.examples
     np.testing.assert_allclose(_final(est), _final(clean), atol=1e-9)
 
 

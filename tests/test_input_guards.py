@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import RigError, load_rig, parse_rig
 

@@ -47,7 +47,7 @@ def test_m3500_skewed_ranges_with_the_adaptive_mixture(shared_data):
     """The skewed set's first 600 s: the mixture fitted to the run's own residuals finds
     the biased component (mean about +5.8 m, half the ranges) and beats the Cauchy loss,
     which cannot take a one-sided error (measured 0.261 m against 0.342 m online)."""
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     from allsource.datasets.librsf import load_m3500
     from allsource.evaluation.metrics import Reference, error_stats
 

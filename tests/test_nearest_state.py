@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.runner import run
 from allsource.sim.delivery import with_latency

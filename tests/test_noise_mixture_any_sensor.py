@@ -19,7 +19,7 @@ import pytest
 
 from aiding_scenarios import rms, run, scenario
 from conftest import numerical_jacobians
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.factors.whitened import mixture_rows, with_mixture
 from allsource.noise.scalar_mixture import ScalarMixture
 from allsource.rig import RigError

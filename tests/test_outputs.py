@@ -89,7 +89,7 @@ def test_live_over_a_local_socket(tmp_path, kind):
     import socket
     import threading
     from allsource.contract import RIG, good_stream
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     from allsource.live import run_lines, serve
     from allsource.rig import parse_rig
     stream = [json.dumps({"sensor": m.sensor_id, "t": m.t_valid, "value": m.value.tolist()})

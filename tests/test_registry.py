@@ -5,7 +5,7 @@ import textwrap
 
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.rig import parse_rig
 from allsource.sensors.registry import SensorRegistry

@@ -84,7 +84,7 @@ def test_geodetic_fixes_are_converted_at_the_origin():
     geodetic) gives the ENU answer (pymap3d at rig.origin), and without an origin
     the first fix sets it."""
     import pymap3d
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     from allsource.sim.scenario import load_scenario, simulate
     sc = load_scenario("demo")
     sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})}), ["imu", "gps"])

@@ -4,7 +4,7 @@ a degraded sensor (innovations out of bounds), frozen data, budget change."""
 import numpy as np
 import pytest
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.selection.budget import Budget
 from allsource.selection.config import SelectionConfig

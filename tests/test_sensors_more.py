@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from aiding_scenarios import rms, run, scenario
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.noise.robust import robust_names
 from allsource.rig import RigError, parse_rig

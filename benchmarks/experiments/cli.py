@@ -15,7 +15,7 @@ app = typer.Typer(help="The paper's experiments on the simulator (section V).", 
 def _quiet():
     # switched-off sensors' readings are rejected by the live estimator by design, and
     # candidate subsets without a shared clock sensor say so once per replay
-    logging.getLogger("allsource.core.estimator").setLevel(logging.ERROR)
+    logging.getLogger("allsource.core").setLevel(logging.ERROR)
     logging.getLogger("allsource.sensors").setLevel(logging.ERROR)
 
 

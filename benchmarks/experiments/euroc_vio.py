@@ -66,7 +66,7 @@ def make_rig(meta: dict, t0_rel: float, p0, R0, v0, maturity: dict | None = None
 def run(features_csv=None, gt_path=None, sensors=("imu", "cam0"), maturity=None, selection=None,
         static_init: bool = True, frame_step: int = 1) -> dict:
     """frame_step > 1 keeps every n-th camera frame (a faster run)."""
-    from allsource.core.estimator import Estimator
+    from allsource.estimator import Estimator
     from allsource.evaluation.align import ate
     fc, gp = default_paths()
     features_csv = Path(features_csv or fc)

@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.rig import RigError
 from allsource.sim.camera_models import TRUTH_SETTINGS

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.selection.budget import Budget
 from allsource.selection.config import SelectionConfig

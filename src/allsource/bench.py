@@ -18,7 +18,7 @@ import gtsam
 import numpy as np
 
 from .core.backend import isam2_params, make_backend
-from .core.estimator import Estimator
+from .estimator import Estimator
 from .progress import progress_bar
 from .core.state_graph import relinearize_thresholds
 from .sim.delivery import with_latency

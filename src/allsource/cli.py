@@ -433,7 +433,7 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
     ({"type": "prediction", ...}). A malformed line is answered with {"type": "error"} (and on
     stderr) and skipped. The end of the input finishes the run; then {"type": "rejections"}."""
     import sys
-    from .core.estimator import Estimator
+    from .estimator import Estimator
     from .live import run_lines, serve
     from .rig import RigError, load_rig
     if socket_path is not None and tcp is not None:

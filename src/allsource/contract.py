@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .core.estimator import Estimator
+from .estimator import Estimator
 from .measurement import Measurement as M
 from .rig import parse_rig
 

@@ -81,6 +81,14 @@ class SensorConfig(_Strict):
     def has_mixture(self) -> bool:
         return self.mixture is not None and self.mixture is not False
 
+    @property
+    def reweighted(self) -> bool:
+        """Its factors' weights change with the estimate: a redescending robust
+        loss, the rig's `mixture`, or the type's own (`params.mixture`). Huber's
+        and Fair's losses do not switch a reading off."""
+        return ((self.robust is not None and self.robust.kind not in ("huber", "fair"))
+                or (self.params or {}).get("mixture") not in (None, False) or self.has_mixture)
+
     @model_validator(mode="after")
     def _one_noise_shape(self):
         if self.has_mixture:

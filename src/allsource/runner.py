@@ -8,8 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core.estimator import Estimator, Solution
-from .core.input_gate import NOT_ACTIVE, sensor_key
+from .estimator import Estimator, Solution
+from .core.input_gate import NOT_ACTIVE
+from .core.ledger import sensor_key
 from .measurement import Measurement
 from .rig import Rig
 

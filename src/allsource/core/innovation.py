@@ -21,11 +21,26 @@ refused at once, unless `reopen` were refused in a row.
 from __future__ import annotations
 
 import functools
+import logging
 import math
+from collections import Counter, deque
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
 from scipy import stats
+
+from ..api import StateKeys
+from ..measurement import Measurement
+
+if TYPE_CHECKING:
+    from ..rig import Rig
+    from .ledger import Ledger
+    from .plugins import Plugins
+    from .solver import Solver
+    from .state_graph import StateGraph
+
+log = logging.getLogger(__name__)
 
 
 HISTORY = 20   # readings of a sensor whose median chi-square scales its bound
@@ -91,3 +106,151 @@ def chi_square(factors, values: gtsam.Values, P: np.ndarray, pose_key: int, vel_
     S = np.eye(len(b)) + A @ P @ A.T
     x = float(b @ np.linalg.solve(S, b))
     return (x if math.isfinite(x) else math.inf), len(b)
+
+
+class InnovationGate:
+    """The gate's state: each sensor's readings held beyond it, its recent
+    chi-squares, its readings refused in a row, and this update's predictions."""
+
+    def __init__(self, cfg, rig: "Rig", graph: "StateGraph", solver: "Solver", sensors: "Plugins",
+                 ledger: "Ledger"):
+        self.cfg = cfg
+        self.rig = rig
+        self.graph = graph
+        self.solver = solver
+        self.sensors = sensors
+        self.ledger = ledger
+        self.overruled: Counter[str] = Counter()   # readings the gate held, then took
+        self._gated: dict[str, list] = {}   # sensor -> its readings in a row beyond the gate
+        self._nis: dict[str, deque] = {}   # sensor -> chi-square per dof of its recent readings
+        self._refused_in_a_row: dict[str, int] = {}   # sensor -> readings refused far beyond the gate
+        self._pred_cache: dict[int, tuple] = {}   # state index -> prediction, at _pred_generation
+        self._pred_generation = -1
+
+    def screen(self, m: Measurement, factors: list) -> list[tuple[Measurement, list]]:
+        """The readings to add now, as (reading, factors): m's unless the gate
+        holds or refuses it, after the held readings of its sensor that m decided."""
+        sig = self.cfg.innovation_gate_sigmas
+        if sig is None or not factors:
+            return [(m, factors)]
+        s = next((self.graph.by_index.get(gtsam.Symbol(k).index()) for k in factors[0].keys()
+                  if chr(gtsam.Symbol(k).chr()) == "x"), None)
+        if s is None or not gateable(factors, s.pose, s.vel):
+            return [(m, factors)]
+        pred = self._predicted(s)
+        if pred is None:
+            return [(m, factors)]
+        x, dof = chi_square(factors, pred[0], pred[1], s.pose, s.vel)
+        sid = m.sensor_id
+        recent = self._nis.setdefault(sid, deque(maxlen=HISTORY))
+        limit = bound(sig, dof, recent)   # from the readings before this one
+        recent.append(x / dof)
+        held = self._gated.setdefault(sid, [])
+        if x <= limit:
+            self._refused_in_a_row[sid] = 0
+            # the estimate agrees with this reading: a held one still beyond the bound was the
+            # odd one out; one within it (the bound grew) is taken
+            taken = []
+            for hm, fs, hx, hdof in self._gated.pop(sid):
+                b = bound(sig, hdof, recent)
+                if hx <= b:
+                    taken.append(self._overrule(hm, fs))
+                else:
+                    self.ledger.reject(hm, "beyond the innovation gate",
+                                       f"chi-square {hx:.4g} with {hdof} dof, bound {b:.3g}")
+            return taken + [(m, factors)]
+        far = self.cfg.innovation_refuse_sigmas
+        if (far is not None and x > bound(far, dof, recent)
+                and self._refused_in_a_row.get(sid, 0) < self.cfg.innovation_gate_reopen):
+            self._refused_in_a_row[sid] = self._refused_in_a_row.get(sid, 0) + 1
+            self.ledger.reject(m, "far beyond the innovation gate", f"chi-square {x:.4g} with {dof} dof")
+            return []
+        rate = self.sensors.plugins[sid].config.rate_hz
+        if rate and 1.0 / rate > self.cfg.innovation_gate_hold_s:
+            return [(m, factors)]   # no next reading can come in time to decide: holding would only delay it
+        if held:   # two in a row disagree with the estimate: the estimate is the likelier culprit
+            log.info("%s: two readings in a row beyond the innovation gate: taking them", sid)
+            taken = [self._overrule(hm, fs) for hm, fs, _, _ in self._gated.pop(sid)]
+            self.overruled[sid] += 1
+            return taken + [(m, factors)]
+        held.append((m, factors, x, dof))
+        return []
+
+    def release(self, before: float) -> list[tuple[Measurement, list]]:
+        """The held readings valid before `before`, to add now (their wait is
+        over, or their state would leave the window)."""
+        out = []
+        for sid in [k for k, h in self._gated.items() if h and h[0][0].t_valid < before]:
+            held = self._gated.pop(sid)
+            if sid in self.sensors.plugins and sid in self.sensors.active:
+                out += [self._overrule(hm, fs) for hm, fs, _, _ in held]
+            else:
+                for hm, *_ in held:
+                    self.ledger.reject(hm, "sensor removed while the innovation gate held it")
+        return out
+
+    def _overrule(self, m: Measurement, factors: list) -> tuple[Measurement, list]:
+        """A reading the gate held, taken after all."""
+        self.overruled[m.sensor_id] += 1
+        return m, factors
+
+    def _predicted(self, s: StateKeys):
+        """(values of s's pose and velocity, their 9x9 covariance in the tangent
+        space), or None when there is no cheap one."""
+        if self._pred_generation != self.solver.generation:   # the estimate changed
+            self._pred_cache.clear()
+            self._pred_generation = self.solver.generation
+        hit = self._pred_cache.get(s.index)
+        if hit is not None:
+            return hit
+        try:
+            if s.pose in self.graph.committed:
+                pose, vel, _ = self.solver.read_state(s)
+                P = self.solver.backend.joint_marginal_covariance([s.pose, s.vel])
+            else:
+                latest = self.solver.latest_solved()
+                if latest is None:   # before the first update: from the first state's prior
+                    pose, vel, P = self._predicted_from_prior(s.t)
+                elif s.t < latest.t:
+                    return None
+                else:
+                    pr = self.solver.predict(s.t)
+                    pose, vel = pr.pose, pr.velocity
+                    Ti = _body_frame(pose)
+                    P = Ti @ pr.covariance @ Ti.T
+        except Exception:   # no prediction: the reading goes ungated, never lost
+            log.debug("no prediction for the innovation gate at state %d", s.index, exc_info=True)
+            return None
+        v = gtsam.Values()
+        v.insert(s.pose, pose)
+        v.insert(s.vel, np.asarray(vel, float))
+        self._pred_cache[s.index] = (v, P)
+        return v, P
+
+    def _predicted_from_prior(self, t: float):
+        """Pose, velocity and tangent-space covariance at t, propagated from the
+        first state's prior (the prediction before anything is solved)."""
+        ini = self.rig.initial
+        g = self.graph
+        first = g.timeline.first
+        pose, vel = g.pending[first.pose], np.asarray(g.pending[first.vel], float)
+        rs = math.radians(ini.rotation_sigma_deg)
+        ys = math.radians(ini.yaw_sigma_deg) if ini.yaw_sigma_deg is not None else rs
+        sig = np.r_[rs, rs, ys, np.full(3, ini.position_sigma_m),
+                    np.full(3, ini.velocity_sigma_mps)]
+        P0 = np.diag(sig ** 2)
+        T = _body_frame(pose).T
+        b = g.pending.get(first.bias) if first.bias is not None else None
+        p, v, F, Q = self.sensors.motion.propagate(pose, vel, b if b is not None else gtsam.imuBias.ConstantBias(),
+                                                   first.t, t)
+        Pn = F @ (T @ P0 @ T.T) @ F.T + Q
+        Ti = _body_frame(p)
+        return p, v, Ti @ Pn @ Ti.T
+
+
+def _body_frame(pose: gtsam.Pose3) -> np.ndarray:
+    """The 9x9 that turns a [rotation, position, velocity] covariance's
+    navigation-frame position block into the body frame (Pose3's tangent space)."""
+    Ti = np.eye(9)
+    Ti[3:6, 3:6] = pose.rotation().matrix().T
+    return Ti

@@ -1,43 +1,26 @@
-"""What a reading must pass before it reaches the state graph.
+"""The checks of a reading on its own, before it reaches the state graph.
 
-The arrival clock, the checks of a reading on its own (time, value and
-covariance), duplicates, and the count of every reading refused, keyed by
-sensor id and reason. No exception reaches the caller: a refused reading is
-counted and dropped.
+Its arrival time against the clock, its time, value and covariance, its age;
+and duplicates (the same reading sent twice), judged against the readings
+attached so far. A check raises Reject with a reason; the intake and the
+assembly count it in the ledger.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import numbers
-import re
-from collections import Counter, deque
+from collections import deque
 
 import numpy as np
 
 from ..measurement import Measurement
 from ..api import Reject
 
-log = logging.getLogger("allsource.core.estimator")
-
+NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
-NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
 VALUE_LIMIT = 1e12
-EXAMPLES_PER_REASON = 3   # readings kept as examples of each (sensor, reason)
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-
-
-def category(reason: str) -> str:
-    """A reason without the values in it: rejections are counted by kind, so a
-    stream of bad readings makes a few counters, not one per reading."""
-    return _NUMBER.sub("#", reason)
-
-
-def sensor_key(sensor_id) -> str:
-    """The id a rejection is counted under (a malformed id must not break the count)."""
-    return sensor_id if isinstance(sensor_id, str) else "<invalid sensor id>"
 
 
 def is_time(x) -> bool:
@@ -47,83 +30,82 @@ def is_time(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
-class InputGate:
-    def __init__(self, cfg, t0: float):
-        self.cfg = cfg
-        self.clock = t0
-        self.rejections: Counter[tuple[str, str]] = Counter()
-        # (sensor, reason) -> the first readings rejected for it, as (t_valid, full message)
-        self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
-        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor (duplicates)
+def check_arrival(m: Measurement, clock: float, cfg) -> None:
+    """The checks of a reading's arrival time against the clock."""
+    if not isinstance(m.sensor_id, str):
+        raise Reject("sensor id must be a string", f"got {type(m.sensor_id).__name__}")
+    if not (is_time(m.t_arrival) and is_time(m.t_valid)):
+        raise Reject("time must be a real number",
+                     f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
+    if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
+        raise Reject("non-finite time")
+    if m.t_arrival < clock - 1e-9:
+        raise Reject("arrival time going backwards")
+    if m.t_arrival > clock + cfg.max_clock_jump_s:
+        # a wrong clock (say a Unix time among times since start) would otherwise make
+        # an update per output period up to it, and then reject every good reading
+        raise Reject("arrival time jumps ahead by more than max_clock_jump_s")
 
-    def arrival(self, m: Measurement) -> None:
-        """The checks of a reading's arrival time against the clock."""
-        if not isinstance(m.sensor_id, str):
-            raise Reject("sensor id must be a string", f"got {type(m.sensor_id).__name__}")
-        if not (is_time(m.t_arrival) and is_time(m.t_valid)):
-            raise Reject("time must be a real number",
-                         f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
-        if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
-            raise Reject("non-finite time")
-        if m.t_arrival < self.clock - 1e-9:
-            raise Reject("arrival time going backwards")
-        if m.t_arrival > self.clock + self.cfg.max_clock_jump_s:
-            # a wrong clock (say a Unix time among times since start) would otherwise make
-            # an update per output period up to it, and then reject every good reading
-            raise Reject("arrival time jumps ahead by more than max_clock_jump_s")
 
-    @staticmethod
-    def check_reading(m: Measurement, plugin, active: bool) -> None:
-        """The checks of a reading on its own (no state of the estimator needed)."""
-        if plugin is None:
-            raise Reject("unknown sensor")
-        if not active:
-            raise Reject(NOT_ACTIVE)
-        if m.t_valid > m.t_arrival + 1e-9:
-            raise Reject("valid after its arrival")
-        v = np.asarray(m.value)
-        if v.dtype.kind not in "fiu":   # complex (its imaginary part would be dropped), text, objects
-            raise Reject("value must be real numbers", f"dtype {v.dtype}")
-        if v.ndim != 1:
-            raise Reject("value must be 1-D", f"shape {v.shape}")
-        if plugin.value_size is not None and v.size != plugin.value_size:
-            raise Reject("wrong value size", f"{v.size}, expected {plugin.value_size}")
-        if v.size and not np.abs(v).max() <= VALUE_LIMIT:   # one pass; NaN fails it too
-            if not np.all(np.isfinite(v)):
-                raise Reject("non-finite value")
-            raise Reject(f"value out of range (|x| > {VALUE_LIMIT:g})")
-        if m.covariance is not None:
-            c = np.asarray(m.covariance)
-            if c.dtype.kind not in "fiu":
-                raise Reject("covariance must be real numbers", f"dtype {c.dtype}")
-            if c.size not in (v.size ** 2, v.size, 1) or not np.all(np.isfinite(c)):
-                raise Reject("bad covariance size or value")
-            C = m.covariance_matrix()
-            # relative: an absolute tolerance passes any asymmetry among small entries
-            scale = float(np.abs(C).max())
-            ev = np.linalg.eigvalsh(C) if np.abs(C - C.T).max() <= 1e-9 * scale else np.zeros(1)
-            if ev.min() <= 0:
-                raise Reject("covariance not symmetric positive definite")
-            # a sigma below 1e-9 (in the value's units) or a condition number above 1e12
-            # is a unit or scaling error, and would let this one reading override the graph
-            if ev.min() < 1e-18 or ev.max() > 1e12 * ev.min():
-                raise Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
+def check_reading(m: Measurement, plugin, active: bool) -> None:
+    """The checks of a reading on its own (no state of the estimator needed)."""
+    if plugin is None:
+        raise Reject("unknown sensor")
+    if not active:
+        raise Reject(NOT_ACTIVE)
+    if m.t_valid > m.t_arrival + 1e-9:
+        raise Reject("valid after its arrival")
+    v = np.asarray(m.value)
+    if v.dtype.kind not in "fiu":   # complex (its imaginary part would be dropped), text, objects
+        raise Reject("value must be real numbers", f"dtype {v.dtype}")
+    if v.ndim != 1:
+        raise Reject("value must be 1-D", f"shape {v.shape}")
+    if plugin.value_size is not None and v.size != plugin.value_size:
+        raise Reject("wrong value size", f"{v.size}, expected {plugin.value_size}")
+    if v.size and not np.abs(v).max() <= VALUE_LIMIT:   # one pass; NaN fails it too
+        if not np.all(np.isfinite(v)):
+            raise Reject("non-finite value")
+        raise Reject(f"value out of range (|x| > {VALUE_LIMIT:g})")
+    if m.covariance is not None:
+        c = np.asarray(m.covariance)
+        if c.dtype.kind not in "fiu":
+            raise Reject("covariance must be real numbers", f"dtype {c.dtype}")
+        if c.size not in (v.size ** 2, v.size, 1) or not np.all(np.isfinite(c)):
+            raise Reject("bad covariance size or value")
+        C = m.covariance_matrix()
+        # relative: an absolute tolerance passes any asymmetry among small entries
+        scale = float(np.abs(C).max())
+        ev = np.linalg.eigvalsh(C) if np.abs(C - C.T).max() <= 1e-9 * scale else np.zeros(1)
+        if ev.min() <= 0:
+            raise Reject("covariance not symmetric positive definite")
+        # a sigma below 1e-9 (in the value's units) or a condition number above 1e12
+        # is a unit or scaling error, and would let this one reading override the graph
+        if ev.min() < 1e-18 or ev.max() > 1e12 * ev.min():
+            raise Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
 
-    def check_age(self, m: Measurement) -> None:
-        """Against the clock as it will be once this reading arrived."""
-        if m.t_valid < max(self.clock, m.t_arrival) - self.cfg.max_delay_s:
-            raise Reject("older than max_delay_s")
 
-    def check_duplicate(self, m: Measurement) -> None:
-        """The same reading twice (a re-sent message) would count its information
-        twice. Kept for max_delay_s of arrival time: an older copy is rejected anyway.
-        Only readings taken are remembered (`remember`): a copy of a refused one is
-        not a duplicate."""
+def check_age(m: Measurement, clock: float, cfg) -> None:
+    """Against the clock as it will be once this reading arrived."""
+    if m.t_valid < max(clock, m.t_arrival) - cfg.max_delay_s:
+        raise Reject("older than max_delay_s")
+
+
+class Duplicates:
+    """The same reading twice (a re-sent message) would count its information
+    twice. Kept for max_delay_s of arrival time: an older copy is refused by its
+    age anyway. Only readings attached are remembered (`remember`): a copy of a
+    refused one is not a duplicate."""
+
+    def __init__(self, max_delay_s: float):
+        self.max_delay_s = max_delay_s
+        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor
+
+    def check(self, m: Measurement, clock: float) -> None:
         seen = self._seen.get(m.sensor_id)
         if seen is None:
             seen = self._seen[m.sensor_id] = (set(), deque())
         keys, order = seen
-        while order and order[0][0] < self.clock - self.cfg.max_delay_s:
+        while order and order[0][0] < clock - self.max_delay_s:
             keys.discard(order.popleft()[1])
         if (float(m.t_valid), np.asarray(m.value, float).tobytes()) in keys:
             raise Reject("duplicate reading (same time and value)")
@@ -133,18 +115,3 @@ class InputGate:
         k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
         keys.add(k)
         order.append((m.t_arrival, k))
-
-    def reject(self, m: Measurement, reason: str, detail: str = "") -> None:
-        self.count(sensor_key(m.sensor_id), reason, m.t_valid, detail)
-
-    def count(self, sensor: str, reason: str, t=math.nan, detail: str = "") -> None:
-        """One refused reading (or factor) of `sensor`, counted under its reason (a
-        category: the values go into `detail`); the first few keep their full message."""
-        k = (sensor, reason)
-        self.rejections[k] += 1
-        if self.rejections[k] <= EXAMPLES_PER_REASON:
-            t = float(t) if is_time(t) else math.nan
-            # a detail that is the reason with its values (category()) stands alone
-            msg = reason if not detail else detail if category(detail) == reason else f"{reason}: {detail}"
-            self.examples.setdefault(k, []).append((t, msg))
-            log.warning("rejected %s reading at t=%.3f: %s", sensor, t, msg)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.estimator import Estimator
+from ..estimator import Estimator
 from .config import SelectionConfig
 from .drift import fit_drift, three_sigma_bound
 
@@ -96,7 +96,7 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
     cfg = cfg or SelectionConfig()
     w0 = time.perf_counter()
     fact = cfg.replay_factorization
-    est_log = logging.getLogger("allsource.core.estimator")
+    est_log = logging.getLogger("allsource.core")
     level = est_log.level
     if fact == "CHOLESKY":   # a failed update here is expected now and then, and retried with QR
         est_log.setLevel(logging.CRITICAL)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.estimator import Estimator
+from ..estimator import Estimator
 from ..evaluation.metrics import ErrorStats, Reference, error_stats
 
 

@@ -1,0 +1,180 @@
+"""The middle stage: readings become factors on the state graph, and each
+periodic update seals them into a Transaction for the solver.
+
+`attach` gives a reading its states (inserting one inside a motion segment if
+it is late, paper III-C), has its plugin make the factors, passes them
+through the innovation gate (or the sensor's noise mixture) into the factor
+book. A sensor that attaches to the nearest state waits until every state near
+its reading exists. At an update, `prepare` makes the fillers, attaches the
+waiting readings, builds the motion segments whose data is complete and runs
+the plugins' before_update hooks; `seal` takes the factors whose variables are
+ready, with their initial values and window stamps.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+
+from ..api import Reject, SensorPlugin
+from ..measurement import Measurement
+from ..rig import Rig
+from .context import PluginContext
+from .factor_book import FactorBook
+from .innovation import InnovationGate
+from .input_gate import Duplicates
+from .intake import Intake
+from .ledger import category
+from .plugins import Plugins
+from .solver import Solver
+from .state_graph import StateGraph
+from .transaction import Transaction
+
+log = logging.getLogger(__name__)
+
+
+class Assembly:
+    def __init__(self, cfg, smoother: str, rig: Rig, sensors: Plugins, graph: StateGraph, book: FactorBook,
+                 gate: InnovationGate, solver: Solver, intake: Intake):
+        self.cfg = cfg
+        self.full = smoother == "full"
+        self.rig = rig
+        self.sensors = sensors
+        self.graph = graph
+        self.book = book
+        self.gate = gate
+        self.solver = solver
+        self.intake = intake
+        self.ledger = intake.ledger
+        self.duplicates = Duplicates(cfg.max_delay_s)
+        self.last_valid = rig.initial.t   # the latest time of validity attached
+        self.cutoff: float | None = None   # the current update's cutoff, once known
+        self._deferred: list[Measurement] = []   # readings of nearest-state sensors not attached yet
+
+    # ------------------------------------------------------------------ a reading
+    def attach(self, m: Measurement) -> None:
+        """One reading in (its arrival confirmed): its factors, or a counted rejection."""
+        if self._guarded(m, self._attach_own) and m.t_valid > self.last_valid:
+            self.last_valid = m.t_valid
+
+    def _guarded(self, m: Measurement, step) -> bool:
+        """step(m); a Reject or a plugin's error is a counted rejection of m."""
+        try:
+            step(m)
+            return True
+        except Reject as r:
+            self.ledger.reject(m, *r.args)
+        except Exception as e:  # a plugin bug must not take the estimator down
+            log.exception("sensor %s raised on a reading at t=%.3f", m.sensor_id, m.t_valid)
+            self.ledger.reject(m, f"plugin error ({type(e).__name__})", str(e))
+        return False
+
+    def _attach_own(self, m: Measurement) -> None:
+        plugin = self.sensors.plugins[m.sensor_id]   # checked on its own by the intake: value, age, type
+        first = self.graph.timeline.first
+        if m.t_valid < first.t - self.cfg.state_merge_s:
+            raise Reject("older than the fixed-lag window" if self.graph.edge > -math.inf
+                         else "before the first state")
+        if m.sensor_id == self.sensors.motion_id:
+            try:
+                plugin.ingest(m)
+            except ValueError as e:
+                raise Reject(category(str(e)), str(e)) from None
+            return
+        self.duplicates.check(m, self.intake.clock)
+        if m.sensor_id in self.sensors.nearest:   # attached once every state near it is known
+            self._deferred.append(m)
+            self.duplicates.remember(m)
+            return
+        for t in plugin.times(m):  # create or insert the states first (a split may be needed)
+            self.graph.state_at(t)
+        self._make_factors(m, plugin, PluginContext(self, plugin))
+        self.duplicates.remember(m)   # after its factors: a refused reading's copy is not a duplicate
+
+    def _attach_nearest(self, m: Measurement) -> None:
+        s = self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s) or self.graph.state_at(m.t_valid)
+        plugin = self.sensors.plugins[m.sensor_id]
+        self._make_factors(m, plugin, PluginContext(self, plugin, (m.t_valid, s)))
+
+    def _make_factors(self, m: Measurement, plugin: SensorPlugin, ctx: PluginContext) -> None:
+        factors = list(plugin.factors(m, ctx))
+        mixtures = self.sensors.noise_mixtures
+        if m.sensor_id in mixtures:   # not one Gaussian: no chi-square gate
+            self._add(m, mixtures.wrap(m.sensor_id, m.t_valid, factors))
+        elif plugin.gaussian:
+            for x, fs in self.gate.screen(m, factors):
+                self._add(x, fs)
+        else:
+            self._add(m, factors)
+
+    def _add(self, m: Measurement, factors: list) -> None:
+        ctx = PluginContext(self, self.sensors.plugins[m.sensor_id])
+        for f in factors:
+            ctx.add_factor(f, m.t_valid)
+
+    # ------------------------------------------------------------------ an update
+    def prepare(self, horizon: float, final: bool) -> float | None:
+        """Everything an update commits, short of sealing it; returns its cutoff.
+        `horizon`: no reading valid before it can still arrive. `final`: no
+        reading at all can arrive any more."""
+        g = self.graph
+        g.make_fillers(horizon)
+        self._attach_deferred(math.inf if final else horizon)
+        until = math.inf if final or self.full else horizon
+        g.horizon = horizon   # stamps of new plugin variables and of the bias chains' heads
+        g.build_segments(math.inf if final else horizon, self.sensors.motion_id in self.sensors.active, until)
+        cutoff = None if self.full or final else horizon - self.cfg.lag_s
+        self.cutoff = cutoff   # plugins may ask which states this update marginalizes
+        wait = horizon - self.cfg.innovation_gate_hold_s
+        if final:
+            wait = math.inf
+        elif cutoff is not None:   # and before the next update's cutoff passes them
+            wait = max(wait, cutoff + 1.0 / self.cfg.output_rate_hz)
+        for m, fs in self.gate.release(wait):
+            self._add(m, fs)
+        for sid in sorted(self.sensors.active):  # plugins that batch their readings (cameras) add factors now
+            self.hook(sid, "before_update", PluginContext(self, self.sensors.plugins[sid]), horizon)
+        return cutoff
+
+    def _attach_deferred(self, horizon: float) -> None:
+        """Attach the deferred readings (sensors that use the nearest state) whose
+        neighbourhood is complete: every state within nearest_state_s of them
+        exists once the horizon is that far past, so the state chosen does not
+        depend on the arrival order. Without one that near, a reading gets its
+        own state."""
+        r = self.cfg.nearest_state_s
+        due = sorted((m for m in self._deferred if m.t_valid + r <= horizon), key=lambda m: m.t_valid)
+        if not due:
+            return
+        self._deferred = [m for m in self._deferred if m.t_valid + r > horizon]
+        for m in due:
+            self._guarded(m, self._attach_nearest)
+
+    def seal(self, cutoff: float | None) -> Transaction:
+        """The factors whose variables are all ready, their new values and stamps,
+        and the slots removed since the last update."""
+        g = self.graph
+        txn = Transaction(self.book.take_ready(g.ready), removed=self.book.take_removals(), cutoff=cutoff)
+        for h in txn.handles:
+            txn.graph.add(h.factor)
+            for k in h.keys:
+                if k not in g.committed and not txn.values.exists(k):
+                    v = g.pending.pop(k)
+                    txn.values.insert(k, float(v) if isinstance(v, (float, int)) else v)
+        txn.stamps = g.commit_stamps(txn.handles, list(txn.values.keys()))
+        return txn
+
+    def hook(self, sid: str, name: str, *args) -> None:
+        """A plugin's per-update hook; its error is logged and counted, the run goes on."""
+        try:
+            getattr(self.sensors.plugins[sid], name)(*args)
+        except Exception as e:   # a plugin bug must not take the estimator down
+            log.exception("sensor %s raised in %s", sid, name)
+            self.ledger.count(sid, f"plugin error in {name}: {type(e).__name__}")
+
+    def purge(self) -> None:
+        """States left the window: every plugin drops what refers to them."""
+        for sid in self.sensors.plugins:
+            self.hook(sid, "purge", self.graph.edge)

@@ -1,0 +1,124 @@
+"""The first stage: which readings are let in, and when.
+
+The intake keeps the arrival clock, runs the checks of a reading on its own
+(input_gate.py and the plugin's `check`), and holds a reading that arrives
+far ahead of the clock until its time is confirmed (one reading must not
+move the clock far ahead of the others: a wrong stamp would make every other
+sensor's readings "going backwards"). It owns the ledger, where every stage
+counts what it refuses. A refused reading does not move the clock.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterator
+
+import numpy as np
+
+from ..api import Reject
+from ..measurement import Measurement
+from .input_gate import check_age, check_arrival, check_reading, is_time
+from .ledger import Ledger, category
+from .plugins import Plugins
+
+AHEAD = "arrival time ahead of the other readings' (a wrong clock?)"
+
+
+class Intake:
+    def __init__(self, cfg, t0: float, sensors: Plugins):
+        self.cfg = cfg
+        self.clock = t0
+        self.ledger = Ledger()
+        self.sensors = sensors
+        self._held: list[Measurement] = []   # readings far ahead of the clock, until confirmed
+        self._contradicted = 0   # readings since that arrived well before them
+
+    def admit(self, m: Measurement) -> Iterator[Measurement]:
+        """The readings whose arrival time is confirmed by m, in arrival order
+        (held ones, then m itself unless it is held or refused); the clock
+        moves to each as it is handed on."""
+        try:
+            check_arrival(m, self.clock, self.cfg)
+            plugin = self.sensors.plugins.get(m.sensor_id)
+            check_reading(m, plugin, m.sensor_id in self.sensors.active)
+            check_age(m, self.clock, self.cfg)
+            reason = plugin.check(m)
+            if reason:   # a plugin's reason may carry the values: count it by kind
+                raise Reject(category(reason), reason)
+        except Reject as r:
+            self.ledger.reject(m, *r.args)
+            return
+        except Exception as e:  # a value numpy cannot read, say
+            self.ledger.reject(m, f"unreadable reading ({type(e).__name__})", str(e))
+            return
+        yield from self._release(m)
+        if m.t_arrival > self.clock + self.cfg.clock_confirm_s:
+            self._held.append(m)   # until another sensor, or advance(), confirms its time
+            return
+        yield self._pass(m)
+
+    def advance(self, t: float) -> Iterator[Measurement]:
+        """Move the clock to t without a reading; yields the held readings t confirms."""
+        if not is_time(t) or not math.isfinite(t):
+            raise ValueError(f"advance({t!r}): the time must be a finite number of seconds")
+        if t > self.clock + self.cfg.max_clock_jump_s:
+            raise ValueError(
+                f"advance({t:.6g}) is {t - self.clock:.6g} s past the clock ({self.clock:.6g} s), "
+                f"more than max_clock_jump_s ({self.cfg.max_clock_jump_s:g} s): a Unix or millisecond "
+                "time among times since start? Advance in steps across a real gap that long")
+        yield from self._release(None, t)
+        self.clock = max(self.clock, t)
+
+    def refuse_held(self) -> None:
+        """No more readings will come: nothing can confirm the held ones' time."""
+        for x in self._held:
+            self.ledger.reject(x, AHEAD)
+        self._held = []
+
+    def _pass(self, m: Measurement) -> Measurement:
+        if m.t_arrival > self.clock:
+            self.clock = m.t_arrival
+        return m
+
+    def _release(self, m: Measurement | None, t: float | None = None) -> Iterator[Measurement]:
+        """The readings held ahead of the clock (in arrival order) are let in once
+        their time is confirmed: by a reading of another sensor that arrives at
+        about their time, by advance(t), by the held sensor itself when it is
+        the only active one, or by three of its readings in a row at its own
+        rate (a sensor that resumed alone after a gap). They are refused once
+        two readings arrived well before them (the other sensors' clock goes on
+        where it was)."""
+        h = self._held
+        if not h:
+            return
+        first = h[0]
+        tol = self.cfg.clock_confirm_s
+        if m is None:   # advance(t)
+            ok = t >= first.t_arrival - tol
+        elif m.t_arrival < first.t_arrival - tol:
+            self._contradicted += 1
+            if self._contradicted >= 2:
+                for x in h:
+                    self.ledger.reject(x, AHEAD)
+                self._held, self._contradicted = [], 0
+            return
+        elif m.sensor_id != first.sensor_id and all(x.sensor_id == first.sensor_id for x in h):
+            ok = True
+        elif self.sensors.active == {first.sensor_id} and m.t_valid > first.t_valid:
+            ok = True
+        else:
+            ok = self._steady(h + [m])
+        if not ok:
+            return
+        self._held, self._contradicted = [], 0
+        for x in h:
+            yield self._pass(x)
+
+    def _steady(self, ms: list[Measurement]) -> bool:
+        """Three or more readings of one sensor at about its rate, in order."""
+        plugins = self.sensors.plugins
+        if len(ms) < 3 or len({x.sensor_id for x in ms}) != 1 or ms[0].sensor_id not in plugins:
+            return False
+        period = 1.0 / plugins[ms[0].sensor_id].config.rate_hz
+        gaps = np.diff([x.t_valid for x in ms])
+        return bool(np.all(gaps > 0.5 * period) and np.all(gaps < 1.5 * period))

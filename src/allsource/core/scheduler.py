@@ -1,0 +1,72 @@
+"""The periodic updates (paper III-D): one per output interval of the arrival
+clock, each one run before the first reading that arrives after it.
+
+An update prepares the assembly, commits its Transaction to the solver and
+reads the solution out. Its data horizon lags its time by the largest latency
+of the active sensors: no reading valid before the horizon can still arrive.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ..factors.custom import callbacks
+from .assembly import Assembly
+from .plugins import Plugins
+from .solver import Solution, Solver
+
+
+class Scheduler:
+    def __init__(self, cfg, t0: float, sensors: Plugins, assembly: Assembly, solver: Solver):
+        self.period = 1.0 / cfg.output_rate_hz
+        self.sensors = sensors
+        self.assembly = assembly
+        self.solver = solver
+        self.next_tick = t0 + self.period
+        self.solutions: list[Solution] = []
+
+    def run_due(self, t: float, inclusive: bool = False) -> list[Solution]:
+        """Run the periodic updates due before time t (at t too if inclusive)."""
+        sols = []
+        while self.next_tick < t or (inclusive and self.next_tick == t):
+            sol = self.tick(self.next_tick)
+            if sol is not None:
+                sols.append(sol)
+            self.next_tick += self.period
+        return sols
+
+    def tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
+        """One periodic update. `horizon`: no reading valid before it can still
+        arrive. `final`: no reading at all can arrive any more."""
+        t0, c0, n0 = time.perf_counter(), time.thread_time(), callbacks()
+        if horizon is None:
+            horizon = t_update - self.sensors.max_latency
+        self.commit(self.assembly.prepare(horizon, final))
+        mixtures = self.sensors.noise_mixtures
+        if mixtures.due() and self.solver.last_update is not None:
+            mixtures.learn(self.solver.backend.estimate(), self.assembly.graph.edge)
+        sol = self.solver.solution(t_update)
+        if sol is not None:
+            sol.wall_s, sol.cpu_s = time.perf_counter() - t0, time.thread_time() - c0
+            sol.callbacks = callbacks() - n0
+            self.solutions.append(sol)
+        return sol
+
+    def commit(self, cutoff: float | None = None, iterations: int = 0) -> None:
+        self.solver.recover()
+        res = self.solver.commit(self.assembly.seal(cutoff), iterations)
+        if res is not None and res.marginalized:
+            self.assembly.purge()
+
+    def finish(self, clock: float, end: float, iterations: int) -> list[Solution]:
+        """No more readings will come: the updates a reading valid at `end`
+        (the last time of validity seen) could still have come in, a final one
+        up to it, and `iterations` more solver steps."""
+        sols = []
+        if not self.assembly.full:
+            # with them the states leave the window with the same data whatever the order of
+            # arrival was
+            sols = self.run_due(end + self.sensors.max_latency)
+        sol = self.tick(max(self.next_tick, clock), horizon=end, final=True)
+        self.commit(iterations=iterations)
+        return sols + ([sol] if sol is not None else [])

@@ -1,0 +1,323 @@
+"""The last stage: the backend, what keeps it going, and what is read from it.
+
+The solver commits each update's Transaction to the backend. A failed update
+is recorded (`failed_updates`) and never reaches the caller: Cholesky gives
+way to QR, or the backend is rebuilt from what it held (see `_rebuild`).
+States about to be marginalized leave their last estimate in the archive.
+The readout: the solution of each update, the prediction between updates,
+covariances, and the smoothed trajectory.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from ..api import StateKeys
+from .backend import Backend, UpdateResult, isam2_params, make_backend
+from .factor_book import STRUCTURAL, FactorBook, FactorHandle
+from .ledger import Ledger
+from .plugins import Plugins
+from .state_graph import StateGraph, relinearize_thresholds
+from .transaction import Transaction
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Solution:
+    """The navigation solution of one periodic update."""
+    t_update: float          # arrival-clock time of the update
+    t: float                 # time of the state reported (the latest one solved)
+    index: int
+    pose: gtsam.Pose3
+    velocity: np.ndarray
+    position_cov: np.ndarray  # 3x3, navigation frame
+    wall_s: float            # time the update took
+    cpu_s: float = 0.0       # main-thread CPU time of the update
+    callbacks: int = 0       # Python CustomFactor evaluations it made
+    # 9x9 [rotation (body), position, velocity (navigation frame)], with
+    # estimator.solution_covariance: full (else None: the position block only)
+    covariance: np.ndarray | None = None
+
+
+@dataclass
+class Prediction:
+    """Pose, velocity and covariance at any time after the last update."""
+    t: float
+    pose: gtsam.Pose3
+    velocity: np.ndarray
+    covariance: np.ndarray   # 9x9: rotation (body frame), position, velocity (navigation frame)
+    from_t: float            # time of the solved state it was propagated from
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        return self.covariance[3:6, 3:6]
+
+
+def _navigation_frame(pose: gtsam.Pose3) -> np.ndarray:
+    """The 9x9 that turns a [rotation, position, velocity] covariance's body-frame
+    position block (Pose3's translation error) into the navigation frame."""
+    T = np.eye(9)
+    T[3:6, 3:6] = pose.rotation().matrix()
+    return T
+
+
+class Solver:
+    def __init__(self, cfg, smoother: str, graph: StateGraph, book: FactorBook, ledger: Ledger,
+                 sensors: Plugins, record: bool = False):
+        self.cfg = cfg
+        self.smoother = smoother
+        self.graph = graph
+        self.book = book
+        self.ledger = ledger
+        self.sensors = sensors
+        self.backend: Backend = make_backend(smoother, isam2_params(cfg, relinearize_thresholds(cfg),
+                                                                    reuse_slots=smoother != "full"))
+        self.records: list[Transaction] | None = [] if record else None
+        self.archive: list[tuple[float, gtsam.Pose3, np.ndarray]] = []  # marginalized states' last estimates
+        self.failed_updates: list[str] = []   # backend errors the estimator went on after
+        self.rebuilds = 0                      # backend rebuilt after a failed update
+        self.factorization_fallbacks = 0       # Cholesky failed, QR took over
+        # False: a caller that discards a run with a failed update anyway (a selection window)
+        # saves the rebuild, a batch solve of the whole graph
+        self.rebuild_on_failure = True
+        self.last_update: UpdateResult | None = None   # the backend's result (diagnostics)
+        self.generation = 0   # bumped whenever the estimate changes (caches of it are stale)
+        self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
+        self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
+
+    # ------------------------------------------------------------------ commit
+    def recover(self) -> None:
+        """Before an update: a backend found indeterminate when it was read is
+        rebuilt afresh from what it holds, in a new order."""
+        if self._indeterminate is None:
+            return
+        self.failed_updates.append(f"indeterminate after an update: {' '.join(self._indeterminate)}")
+        self._indeterminate = None
+        self.book.take_removals()            # their slots are the old backend's; live holds none of them
+        self._rebuild([], gtsam.Values())
+
+    def commit(self, txn: Transaction, iterations: int = 0) -> UpdateResult | None:
+        """Commit one update (then `iterations` more solver steps); the
+        backend's result, or None when there was nothing to commit or it failed."""
+        res = None
+        _, leaving = self.backend.leaving(txn.stamps, txn.cutoff)
+        if txn.graph.size() or txn.removed or leaving:
+            self._archive(leaving)
+            try:
+                res = self.backend.update(txn.graph, txn.values, txn.stamps, txn.removed, txn.cutoff)
+            except RuntimeError as e:
+                self._failed(txn, e)
+                return None
+            self.last_update = res
+            self.book.committed(txn.handles, res.slots)
+            self.graph.committed.update(txn.values.keys())
+            self._changed()
+            if self.records is not None:
+                self.records.append(txn)
+            if res.marginalized:
+                for h in self.graph.forget(res.marginalized, res.edge):
+                    self.ledger.count(h.sensor or h.kind, "older than the fixed-lag window", h.t)
+        for _ in range(iterations):
+            try:
+                self.backend.iterate()
+            except RuntimeError as e:   # an indeterminate system: the estimate stays as it is
+                self.failed_updates.append(f"final iteration: {type(e).__name__}: {e}")
+                log.error("final iteration failed: %s", str(e).strip().splitlines()[0:2])
+                break
+            if self.records is not None:
+                self.records.append(Transaction())
+        return res
+
+    def _failed(self, txn: Transaction, e: RuntimeError) -> None:
+        # the readings' checks should keep this from happening; if it does, no
+        # exception reaches the caller, and a caller judging a run (selection
+        # windows, full runs) must see that it failed
+        self.failed_updates.append(f"{type(e).__name__}: {e}")
+        log.error("backend update failed (sensors %s, new factors %s): %s", ",".join(sorted(self.sensors.active)),
+                  dict(Counter(h.kind for h in txn.handles)), str(e).strip().splitlines()[0:2])
+        if self.backend.params.getFactorization() == "CHOLESKY":
+            # Cholesky squares the condition number: what fails it, QR solves. Go on with
+            # QR from here (rebuilt with this update's factors, so no reading is lost)
+            self.backend.params = isam2_params(   # the rebuild makes a new one with these
+                self.cfg.model_copy(update={"factorization": "QR"}), relinearize_thresholds(self.cfg),
+                reuse_slots=self.smoother != "full")
+            self.factorization_fallbacks += 1
+            log.warning("switched the backend from Cholesky to QR")
+            self._rebuild(txn.handles, txn.values, everything=True)
+        elif self.rebuild_on_failure:
+            self._rebuild(txn.handles, txn.values)
+        else:
+            self._drop(txn.handles)
+
+    def _changed(self) -> None:
+        self._joint = None
+        self.generation += 1
+
+    def _archive(self, keys) -> None:
+        """Keep the last smoothed estimate of the states about to be marginalized."""
+        if not keys:
+            return
+        keys = set(keys)
+        for s in self.graph.timeline:
+            if s.pose not in keys:
+                break
+            if s.pose in self.graph.committed:
+                pose, vel, _ = self.read_state(s)
+                self.archive.append((s.t, pose, np.asarray(vel)))
+
+    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values, everything: bool = False) -> None:
+        """After a failed update, whose Bayes tree the backend may have left
+        half changed: a new backend from the factors committed before (with the
+        marginals), at their linearization point, plus this update's priors,
+        motion and bias factors, so its states still get solved and later ones
+        chain on; the sensors' new factors are dropped and counted. If that
+        fails too, only the factors committed before are kept. `everything`: try
+        with all of this update's factors first (a new backend that may take them)."""
+        g = self.graph
+        keep = [h for h in handles if h.kind in STRUCTURAL]
+        old = list(self.book.live.values())
+        marginals = self.backend.marginal_factors()
+        committed = gtsam.Values(self.backend.linearization_point())
+        for k in list(committed.keys()):
+            if k not in g.committed:   # inserted by the failed update
+                committed.erase(k)
+        for attempt in ((handles, keep, []) if everything else (keep, [])):
+            graph = gtsam.NonlinearFactorGraph()
+            for h in old + attempt:
+                graph.add(h.factor)
+            for f in marginals:
+                graph.add(f)
+            needed = {k for h in attempt for k in h.keys} - g.committed
+            init = gtsam.Values(committed)
+            new = gtsam.Values(values)
+            for k in list(new.keys()):
+                if k not in needed:
+                    new.erase(k)
+            init.insert(new)
+            stamps = {k: g.stamps[k] for k in init.keys() if k in g.stamps}
+            try:
+                slots = self.backend.rebuild(graph, init, stamps)
+            except RuntimeError as e:
+                log.error("rebuilding the backend %s failed: %s", "with this update's motion factors" if attempt
+                          else "from the committed factors", str(e).strip().splitlines()[0:1])
+                continue
+            dropped = [h for h in handles if h not in attempt]
+            self._drop(dropped)
+            self.book.recommitted(old + attempt, slots[:len(old) + len(attempt)])
+            g.committed.update(new.keys())
+            self._changed()
+            self.rebuilds += 1
+            log.warning("backend rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))
+            return
+        self._drop(handles)   # nothing could be rebuilt: go on with the backend as it is
+
+    def _drop(self, handles: list[FactorHandle]) -> None:
+        self.book.dropped(handles)
+        for h in handles:
+            self.ledger.count(h.kind, "dropped: iSAM2 update failed", h.t)
+
+    # ------------------------------------------------------------------ readout
+    def read_state(self, s: StateKeys):
+        b = self.backend
+        try:
+            pose = b.value(s.pose, "calculateEstimatePose3")
+            vel = b.value(s.vel, "calculateEstimateVector")
+            bias = b.value(s.bias, "calculateEstimateConstantBias") if s.bias is not None else None
+        except RuntimeError as e:
+            # iSAM2 took the update but cannot back-substitute (an indeterminate system that
+            # QR only finds when solving): carry on from the linearization point, and
+            # rebuild before the next update
+            if self._indeterminate is None:
+                self._indeterminate = str(e).strip().splitlines()[0:2]
+                log.error("state %d cannot be solved: %s", s.index, self._indeterminate)
+            lp = b.linearization_point()
+            pose, vel = lp.atPose3(s.pose), lp.atVector(s.vel)
+            bias = lp.atConstantBias(s.bias) if s.bias is not None else None
+        return pose, vel, bias
+
+    def latest_solved(self) -> StateKeys | None:
+        for s in reversed(self.graph.timeline):
+            if s.pose in self.graph.committed:
+                return s
+        return None
+
+    def solution(self, t_update: float) -> Solution | None:
+        s = self.latest_solved()
+        if s is None:
+            return None
+        full = None
+        try:
+            pose, vel, _ = self.read_state(s)
+            if self.cfg.solution_covariance == "full":
+                T = _navigation_frame(pose)
+                full = T @ self.backend.joint_marginal_covariance([s.pose, s.vel]) @ T.T
+                cov = full[3:6, 3:6]
+            else:
+                cov = self.position_covariance(s)
+        except (RuntimeError, IndexError) as e:
+            # a backend left without the state (every rebuild failed) or with an indeterminate
+            # system: no solution this time, and the failure is on record
+            self.failed_updates.append(f"readout: {type(e).__name__}: {e}")
+            log.error("no solution at t=%.3f: reading state %d failed: %s", t_update, s.index,
+                      str(e).strip().splitlines()[0:1])
+            return None
+        return Solution(t_update, s.t, s.index, pose, np.asarray(vel), cov, 0.0, covariance=full)
+
+    def predict(self, t: float) -> Prediction:
+        """Pose, velocity and covariance at time t, propagated by the motion
+        model from the latest solved state."""
+        s = self.latest_solved()
+        if s is None:
+            raise RuntimeError("no state solved yet")
+        if t < s.t:
+            raise ValueError(f"predict({t:.3f}) is before the latest solved state ({s.t:.3f} s): "
+                             "read the solution or the trajectory instead")
+        pose, vel, bias = self.read_state(s)
+        if self._joint is None or self._joint[0] != s.index:
+            P = self.backend.joint_marginal_covariance([s.pose, s.vel])
+            T = _navigation_frame(pose)
+            self._joint = (s.index, T @ P @ T.T)
+        P = self._joint[1]
+        b = bias if bias is not None else gtsam.imuBias.ConstantBias()
+        p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), b, s.t, t)
+        return Prediction(t, p, np.asarray(v), F @ P @ F.T + Q, s.t)
+
+    def position_covariance(self, s: StateKeys) -> np.ndarray:
+        """3x3 position covariance of a solved state, in the navigation frame
+        (the Pose3 marginal is in the body frame)."""
+        pose = self.backend.value(s.pose, "calculateEstimatePose3")
+        R = pose.rotation().matrix()
+        return R @ self.backend.marginal_covariance(s.pose)[3:, 3:] @ R.T
+
+    def batch_estimate(self, max_iterations: int = 100) -> gtsam.Values:
+        """Converged batch (Levenberg-Marquardt) solution of the graph the
+        backend holds, started from its estimate: with the full-history
+        backend the full-SLAM optimum, independent of the order and timing of
+        the incremental updates; with fixed lag, that of the window."""
+        p = gtsam.LevenbergMarquardtParams()
+        p.setRelativeErrorTol(1e-14)
+        p.setAbsoluteErrorTol(1e-14)
+        p.setMaxIterations(max_iterations)
+        graph = gtsam.NonlinearFactorGraph()
+        fg = self.backend.factors()
+        for i in range(fg.size()):
+            if fg.exists(i):
+                graph.add(fg.at(i))
+        return gtsam.LevenbergMarquardtOptimizer(graph, self.backend.estimate(), p).optimize()
+
+    def trajectory(self, batch: bool = False):
+        """Smoothed estimate of every solved state: (t, Pose3, velocity), by time.
+        States that left the fixed-lag window keep their last estimate.
+        batch=True: the converged batch solution of the graph held instead."""
+        est = self.batch_estimate() if batch else self.backend.estimate()
+        out = list(self.archive)
+        for s in self.graph.timeline:
+            if est.exists(s.pose):
+                out.append((s.t, est.atPose3(s.pose), est.atVector(s.vel)))
+        return out
