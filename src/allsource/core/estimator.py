@@ -49,7 +49,6 @@ class Estimator:
         self.graph = StateGraph(cfg, self.sensors.motion, self.book)
         self.intake = Intake(cfg, rig.initial.t, self.sensors)
         self.solver = Solver(cfg, self.smoother, self.graph, self.book, self.intake.ledger, self.sensors, record)
-        self.backend = self.solver.backend
         self.graph.estimate_of = self.solver.read_state
         self.innovation = InnovationGate(cfg, rig, self.graph, self.solver, self.sensors, self.intake.ledger)
         self.assembly = Assembly(cfg, self.smoother, rig, self.sensors, self.graph, self.book, self.innovation,
@@ -191,6 +190,14 @@ class Estimator:
     @rebuild_on_failure.setter
     def rebuild_on_failure(self, on: bool) -> None:
         self.solver.rebuild_on_failure = on
+
+    @property
+    def backend(self):
+        return self.solver.backend
+
+    @backend.setter
+    def backend(self, backend) -> None:   # a wrapped one (tests of failures)
+        self.solver.backend = backend
 
     @property
     def last_update(self):

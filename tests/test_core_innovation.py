@@ -1,0 +1,89 @@
+"""The innovation gate on its own, with a state whose estimate and covariance
+are given: a reading beyond it is held, then refused or taken by the next
+one; two in a row overrule it; one far beyond is refused at once."""
+
+from types import SimpleNamespace
+
+import gtsam
+import numpy as np
+import pytest
+
+from allsource.api import StateKeys
+from allsource.core.innovation import InnovationGate
+from allsource.core.ledger import Ledger
+from allsource.measurement import Measurement as M
+from allsource.rig import EstimatorConfig
+
+S = StateKeys(0, 0.0, gtsam.symbol("x", 0), gtsam.symbol("v", 0), None)
+SIGMA = 1.0   # of a reading, m; the state's position sigma is 0.1 m
+
+
+class _Solver:
+    """A solved state at the origin with a 0.1 m position sigma."""
+    generation = 0
+    backend = SimpleNamespace(joint_marginal_covariance=lambda keys: np.eye(9) * 0.01)
+
+    def read_state(self, s):
+        return gtsam.Pose3(), np.zeros(3), None
+
+
+@pytest.fixture
+def gate():
+    graph = SimpleNamespace(by_index={0: S}, committed={S.pose, S.vel})
+    sensors = SimpleNamespace(plugins={"gps": SimpleNamespace(config=SimpleNamespace(rate_hz=1.0))},
+                              active={"gps"})
+    return InnovationGate(EstimatorConfig(), None, graph, _Solver(), sensors, Ledger())
+
+
+def _reading(t, x):
+    """A position reading x metres off the estimate, and its factor."""
+    f = gtsam.GPSFactor(S.pose, np.array([x, 0.0, 0.0]), gtsam.noiseModel.Isotropic.Sigma(3, SIGMA))
+    return M.make("gps", t, [x, 0.0, 0.0]), [f]
+
+
+def test_a_reading_within_the_gate_is_added_at_once(gate):
+    m, fs = _reading(0.1, 1.0)
+    assert gate.screen(m, fs) == [(m, fs)]
+    assert not gate.ledger.counts and not gate.overruled
+
+
+def test_a_reading_beyond_it_is_held_then_refused_when_the_next_one_agrees(gate):
+    bad, fb = _reading(0.1, 10.0)    # chi-square ~99 with 3 dof, bound 43.5 at 6 sigma
+    assert gate.screen(bad, fb) == []
+    good, fg = _reading(1.1, 0.5)
+    assert gate.screen(good, fg) == [(good, fg)]
+    assert gate.ledger.counts == {("gps", "beyond the innovation gate"): 1}
+    assert not gate.overruled
+
+
+def test_a_held_reading_is_released_once_its_wait_is_over(gate):
+    bad, fb = _reading(0.1, 10.0)
+    assert gate.screen(bad, fb) == []
+    assert gate.release(before=0.1) == []          # still waiting
+    assert gate.release(before=0.2) == [(bad, fb)]
+    assert gate.overruled["gps"] == 1 and not gate.ledger.counts
+    assert gate.release(before=10.0) == []
+
+
+def test_two_readings_in_a_row_beyond_it_overrule_it(gate):
+    first, f1 = _reading(0.1, 10.0)
+    second, f2 = _reading(1.1, 10.0)
+    assert gate.screen(first, f1) == []
+    assert gate.screen(second, f2) == [(first, f1), (second, f2)]
+    assert gate.overruled["gps"] == 2   # the held one taken, and the overrule
+    assert not gate.ledger.counts
+
+
+def test_a_reading_far_beyond_it_is_refused_at_once(gate):
+    far, ff = _reading(0.1, 1e3)    # chi-square ~1e6, bound 1.0e4 at 100 sigma
+    assert gate.screen(far, ff) == []
+    assert gate.ledger.counts == {("gps", "far beyond the innovation gate"): 1}
+    assert gate.release(before=100.0) == []   # refused, not held
+
+
+def test_a_held_reading_of_a_removed_sensor_is_refused(gate):
+    bad, fb = _reading(0.1, 10.0)
+    assert gate.screen(bad, fb) == []
+    gate.sensors.active.discard("gps")
+    assert gate.release(before=1.0) == []
+    assert gate.ledger.counts == {("gps", "sensor removed while the innovation gate held it"): 1}

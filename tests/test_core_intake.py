@@ -1,0 +1,117 @@
+"""The intake on its own: the clock, the holds ahead of it, the checks, and
+the one ledger every refusal goes to; and duplicates, judged at attach."""
+
+import math
+
+import numpy as np
+import pytest
+
+from allsource.core.input_gate import Duplicates
+from allsource.core.intake import AHEAD, Intake
+from allsource.core.plugins import Plugins
+from allsource.api import Reject
+from allsource.estimator import Estimator
+from allsource.measurement import Measurement as M
+from allsource.rig import parse_rig
+from allsource.sensors.registry import default_registry
+
+RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
+       "sensors": [{"id": "gps", "type": "gps", "rate_hz": 1},
+                   {"id": "baro", "type": "barometer", "rate_hz": 5}]}
+
+
+@pytest.fixture
+def intake():
+    rig = parse_rig(RIG)
+    cfg = rig.estimator.resolved()
+    return Intake(cfg, rig.initial.t, Plugins(rig, default_registry(), cfg, cfg.smoother))
+
+
+def _admit(intake, m):
+    return list(intake.admit(m))
+
+
+def test_a_reading_at_the_clock_passes_and_moves_it(intake):
+    m = M.make("gps", 1.0, [0.0, 0.0, 0.0])
+    assert _admit(intake, m) == [m]
+    assert intake.clock == 1.0 and not intake.ledger.counts
+
+
+def test_a_reading_far_ahead_is_held_until_another_sensor_confirms_it(intake):
+    confirm = intake.cfg.clock_confirm_s
+    ahead = M.make("gps", 50.0, [0.0, 0.0, 0.0])
+    assert _admit(intake, ahead) == []             # held: the clock stays where the others are
+    assert intake.clock == 0.0
+    near = M.make("baro", 50.0 - 0.5 * confirm, [95000.0])   # another sensor, at about its time
+    assert _admit(intake, near) == [ahead, near]   # the held one first, in arrival order
+    assert intake.clock == 50.0 and not intake.ledger.counts
+
+
+def test_a_held_reading_is_refused_after_two_contradicting_readings(intake):
+    ahead = M.make("gps", 50.0, [0.0, 0.0, 0.0])
+    assert _admit(intake, ahead) == []
+    first = M.make("baro", 1.0, [95000.0])
+    assert _admit(intake, first) == [first]        # well before it: the other clock goes on
+    assert intake.ledger.counts[("gps", AHEAD)] == 0
+    second = M.make("baro", 1.2, [95000.0])
+    assert _admit(intake, second) == [second]
+    assert intake.ledger.counts[("gps", AHEAD)] == 1
+    assert intake.clock == 1.2
+    assert _admit(intake, M.make("baro", 1.4, [95000.0]))   # nothing left held
+
+
+def test_a_refused_reading_does_not_move_the_clock(intake):
+    assert _admit(intake, M.make("gps", 1.0, [0.0, 0.0, 0.0]))
+    for bad, reason in [(M.make("gps", 3.0, [np.nan, 0.0, 0.0]), "non-finite value"),
+                        (M.make("gps", 3.0, [0.0, 0.0]), "wrong value size"),
+                        (M.make("lidar", 3.0, [0.0]), "unknown sensor"),
+                        (M(sensor_id="gps", t_valid=3.5, t_arrival=3.0, value=np.zeros(3)),
+                         "valid after its arrival")]:
+        assert _admit(intake, bad) == []
+        assert intake.ledger.counts[(bad.sensor_id, reason)] == 1, intake.ledger.counts
+        assert intake.clock == 1.0
+    assert _admit(intake, M.make("gps", 0.5, [0.0, 0.0, 0.0])) == []   # going backwards
+    assert intake.ledger.counts[("gps", "arrival time going backwards")] == 1
+    assert sum(intake.ledger.counts.values()) == 5
+
+
+def test_advance_confirms_a_held_reading_and_moves_the_clock(intake):
+    ahead = M.make("gps", 20.0, [0.0, 0.0, 0.0])
+    assert _admit(intake, ahead) == []
+    assert list(intake.advance(19.0)) == [ahead]
+    assert intake.clock == 20.0
+    assert list(intake.advance(25.0)) == [] and intake.clock == 25.0
+    with pytest.raises(ValueError, match="finite"):
+        list(intake.advance(math.nan))
+
+
+def test_the_ledger_keeps_a_few_examples_per_reason(intake):
+    for k in range(5):
+        _admit(intake, M.make("gps", 1.0 + k, [np.inf, 0.0, 0.0]))
+    key = ("gps", "non-finite value")
+    assert intake.ledger.counts[key] == 5
+    assert [t for t, _ in intake.ledger.examples[key]] == [1.0, 2.0, 3.0]
+
+
+def test_duplicates_remember_only_what_was_attached():
+    d = Duplicates(max_delay_s=10.0)
+    m = M.make("gps", 1.0, [1.0, 2.0, 3.0])
+    d.check(m, clock=1.0)
+    d.check(m, clock=1.0)   # checked twice, never attached: not a duplicate
+    d.remember(m)
+    with pytest.raises(Reject, match="duplicate"):
+        d.check(M.make("gps", 1.0, [1.0, 2.0, 3.0]), clock=2.0)
+    d.check(M.make("gps", 1.0, [1.0, 2.0, 3.5]), clock=2.0)   # another value
+    d.check(M.make("gps", 1.0, [1.0, 2.0, 3.0]), clock=11.5)  # forgotten past max_delay_s
+
+
+def test_a_duplicate_is_refused_and_counted_once():
+    est = Estimator(parse_rig(RIG), smoother="full")
+    gps = M.make("gps", 0.5, [0.0, 0.0, 0.0])
+    est.process(gps)
+    est.process(M.make("gps", 0.5, [0.0, 0.0, 0.0]))   # re-sent
+    est.process(M.make("baro", 0.6, [95000.0]))
+    assert est.rejections == {("gps", "duplicate reading (same time and value)"): 1}
+    assert est.clock == 0.6
+    est.finish()
+    assert est.factor_count("gps") == 1 and est.factor_count("barometer") == 1
