@@ -8,13 +8,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from allsource.api import StateKeys
 from allsource.core.innovation import InnovationGate
 from allsource.core.ledger import Ledger
 from allsource.measurement import Measurement as M
 from allsource.rig import EstimatorConfig
 
-S = StateKeys(0, 0.0, gtsam.symbol("x", 0), gtsam.symbol("v", 0), None)
+S = SimpleNamespace(index=0, t=0.0, pose=gtsam.symbol("x", 0), vel=gtsam.symbol("v", 0))   # a state's keys
 SIGMA = 1.0   # of a reading, m; the state's position sigma is 0.1 m
 
 

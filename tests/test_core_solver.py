@@ -1,0 +1,91 @@
+"""The solver on its own terms: a failed backend update never reaches the
+caller; it is recorded and counted, and the backend is rebuilt (Cholesky
+giving way to QR) so the states still get solved and the run goes on."""
+
+import logging
+
+import pytest
+
+from allsource.core.transaction import Transaction
+from allsource.estimator import Estimator
+from allsource.measurement import Measurement as M
+from allsource.rig import parse_rig
+
+DROPPED = ("gps", "dropped: iSAM2 update failed")
+
+
+def _rig(factorization="QR"):
+    return parse_rig({"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
+                      "estimator": {"factorization": factorization},
+                      "sensors": [{"id": "gps", "type": "gps", "rate_hz": 5}]})
+
+
+def _fixes(t0, t1):
+    """Fixes at the origin every 0.2 s, t0 < t <= t1."""
+    return [M.make("gps", round(0.2 * k, 1), [0.0, 0.0, 0.0]) for k in range(round(5 * t0) + 1, round(5 * t1) + 1)]
+
+
+def _fail_next_update(monkeypatch, backend):
+    """The backend's next update raises (as on an indeterminate system); the rest pass."""
+    calls = []
+    real = backend.update
+
+    def update(*args, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("Indeterminate linear system detected near x3")
+        return real(*args, **kw)
+    monkeypatch.setattr(backend, "update", update)
+    return calls
+
+
+@pytest.fixture(autouse=True)
+def _quiet(caplog):
+    caplog.set_level(logging.CRITICAL)
+
+
+def test_a_failed_update_is_rebuilt_and_counted(monkeypatch):
+    est = Estimator(_rig())
+    for m in _fixes(0.0, 0.8):
+        est.process(m)
+    n_fixes = len(est.book.pending) - 2   # the first state's two priors
+    _fail_next_update(monkeypatch, est.backend)
+    sols = est.advance(1.0)               # the first update: it fails
+    assert len(est.failed_updates) == 1 and "Indeterminate" in est.failed_updates[0]
+    assert est.rebuilds == 1 and est.factorization_fallbacks == 0
+    assert est.rejections[DROPPED] == n_fixes > 0   # the sensor's factors; priors and motion kept
+    assert len(sols) == 1 and est.is_solved(est.timeline.first)
+    for m in _fixes(0.8, 2.8):
+        est.process(m)
+    est.advance(3.0)
+    assert len(est.failed_updates) == 1 and est.factor_count("gps") == 10   # the 2 s of fixes after it
+    assert abs(est.solutions[-1].pose.translation()).max() < 0.5
+
+
+def test_cholesky_gives_way_to_qr_and_keeps_every_reading(monkeypatch):
+    est = Estimator(_rig("CHOLESKY"))
+    assert est.backend.params.getFactorization() == "CHOLESKY"
+    for m in _fixes(0.0, 0.8):
+        est.process(m)
+    _fail_next_update(monkeypatch, est.backend)
+    est.advance(1.0)
+    assert est.factorization_fallbacks == 1 and est.rebuilds == 1
+    assert est.backend.params.getFactorization() == "QR"
+    assert DROPPED not in est.rejections and est.factor_count("gps", window=True) == 4
+
+
+def test_without_rebuild_the_update_is_dropped_and_counted(monkeypatch):
+    est = Estimator(_rig())
+    est.rebuild_on_failure = False
+    for m in _fixes(0.0, 0.8):
+        est.process(m)
+    _fail_next_update(monkeypatch, est.backend)
+    assert est.advance(1.0) == []          # nothing solved: no solution, no exception
+    assert est.rebuilds == 0 and len(est.failed_updates) == 1
+    assert est.rejections[DROPPED] == 4 and est.factor_count() == 0
+
+
+def test_an_empty_transaction_commits_nothing():
+    est = Estimator(_rig())
+    assert est.solver.commit(Transaction()) is None
+    assert est.last_update is None and not est.failed_updates
