@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import math
 
-import gtsam
 
 from ..api import Reject, SensorPlugin
 from ..measurement import Measurement
