@@ -28,7 +28,7 @@ from .assembly import Assembly
 from .factor_book import FactorBook
 from .innovation import InnovationGate
 from .intake import Intake
-from .plugins import Plugins
+from .plugins import Plugins, Registry
 from .scheduler import Scheduler
 from .solver import Prediction, Solution, Solver
 from .state_graph import StateGraph
@@ -38,7 +38,11 @@ __all__ = ["Estimator", "Prediction", "Solution"]
 
 
 class Estimator:
-    def __init__(self, rig: Rig, registry, record: bool = False, smoother: str | None = None):
+    """`registry`: where the sensor types come from (allsource.estimator passes
+    the installed ones); `record`: keep each update's Transaction (`records`);
+    `smoother`: fixed_lag or full (default: the rig's)."""
+
+    def __init__(self, rig: Rig, registry: Registry, record: bool = False, smoother: str | None = None):
         self.rig = rig
         self.smoother = smoother or rig.estimator.smoother
         # redescending losses and mixtures: their weights change with the estimate

@@ -9,6 +9,7 @@ source's (a plugin that gives one), else constant velocity.
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 from ..api import SensorPlugin
 from ..rig import Rig, SensorConfig
@@ -16,8 +17,15 @@ from .constant_velocity import ConstantVelocityModel
 from .noise_mixtures import NoiseMixtures
 
 
+class Registry(Protocol):
+    """Where the sensor types come from (sensors.registry.SensorRegistry is one)."""
+
+    def get(self, type_name: str) -> type[SensorPlugin]:
+        """The plugin class of a type; KeyError when there is none."""
+
+
 class Plugins:
-    def __init__(self, rig: Rig, registry, cfg, smoother: str):
+    def __init__(self, rig: Rig, registry: Registry, cfg, smoother: str):
         self.rig = rig
         self.registry = registry
         self.cfg = cfg
