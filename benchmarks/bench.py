@@ -18,8 +18,8 @@ import gtsam
 import numpy as np
 
 from allsource.core.backend import isam2_params, make_backend
-from allsource.core.estimator import Estimator
 from allsource.core.state_graph import relinearize_thresholds
+from allsource.estimator import Estimator
 from allsource.progress import progress_bar
 from allsource.sim.delivery import with_latency
 from allsource.sim.scenario import load_scenario, simulate

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import parse_rig
 

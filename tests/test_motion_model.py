@@ -12,7 +12,7 @@ import pytest
 
 import allsource.registry as registry
 from allsource.api import NoiseParams, SensorInfo, SensorPlugin, StateKeys, StateVariable
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.core.factor_book import FactorBook
 from allsource.core.state_graph import AUX_CHARS, StateGraph, relinearize_thresholds
 from allsource.measurement import Measurement
@@ -103,7 +103,7 @@ def test_a_declared_variable_runs_through_the_estimator(toy_registry):
     assert min(scale) > 1.99 and max(scale) < 2.01
     thresholds = _thresholds(est)
     assert thresholds["c"] == [SCALE_THRESHOLD] and "b" not in thresholds
-    pose, vel, own = est._read_state(est.timeline.last)
+    pose, vel, own = est.solver.read_state(est.timeline.last)
     assert own == (pytest.approx(scale[-1], abs=1e-12),)
 
 

@@ -6,7 +6,7 @@ import textwrap
 import pytest
 
 from allsource.api import SensorInfo, SensorPlugin
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.measurement import Measurement
 from allsource.rig import parse_rig
 from allsource.registry import SensorRegistry

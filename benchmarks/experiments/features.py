@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from allsource.core.estimator import Estimator
+from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.rig import RigError
 from allsource.sensors.camera_sim import TRUTH_SETTINGS
@@ -75,20 +75,26 @@ class _CpuTimedEstimator(Estimator):
         self.cpu_s: list[float] = []
         self.isam_cpu_s: list[float] = []
         self._isam_s = 0.0
+        commit, tick = self.solver.commit, self.scheduler.tick
 
-    def _commit(self, *a, **k):
-        t0 = time.process_time()
-        super()._commit(*a, **k)
-        self._isam_s += time.process_time() - t0
+        def timed_commit(*a, **k):
+            t0 = time.process_time()
+            try:
+                return commit(*a, **k)
+            finally:
+                self._isam_s += time.process_time() - t0
 
-    def _tick(self, *a, **k):
-        self._isam_s = 0.0
-        t0 = time.process_time()
-        sol = super()._tick(*a, **k)
-        if sol is not None:
-            self.cpu_s.append(time.process_time() - t0)
-            self.isam_cpu_s.append(self._isam_s)
-        return sol
+        def timed_tick(*a, **k):
+            self._isam_s = 0.0
+            t0 = time.process_time()
+            sol = tick(*a, **k)
+            if sol is not None:
+                self.cpu_s.append(time.process_time() - t0)
+                self.isam_cpu_s.append(self._isam_s)
+            return sol
+
+        # the stages' own entry points: the scheduler ticks, the solver commits
+        self.solver.commit, self.scheduler.tick = timed_commit, timed_tick
 
 
 def run_one(sc, sensors=None, label: str = "run") -> dict:
