@@ -11,7 +11,7 @@ its `benchmarks/`) on the path. The checks:
   positions within 1e-9 m;
 - the per-update CPU (`time.thread_time`, the Solution's `cpu_s`) of each:
   the head's p50 over the base's within 1.05, the median over rounds run
-  alternately (base, head, base, head, ...) because the machine is shared;
+  alternately (base, head, head, base, ...) because the machine is shared;
 - the demo's sensors delivered in order and with up to 2 s of latency: the
   batch trajectories within 1e-6 m, in each tree;
 - the input contract on 1000 random streams: none violating, in each tree.
@@ -173,11 +173,13 @@ def run_worker(tree: Tree, job: str, duration_s: float | None, contract_n: int) 
 
 
 def run_trees(trees: tuple[Tree, Tree], rounds: int, duration_s: float | None, contract_n: int, echo) -> dict:
-    """The online runs, alternated between the trees round by round, then each
-    tree's delayed-delivery and contract checks: {label: {"online": [...], "checks": ...}}."""
+    """The online runs, alternated between the trees round by round (base, head,
+    head, base, ...: a machine whose speed drifts during the run then favours
+    neither), then each tree's delayed-delivery and contract checks:
+    {label: {"online": [...], "checks": ...}}."""
     runs = {t.label: {"online": []} for t in trees}
     for i in range(rounds):
-        for t in trees:
+        for t in (trees if i % 2 == 0 else trees[::-1]):
             echo(f"round {i + 1} of {rounds}: {t.label} ({t.short}), the demo and Scenario 1")
             runs[t.label]["online"].append(r := run_worker(t, "online", duration_s, contract_n))
             if not i:
