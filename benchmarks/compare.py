@@ -10,8 +10,9 @@ its `benchmarks/`) on the path. The checks:
 - the demo and Scenario 1 seed 21: the same update times and online
   positions within 1e-9 m;
 - the per-update CPU (`time.thread_time`, the Solution's `cpu_s`) of each:
-  the head's p50 over the base's within 1.05, the median over rounds run
-  alternately (base, head, head, base, ...) because the machine is shared;
+  the head's p50 over the base's within 1.05, the median over rounds in which
+  both trees run at once, one process each, so that both see the same shared
+  machine (`--sequential`: one after the other, base, head, head, base, ...);
 - the demo's sensors delivered in order and with up to 2 s of latency: the
   batch trajectories within 1e-6 m, in each tree;
 - the input contract on 1000 random streams: none violating, in each tree.
@@ -35,6 +36,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,18 +174,28 @@ def run_worker(tree: Tree, job: str, duration_s: float | None, contract_n: int) 
     return res
 
 
-def run_trees(trees: tuple[Tree, Tree], rounds: int, duration_s: float | None, contract_n: int, echo) -> dict:
-    """The online runs, alternated between the trees round by round (base, head,
-    head, base, ...: a machine whose speed drifts during the run then favours
-    neither), then each tree's delayed-delivery and contract checks:
-    {label: {"online": [...], "checks": ...}}."""
+def run_trees(trees: tuple[Tree, Tree], rounds: int, duration_s: float | None, contract_n: int, echo,
+              paired: bool = True) -> dict:
+    """The online runs, then each tree's delayed-delivery and contract checks:
+    {label: {"online": [...], "checks": ...}}. `paired`: in each round both trees
+    run at once, one process each (on a shared machine whose speed drifts, both
+    see the same machine); else one after the other, alternated base, head,
+    head, base, ... so that a drift favours neither."""
     runs = {t.label: {"online": []} for t in trees}
     for i in range(rounds):
-        for t in (trees if i % 2 == 0 else trees[::-1]):
-            echo(f"round {i + 1} of {rounds}: {t.label} ({t.short}), the demo and Scenario 1")
-            runs[t.label]["online"].append(r := run_worker(t, "online", duration_s, contract_n))
+        order = trees if i % 2 == 0 else trees[::-1]
+        echo(f"round {i + 1} of {rounds}: " + (" and ".join(f"{t.label} ({t.short})" for t in order)
+                                               + (" at once" if paired else ", one after the other"))
+             + ": the demo and Scenario 1")
+        if paired:
+            with ThreadPoolExecutor(len(order)) as pool:
+                done = list(pool.map(lambda t: run_worker(t, "online", duration_s, contract_n), order))
+        else:
+            done = [run_worker(t, "online", duration_s, contract_n) for t in order]
+        for t, r in zip(order, done):
+            runs[t.label]["online"].append(r)
             if not i:
-                echo(f"  allsource from {r['allsource_file']}")
+                echo(f"  {t.label}: allsource from {r['allsource_file']}")
     for t in trees:
         echo(f"{t.label}: in-order against delayed delivery, the contract on {contract_n} streams")
         runs[t.label]["checks"] = run_worker(t, "checks", duration_s, contract_n)
@@ -235,12 +247,12 @@ def evaluate(runs: dict, contract_n: int) -> dict:
 
 
 def compare(base_rev: str, head: str | None = None, rounds: int = 3, duration_s: float | None = None,
-            contract_n: int = CONTRACT_STREAMS, echo=lambda s: None) -> dict:
+            contract_n: int = CONTRACT_STREAMS, echo=lambda s: None, paired: bool = True) -> dict:
     """Check out the trees, run them and evaluate (see the module's doc)."""
     with checked_out(base_rev, head) as trees:
-        runs = run_trees(trees, rounds, duration_s, contract_n, echo)
+        runs = run_trees(trees, rounds, duration_s, contract_n, echo, paired)
     out = {t.label: {"rev": t.rev, "commit": t.commit, "dirty": t.dirty} for t in trees}
-    out.update({"rounds": rounds, "duration_s": duration_s,
+    out.update({"rounds": rounds, "paired": paired, "duration_s": duration_s,
                 "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                             "processor": platform.processor() or platform.machine()}})
     out.update(evaluate(runs, contract_n))
@@ -275,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--head", help="a revision or a source tree (default: this checkout as it is)")
     ap.add_argument("--out", type=Path, help="the JSON (default benchmarks/results/<date>-compare-<base>-<head>.json)")
     ap.add_argument("--quick", action="store_true", help="one round instead of --rounds")
+    ap.add_argument("--sequential", action="store_true",
+                    help="run the two trees one after the other in each round (default: at once, one process each)")
     ap.add_argument("--rounds", type=int, default=3, help="alternated rounds for the cost figure (at least 2)")
     ap.add_argument("--duration", type=float, help="shorten both routes to this many seconds")
     ap.add_argument("--contract", type=int, default=CONTRACT_STREAMS, help="random streams for the contract")
@@ -286,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     def echo(s):
         print(s, file=sys.stderr, flush=True)
     try:
-        res = compare(a.base, a.head, rounds, a.duration, a.contract, echo)
+        res = compare(a.base, a.head, rounds, a.duration, a.contract, echo, paired=not a.sequential)
     except CompareError as e:
         echo(f"compare: {e}")
         return 2
