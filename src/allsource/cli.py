@@ -247,7 +247,7 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
     """Errors of an estimate against ground truth, associated by time; with --align,
     the absolute trajectory error after the best-fit alignment (as evo_ape -a)."""
     from .evaluation.align import EvaluationError, ate
-    from .evaluation.metrics import Reference, error_stats, position_errors
+    from .evaluation.metrics import Reference, consistency_warnings, error_stats, position_errors
     from .evaluation.plots import plot_error_bounds
     from .evaluation.report import stats_table
     from .trajectory_io import read_solutions, read_truth_meta, read_tum
@@ -274,6 +274,8 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
         _fail(f"cannot evaluate {estimate} against {truth}: {e}")
     if st is not None:
         console.print(stats_table({estimate.name: st}))
+        for w in consistency_warnings(st):
+            console.print(f"[yellow]warning:[/yellow] {w}", soft_wrap=True, highlight=False)
     console.print(f"ATE ({res.alignment}): RMS {res.rms_m:.3f} m, median {res.median_m:.3f} m, "
                   f"p90 {res.p90_m:.3f} m, max {res.max_m:.3f} m over {res.n} pairs", soft_wrap=True)
     if res.n < 0.5 * len(t):

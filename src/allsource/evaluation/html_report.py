@@ -19,7 +19,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..trajectory_io import read_solutions_csv, read_tum
-from .metrics import Reference, error_stats, position_errors
+from .metrics import Reference, consistency_warnings, error_stats, position_errors
 from .run_record import read_run_record
 
 # one colour per role, the same in every figure
@@ -300,6 +300,8 @@ def _facts(rf: RunFiles) -> str:
         if rec.get(k) is not None:
             v = rec[k]
             rows.append([name, f"{v:.1f}" if isinstance(v, float) else v])
+    if rf.truth is not None:
+        rows += [["consistency", w] for w in consistency_warnings(error_stats(rf.t, rf.p, rf.truth, None, rf.C))]
     if rec.get("updates", {}).get("cpu_ms"):
         c = np.array(rec["updates"]["cpu_ms"])
         rows.append(["update CPU p50 / p99 / max (ms)",

@@ -3,6 +3,7 @@
 The paper reports 3D position RMS, median and 90th-percentile error; we add
 orientation error, per-axis 3-sigma coverage (fraction of time the error lies
 inside the estimated 3-sigma bound) and NEES with its chi-square interval.
+`consistency_warnings` names an estimate whose bounds are too tight.
 """
 
 from __future__ import annotations
@@ -88,3 +89,27 @@ def error_stats(t, p, ref: Reference, R=None, cov=None) -> ErrorStats:
         n = len(nees)
         st.nees_bounds = (float(chi2.ppf(0.025, 3 * n) / n), float(chi2.ppf(0.975, 3 * n) / n))
     return st
+
+
+EXPECTED_COVERAGE = 0.9973   # a Gaussian error lies inside 3 sigma this often
+COVERAGE_FLOOR = 0.95 * EXPECTED_COVERAGE   # below it on an axis: the bound is too tight
+NEES_CEILING = 6.0   # twice the 3 of a consistent position: the covariance at most half the squared error
+
+
+def consistency_warnings(st: ErrorStats) -> list[str]:
+    """The signs of an overconfident estimate: an axis's 3-sigma coverage below
+    95 % of the expected 99.7 %, or the mean NEES above twice its 3 degrees of
+    freedom. Not the mean's chi-square interval: the errors of successive
+    updates are correlated, and that interval assumes them independent (the
+    demo's 400 updates give 3.56 against its 3.24). Empty without a covariance
+    or when neither sign shows."""
+    out = []
+    if st.coverage_3sigma is not None:
+        low = [f"{axis} {100 * c:.1f} %" for axis, c in zip("ENU", st.coverage_3sigma) if c < COVERAGE_FLOOR]
+        if low:
+            out.append(f"overconfident: 3-sigma coverage {', '.join(low)}, below {100 * COVERAGE_FLOOR:.1f} % "
+                       f"(95 % of the expected {100 * EXPECTED_COVERAGE:.1f} %)")
+    if st.nees_mean is not None and st.nees_mean > NEES_CEILING:
+        out.append(f"overconfident: mean NEES {st.nees_mean:.2f}, above {NEES_CEILING:g} "
+                   "(twice the 3 of a consistent estimate)")
+    return out
