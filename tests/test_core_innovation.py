@@ -28,7 +28,7 @@ class _Solver:
 
 @pytest.fixture
 def gate():
-    graph = SimpleNamespace(by_index={0: S}, committed={S.pose, S.vel})
+    graph = SimpleNamespace(by_index={0: S}, committed={S.pose, S.vel}, block_state={}, chains={})
     sensors = SimpleNamespace(plugins={"gps": SimpleNamespace(config=SimpleNamespace(rate_hz=1.0))},
                               active={"gps"})
     return InnovationGate(EstimatorConfig(), None, graph, _Solver(), sensors, Ledger())

@@ -1,12 +1,17 @@
 """The innovation gate: one reading must not override the graph.
 
-A reading whose factors touch only the pose and velocity of one state is
+A reading whose factors touch the pose and velocity of one state, and
+perhaps sensor bias blocks (a barometer's offset, a receiver clock), is
 tested before it is added: its whitened residual r and Jacobian A at the
-state's predicted value, with the state's covariance P (its marginal if
-solved, else the motion model's prediction from the latest solved state),
-give the chi-square r' (I + A P A')^-1 r. Beyond the gate the reading is
-refused. Robust factors and those of plugins that say their factors are not
-Gaussian (mixtures) are not gated: they bound their own influence.
+predicted values, with their joint covariance P, give the chi-square
+r' (I + A P A')^-1 r. The state's prediction is its marginal if solved, else
+the motion model's from the latest solved state; a bias block's is its
+estimate if solved, else its chain's latest solved block carried through the
+chain's between factors (or the chain's prior), with its correlation to the
+state kept. Beyond the gate the reading is refused. Robust factors and those
+of plugins that say their factors are not Gaussian (mixtures) are not gated:
+they bound their own influence; nor are factors on other variables
+(landmarks).
 
 The bound scales with the median chi-square of the sensor's recent readings
 (see `bound`). Beyond it a reading is held, not refused, until the sensor's
@@ -32,6 +37,7 @@ from scipy import stats
 
 from ..api import StateKeys
 from ..measurement import Measurement
+from .backend import read_value
 
 if TYPE_CHECKING:
     from ..rig import Rig
@@ -74,9 +80,11 @@ def threshold(sigmas: float, dof: int) -> float:
     return x
 
 
-def gateable(factors, pose_key: int, vel_key: int) -> bool:
+def gateable(factors, pose_key: int, vel_key: int, blocks=()) -> bool:
+    """Whether the factors touch only the state's pose and velocity and the
+    bias blocks `blocks`, each with a Gaussian noise model."""
     keys = {k for f in factors for k in f.keys()}
-    if not factors or not keys <= {pose_key, vel_key}:
+    if not factors or not keys - set(blocks) <= {pose_key, vel_key}:
         return False
     for f in factors:
         if not hasattr(f, "noiseModel"):
@@ -86,17 +94,18 @@ def gateable(factors, pose_key: int, vel_key: int) -> bool:
     return True
 
 
-def chi_square(factors, values: gtsam.Values, P: np.ndarray, pose_key: int, vel_key: int) -> tuple[float, int]:
-    """Summed over the factors of one reading (they share the state's P)."""
-    cols = {pose_key: slice(0, 6), vel_key: slice(6, 9)}
+def chi_square(factors, values: gtsam.Values, P: np.ndarray, cols: dict[int, slice]) -> tuple[float, int]:
+    """Summed over the factors of one reading (they share P, whose rows and
+    columns `cols` assigns to each key)."""
+    n = max(c.stop for c in cols.values())
     rows_A, rows_b = [], []
     for f in factors:
         j = f.linearize(values)
         A, b = j.jacobian()
-        full = np.zeros((A.shape[0], 9))
+        full = np.zeros((A.shape[0], n))
         c = 0
         for k in j.keys():
-            d = 6 if k == pose_key else 3
+            d = cols[k].stop - cols[k].start
             full[:, cols[k]] = A[:, c:c + d]
             c += d
         rows_A.append(full)
@@ -135,12 +144,13 @@ class InnovationGate:
             return [(m, factors)]
         s = next((self.graph.by_index.get(gtsam.Symbol(k).index()) for k in factors[0].keys()
                   if chr(gtsam.Symbol(k).chr()) == "x"), None)
-        if s is None or not gateable(factors, s.pose, s.vel):
+        if s is None or not gateable(factors, s.pose, s.vel, self.graph.block_state):
             return [(m, factors)]
-        pred = self._predicted(s)
+        blocks = tuple(sorted({k for f in factors for k in f.keys()} - {s.pose, s.vel}))
+        pred = self._predicted(s, blocks)
         if pred is None:
             return [(m, factors)]
-        x, dof = chi_square(factors, pred[0], pred[1], s.pose, s.vel)
+        x, dof = chi_square(factors, *pred)
         sid = m.sensor_id
         recent = self._nis.setdefault(sid, deque(maxlen=HISTORY))
         limit = bound(sig, dof, recent)   # from the readings before this one
@@ -194,38 +204,120 @@ class InnovationGate:
         self.overruled[m.sensor_id] += 1
         return m, factors
 
-    def _predicted(self, s: StateKeys):
-        """(values of s's pose and velocity, their 9x9 covariance in the tangent
-        space), or None when there is no cheap one."""
+    def _predicted(self, s: StateKeys, blocks: tuple[int, ...] = ()):
+        """(predicted values of s's pose and velocity and of the bias blocks,
+        their joint covariance in the tangent space, the key -> columns map),
+        or None when there is no cheap one."""
         if self._pred_generation != self.solver.generation:   # the estimate changed
             self._pred_cache.clear()
             self._pred_generation = self.solver.generation
-        hit = self._pred_cache.get(s.index)
+        hit = self._pred_cache.get((s.index, blocks))
         if hit is not None:
             return hit
         try:
+            paths = [self._chain_path(k) for k in blocks]
+            if any(p is None for p in paths) or len({p[0] for p in paths if p[0] is not None}) < sum(
+                    p[0] is not None for p in paths):
+                return None   # a chain with no solved block or prior to start from, or two blocks of one
+            anchors = [p[0] for p in paths if p[0] is not None]
+            v = gtsam.Values()
+            latest = None if s.pose in self.graph.committed else self.solver.latest_solved()
             if s.pose in self.graph.committed:
                 pose, vel, _ = self.solver.read_state(s)
-                P = self.solver.backend.joint_marginal_covariance([s.pose, s.vel])
-            else:
-                latest = self.solver.latest_solved()
-                if latest is None:   # before the first update: from the first state's prior
-                    pose, vel, P = self._predicted_from_prior(s.t)
-                elif s.t < latest.t:
+                P = self.solver.backend.joint_marginal_covariance([s.pose, s.vel, *anchors])
+            elif latest is None:   # before the first update: from the first state's prior
+                if anchors:
                     return None
-                else:
-                    pr = self.solver.predict(s.t)
-                    pose, vel = pr.pose, pr.velocity
-                    Ti = _body_frame(pose)
-                    P = Ti @ pr.covariance @ Ti.T
+                pose, vel, P = self._predicted_from_prior(s.t)
+            elif s.t < latest.t:
+                return None
+            else:
+                pose, vel, P = self._propagated(latest, s.t, anchors)
+            v.insert(s.pose, pose)
+            v.insert(s.vel, np.asarray(vel, float))
+            order = [s.pose, s.vel, *anchors]
+            for a in anchors:
+                _insert(v, a, read_value(self.solver.backend, a))
+            for anchor, path in paths:
+                for b in path:
+                    P, order = self._carried(v, P, order, anchor, b)
+                    anchor = b
         except Exception:   # no prediction: the reading goes ungated, never lost
             log.debug("no prediction for the innovation gate at state %d", s.index, exc_info=True)
             return None
-        v = gtsam.Values()
-        v.insert(s.pose, pose)
-        v.insert(s.vel, np.asarray(vel, float))
-        self._pred_cache[s.index] = (v, P)
-        return v, P
+        cols, c = {}, 0
+        for k, d in zip(order, _dims(order, v)):
+            cols[k] = slice(c, c + d)
+            c += d
+        out = (v, P, cols)
+        self._pred_cache[(s.index, blocks)] = out
+        return out
+
+    def _chain_path(self, key: int):
+        """(the latest solved block of key's chain at or before it, or None for
+        the chain's prior; the blocks after it up to key), or None when the
+        chain has neither."""
+        g = self.graph
+        chain = next((bc for bc in g.chains.values() if key in bc.by_state.values()), None)
+        if chain is None:
+            return None
+        nodes = [k for _, k in chain.chain.nodes]
+        i = nodes.index(key)
+        j = i
+        while j >= 0 and nodes[j] not in g.committed:
+            j -= 1
+        if j < 0 and (chain.chain.trimmed or nodes[0] not in g.pending):
+            return None
+        return (nodes[j] if j >= 0 else None), nodes[j + 1:i + 1]
+
+    def _propagated(self, latest: StateKeys, t: float, anchors: list[int]):
+        """Pose, velocity and the joint tangent-space covariance of the state
+        at t and the blocks `anchors`, from the latest solved state's."""
+        pose, vel, own = self.solver.read_state(latest)
+        J = self.solver.backend.joint_marginal_covariance([latest.pose, latest.vel, *anchors])
+        p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, latest.t, t)
+        M = np.eye(len(J))
+        M[:9, :9] = _body_frame(p) @ F @ _body_frame(pose).T
+        Qb = np.zeros_like(J)
+        Ti = _body_frame(p)
+        Qb[:9, :9] = Ti @ Q @ Ti.T
+        return p, v, M @ J @ M.T + Qb
+
+    def _carried(self, v: gtsam.Values, P: np.ndarray, order: list[int], a: int | None, b: int):
+        """The prediction of bias block b from block a (None: from the chain's
+        prior) through the chain's factor between them: b's value goes into v,
+        P gains b's rows and columns and loses a's."""
+        g = self.graph
+        chain = next(bc for bc in g.chains.values() if b in bc.by_state.values())
+        spec = chain.plugin.bias_block()
+        _insert(v, b, g.pending[b])
+        if a is None:
+            f = spec.prior(b)
+        else:
+            f = spec.between(a, b, g.block_state[b].t - g.block_state[a].t)
+        j = f.linearize(v)
+        A, rhs = j.jacobian()
+        d = _dims([None, None, b], v)[2]
+        cb = list(j.keys()).index(b) * d
+        Jb_inv = np.linalg.inv(A[:, cb:cb + d])
+        mean = np.atleast_1d(np.asarray(g.pending[b], float)) + Jb_inv @ rhs
+        v.erase(b)
+        _insert(v, b, mean if np.ndim(g.pending[b]) else float(mean[0]))
+        n = len(P)
+        out = np.zeros((n + d, n + d))
+        out[:n, :n] = P
+        out[n:, n:] = Jb_inv @ Jb_inv.T
+        if a is not None:
+            i = sum(_dims(order, v)[:order.index(a)])
+            ca = list(j.keys()).index(a) * d
+            Mab = -Jb_inv @ A[:, ca:ca + d]
+            out[n:, :n] = Mab @ P[i:i + d, :]
+            out[:n, n:] = out[n:, :n].T
+            out[n:, n:] += Mab @ P[i:i + d, i:i + d] @ Mab.T
+            keep = np.r_[0:i, i + d:n + d]
+            out = out[np.ix_(keep, keep)]
+            order = [k for k in order if k != a]
+        return out, order + [b]
 
     def _predicted_from_prior(self, t: float):
         """Pose, velocity and tangent-space covariance at t, propagated from the
@@ -245,6 +337,22 @@ class InnovationGate:
         Pn = F @ (T @ P0 @ T.T) @ F.T + Q
         Ti = _body_frame(p)
         return p, v, Ti @ Pn @ Ti.T
+
+
+def _insert(v: gtsam.Values, key: int, value) -> None:
+    v.insert(key, float(value) if np.ndim(value) == 0 else np.asarray(value, float))
+
+
+def _dims(order: list, v: gtsam.Values) -> list[int]:
+    """The tangent dimensions of `order`: a pose, a velocity, then bias blocks (in v)."""
+    out = [6, 3]
+    for k in order[2:]:
+        try:
+            v.atDouble(k)
+            out.append(1)
+        except RuntimeError:
+            out.append(v.atVector(k).size)
+    return out[:len(order)]
 
 
 def _body_frame(pose: gtsam.Pose3) -> np.ndarray:

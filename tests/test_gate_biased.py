@@ -1,0 +1,53 @@
+"""The innovation gate on readings whose factors touch a bias block (the
+barometer's offset): tested against the state and the bias predicted
+together, so one wild reading cannot move the estimate, nor make the gate
+refuse the good readings after it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from allsource.evaluation.metrics import Reference, error_stats
+from allsource.runner import run
+from allsource.sim.scenario import load_scenario, simulate
+
+
+@pytest.fixture(scope="module")
+def demo60():
+    sc = load_scenario("demo")
+    sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 60.0})}))
+    return sim
+
+
+def _rms(sim, ms):
+    res = run(sim.rig, ms)
+    t, p, R, C = res.online()
+    return error_stats(t, p, Reference.from_truth(sim.truth), R, C).rms_m, dict(res.rejections)
+
+
+@pytest.mark.slow
+def test_barometer_outliers_are_gated(demo60):
+    """One reading of 1.5e5 Pa moved the position 195 m down (online RMS 78 m
+    against 1.18 m, the good GPS and odometer readings then refused); 5 % of the
+    readings 500-5000 Pa off. Measured: 1.178 m clean, 1.178 m with the one
+    reading, 1.187 m with the 5 %: every bad reading refused, no other."""
+    sim = demo60
+    clean, rej = _rms(sim, sim.measurements)
+    assert not rej and clean < 1.3
+    ms = list(sim.measurements)
+    i = next(i for i, m in enumerate(ms) if m.sensor_id == "baro" and m.t_valid > 20)
+    ms[i] = dataclasses.replace(ms[i], value=np.array([1.5e5]))
+    one, rej = _rms(sim, ms)
+    assert one <= 1.5 * clean, (one, clean)
+    assert rej == {"baro: far beyond the innovation gate": 1}
+    rng = np.random.default_rng(1)
+    ms = list(sim.measurements)
+    baro = [i for i, m in enumerate(ms) if m.sensor_id == "baro"]
+    bad = rng.choice(baro, int(0.05 * len(baro)), replace=False)
+    for i in bad:
+        ms[i] = dataclasses.replace(ms[i], value=ms[i].value + rng.choice([-1, 1]) * rng.uniform(500, 5000))
+    five, rej = _rms(sim, ms)
+    assert five <= 1.5 * clean, (five, clean)
+    assert set(rej) <= {"baro: far beyond the innovation gate", "baro: beyond the innovation gate"}
+    assert sum(rej.values()) == len(bad), rej
