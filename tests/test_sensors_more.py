@@ -119,10 +119,19 @@ def test_pseudorange_nlos_outliers_robust_loss():
     robust = simulate(scenario([{**pr, "sim": out, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
                                duration_s=90.0, seed=11))
     r_clean = rms(run(clean, ["imu", "pr"])[1]["pos"])
-    r_plain = rms(run(bad, ["imu", "pr"])[1]["pos"])
+    r_gate = rms(run(bad, ["imu", "pr"])[1]["pos"])
+    r_plain = rms(run(_ungated(bad), ["imu", "pr"])[1]["pos"])
     r_rob = rms(run(robust, ["imu", "pr"])[1]["pos"])
     assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
+    # the innovation gate alone, with the receiver clock predicted with the state: measured 2.65 m
+    assert r_gate <= 1.2 * r_clean, (r_clean, r_gate)
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 15x
+
+
+def _ungated(res):
+    """The simulated run with its rig's innovation gate off."""
+    return dataclasses.replace(res, rig=res.rig.model_copy(update={"estimator": res.rig.estimator.model_copy(
+        update={"innovation_gate_sigmas": None})}))
 
 
 @pytest.mark.slow
@@ -131,13 +140,15 @@ def test_pseudorange_mixture_on_clean_and_nlos_data(seed):
     """The adaptive mixture (params.mixture: true) on simulated pseudo-ranges:
     on clean data no worse than the Gaussian (measured 2.51/1.74/1.99 against
     2.56/1.74/1.92 m), with 5 % NLOS delays of 50-500 m near the clean figure
-    (3.89/2.33/2.78 m) where plain least squares gives 37-44 m."""
+    (3.89/2.33/2.78 m) where plain least squares without the innovation gate
+    gives 37-44 m."""
     pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
     out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
     mix = {"params": {"mixture": True}}
-    r = {k: rms(run(simulate(scenario([cfg], duration_s=90.0, seed=seed)), ["imu", "pr"])[1]["pos"])
-         for k, cfg in [("clean", pr), ("clean_mix", {**pr, **mix}), ("nlos", {**pr, "sim": out}),
-                        ("nlos_mix", {**pr, "sim": out, **mix})]}
+    r = {k: rms(run(gate(simulate(scenario([cfg], duration_s=90.0, seed=seed))), ["imu", "pr"])[1]["pos"])
+         for k, cfg, gate in [("clean", pr, lambda r: r), ("clean_mix", {**pr, **mix}, lambda r: r),
+                              ("nlos", {**pr, "sim": out}, _ungated),
+                              ("nlos_mix", {**pr, "sim": out, **mix}, lambda r: r)]}
     assert r["clean_mix"] <= 1.05 * r["clean"], r
     assert r["nlos_mix"] <= 1.6 * r["clean"] and r["nlos_mix"] < 0.15 * r["nlos"], r
 
