@@ -556,6 +556,48 @@ def test_receiver_clock_steps_are_repaired():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("case", ["partial epoch", "step mid-epoch", "half-millisecond step"])
+def test_clock_faults_shift_no_good_range(case):
+    """The clock-step repair trusts only a whole epoch. 4 of the 7 ranges of
+    the epoch at 30 s 1 ms long (a step was recorded and the good ranges
+    shifted: 97.7 km RMS): each repaired alone, no step. A 1 ms step from the
+    4th range of that epoch on: those repaired alone, the step recorded at the
+    next epoch, whose 7 ranges agree. A 0.5 ms step from 30 s on (47.6 km): the
+    7 ranges of that epoch refused and counted, the step recorded after it.
+    Measured: 2.523, 2.523 and 2.395 m against 2.523 m clean."""
+    from allsource.sensors.pseudorange import MS_M
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
+    res = simulate(scenario([pr], duration_s=90.0, seed=11))
+    epochs: dict[float, list[int]] = {}
+    for i, m in enumerate(res.measurements):
+        if m.sensor_id == "pr":
+            epochs.setdefault(m.t_valid, []).append(i)
+    t30 = min(t for t in epochs if t >= 30.0)
+    later = [i for t in sorted(epochs) if t > t30 for i in epochs[t]]
+    assert len(epochs[t30]) == 7
+    shift, idx = {"partial epoch": (MS_M, epochs[t30][:4]),
+                  "step mid-epoch": (MS_M, epochs[t30][3:] + later),
+                  "half-millisecond step": (0.5 * MS_M, epochs[t30] + later)}[case]
+    ms = list(res.measurements)
+    for i in idx:
+        m = ms[i]
+        ms[i] = Measurement.make("pr", m.t_valid, np.r_[m.value[0] + shift, m.value[1:]], m.t_arrival)
+    _, clean = run(res, ["imu", "pr"])
+    est, e = run(res, ["imu", "pr"], measurements=ms)
+    assert rms(e["pos"]) <= 1.5 * rms(clean["pos"]), (rms(e["pos"]), rms(clean["pos"]))
+    p = est.plugins["pr"]
+    refused = {k: n for k, n in est.rejections.items() if k[0] == "pr"}
+    if case == "partial epoch":
+        assert p.clock_jumps == [] and not refused
+        assert p.clock_faults == {"offset in part of an epoch, not a clock step": 1}
+    elif case == "step mid-epoch":
+        assert p.clock_jumps == [(t30 + 1.0, 1.0)] and not refused
+    else:
+        assert [(t, round(k, 3)) for t, k in p.clock_jumps] == [(t30, 0.5)]
+        assert refused == {("pr", "pseudo-range off the predicted clock by a fraction of a millisecond"): 7}
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_gps_outliers_with_the_default_innovation_gate(seed):
     """5 % of the fixes moved 50-500 m, no robust loss: the innovation gate alone

@@ -46,6 +46,7 @@ angular rate (for w x arm).
 from __future__ import annotations
 
 import logging
+from collections import Counter
 
 import gtsam
 import numpy as np
@@ -54,7 +55,7 @@ from pydantic import Field
 from ..factors.gnss import (clock_between_factor, mixture_pseudorange_factor, pseudorange_factor,
                            range_rate_factor)
 from ..noise.scalar_mixture import parse_mixture
-from ..api import BiasBlock, NoiseParams, SensorInfo, SensorPlugin
+from ..api import BiasBlock, NoiseParams, Reject, SensorInfo, SensorPlugin
 from ..sim_api import body_rate, emit, sample_times, scalar_outliers
 from . import gnss_sim
 
@@ -139,8 +140,9 @@ class PseudorangeNoise(ClockNoise):
     sigma_m: float = Field(3.0, gt=0, description="pseudo-range noise, m")
     clock_jump_tolerance_m: float | None = Field(
         3000.0, gt=0, description="a receiver clock step: a reading whose residual against the predicted "
-        "clock is a whole number of milliseconds (c * 1 ms = 299.79 km) to within this is repaired, and "
-        "the step applied to the readings after it (None: no repair)")
+        "clock is a whole number of milliseconds (c * 1 ms = 299.79 km) to within this is repaired, one "
+        "off by more than this but not a whole number is refused, and a step on which every reading of "
+        "an epoch agrees is applied to the readings after it (None: no repair)")
 
 
 # in units of each reading's sigma: a line-of-sight and a biased (NLOS) component; the
@@ -163,7 +165,9 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         super().__init__(config, rig)
         self._arm = np.asarray(config.extrinsic.translation, float)
         self._init_clock()
-        self.clock_jumps: list[tuple[float, int]] = []   # (time, whole milliseconds) of each step
+        self.clock_jumps: list[tuple[float, float]] = []   # (time, milliseconds) of each step
+        self.clock_faults: Counter[str] = Counter()   # what the clock-step repair did, by kind
+        self._votes: tuple[float, list[float]] | None = None   # (epoch, each reading's offset, ms)
         self._epoch = None   # (the previous epoch's state, the current epoch's)
         self.adaptive = parse_mixture(config.params, DEFAULT_MIXTURE)
 
@@ -171,20 +175,56 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         """The receiver clock steps (m) up to time t, repaired."""
         return MS_M * sum(k for tj, k in self.clock_jumps if tj <= t)
 
-    def _detect_jump(self, t: float, residual: float) -> None:
-        """The first reading of an epoch whose residual against the clock
-        predicted from the last block is a whole, non-zero number of
-        milliseconds: every satellite of the epoch moved by it, as a receiver
-        steering its clock makes them. The step is recorded (an event) and
-        taken out of the readings from t on; a single satellite so far off by
-        chance would have to land within the tolerance of a multiple of 300 km."""
+    def _clock_offset(self, t: float, residual: float) -> float:
+        """The repair (m) of one reading whose residual against the predicted
+        clock is `residual`, its vote counted for its epoch. A whole, non-zero
+        number of milliseconds is repaired in that reading alone; an offset
+        larger than the tolerance but not whole is refused (Reject). The step
+        itself is recorded (an event, applied to the readings after the epoch)
+        only once a later epoch shows that every reading of this one moved by
+        the same offset, as a receiver steering its clock moves them all: a
+        partial epoch (some satellites' ranges a millisecond long) shifts no
+        other reading."""
         tol = self.noise.clock_jump_tolerance_m
-        if tol is None or any(tj == t for tj, _ in self.clock_jumps):
-            return
-        k = int(round(residual / MS_M))
+        if tol is None:
+            return 0.0
+        votes = self._votes[1] if t == self._votes[0] else []   # a late reading of a closed epoch: no vote
+        k = round(residual / MS_M)
+        if abs(residual) < tol:
+            votes.append(0.0)
+            return 0.0
         if k != 0 and abs(residual - k * MS_M) < tol:
-            self.clock_jumps.append((t, k))
-            log.warning("%s: receiver clock step of %d ms at t=%.3f, repaired", self.id, k, t)
+            votes.append(float(k))
+            return k * MS_M
+        votes.append(residual / MS_M)
+        self.clock_faults["offset not a whole millisecond, refused"] += 1
+        raise Reject("pseudo-range off the predicted clock by a fraction of a millisecond",
+                     f"{residual:.1f} m ({residual / MS_M:.3f} ms) at t={t:.3f}")
+
+    def _open_epoch(self, t: float) -> None:
+        """A reading of a later epoch closes the current one: its step is
+        recorded when all its readings agree on it."""
+        if self._votes is not None and t <= self._votes[0]:
+            return
+        self._close_epoch()
+        self._votes = (t, [])
+
+    def _close_epoch(self) -> None:
+        if self._votes is None or not self._votes[1] or self.noise.clock_jump_tolerance_m is None:
+            return
+        t, votes = self._votes
+        tol_ms = self.noise.clock_jump_tolerance_m / MS_M
+        lead = votes[0]
+        if lead == 0.0 or max(abs(v - lead) for v in votes) >= tol_ms:
+            if any(v != 0.0 for v in votes):
+                self.clock_faults["offset in part of an epoch, not a clock step"] += 1
+            return
+        whole = round(lead)
+        step = float(whole) if abs(lead - whole) < tol_ms else float(np.median(votes))
+        self.clock_jumps.append((t, step))
+        self.clock_faults["clock step of the whole epoch"] += 1
+        log.warning("%s: receiver clock step of %.4g ms at t=%.3f (all %d readings of the epoch), repaired",
+                    self.id, step, t, len(votes))
 
     def check(self, m):
         if np.linalg.norm(m.value[1:4]) < _MIN_SAT_RANGE_M:
@@ -209,10 +249,11 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         prev = self._epoch[0]
         near = est or (ctx.estimate(prev) if prev is not None and prev.t < s.t else None)
         predicted = self._predicted_clock(ctx, s.t)
+        self._open_epoch(m.t_valid)
+        rho -= self._jump_at(m.t_valid)
         if predicted is not None and near is not None:
             pn = near[0].transformFrom(self._arm)
-            self._detect_jump(m.t_valid, rho - self._jump_at(m.t_valid) - float(np.linalg.norm(sat - pn)) - predicted)
-        rho -= self._jump_at(m.t_valid)
+            rho -= self._clock_offset(m.t_valid, rho - float(np.linalg.norm(sat - pn)) - predicted)
         self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
         sigma = _sigma_from(m, self.noise.sigma_m)
         if self.adaptive is not None:
