@@ -3,8 +3,10 @@ otherwise run to the end with exit 0 and a wrong trajectory.
 
 Each finding names the likely mistake: a wrong time base (Unix or millisecond
 times), a sensor whose measured rate is not its `rate_hz`, an IMU in g, in
-deg/s or in z-down axes, GPS fixes given as latitude/longitude instead of ENU
-metres. Errors mean the run would be wrong; warnings that it may be.
+deg/s, with its gyro and accelerometer columns swapped or in z-down axes, GPS
+fixes given as latitude/longitude, in km or as NED instead of ENU metres, a
+compass in degrees, an odometer in km/h, a barometer in hPa or kPa. Errors
+mean the run would be wrong; warnings that it may be.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from .measurement import Measurement
 from .rig import Rig
 
 WINDOW_S = 10.0   # the stretch at the start of the log that is looked at
+SPEED_WINDOW_S = 60.0   # an odometer's speed is compared with the GPS fixes' over this
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ def check_stream(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
         if check is not None:
             first = [m for m in ms if m.t_valid <= ms[0].t_valid + WINDOW_S]
             out += check(rig, cfg, first)
+    out += _odometer_speed(rig, cfgs, by)
     return out
 
 
@@ -97,6 +101,11 @@ def _imu(rig: Rig, cfg, ms) -> list[Finding]:
     f_nav = R_nb @ R_bs @ f
     out = []
     norm = float(np.linalg.norm(f))
+    w_norm = float(np.linalg.norm(first[:, 3:].mean(axis=0)))
+    if norm < 0.3 * g and abs(w_norm - g) < 0.3 * g:
+        return [Finding("error", cfg.id, f"mean angular rate {w_norm:.3g} and specific force {norm:.3g} over the "
+                        "first second: gyro and accelerometer columns swapped? The value is [ax, ay, az, "
+                        "wx, wy, wz]: m/s^2, then rad/s")]
     if abs(norm - 1.0) < 0.3:
         out.append(Finding("error", cfg.id, f"mean specific force {norm:.3g} over the first second: "
                            "accelerometer in g? It must be m/s^2"))
@@ -117,12 +126,12 @@ def _imu(rig: Rig, cfg, ms) -> list[Finding]:
         expect = nd * math.sqrt(cfg.rate_hz)
         got = float(np.std(still[:, 3:], axis=0).mean())
         if 20 < got / expect < 200:
-            out.append(Finding("warning", cfg.id, f"gyro noise at rest {got:.3g} rad/s, {got / expect:.0f} times "
-                               f"what gyro_noise_density says: gyro in deg/s?"))
+            out.append(Finding("error", cfg.id, f"gyro noise at rest {got:.3g} rad/s, {got / expect:.0f} times "
+                               f"what gyro_noise_density says (180/pi = 57): gyro in deg/s? It must be rad/s"))
     w = float(np.abs(v[:, 3:]).max())
     if w > 20.0:
-        out.append(Finding("warning", cfg.id, f"angular rate up to {w:.3g} rad/s in the first seconds: gyro in "
-                           "deg/s?"))
+        out.append(Finding("error", cfg.id, f"angular rate up to {w:.3g} rad/s in the first seconds: gyro in "
+                           "deg/s? It must be rad/s"))
     return out
 
 
@@ -138,7 +147,111 @@ def _gps(rig: Rig, cfg, ms) -> list[Finding]:
         return [Finding("error", cfg.id, f"fixes like ({v[0, 0]:.5g}, {v[0, 1]:.5g}, {v[0, 2]:.4g}) next to the "
                         f"rig origin's latitude/longitude ({o.lat_deg:g}, {o.lon_deg:g}): geodetic values given "
                         "as ENU metres? Set the sensor's params: {frame: geodetic}")]
+    return _gps_km(cfg, v) + _gps_ned(rig, cfg, v)
+
+
+def _gps_km(cfg, v: np.ndarray) -> list[Finding]:
+    """Fixes in km scatter 1000 times less than their sigma says."""
+    d = np.diff(v[:, :2], axis=0)
+    d = d[np.any(d != 0, axis=1)]   # a receiver that repeats its fix at a stop
+    sigma = float(cfg.noise.get("sigma_h", 2.0))
+    if len(d) < 5 or sigma <= 0:
+        return []
+    jitter = float(np.median(np.linalg.norm(np.diff(d, axis=0), axis=1)))
+    if 0.0 < jitter < sigma / 300:   # 0: noise-free synthetic fixes, which say nothing of their unit
+        return [Finding("error", cfg.id, f"successive fixes differ by {jitter:.3g} (median of the second "
+                        f"differences) where sigma_h is {sigma:g} m: fixes in km? They must be ENU metres")]
     return []
 
 
-_BY_TYPE = {"imu": _imu, "gps": _gps}
+def _gps_ned(rig: Rig, cfg, v: np.ndarray) -> list[Finding]:
+    """The first 10 m driven point along the initial yaw when read as ENU, not
+    when read as NED (x north, y east): the axes swapped."""
+    far = np.linalg.norm(v[:, :2] - v[0, :2], axis=1) > 10.0
+    if not far.any():
+        return []
+    d = v[int(np.argmax(far)), :2] - v[0, :2]
+    yaw = math.radians(rig.initial.rpy_deg[2])
+
+    def off(dx, dy):
+        return abs(math.remainder(math.atan2(dy, dx) - yaw, 2 * math.pi))
+
+    if off(d[0], d[1]) > math.radians(60) and off(d[1], d[0]) < math.radians(30):
+        return [Finding("error", cfg.id, f"the first {np.linalg.norm(d):.0f} m driven point "
+                        f"{math.degrees(math.atan2(d[1], d[0])):.0f} deg from the initial yaw "
+                        f"{rig.initial.rpy_deg[2]:g} deg, and along it with x and y swapped: fixes as NED "
+                        "(north, east, down)? They must be ENU (east, north, up)")]
+    return []
+
+
+def _compass(rig: Rig, cfg, ms) -> list[Finding]:
+    v = np.array([float(m.value[0]) for m in ms if np.size(m.value) == 1])
+    if not len(v):
+        return []
+    if float(np.abs(v).max()) > 2 * math.pi + 0.5:
+        return [Finding("error", cfg.id, f"yaw up to {float(np.abs(v).max()):.4g} in the first seconds: compass in "
+                        "degrees? It must be radians")]
+    # a small yaw in degrees is a number in range: against the rig's initial yaw it is not
+    ini = rig.initial
+    if ini.yaw_sigma_deg is not None and ini.yaw_sigma_deg > 10.0:
+        return []
+    yaw = math.radians(ini.rpy_deg[2]) + cfg.extrinsic.pose3().rotation().yaw()
+    first = float(v[0])
+
+    def off(x):
+        return abs(math.remainder(x - yaw, 2 * math.pi))
+
+    if off(first) > math.radians(30) and off(math.radians(first)) < math.radians(10):
+        return [Finding("error", cfg.id, f"first yaw {first:.4g} where the rig's initial yaw is "
+                        f"{math.degrees(yaw):.4g} deg ({yaw:.3g} rad): compass in degrees? It must be radians")]
+    return []
+
+
+def _barometer(rig: Rig, cfg, ms) -> list[Finding]:
+    v = np.array([float(m.value[0]) for m in ms if np.size(m.value) == 1])
+    if not len(v):
+        return []
+    p = float(np.median(v))
+    for lo, hi, unit in ((300.0, 1100.0, "hPa"), (30.0, 110.0, "kPa")):
+        if lo < p < hi:
+            return [Finding("error", cfg.id, f"pressure {p:.5g} in the first seconds: barometer in {unit}? "
+                            "It must be Pa (sea level: 101325)")]
+    return []
+
+
+def _odometer_speed(rig: Rig, cfgs: dict, by: dict) -> list[Finding]:
+    """An odometer 3.6 times faster than the GPS fixes move: km/h."""
+    gps = [sid for sid in by if sid in cfgs and cfgs[sid].type == "gps"
+           and (cfgs[sid].params or {}).get("frame") != "geodetic"]
+    if not gps:
+        return []
+    fixes = sorted((m.t_valid, np.asarray(m.value, float)[:3]) for m in by[gps[0]] if np.size(m.value) == 3)
+    fixes = [f for f in fixes if f[0] <= fixes[0][0] + SPEED_WINDOW_S] if fixes else []
+    if not fixes:
+        return []
+    # fixes 5 s apart: the path between them is long against the fixes' noise
+    t = np.array([f[0] for f in fixes])
+    keep = np.unique(np.searchsorted(t, t[0] + np.arange(0.0, SPEED_WINDOW_S, 5.0)))
+    keep = keep[keep < len(t)]
+    if len(keep) < 3:
+        return []
+    t = t[keep]
+    p = np.array([fixes[i][1] for i in keep])
+    span = float(t[-1] - t[0])
+    gps_speed = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) / span
+    out = []
+    for sid, ms in by.items():
+        cfg = cfgs.get(sid)
+        if cfg is None or cfg.type != "odometer":
+            continue
+        speed = [abs(float(m.value[0])) for m in ms if np.size(m.value) == 1 and t[0] <= m.t_valid <= t[-1]]
+        if len(speed) < 3 or gps_speed < 2.0:
+            continue
+        ratio = float(np.mean(speed)) / gps_speed
+        if 3.0 < ratio < 4.3:
+            out.append(Finding("error", sid, f"mean speed {np.mean(speed):.3g} where the GPS fixes move "
+                               f"{gps_speed:.3g} m/s ({ratio:.2f} times): odometer in km/h? It must be m/s"))
+    return out
+
+
+_BY_TYPE = {"imu": _imu, "gps": _gps, "compass": _compass, "barometer": _barometer}
