@@ -86,3 +86,33 @@ def test_a_held_reading_of_a_removed_sensor_is_refused(gate):
     gate.sensors.active.discard("gps")
     assert gate.release(before=1.0) == []
     assert gate.ledger.counts == {("gps", "sensor removed while the innovation gate held it"): 1}
+
+
+def test_a_bias_block_is_carried_through_its_chain():
+    """A new barometer-like block b after a solved block a (b = a + w, w of
+    sigma 0.5): b's mean is a's, its variance a's plus 0.25, and its correlation
+    with the state a's; the block a leaves the joint covariance. From the
+    chain's prior (sigma 3): mean 0, variance 9, no correlation."""
+    a, b = gtsam.symbol("b", 1), gtsam.symbol("b", 2)
+    spec = SimpleNamespace(
+        prior=lambda k: gtsam.PriorFactorDouble(k, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 3.0)),
+        between=lambda i, j, dt: gtsam.BetweenFactorDouble(i, j, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
+    chain = SimpleNamespace(plugin=SimpleNamespace(bias_block=lambda: spec), by_state={0: a, 1: b})
+    graph = SimpleNamespace(chains={"baro": chain}, pending={b: 0.0},
+                            block_state={a: SimpleNamespace(t=0.0), b: SimpleNamespace(t=1.0)})
+    gate = InnovationGate(EstimatorConfig(), None, graph, _Solver(), None, Ledger())
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(10, 10))
+    P = L @ L.T   # pose, velocity, a
+    v = gtsam.Values()
+    v.insert(a, 2.0)
+    out, order = gate._carried(v, P, [S.pose, S.vel, a], a, b)
+    assert order == [S.pose, S.vel, b] and out.shape == (10, 10)
+    assert v.atDouble(b) == pytest.approx(2.0)
+    assert out[9, 9] == pytest.approx(P[9, 9] + 0.25)
+    np.testing.assert_allclose(out[:9, 9], P[:9, 9], atol=1e-12)
+    np.testing.assert_allclose(out[:9, :9], P[:9, :9], atol=1e-12)
+    v2 = gtsam.Values()
+    out, order = gate._carried(v2, P[:9, :9], [S.pose, S.vel], None, b)
+    assert order == [S.pose, S.vel, b] and v2.atDouble(b) == pytest.approx(0.0)
+    assert out[9, 9] == pytest.approx(9.0) and not out[:9, 9].any()

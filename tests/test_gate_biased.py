@@ -51,3 +51,26 @@ def test_barometer_outliers_are_gated(demo60):
     assert five <= 1.5 * clean, (five, clean)
     assert set(rej) <= {"baro: far beyond the innovation gate", "baro: beyond the innovation gate"}
     assert sum(rej.values()) == len(bad), rej
+
+
+def _demo(seed: int, outliers: bool):
+    """The demo's five sensors, 400 s; with 5 % of the GPS fixes moved 50-500 m."""
+    sc = load_scenario("demo")
+    out = {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}
+    sensors = [s.model_copy(update={"sim": s.sim.model_copy(update={"truth": {**s.sim.truth, **out}})})
+               if outliers and s.id == "gps" else s for s in sc.sensors]
+    return simulate(sc.model_copy(update={"seed": seed, "sensors": sensors}))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(11, 21))
+def test_gnss_outliers_with_the_gate_alone_on_every_seed(seed):
+    """5 % of the fixes moved 50-500 m, no robust loss, the demo's five sensors:
+    each seed within 1.5x its clean run (seed 22 gave 3.93 m against 0.88 m
+    while the barometer went ungated; now 0.917 m). Only GPS readings refused."""
+    clean = _demo(seed, False)
+    bad = _demo(seed, True)
+    r_clean, _ = _rms(clean, clean.measurements)
+    r_bad, rej = _rms(bad, bad.measurements)
+    assert r_bad <= 1.5 * r_clean, (r_bad, r_clean)
+    assert {k.split(":")[0] for k in rej} <= {"gps"}, rej

@@ -216,10 +216,11 @@ class InnovationGate:
             return hit
         try:
             paths = [self._chain_path(k) for k in blocks]
-            if any(p is None for p in paths) or len({p[0] for p in paths if p[0] is not None}) < sum(
-                    p[0] is not None for p in paths):
-                return None   # a chain with no solved block or prior to start from, or two blocks of one
+            if any(p is None for p in paths):
+                return None   # a chain with no solved block or prior to start from
             anchors = [p[0] for p in paths if p[0] is not None]
+            if len(set(anchors)) < len(anchors):
+                return None   # two blocks of one chain
             v = gtsam.Values()
             latest = None if s.pose in self.graph.committed else self.solver.latest_solved()
             if s.pose in self.graph.committed:
