@@ -136,14 +136,13 @@ def _imu(rig: Rig, cfg, ms) -> list[Finding]:
 
 
 def _gps(rig: Rig, cfg, ms) -> list[Finding]:
-    if rig.origin is None or not ms or (cfg.params or {}).get("frame") == "geodetic":
+    if not ms or (cfg.params or {}).get("frame") == "geodetic":
         return []
     v = np.array([m.value for m in ms if np.size(m.value) == 3], float)
     if not len(v):
         return []
     o = rig.origin
-    near = (np.abs(v[:, 0] - o.lat_deg) < 1.0) & (np.abs(v[:, 1] - o.lon_deg) < 1.0)
-    if near.all():
+    if o is not None and ((np.abs(v[:, 0] - o.lat_deg) < 1.0) & (np.abs(v[:, 1] - o.lon_deg) < 1.0)).all():
         return [Finding("error", cfg.id, f"fixes like ({v[0, 0]:.5g}, {v[0, 1]:.5g}, {v[0, 2]:.4g}) next to the "
                         f"rig origin's latitude/longitude ({o.lat_deg:g}, {o.lon_deg:g}): geodetic values given "
                         "as ENU metres? Set the sensor's params: {frame: geodetic}")]
