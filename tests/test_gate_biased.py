@@ -65,9 +65,10 @@ def _demo(seed: int, outliers: bool):
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(11, 21))
 def test_gnss_outliers_with_the_gate_alone_on_every_seed(seed):
-    """5 % of the fixes moved 50-500 m, no robust loss, the demo's five sensors:
-    each seed within 1.5x its clean run (seed 22 gave 3.93 m against 0.88 m
-    while the barometer went ungated; now 0.917 m). Only GPS readings refused."""
+    """5 % of the fixes moved 50-500 m (the simulator's outlier option), no
+    robust loss, the demo's five sensors: each seed within 1.5x its clean run
+    (measured 0.97-1.06x over seeds 11-20; seed 22: 0.917 m against 0.881 m).
+    Only GPS readings refused."""
     clean = _demo(seed, False)
     bad = _demo(seed, True)
     r_clean, _ = _rms(clean, clean.measurements)
