@@ -119,10 +119,19 @@ def test_pseudorange_nlos_outliers_robust_loss():
     robust = simulate(scenario([{**pr, "sim": out, "robust": {"kind": "cauchy", "threshold": 2.3849}}],
                                duration_s=90.0, seed=11))
     r_clean = rms(run(clean, ["imu", "pr"])[1]["pos"])
-    r_plain = rms(run(bad, ["imu", "pr"])[1]["pos"])
+    r_gate = rms(run(bad, ["imu", "pr"])[1]["pos"])
+    r_plain = rms(run(_ungated(bad), ["imu", "pr"])[1]["pos"])
     r_rob = rms(run(robust, ["imu", "pr"])[1]["pos"])
     assert r_rob <= 1.5 * r_clean, (r_clean, r_rob)
+    # the innovation gate alone, with the receiver clock predicted with the state: measured 2.65 m
+    assert r_gate <= 1.2 * r_clean, (r_clean, r_gate)
     assert r_plain > 5 * r_clean, (r_clean, r_plain)  # measured 15x
+
+
+def _ungated(res):
+    """The simulated run with its rig's innovation gate off."""
+    return dataclasses.replace(res, rig=res.rig.model_copy(update={"estimator": res.rig.estimator.model_copy(
+        update={"innovation_gate_sigmas": None})}))
 
 
 @pytest.mark.slow
@@ -131,13 +140,15 @@ def test_pseudorange_mixture_on_clean_and_nlos_data(seed):
     """The adaptive mixture (params.mixture: true) on simulated pseudo-ranges:
     on clean data no worse than the Gaussian (measured 2.51/1.74/1.99 against
     2.56/1.74/1.92 m), with 5 % NLOS delays of 50-500 m near the clean figure
-    (3.89/2.33/2.78 m) where plain least squares gives 37-44 m."""
+    (3.89/2.33/2.78 m) where plain least squares without the innovation gate
+    gives 37-44 m."""
     pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
     out = {"truth": {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}}
     mix = {"params": {"mixture": True}}
-    r = {k: rms(run(simulate(scenario([cfg], duration_s=90.0, seed=seed)), ["imu", "pr"])[1]["pos"])
-         for k, cfg in [("clean", pr), ("clean_mix", {**pr, **mix}), ("nlos", {**pr, "sim": out}),
-                        ("nlos_mix", {**pr, "sim": out, **mix})]}
+    r = {k: rms(run(gate(simulate(scenario([cfg], duration_s=90.0, seed=seed))), ["imu", "pr"])[1]["pos"])
+         for k, cfg, gate in [("clean", pr, lambda r: r), ("clean_mix", {**pr, **mix}, lambda r: r),
+                              ("nlos", {**pr, "sim": out}, _ungated),
+                              ("nlos_mix", {**pr, "sim": out, **mix}, lambda r: r)]}
     assert r["clean_mix"] <= 1.05 * r["clean"], r
     assert r["nlos_mix"] <= 1.6 * r["clean"] and r["nlos_mix"] < 0.15 * r["nlos"], r
 
@@ -542,6 +553,48 @@ def test_receiver_clock_steps_are_repaired():
                                                  if s.id == "pr" else s for s in res.rig.sensors]})
     _, raw = run(dataclasses.replace(res, rig=off), ["imu", "pr"], measurements=ms)
     assert rms(raw["pos"]) > 10 * rms(clean["pos"]), rms(raw["pos"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["partial epoch", "step mid-epoch", "half-millisecond step"])
+def test_clock_faults_shift_no_good_range(case):
+    """The clock-step repair trusts only a whole epoch. 4 of the 7 ranges of
+    the epoch at 30 s 1 ms long (a step was recorded and the good ranges
+    shifted: 97.7 km RMS): each repaired alone, no step. A 1 ms step from the
+    4th range of that epoch on: those repaired alone, the step recorded at the
+    next epoch, whose 7 ranges agree. A 0.5 ms step from 30 s on (47.6 km): the
+    7 ranges of that epoch refused and counted, the step recorded after it.
+    Measured: 2.523, 2.523 and 2.395 m against 2.523 m clean."""
+    from allsource.sensors.pseudorange import MS_M
+    pr = {"id": "pr", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}}
+    res = simulate(scenario([pr], duration_s=90.0, seed=11))
+    epochs: dict[float, list[int]] = {}
+    for i, m in enumerate(res.measurements):
+        if m.sensor_id == "pr":
+            epochs.setdefault(m.t_valid, []).append(i)
+    t30 = min(t for t in epochs if t >= 30.0)
+    later = [i for t in sorted(epochs) if t > t30 for i in epochs[t]]
+    assert len(epochs[t30]) == 7
+    shift, idx = {"partial epoch": (MS_M, epochs[t30][:4]),
+                  "step mid-epoch": (MS_M, epochs[t30][3:] + later),
+                  "half-millisecond step": (0.5 * MS_M, epochs[t30] + later)}[case]
+    ms = list(res.measurements)
+    for i in idx:
+        m = ms[i]
+        ms[i] = Measurement.make("pr", m.t_valid, np.r_[m.value[0] + shift, m.value[1:]], m.t_arrival)
+    _, clean = run(res, ["imu", "pr"])
+    est, e = run(res, ["imu", "pr"], measurements=ms)
+    assert rms(e["pos"]) <= 1.5 * rms(clean["pos"]), (rms(e["pos"]), rms(clean["pos"]))
+    p = est.plugins["pr"]
+    refused = {k: n for k, n in est.rejections.items() if k[0] == "pr"}
+    if case == "partial epoch":
+        assert p.clock_jumps == [] and not refused
+        assert p.clock_faults == {"offset in part of an epoch, not a clock step": 1}
+    elif case == "step mid-epoch":
+        assert p.clock_jumps == [(t30 + 1.0, 1.0)] and not refused
+    else:
+        assert [(t, round(k, 3)) for t, k in p.clock_jumps] == [(t30, 0.5)]
+        assert refused == {("pr", "pseudo-range off the predicted clock by a fraction of a millisecond"): 7}
 
 
 @pytest.mark.slow
