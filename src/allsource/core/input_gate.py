@@ -30,6 +30,20 @@ def is_time(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
+def finite_time(x) -> float | None:
+    """x as a float number of seconds, or None when it is no time or not finite
+    (an int or Fraction beyond the float range overflows: no time either)."""
+    if type(x) is float:
+        return x if math.isfinite(x) else None
+    if not is_time(x):
+        return None
+    try:
+        x = float(x)
+    except (OverflowError, ValueError, TypeError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def check_arrival(m: Measurement, clock: float, cfg) -> None:
     """The checks of a reading's arrival time against the clock."""
     if not isinstance(m.sensor_id, str):
@@ -37,7 +51,7 @@ def check_arrival(m: Measurement, clock: float, cfg) -> None:
     if not (is_time(m.t_arrival) and is_time(m.t_valid)):
         raise Reject("time must be a real number",
                      f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
-    if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
+    if finite_time(m.t_arrival) is None or finite_time(m.t_valid) is None:
         raise Reject("non-finite time")
     if m.t_arrival < clock - 1e-9:
         raise Reject("arrival time going backwards")

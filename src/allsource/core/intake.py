@@ -10,18 +10,24 @@ counts what it refuses. A refused reading does not move the clock.
 
 from __future__ import annotations
 
-import math
+from dataclasses import replace
 from typing import Iterator
 
 import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import check_age, check_arrival, check_reading, is_time
+from .input_gate import check_age, check_arrival, check_reading, finite_time
 from .ledger import Ledger, category
 from .plugins import Plugins
 
 AHEAD = "arrival time ahead of the other readings' (a wrong clock?)"
+
+
+def _short(x) -> str:
+    """A value for a message (a 400-digit int is not one to print)."""
+    r = repr(x)
+    return r if len(r) <= 40 else f"{r[:20]}...({len(r)} characters)"
 
 
 class Intake:
@@ -39,6 +45,8 @@ class Intake:
         moves to each as it is handed on."""
         try:
             check_arrival(m, self.clock, self.cfg)
+            if type(m.t_valid) is not float or type(m.t_arrival) is not float:   # an int, a Fraction
+                m = replace(m, t_valid=float(m.t_valid), t_arrival=float(m.t_arrival))
             plugin = self.sensors.plugins.get(m.sensor_id)
             check_reading(m, plugin, m.sensor_id in self.sensors.active)
             check_age(m, self.clock, self.cfg)
@@ -59,8 +67,10 @@ class Intake:
 
     def advance(self, t: float) -> Iterator[Measurement]:
         """Move the clock to t without a reading; yields the held readings t confirms."""
-        if not is_time(t) or not math.isfinite(t):
-            raise ValueError(f"advance({t!r}): the time must be a finite number of seconds")
+        x = finite_time(t)
+        if x is None:
+            raise ValueError(f"advance({_short(t)}): the time must be a finite number of seconds")
+        t = x
         if t > self.clock + self.cfg.max_clock_jump_s:
             raise ValueError(
                 f"advance({t:.6g}) is {t - self.clock:.6g} s past the clock ({self.clock:.6g} s), "

@@ -16,7 +16,7 @@ import re
 from collections import Counter
 
 from ..measurement import Measurement
-from .input_gate import is_time
+from .input_gate import finite_time
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,8 @@ class Ledger:
         k = (sensor, reason)
         self.counts[k] += 1
         if self.counts[k] <= EXAMPLES_PER_REASON:
-            t = float(t) if is_time(t) else math.nan
+            t = finite_time(t)
+            t = math.nan if t is None else t
             # a detail that is the reason with its values (category()) stands alone
             msg = reason if not detail else detail if category(detail) == reason else f"{reason}: {detail}"
             self.examples.setdefault(k, []).append((t, msg))
