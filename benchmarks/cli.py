@@ -38,6 +38,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                                  "(markdown) here"),
           contract: int = typer.Option(0, help="instead: check the input contract on this many random streams "
                                        "with junk (benchmarks/contract.py); exit 1 on a violation"),
+          late: int = typer.Option(0, help="instead: this many random streams with readings refused late "
+                                   "(re-sent copies, before the first state, older than the window) arriving up "
+                                   "to 3 s ahead (benchmarks/contract.py); exit 1 when one differs from the clean run"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
                                      "seeds of the demo (IMU + GPS)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
@@ -59,6 +62,14 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
+    if late:
+        from .contract import run_late
+        rep = run_late(late, seed or 0, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2, default=str))
+        console.print(f"{rep['streams']} streams, {rep['late_readings']} late readings, "
+                      f"{rep['differing_streams']} differing from the clean run, {rep['wall_s']:.0f} s; wrote {out}")
+        raise typer.Exit(1 if rep["differing_streams"] else 0)
     if gnss:
         from .bench_real import run_gnss_bench
         try:

@@ -76,11 +76,11 @@ KINDS = ["nan_time", "none_time", "list_id", "unknown_sensor", "complex", "nan_v
          "wrong_clock", "duplicate"]
 
 
-def play(ms, plug=None, advances=()) -> Estimator:
-    """Run a stream; plug = (i, j): the GPS is unplugged before reading i and
+def play(ms, plug=None, advances=(), rig=RIG) -> Estimator:
+    """Run a stream (on `rig`); plug = (i, j): the GPS is unplugged before reading i and
     plugged back before reading j; advances: indices before which advance() is
     called halfway to that reading's arrival (a live loop's idle call)."""
-    est = Estimator(parse_rig(RIG))
+    est = Estimator(parse_rig(rig))
     gps = est.rig.sensor("gps")
     logging.disable(logging.CRITICAL)
     try:
@@ -172,4 +172,74 @@ def run_contract(n: int, seed: int = 0, echo=None) -> dict:
             echo(f"contract: {i + 1} of {n} streams, {n_bad} violating")
     return {"streams": n, "junk_readings": n_junk, "violating_streams": n_bad,
             "junk_by_kind": dict(zip(KINDS, kinds.tolist())), "examples": bad_examples,
+            "seed": seed, "wall_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- late arrivals
+# a window that moves within the stream: readings older than it but younger than max_delay_s exist
+LATE_RIG = {**RIG, "estimator": {"lag_s": 3.0, "max_delay_s": 6.0}}
+LATE_T_END = 12.0
+LATE_KINDS = ["resent", "before_first_state", "older_than_window"]
+
+
+def late_reading(kind: str, good: list[M], i: int, lead: float) -> M | None:
+    """A reading the estimator refuses only once it reaches the state graph, arriving `lead`
+    seconds after the good reading i-1 (up to 3 s: ahead of the stream); None when that kind
+    cannot be made there."""
+    t = good[i - 1].t_arrival + lead
+    if kind == "resent":   # a copy of a fix taken before (within max_delay_s)
+        fixes = [m for m in good[:i] if m.sensor_id == "gps" and m.t_valid > t - 5.0]
+        return M.make("gps", fixes[-1].t_valid, fixes[-1].value, t_arrival=t) if fixes else None
+    if kind == "before_first_state":
+        return M.make("gps", -0.5, [0.0, 0.0, 0.0], t_arrival=t) if t < 5.0 else None
+    # older than the window (lag_s 3 s behind the horizon), younger than max_delay_s (6 s)
+    tv = t - 4.5
+    return M.make("baro", tv, [95000.0], t_arrival=t) if tv > 0.5 else None
+
+
+def late_violations(good, clean: Estimator, late: list[tuple[str, int, float]]) -> tuple[list[str], int]:
+    """What a stream with these late readings broke (empty: nothing), and how many were put in:
+    each one refused, every solution the clean run's to 1e-9 m."""
+    ms, n = list(good), 0
+    for kind, i, lead in sorted(late, key=lambda j: -j[1]):
+        m = late_reading(kind, good, i, lead)
+        if m is not None:
+            k = next((j for j in range(i, len(ms)) if ms[j].t_arrival > m.t_arrival), len(ms))
+            ms.insert(k, m)
+            n += 1
+    try:
+        est = play(ms, rig=LATE_RIG)
+    except Exception as e:   # noqa: BLE001 - the contract says none escapes
+        return [f"exception: {type(e).__name__}: {e}"], n
+    out = []
+    if sum(est.rejections.values()) != n:
+        out.append(f"{sum(est.rejections.values())} rejections for {n} late readings: {dict(est.rejections)}")
+    if len(est.solutions) != len(clean.solutions):
+        out.append(f"{len(est.solutions)} solutions against {len(clean.solutions)}")
+    else:
+        d = max((float(np.linalg.norm(a.pose.translation() - b.pose.translation()))
+                 for a, b in zip(est.solutions, clean.solutions)), default=0.0)
+        if not d <= 1e-9:
+            out.append(f"a solution {d:.3g} m from the clean run's")
+    return out, n
+
+
+def run_late(n: int, seed: int = 0, echo=None) -> dict:
+    """n random streams, each with 1 to 6 readings refused late (re-sent copies, readings before
+    the first state, readings older than the window) arriving up to 3 s ahead of the stream."""
+    rng = np.random.default_rng(seed)
+    good = good_stream(LATE_T_END)
+    clean = play(good, rig=LATE_RIG)
+    examples, n_late, n_bad, t0 = [], 0, 0, time.perf_counter()
+    for i in range(n):
+        late = [(LATE_KINDS[int(rng.integers(len(LATE_KINDS)))], int(rng.integers(1, len(good))),
+                 float(rng.uniform(0.0, 3.0))) for _ in range(int(rng.integers(1, 7)))]
+        v, k = late_violations(good, clean, late)
+        n_late += k
+        n_bad += bool(v)
+        if v and len(examples) < 10:
+            examples.append({"late": late, "violations": v})
+        if echo and (i + 1) % 1000 == 0:
+            echo(f"late arrivals: {i + 1} of {n} streams, {n_bad} differing")
+    return {"streams": n, "late_readings": n_late, "differing_streams": n_bad, "examples": examples,
             "seed": seed, "wall_s": time.perf_counter() - t0}

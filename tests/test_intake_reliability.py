@@ -53,3 +53,70 @@ def test_a_fraction_time_is_taken_as_its_float():
     est.advance(Fraction(3, 2))
     assert not est.rejections and est.clock == 1.5
     assert type(est.clock) is float
+
+
+# ---------------------------------------------------------------- D2: late refusals and the clock
+def _good(t_end=8.0):
+    """A standing IMU at 100 Hz and GPS fixes at 1 Hz at the origin, barometer at 5 Hz."""
+    ms = []
+    for k in range(1, int(t_end * 100) + 1):
+        t = k / 100
+        ms.append(M.make("imu", t, [0, 0, 9.81, 0, 0, 0]))
+        if k % 100 == 1:
+            ms.append(M.make("gps", t, [0.0, 0.0, 0.0]))
+        if k % 20 == 5:
+            ms.append(M.make("baro", t, [95000.0]))
+    return ms
+
+
+def _play(ms, rig=RIG):
+    est = _est(rig)
+    for m in ms:
+        est.process(m)
+    est.finish()
+    return est
+
+
+def _positions(est):
+    return np.array([s.pose.translation() for s in est.solutions])
+
+
+def _insert_after(ms, t, extra):
+    i = next(i for i, m in enumerate(ms) if m.t_arrival > t)
+    return ms[:i] + [extra] + ms[i:]
+
+
+@pytest.mark.parametrize("kind", ["duplicate", "before_first_state"])
+def test_a_reading_refused_late_arriving_ahead_does_not_move_the_clock(kind):
+    good = _good()
+    clean = _play(good)
+    t = 3.005   # arrives 1.5 s ahead of the stream (within clock_confirm_s: not held)
+    bad = (M.make("gps", 2.01, [0.0, 0.0, 0.0], t_arrival=t + 1.5) if kind == "duplicate"
+           else M.make("gps", -1.0, [0.0, 0.0, 0.0], t_arrival=t + 1.5))
+    est = _play(_insert_after(good, t, bad))
+    reason = "duplicate reading (same time and value)" if kind == "duplicate" else "before the first state"
+    assert dict(est.rejections) == {("gps", reason): 1}   # not one good reading lost
+    assert len(est.solutions) == len(clean.solutions)
+    assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
+
+
+def test_a_reading_older_than_the_window_after_the_updates_it_makes_due_is_refused_first():
+    rig = dict(RIG, estimator={"lag_s": 3.0, "max_delay_s": 5.0})
+    good = _good(10.0)
+    clean = _play(good, rig)
+    t = 7.005
+    # inside the window now, behind it once the updates due at its arrival (1.5 s ahead) ran
+    bad = M.make("baro", 4.6, [95000.0], t_arrival=t + 1.5)
+    est = _play(_insert_after(good, t, bad), rig)
+    assert dict(est.rejections) == {("baro", "older than the fixed-lag window"): 1}
+    assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
+
+
+def test_a_sample_stamped_exactly_clock_confirm_s_ahead_is_held_and_refused():
+    good = _good()
+    clean = _play(good)
+    t = 3.005
+    ahead = M.make("imu", t + 2.0, [0, 0, 9.81, 0, 0, 0])   # exactly clock_confirm_s (2.0 s) ahead
+    est = _play(_insert_after(good, t, ahead))
+    assert dict(est.rejections) == {("imu", "arrival time ahead of the other readings' (a wrong clock?)"): 1}
+    assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9

@@ -72,10 +72,7 @@ class Assembly:
 
     def _attach_own(self, m: Measurement) -> None:
         plugin = self.sensors.plugins[m.sensor_id]   # checked on its own by the intake: value, age, type
-        first = self.graph.timeline.first
-        if m.t_valid < first.t - self.cfg.state_merge_s:
-            raise Reject("older than the fixed-lag window" if self.graph.edge > -math.inf
-                         else "before the first state")
+        self._check_window(m, None)
         if m.sensor_id == self.sensors.motion_id:
             try:
                 plugin.ingest(m)
@@ -91,6 +88,25 @@ class Assembly:
             self.graph.state_at(t)
         self._make_factors(m, plugin, PluginContext(self, plugin))
         self.duplicates.remember(m)   # after its factors: a refused reading's copy is not a duplicate
+
+    def refusal(self, m: Measurement, cutoff: float | None) -> Reject | None:
+        """What attach would refuse m for, judged before the updates its arrival
+        makes due (their cutoff: `cutoff`) run: so that a refused reading moves
+        neither the clock nor the updates. The motion source's own order is its
+        plugin's to judge, at attach."""
+        try:
+            self._check_window(m, cutoff)
+            if m.sensor_id != self.sensors.motion_id:
+                self.duplicates.check(m, max(self.intake.clock, m.t_arrival))
+        except Reject as r:
+            return r
+        return None
+
+    def _check_window(self, m: Measurement, cutoff: float | None) -> None:
+        first, moved = self.graph.first_after(cutoff)
+        if m.t_valid < first - self.cfg.state_merge_s:
+            raise Reject("older than the fixed-lag window" if moved or self.graph.edge > -math.inf
+                         else "before the first state")
 
     def _attach_nearest(self, m: Measurement) -> None:
         s = self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s) or self.graph.state_at(m.t_valid)

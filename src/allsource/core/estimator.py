@@ -51,7 +51,9 @@ class Estimator:
         self.sensors = Plugins(rig, registry, cfg, self.smoother)
         self.book = FactorBook()
         self.graph = StateGraph(cfg, self.sensors.motion, self.book, cfg.state_constraints())
-        self.intake = Intake(cfg, rig.initial.t, self.sensors)
+        # a reading the assembly would refuse is refused before it moves the clock
+        self.intake = Intake(cfg, rig.initial.t, self.sensors,
+                             lambda m: self.assembly.refusal(m, self.scheduler.cutoff_before(m.t_arrival)))
         self.solver = Solver(cfg, self.smoother, self.graph, self.book, self.intake.ledger, self.sensors, record)
         self.graph.estimate_of = self.solver.read_state
         self.innovation = InnovationGate(cfg, rig, self.graph, self.solver, self.sensors, self.intake.ledger)

@@ -5,13 +5,15 @@ The intake keeps the arrival clock, runs the checks of a reading on its own
 far ahead of the clock until its time is confirmed (one reading must not
 move the clock far ahead of the others: a wrong stamp would make every other
 sensor's readings "going backwards"). It owns the ledger, where every stage
-counts what it refuses. A refused reading does not move the clock.
+counts what it refuses. A refused reading does not move the clock: neither
+one the checks here refuse nor one a later stage would (`screen`: a
+duplicate, one before the window), so it makes no update due either.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -31,8 +33,13 @@ def _short(x) -> str:
 
 
 class Intake:
-    def __init__(self, cfg, t0: float, sensors: Plugins):
+    """`screen(m)`: the refusal (a Reject, or None) a later stage would make of
+    m once it arrived, asked before m moves the clock (default: none)."""
+
+    def __init__(self, cfg, t0: float, sensors: Plugins,
+                 screen: Callable[[Measurement], Reject | None] = lambda m: None):
         self.cfg = cfg
+        self.screen = screen
         self.clock = t0
         self.ledger = Ledger()
         self.sensors = sensors
@@ -59,11 +66,14 @@ class Intake:
         except Exception as e:  # a value numpy cannot read, say
             self.ledger.reject(m, f"unreadable reading ({type(e).__name__})", str(e))
             return
+        if self._held and self._refused(m):   # a refused reading confirms no held one
+            return
         yield from self._release(m)
-        if m.t_arrival > self.clock + self.cfg.clock_confirm_s:
+        if m.t_arrival > self.clock + self.cfg.clock_confirm_s - 1e-9:
             self._held.append(m)   # until another sensor, or advance(), confirms its time
             return
-        yield self._pass(m)
+        if not self._refused(m):
+            yield self._pass(m)
 
     def advance(self, t: float) -> Iterator[Measurement]:
         """Move the clock to t without a reading; yields the held readings t confirms."""
@@ -85,6 +95,12 @@ class Intake:
             self.ledger.reject(x, AHEAD)
         self._held = []
 
+    def _refused(self, m: Measurement) -> bool:
+        r = self.screen(m)
+        if r is not None:
+            self.ledger.reject(m, *r.args)
+        return r is not None
+
     def _pass(self, m: Measurement) -> Measurement:
         if m.t_arrival > self.clock:
             self.clock = m.t_arrival
@@ -96,8 +112,8 @@ class Intake:
         about their time, by advance(t), by the held sensor itself when it is
         the only active one, or by three of its readings in a row at its own
         rate (a sensor that resumed alone after a gap). They are refused once
-        two readings arrived well before them (the other sensors' clock goes on
-        where it was)."""
+        two readings arrived well before them, nearer the clock than them (the
+        other sensors' clock goes on where it was)."""
         h = self._held
         if not h:
             return
@@ -105,7 +121,9 @@ class Intake:
         tol = self.cfg.clock_confirm_s
         if m is None:   # advance(t)
             ok = t >= first.t_arrival - tol
-        elif m.t_arrival < first.t_arrival - tol:
+        elif m.t_arrival < first.t_arrival - min(tol, 0.5 * (first.t_arrival - self.clock)):
+            # nearer the clock than the held reading (one held just clock_confirm_s ahead
+            # is not confirmed by the next reading on the clock)
             self._contradicted += 1
             if self._contradicted >= 2:
                 for x in h:
@@ -122,7 +140,8 @@ class Intake:
             return
         self._held, self._contradicted = [], 0
         for x in h:
-            yield self._pass(x)
+            if not self._refused(x):
+                yield self._pass(x)
 
     def _steady(self, ms: list[Measurement]) -> bool:
         """Three or more readings of one sensor at about its rate, in order."""

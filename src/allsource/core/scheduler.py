@@ -19,6 +19,7 @@ from .solver import Solution, Solver
 class Scheduler:
     def __init__(self, cfg, t0: float, sensors: Plugins, assembly: Assembly, solver: Solver):
         self.period = 1.0 / cfg.output_rate_hz
+        self.lag_s = cfg.lag_s
         self.sensors = sensors
         self.assembly = assembly
         self.solver = solver
@@ -34,6 +35,16 @@ class Scheduler:
                 sols.append(sol)
             self.next_tick += self.period
         return sols
+
+    def cutoff_before(self, t: float) -> float | None:
+        """The cutoff of the last update run_due(t) would run (None: it runs none,
+        or the backend keeps the whole history)."""
+        if self.assembly.full or not self.next_tick < t:
+            return None
+        tick = self.next_tick
+        while tick + self.period < t:   # the same sum as run_due's
+            tick += self.period
+        return tick - self.sensors.max_latency - self.lag_s
 
     def tick(self, t_update: float, horizon: float | None = None, final: bool = False) -> Solution | None:
         """One periodic update. `horizon`: no reading valid before it can still

@@ -167,6 +167,15 @@ class StateGraph:
             self.pending[k] = var.initial
         return s
 
+    def first_after(self, cutoff: float | None) -> tuple[float, bool]:
+        """The time of the window's first state once an update with this cutoff
+        ran, and whether that update moves it (states before the cutoff leave;
+        without a state after it, the cutoff itself)."""
+        first = self.timeline.first.t
+        if cutoff is None or first >= cutoff:
+            return first, False
+        return next((s.t for s in self.timeline if s.t >= cutoff), cutoff), True
+
     def state_at(self, t: float) -> StateKeys:
         """The state at time t, creating or inserting one if needed."""
         s = self.timeline.find(t)
