@@ -41,6 +41,8 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           late: int = typer.Option(0, help="instead: this many random streams with readings refused late "
                                    "(re-sent copies, before the first state, older than the window) arriving up "
                                    "to 3 s ahead (benchmarks/contract.py); exit 1 when one differs from the clean run"),
+          unknown_ids: int = typer.Option(0, help="instead: this many readings of sensor ids never seen "
+                                          "before: the rate they are refused at and the memory kept"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
                                      "seeds of the demo (IMU + GPS)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
@@ -70,6 +72,15 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['streams']} streams, {rep['late_readings']} late readings, "
                       f"{rep['differing_streams']} differing from the clean run, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["differing_streams"] else 0)
+    if unknown_ids:
+        from .contract import run_unknown_ids
+        rep = run_unknown_ids(unknown_ids)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"{rep['readings']} readings of unknown ids: {rep['readings_per_s']:,.0f} refused a second, "
+                      f"peak resident memory +{rep['peak_rss_growth_mb']:.1f} MB, {rep['ledger_keys']} ledger keys; "
+                      f"wrote {out}")
+        return
     if gnss:
         from .bench_real import run_gnss_bench
         try:

@@ -243,3 +243,25 @@ def run_late(n: int, seed: int = 0, echo=None) -> dict:
             echo(f"late arrivals: {i + 1} of {n} streams, {n_bad} differing")
     return {"streams": n, "late_readings": n_late, "differing_streams": n_bad, "examples": examples,
             "seed": seed, "wall_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- unknown sensor ids
+def run_unknown_ids(n: int) -> dict:
+    """n readings, each of a sensor id never seen before, through process(): the rate they
+    are refused at and the growth of the process's peak resident memory meanwhile (the
+    readings are made one at a time, so what grows is what the estimator keeps)."""
+    import resource
+    est = Estimator(parse_rig(RIG))
+    value = np.zeros(3)
+    logging.disable(logging.CRITICAL)
+    try:
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        t0 = time.perf_counter()
+        for i in range(n):
+            est.process(M(f"junk{i}", 1.0, 1.0, value))
+        wall = time.perf_counter() - t0
+        rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    finally:
+        logging.disable(logging.NOTSET)
+    return {"readings": n, "refused": sum(est.rejections.values()), "readings_per_s": n / wall,
+            "peak_rss_growth_mb": (rss1 - rss0) / 1024, "ledger_keys": len(est.rejections), "wall_s": wall}

@@ -120,3 +120,37 @@ def test_a_sample_stamped_exactly_clock_confirm_s_ahead_is_held_and_refused():
     est = _play(_insert_after(good, t, ahead))
     assert dict(est.rejections) == {("imu", "arrival time ahead of the other readings' (a wrong clock?)"): 1}
     assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
+
+
+# ---------------------------------------------------------------- D8: unknown ids
+def test_unknown_sensor_ids_keep_the_ledger_bounded():
+    from allsource.core.ledger import OTHER_IDS, UNKNOWN_IDS_NAMED
+    est = _est()
+    for i in range(5000):
+        est.process(M(f"junk{i}", 1.0, 1.0, np.zeros(3)))
+    est.process(M("x" * 10 ** 6, 1.0, 1.0, np.zeros(3)))   # a megabyte id is not kept either
+    keys = {sid for sid, _ in est.rejections}
+    assert len(keys) == UNKNOWN_IDS_NAMED + 1 and OTHER_IDS in keys and "junk0" in keys
+    assert sum(est.rejections.values()) == 5001
+    assert est.rejections[(OTHER_IDS, "unknown sensor")] == 5001 - UNKNOWN_IDS_NAMED
+    assert sum(len(v) for v in est.intake.ledger.examples.values()) <= 3 * len(keys)
+    assert est.clock == 0.0   # the gps' readings still pass
+    est.process(M.make("gps", 0.5, [0.0, 0.0, 0.0]))
+    assert est.clock == 0.5 and sum(est.rejections.values()) == 5001
+
+
+def test_the_runner_counts_received_unknown_ids_as_the_ledger_does():
+    from allsource.core.ledger import OTHER_IDS
+    from allsource.runner import run
+    ms = _good(3.0) + [M.make(f"junk{i}", 3.0, [0.0]) for i in range(100)]
+    res = run(parse_rig(RIG), ms)
+    per = res.per_sensor()
+    assert per[OTHER_IDS] == (80, {"unknown sensor": 80})
+    assert per["junk0"] == (1, {"unknown sensor": 1}) and len(per) == 3 + 21
+
+
+def test_the_start_check_names_many_unknown_ids_in_one_finding():
+    from allsource.sanity import check_stream
+    found = check_stream(parse_rig(RIG), _good(2.0) + [M.make(f"junk{i}", 1.0, [0.0]) for i in range(1000)])
+    unknown = [f for f in found if "not in the rig" in f.message]
+    assert len(found) == 1 and len(unknown) == 1 and "1000 sensor ids" in unknown[0].message

@@ -10,7 +10,6 @@ import numpy as np
 
 from .estimator import Estimator, Solution
 from .core.input_gate import NOT_ACTIVE
-from .core.ledger import sensor_key
 from .measurement import Measurement
 from .rig import Rig
 
@@ -95,7 +94,9 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
         for sk in sinks:
             sk.close()
     wall = time.perf_counter() - t0
-    received = Counter(sensor_key(m.sensor_id) for m in measurements)
+    ledger = est.intake.ledger
+    received = Counter(m.sensor_id if isinstance(m.sensor_id, str) and m.sensor_id in est.plugins
+                       else ledger.counted_as(m.sensor_id) for m in measurements)
     return RunResult([s for s in est.solutions if s is not None], est.trajectory(),
                      {f"{k[0]}: {k[1]}": v for k, v in est.rejections.items()}, wall,
                      len(measurements), est, dict(received), feed.reselections if select else [])

@@ -51,10 +51,16 @@ def check_stream(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
             break
         by.setdefault(m.sensor_id, []).append(m)
     cfgs = {s.id: s for s in rig.sensors}
+    unknown = [sid for sid in by if sid not in cfgs]
+    if len(unknown) == 1:
+        out.append(Finding("warning", str(unknown[0]), "not a sensor of the rig: its readings will be rejected"))
+    elif unknown:   # one finding, however many junk ids there are
+        out.append(Finding("warning", "", f"{len(unknown)} sensor ids not in the rig "
+                           f"({', '.join(map(str, unknown[:5]))}{', ...' if len(unknown) > 5 else ''}): "
+                           "their readings will be rejected"))
     for sid, ms in by.items():
         cfg = cfgs.get(sid)
         if cfg is None:
-            out.append(Finding("warning", sid, "not a sensor of the rig: its readings will be rejected"))
             continue
         out += _rate(sid, cfg.rate_hz, [m.t_valid for m in ms])
         check = _BY_TYPE.get(cfg.type)

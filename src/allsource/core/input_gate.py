@@ -17,6 +17,7 @@ import numpy as np
 from ..measurement import Measurement
 from ..api import Reject
 
+UNKNOWN_SENSOR = "unknown sensor"
 NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
@@ -64,7 +65,7 @@ def check_arrival(m: Measurement, clock: float, cfg) -> None:
 def check_reading(m: Measurement, plugin, active: bool) -> None:
     """The checks of a reading on its own (no state of the estimator needed)."""
     if plugin is None:
-        raise Reject("unknown sensor")
+        raise Reject(UNKNOWN_SENSOR)
     if not active:
         raise Reject(NOT_ACTIVE)
     if m.t_valid > m.t_arrival + 1e-9:

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import check_age, check_arrival, check_reading, finite_time
+from .input_gate import UNKNOWN_SENSOR, check_age, check_arrival, check_reading, finite_time
 from .ledger import Ledger, category
 from .plugins import Plugins
 
@@ -50,6 +50,9 @@ class Intake:
         """The readings whose arrival time is confirmed by m, in arrival order
         (held ones, then m itself unless it is held or refused); the clock
         moves to each as it is handed on."""
+        if type(m.sensor_id) is str and m.sensor_id not in self.sensors.plugins:
+            self.ledger.reject(m, UNKNOWN_SENSOR)   # whatever its time: cheap, as junk ids come in floods
+            return
         try:
             check_arrival(m, self.clock, self.cfg)
             if type(m.t_valid) is not float or type(m.t_arrival) is not float:   # an int, a Fraction

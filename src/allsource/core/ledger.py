@@ -5,7 +5,9 @@ The intake owns the ledger and hands it to the stages that refuse (the
 assembly, the innovation gate, the solver, the plugins' hooks). A reason is a
 category (the values go into the detail), so a stream of bad readings makes a
 few counters, not one per reading; the first few of each keep their full
-message as examples.
+message as examples. Unknown sensor ids are counted by name up to
+UNKNOWN_IDS_NAMED of them, the others together: a stream of junk ids keeps
+the ledger bounded.
 """
 
 from __future__ import annotations
@@ -16,11 +18,14 @@ import re
 from collections import Counter
 
 from ..measurement import Measurement
-from .input_gate import finite_time
+from .input_gate import UNKNOWN_SENSOR, finite_time
 
 log = logging.getLogger(__name__)
 
 EXAMPLES_PER_REASON = 3   # readings kept as examples of each (sensor, reason)
+UNKNOWN_IDS_NAMED = 20    # unknown sensor ids counted by name; the others under OTHER_IDS
+ID_CHARS = 80             # a longer unknown id is counted under OTHER_IDS too
+OTHER_IDS = "<other unknown sensor ids>"
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
@@ -39,9 +44,22 @@ class Ledger:
         self.counts: Counter[tuple[str, str]] = Counter()
         # (sensor, reason) -> the first readings rejected for it, as (t_valid, full message)
         self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
+        self._unknown: set[str] = set()   # the unknown sensor ids counted by name
 
     def reject(self, m: Measurement, reason: str, detail: str = "") -> None:
-        self.count(sensor_key(m.sensor_id), reason, m.t_valid, detail)
+        sensor = sensor_key(m.sensor_id)
+        if reason == UNKNOWN_SENSOR and sensor not in self._unknown:
+            # junk ids must not grow the count without bound: the first few by name, the others together
+            if len(self._unknown) < UNKNOWN_IDS_NAMED and len(sensor) <= ID_CHARS:
+                self._unknown.add(sensor)
+            else:
+                sensor = OTHER_IDS
+        self.count(sensor, reason, m.t_valid, detail)
+
+    def counted_as(self, sensor_id) -> str:
+        """The id the rejections of a sensor not in the rig are counted under."""
+        sensor = sensor_key(sensor_id)
+        return sensor if sensor in self._unknown or sensor == "<invalid sensor id>" else OTHER_IDS
 
     def count(self, sensor: str, reason: str, t=math.nan, detail: str = "") -> None:
         """One refused reading (or factor) of `sensor`, counted under its reason (a
