@@ -53,3 +53,23 @@ def test_hand_written_csv(tmp_path):
     c.write_text("# written by hand\nsensor_id,t_valid,t_arrival,value\ngps,1.0,,1 2 3\n")
     (m,) = read_log(c)
     assert m.t_arrival == 1.0 and list(m.value) == [1, 2, 3]
+
+
+@pytest.mark.parametrize("column", ["value", "covariance"])
+def test_a_parquet_log_of_nested_cells_is_a_clear_error(tmp_path, column):
+    # a value written as [[x, y, z]] ran into an IndexError in the start checks
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from allsource.measurement import _SCHEMA
+    nested = pa.list_(pa.list_(pa.float64()))
+    fields = [("sensor_id", pa.string()), ("t_valid", pa.float64()), ("t_arrival", pa.float64()),
+              ("value", nested if column == "value" else pa.list_(pa.float64())),
+              ("covariance", nested if column == "covariance" else pa.list_(pa.float64()))]
+    cell = [[0.0, 0.0, 0.0]]
+    table = pa.table({"sensor_id": ["gps"], "t_valid": [0.0], "t_arrival": [0.0],
+                      "value": [cell if column == "value" else [0.0, 0.0, 0.0]],
+                      "covariance": [cell if column == "covariance" else None]},
+                     schema=pa.schema(fields, metadata=_SCHEMA.metadata))
+    pq.write_table(table, tmp_path / "nested.parquet")
+    with pytest.raises(LogFormatError, match=f"column {column} is list.*one flat list of numbers"):
+        read_log(tmp_path / "nested.parquet")

@@ -129,6 +129,13 @@ def iter_log(path: str | Path) -> Iterator[Measurement]:
     missing = {"sensor_id", "t_valid", "t_arrival", "value"} - set(table.column_names)
     if missing:
         raise LogFormatError(f"{path}: missing columns {sorted(missing)}")
+    for name in ("value", "covariance"):
+        if name in table.column_names:
+            typ = table.schema.field(name).type
+            lists = pa.types.is_list(typ) or pa.types.is_large_list(typ) or pa.types.is_fixed_size_list(typ)
+            if lists and pa.types.is_nested(typ.value_type):
+                raise LogFormatError(f"{path}: column {name} is {typ}: each cell must be one flat list of "
+                                     "numbers (write [x, y, z], not [[x, y, z]]; a covariance row-major)")
     cols = table.to_pydict()
     covs = cols.get("covariance", [None] * table.num_rows)
     for row, (sid, tv, ta, val, cov) in enumerate(zip(cols["sensor_id"], cols["t_valid"], cols["t_arrival"],
