@@ -154,3 +154,20 @@ def test_the_start_check_names_many_unknown_ids_in_one_finding():
     found = check_stream(parse_rig(RIG), _good(2.0) + [M.make(f"junk{i}", 1.0, [0.0]) for i in range(1000)])
     unknown = [f for f in found if "not in the rig" in f.message]
     assert len(found) == 1 and len(unknown) == 1 and "1000 sensor ids" in unknown[0].message
+
+
+# ---------------------------------------------------------------- a covariance not known
+@pytest.mark.parametrize("cov", [[np.nan] * 9, [0.0] * 9, [0.0, 0.0, 0.0], [np.nan], np.diag([4.0, 0.0, 4.0]).ravel()])
+def test_a_covariance_of_nan_or_zero_falls_back_to_the_rigs_noise(cov):
+    good = _good(4.0)
+    clean = _play(good)
+    est = _play([M.make("gps", m.t_valid, m.value, covariance=cov) if m.sensor_id == "gps" else m for m in good])
+    assert not est.rejections
+    assert dict(est.substituted) == {("gps", "covariance with a NaN or a zero variance: the rig's noise used"): 4}
+    assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
+
+
+def test_a_negative_or_infinite_covariance_is_still_refused():
+    est = _play(_good(2.0) + [M.make("gps", 2.0, [0.0, 0, 0], covariance=-np.eye(3)),
+                              M.make("gps", 2.0, [0.0, 0, 0], covariance=[np.inf] * 3)])
+    assert sum(est.rejections.values()) == 2 and not est.substituted

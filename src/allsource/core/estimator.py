@@ -162,6 +162,12 @@ class Estimator:
         return self.intake.ledger.counts
 
     @property
+    def substituted(self) -> Counter:
+        """(sensor, what): readings taken with a part replaced (a covariance of NaN or 0:
+        the rig's noise)."""
+        return self.intake.ledger.substituted
+
+    @property
     def gate_overruled(self) -> Counter:
         return self.innovation.overruled
 

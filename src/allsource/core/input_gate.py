@@ -62,6 +62,20 @@ def check_arrival(m: Measurement, clock: float, cfg) -> None:
         raise Reject("arrival time jumps ahead by more than max_clock_jump_s")
 
 
+def unknown_covariance(m: Measurement) -> bool:
+    """A covariance of the right size with a NaN or a zero variance in it: the
+    sender's "not known" (ROS gives zeros), for which the rig's noise serves."""
+    c = m.covariance
+    if c is None:
+        return False
+    c = np.asarray(c)
+    n = np.size(m.value)
+    if c.dtype.kind not in "fiu" or c.ndim != 1 or c.size not in (n * n, n, 1) or not n:
+        return False
+    diag = c[::n + 1] if c.size == n * n else c
+    return bool(np.isnan(c).any() or (diag == 0).any())
+
+
 def check_reading(m: Measurement, plugin, active: bool) -> None:
     """The checks of a reading on its own (no state of the estimator needed)."""
     if plugin is None:

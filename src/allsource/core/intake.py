@@ -19,11 +19,12 @@ import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import UNKNOWN_SENSOR, check_age, check_arrival, check_reading, finite_time
+from .input_gate import UNKNOWN_SENSOR, check_age, check_arrival, check_reading, finite_time, unknown_covariance
 from .ledger import Ledger, category
 from .plugins import Plugins
 
 AHEAD = "arrival time ahead of the other readings' (a wrong clock?)"
+RIG_NOISE = "covariance with a NaN or a zero variance: the rig's noise used"
 
 
 def _short(x) -> str:
@@ -58,6 +59,9 @@ class Intake:
             if type(m.t_valid) is not float or type(m.t_arrival) is not float:   # an int, a Fraction
                 m = replace(m, t_valid=float(m.t_valid), t_arrival=float(m.t_arrival))
             plugin = self.sensors.plugins.get(m.sensor_id)
+            if unknown_covariance(m):
+                m = replace(m, covariance=None)
+                self.ledger.substitute(m, RIG_NOISE)
             check_reading(m, plugin, m.sensor_id in self.sensors.active)
             check_age(m, self.clock, self.cfg)
             reason = plugin.check(m)

@@ -45,6 +45,11 @@ class Ledger:
         # (sensor, reason) -> the first readings rejected for it, as (t_valid, full message)
         self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
         self._unknown: set[str] = set()   # the unknown sensor ids counted by name
+        self.substituted: Counter[tuple[str, str]] = Counter()   # (sensor, what): readings taken amended
+
+    def substitute(self, m: Measurement, what: str) -> None:
+        """A reading taken with a part of it replaced (not a rejection)."""
+        self.substituted[(sensor_key(m.sensor_id), what)] += 1
 
     def reject(self, m: Measurement, reason: str, detail: str = "") -> None:
         sensor = sensor_key(m.sensor_id)
