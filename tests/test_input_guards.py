@@ -93,12 +93,11 @@ def test_a_rejected_reading_does_not_move_the_clock(clean):
 
 
 def test_a_resent_reading_counts_once():
-    fix = M.make("gps", 3.0, [5.0, 0.0, 0.0])
+    fix = M.make("gps", 3.5, [5.0, 0.0, 0.0])
     once, p1 = _run()
-    est1, p_one = _run([M("gps", 3.0, 3.0 + 1e-4, fix.value)])
-    est10, p_ten = _run([M("gps", 3.0, 3.0 + k * 1e-4, fix.value) for k in range(1, 11)])
-    # the stream already has a fix at t=3 at the origin: the copy at 5 m is a different reading,
-    # its nine re-sends are duplicates
+    est1, p_one = _run([M("gps", 3.5, 3.5 + 1e-4, fix.value)])
+    est10, p_ten = _run([M("gps", 3.5, 3.5 + k * 1e-4, fix.value) for k in range(1, 11)])
+    # a fix between the stream's: its nine re-sends are duplicates
     assert est10.rejections == {("gps", "duplicate reading (same time and value)"): 9}
     np.testing.assert_allclose(p_ten, p_one, atol=1e-9)
     assert not np.allclose(p_one, p1)

@@ -171,3 +171,32 @@ def test_a_negative_or_infinite_covariance_is_still_refused():
     est = _play(_good(2.0) + [M.make("gps", 2.0, [0.0, 0, 0], covariance=-np.eye(3)),
                               M.make("gps", 2.0, [0.0, 0, 0], covariance=[np.inf] * 3)])
     assert sum(est.rejections.values()) == 2 and not est.substituted
+
+
+# ---------------------------------------------------------------- fixes repeated or doubled
+def _noisy_gps(t_end, seed=3):
+    """The stream with fixes of 0.5 m noise (as a working receiver's)."""
+    rng = np.random.default_rng(seed)
+    return [M.make("gps", m.t_valid, rng.normal(0.0, 0.5, 3)) if m.sensor_id == "gps" else m
+            for m in _good(t_end)]
+
+
+def test_a_second_fix_at_the_same_time_with_another_value_is_refused_and_the_first_kept():
+    good = _noisy_gps(6.0)
+    clean = _play(good)
+    t = 3.01   # the fix at 3.01 s, again with another value, 0.1 s later
+    est = _play(_insert_after(good, t + 0.1, M.make("gps", t, [5.0, 5.0, 0.0], t_arrival=t + 0.1)))
+    assert dict(est.rejections) == {
+        ("gps", "a second reading at the same time, with another value (the first is kept)"): 1}
+    assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
+
+
+def test_a_frozen_receiver_repeating_one_fix_is_refused_from_the_20th_repeat():
+    from allsource.core.input_gate import FROZEN_REPEATS
+    good = _noisy_gps(40.0)
+    frozen = [M.make("gps", m.t_valid, [30.0, 0.0, 0.0]) if m.sensor_id == "gps" and m.t_valid > 10 else m
+              for m in good]   # from 10 s on the receiver repeats one fix, 30 m off
+    est = _play(frozen)
+    reason = f"value repeated exactly {FROZEN_REPEATS} times in a row or more (a frozen receiver?)"
+    assert dict(est.rejections) == {("gps", reason): 30 - FROZEN_REPEATS + 1}
+    assert not _play(good).rejections   # a working receiver's fixes: none refused

@@ -245,6 +245,10 @@ class SensorPlugin:
     # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
     # then bridge ctx.offset(t)). The first is the type's default; the rig may pick another
     attach_modes: ClassVar[tuple[str, ...]] = ("own_state",)
+    # True: one reading per time of validity, each with noise of its own (a fix, not one of a
+    # time's several ranges or features): a second reading at the same time is refused, and
+    # so is a value repeated exactly for FROZEN_REPEATS readings in a row (a frozen receiver)
+    one_reading_per_time: ClassVar[bool] = False
     # False: the readings' factors are not Gaussian (a mixture), so the core's innovation
     # gate, a chi-square test, does not apply to them
     gaussian: ClassVar[bool] = True

@@ -12,11 +12,12 @@ from rich.console import Console
 
 app = typer.Typer(help="allsource: plug-and-play factor-graph navigation on GTSAM", no_args_is_help=True)
 console = Console(width=max(Console().width, 110))
+errors = Console(stderr=True, width=max(Console().width, 110))   # errors and refusals: stderr, as tools do
 
 
 def _fail(msg: str) -> None:
     from rich.markup import escape
-    console.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)   # one line
+    errors.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)   # one line
     raise typer.Exit(2)
 
 
@@ -150,6 +151,9 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
         console.print(f"  {k}: {p}")
 
 
+RUN_FILES = ("estimate.tum", "estimate.kitti", "online.tum", "solutions.txt", "solutions.csv", "run.json")
+
+
 @app.command()
 def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argument(..., help="measurement log"),
         out: Path = typer.Option(Path("out/run"), help="output folder"),
@@ -192,9 +196,9 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         from .sanity import check_stream
         found = check_stream(r, ms)
         for f in found:
-            console.print(f"[{'red' if f.level == 'error' else 'yellow'}]{f}[/]", soft_wrap=True, highlight=False)
+            errors.print(f"[{'red' if f.level == 'error' else 'yellow'}]{f}[/]", soft_wrap=True, highlight=False)
         if any(f.level == "error" for f in found):
-            console.print(f"{log} does not fit {rig} (see above); --no-checks runs it anyway", soft_wrap=True)
+            errors.print(f"{log} does not fit {rig} (see above); --no-checks runs it anyway", soft_wrap=True)
             raise typer.Exit(2)
     if full_covariance:
         r = r.model_copy(update={"estimator": r.estimator.model_copy(update={"solution_covariance": "full"})})
@@ -208,6 +212,10 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     except (ValueError, RigError) as e:   # a rig the estimator refuses (a lag shorter than a latency)
         _fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
+    previous = [n for n in RUN_FILES if (out / n).exists()]
+    if previous:   # a scratch folder by default: overwritten, but not without a word
+        errors.print(f"[yellow]note:[/yellow] {out}/ held a previous run: overwriting {', '.join(previous)}",
+                     soft_wrap=True, highlight=False)
     ts, ps, Rs = res.smoothed()
     write_tum(out / "estimate.tum", ts, ps, Rs)
     write_kitti(out / "estimate.kitti", ps, Rs)
@@ -229,7 +237,7 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
         _sensor_table(res)
     lossy = res.lossy_sensors(max_rejected)
     if lossy:
-        console.print(f"[red]error:[/red] {', '.join(lossy)} lost more than {max_rejected:.0%} of the readings "
+        errors.print(f"[red]error:[/red] {', '.join(lossy)} lost more than {max_rejected:.0%} of the readings "
                       "(see the reasons above)")
         raise typer.Exit(1)
 

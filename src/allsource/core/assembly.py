@@ -79,7 +79,7 @@ class Assembly:
             except ValueError as e:
                 raise Reject(category(str(e)), str(e)) from None
             return
-        self.duplicates.check(m, self.intake.clock)
+        self.duplicates.check(m, self.intake.clock, plugin.one_reading_per_time)
         if m.sensor_id in self.sensors.nearest:   # attached once every state near it is known
             self._deferred.append(m)
             self.duplicates.remember(m)
@@ -97,7 +97,8 @@ class Assembly:
         try:
             self._check_window(m, cutoff)
             if m.sensor_id != self.sensors.motion_id:
-                self.duplicates.check(m, max(self.intake.clock, m.t_arrival))
+                self.duplicates.check(m, max(self.intake.clock, m.t_arrival),
+                                      self.sensors.plugins[m.sensor_id].one_reading_per_time)
         except Reject as r:
             return r
         return None

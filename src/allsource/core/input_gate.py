@@ -121,26 +121,56 @@ def check_age(m: Measurement, clock: float, cfg) -> None:
 
 class Duplicates:
     """The same reading twice (a re-sent message) would count its information
-    twice. Kept for max_delay_s of arrival time: an older copy is refused by its
-    age anyway. Only readings attached are remembered (`remember`): a copy of a
-    refused one is not a duplicate."""
+    twice, and so would two readings at one time of a sensor that makes one per
+    time (`one_reading_per_time`: the first is kept). Kept for max_delay_s of
+    arrival time: an older copy is refused by its age anyway. Only readings
+    attached are remembered (`remember`): a copy of a refused one is not a
+    duplicate."""
 
     def __init__(self, max_delay_s: float):
         self.max_delay_s = max_delay_s
-        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor
+        # per sensor: time of validity -> the values attached at it, and (arrival, time, value) in order
+        self._seen: dict[str, tuple[dict[float, set[bytes]], deque]] = {}
 
-    def check(self, m: Measurement, clock: float) -> None:
+    def check(self, m: Measurement, clock: float, one_per_time: bool = False) -> None:
         seen = self._seen.get(m.sensor_id)
         if seen is None:
-            seen = self._seen[m.sensor_id] = (set(), deque())
-        keys, order = seen
+            seen = self._seen[m.sensor_id] = ({}, deque())
+        at, order = seen
         while order and order[0][0] < clock - self.max_delay_s:
-            keys.discard(order.popleft()[1])
-        if (float(m.t_valid), np.asarray(m.value, float).tobytes()) in keys:
+            _, t, v = order.popleft()
+            at[t].discard(v)
+            if not at[t]:
+                del at[t]
+        values = at.get(float(m.t_valid))
+        if values and np.asarray(m.value, float).tobytes() in values:
             raise Reject("duplicate reading (same time and value)")
+        if values and one_per_time:
+            raise Reject("a second reading at the same time, with another value (the first is kept)")
 
     def remember(self, m: Measurement) -> None:
-        keys, order = self._seen[m.sensor_id]
-        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
-        keys.add(k)
-        order.append((m.t_arrival, k))
+        at, order = self._seen[m.sensor_id]
+        t, v = float(m.t_valid), np.asarray(m.value, float).tobytes()
+        at.setdefault(t, set()).add(v)
+        order.append((m.t_arrival, t, v))
+
+
+FROZEN_REPEATS = 20   # readings in a row with exactly one value: no noise of a working receiver does that
+
+
+class Repeats:
+    """A value repeated exactly, reading after reading, by a sensor whose noise
+    makes that impossible (`one_reading_per_time`): a frozen receiver sending its
+    last fix again. From the FROZEN_REPEATS-th such reading on, refused until the
+    value changes."""
+
+    def __init__(self):
+        self._last: dict[str, tuple[bytes, int]] = {}   # sensor -> (its last value, readings in a row)
+
+    def check(self, m: Measurement) -> None:
+        v = np.asarray(m.value, float).tobytes()
+        last, n = self._last.get(m.sensor_id, (None, 0))
+        n = n + 1 if v == last else 1
+        self._last[m.sensor_id] = (v, n)
+        if n >= FROZEN_REPEATS:
+            raise Reject(f"value repeated exactly {FROZEN_REPEATS} times in a row or more (a frozen receiver?)")

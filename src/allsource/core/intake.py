@@ -19,7 +19,8 @@ import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import UNKNOWN_SENSOR, check_age, check_arrival, check_reading, finite_time, unknown_covariance
+from .input_gate import (UNKNOWN_SENSOR, Repeats, check_age, check_arrival, check_reading, finite_time,
+                         unknown_covariance)
 from .ledger import Ledger, category
 from .plugins import Plugins
 
@@ -44,6 +45,7 @@ class Intake:
         self.clock = t0
         self.ledger = Ledger()
         self.sensors = sensors
+        self.repeats = Repeats()
         self._held: list[Measurement] = []   # readings far ahead of the clock, until confirmed
         self._contradicted = 0   # readings since that arrived well before them
 
@@ -67,6 +69,8 @@ class Intake:
             reason = plugin.check(m)
             if reason:   # a plugin's reason may carry the values: count it by kind
                 raise Reject(category(reason), reason)
+            if plugin.one_reading_per_time:
+                self.repeats.check(m)
         except Reject as r:
             self.ledger.reject(m, *r.args)
             return

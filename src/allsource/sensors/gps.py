@@ -82,6 +82,7 @@ class GpsSensor(SensorPlugin):
     Noise = GpsNoise
     Params = GpsParams
     value_size = 3
+    one_reading_per_time = True
     template_rate_hz = 1.0
     ros = RosMapping((ros_msgs.NAV_SAT_FIX, *ros_msgs.POSES), _from_ros,
                      suggested=(ros_msgs.NAV_SAT_FIX, ros_msgs.POSE_STAMPED, ros_msgs.POSE_WITH_COVARIANCE),
