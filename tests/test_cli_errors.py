@@ -136,3 +136,20 @@ def test_a_clean_run_still_exits_zero(files):
     r = runner.invoke(app, ["run", str(rig), str(log), "--out", str(tmp / "o")])
     assert r.exit_code == 0, r.output
     assert np.loadtxt(tmp / "o" / "estimate.tum").shape[1] == 8
+
+
+def test_errors_go_to_stderr_and_results_to_stdout(files):
+    tmp, rig, log = files
+    r = runner.invoke(app, ["run", str(rig), str(tmp / "missing.parquet"), "--out", str(tmp / "out")])
+    assert r.exit_code == 2 and "error:" in r.stderr and not r.stdout.strip()
+    r = runner.invoke(app, ["run", str(rig), str(log), "--out", str(tmp / "out")])
+    assert r.exit_code == 0 and "wrote" in r.stdout and not r.stderr.strip()
+
+
+def test_run_says_which_files_of_a_previous_run_it_overwrites(files):
+    tmp, rig, log = files
+    out = tmp / "out"
+    assert runner.invoke(app, ["run", str(rig), str(log), "--out", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["run", str(rig), str(log), "--out", str(out)])
+    assert r.exit_code == 0
+    assert "held a previous run: overwriting estimate.tum" in " ".join(r.stderr.split()) and "run.json" in r.stderr
