@@ -135,8 +135,8 @@ def test_unknown_sensor_ids_keep_the_ledger_bounded():
     assert est.rejections[(OTHER_IDS, "unknown sensor")] == 5001 - UNKNOWN_IDS_NAMED
     assert sum(len(v) for v in est.intake.ledger.examples.values()) <= 3 * len(keys)
     assert est.clock == 0.0   # the gps' readings still pass
-    est.process(M.make("gps", 0.5, [0.0, 0.0, 0.0]))
-    assert est.clock == 0.5 and sum(est.rejections.values()) == 5001
+    est.process(M.make("gps", 0.3, [0.0, 0.0, 0.0]))
+    assert est.clock == 0.3 and sum(est.rejections.values()) == 5001
 
 
 def test_the_runner_counts_received_unknown_ids_as_the_ledger_does():
@@ -200,3 +200,24 @@ def test_a_frozen_receiver_repeating_one_fix_is_refused_from_the_20th_repeat():
     reason = f"value repeated exactly {FROZEN_REPEATS} times in a row or more (a frozen receiver?)"
     assert dict(est.rejections) == {("gps", reason): 30 - FROZEN_REPEATS + 1}
     assert not _play(good).rejections   # a working receiver's fixes: none refused
+
+
+# ---------------------------------------------------------------- one sensor's clock steps
+@pytest.mark.parametrize("step", [1.0, -1.0])
+def test_a_step_in_one_sensors_clock_costs_that_sensor_only(step):
+    good = _noisy_gps(10.0)
+    # live: each fix comes when it comes, stamped by the stepped clock
+    stepped = [M.make(m.sensor_id, m.t_valid + step, m.value) if m.sensor_id == "gps" and m.t_valid > 4.0 else m
+               for m in good]
+    est = _play(stepped)
+    without = _play([m for m in good if not (m.sensor_id == "gps" and m.t_valid > 4.0)])
+    reason = ("arrival time ahead of the other readings' (a wrong clock?)" if step > 0
+              else "arrival time going backwards")
+    assert dict(est.rejections) == {("gps", reason): 6}   # the GPS's six fixes after the step, by name
+    assert np.abs(_positions(est) - _positions(without)).max() <= 1e-9   # every other reading taken
+
+
+def test_a_sensor_left_alone_after_the_others_stop_sets_the_clock_itself():
+    ms = [m for m in _noisy_gps(12.0) if m.sensor_id == "gps" or m.t_valid < 5.0]
+    est = _play(ms)
+    assert not est.rejections and max(s.t for s in est.solutions) >= 11.0

@@ -174,6 +174,10 @@ class EstimatorConfig(_Strict):
         2.0, gt=0, description="a reading arriving more than this after the clock waits until a later "
         "reading (or advance()) confirms its time, and is refused if two later ones arrived well before "
         "it: one wrongly stamped reading cannot move the clock past every other sensor's")
+    sensor_step_s: float = Field(
+        0.5, gt=0, description="a reading arriving more than this after a clock another sensor's reading "
+        "set waits as clock_confirm_s says: a step ahead in one sensor's clock refuses that sensor's "
+        "readings, not every other sensor's")
     max_clock_jump_s: float = Field(
         600.0, gt=0, description="a reading arriving more than this after the clock is rejected (a wrong "
         "clock); across a real gap of that length call advance()")

@@ -87,8 +87,10 @@ class Estimator:
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
         time of validity seen, commit everything and iterate."""
-        self.intake.refuse_held()
-        return self.scheduler.finish(self.intake.clock, self.assembly.last_valid, iterations)
+        sols: list[Solution] = []
+        for x in self.intake.end():   # the held readings nothing contradicted
+            sols += self._take(x)
+        return sols + self.scheduler.finish(self.intake.clock, self.assembly.last_valid, iterations)
 
     def run(self, measurements, progress=None) -> list[Solution]:
         """Process a whole stream (already in arrival order) and finish."""

@@ -46,6 +46,7 @@ class Intake:
         self.ledger = Ledger()
         self.sensors = sensors
         self.repeats = Repeats()
+        self._clock_by: str | None = None   # the sensor whose reading set the clock (None: advance, the start)
         self._held: list[Measurement] = []   # readings far ahead of the clock, until confirmed
         self._contradicted = 0   # readings since that arrived well before them
 
@@ -80,11 +81,20 @@ class Intake:
         if self._held and self._refused(m):   # a refused reading confirms no held one
             return
         yield from self._release(m)
-        if m.t_arrival > self.clock + self.cfg.clock_confirm_s - 1e-9:
-            self._held.append(m)   # until another sensor, or advance(), confirms its time
+        if self._ahead(m):
+            if not self._refused(m):
+                self._held.append(m)   # until another sensor, or advance(), confirms its time
             return
         if not self._refused(m):
             yield self._pass(m)
+
+    def _ahead(self, m: Measurement) -> bool:
+        """Far enough ahead of the clock to wait for a confirmation: clock_confirm_s, or
+        sensor_step_s past a clock another sensor set (a step in this sensor's clock,
+        while the others go on; a sensor left alone sets the clock itself)."""
+        lead = m.t_arrival - self.clock + 1e-9
+        return lead > self.cfg.clock_confirm_s or (lead > self.cfg.sensor_step_s
+                                                   and self._clock_by not in (None, m.sensor_id))
 
     def advance(self, t: float) -> Iterator[Measurement]:
         """Move the clock to t without a reading; yields the held readings t confirms."""
@@ -98,13 +108,19 @@ class Intake:
                 f"more than max_clock_jump_s ({self.cfg.max_clock_jump_s:g} s): a Unix or millisecond "
                 "time among times since start? Advance in steps across a real gap that long")
         yield from self._release(None, t)
-        self.clock = max(self.clock, t)
+        if t > self.clock:
+            self.clock, self._clock_by = t, None
 
-    def refuse_held(self) -> None:
-        """No more readings will come: nothing can confirm the held ones' time."""
-        for x in self._held:
-            self.ledger.reject(x, AHEAD)
-        self._held = []
+    def end(self) -> Iterator[Measurement]:
+        """No more readings will come. The held readings within clock_confirm_s of the
+        clock that no reading contradicted are let in (a late sensor's last readings
+        come after the others' end); nothing can confirm the others' time."""
+        held, self._held = self._held, []
+        for x in held:
+            if self._contradicted or x.t_arrival > self.clock + self.cfg.clock_confirm_s - 1e-9:
+                self.ledger.reject(x, AHEAD)
+            elif not self._refused(x):
+                yield self._pass(x)
 
     def _refused(self, m: Measurement) -> bool:
         r = self.screen(m)
@@ -114,7 +130,7 @@ class Intake:
 
     def _pass(self, m: Measurement) -> Measurement:
         if m.t_arrival > self.clock:
-            self.clock = m.t_arrival
+            self.clock, self._clock_by = m.t_arrival, m.sensor_id
         return m
 
     def _release(self, m: Measurement | None, t: float | None = None) -> Iterator[Measurement]:
