@@ -77,7 +77,8 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         rep = run_unknown_ids(unknown_ids)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(rep, indent=2))
-        console.print(f"{rep['readings']} readings of unknown ids: {rep['readings_per_s']:,.0f} refused a second, "
+        console.print(f"{rep['readings']} readings of unknown ids: {rep['readings_per_s']:,.0f} refused a second "
+                      f"({rep['readings_per_cpu_s']:,.0f} a CPU second), "
                       f"peak resident memory +{rep['peak_rss_growth_mb']:.1f} MB, {rep['ledger_keys']} ledger keys; "
                       f"wrote {out}")
         return

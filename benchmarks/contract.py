@@ -248,7 +248,7 @@ def run_late(n: int, seed: int = 0, echo=None) -> dict:
 # ---------------------------------------------------------------- unknown sensor ids
 def run_unknown_ids(n: int) -> dict:
     """n readings, each of a sensor id never seen before, through process(): the rate they
-    are refused at and the growth of the process's peak resident memory meanwhile (the
+    are refused at (per second of wall and of CPU time) and the growth of the process's peak resident memory meanwhile (the
     readings are made one at a time, so what grows is what the estimator keeps)."""
     import resource
     est = Estimator(parse_rig(RIG))
@@ -256,12 +256,14 @@ def run_unknown_ids(n: int) -> dict:
     logging.disable(logging.CRITICAL)
     try:
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
             est.process(M(f"junk{i}", 1.0, 1.0, value))
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     finally:
         logging.disable(logging.NOTSET)
+    # per CPU second too: on a shared machine the wall rate says more about the others' load
     return {"readings": n, "refused": sum(est.rejections.values()), "readings_per_s": n / wall,
+            "readings_per_cpu_s": n / cpu,
             "peak_rss_growth_mb": (rss1 - rss0) / 1024, "ledger_keys": len(est.rejections), "wall_s": wall}
