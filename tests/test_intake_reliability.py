@@ -221,3 +221,11 @@ def test_a_sensor_left_alone_after_the_others_stop_sets_the_clock_itself():
     ms = [m for m in _noisy_gps(12.0) if m.sensor_id == "gps" or m.t_valid < 5.0]
     est = _play(ms)
     assert not est.rejections and max(s.t for s in est.solutions) >= 11.0
+
+
+def test_re_sent_copies_of_a_fix_are_duplicates_not_a_frozen_receiver():
+    good = _noisy_gps(6.0)
+    fix = next(m for m in good if m.sensor_id == "gps" and m.t_valid > 2.0)
+    copies = [M.make("gps", fix.t_valid, fix.value, t_arrival=fix.t_valid + k * 1e-4) for k in range(1, 31)]
+    est = _play(sorted(good + copies, key=lambda m: m.t_arrival))
+    assert dict(est.rejections) == {("gps", "duplicate reading (same time and value)"): 30}

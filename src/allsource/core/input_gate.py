@@ -165,12 +165,15 @@ class Repeats:
     value changes."""
 
     def __init__(self):
-        self._last: dict[str, tuple[bytes, int]] = {}   # sensor -> (its last value, readings in a row)
+        # sensor -> its last reading's time and value, and the times in a row with that value
+        self._last: dict[str, tuple[float, bytes, int]] = {}
 
     def check(self, m: Measurement) -> None:
-        v = np.asarray(m.value, float).tobytes()
-        last, n = self._last.get(m.sensor_id, (None, 0))
+        t, v = float(m.t_valid), np.asarray(m.value, float).tobytes()
+        last_t, last, n = self._last.get(m.sensor_id, (None, None, 0))
+        if t == last_t and v == last:   # a re-sent copy is a duplicate, not a repeat
+            return
         n = n + 1 if v == last else 1
-        self._last[m.sensor_id] = (v, n)
+        self._last[m.sensor_id] = (t, v, n)
         if n >= FROZEN_REPEATS:
             raise Reject(f"value repeated exactly {FROZEN_REPEATS} times in a row or more (a frozen receiver?)")
