@@ -248,8 +248,9 @@ def run_late(n: int, seed: int = 0, echo=None) -> dict:
 # ---------------------------------------------------------------- unknown sensor ids
 def run_unknown_ids(n: int) -> dict:
     """n readings, each of a sensor id never seen before, through process(): the rate they
-    are refused at (per second of wall and of CPU time) and the growth of the process's peak resident memory meanwhile (the
-    readings are made one at a time, so what grows is what the estimator keeps)."""
+    are refused at (per second of wall and of CPU time) and the growth of the process's
+    peak resident memory meanwhile (the readings are made one at a time, so what grows is
+    what the estimator keeps)."""
     import resource
     est = Estimator(parse_rig(RIG))
     value = np.zeros(3)
