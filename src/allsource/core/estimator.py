@@ -51,7 +51,9 @@ class Estimator:
         self.sensors = Plugins(rig, registry, cfg, self.smoother)
         self.book = FactorBook()
         self.graph = StateGraph(cfg, self.sensors.motion, self.book, cfg.state_constraints())
-        self.intake = Intake(cfg, rig.initial.t, self.sensors)
+        # a reading the assembly would refuse is refused before it moves the clock
+        self.intake = Intake(cfg, rig.initial.t, self.sensors,
+                             lambda m: self.assembly.refusal(m, self.scheduler.cutoff_before(m.t_arrival)))
         self.solver = Solver(cfg, self.smoother, self.graph, self.book, self.intake.ledger, self.sensors, record)
         self.graph.estimate_of = self.solver.read_state
         self.innovation = InnovationGate(cfg, rig, self.graph, self.solver, self.sensors, self.intake.ledger)
@@ -85,8 +87,10 @@ class Estimator:
     def finish(self, iterations: int = 5) -> list[Solution]:
         """No more readings will come: make the remaining states up to the last
         time of validity seen, commit everything and iterate."""
-        self.intake.refuse_held()
-        return self.scheduler.finish(self.intake.clock, self.assembly.last_valid, iterations)
+        sols: list[Solution] = []
+        for x in self.intake.end():   # the held readings nothing contradicted
+            sols += self._take(x)
+        return sols + self.scheduler.finish(self.intake.clock, self.assembly.last_valid, iterations)
 
     def run(self, measurements, progress=None) -> list[Solution]:
         """Process a whole stream (already in arrival order) and finish."""
@@ -158,6 +162,12 @@ class Estimator:
     @property
     def rejections(self) -> Counter:
         return self.intake.ledger.counts
+
+    @property
+    def substituted(self) -> Counter:
+        """(sensor, what): readings taken with a part replaced (a covariance of NaN or 0:
+        the rig's noise)."""
+        return self.intake.ledger.substituted
 
     @property
     def gate_overruled(self) -> Counter:

@@ -17,6 +17,7 @@ import numpy as np
 from ..measurement import Measurement
 from ..api import Reject
 
+UNKNOWN_SENSOR = "unknown sensor"
 NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
 # no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
 # a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
@@ -30,6 +31,20 @@ def is_time(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
+def finite_time(x) -> float | None:
+    """x as a float number of seconds, or None when it is no time or not finite
+    (an int or Fraction beyond the float range overflows: no time either)."""
+    if type(x) is float:
+        return x if math.isfinite(x) else None
+    if not is_time(x):
+        return None
+    try:
+        x = float(x)
+    except (OverflowError, ValueError, TypeError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def check_arrival(m: Measurement, clock: float, cfg) -> None:
     """The checks of a reading's arrival time against the clock."""
     if not isinstance(m.sensor_id, str):
@@ -37,7 +52,7 @@ def check_arrival(m: Measurement, clock: float, cfg) -> None:
     if not (is_time(m.t_arrival) and is_time(m.t_valid)):
         raise Reject("time must be a real number",
                      f"t_valid {type(m.t_valid).__name__}, t_arrival {type(m.t_arrival).__name__}")
-    if not (math.isfinite(m.t_arrival) and math.isfinite(m.t_valid)):
+    if finite_time(m.t_arrival) is None or finite_time(m.t_valid) is None:
         raise Reject("non-finite time")
     if m.t_arrival < clock - 1e-9:
         raise Reject("arrival time going backwards")
@@ -47,10 +62,24 @@ def check_arrival(m: Measurement, clock: float, cfg) -> None:
         raise Reject("arrival time jumps ahead by more than max_clock_jump_s")
 
 
+def unknown_covariance(m: Measurement) -> bool:
+    """A covariance of the right size with a NaN or a zero variance in it: the
+    sender's "not known" (ROS gives zeros), for which the rig's noise serves."""
+    c = m.covariance
+    if c is None:
+        return False
+    c = np.asarray(c)
+    n = np.size(m.value)
+    if c.dtype.kind not in "fiu" or c.ndim != 1 or c.size not in (n * n, n, 1) or not n:
+        return False
+    diag = c[::n + 1] if c.size == n * n else c
+    return bool(np.isnan(c).any() or (diag == 0).any())
+
+
 def check_reading(m: Measurement, plugin, active: bool) -> None:
     """The checks of a reading on its own (no state of the estimator needed)."""
     if plugin is None:
-        raise Reject("unknown sensor")
+        raise Reject(UNKNOWN_SENSOR)
     if not active:
         raise Reject(NOT_ACTIVE)
     if m.t_valid > m.t_arrival + 1e-9:
@@ -92,26 +121,59 @@ def check_age(m: Measurement, clock: float, cfg) -> None:
 
 class Duplicates:
     """The same reading twice (a re-sent message) would count its information
-    twice. Kept for max_delay_s of arrival time: an older copy is refused by its
-    age anyway. Only readings attached are remembered (`remember`): a copy of a
-    refused one is not a duplicate."""
+    twice, and so would two readings at one time of a sensor that makes one per
+    time (`one_reading_per_time`: the first is kept). Kept for max_delay_s of
+    arrival time: an older copy is refused by its age anyway. Only readings
+    attached are remembered (`remember`): a copy of a refused one is not a
+    duplicate."""
 
     def __init__(self, max_delay_s: float):
         self.max_delay_s = max_delay_s
-        self._seen: dict[str, tuple[set, deque]] = {}  # recent readings per sensor
+        # per sensor: time of validity -> the values attached at it, and (arrival, time, value) in order
+        self._seen: dict[str, tuple[dict[float, set[bytes]], deque]] = {}
 
-    def check(self, m: Measurement, clock: float) -> None:
+    def check(self, m: Measurement, clock: float, one_per_time: bool = False) -> None:
         seen = self._seen.get(m.sensor_id)
         if seen is None:
-            seen = self._seen[m.sensor_id] = (set(), deque())
-        keys, order = seen
+            seen = self._seen[m.sensor_id] = ({}, deque())
+        at, order = seen
         while order and order[0][0] < clock - self.max_delay_s:
-            keys.discard(order.popleft()[1])
-        if (float(m.t_valid), np.asarray(m.value, float).tobytes()) in keys:
+            _, t, v = order.popleft()
+            at[t].discard(v)
+            if not at[t]:
+                del at[t]
+        values = at.get(float(m.t_valid))
+        if values and np.asarray(m.value, float).tobytes() in values:
             raise Reject("duplicate reading (same time and value)")
+        if values and one_per_time:
+            raise Reject("a second reading at the same time, with another value (the first is kept)")
 
     def remember(self, m: Measurement) -> None:
-        keys, order = self._seen[m.sensor_id]
-        k = (float(m.t_valid), np.asarray(m.value, float).tobytes())
-        keys.add(k)
-        order.append((m.t_arrival, k))
+        at, order = self._seen[m.sensor_id]
+        t, v = float(m.t_valid), np.asarray(m.value, float).tobytes()
+        at.setdefault(t, set()).add(v)
+        order.append((m.t_arrival, t, v))
+
+
+FROZEN_REPEATS = 20   # readings in a row with exactly one value: no noise of a working receiver does that
+
+
+class Repeats:
+    """A value repeated exactly, reading after reading, by a sensor whose noise
+    makes that impossible (`one_reading_per_time`): a frozen receiver sending its
+    last fix again. From the FROZEN_REPEATS-th such reading on, refused until the
+    value changes."""
+
+    def __init__(self):
+        # sensor -> its last reading's time and value, and the times in a row with that value
+        self._last: dict[str, tuple[float, bytes, int]] = {}
+
+    def check(self, m: Measurement) -> None:
+        t, v = float(m.t_valid), np.asarray(m.value, float).tobytes()
+        last_t, last, n = self._last.get(m.sensor_id, (None, None, 0))
+        if t == last_t and v == last:   # a re-sent copy is a duplicate, not a repeat
+            return
+        n = n + 1 if v == last else 1
+        self._last[m.sensor_id] = (t, v, n)
+        if n >= FROZEN_REPEATS:
+            raise Reject(f"value repeated exactly {FROZEN_REPEATS} times in a row or more (a frozen receiver?)")
