@@ -20,6 +20,13 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _fail_stderr(msg: str) -> None:
+    """For commands whose stdout is a protocol (live): the error goes to stderr."""
+    import sys
+    sys.stderr.write(f"error: {msg}\n")
+    raise typer.Exit(2)
+
+
 def _checkout() -> Path | None:
     """The source checkout that holds benchmarks/ (not installed): the current
     directory or a parent, or the one this package runs from (an editable install)."""
@@ -408,42 +415,47 @@ def bench(ctx: typer.Context):
 @app.command()
 def live(rig: Path = typer.Argument(..., help="rig YAML"),
          predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time"),
-         socket_path: Optional[Path] = typer.Option(None, "--socket", help="serve one client on this Unix socket "
+         socket_path: Optional[Path] = typer.Option(None, "--socket", help="serve on this Unix socket "
                                                     "instead of stdin/stdout"),
-         tcp: Optional[int] = typer.Option(None, help="serve one client on this TCP port of 127.0.0.1 instead"),
+         tcp: Optional[int] = typer.Option(None, help="serve on this TCP port of 127.0.0.1 instead"),
          foxglove_port: Optional[int] = typer.Option(None, help="also serve the solutions to Foxglove on this "
                                                      "WebSocket port (the foxglove extra)")):
-    """Drive the estimator from any robot stack without ROS: JSON lines in, one per reading
-    ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}) or {"advance": t};
-    JSON lines out, one per solution ({"type": "solution", "t", "t_update", "position",
-    "quaternion_xyzw", "velocity", "position_cov"}) and with --predict one per IMU reading
-    ({"type": "prediction", ...}). A malformed line is answered with {"type": "error"} (and on
-    stderr) and skipped. The end of the input finishes the run; then {"type": "rejections"}."""
+    """Drive the estimator from any robot stack without ROS (docs/live.md): JSON lines in, one
+    per reading ({"sensor": id, "t": t_valid, "value": [...], optional "t_arrival", "cov"}),
+    {"advance": t} or {"finish": true}; JSON lines out: "ready" (the protocol version), one
+    "solution" per update, with --predict one "prediction" per IMU reading, one "refused" per
+    refused reading and one "error" per bad line (each with its line number; errors also on
+    stderr). The finish (or the end of stdin) writes the last solutions and "rejections". A socket
+    serves one client at a time; one that goes away leaves the estimator's state to the next."""
     import sys
     from .estimator import Estimator
-    from .live import run_lines, serve
+    from .live import live_rig, read_lines, run_lines, serve
     from .rig import RigError, load_rig
     from .registry import default_registry
     if socket_path is not None and tcp is not None:
-        _fail("--socket or --tcp, not both")
+        _fail_stderr("--socket or --tcp, not both")
     from .viz import SinkError, make_sinks
     try:
-        est = Estimator(load_rig(rig, default_registry()))
+        est = Estimator(live_rig(load_rig(rig, default_registry())))
         sinks = make_sinks(est.rig, foxglove_port=foxglove_port)
     except (RigError, ValueError, SinkError) as e:
-        _fail(str(e))
+        _fail_stderr(str(e))
     try:
         if socket_path is None and tcp is None:
             def write(d):
                 sys.stdout.write(json.dumps(d) + "\n")
                 sys.stdout.flush()
-            run_lines(est, sys.stdin, write, predict, sinks=sinks)
+            try:
+                run_lines(est, read_lines(sys.stdin.buffer), write, predict, sinks=sinks)
+            except BrokenPipeError:
+                sys.stderr.write("error: the reader of the answers went away\n")
+                raise typer.Exit(1)
             return
         try:
             serve(est, tcp if tcp is not None else str(socket_path), predict,
                   ready=lambda where: sys.stderr.write(f"listening on {where}\n"), sinks=sinks)
         except (OSError, ValueError) as e:
-            _fail(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
+            _fail_stderr(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
     finally:
         for sk in sinks:
             sk.close()

@@ -194,6 +194,10 @@ class EstimatorConfig(_Strict):
     optimizer: Literal["gauss_newton", "dogleg"] = Field(
         "gauss_newton", description="iSAM2's step: Gauss-Newton, or Powell's dogleg (a trust region: a "
         "step that would increase the error is shortened)")
+    history: int | None = Field(
+        None, ge=1, description="the newest solutions and marginalized states' estimates kept in memory "
+        "(a live session's memory stays bounded); None: all of them for a batch run (allsource run "
+        "writes the whole trajectory), 3600 for allsource live")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
     def resolved(self, smoother: str | None = None, robust: bool = False) -> "EstimatorConfig":

@@ -16,7 +16,7 @@ applied. The sensor types come from the registry the caller passes in.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 
 import gtsam
 import numpy as np
@@ -164,7 +164,8 @@ class Estimator:
         return self.innovation.overruled
 
     @property
-    def solutions(self) -> list[Solution]:
+    def solutions(self) -> deque[Solution]:
+        """The solutions of the updates so far (the newest `estimator.history`)."""
         return self.scheduler.solutions
 
     @property
@@ -172,7 +173,7 @@ class Estimator:
         return self.solver.records
 
     @property
-    def archive(self) -> list:
+    def archive(self) -> deque:
         return self.solver.archive
 
     @property

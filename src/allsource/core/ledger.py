@@ -14,6 +14,7 @@ import logging
 import math
 import re
 from collections import Counter
+from typing import Callable
 
 from ..measurement import Measurement
 from .input_gate import is_time
@@ -39,9 +40,14 @@ class Ledger:
         self.counts: Counter[tuple[str, str]] = Counter()
         # (sensor, reason) -> the first readings rejected for it, as (t_valid, full message)
         self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
+        # called with (reading, reason, detail) for each refused reading: the live
+        # protocol answers each one with its input line. It must not raise
+        self.listener: Callable[[Measurement, str, str], None] | None = None
 
     def reject(self, m: Measurement, reason: str, detail: str = "") -> None:
         self.count(sensor_key(m.sensor_id), reason, m.t_valid, detail)
+        if self.listener is not None:
+            self.listener(m, reason, detail)
 
     def count(self, sensor: str, reason: str, t=math.nan, detail: str = "") -> None:
         """One refused reading (or factor) of `sensor`, counted under its reason (a

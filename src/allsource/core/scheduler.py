@@ -9,6 +9,7 @@ of the active sensors: no reading valid before the horizon can still arrive.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 from ..factors.custom import callbacks
 from .assembly import Assembly
@@ -23,7 +24,7 @@ class Scheduler:
         self.assembly = assembly
         self.solver = solver
         self.next_tick = t0 + self.period
-        self.solutions: list[Solution] = []
+        self.solutions: deque[Solution] = deque(maxlen=cfg.history)   # the newest `history` (None: all)
 
     def run_due(self, t: float, inclusive: bool = False) -> list[Solution]:
         """Run the periodic updates due before time t (at t too if inclusive)."""

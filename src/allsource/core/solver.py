@@ -11,7 +11,7 @@ covariances, and the smoothed trajectory.
 from __future__ import annotations
 
 import logging
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import gtsam
@@ -79,7 +79,8 @@ class Solver:
         thresholds = relinearize_thresholds(cfg, sensors.motion.variables)
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"))
         self.records: list[Transaction] | None = [] if record else None
-        self.archive: list[tuple[float, gtsam.Pose3, np.ndarray]] = []  # marginalized states' last estimates
+        # marginalized states' last estimates, the newest `history` of them (None: all)
+        self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
         self.failed_updates: list[str] = []   # backend errors the estimator went on after
         self.rebuilds = 0                      # backend rebuilt after a failed update
         self.factorization_fallbacks = 0       # Cholesky failed, QR took over
