@@ -1,6 +1,6 @@
 """`allsource bench ...`: the command line of the bench (the installed CLI
 runs it as `python -m benchmarks.cli` in the source checkout). Thin: every
-mode is one call into bench.py, contract.py, compare.py or bench_real.py."""
+mode is one call into bench.py, contract.py, compare.py, bench_real.py or live_memory.py."""
 
 from __future__ import annotations
 
@@ -40,6 +40,8 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                        "with junk (benchmarks/contract.py); exit 1 on a violation"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
                                      "seeds of the demo (IMU + GPS)"),
+          live_hours: float = typer.Option(0.0, help="instead: resident memory of a simulated live session of "
+                                           "this many hours fed at full speed (benchmarks/live_memory.py)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
                                     "adaptive mixture)"),
           against: Optional[str] = typer.Option(None, help="instead: figures unchanged against this git revision "
@@ -59,6 +61,15 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
+    if live_hours:
+        from .live_memory import run_live_memory
+        rep = run_live_memory(live_hours, echo=lambda s: console.print(s))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"{rep['hours']:g} h in {rep['wall_s']:.0f} s: "
+                      f"{rep.get('growth_after_30min_mb', float('nan')):+.1f} MB after minute 30 "
+                      f"({rep.get('slope_mb_per_hour', float('nan')):+.2f} MB/h); wrote {out}")
+        return
     if gnss:
         from .bench_real import run_gnss_bench
         try:

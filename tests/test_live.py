@@ -203,6 +203,14 @@ class _Reader:
         return self.got
 
 
+def _send_while_reading(conn, data: bytes) -> threading.Thread:
+    """Send from a thread: the server answers while it reads, so a client that
+    only sends would fill both buffers."""
+    th = threading.Thread(target=conn.sendall, args=(data,), daemon=True)
+    th.start()
+    return th
+
+
 def _tcp_session(port, lines, junk_lines, drop_after: int):
     """Sends the lines over TCP: drops the connection (a reset) after line
     drop_after once its answer came, reconnects and sends the rest, then the
@@ -214,15 +222,18 @@ def _tcp_session(port, lines, junk_lines, drop_after: int):
     second = socket.create_connection(("127.0.0.1", port))
     refusal = [json.loads(x) for x in second.makefile("rb")]
     second.close()
-    first.sendall(b"\n".join(lines[:drop_after]) + b"\n")
+    sending = _send_while_reading(first, b"\n".join(lines[:drop_after]) + b"\n")
     r1.until(lambda d: d.get("line") == drop_after)
+    sending.join()
     first.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+    r1.rd.close()   # (the socket closes once its file does)
     first.close()   # a reset, not a finish
     again = socket.create_connection(("127.0.0.1", port))
     r2 = _Reader(again)
     ready = r2.until(lambda d: True)[0]
-    again.sendall(b"\n".join(lines[drop_after:]) + b'\n{"finish": true}\n')
+    sending = _send_while_reading(again, b"\n".join(lines[drop_after:]) + b'\n{"finish": true}\n')
     r2.until(lambda d: d["type"] == "rejections")
+    sending.join()
     again.close()
     got = r1.got + [dict(d, line=d["line"] + drop_after) if d.get("line") else d for d in r2.got[1:]]
     return got, refusal, ready

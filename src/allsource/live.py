@@ -19,7 +19,7 @@ client that goes away leaves the estimator as it was for the next one.
 from __future__ import annotations
 
 import json
-import logging
+import select
 import selectors
 import socket
 import sys
@@ -33,8 +33,6 @@ from scipy.spatial.transform import Rotation
 
 from .measurement import Measurement
 from .rig import Rig
-
-log = logging.getLogger(__name__)
 
 PROTOCOL = 1
 MAX_LINE_BYTES = 1 << 20   # a longer line is answered with an error and skipped
@@ -384,9 +382,9 @@ def serve(est, address: str | int, predict: bool = False, ready: Callable[[objec
 def _alive(conn: socket.socket) -> bool:
     """False when the peer closed or reset the connection (bytes it sent are still to be read)."""
     try:
-        return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
-    except BlockingIOError:
-        return True
+        if not select.select([conn], [], [], 0)[0]:
+            return True   # nothing to read: not closed
+        return conn.recv(1, socket.MSG_PEEK) != b""
     except OSError:
         return False
 
