@@ -365,3 +365,25 @@ def test_a_session_over_a_socket_equals_the_stdin_one(tmp_path, kind):
     assert both[-1] == ref[-1] and both[-1]["type"] == "rejections"
     if kind == "unix":
         assert not Path(where).exists()   # removed when the session ends
+
+
+# ---------------------------------------------------------------------------- bounded history
+
+
+def test_the_history_bound_keeps_the_newest_solutions_and_archived_states():
+    """estimator.history bounds what a session keeps; a batch run keeps all."""
+    lines = _clean(30.0)
+    rig = parse_rig({**RIG, "estimator": {"history": 5, "lag_s": 5.0}})
+    est = Estimator(rig)
+    run_lines(est, lines, lambda d: None, errors=lambda s: None)
+    assert len(est.solutions) == 5 and len(est.archive) == 5
+    assert [s.t_update for s in est.solutions][-1] >= 30.0
+    assert est.archive[-1][0] < est.trajectory()[5][0]   # the archive is followed by the window
+    unbounded = Estimator(parse_rig({**RIG, "estimator": {"lag_s": 5.0}}))
+    run_lines(unbounded, lines, lambda d: None, errors=lambda s: None)
+    assert len(unbounded.solutions) == 30 and len(unbounded.archive) > 20
+    # the newest are those of the unbounded run
+    for a, b in zip(est.solutions, list(unbounded.solutions)[-5:]):
+        np.testing.assert_allclose(a.pose.translation(), b.pose.translation(), atol=1e-9)
+    assert live_rig(parse_rig(RIG)).estimator.history == LIVE_HISTORY
+    assert live_rig(rig).estimator.history == 5
