@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from allsource.estimator import Estimator
-from allsource.live import LIVE_HISTORY, PROTOCOL, MAX_LINE_BYTES, live_rig, parse, BadLine, run_lines, serve
+from allsource.live import LIVE_HISTORY, MAX_LINE_BYTES, PROTOCOL, BadLine, live_rig, parse, run_lines, serve
 from allsource.rig import dump_rig, parse_rig
 from benchmarks.contract import RIG, good_stream
 
@@ -162,7 +162,8 @@ def test_the_process_survives_each_reproducer_and_answers_it(rig_file):
     """The issue's reproducers, through `allsource live --predict` under a strict
     locale: exit 0, one error line each, every reading after them taken."""
     clean = _clean()
-    bad = [f'{{"advance": {BIG}}}'.encode(), f'{{"sensor": "imu", "t": {BIG}, "value": [0, 0, 9.81, 0, 0, 0]}}'.encode(),
+    bad = [f'{{"advance": {BIG}}}'.encode(),
+           f'{{"sensor": "imu", "t": {BIG}, "value": [0, 0, 9.81, 0, 0, 0]}}'.encode(),
            b'{"sensor": "gps", "t": 1.0, "value": [' + BIG.encode() + b', 0, 0]}',
            b'{"sensor": "gps", "t": 1.0, "value": [0, 0, 0], "cov": [' + BIG.encode() + b']}',
            b"[" * 100_000 + b"]" * 100_000, b'{"sensor": ["imu"], "t": 1.0, "value": [0, 0, 9.81, 0, 0, 0]}',
@@ -211,7 +212,7 @@ def _send_while_reading(conn, data: bytes) -> threading.Thread:
     return th
 
 
-def _tcp_session(port, lines, junk_lines, drop_after: int):
+def _tcp_session(port, lines, drop_after: int):
     """Sends the lines over TCP: drops the connection (a reset) after line
     drop_after once its answer came, reconnects and sends the rest, then the
     finish; a second client tries to connect meanwhile. The answers, renumbered
@@ -258,7 +259,7 @@ def test_twenty_kinds_of_junk_at_three_places_on_stdin_and_over_tcp(rig_file):
     srv, port, err = _start_server(rig_file, "--tcp", "0")
     try:
         drop_after = max(n for n in junk_lines if n < len(lines) // 2)   # a bad line halfway
-        got, refusal, ready = _tcp_session(port, lines, junk_lines, drop_after)
+        got, refusal, ready = _tcp_session(port, lines, drop_after)
         assert srv.wait(60) == 0
     finally:
         srv.kill()

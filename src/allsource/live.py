@@ -106,7 +106,8 @@ def parse(raw: bytes | str, n: int) -> dict:
         raise BadLine(f"a reading needs {', '.join(missing)}")
     unknown = sorted(set(d) - READING_KEYS)
     if unknown:
-        raise BadLine(f"unknown field {', '.join(map(repr, unknown))} (a reading has {', '.join(sorted(READING_KEYS))})")
+        raise BadLine(f"unknown field {', '.join(map(repr, unknown))} "
+                      f"(a reading has {', '.join(sorted(READING_KEYS))})")
     if not isinstance(d["sensor"], str):
         raise BadLine(f'"sensor" must be a string, got {type(d["sensor"]).__name__}')
     t = _number(d, "t")
