@@ -229,3 +229,12 @@ def test_re_sent_copies_of_a_fix_are_duplicates_not_a_frozen_receiver():
     copies = [M.make("gps", fix.t_valid, fix.value, t_arrival=fix.t_valid + k * 1e-4) for k in range(1, 31)]
     est = _play(sorted(good + copies, key=lambda m: m.t_arrival))
     assert dict(est.rejections) == {("gps", "duplicate reading (same time and value)"): 30}
+
+
+def test_a_reading_held_far_ahead_does_not_age_out_the_duplicate_memory():
+    """A fix 11 s ahead of the clock (held), then a re-sent copy of a fix already taken:
+    the copy is still a duplicate (the memory ages on the confirmed clock, not on the
+    held reading's arrival), and both are counted once."""
+    from benchmarks.contract import good_stream, violations
+    good = good_stream()
+    assert violations(good, [("future", 103, 11.0), ("duplicate", 104, 3.0)], None, set()) == []

@@ -97,8 +97,9 @@ class Assembly:
         try:
             self._check_window(m, cutoff)
             if m.sensor_id != self.sensors.motion_id:
-                self.duplicates.check(m, max(self.intake.clock, m.t_arrival),
-                                      self.sensors.plugins[m.sensor_id].one_reading_per_time)
+                # the memory is kept on the confirmed clock: a reading far ahead of it (held, or a
+                # wrong stamp) must not age the remembered readings out
+                self.duplicates.check(m, self.intake.clock, self.sensors.plugins[m.sensor_id].one_reading_per_time)
         except Reject as r:
             return r
         return None

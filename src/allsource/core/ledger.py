@@ -16,6 +16,7 @@ import logging
 import math
 import re
 from collections import Counter
+from typing import Callable
 
 from ..measurement import Measurement
 from .input_gate import UNKNOWN_SENSOR, finite_time
@@ -46,6 +47,9 @@ class Ledger:
         self.examples: dict[tuple[str, str], list[tuple[float, str]]] = {}
         self._unknown: set[str] = set()   # the unknown sensor ids counted by name
         self.substituted: Counter[tuple[str, str]] = Counter()   # (sensor, what): readings taken amended
+        # called with (reading, reason, detail) for each refused reading: the live
+        # protocol answers each one with its input line. It must not raise
+        self.listener: Callable[[Measurement, str, str], None] | None = None
 
     def substitute(self, m: Measurement, what: str) -> None:
         """A reading taken with a part of it replaced (not a rejection)."""
@@ -60,6 +64,8 @@ class Ledger:
             else:
                 sensor = OTHER_IDS
         self.count(sensor, reason, m.t_valid, detail)
+        if self.listener is not None:
+            self.listener(m, reason, detail)
 
     def counted_as(self, sensor_id) -> str:
         """The id the rejections of a sensor not in the rig are counted under."""
