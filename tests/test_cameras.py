@@ -194,6 +194,68 @@ def test_a_track_whose_observations_all_left_the_window_is_over():
     assert [f.t for f, _ in decided] == [11.0] and ts.alive[7].length == 1
 
 
+def test_a_reanchored_observation_projects_as_the_original():
+    """At the estimates, the factor moved onto a staying body (through their
+    relative pose) has the error of the factor on the leaving body, and the
+    landmark is a variable of it (it can be relinearized)."""
+    from allsource.vision.maturity import CameraModel, MaturityEngine, MaturityParams
+    from allsource.vision.tracks import Observation
+    for baseline in (None, 0.3):
+        cam = CameraModel(gtsam.Cal3_S2(*K5), B_P_C, 1.0, baseline)
+        eng = MaturityEngine(cam, MaturityParams())
+        leaving, stay = _state(0, 0.0), _state(1, 1.0)
+        stay_pose = POSE.compose(gtsam.Pose3(gtsam.Rot3.Ypr(0.1, -0.03, 0.02), np.array([9.0, 0.5, 0.2])))
+        cams = cam.camera_poses(POSE)
+        zs = [np.asarray(gtsam.PinholeCameraCal3_S2(P, cam.K).project(POINT)) + 0.7 for P in cams]
+        z = np.array([zs[0][0], zs[1][0], zs[0][1]]) if baseline else zs[0]
+        o = Observation(leaving, z)
+        v = gtsam.Values()
+        v.insert(leaving.pose, POSE)
+        v.insert(stay.pose, stay_pose)
+        v.insert(gtsam.symbol("l", 0), gtsam.Point3(POINT))
+        before = eng.projection_factor(o, gtsam.symbol("l", 0)).unwhitenedError(v)
+        o.host, o.rel = stay, stay_pose.between(POSE)
+        f = eng.projection_factor(o, gtsam.symbol("l", 0))
+        assert list(f.keys()) == [stay.pose, gtsam.symbol("l", 0)]
+        np.testing.assert_allclose(f.unwhitenedError(v), before, atol=1e-9)
+        assert np.linalg.norm(before) > 0.5   # the check is not on a zero error
+
+
+@pytest.mark.slow
+def test_no_landmark_is_frozen_while_a_staying_state_observes_it():
+    """Under the fixed lag, a landmark that stays keeps no factor on the states
+    that leave (re-anchored), so iSAM2 never holds a landmark that is still
+    observed at its first linearization point; with the leaving observations
+    in the marginal, 137 such landmarks at once in these 25 s (measured)."""
+    from allsource.vision import maturity
+    sc, ids = _scenario(25.0, maturity={"leaving_observations": "reanchor"})
+    sc = sc.model_copy(update={"seed": 16})
+    for s in sc.sensors:
+        if s.type == "camera":
+            s.params["selection"] = {**s.params["selection"], "enabled": False}
+    res = simulate(sc, ids)
+    est = Estimator(res.rig)
+    engines = [p.engine for p in est.plugins.values() if isinstance(getattr(p, "engine", None),
+                                                                      maturity.MaturityEngine)]
+    worst, updates = 0, 0
+    for m in res.measurements:
+        if not est.process(m):
+            continue
+        updates += 1
+        frozen = est.backend.frozen()
+        observed = 0
+        for eng in engines:
+            for tr in eng._landmarks.values():
+                if tr.landmark in frozen and any(o.handle is not None and o.handle.live
+                                                 for o in (*tr.obs, *tr.reanchored)):
+                    observed += 1
+        worst = max(worst, observed)
+    moved = sum(eng.reanchored_observations for eng in engines)
+    assert updates >= 20
+    assert moved > 1000, moved          # 13,261 measured
+    assert worst == 0, worst
+
+
 # ------------------------------------------------------------------ system (simulated)
 def _scenario(duration, cams=("cam_front", "cam_left", "cam_right"), **params):
     sc = load_scenario("cameras")

@@ -74,14 +74,14 @@ class MaturityParams(BaseModel):
     max_landmarks: int | None = Field(None, ge=0, description="landmark variables of this camera observed "
                                       "within the fixed-lag window (lag_s, whatever the backend) at most; a "
                                       "track that matures beyond it stays stage 1 (None: no limit)")
-    # None by default (all keep them): dropping loses what those observations held, which one
-    # camera cannot spare (IMU + front camera, Scenario 1, 90 s: RMS 151 m with 0 against 6.9 m).
-    # A landmark that keeps them joins the marginal, and iSAM2's fixed-lag smoother never
-    # relinearizes a variable of a marginal factor again (docs/cameras.md: the open problem)
-    marginal_landmarks: int | None = Field(
-        None, ge=0, description="fixed lag: landmarks that stay and keep the observations of the states that "
-        "leave, per update and camera (the most observed first); the others lose them (None: all keep "
-        "them). Each one kept joins the marginal, and every later update re-eliminates it")
+    # iSAM2's fixed-lag smoother never relinearizes a variable of a marginal factor again: a
+    # landmark that stays while its leaving observations join the marginal is frozen where it
+    # was first triangulated, and IMU + cameras ran away (docs/cameras.md, "Under the fixed lag")
+    leaving_observations: Literal["reanchor", "drop", "marginal"] = Field(
+        "reanchor", description="fixed lag: what becomes of a leaving state's observation of a landmark "
+        "that stays. reanchor: it moves onto the landmark's earliest staying observer, the two bodies "
+        "held at their estimated relative pose; drop: it is lost; marginal: it joins the marginal "
+        "(the landmark is frozen)")
 
 
 @dataclass
@@ -136,7 +136,8 @@ class MaturityEngine:
         self.stage_counts = {1: 0, 2: 0, 3: 0}  # transitions into each stage
         self.rejected_triangulations = 0
         self.restarts = 0    # tracks that outlived their landmark and started again
-        self.dropped_observations = 0   # of landmarks that stayed, from states that left (_keep_sparse)
+        self.dropped_observations = 0   # from states that left: trimmed smart factors, dropped landmark rays
+        self.reanchored_observations = 0   # moved onto a staying state (_window_edge)
         self._held: dict[int, tuple] = {}   # state index -> (state, tracks with a projection factor on it)
         self._K_inv = np.linalg.inv(cam.K.K())
         self._frames: dict[int, list] = {}
@@ -160,12 +161,15 @@ class MaturityEngine:
         return f
 
     def projection_factor(self, o, landmark_key: int):
+        """On the pose of the observation's host (its own state unless re-anchored)."""
         c = self.cam
+        host = o.host or o.state
+        body_P_cam = c.body_P_cam if o.rel is None else o.rel.compose(c.body_P_cam)
         if c.stereo:
-            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(*o.z[:3]), c.noise(3), o.state.pose,
-                                               landmark_key, self._Ks, False, False, c.body_P_cam)
-        return gtsam.GenericProjectionFactorCal3_S2(o.z[:2], c.noise(2), o.state.pose, landmark_key,
-                                                    c.K, False, False, c.body_P_cam)
+            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(*o.z[:3]), c.noise(3), host.pose,
+                                               landmark_key, self._Ks, False, False, body_P_cam)
+        return gtsam.GenericProjectionFactorCal3_S2(o.z[:2], c.noise(2), host.pose, landmark_key,
+                                                    c.K, False, False, body_P_cam)
 
     def fixed_factor(self, o, point):
         c = self.cam
@@ -307,7 +311,7 @@ class MaturityEngine:
                 self._stage2(tr, ctx)
             else:
                 self._stage3(tr, ctx)
-        self._keep_sparse(ctx)
+        self._window_edge(ctx)
         self._trim_smart(ctx)
 
     def _trim_smart(self, ctx) -> None:
@@ -335,16 +339,21 @@ class MaturityEngine:
             tr.smart = ctx.add_factor(self.smart_factor(tr, keep)) if len(keep) >= 2 or self.cam.stereo else None
             tr.smart_size, tr.smart_obs = (len(keep), keep) if tr.smart is not None else (0, [])
 
-    def _keep_sparse(self, ctx) -> None:
+    def _window_edge(self, ctx) -> None:
         """Before the oldest states leave the window: a landmark that stays
-        loses their observations of it, and its anchor prior moves to the
-        earliest state that stays. Marginalized, those observations would join
-        the landmark and every later state that saw it in one dense marginal
-        factor, re-eliminated at every update, and hold those states'
-        linearization points fixed. OKVIS drops them for the same reason
-        (Leutenegger et al., IJRR 2015); the information they held is lost.
-        Only with `marginal_landmarks` set (see MaturityParams)."""
-        if self.p.marginal_landmarks is None:
+        keeps no factor on them (`leaving_observations`), and its anchor prior
+        moves to its earliest observer that stays. Marginalized, those
+        observations would join the landmark and every later state that saw it
+        in one dense marginal factor, and iSAM2 would hold the landmark where
+        it was first triangulated while the later frames still observe it.
+
+        reanchor: each such observation becomes a projection factor from the
+        landmark's earliest staying observer, through that body's estimated
+        pose relative to the leaving one (what the marginal would keep, given
+        that relative pose; the IMU between them is marginalized as usual), so
+        the landmark stays free and no new pair of variables is tied. drop:
+        OKVIS's choice (Leutenegger et al., IJRR 2015); what they held is lost."""
+        if self.p.leaving_observations == "marginal":
             return
         live, leaving = ctx.live, ctx.leaving
         tracks: dict[int, Track] = {}
@@ -353,31 +362,49 @@ class MaturityEngine:
                 del self._held[idx]
                 if ctx.in_window(state):
                     tracks.update((tr.uid, tr) for tr in trs)
-        cands = []
-        for tr in tracks.values():
+        for tr in sorted(tracks.values(), key=lambda tr: tr.uid):
             if tr.landmark is None:
                 continue
-            held = [o for o in tr.obs if live(o.handle)]
-            leave = [o for o in held if leaving(o.state)]
-            if not leave or len(leave) == len(held):
+            held = [o for o in (*tr.reanchored, *tr.obs) if live(o.handle)]
+            leave = [o for o in held if leaving(o.host or o.state)]
+            prior_leaves = live(tr.prior) and leaving(tr.anchor)
+            if not (leave or prior_leaves) or len(leave) == len(held):
                 continue   # nothing leaves, or the landmark goes with them
-            cands.append((len(held) - len(leave), tr, held, leave))
-        # the landmarks seen most often by the states that stay keep what the leaving states
-        # saw of them (in the marginal); the others lose it
-        cands.sort(key=lambda c: (-c[0], c[1].uid))
-        for _, tr, held, leave in cands[self.p.marginal_landmarks:]:
+            stay = min((o.host or o.state for o in held if not leaving(o.host or o.state)), key=lambda s: s.t)
+            stay_est = ctx.estimate(stay)
             for o in leave:
                 ctx.remove_factor(o.handle)
-                o.handle, o.consumed = None, True
-                self.dropped_observations += 1
-            if ctx.live(tr.prior) and ctx.leaving(tr.anchor):
-                stay = next(o for o in held if not ctx.leaving(o.state))
-                est, pt = ctx.estimate(stay.state), ctx.value(tr.landmark)
-                if est is not None and pt is not None:
+                o.handle = None
+                if self.p.leaving_observations == "drop" or stay_est is None:
+                    o.consumed = True
+                    self.dropped_observations += 1
+                    continue
+                self._reanchor(tr, o, stay, stay_est[0], ctx)
+            if prior_leaves:
+                pt = ctx.value(tr.landmark)
+                if stay_est is not None and pt is not None:
                     ctx.remove_factor(tr.prior)
-                    tr.prior = ctx.add_factor(self._anchor_prior(stay.state, tr.landmark, est[0],
+                    tr.prior = ctx.add_factor(self._anchor_prior(stay, tr.landmark, stay_est[0],
                                                                  np.asarray(pt, float)))
-                    tr.anchor = stay.state
+                    tr.anchor = stay
+                    self._held.setdefault(stay.index, (stay, set()))[1].add(tr)
+
+    def _reanchor(self, tr: Track, o, stay, stay_pose: gtsam.Pose3, ctx) -> None:
+        """Move a leaving observation's factor onto the staying state `stay`."""
+        host = o.host or o.state
+        est = ctx.estimate(host)
+        if est is None:
+            o.consumed = True
+            self.dropped_observations += 1
+            return
+        rel = stay_pose.between(est[0])
+        o.rel = rel if o.rel is None else rel.compose(o.rel)
+        o.host = stay
+        o.handle = ctx.add_factor(self.projection_factor(o, tr.landmark))
+        if o not in tr.reanchored:
+            tr.reanchored.append(o)
+        self._held.setdefault(stay.index, (stay, set()))[1].add(tr)
+        self.reanchored_observations += 1
 
     def _stage1(self, tr: Track, ctx) -> None:
         if tr.decided == tr.decided_seen:
@@ -434,6 +461,8 @@ class MaturityEngine:
         self._landmarks[tr.uid] = tr
         tr.prior = ctx.add_factor(self._anchor_prior(anchor, key, body, pt))
         tr.anchor = anchor
+        if self.p.leaving_observations != "marginal":   # what _window_edge looks at
+            self._held.setdefault(anchor.index, (anchor, set()))[1].add(tr)
         tr.stage = 2
         self.stage_counts[2] += 1
         # the used observations, plus the first and last decided ones even if the selection
@@ -451,7 +480,7 @@ class MaturityEngine:
         o.handle = ctx.add_factor(self.projection_factor(o, tr.landmark))
         o.in_graph = True
         tr.graph_t = max(tr.graph_t, o.state.t)
-        if self.p.marginal_landmarks is not None:   # what _keep_sparse looks at
+        if self.p.leaving_observations != "marginal":   # what _window_edge looks at
             self._held.setdefault(o.state.index, (o.state, set()))[1].add(tr)
 
     def _new_used(self, tr: Track):
@@ -484,7 +513,7 @@ class MaturityEngine:
         for o in tr.obs:
             if o.in_graph:
                 o.consumed = True
-        tr.stage, tr.landmark, tr.anchor, tr.prior = 1, None, None, None
+        tr.stage, tr.landmark, tr.anchor, tr.prior, tr.reanchored = 1, None, None, None, []
         tr.smart, tr.smart_size, tr.smart_obs = None, 0, []
         tr.decided_seen, tr.next_check = 0, 0
         self.restarts += 1

@@ -26,6 +26,8 @@ class Observation:
     in_graph: bool = False     # a stage-2/3 factor holds it (stage 1: the smart factor does)
     consumed: bool = False     # its factor went into the fixed-lag marginal or was dropped: never used again
     handle: object | None = None   # FactorHandle of its stage-2 projection factor
+    host: StateKeys | None = None  # state whose pose its factor is on, once re-anchored (else `state`)
+    rel: object | None = None      # re-anchored: gtsam.Pose3 of the observing body in the host's body
 
 
 @dataclass(eq=False)
@@ -41,6 +43,7 @@ class Track:
     smart: object | None = None     # FactorHandle of the stage-1 smart factor
     smart_size: int = 0             # used observations the smart factor holds
     smart_obs: list = field(default_factory=list)   # the observations it holds
+    reanchored: list = field(default_factory=list)  # observations whose factor moved to a staying state
     purged: int = 0                 # observations dropped once their state left the window
     decided: int = 0                # observations whose frame was decided (used or not), purged included
     decided_seen: int = 0           # `decided` when stage 1 was last looked at
