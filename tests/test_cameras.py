@@ -222,11 +222,13 @@ def test_a_reanchored_observation_projects_as_the_original():
 
 
 @pytest.mark.slow
-def test_no_landmark_is_frozen_while_a_staying_state_observes_it():
+def test_no_landmark_is_frozen_while_staying_states_observe_it():
     """Under the fixed lag, a landmark that stays keeps no factor on the states
-    that leave (re-anchored), so iSAM2 never holds a landmark that is still
-    observed at its first linearization point; with the leaving observations
-    in the marginal, 137 such landmarks at once in these 25 s (measured)."""
+    that leave (re-anchored), so iSAM2 never holds a landmark that staying
+    states observe at its first linearization point (their factors would be
+    linearized there for good, even once its track has ended); with the
+    leaving observations in the marginal, 137 such landmarks at once in these
+    25 s (measured)."""
     from allsource.vision import maturity
     sc, ids = _scenario(25.0, maturity={"leaving_observations": "reanchor"})
     sc = sc.model_copy(update={"seed": 16})
