@@ -78,7 +78,7 @@ class MaturityParams(BaseModel):
     # landmark that stays while its leaving observations join the marginal is frozen where it
     # was first triangulated, and IMU + cameras ran away (docs/cameras.md, "Under the fixed lag")
     leaving_observations: Literal["reanchor", "drop", "marginal"] = Field(
-        "reanchor", description="fixed lag: what becomes of a leaving state's observation of a landmark "
+        "marginal", description="fixed lag: what becomes of a leaving state's observation of a landmark "
         "that stays. reanchor: it moves onto the landmark's earliest staying observer, the two bodies "
         "held at their estimated relative pose; drop: it is lost; marginal: it joins the marginal "
         "(the landmark is frozen)")
