@@ -210,6 +210,8 @@ class EstimatorConfig(_Strict):
         "white-acceleration density of the motion model without an IMU, m/s^2/sqrt(Hz): a ground robot's "
         "accelerations (0.5 fought a car's turns and made dead reckoning overconfident)"))
     cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")
+    integrity: "Integrity" = Field(default_factory=lambda: Integrity(), description=(
+        "the integrity monitor's bounds (a run whose estimate disagrees with its data is flagged)"))
     planar: "Planar | None" = Field(None, description=(
         "ground robots and 2D data: every state's height, roll and pitch held by a soft prior (None: off)"))
 
@@ -217,6 +219,22 @@ class EstimatorConfig(_Strict):
         """What the estimator puts on every state it makes: callables from the
         state's keys to a factor (the plane, when set)."""
         return [self.planar.factor] if self.planar is not None else []
+
+
+class Integrity(_Strict):
+    """`estimator.integrity`: when the estimate is flagged inconsistent with its
+    own data (core/integrity.py). The bounds are loose on purpose: a flag is a
+    run not to trust, not a reading to doubt."""
+    enabled: bool = Field(True, description="test every update (false: never flagged)")
+    updates: int = Field(3, ge=1, description="inconsistent updates in a row that flag the run")
+    residual_updates: int = Field(3, ge=1, description="the residuals tested: of the factors committed in "
+                                  "the last this many updates")
+    residual_chi2_dof: float = Field(25.0, gt=0, description="a sensor's recent factors beyond this "
+                                     "chi-square per dof (whitened residuals at the estimate)")
+    innovation_chi2_dof: float = Field(25.0, gt=0, description="a sensor's readings of one update beyond "
+                                       "this median chi-square per dof against the predicted state")
+    jump_chi2: float = Field(100.0, gt=0, description="the previous update's state moved by more than "
+                             "this squared Mahalanobis distance (3 dof) of its reported covariance")
 
 
 class Planar(_Strict):

@@ -27,6 +27,7 @@ from ..rig import Rig, SensorConfig
 from .assembly import Assembly
 from .factor_book import FactorBook
 from .innovation import InnovationGate
+from .integrity import IntegrityMonitor
 from .intake import Intake
 from .plugins import Plugins, Registry
 from .scheduler import Scheduler
@@ -57,7 +58,8 @@ class Estimator:
         self.innovation = InnovationGate(cfg, rig, self.graph, self.solver, self.sensors, self.intake.ledger)
         self.assembly = Assembly(cfg, self.smoother, rig, self.sensors, self.graph, self.book, self.innovation,
                                  self.solver, self.intake)
-        self.scheduler = Scheduler(cfg, rig.initial.t, self.sensors, self.assembly, self.solver)
+        self.integrity = IntegrityMonitor(cfg.integrity, self.solver, self.innovation)
+        self.scheduler = Scheduler(cfg, rig.initial.t, self.sensors, self.assembly, self.solver, self.integrity)
         self.graph.create_first_state(rig.initial)
 
     # ------------------------------------------------------------------ input
@@ -174,6 +176,21 @@ class Estimator:
     @property
     def archive(self) -> list:
         return self.solver.archive
+
+    @property
+    def health(self) -> str:
+        """The integrity monitor's verdict so far: "ok", or "inconsistent" (for the
+        rest of the run; `health_reason`, `health_since`)."""
+        return self.integrity.health
+
+    @property
+    def health_reason(self) -> str:
+        return self.integrity.reason
+
+    @property
+    def health_since(self) -> float | None:
+        """Time of the state from which the estimate was inconsistent (None: ok)."""
+        return self.integrity.since
 
     @property
     def failed_updates(self) -> list[str]:

@@ -126,6 +126,7 @@ class InnovationGate:
         self._refused_in_a_row: dict[str, int] = {}   # sensor -> readings refused far beyond the gate
         self._pred_cache: dict[int, tuple] = {}   # state index -> prediction, at _pred_generation
         self._pred_generation = -1
+        self._chi_squares: list[tuple[str, float, int]] = []   # screened since take_chi_squares
 
     def screen(self, m: Measurement, factors: list) -> list[tuple[Measurement, list]]:
         """The readings to add now, as (reading, factors): m's unless the gate
@@ -145,6 +146,7 @@ class InnovationGate:
         recent = self._nis.setdefault(sid, deque(maxlen=HISTORY))
         limit = bound(sig, dof, recent)   # from the readings before this one
         recent.append(x / dof)
+        self._chi_squares.append((sid, x, dof))
         held = self._gated.setdefault(sid, [])
         if x <= limit:
             self._refused_in_a_row[sid] = 0
@@ -175,6 +177,12 @@ class InnovationGate:
             return taken + [(m, factors)]
         held.append((m, factors, x, dof))
         return []
+
+    def take_chi_squares(self) -> list[tuple[str, float, int]]:
+        """(sensor, chi-square, dof) of each reading screened since the last call
+        (the integrity monitor's innovations)."""
+        out, self._chi_squares = self._chi_squares, []
+        return out
 
     def release(self, before: float) -> list[tuple[Measurement, list]]:
         """The held readings valid before `before`, to add now (their wait is

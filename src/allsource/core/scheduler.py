@@ -1,8 +1,8 @@
 """The periodic updates (paper III-D): one per output interval of the arrival
 clock, each one run before the first reading that arrives after it.
 
-An update prepares the assembly, commits its Transaction to the solver and
-reads the solution out. Its data horizon lags its time by the largest latency
+An update prepares the assembly, commits its Transaction to the solver,
+reads the solution out and has the integrity monitor check it. Its data horizon lags its time by the largest latency
 of the active sensors: no reading valid before the horizon can still arrive.
 """
 
@@ -12,16 +12,20 @@ import time
 
 from ..factors.custom import callbacks
 from .assembly import Assembly
+from .factor_book import FactorHandle
+from .integrity import IntegrityMonitor
 from .plugins import Plugins
 from .solver import Solution, Solver
 
 
 class Scheduler:
-    def __init__(self, cfg, t0: float, sensors: Plugins, assembly: Assembly, solver: Solver):
+    def __init__(self, cfg, t0: float, sensors: Plugins, assembly: Assembly, solver: Solver,
+                 integrity: IntegrityMonitor):
         self.period = 1.0 / cfg.output_rate_hz
         self.sensors = sensors
         self.assembly = assembly
         self.solver = solver
+        self.integrity = integrity
         self.next_tick = t0 + self.period
         self.solutions: list[Solution] = []
 
@@ -41,22 +45,26 @@ class Scheduler:
         t0, c0, n0 = time.perf_counter(), time.thread_time(), callbacks()
         if horizon is None:
             horizon = t_update - self.sensors.max_latency
-        self.commit(self.assembly.prepare(horizon, final))
+        handles = self.commit(self.assembly.prepare(horizon, final))
         mixtures = self.sensors.noise_mixtures
         if mixtures.due() and self.solver.last_update is not None:
             mixtures.learn(self.solver.backend.estimate(), self.assembly.graph.edge)
         sol = self.solver.solution(t_update)
         if sol is not None:
+            self.integrity.check(sol, handles)
             sol.wall_s, sol.cpu_s = time.perf_counter() - t0, time.thread_time() - c0
             sol.callbacks = callbacks() - n0
             self.solutions.append(sol)
         return sol
 
-    def commit(self, cutoff: float | None = None, iterations: int = 0) -> None:
+    def commit(self, cutoff: float | None = None, iterations: int = 0) -> list[FactorHandle]:
+        """Seal and commit one update; the factors it took."""
         self.solver.recover()
-        res = self.solver.commit(self.assembly.seal(cutoff), iterations)
+        txn = self.assembly.seal(cutoff)
+        res = self.solver.commit(txn, iterations)
         if res is not None and res.marginalized:
             self.assembly.purge()
+        return txn.handles
 
     def finish(self, clock: float, end: float, iterations: int) -> list[Solution]:
         """No more readings will come: the updates a reading valid at `end`

@@ -43,6 +43,12 @@ class Solution:
     # 9x9 [rotation (body), position, velocity (navigation frame)], with
     # estimator.solution_covariance: full (else None: the position block only)
     covariance: np.ndarray | None = None
+    # the integrity monitor's verdict (core/integrity.py): "ok" or "inconsistent", once flagged
+    # for the rest of the run, with the reason and the state time from which it was inconsistent
+    health: str = "ok"
+    health_reason: str = ""
+    health_since: float | None = None
+    integrity: dict | None = None   # the statistics it tested (residual, innovation, jump)
 
 
 @dataclass
