@@ -44,10 +44,28 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                     "adaptive mixture)"),
           against: Optional[str] = typer.Option(None, help="instead: figures unchanged against this git revision "
                                                 "(benchmarks/compare.py: online positions, delayed delivery, "
-                                                "contract, per-update cost); JSON under benchmarks/results/")):
+                                                "contract, per-update cost); JSON under benchmarks/results/"),
+          camera_subsets: bool = typer.Option(False, "--camera-subsets", help="instead: Scenario 1 (--seed, "
+                                              "default 21; --duration, default 120 s), every subset with the "
+                                              "IMU and a camera, fixed lag and full history, with the "
+                                              "integrity monitor's flags (benchmarks/camera_subsets.py)"),
+          only: Optional[str] = typer.Option(None, help="with --camera-subsets: only these subsets "
+                                             "(';'-separated, each its comma-separated ids in the rig's order)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if camera_subsets:
+        from .camera_subsets import HEADER, run_camera_subsets, table
+        console.print(HEADER, soft_wrap=True, highlight=False)
+        rep = run_camera_subsets(21 if seed is None else seed, 120.0 if duration is None else duration,
+                                 None if only is None else [x.strip() for x in only.split(";")],
+                                 echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        (out.with_suffix(".md")).write_text(table(rep) + "\n")
+        console.print(f"{rep['passed']} of {rep['subsets']} subsets pass, {rep['false_alarms']} flagged without "
+                      f"leaving 3 sigma; wrote {out} and {out.with_suffix('.md')}")
+        raise typer.Exit(0 if rep["passed"] == rep["subsets"] else 1)
     if against:
         from .compare import main as compare_main
         raise typer.Exit(compare_main([against]))

@@ -35,7 +35,8 @@ def test_run_writes_tum_kitti_online_and_a_named_csv(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == len(ts) == 30
     assert {"t", "x", "qw", "vz", "cov_rx_rx", "cov_x_y", "cov_vz_vz"} <= set(rows[0])
-    assert len(rows[0]) == 12 + 45                                          # 9x9 upper triangle
+    assert len(rows[0]) == 12 + 45 + 1                                      # 9x9 upper triangle, health
+    assert {r["health"] for r in rows} == {"ok"}
     # the full covariance's position block is the position covariance solutions.txt holds
     last = rows[-1]
     Cp = np.array([[float(last[f"cov_{a}_{b}" if f"cov_{a}_{b}" in last else f"cov_{b}_{a}"]) for b in "xyz"]

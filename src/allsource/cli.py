@@ -167,7 +167,9 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
                                             "(the foxglove extra)"),
         foxglove_port: Optional[int] = typer.Option(None, help="serve the solutions to Foxglove on this "
                                                     "WebSocket port while the run goes"),
-        rerun: Optional[Path] = typer.Option(None, help="also write a Rerun recording (.rrd; the rerun extra)")):
+        rerun: Optional[Path] = typer.Option(None, help="also write a Rerun recording (.rrd; the rerun extra)"),
+        allow_inconsistent: bool = typer.Option(False, help="exit 0 even when the integrity monitor flagged "
+                                                "the estimate inconsistent (else exit 3)")):
     """Run the estimator on a log: writes estimate.tum and estimate.kitti (smoothed), online.tum,
     solutions.csv (per update, named columns), solutions.txt (what `eval` reads) and run.json
     (per-sensor counts, update latency, selections: what `report` reads)."""
@@ -227,11 +229,24 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
                       f"{{{', '.join(rs.chosen)}}}", soft_wrap=True)
     if res.rejections:
         _sensor_table(res)
+    est = res.estimator
+    _health(est)
     lossy = res.lossy_sensors(max_rejected)
     if lossy:
         console.print(f"[red]error:[/red] {', '.join(lossy)} lost more than {max_rejected:.0%} of the readings "
                       "(see the reasons above)")
         raise typer.Exit(1)
+    if est.health != "ok" and not allow_inconsistent:
+        raise typer.Exit(3)
+
+
+def _health(est) -> None:
+    """Say so when the integrity monitor flagged the run."""
+    if est.health != "ok":
+        from rich.markup import escape
+        console.print(f"[red]error:[/red] the estimate is {est.health} from t={est.health_since:.1f} s: "
+                      f"{escape(est.health_reason)}; the solutions from then on are flagged (health in "
+                      "solutions.csv and run.json)", soft_wrap=True, highlight=False)
 
 
 @app.command("eval")
@@ -372,6 +387,7 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
     ref = Reference.from_truth(res.truth)
     stats = evaluate_run(run_res, ref)
     console.print(stats_table(stats, f"demo ({', '.join(ids)})"))
+    _health(run_res.estimator)
     rt = res.truth.duration / run_res.wall_s
     console.print(f"run time {run_res.wall_s:.1f} s, real-time factor {rt:.1f}, "
                   f"update p50 {1e3 * float(_pct(run_res.update_walls, 50)):.1f} ms")

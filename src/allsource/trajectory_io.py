@@ -74,7 +74,8 @@ def write_solutions_csv(path: str | Path, solutions) -> Path:
     position x y z (m), quaternion qx qy qz qw, velocity vx vy vz (m/s, navigation
     frame) and the covariance's upper triangle, cov_a_b: of the position alone,
     or with estimator.solution_covariance: full, of rotation (rad, body frame),
-    position and velocity."""
+    position and velocity; last, health (ok, or inconsistent once the integrity
+    monitor flagged the run)."""
     import csv
     path = Path(path)
     sols = list(solutions)
@@ -82,7 +83,7 @@ def write_solutions_csv(path: str | Path, solutions) -> Path:
     names = _NAMES9 if full else _NAMES9[3:6]
     pairs = [(i, j) for i in range(len(names)) for j in range(i, len(names))]
     header = ["t", "t_update", "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz"] + \
-        [f"cov_{names[i]}_{names[j]}" for i, j in pairs]
+        [f"cov_{names[i]}_{names[j]}" for i, j in pairs] + ["health"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -90,7 +91,7 @@ def write_solutions_csv(path: str | Path, solutions) -> Path:
             q = Rotation.from_matrix(s.pose.rotation().matrix()).as_quat()
             C = s.covariance if full else s.position_cov
             w.writerow([repr(float(x)) for x in np.r_[s.t, s.t_update, s.pose.translation(), q, s.velocity,
-                                                       [C[i, j] for i, j in pairs]]])
+                                                       [C[i, j] for i, j in pairs]]] + [s.health])
     return path
 
 

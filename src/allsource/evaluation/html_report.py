@@ -4,7 +4,8 @@ Interactive Plotly figures with plotly.js embedded (about 4.8 MB, works
 offline): the trajectory from above, the online error with its 3-sigma
 bounds per axis and the NEES (when there is a truth), each sensor's accepted
 and rejected readings, the update latency, and for a selection run the
-ternary tree of every re-selection. Reads what `allsource run` writes:
+ternary tree of every re-selection; a banner at the top when the integrity
+monitor flagged the run, with the time it started. Reads what `allsource run` writes:
 solutions.csv, estimate.tum, run.json (optional) and a TUM truth.
 """
 
@@ -267,7 +268,8 @@ _CSS = """body{font-family:system-ui,sans-serif;margin:24px auto;max-width:1200p
 h1{font-size:1.6em}h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #ddd}
 table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ddd;padding:3px 8px;text-align:right}
 th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}.note{color:#666}
-pre{background:#f7f7f7;padding:8px;white-space:pre-wrap}"""
+pre{background:#f7f7f7;padding:8px;white-space:pre-wrap}
+.health{background:#fdecea;border:2px solid #d62728;color:#8b1a1a;padding:10px 14px;font-weight:600}"""
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -300,6 +302,10 @@ def _facts(rf: RunFiles) -> str:
         if rec.get(k) is not None:
             v = rec[k]
             rows.append([name, f"{v:.1f}" if isinstance(v, float) else v])
+    h = rec.get("health")
+    if h:
+        rows.append(["health (integrity monitor)", h["status"] if h.get("since") is None
+                     else f"{h['status']} from t = {h['since']:.1f} s"])
     if rec.get("updates", {}).get("cpu_ms"):
         c = np.array(rec["updates"]["cpu_ms"])
         rows.append(["update CPU p50 / p99 / max (ms)",
@@ -318,6 +324,18 @@ def _sensor_table(rec: dict) -> str:
     return _table(["sensor", "type", "rate Hz", "received", "accepted", "rejected", "reasons"], rows)
 
 
+def _health_banner(rec: dict | None) -> str:
+    """The integrity monitor's flag, above everything else: a flagged run is never shown as good."""
+    h = (rec or {}).get("health")
+    if not h or h.get("status", "ok") == "ok":
+        return ""
+    since = h.get("since")
+    when = "" if since is None else f" from t = {since:.1f} s"
+    return (f'<p class="health" data-health="{html.escape(h["status"])}">The estimate is '
+            f'{html.escape(h["status"])}{when}: {html.escape(h.get("reason", ""))}. The solutions from then on '
+            "are not to be trusted, whatever the figures below show.</p>")
+
+
 def build_report(run_dir: str | Path, truth: str | Path | None = None, title: str | None = None) -> str:
     """The report page of a run folder, as one HTML string."""
     import plotly.io as pio
@@ -326,7 +344,8 @@ def build_report(run_dir: str | Path, truth: str | Path | None = None, title: st
     if len(rf.t) == 0:
         raise ReportError(f"{run_dir}: solutions.csv has no updates")
     figs: list[tuple[str, str, object]] = [("trajectory", "Trajectory", fig_trajectory(rf))]
-    parts = [f"<h1>{html.escape(title or 'allsource run: ' + Path(run_dir).resolve().name)}</h1>", _facts(rf)]
+    parts = [f"<h1>{html.escape(title or 'allsource run: ' + Path(run_dir).resolve().name)}</h1>",
+             _health_banner(rf.record), _facts(rf)]
     notes = []
     if rf.truth is not None:
         parts += ["<h2>Accuracy</h2>", _accuracy(rf)]

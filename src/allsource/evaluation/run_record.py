@@ -1,7 +1,8 @@
 """run.json: what a run did besides its trajectory, for `allsource report`.
 
 Per sensor: readings received and rejected by reason. Per update: its time,
-main-thread CPU, wall time and CustomFactor callbacks. For a selection run,
+main-thread CPU, wall time, CustomFactor callbacks and health. The integrity
+monitor's verdict on the run (health: status, reason, since). For a selection run,
 every re-selection with its ternary tree (nodes, parents, index, predicted
 drift, cost, within budget or not, chosen). Plain JSON, so that any tool can
 read it; `format` names the layout.
@@ -27,7 +28,7 @@ def run_record(res, rig, **about) -> dict:
     """The record of a RunResult (runner.run) on `rig`; `about` adds free
     fields (the rig and log paths, the smoother). Each of its re-selections
     gives its own entry as plain data (`as_record(rig)`, selection/policy.py)."""
-    sols = res.solutions
+    sols, est = res.solutions, res.estimator
     per = {sid: {"received": int(n), "rejected": {k: int(v) for k, v in rej.items()}}
            for sid, (n, rej) in res.per_sensor().items()}
     try:
@@ -46,8 +47,11 @@ def run_record(res, rig, **about) -> dict:
         "updates": {"t": [float(s.t) for s in sols], "t_update": [float(s.t_update) for s in sols],
                     "cpu_ms": [1e3 * float(s.cpu_s) for s in sols],
                     "wall_ms": [1e3 * float(s.wall_s) for s in sols],
-                    "callbacks": [int(s.callbacks) for s in sols]},
+                    "callbacks": [int(s.callbacks) for s in sols],
+                    "health": [s.health for s in sols]},
         "selections": [r.as_record(rig) for r in res.reselections],
+        # the integrity monitor's verdict (core/integrity.py); each update's is in "updates"
+        "health": {"status": est.health, "reason": est.health_reason, "since": est.health_since},
     }
     return rec
 
