@@ -227,7 +227,7 @@ class Integrity(_Strict):
     run not to trust, not a reading to doubt."""
     enabled: bool = Field(True, description="test every update (false: never flagged)")
     updates: int = Field(3, ge=1, description="inconsistent updates in a row that flag the run")
-    residual_updates: int = Field(3, ge=1, description="the residuals tested: of the factors committed in "
+    residual_updates: int = Field(1, ge=1, description="the residuals tested: of the factors committed in "
                                   "the last this many updates")
     residual_chi2_dof: float = Field(25.0, gt=0, description="a sensor's recent factors beyond this "
                                      "chi-square per dof (whitened residuals at the estimate)")

@@ -25,6 +25,7 @@ run good again. The monitor only reads: the estimate is the same with it.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import defaultdict, deque
 from typing import TYPE_CHECKING
 
@@ -81,13 +82,13 @@ class IntegrityMonitor:
         values = self.solver.backend.estimate()
         acc: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
         for h in live:
-            if not all(values.exists(k) for k in h.keys):
+            try:
+                chi2 = 2.0 * h.factor.error(values)
+            except (RuntimeError, IndexError):   # a key the backend no longer holds
                 continue
-            dof = h.factor.dim()
-            if dof:
-                a = acc[h.sensor or h.kind]   # the motion model's, the bias chains' under their kind
-                a[0] += 2.0 * h.factor.error(values)
-                a[1] += dof
+            a = acc[h.sensor or h.kind]   # the motion model's, the bias chains' under their kind
+            a[0] += chi2
+            a[1] += h.factor.dim()
         return {sid: chi2 / dof for sid, (chi2, dof) in acc.items() if dof}
 
     def _jump(self) -> float | None:
@@ -129,4 +130,4 @@ def _per_dof(chi_squares: list[tuple[str, float, int]]) -> dict[str, float]:
     acc: dict[str, list[float]] = defaultdict(list)
     for sid, x, dof in chi_squares:
         acc[sid].append(x / dof)
-    return {sid: float(np.median(xs)) for sid, xs in acc.items()}
+    return {sid: statistics.median(xs) for sid, xs in acc.items()}
