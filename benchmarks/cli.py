@@ -50,10 +50,23 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                               "IMU and a camera, fixed lag and full history, with the "
                                               "integrity monitor's flags (benchmarks/camera_subsets.py)"),
           only: Optional[str] = typer.Option(None, help="with --camera-subsets: only these subsets "
-                                             "(';'-separated, each its comma-separated ids in the rig's order)")):
+                                             "(';'-separated, each its comma-separated ids in the rig's order)"),
+          integrity: Optional[str] = typer.Option(None, help="instead: the integrity monitor on good runs "
+                                                  "(false alarms, statistics against their bounds, its cost): "
+                                                  "';'-separated name[:seed[:duration_s]], or 'default' (the "
+                                                  "demo, Scenario 1 seeds 21-23, cameras seed 20 180 s)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if integrity:
+        from .integrity import DEFAULT_RUNS, HEADER as INTEGRITY_HEADER, run_integrity
+        console.print(INTEGRITY_HEADER, soft_wrap=True, highlight=False, markup=False)
+        rep = run_integrity(DEFAULT_RUNS if integrity == "default" else integrity.split(";"),
+                            echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        console.print(f"{rep['false_alarms']} of {len(rep['rows'])} runs flagged; wrote {out}")
+        raise typer.Exit(0)
     if camera_subsets:
         from .camera_subsets import HEADER, run_camera_subsets, table
         console.print(HEADER, soft_wrap=True, highlight=False)

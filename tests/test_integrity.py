@@ -19,6 +19,7 @@ from allsource.rig import Integrity
 from allsource.runner import run
 from allsource.sim.scenario import load_scenario, simulate
 from benchmarks.camera_subsets import went_wrong
+from benchmarks.integrity import largest
 
 BIAS_ON_S = 60.0
 
@@ -92,27 +93,13 @@ def test_the_unbiased_run_is_not_flagged():
     assert all(s.health == "ok" and s.health_since is None for s in res.solutions)
 
 
-def _largest(res) -> dict[str, float]:
-    """The largest statistic of each test over the run, against its bound."""
-    b = res.estimator.cfg.integrity
-    out = {"residual": 0.0, "innovation": 0.0, "jump": 0.0}
-    for s in res.solutions:
-        st = s.integrity
-        out["residual"] = max([out["residual"], *(x / b.residual_chi2_dof for x in st["residual"].values())])
-        out["innovation"] = max([out["innovation"],
-                                 *(x / b.innovation_chi2_dof for x in st["innovation"].values())])
-        if st["jump"] is not None:
-            out["jump"] = max(out["jump"], st["jump"] / b.jump_chi2)
-    return out
-
-
 @pytest.mark.slow
 def test_no_false_alarm_on_the_demo():
     sim = simulate(load_scenario("demo"))
     res = run(sim.rig, sim.measurements)
     assert res.estimator.health == "ok"
     # measured over the 400 s: residual 5.0 / 25, innovation 10.5 / 25, jump 2.2 / 100
-    assert max(_largest(res).values()) < 0.6
+    assert max(largest(res.solutions, res.estimator.cfg.integrity).values()) < 0.6
 
 
 @pytest.mark.slow
@@ -120,7 +107,7 @@ def test_no_false_alarm_on_scenario1():
     sim = _sim("scenario1", 120.0, seed=21)
     res = run(sim.rig, sim.measurements)
     assert res.estimator.health == "ok"
-    assert max(_largest(res).values()) < 0.6
+    assert max(largest(res.solutions, res.estimator.cfg.integrity).values()) < 0.6
 
 
 @pytest.mark.slow
