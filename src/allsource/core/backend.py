@@ -54,8 +54,9 @@ class Backend(Protocol):
     def iterate(self) -> None:
         """One more solver step without new data."""
 
-    def estimate(self) -> gtsam.Values:
-        """The current estimate of every variable the backend holds."""
+    def estimate(self, keys=None) -> gtsam.Values:
+        """The current estimate of every variable the backend holds (of `keys` only:
+        what a few factors need, without the whole window)."""
 
     def value(self, key: int, getter: str):
         """One variable through a typed reader (e.g. 'calculateEstimatePose3')."""
@@ -112,8 +113,10 @@ class _Isam2Readout:
     def value(self, key: int, getter: str):
         return getattr(self._isam, getter)(key)
 
-    def estimate(self) -> gtsam.Values:
-        return self._isam.calculateEstimate()
+    def estimate(self, keys=None) -> gtsam.Values:
+        if keys is None:
+            return self._isam.calculateEstimate()
+        return self._isam.calculateEstimate(gtsam.KeyVector(sorted(keys)))
 
     def marginal_covariance(self, key: int) -> np.ndarray:
         return self._isam.marginalCovariance(key)

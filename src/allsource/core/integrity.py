@@ -57,7 +57,7 @@ class IntegrityMonitor:
         if not self.cfg.enabled:
             return
         self._recent.append(handles)
-        stats = self.statistics(sol, innovations)
+        stats = self.measure(innovations)
         sol.integrity = stats
         broken = self._broken(stats)
         if broken and self.health == OK:
@@ -71,7 +71,7 @@ class IntegrityMonitor:
         sol.health, sol.health_reason, sol.health_since = self.health, self.reason, self.since
         self._previous = (sol.index, np.asarray(sol.pose.translation(), float), sol.position_cov)
 
-    def statistics(self, sol: "Solution", innovations: list[tuple[str, float, int]]) -> dict:
+    def measure(self, innovations: list[tuple[str, float, int]]) -> dict:
         """{"residual": {sensor: chi2/dof}, "innovation": {sensor: median chi2/dof}, "jump": d2 or None}."""
         return {"residual": self._residuals(), "innovation": _per_dof(innovations), "jump": self._jump()}
 
@@ -79,13 +79,15 @@ class IntegrityMonitor:
         live = [h for hs in self._recent for h in hs if h.live]
         if not live:
             return {}
-        values = self.solver.backend.estimate()
+        try:
+            values = self.solver.backend.estimate({k for h in live for k in h.keys})
+        except RuntimeError:   # an indeterminate system (the solver rebuilds it before the next update)
+            return {}
         acc: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
         for h in live:
-            try:
-                chi2 = 2.0 * h.factor.error(values)
-            except (RuntimeError, IndexError):   # a key the backend no longer holds
-                continue
+            chi2 = 2.0 * h.factor.error(values)
+            if not math.isfinite(chi2):
+                chi2 = math.inf
             a = acc[h.sensor or h.kind]   # the motion model's, the bias chains' under their kind
             a[0] += chi2
             a[1] += h.factor.dim()
