@@ -85,7 +85,10 @@ class IntegrityMonitor:
             return {}
         acc: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
         for h in live:
-            chi2 = 2.0 * h.factor.error(values)
+            try:
+                chi2 = 2.0 * h.factor.error(values)
+            except RuntimeError:   # a projection behind its camera (CheiralityException): no residual to test
+                continue
             if not math.isfinite(chi2):
                 chi2 = math.inf
             a = acc[h.sensor or h.kind]   # the motion model's, the bias chains' under their kind
