@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from pathlib import Path
 import sys
 import textwrap
 
@@ -85,10 +86,14 @@ def plugin_path(tmp_path_factory):
     return root
 
 
+CHECKOUT = Path(__file__).resolve().parents[1]   # `bench` runs the checkout's benchmarks/
+
+
 def _allsource(plugin_path, *args) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(plugin_path), *filter(None, [env.get("PYTHONPATH")])])
-    r = subprocess.run([sys.executable, "-m", "allsource.cli", *map(str, args)], env=env, cwd=plugin_path,
+    cwd = CHECKOUT if args[0] == "bench" else plugin_path   # its paths are absolute
+    r = subprocess.run([sys.executable, "-m", "allsource.cli", *map(str, args)], env=env, cwd=cwd,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     return r

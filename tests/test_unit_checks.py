@@ -27,7 +27,6 @@ CASES = {
     "gyro in deg/s": ("imu", lambda v: np.r_[v[:3], np.degrees(v[3:])], "gyro in deg/s?"),
     "IMU columns swapped": ("imu", lambda v: np.r_[v[3:], v[:3]], "columns swapped?"),
     "compass in degrees": ("compass", np.degrees, "compass in degrees?"),
-    "GPS in km": ("gps", lambda v: v / 1000.0, "fixes in km?"),
     "GPS as NED": ("gps", lambda v: np.r_[v[1], v[0], -v[2]], "fixes as NED"),
     "odometer in km/h": ("odom", lambda v: v * 3.6, "odometer in km/h?"),
     "barometer in hPa": ("baro", lambda v: v / 100.0, "barometer in hPa?"),
@@ -57,11 +56,24 @@ def test_a_unit_mistake_exits_2_with_it_named(demo_log, tmp_path, case):
     assert not (tmp_path / "o").exists()
 
 
+def test_gps_in_km_is_named_as_a_warning(demo_log):
+    """Fixes in km scatter 1000 times less than their sigma; so does a smooth source fed as
+    fixes (a SLAM estimate), so this one warns instead of refusing the run."""
+    from allsource.rig import load_rig
+    from allsource.registry import default_registry
+    rig = load_rig(demo_log / "rig.yaml", default_registry())
+    ms = _changed(read_log(demo_log / "measurements.parquet"), "gps", lambda v: v / 1000.0)
+    found = check_stream(rig, ms)
+    assert [f.level for f in found if "fixes in km?" in f.message] == ["warning"], found
+
+
 @pytest.mark.slow
 def test_no_checks_runs_it_anyway(demo_log, tmp_path):
     ms = _changed(read_log(demo_log / "measurements.parquet"), "baro", lambda v: v / 100.0)
     log = write_log(tmp_path / "ms.parquet", ms)
     r = runner.invoke(app, ["run", str(demo_log / "rig.yaml"), str(log), "--out", str(tmp_path / "o"),
-                            "--no-checks", "--max-rejected", "1"])
+                            "--no-checks", "--max-rejected", "1", "--allow-inconsistent"])
+    # it runs; the integrity monitor sees the barometer's hPa against the estimate and says so
     assert r.exit_code == 0, r.output
+    assert "inconsistent" in r.output, r.output
     assert (tmp_path / "o" / "solutions.csv").exists()

@@ -163,8 +163,10 @@ def _gps_km(cfg, v: np.ndarray) -> list[Finding]:
     if len(d) < 5 or sigma <= 0:
         return []
     jitter = float(np.median(np.linalg.norm(np.diff(d, axis=0), axis=1)))
+    # a warning, not a refusal: a smooth source fed as fixes (a SLAM estimate with the GPS
+    # type's sigma) scatters as little as fixes in km do
     if 0.0 < jitter < sigma / 300:   # 0: noise-free synthetic fixes, which say nothing of their unit
-        return [Finding("error", cfg.id, f"successive fixes differ by {jitter:.3g} (median of the second "
+        return [Finding("warning", cfg.id, f"successive fixes differ by {jitter:.3g} (median of the second "
                         f"differences) where sigma_h is {sigma:g} m: fixes in km? They must be ENU metres")]
     return []
 
