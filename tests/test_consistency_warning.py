@@ -25,7 +25,7 @@ def _files(d, stated_sigma: float):
     truth = np.column_stack([t, np.zeros(N), np.zeros(N)])
     est = truth + rng.normal(0, 1.0, (N, 3))
     sols = [SimpleNamespace(t=ti, t_update=ti, pose=gtsam.Pose3(gtsam.Rot3(), p), velocity=np.r_[1.0, 0, 0],
-                            position_cov=np.eye(3) * stated_sigma ** 2, covariance=None)
+                            position_cov=np.eye(3) * stated_sigma ** 2, covariance=None, health="ok")
             for ti, p in zip(t, est)]
     d.mkdir(exist_ok=True)
     write_solutions(d / "solutions.txt", sols)
