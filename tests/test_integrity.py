@@ -60,6 +60,7 @@ def _flag_and_truth(res, sim):
     return wrong, flagged
 
 
+@pytest.mark.slow
 def test_an_unknown_gyro_bias_is_flagged_within_10_s_of_going_wrong(biased):
     sim, ms = biased
     res = run(sim.rig, ms)
@@ -76,6 +77,7 @@ def test_an_unknown_gyro_bias_is_flagged_within_10_s_of_going_wrong(biased):
     assert first.health_reason == est.health_reason and first.health_since == est.health_since
 
 
+@pytest.mark.slow
 def test_the_monitor_only_observes(biased):
     """Flagged or not, the estimate is the same; disabled, nothing is flagged."""
     sim, ms = biased
@@ -86,6 +88,7 @@ def test_the_monitor_only_observes(biased):
     np.testing.assert_array_equal(on.online()[3], off.online()[3])
 
 
+@pytest.mark.slow
 def test_the_unbiased_run_is_not_flagged():
     sim = _sim("demo", 120.0, ["imu", "baro", "compass", "odom"])
     res = run(sim.rig, sim.measurements)

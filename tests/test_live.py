@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytestmark = pytest.mark.slow   # each test drives the live process or a full session
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from allsource.estimator import Estimator

@@ -111,6 +111,7 @@ def _velocity_rms(run_dir, truth_tum) -> float:
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
 
 
+@pytest.mark.slow
 def test_a_type_from_its_own_module_runs_through_simulate_run_and_bench(plugin_path):
     from allsource.measurement import read_log
     p = plugin_path

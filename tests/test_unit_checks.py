@@ -45,6 +45,7 @@ def test_the_clean_log_passes(demo_log):
     assert check_stream(rig, read_log(demo_log / "measurements.parquet")) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_unit_mistake_exits_2_with_it_named(demo_log, tmp_path, case):
     sid, f, words = CASES[case]
