@@ -21,6 +21,11 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _write(out: Path, rep, **dump) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rep, **dump))
+
+
 def _sensor_list(s: Optional[str]):
     return None if not s else [x.strip() for x in s.split(",") if x.strip()]
 
@@ -70,8 +75,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(INTEGRITY_HEADER, soft_wrap=True, highlight=False, markup=False)
         rep = run_integrity(DEFAULT_RUNS if integrity == "default" else integrity.split(";"),
                             echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         console.print(f"{rep['false_alarms']} of {len(rep['rows'])} runs flagged; wrote {out}")
         raise typer.Exit(0)
     if camera_subsets:
@@ -80,8 +84,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         rep = run_camera_subsets(21 if seed is None else seed, 120.0 if duration is None else duration,
                                  None if only is None else [x.strip() for x in only.split(";")],
                                  echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         (out.with_suffix(".md")).write_text(table(rep) + "\n")
         console.print(f"{rep['passed']} of {rep['subsets']} subsets pass, {rep['false_alarms']} flagged without "
                       f"leaving 3 sigma; wrote {out} and {out.with_suffix('.md')}")
@@ -92,24 +95,21 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     if contract:
         from .contract import run_contract
         rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2, default=str))
+        _write(out, rep, indent=2, default=str)
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
     if late:
         from .contract import run_late
         rep = run_late(late, seed or 0, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2, default=str))
+        _write(out, rep, indent=2, default=str)
         console.print(f"{rep['streams']} streams, {rep['late_readings']} late readings, "
                       f"{rep['differing_streams']} differing from the clean run, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["differing_streams"] else 0)
     if unknown_ids:
         from .contract import run_unknown_ids
         rep = run_unknown_ids(unknown_ids)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         console.print(f"{rep['readings']} readings of unknown ids: {rep['readings_per_s']:,.0f} refused a second "
                       f"({rep['readings_per_cpu_s']:,.0f} a CPU second), "
                       f"peak resident memory +{rep['peak_rss_growth_mb']:.1f} MB, {rep['ledger_keys']} ledger keys; "
@@ -118,8 +118,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     if live_hours:
         from .live_memory import run_live_memory
         rep = run_live_memory(live_hours, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         console.print(f"{rep['hours']:g} h in {rep['wall_s']:.0f} s: "
                       f"{rep.get('growth_after_30min_mb', float('nan')):+.1f} MB after minute 30 "
                       f"({rep.get('slope_mb_per_hour', float('nan')):+.2f} MB/h); wrote {out}")
@@ -130,15 +129,13 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
             rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
         except FileNotFoundError as e:   # DatasetNotFound
             _fail(str(e))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         console.print(f"wrote {out}")
         return
     if outage:
         from .bench import run_outage
         rep = run_outage(outage, echo=lambda s: console.print(s))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rep, indent=2))
+        _write(out, rep, indent=2)
         console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
                       f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
         return
@@ -153,8 +150,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                        smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
     if real:
         report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
+    _write(out, report, indent=2)
     console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
     console.print(f"wrote {out}")
 

@@ -21,12 +21,6 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _fail_stderr(msg: str) -> None:
-    """For commands whose stdout is a protocol (live): the error goes to stderr."""
-    import sys
-    sys.stderr.write(f"error: {msg}\n")
-    raise typer.Exit(2)
-
 
 def _checkout() -> Path | None:
     """The source checkout that holds benchmarks/ (not installed): the current
@@ -459,13 +453,13 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
     from .rig import RigError, load_rig
     from .registry import default_registry
     if socket_path is not None and tcp is not None:
-        _fail_stderr("--socket or --tcp, not both")
+        _fail("--socket or --tcp, not both")
     from .viz import SinkError, make_sinks
     try:
         est = Estimator(live_rig(load_rig(rig, default_registry())))
         sinks = make_sinks(est.rig, foxglove_port=foxglove_port)
     except (RigError, ValueError, SinkError) as e:
-        _fail_stderr(str(e))
+        _fail(str(e))
     try:
         if socket_path is None and tcp is None:
             def write(d):
@@ -481,7 +475,7 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
             serve(est, tcp if tcp is not None else str(socket_path), predict,
                   ready=lambda where: sys.stderr.write(f"listening on {where}\n"), sinks=sinks)
         except (OSError, ValueError) as e:
-            _fail_stderr(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
+            _fail(f"cannot serve on {tcp if tcp is not None else socket_path}: {e}")
     finally:
         for sk in sinks:
             sk.close()
