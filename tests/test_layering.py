@@ -31,7 +31,7 @@ RANKS = {
     "estimator": 6,        # the composition root: the default registry into core.Estimator
     "sim": 6, "gnss": 6, "datasets": 6, "ros": 6, "evaluation": 6, "selection": 6, "sanity": 6,
     "rig_template": 6,
-    "runner": 7, "live": 7, "viz": 7,
+    "runner": 7, "live": 7, "viz": 7, "batch": 7,   # batch: many runs, through the runner
     "cli": 8,
 }
 

@@ -11,11 +11,12 @@ from contextlib import contextmanager
 
 @contextmanager
 def progress_bar(description: str, total: float, enabled: bool = True):
-    """Yields update(done): call it with the amount done so far (same unit as total)."""
+    """Yields update(done, description=None): call it with the amount done so far
+    (same unit as total), and a new description when it changes."""
     from rich.console import Console
     console = Console(stderr=True)
     if not enabled or not console.is_terminal:
-        yield lambda done: None
+        yield lambda done, description=None: None
         return
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f} %"),
@@ -23,8 +24,9 @@ def progress_bar(description: str, total: float, enabled: bool = True):
                   console=console, auto_refresh=False) as p:
         task = p.add_task(description, total=max(total, 1e-9))
 
-        def update(done):
-            p.update(task, completed=min(done, total))
+        def update(done, description=None):
+            p.update(task, completed=min(done, total),
+                     **({} if description is None else {"description": description}))
             p.refresh()
         yield update
 

@@ -338,8 +338,11 @@ def _health_banner(rec: dict | None) -> str:
             "are not to be trusted, whatever the figures below show.</p>")
 
 
-def build_report(run_dir: str | Path, truth: str | Path | None = None, title: str | None = None) -> str:
-    """The report page of a run folder, as one HTML string."""
+def build_report(run_dir: str | Path, truth: str | Path | None = None, title: str | None = None,
+                 plotly_src: str | None = None) -> str:
+    """The report page of a run folder, as one HTML string; with `plotly_src`
+    (a relative URL) it loads plotly.js from there instead of holding it (a
+    batch's runs share one copy)."""
     import plotly.io as pio
     from plotly.offline import get_plotlyjs
     rf = RunFiles.load(Path(run_dir), None if truth is None else Path(truth))
@@ -380,13 +383,16 @@ def build_report(run_dir: str | Path, truth: str | Path | None = None, title: st
     figure_list = json.dumps([k for k, _, _ in figs])
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>"
             f"{html.escape(title or 'allsource report')}</title><style>{_CSS}</style>"
-            f"<script>{get_plotlyjs()}</script></head><body data-figures='{figure_list}'>"
+            + (f"<script>{get_plotlyjs()}</script>" if plotly_src is None
+               else f"<script src='{html.escape(plotly_src)}'></script>")
+            + f"</head><body data-figures='{figure_list}'>"
             + "".join(parts) + note_html + "".join(body) + "</body></html>")
 
 
-def write_report(run_dir: str | Path, out: str | Path | None = None, truth=None, title=None) -> Path:
+def write_report(run_dir: str | Path, out: str | Path | None = None, truth=None, title=None,
+                 plotly_src: str | None = None) -> Path:
     out = Path(out) if out is not None else Path(run_dir) / "report.html"
-    out.write_text(build_report(run_dir, truth, title), encoding="utf-8")
+    out.write_text(build_report(run_dir, truth, title, plotly_src), encoding="utf-8")
     return out
 
 

@@ -1,0 +1,85 @@
+"""Where a batch's runs are made: one after another in this process, on a
+local process pool (the default: nothing to start), or on a Ray cluster
+(the `ray` extra). Each calls `done(spec, row)` as a run finishes, in the
+driver's process; the scheduling is the pool's or Ray's."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Callable
+
+from .plan import RunSpec
+from .run import describe, run_one
+
+Done = Callable[[RunSpec, dict], None]
+
+
+def _lost(spec: RunSpec, why: str) -> dict:
+    return {**describe(spec), "status": "failed", "failure": why}
+
+
+def serial(specs: list[RunSpec], runs_dir: Path, done: Done) -> None:
+    for s in specs:
+        done(s, run_one(s, runs_dir))
+
+
+def _init_worker() -> None:
+    from ..selection.parallel import limit_blas_threads
+    limit_blas_threads(1)
+
+
+def pool(specs: list[RunSpec], runs_dir: Path, done: Done, workers: int) -> None:
+    """A process pool of `workers`. A worker that dies (a crash inside GTSAM)
+    breaks the pool: the runs it took down are tried once more on a new one,
+    and a run that breaks it twice is recorded as failed."""
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    todo, broke = list(specs), {}
+    while todo:
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker) as ex:
+            futs = {ex.submit(run_one, s, runs_dir): s for s in todo}
+            todo = []
+            for f in as_completed(futs):
+                s = futs[f]
+                try:
+                    done(s, f.result())
+                except BrokenProcessPool:
+                    broke[s.key] = broke.get(s.key, 0) + 1
+                    if broke[s.key] >= 2:
+                        done(s, _lost(s, "the worker process died (twice) during the run"))
+                    else:
+                        todo.append(s)
+
+
+def ray_cluster(specs: list[RunSpec], runs_dir: Path, done: Done, address: str) -> None:
+    """On the Ray cluster at `address` ('local' starts one on this machine):
+    one task of one CPU per run. The workers read the inputs from the paths
+    in the plan and write the run folders under runs_dir: both must be on
+    storage every node sees (a simulated input is made on the worker)."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs the ray extra: pip install 'allsource[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    task = ray.remote(num_cpus=1, max_retries=1)(_ray_run)
+    pending = {task.remote(s, str(runs_dir)): s for s in specs}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        s = pending.pop(ready[0])
+        try:
+            row = ray.get(ready[0])
+        except Exception as e:  # noqa: BLE001 - a lost worker or node: the run's failure
+            row = _lost(s, f"{type(e).__name__}: {e}")
+        done(s, row)
+
+
+def _ray_run(spec: RunSpec, runs_dir: str) -> dict:
+    _init_worker()
+    return run_one(spec, runs_dir)
+
+
+__all__ = ["pool", "ray_cluster", "serial"]
