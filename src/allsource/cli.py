@@ -423,6 +423,41 @@ def _pct(a, q):
     return np.percentile(a, q) if len(a) else float("nan")
 
 
+@app.command()
+def batch(plan: Path = typer.Argument(..., help="the plan: inputs x variants (docs/batch.md)"),
+          out: Path = typer.Option(Path("out/batch"), help="output folder (its runs/ is the cache: a batch cut "
+                                   "short resumes there)"),
+          workers: Optional[int] = typer.Option(None, min=1, help="local processes (default: one per CPU; 1: "
+                                                "one run after another in this process)"),
+          ray: Optional[str] = typer.Option(None, help="run on the Ray cluster at this address instead ('local' "
+                                            "starts one on this machine, 'auto' joins this node's; the ray "
+                                            "extra)")):
+    """Many runs at once: every input (logs, simulated seeds, data sets) under every variant (rig
+    overrides, sensor subsets). Writes results.parquet and results.csv (a row per run: accuracy,
+    coverage, NEES, real-time factor, per-update p50/p99, rejections, health, failure), summary.html
+    and each run's folder with its report. A failed run or one over its time limit is recorded and
+    the batch goes on (exit 1 at the end)."""
+    from .batch import PlanError, plan_runs, run_batch
+    from .rig import RigError
+    _out_dir(out)
+    try:
+        p, specs = plan_runs(plan)
+    except (PlanError, RigError) as e:
+        _fail(str(e))
+    try:
+        res = run_batch(specs, out, p.name, workers=workers, ray=ray)
+    except RuntimeError as e:   # --ray without ray installed
+        _fail(str(e))
+    console.print(f"{len(specs)} runs ({len(res.reused)} from the cache) in {res.wall_s:.1f} s: "
+                  f"{len(specs) - len(res.failed)} finished, {len(res.failed)} failed; wrote "
+                  f"{res.paths['parquet']}, {res.paths['csv']}, {res.paths['summary']}", soft_wrap=True)
+    for r in res.failed:
+        errors.print(f"[red]{r['status']}:[/red] {r['input']} ({r['variant']}): {r['failure']}",
+                     soft_wrap=True, highlight=False, markup=True)
+    if res.failed:
+        raise typer.Exit(1)
+
+
 @app.command(context_settings=_PASS_THROUGH, add_help_option=False)
 def bench(ctx: typer.Context):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,

@@ -123,7 +123,7 @@ class Variants(_Strict):
     @classmethod
     def _lists(cls, v: dict) -> dict:
         for k, vals in v.items():
-            if not isinstance(vals, list) or not vals:
+            if not vals:
                 raise ValueError(f"overrides.{k}: a list of values, at least one")
         return v
 
