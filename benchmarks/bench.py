@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import platform
 import time
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -283,33 +284,31 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
     return out
 
 
-def run_outage(seeds: int = 10, t_out: float = 150.0, length_s: float = 120.0, echo=None) -> dict:
+def run_outage(seeds: int = 10, t_out: float = 150.0, length_s: float = 120.0, echo=None,
+               out: str | Path = "runs/outage", workers: int | None = None) -> dict:
     """Consistency over an aiding loss: the demo's IMU + GPS, the GPS out for
-    length_s from t_out, seeds 1..seeds. Per seed and pooled: mean NEES and
-    3-sigma coverage per axis over the outage and 5 s after it."""
-    from allsource.evaluation.metrics import Reference, error_stats, position_errors
-    from allsource.runner import run
-    from allsource.sim.scenario import load_scenario, simulate
-    sc = load_scenario("demo")
-    rows, pool_e, pool_s = [], [], []
-    for seed in range(1, seeds + 1):
-        sim = simulate(sc.model_copy(update={"seed": seed}), ["imu", "gps"])
-        gps = sim.rig.sensor("gps")
-        ev = [(t_out, lambda e: e.remove_sensor("gps")), (t_out + length_s, lambda e: e.add_sensor(gps))]
-        res = run(sim.rig, sim.measurements, schedule=ev)
-        t, p, R, C = res.online()
-        ref = Reference.from_truth(sim.truth)
-        w = (t > t_out) & (t < t_out + length_s + 5)
-        st = error_stats(t[w], p[w], ref, R[w], C[w])
-        e = np.abs(position_errors(t[w], p[w], ref))
-        s = np.sqrt(np.einsum("nii->ni", C[w]))
-        pool_e.append(e)
-        pool_s.append(s)
-        rows.append({"seed": seed, "nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma),
-                     "max_error_m": float(e.max()), "max_error_over_sigma": float((e / s).max())})
+    length_s from t_out, seeds 1..seeds, as one batch (its runs cached in
+    `out`). Per seed and pooled: mean NEES and 3-sigma coverage per axis over
+    the outage and 5 s after it."""
+    from allsource.batch import code_version, expand, parse_plan, run_batch
+    plan = parse_plan({"name": "GPS outage", "inputs": [
+        {"scenario": "demo", "seeds": list(range(1, seeds + 1)), "sensors": ["imu", "gps"]}],
+        "settings": {"outages": [{"sensor": "gps", "from_s": t_out, "to_s": t_out + length_s}],
+                     "window_s": [t_out, t_out + length_s + 5], "report": False}})
+    res = run_batch(expand(plan, Path.cwd(), code_version()), out, plan.name, workers=workers,
+                    progress=echo is not None)
+    if res.failed:
+        raise RuntimeError(f"outage runs failed: {[(r['input'], r['failure']) for r in res.failed]}")
+    rows = []
+    for r in res.rows:
+        cover = [r["coverage_e"], r["coverage_n"], r["coverage_u"]]
+        rows.append({"seed": r["seed"], "nees": r["nees_mean"], "coverage_3sigma": cover,
+                     "max_error_m": r["max_axis_error_m"], "max_error_over_sigma": r["max_error_over_sigma"]})
         if echo:
-            echo(f"outage seed {seed}: NEES {st.nees_mean:.2f}, cover {np.round(st.coverage_3sigma, 2)}")
-    E, S = np.vstack(pool_e), np.vstack(pool_s)
+            echo(f"outage seed {r['seed']}: NEES {r['nees_mean']:.2f}, cover {np.round(cover, 2)}")
+    n = np.array([r["n_judged"] for r in res.rows])
+    inside = np.rint(np.array([x["coverage_3sigma"] for x in rows]) * n[:, None])   # updates within 3 sigma
+    pooled = inside.sum(axis=0) / n.sum()
     return {"seeds": rows, "mean_nees": float(np.mean([r["nees"] for r in rows])),
-            "pooled_coverage_3sigma": (E <= 3 * S).mean(axis=0).tolist(),
-            "outage": [t_out, t_out + length_s]}
+            "pooled_coverage_3sigma": pooled.tolist(), "outage": [t_out, t_out + length_s],
+            "batch": str(res.paths["summary"])}

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from allsource.evaluation.metrics import Reference
+from allsource.evaluation.metrics import ErrorStats
 from allsource.selection.baselines import all_subsets, greedy, oracle_window
 from allsource.selection.budget import Budget
 from allsource.selection.config import SelectionConfig
-from allsource.selection.replay import RunCache, full_runs
+from allsource.selection.replay import FullRun
 from allsource.selection.select import choose, select_sensors
 from allsource.sim.scenario import Scenario, simulate
 from .report import draw_tree, format_regret, format_tree, label, tree_rows
@@ -79,21 +79,13 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     gr = greedy(res.rig, res.measurements, cfg)
 
     # 4. full runs: every tree node, and every oracle subset
-    ref = Reference.from_truth(res.truth)
     tree_sets = [n.sensors for lv in sel.levels for n in lv]
     subsets = list(tree_sets)
     if oracle == "full":
         subsets += [s for s in all_subsets(ids[0], ids[1:], Budget(), res.rig)
                     if frozenset(s) not in {frozenset(t) for t in tree_sets}]
     w = time.perf_counter()
-    # cached per scenario (and readings): a stopped experiment resumes, and a rerun with
-    # the same scenario only redoes the selection
-    cache = RunCache(out / "full_runs.jsonl", RunCache.fingerprint_of(
-        sc.model_dump_json(), len(res.measurements), res.measurements[-1].t_valid, res.truth.p[-1]))
-    from allsource.progress import progress_bar
-    with progress_bar(f"full runs of {len(subsets)} subsets", len(subsets)) as bar:
-        runs = {frozenset(r.sensors): r
-                for r in full_runs(res.rig, res.measurements, subsets, ref, min(workers, 2), cache, progress=bar)}
+    runs = full_runs_batch(sc, subsets, out / "full_runs", min(workers, 2))
     full_time = time.perf_counter() - w
     echo(f"full runs of {len(subsets)} subsets: {full_time:.0f} s wall")
 
@@ -161,6 +153,28 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     (out / "scenario1_tree.txt").write_text(table + "\n\n" + format_regret(regret, SHORT) + "\n")
     echo(f"wrote {png}, {out / 'scenario1.json'}, {out / 'scenario1_tree.txt'}")
     return result
+
+
+def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int) -> dict[frozenset, FullRun]:
+    """The full-history run of every subset (as selection.replay.full_run judges one),
+    as one `allsource batch` in `out`: cached under each run's content key, so a stopped
+    experiment resumes, and a rerun of the same scenario only redoes the selection."""
+    import yaml
+    from allsource.batch import code_version, expand, parse_plan, run_batch
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.yaml").write_text(yaml.safe_dump(sc.model_dump(mode="json"), sort_keys=False))
+    plan = parse_plan({"name": f"{sc.name} seed {sc.seed}: full runs", "inputs": [
+        {"scenario": "scenario.yaml", "seeds": [sc.seed]}], "variants": {"sensors": [list(s) for s in subsets]},
+        "settings": {"smoother": "full", "report": False}})
+    res = run_batch(expand(plan, out, code_version()), out, plan.name, workers=workers)
+
+    def full_run(r) -> FullRun:
+        error = r["failure"] or (f"{r['failed_updates']} failed iSAM2 updates" if r["failed_updates"] else None)
+        st = None if error else ErrorStats(r["n_judged"], r["rms_m"], r["median_m"], r["p90_m"], r["max_m"],
+                                           horizontal_rms_m=r["horizontal_rms_m"],
+                                           vertical_rms_m=r["vertical_rms_m"])
+        return FullRun(tuple(r["sensors"].split(",")), st, r["run_wall_s"], error)
+    return {frozenset(r["sensors"].split(",")): full_run(r) for r in res.rows}
 
 
 def run_scenario1_seeds(out: str | Path, seeds: list[int], duration_s: float | None = None,
