@@ -63,6 +63,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                               "integrity monitor's flags (benchmarks/camera_subsets.py)"),
           only: Optional[str] = typer.Option(None, help="with --camera-subsets: only these subsets "
                                              "(';'-separated, each its comma-separated ids in the rig's order)"),
+          executors: Optional[Path] = typer.Option(None, help="instead: this batch plan from scratch serially, "
+                                                   "on a pool of 2 and on Ray local: wall times, the pool's "
+                                                   "speedup, positions compared (benchmarks/batch_executors.py)"),
           integrity: Optional[str] = typer.Option(None, help="instead: the integrity monitor on good runs "
                                                   "(false alarms, statistics against their bounds, its cost): "
                                                   "';'-separated name[:seed[:duration_s]], or 'default' (the "
@@ -70,6 +73,12 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    if executors:
+        from .batch_executors import compare_executors
+        rep = compare_executors(executors, out.parent / "executors", echo=lambda s: console.print(s, soft_wrap=True))
+        _write(out, rep, indent=2)
+        console.print(f"wrote {out}")
+        raise typer.Exit(0)
     if integrity:
         from .integrity import DEFAULT_RUNS, HEADER as INTEGRITY_HEADER, run_integrity
         console.print(INTEGRITY_HEADER, soft_wrap=True, highlight=False, markup=False)
