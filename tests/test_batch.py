@@ -276,3 +276,24 @@ def test_summary_in_headless_chromium(small_batch):
         by_variant.setdefault(r["variant"], []).append(r["rms_m"])
     assert {name: ys for name, ys in cost} == by_variant and points >= len(res.rows)
     assert len(links) == 4 and all(link.endswith("/report.html") for link in links)
+
+
+def test_the_experiments_full_runs_through_batch_are_full_runs(tmp_path):
+    """Scenario 1's oracle and tree nodes go through `batch`: its figures are those of
+    selection.replay.full_run (full history, the subset alone), here on 20 s of the demo."""
+    from allsource.evaluation.metrics import Reference
+    from allsource.selection.replay import full_runs
+    from allsource.sim.scenario import load_scenario, simulate
+    from benchmarks.experiments.scenario1 import full_runs_batch
+    sc = load_scenario("demo")
+    sc = sc.model_copy(update={"seed": 4, "route": sc.route.model_copy(update={"duration_s": 20.0})})
+    subsets = [("imu", "gps"), ("imu", "gps", "odom")]
+    res = simulate(sc)
+    old = full_runs(res.rig, res.measurements, subsets, Reference.from_truth(res.truth), workers=1)
+    new = full_runs_batch(sc, subsets, tmp_path / "runs", workers=1)
+    for o in old:
+        n = new[frozenset(o.sensors)]
+        assert n.error is None and n.stats.n == o.stats.n == 20
+        assert (n.rms, n.stats.median_m, n.stats.p90_m, n.stats.max_m) == (
+            o.rms, o.stats.median_m, o.stats.p90_m, o.stats.max_m)
+    assert 0.1 < old[1].rms < old[0].rms < 3.0   # the odometer helps; metre level
