@@ -66,8 +66,14 @@ def ray_cluster(specs: list[RunSpec], runs_dir: Path, done: Done, address: str) 
         ray.init(address=None if address == "local" else address, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=1)(_ray_run)
-    pending = {task.remote(s, str(runs_dir)): s for s in specs}
-    while pending:
+    # twice the cluster's CPUs in flight: every CPU busy, and the driver's waits stay
+    # short whatever the plan's size
+    window = 2 * max(int(ray.cluster_resources().get("CPU", 1)), 1)
+    queue, pending = list(reversed(specs)), {}
+    while queue or pending:
+        while queue and len(pending) < window:
+            s = queue.pop()
+            pending[task.remote(s, str(runs_dir))] = s
         ready, _ = ray.wait(list(pending), num_returns=1)
         s = pending.pop(ready[0])
         try:

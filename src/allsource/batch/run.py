@@ -135,11 +135,12 @@ def _write_folder(folder: Path, res, rig, spec: RunSpec, truth) -> None:
     write_run_record(folder / "run.json", run_record(res, rig, batch_run=spec.key, input=spec.input.label,
                                                      variant=spec.variant.label, log_file=spec.input.log,
                                                      rig_file=spec.input.rig, smoother=res.estimator.smoother))
-    if truth is not None:
+    if truth is not None and spec.input.truth is None:   # made here (a simulation, a data set): kept
         write_tum(folder / "truth.tum", *truth)
     if spec.settings.report and res.solutions:
         from ..evaluation.html_report import write_report
-        write_report(folder, title=f"{spec.input.label}: {spec.variant.label}", plotly_src=f"../../{PLOTLY_JS}")
+        write_report(folder, truth=spec.input.truth, title=f"{spec.input.label}: {spec.variant.label}",
+                     plotly_src=f"../../{PLOTLY_JS}")
 
 
 def run_one(spec: RunSpec, runs_dir: str | Path) -> dict:
