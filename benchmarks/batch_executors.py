@@ -78,6 +78,7 @@ def compare_executors(plan_path: str | Path, out: str | Path, workers: int = 2, 
     }
     echo(f"pool speedup {rep['pool_speedup']:.2f}x; largest position difference to serial: "
          + ", ".join(f"{n} {e['max_position_difference_m']:.1e} m" for n, e in ex.items())
-         + f"; anchor {rep['anchor_before']['update_cpu_p50_ms']:.2f} / {rep['anchor_after']['update_cpu_p50_ms']:.2f} ms; "
+         + f"; anchor {rep['anchor_before']['update_cpu_p50_ms']:.2f} / "
+         f"{rep['anchor_after']['update_cpu_p50_ms']:.2f} ms; "
          f"load {rep['load_before'][0]:.2f} before")
     return rep

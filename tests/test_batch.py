@@ -181,9 +181,8 @@ def test_a_failing_run_and_one_over_its_limit_are_recorded(tmp_path):
 def test_a_batch_killed_halfway_resumes_with_what_is_missing(tmp_path):
     plan = _write(tmp_path / "plan.yaml", {**SEEDS_X_SUBSETS, "settings": {"report": False}})
     out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [os.environ.get("PYTHONPATH")]))}
     p = subprocess.Popen([sys.executable, "-m", "allsource.cli", "batch", str(plan), "--out", str(out),
-                          "--workers", "1"], env=env, start_new_session=True,
+                          "--workers", "1"], start_new_session=True,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 300
@@ -208,7 +207,7 @@ def test_a_batch_killed_halfway_resumes_with_what_is_missing(tmp_path):
 def test_a_pool_of_two_gives_the_serial_positions(small_batch):
     d, specs, serial = small_batch
     pool = run_batch(specs, d / "pool", workers=2, progress=False)
-    assert pool.ran == pool.ran and sorted(pool.ran) == sorted(s.key for s in specs)
+    assert sorted(pool.ran) == sorted(s.key for s in specs) and pool.reused == []
     for s in specs:
         np.testing.assert_allclose(_positions(d / "pool", s.key), _positions(d / "serial", s.key), rtol=0, atol=1e-9)
     assert [r["rms_m"] for r in pool.rows] == [r["rms_m"] for r in serial.rows]
