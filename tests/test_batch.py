@@ -296,3 +296,25 @@ def test_the_experiments_full_runs_through_batch_are_full_runs(tmp_path):
         assert (n.rms, n.stats.median_m, n.stats.p90_m, n.stats.max_m) == (
             o.rms, o.stats.median_m, o.stats.p90_m, o.stats.max_m)
     assert 0.1 < old[1].rms < old[0].rms < 3.0   # the odometer helps; metre level
+
+
+def _crash_on_seed_2(spec, runs_dir):
+    """A worker that dies in its run (as in a crash inside GTSAM), for seed 2 only."""
+    from allsource.batch.run import run_one
+    if spec.input.seed == 2:
+        os._exit(11)
+    return run_one(spec, runs_dir)
+
+
+def test_a_run_that_kills_its_worker_fails_alone(tmp_path, monkeypatch):
+    """Seeds 1-3 on a pool of 2, seed 2's worker dies: the pool breaks, seed 2 is
+    recorded as failed, the runs beside it and after it finish."""
+    from allsource.batch import executors
+    monkeypatch.setattr(executors, "run_one", _crash_on_seed_2)
+    plan = parse_plan({"inputs": [{"scenario": "demo", "seeds": "1-3", "duration_s": 10}],
+                       "variants": {"sensors": [["imu", "gps"]]}, "settings": {"report": False}})
+    res = run_batch(expand(plan, tmp_path, "code"), tmp_path / "out", workers=2, progress=False)
+    assert [r["status"] for r in res.rows] == ["ok", "failed", "ok"]
+    assert res.rows[1]["failure"].startswith("its worker process died during the run")
+    assert res.rows[0]["rms_m"] > 0 and res.rows[2]["rms_m"] > 0
+    assert not list((tmp_path / "out" / "runs").glob(".running-*"))

@@ -31,26 +31,53 @@ def _init_worker() -> None:
     limit_blas_threads(1)
 
 
+def _mark(runs_dir: Path, spec: RunSpec) -> Path:
+    return Path(runs_dir) / f".running-{spec.key}"
+
+
+def _pooled(spec: RunSpec, runs_dir: Path) -> dict:
+    """run_one, with a mark on disk while it runs: after a worker died, the
+    runs it took down are told from those not started yet."""
+    _mark(runs_dir, spec).touch()
+    row = run_one(spec, runs_dir)
+    _mark(runs_dir, spec).unlink(missing_ok=True)
+    return row
+
+
+def _pass(specs, runs_dir, done, workers, ctx) -> list[RunSpec]:
+    """One pool over specs; the runs its breaking left without a row."""
+    for s in specs:
+        _mark(runs_dir, s).unlink(missing_ok=True)
+    broken = []
+    with ProcessPoolExecutor(min(workers, len(specs)), mp_context=ctx, initializer=_init_worker) as ex:
+        futs = {ex.submit(_pooled, s, runs_dir): s for s in specs}
+        for f in as_completed(futs):
+            try:
+                done(futs[f], f.result())
+            except BrokenProcessPool:
+                broken.append(futs[f])
+    return broken
+
+
 def pool(specs: list[RunSpec], runs_dir: Path, done: Done, workers: int) -> None:
     """A process pool of `workers`. A worker that dies (a crash inside GTSAM)
-    breaks the pool: the runs it took down are tried once more on a new one,
-    and a run that breaks it twice is recorded as failed."""
+    breaks the pool: the runs not started yet go to a new pool, and each run
+    that was under way is tried again alone, so the one that kills its worker
+    is recorded as failed and the runs beside it are not."""
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-    todo, broke = list(specs), {}
+    todo = list(specs)
     while todo:
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker) as ex:
-            futs = {ex.submit(run_one, s, runs_dir): s for s in todo}
-            todo = []
-            for f in as_completed(futs):
-                s = futs[f]
-                try:
-                    done(s, f.result())
-                except BrokenProcessPool:
-                    broke[s.key] = broke.get(s.key, 0) + 1
-                    if broke[s.key] >= 2:
-                        done(s, _lost(s, "the worker process died (twice) during the run"))
-                    else:
-                        todo.append(s)
+        broken = _pass(todo, runs_dir, done, workers, ctx)
+        started = [s for s in broken if _mark(runs_dir, s).exists()]
+        if broken and not started:   # the workers die before any run starts
+            for s in broken:
+                done(s, _lost(s, "the worker process died before the run started"))
+            return
+        todo = [s for s in broken if s not in started]
+        for s in started:
+            if _pass([s], runs_dir, done, 1, ctx):
+                _mark(runs_dir, s).unlink(missing_ok=True)
+                done(s, _lost(s, "its worker process died during the run (a crash inside the estimator?)"))
 
 
 def ray_cluster(specs: list[RunSpec], runs_dir: Path, done: Done, address: str) -> None:
