@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 from pathlib import Path
 
 from .run import PLOTLY_JS
@@ -90,7 +91,9 @@ def fig_nees(rows: list[dict]):
     fig.add_hline(y=3.0, line=dict(color="#2ca02c", dash="dash"), annotation_text="3 (consistent)")
     fig.update_layout(title="Mean NEES of each run, per variant", height=420, template="plotly_white",
                       margin=dict(l=60, r=20, t=50, b=45), showlegend=False)
-    fig.update_yaxes(title="NEES", type="log")
+    vals = [r["nees_mean"] for r in rows if r.get("nees_mean")] + [3.0]
+    fig.update_yaxes(title="NEES", type="log",   # the data's span (the line's label would stretch it)
+                     range=[math.log10(min(vals)) - 0.2, math.log10(max(vals)) + 0.2])
     return fig
 
 
