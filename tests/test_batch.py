@@ -318,3 +318,12 @@ def test_a_run_that_kills_its_worker_fails_alone(tmp_path, monkeypatch):
     assert res.rows[1]["failure"].startswith("its worker process died during the run")
     assert res.rows[0]["rms_m"] > 0 and res.rows[2]["rms_m"] > 0
     assert not list((tmp_path / "out" / "runs").glob(".running-*"))
+
+
+def test_ray_asked_for_without_ray_is_one_clear_error(tmp_path, monkeypatch):
+    plan = _write(tmp_path / "plan.yaml", {"inputs": [{"scenario": "demo", "duration_s": 5}]})
+    monkeypatch.setitem(sys.modules, "ray", None)   # import ray: ImportError, as where it is not installed
+    r = runner.invoke(app, ["batch", str(plan), "--out", str(tmp_path / "o"), "--ray", "local"])
+    assert r.exit_code == 2 and "pip install 'allsource[ray]'" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["batch", str(plan), "--out", str(tmp_path / "o"), "--ray", "local", "--workers", "2"])
+    assert r.exit_code == 2 and "--workers or --ray, not both" in r.output

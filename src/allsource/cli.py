@@ -439,6 +439,8 @@ def batch(plan: Path = typer.Argument(..., help="the plan: inputs x variants (do
     the batch goes on (exit 1 at the end)."""
     from .batch import PlanError, plan_runs, run_batch
     from .rig import RigError
+    if workers is not None and ray is not None:
+        _fail("--workers or --ray, not both (Ray places the runs on the cluster's CPUs)")
     _out_dir(out)
     try:
         p, specs = plan_runs(plan)
