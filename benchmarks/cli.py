@@ -5,19 +5,22 @@ mode is one call into bench.py, contract.py, compare.py, bench_real.py or live_m
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 
-app = typer.Typer(add_completion=False)
-console = Console(width=max(Console().width, 110))
+from allsource.progress import LazyConsole, help_example
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None)
+console = LazyConsole()            # stdout: the one line that says what was written (or the JSON, --print)
+log = LazyConsole(stderr=True)     # the progress of the runs, the tables beside them and the errors
 
 
 def _fail(msg: str) -> None:
-    console.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)
+    log.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(2)
 
 
@@ -30,8 +33,14 @@ def _sensor_list(s: Optional[str]):
     return None if not s else [x.strip() for x in s.split(",") if x.strip()]
 
 
-@app.command()
+@app.command(epilog=help_example("allsource bench --duration 60 --smoother fixed --out out/bench.json",
+                                 "allsource bench --startup --out out/startup.json",
+                                 "allsource bench --contract 1000 --out out/contract.json"))
 def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
+          print_json: bool = typer.Option(False, "--print", help="also print the JSON on stdout"),
+          startup: bool = typer.Option(False, "--startup", help="instead: the wall time of `allsource --help`, "
+                                       "`--version` and `run --help` (fresh processes of the installed "
+                                       "command), the interpreter's own start and the machine anchor"),
           scenario: str = typer.Option("demo", help="scenario to run: demo, scenario1, cameras, ... or a YAML file"),
           sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
           duration: Optional[float] = typer.Option(None, help="set the route to this many seconds"),
@@ -69,21 +78,30 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                                   "demo, Scenario 1 seeds 21-23, cameras seed 20 180 s)")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
-    GTSAM loop (demo), delayed/in-order. Writes JSON."""
+    GTSAM loop (demo), delayed/in-order. Writes JSON to --out; the progress goes to stderr."""
+    if startup:
+        from .startup import run_startup
+        try:
+            rep = run_startup(echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
+        except (FileNotFoundError, subprocess.CalledProcessError) as e:
+            _fail(str(e))
+        _done(out, rep, print_json, f"--help median {rep['wall']['help']['median_s']:.3f} s, --version "
+              f"{rep['wall']['version']['median_s']:.3f} s (python alone {rep['wall']['python']['median_s']:.3f} s)")
+        return
     if integrity:
         from .integrity import DEFAULT_RUNS, HEADER as INTEGRITY_HEADER, run_integrity
-        console.print(INTEGRITY_HEADER, soft_wrap=True, highlight=False, markup=False)
+        log.print(INTEGRITY_HEADER, soft_wrap=True, highlight=False, markup=False)
         rep = run_integrity(DEFAULT_RUNS if integrity == "default" else integrity.split(";"),
-                            echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
+                            echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
         _write(out, rep, indent=2)
         console.print(f"{rep['false_alarms']} of {len(rep['rows'])} runs flagged; wrote {out}")
         raise typer.Exit(0)
     if camera_subsets:
         from .camera_subsets import HEADER, run_camera_subsets, table
-        console.print(HEADER, soft_wrap=True, highlight=False)
+        log.print(HEADER, soft_wrap=True, highlight=False)
         rep = run_camera_subsets(21 if seed is None else seed, 120.0 if duration is None else duration,
                                  None if only is None else [x.strip() for x in only.split(";")],
-                                 echo=lambda s: console.print(s, soft_wrap=True, highlight=False, markup=False))
+                                 echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
         _write(out, rep, indent=2)
         (out.with_suffix(".md")).write_text(table(rep) + "\n")
         console.print(f"{rep['passed']} of {rep['subsets']} subsets pass, {rep['false_alarms']} flagged without "
@@ -94,14 +112,14 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         raise typer.Exit(compare_main([against]))
     if contract:
         from .contract import run_contract
-        rep = run_contract(contract, seed or 0, echo=lambda s: console.print(s))
+        rep = run_contract(contract, seed or 0, echo=lambda s: log.print(s))
         _write(out, rep, indent=2, default=str)
         console.print(f"{rep['streams']} streams, {rep['junk_readings']} junk readings, "
                       f"{rep['violating_streams']} violating, {rep['wall_s']:.0f} s; wrote {out}")
         raise typer.Exit(1 if rep["violating_streams"] else 0)
     if late:
         from .contract import run_late
-        rep = run_late(late, seed or 0, echo=lambda s: console.print(s))
+        rep = run_late(late, seed or 0, echo=lambda s: log.print(s))
         _write(out, rep, indent=2, default=str)
         console.print(f"{rep['streams']} streams, {rep['late_readings']} late readings, "
                       f"{rep['differing_streams']} differing from the clean run, {rep['wall_s']:.0f} s; wrote {out}")
@@ -117,7 +135,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         return
     if live_hours:
         from .live_memory import run_live_memory
-        rep = run_live_memory(live_hours, echo=lambda s: console.print(s))
+        rep = run_live_memory(live_hours, echo=lambda s: log.print(s))
         _write(out, rep, indent=2)
         console.print(f"{rep['hours']:g} h in {rep['wall_s']:.0f} s: "
                       f"{rep.get('growth_after_30min_mb', float('nan')):+.1f} MB after minute 30 "
@@ -126,7 +144,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     if gnss:
         from .bench_real import run_gnss_bench
         try:
-            rep = run_gnss_bench(echo=lambda s: console.print(s, soft_wrap=True))
+            rep = run_gnss_bench(echo=lambda s: log.print(s, soft_wrap=True))
         except FileNotFoundError as e:   # DatasetNotFound
             _fail(str(e))
         _write(out, rep, indent=2)
@@ -134,7 +152,7 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         return
     if outage:
         from .bench import run_outage
-        rep = run_outage(outage, echo=lambda s: console.print(s))
+        rep = run_outage(outage, echo=lambda s: log.print(s))
         _write(out, rep, indent=2)
         console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
                       f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
@@ -147,12 +165,17 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     if smoother not in kinds:
         _fail(f"--smoother must be fixed, full or both (got {smoother!r})")
     report = run_bench(scenario, _sensor_list(sensors), duration_s=duration, seed=seed,
-                       smoothers=kinds[smoother], delayed=delayed, echo=lambda s: console.print(s))
+                       smoothers=kinds[smoother], delayed=delayed, echo=lambda s: log.print(s))
     if real:
-        report["real"] = run_real_bench(out_md=real_md, echo=lambda s: console.print(s))
-    _write(out, report, indent=2)
-    console.print_json(json.dumps({k: v for k, v in report.items() if k != "real"}))
-    console.print(f"wrote {out}")
+        report["real"] = run_real_bench(out_md=real_md, echo=lambda s: log.print(s))
+    _done(out, report, print_json)
+
+
+def _done(out: Path, rep: dict, print_json: bool, summary: str = "") -> None:
+    _write(out, rep, indent=2)
+    if print_json:
+        console.print_json(json.dumps(rep))
+    console.print(f"{summary}; wrote {out}" if summary else f"wrote {out}", soft_wrap=True, highlight=False)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -72,20 +72,54 @@ def test_eval_aligns_an_estimate_in_another_frame(tmp_path):
     assert r.exit_code == 2 and "--align must be" in r.output
 
 
+def _uncommented_keys(text: str) -> list[str]:
+    """The key lines of a YAML text with no comment on them or on the line above."""
+    lines = text.splitlines()
+    bare = []
+    for i, line in enumerate(lines):
+        body = line.split(" #")[0]
+        if line.lstrip().startswith("#") or ":" not in body:
+            continue
+        if " # " not in line and not (i and lines[i - 1].lstrip().startswith("# ")):
+            bare.append(line)
+    return bare
+
+
 def test_rig_template_is_a_valid_rig_with_every_key_explained(tmp_path):
     import yaml
     from allsource.rig import load_rig
-    r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(tmp_path / "rig.yaml")])
+    out = tmp_path / "newdir" / "deeper" / "rig.yaml"      # folders made as needed
+    r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(out)])
     assert r.exit_code == 0, r.output
-    text = (tmp_path / "rig.yaml").read_text()
-    rig = load_rig(tmp_path / "rig.yaml", default_registry())
+    text = out.read_text()
+    rig = load_rig(out, default_registry())
     assert [s.id for s in rig.sensors] == ["imu", "gps1", "odometer", "gps2"]
     from allsource.sensors.imu import ImuNoiseParams
     assert rig.sensor("imu").noise["gyro_noise_density"] == ImuNoiseParams().gyro_noise_density
-    assert "lag_s: 10.0  # fixed-lag window" in text and "innovation_gate_sigmas: 6.0  #" in text
-    assert set(yaml.safe_load(text)["estimator"]) == set(type(rig.estimator).model_fields)
+    data = yaml.safe_load(text)
+    assert set(data["estimator"]) == set(type(rig.estimator).model_fields)
+    # block style: one key a line, only vectors in brackets, no mapping in braces
+    assert "{" not in "".join(x.split("#")[0] for x in text.splitlines())
+    assert "  - id: imu  # the name the log's sensor_id column uses" in text
+    assert "lag_s: 10.0" in text and "# fixed-lag window, s" in text
+    assert _uncommented_keys(text) == []
+    # the GNSS receivers show the frame option, geodetic named in its comment
+    gps = [s for s in data["sensors"] if s["type"] == "gps"]
+    assert [s["params"] for s in gps] == [{"frame": "enu"}] * 2
+    frame_line = text.splitlines().index("      frame: enu")
+    assert "geodetic" in text.splitlines()[frame_line - 2] + text.splitlines()[frame_line - 1]
+    assert "params: {frame: geodetic}" in text
     r = runner.invoke(app, ["rig", "template", "imu,sonar"])
     assert r.exit_code == 2 and "unknown sensor type(s) sonar" in r.output
+
+
+def test_rig_template_explains_every_key_of_every_type():
+    from allsource.rig_template import template
+    types = default_registry().names()
+    text = template(types)
+    assert _uncommented_keys(text) == []
+    import yaml
+    assert [s["type"] for s in yaml.safe_load(text)["sensors"]] == types
 
 
 def test_rig_schema_describes_the_rig():

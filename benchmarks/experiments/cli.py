@@ -10,8 +10,11 @@ from typing import Optional
 
 import typer
 
+from allsource.progress import help_example as _example
+
 app = typer.Typer(help="The paper's experiments on the simulator (section V).", no_args_is_help=True,
-                  add_completion=False)
+                  add_completion=False, rich_markup_mode=None,
+                  epilog=_example("allsource experiment scenario1 --seeds 21,22,23"))
 
 
 def _quiet():
@@ -29,7 +32,7 @@ def _seed_list(text: str) -> list[int]:
         raise typer.BadParameter(str(e)) from None
 
 
-@app.command("scenario1")
+@app.command("scenario1", epilog=_example("allsource experiment scenario1 --seed 21 --oracle none --out runs/scenario1"))
 def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output folder"),
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 420)"),
               requirement: float = typer.Option(0.075, help="drift-rate requirement, m/s"),
@@ -52,7 +55,7 @@ def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output fold
     run_scenario1(out, duration, requirement, workers, oracle, seed, echo=typer.echo)
 
 
-@app.command("scenario2")
+@app.command("scenario2", epilog=_example("allsource experiment scenario2 --seed 22 --out runs/scenario2"))
 def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output folder"),
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 426)"),
               budgets: str = typer.Option("8,9", help="comma-separated sensor limits, one live run each"),
@@ -76,7 +79,7 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 
 
-@app.command("scenario1-timing")
+@app.command("scenario1-timing", epilog=_example("allsource experiment scenario1-timing --workers 2"))
 def scenario1_timing(workers: int = typer.Option(3, min=1), oracle: bool = typer.Option(True)):
     """Time Scenario 1's selection: whole tree, each budget, exhaustive oracle."""
     _quiet()
@@ -84,7 +87,7 @@ def scenario1_timing(workers: int = typer.Option(3, min=1), oracle: bool = typer
     time_selection(workers=workers, oracle=oracle, echo=typer.echo)
 
 
-@app.command("scenario2-timing")
+@app.command("scenario2-timing", epilog=_example("allsource experiment scenario2-timing --max-sensors 8"))
 def scenario2_timing(max_sensors: int = typer.Option(8, min=1), oracle: bool = typer.Option(True),
                      workers: int = typer.Option(3, min=1)):
     """Time Scenario 2's initial selection: tree versus exhaustive oracle."""
@@ -93,7 +96,7 @@ def scenario2_timing(max_sensors: int = typer.Option(8, min=1), oracle: bool = t
     time_initial_selection(max_sensors, oracle=oracle, workers=workers, echo=typer.echo)
 
 
-@app.command("speedup")
+@app.command("speedup", epilog=_example("allsource experiment speedup --workers 2"))
 def speedup(workers: int = typer.Option(3, min=1, help="processes for the candidates")):
     """Parallel evaluation: the Scenario-1 tree serially vs on a process pool (and Ray)."""
     _quiet()
@@ -102,7 +105,8 @@ def speedup(workers: int = typer.Option(3, min=1, help="processes for the candid
 
 
 
-@app.command("features")
+@app.command("features", epilog=_example(
+    "allsource experiment features --duration 180 --seeds 11,12,13 --out runs/features"))
 def features_cmd(duration: float = typer.Option(180.0, help="s of the route"),
                  cap: int = typer.Option(100, help="features a frame the selection keeps"),
                  scenario: str = typer.Option("cameras", help="built-in scenario or YAML file (scenario1: all "
@@ -131,11 +135,11 @@ def features_cmd(duration: float = typer.Option(180.0, help="s of the route"),
     typer.echo(json.dumps(features.run(duration, cap, out, scenario, selection=sel, tracker=trk), indent=2))
 
 
-@app.command("euroc-vio")
+@app.command("euroc-vio", epilog=_example("allsource experiment euroc-vio --frame-step 4"))
 def euroc_vio_cmd(features: Optional[Path] = typer.Option(None, help="feature-track CSV (default: the shared "
                                                           "data's)"),
                   gt: Optional[Path] = typer.Option(None, help="ground truth (default: the shared data's)"),
-                  imu_only: bool = typer.Option(False, help="the IMU alone, for the baseline"),
+                  imu_only: bool = typer.Option(False, "--imu-only", help="the IMU alone, for the baseline"),
                   frame_step: int = typer.Option(4, min=1, help="use every n-th camera frame (4: 5 Hz, near the "
                                                  "paper's 4 Hz cameras)")):
     """EuRoC V1_01_easy, first 30 s, IMU + monocular features: ATE and the stage counts."""

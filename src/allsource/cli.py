@@ -1,4 +1,18 @@
-"""Command-line interface. Thin: every command is a call into the library."""
+"""Command-line interface. Thin: every command is a call into the library.
+
+Start-up stays cheap (`allsource --help` and `--version` in well under 0.5 s; `allsource
+bench --startup` measures it), so follow this pattern in every command and sub-command group:
+- at the top of this module (and of a group's module mounted here, e.g. allsource.datasets.cli),
+  import only the standard library and typer; numpy, gtsam, matplotlib, plotly, pandas, rich
+  and allsource's own modules are imported inside the command that uses them;
+- print through `console` (stdout) and `errors` (stderr): each makes its rich Console on first
+  use, as wide as the terminal, or unbounded when the output is piped (no truncated tables);
+- help is click's plain format (no rich: no `<bool>` on the flags); each command passes
+  `epilog=_example(...)`, a command line it can be run with;
+- `--out` is never required: a command that writes a folder defaults to `out/<command>`, one
+  that writes a single text file (a template, a schema) prints it unless given `--out FILE`,
+  and missing parent folders are made.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +22,13 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 
-app = typer.Typer(help="allsource: plug-and-play factor-graph navigation on GTSAM", no_args_is_help=True)
-console = Console(width=max(Console().width, 110))
-errors = Console(stderr=True, width=max(Console().width, 110))   # errors and refusals: stderr, as tools do
+from .progress import LazyConsole, help_example as _example
+
+app = typer.Typer(help="allsource: plug-and-play factor-graph navigation on GTSAM.", no_args_is_help=True,
+                  rich_markup_mode=None, epilog=_example("allsource demo", "allsource run --help"))
+console = LazyConsole()
+errors = LazyConsole(stderr=True)   # errors and refusals: stderr, as tools do
 
 
 def _fail(msg: str) -> None:
@@ -32,13 +48,20 @@ def _checkout() -> Path | None:
     return None
 
 
-def _run_in_checkout(module: str, args: list[str]) -> None:
+def _run_in_checkout(ctx: typer.Context, module: str) -> None:
     """`python -m benchmarks.<module> ARGS` in a process of its own, the checkout
-    importable there; its output and exit code are the command's."""
+    importable there; its output and exit code are the command's. Outside a
+    checkout, --help is this command's own (which names the sub-commands)."""
     import os
     import subprocess
     import sys
+    args = ctx.args
     root = _checkout()
+    if root is None and (not args or "--help" in args):
+        print(ctx.get_help())
+        print(f"\n(runs benchmarks/{module.replace('.', '/')}.py of a source checkout: from a clone of the "
+              "repository, `allsource " + ctx.info_name + " --help` gives each option)")
+        raise typer.Exit(0)
     if root is None:
         _fail("this command runs the benchmarks/ folder of a source checkout: run it from "
               "a clone of the repository (git clone ...; cd allsource)")
@@ -82,6 +105,7 @@ def _emit(text: str, out: Optional[Path]) -> None:
         print(text, end="" if text.endswith("\n") else "\n")
     else:
         _out_dir(out.parent)
+        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         console.print(f"wrote {out}")
 
@@ -102,16 +126,27 @@ def _sensor_list(s: Optional[str]):
     return None if not s else [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _installed_version(name: str) -> str:
+    """A distribution's version from its NAME-VERSION.dist-info folder, beside the package
+    or in this environment's site-packages (an editable install); importlib.metadata only
+    when there is none (it costs a tenth of a second to import)."""
+    import importlib.util
+    import sysconfig
+    spec = importlib.util.find_spec(name)   # finds the package without importing it
+    places = [Path(spec.origin).parents[1]] if spec is not None and spec.origin else []
+    for d in (*places, Path(sysconfig.get_paths()["purelib"])):
+        for info in sorted(d.glob(f"{name}-*.dist-info")):
+            return info.name[len(name) + 1:-len(".dist-info")]
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def _version(value: bool) -> None:
     if value:
-        from importlib.metadata import PackageNotFoundError, version
-
-        def v(name):
-            try:
-                return version(name)
-            except PackageNotFoundError:
-                return "unknown"
-        console.print(f"allsource {v('allsource')} (gtsam {v('gtsam')})")
+        print(f"allsource {_installed_version('allsource')} (gtsam {_installed_version('gtsam')})")
         raise typer.Exit()
 
 
@@ -122,7 +157,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every
     logging.basicConfig(level=logging.INFO if verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
 
 
-@app.command()
+@app.command(epilog=_example("allsource simulate demo --out out/sim --duration 60 --sensors imu,gps"))
 def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name or a YAML file"),
              out: Path = typer.Option(Path("out/sim"), help="output folder"),
              sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids to keep"),
@@ -155,7 +190,8 @@ def simulate(scenario: str = typer.Argument("demo", help="built-in scenario name
 RUN_FILES = ("estimate.tum", "estimate.kitti", "online.tum", "solutions.txt", "solutions.csv", "run.json")
 
 
-@app.command()
+@app.command(epilog=_example("allsource run out/sim/rig.yaml out/sim/measurements.parquet --out out/run",
+                             "allsource run rig.yaml log.csv --smoother full --no-checks"))
 def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argument(..., help="measurement log"),
         out: Path = typer.Option(Path("out/run"), help="output folder"),
         smoother: Optional[str] = typer.Option(None, help="fixed (fixed-lag, bounded; the rig's default) "
@@ -164,17 +200,17 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
                                            "of its readings"),
         checks: bool = typer.Option(True, help="check the log against the rig first (time base, rates, "
                                     "IMU units and axes, geodetic GPS): refuse on an error"),
-        full_covariance: bool = typer.Option(False, help="report the 9x9 rotation-position-velocity "
-                                             "covariance of each solution (solutions.csv)"),
-        select: bool = typer.Option(False, help="live sensor selection (the rig's selection: block): "
+        full_covariance: bool = typer.Option(False, "--full-covariance", help="report the 9x9 rotation-position-"
+                                             "velocity covariance of each solution (solutions.csv)"),
+        select: bool = typer.Option(False, "--select", help="live sensor selection (the rig's selection: block): "
                                     "re-selects as sensors come, go or degrade"),
         mcap: Optional[Path] = typer.Option(None, help="also write the solutions as a Foxglove MCAP file "
                                             "(the foxglove extra)"),
         foxglove_port: Optional[int] = typer.Option(None, help="serve the solutions to Foxglove on this "
                                                     "WebSocket port while the run goes"),
         rerun: Optional[Path] = typer.Option(None, help="also write a Rerun recording (.rrd; the rerun extra)"),
-        allow_inconsistent: bool = typer.Option(False, help="exit 0 even when the integrity monitor flagged "
-                                                "the estimate inconsistent (else exit 3)")):
+        allow_inconsistent: bool = typer.Option(False, "--allow-inconsistent", help="exit 0 even when the "
+                                                "integrity monitor flagged the estimate inconsistent (else exit 3)")):
     """Run the estimator on a log: writes estimate.tum and estimate.kitti (smoothed), online.tum,
     solutions.csv (per update, named columns), solutions.txt (what `eval` reads) and run.json
     (per-sensor counts, update latency, selections: what `report` reads)."""
@@ -258,7 +294,8 @@ def _health(est) -> None:
                       "solutions.csv and run.json)", soft_wrap=True, highlight=False)
 
 
-@app.command("eval")
+@app.command("eval", epilog=_example("allsource eval out/run/solutions.txt out/sim/truth.tum",
+                                     "allsource eval bag1/run/estimate.tum bag1/truth.tum --align se3 --json ate.json"))
 def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per update) or a TUM file"),
              truth: Path = typer.Argument(..., help="ground truth, TUM"),
              out: Optional[Path] = typer.Option(None, help="folder for the error plot"),
@@ -324,7 +361,7 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
             plot_error_bounds(out / "position_error.png", t, position_errors(t, p, ref), C, estimate.name)
 
 
-@app.command()
+@app.command(epilog=_example("allsource plot out/run/solutions.txt --ref out/sim/truth.tum --out out/plot"))
 def plot(estimate: Path = typer.Argument(..., help="TUM file or solutions.txt"),
          ref: Optional[Path] = typer.Option(None, help="reference trajectory (TUM)"),
          align: str = typer.Option("none", help="with --ref: none, se3, sim3 or posyaw before plotting"),
@@ -359,7 +396,7 @@ def plot(estimate: Path = typer.Argument(..., help="TUM file or solutions.txt"),
         console.print(f"wrote {q}")
 
 
-@app.command()
+@app.command(epilog=_example("allsource report out/run --truth out/sim/truth.tum"))
 def report(run_dir: Path = typer.Argument(..., help="the --out folder of `allsource run` (or `demo`)"),
            truth: Optional[Path] = typer.Option(None, help="ground truth, TUM (default: RUN_DIR/truth.tum "
                                                 "when there is one)"),
@@ -378,7 +415,7 @@ def report(run_dir: Path = typer.Argument(..., help="the --out folder of `allsou
     console.print(f"wrote {path}")
 
 
-@app.command()
+@app.command(epilog=_example("allsource demo", "allsource demo --sensors imu,gps --out out/demo2"))
 def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)")):
     """Simulate, run and evaluate the built-in demo scenario; prints a table, writes plots."""
@@ -423,18 +460,21 @@ def _pct(a, q):
     return np.percentile(a, q) if len(a) else float("nan")
 
 
-@app.command(context_settings=_PASS_THROUGH, add_help_option=False)
+@app.command(context_settings=_PASS_THROUGH, add_help_option=False,
+             epilog=_example("allsource bench --duration 60 --smoother fixed --out out/bench.json",
+                             "allsource bench --startup --out out/startup.json"))
 def bench(ctx: typer.Context):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, replay ratio, overhead against a hand-written GTSAM loop, delayed against
-    in-order; --contract, --outage, --real, --gnss (`allsource bench --help`). Runs the source
-    checkout's benchmarks/."""
-    _run_in_checkout("cli", ctx.args)
+    in-order; --contract, --outage, --real, --gnss, --startup (`allsource bench --help`). Writes
+    JSON to --out; stdout only says where. Runs the source checkout's benchmarks/."""
+    _run_in_checkout(ctx, "cli")
 
 
-@app.command()
+@app.command(epilog=_example("allsource live rig.yaml --predict < readings.jsonl",
+                             "allsource live rig.yaml --tcp 7000"))
 def live(rig: Path = typer.Argument(..., help="rig YAML"),
-         predict: bool = typer.Option(False, help="also write a prediction at each IMU reading's time"),
+         predict: bool = typer.Option(False, "--predict", help="also write a prediction at each IMU reading's time"),
          socket_path: Optional[Path] = typer.Option(None, "--socket", help="serve on this Unix socket "
                                                     "instead of stdin/stdout"),
          tcp: Optional[int] = typer.Option(None, help="serve on this TCP port of 127.0.0.1 instead"),
@@ -481,11 +521,12 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
             sk.close()
 
 
-bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)
+bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True, rich_markup_mode=None,
+                      epilog=_example("allsource bag info nav2_turtlebot.mcap"))
 app.add_typer(bag_app, name="bag")
 
 
-@bag_app.command("info")
+@bag_app.command("info", epilog=_example("allsource bag info nav2_turtlebot.mcap"))
 def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder")):
     """Topics, message types, counts, rates and the time span of a bag."""
     from rich.table import Table
@@ -507,7 +548,7 @@ def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag fo
     console.print(t)
 
 
-@bag_app.command("template")
+@bag_app.command("template", epilog=_example("allsource bag template nav2_turtlebot.mcap --out map.yaml"))
 def bag_template(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder"),
                  out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
     """A topic mapping for `bag convert`: each readable topic with its likely sensor type."""
@@ -522,7 +563,8 @@ def bag_template(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 ba
     _emit(text, out)
 
 
-@bag_app.command("convert")
+@bag_app.command("convert", epilog=_example(
+    "allsource bag convert nav2_turtlebot.mcap --map map.yaml --truth-topic /amcl_pose --out bag"))
 def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder"),
                 map: Path = typer.Option(..., "--map", help="topic mapping YAML (docs/datasets.md)"),
                 truth_topic: Optional[str] = typer.Option(None, help="a pose topic to write as truth.tum; "
@@ -553,11 +595,12 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
                   f"{out}/rig.yaml" + (f", {out}/truth.tum" if truth is not None else ""), soft_wrap=True)
 
 
-rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True)
+rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True,
+                      rich_markup_mode=None, epilog=_example("allsource rig template imu,gps,odometer"))
 app.add_typer(rig_app, name="rig")
 
 
-@rig_app.command("template")
+@rig_app.command("template", epilog=_example("allsource rig template imu,gps,odometer --out mine/rig.yaml"))
 def rig_template(types: str = typer.Argument(..., help="comma-separated sensor types, e.g. imu,gps,odometer"),
                  out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
     """A rig with one sensor per type, every key at its default, each explained."""
@@ -569,18 +612,21 @@ def rig_template(types: str = typer.Argument(..., help="comma-separated sensor t
     _emit(text, out)
 
 
-@rig_app.command("schema")
+@rig_app.command("schema", epilog=_example("allsource rig schema --out rig.schema.json"))
 def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead of printing")):
     """The rig's JSON Schema (for editor completion, e.g. the YAML language server)."""
     from .rig_template import schema
     _emit(json.dumps(schema(), indent=2), out)
 
 
-@app.command(context_settings=_PASS_THROUGH, add_help_option=False)
+@app.command(context_settings=_PASS_THROUGH, add_help_option=False,
+             epilog=_example("allsource experiment scenario1 --seeds 21,22,23",
+                             "allsource experiment scenario2 --seed 22"))
 def experiment(ctx: typer.Context):
-    """The paper's experiments (`allsource experiment --help`). Runs the source checkout's
-    benchmarks/."""
-    _run_in_checkout("experiments.cli", ctx.args)
+    """The paper's experiments on the simulator: scenario1 (the ternary tree, Fig. 6), scenario2
+    (live re-selection, Fig. 9), scenario1-timing, scenario2-timing, speedup, features (the
+    cameras' measurement selection, Fig. 8), euroc-vio. Runs the source checkout's benchmarks/."""
+    _run_in_checkout(ctx, "experiments.cli")
 
 
 def _mount_optional() -> None:

@@ -8,6 +8,30 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+PIPE_WIDTH = 10_000   # piped output is read by programs and pagers: never truncate a table
+
+
+def help_example(*lines: str) -> str:
+    """A command's --help epilog: command lines shown as written (click's \\b keeps them unwrapped)."""
+    return "Example:\n\n\b\n" + "\n".join(f"  {x}" for x in lines)
+
+
+class LazyConsole:
+    """A rich Console made on first use (importing rich costs a tenth of a second, which
+    `--help` should not pay): as wide as the terminal (at least 110 columns), or
+    PIPE_WIDTH when the output is not a terminal."""
+
+    def __init__(self, stderr: bool = False):
+        self._stderr, self._console = stderr, None
+
+    def __getattr__(self, name):
+        if self._console is None:
+            from rich.console import Console
+            probe = Console(stderr=self._stderr)
+            width = max(probe.width, 110) if probe.is_terminal else PIPE_WIDTH
+            self._console = Console(stderr=self._stderr, width=width)
+        return getattr(self._console, name)
+
 
 @contextmanager
 def progress_bar(description: str, total: float, enabled: bool = True):
@@ -38,4 +62,4 @@ def reporting(measurements, update, offset: float = 0.0, every: int = 2000):
         yield m
 
 
-__all__ = ["progress_bar", "reporting"]
+__all__ = ["LazyConsole", "help_example", "progress_bar", "reporting"]

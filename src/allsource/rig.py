@@ -39,8 +39,10 @@ class _Strict(BaseModel):
 
 class Extrinsic(_Strict):
     """Pose of the sensor in the body frame: translation (m) and roll-pitch-yaw (deg)."""
-    translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    translation: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="sensor position in the body frame, m (x forward, y left, z up)")
+    rpy_deg: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="sensor orientation in the body frame: roll, pitch, yaw, deg")
 
     def pose3(self):
         import gtsam
@@ -54,30 +56,32 @@ RobustKind = Literal["huber", "cauchy", "tukey", "dcs", "geman_mcclure", "welsch
 
 class RobustLoss(_Strict):
     """An m-estimator wrapped around the sensor's Gaussian noise (threshold in sigmas)."""
-    kind: RobustKind
-    threshold: float = Field(1.345, gt=0)
+    kind: RobustKind = Field(description="the m-estimator: huber, cauchy, tukey, dcs, geman_mcclure, welsch, "
+                             "fair or truncated_ls")
+    threshold: float = Field(1.345, gt=0, description="where the loss leaves the quadratic, in sigmas")
 
 
 class Cost(_Strict):
-    power_w: float = Field(1.0, ge=0)
-    compute: float = Field(1.0, ge=0)
+    power_w: float = Field(1.0, ge=0, description="the sensor's power draw, W (the selection's budget)")
+    compute: float = Field(1.0, ge=0, description="its computing cost, any unit the budget uses")
 
 
 class SensorConfig(_Strict):
-    id: str = Field(min_length=1)
-    type: str = Field(min_length=1)
-    rate_hz: float = Field(gt=0)
+    id: str = Field(min_length=1, description="the name the log's sensor_id column uses")
+    type: str = Field(min_length=1, description="the sensor type (allsource rig template lists them)")
+    rate_hz: float = Field(gt=0, description="readings per second: set the sensor's real rate")
     latency_s: float = Field(0.0, ge=0, description="upper bound of the arrival delay")
-    noise: dict = Field(default_factory=dict)
-    robust: RobustLoss | None = None
+    noise: dict = Field(default_factory=dict, description="the type's noise: set it from the datasheet")
+    robust: RobustLoss | None = Field(None, description="a robust loss around the Gaussian noise (None: none)")
     mixture: dict | bool | None = Field(None, description=(
         "a Gaussian mixture on each row of the readings' whitened residual (units: the stated sigma), "
         "its components refitted by EM to the sensor's own residuals as the run goes: weight, mean, "
         "sigma of each (noise.scalar_mixture.MixtureParams; true: the defaults). Instead of `robust`; "
         "ranging and pseudorange take params.mixture"))
-    extrinsic: Extrinsic = Field(default_factory=Extrinsic)
-    cost: Cost = Field(default_factory=Cost)
-    enabled: bool = True
+    extrinsic: Extrinsic = Field(default_factory=Extrinsic, description="pose of the sensor on the body "
+                                 "(body -> sensor)")
+    cost: Cost = Field(default_factory=Cost, description="what the sensor costs the selection's budget")
+    enabled: bool = Field(True, description="false: in the rig, but its readings are not used")
     params: dict = Field(default_factory=dict, description="type-specific, non-noise settings")
     attach: Literal["own_state", "nearest"] | None = Field(
         None, description="own_state: a navigation state per reading; nearest: the nearest existing "
@@ -107,25 +111,26 @@ class SensorConfig(_Strict):
 
 
 class Origin(_Strict):
-    lat_deg: float = Field(ge=-90, le=90)
-    lon_deg: float = Field(ge=-180, le=180)
-    alt_m: float = 0.0
+    lat_deg: float = Field(ge=-90, le=90, description="latitude of the navigation frame's origin, deg")
+    lon_deg: float = Field(ge=-180, le=180, description="longitude, deg")
+    alt_m: float = Field(0.0, description="height above the WGS84 ellipsoid, m")
 
 
 class InitialState(_Strict):
     """Prior on the first state (the paper assumes the initial pose known)."""
-    t: float = 0.0
-    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    position_sigma_m: float = Field(0.5, gt=0)
-    rotation_sigma_deg: float = Field(1.0, gt=0)
+    t: float = Field(0.0, description="time of the first state, s (the log's clock)")
+    position: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="east, north, up at the origin, m")
+    rpy_deg: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="roll, pitch, yaw of the body, deg (yaw 0: facing east, 90: north)")
+    velocity: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="east, north, up velocity, m/s")
+    position_sigma_m: float = Field(0.5, gt=0, description="how well the start position is known, m")
+    rotation_sigma_deg: float = Field(1.0, gt=0, description="how well the start attitude is known, deg")
     yaw_sigma_deg: float | None = Field(None, gt=0, description="heading sigma when it differs from "
                                         "rotation_sigma_deg (a robot that knows its roll and pitch, not "
                                         "where it faces: 180)")
-    velocity_sigma_mps: float = Field(0.2, gt=0)
-    accel_bias_sigma: float = Field(0.1, gt=0)
-    gyro_bias_sigma: float = Field(0.005, gt=0)
+    velocity_sigma_mps: float = Field(0.2, gt=0, description="how well the start velocity is known, m/s")
+    accel_bias_sigma: float = Field(0.1, gt=0, description="prior on the IMU's accelerometer bias, m/s^2")
+    gyro_bias_sigma: float = Field(0.005, gt=0, description="prior on the IMU's gyroscope bias, rad/s")
 
 
 RELINEARIZE_DEFAULTS = {
@@ -186,11 +191,14 @@ class EstimatorConfig(_Strict):
     # None: the smoother's default (RELINEARIZE_DEFAULTS): a window is small, so the fixed-lag
     # smoother relinearizes at every update with tight thresholds (a state must leave the window
     # at a converged linearization point), the full history every 10th with loose ones
-    relinearize_rotation_rad: float | None = Field(None, gt=0)
-    relinearize_translation_m: float | None = Field(None, gt=0)
-    relinearize_velocity_mps: float | None = Field(None, gt=0)
-    relinearize_other: float | None = Field(None, gt=0, description="plugin-owned variables (sensor biases, landmarks); 0.1x this for the IMU bias")
-    relinearize_skip: int | None = Field(None, ge=1)
+    relinearize_rotation_rad: float | None = Field(None, gt=0, description="iSAM2 relinearizes a rotation "
+                                                   "whose update exceeds this (None: the smoother's default)")
+    relinearize_translation_m: float | None = Field(None, gt=0, description="the same for a position, m")
+    relinearize_velocity_mps: float | None = Field(None, gt=0, description="the same for a velocity, m/s")
+    relinearize_other: float | None = Field(None, gt=0, description="plugin-owned variables (sensor biases, "
+                                            "landmarks); 0.1x this for the IMU bias")
+    relinearize_skip: int | None = Field(None, ge=1, description="relinearize at every n-th update (None: the "
+                                         "smoother's default)")
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "
@@ -261,12 +269,14 @@ EstimatorConfig.model_rebuild()
 
 
 class Rig(_Strict):
-    version: int = RIG_VERSION
-    name: str = "rig"
-    origin: Origin | None = None
-    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
-    initial: InitialState = Field(default_factory=InitialState)
-    sensors: list[SensorConfig] = Field(default_factory=list)
+    version: int = Field(RIG_VERSION, description="the rig file format's version")
+    name: str = Field("rig", description="the robot's name (in the outputs)")
+    origin: Origin | None = Field(None, description="where the local east-north-up frame is anchored "
+                                  "(geodetic fixes are converted there)")
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="how the estimator runs")
+    initial: InitialState = Field(default_factory=InitialState, description="the prior on the first state")
+    sensors: list[SensorConfig] = Field(default_factory=list, description="what the robot carries, one "
+                                        "entry per sensor")
     selection: dict = Field(default_factory=dict, description=(
         "optional sensor-selection settings (window_s, max_nodes, drift_requirement_mps, budget, "
         "pins: {sensor id: rank position}, ...), validated by allsource.selection.config"))

@@ -7,8 +7,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import Dataset, GroundTruth, write_dataset
+from typing import TYPE_CHECKING
+
 from .paths import DatasetNotFound, gtsam_data_dir, shared_data_dir
+
+if TYPE_CHECKING:
+    from .base import Dataset
+
+
+def __getattr__(name: str):
+    # base.py imports numpy, pyarrow and the rig: only when used (`allsource --help` mounts this package's CLI)
+    if name in ("Dataset", "GroundTruth", "write_dataset"):
+        from . import base
+        return getattr(base, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _loaders():
@@ -53,8 +65,8 @@ def load(name: str, **kwargs) -> Dataset:
 
 def convert(name: str, out_dir: str | Path, **kwargs) -> dict[str, Path]:
     """Convert a data set into out_dir: measurements.parquet, rig.yaml, truth.tum."""
-    ds = load(name, **kwargs)
-    return write_dataset(ds, out_dir)
+    from .base import write_dataset
+    return write_dataset(load(name, **kwargs), out_dir)
 
 
 __all__ = ["Dataset", "GroundTruth", "DatasetNotFound", "convert", "load", "names", "describe",

@@ -6,17 +6,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
+from ..progress import LazyConsole, help_example as _example
+
+# imports inside the commands: `allsource --help` mounts this group (the pattern of allsource/cli.py)
 app = typer.Typer(help="Real data sets: list them, convert them into a measurement log, rig and truth.",
-                  no_args_is_help=True)
-console = Console()
+                  no_args_is_help=True, rich_markup_mode=None)
+console = LazyConsole()
 
 
-@app.command("list")
+@app.command("list", epilog=_example("allsource dataset list"))
 def list_() -> None:
     """The data sets a converter exists for, and whether their files are here."""
+    from rich.table import Table
     from . import describe, load
     from .paths import DatasetNotFound, gtsam_data_dir, shared_data_dir
     t = Table("name", "contents", "available")
@@ -34,9 +36,9 @@ def list_() -> None:
                   "(set ALLSOURCE_DATA to point elsewhere)")
 
 
-@app.command()
+@app.command(epilog=_example("allsource dataset convert plaza1 --out out/plaza1"))
 def convert(name: str = typer.Argument(..., help="data set name (see `allsource dataset list`)"),
-            out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+            out: Path = typer.Option(Path("out/dataset"), "--out", "-o", help="output folder"),
             duration: float = typer.Option(None, help="keep only the first DURATION seconds")) -> None:
     """Write measurements.parquet, rig.yaml and truth.tum for data set NAME."""
     from . import convert as do_convert, names
@@ -53,13 +55,13 @@ def convert(name: str = typer.Argument(..., help="data set name (see `allsource 
         console.print(f"{k}: {p}")
 
 
-@app.command()
+@app.command(epilog=_example("allsource dataset rinex TST.obs --nav TST.20n --nav TST.20b --out out/rinex"))
 def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
-          out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+          out: Path = typer.Option(Path("out/rinex"), "--out", "-o", help="output folder"),
           truth: Path = typer.Option(None, help="truth CSV: GPS seconds of week, latitude, longitude, height "
                                      "(a second time column, as UrbanNav's, is skipped)"),
-          mixture: bool = typer.Option(False, help="the adaptive Gaussian mixture on the pseudo-ranges"),
+          mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:

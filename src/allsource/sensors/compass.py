@@ -20,7 +20,7 @@ from . import ros_msgs
 
 
 class CompassNoise(NoiseParams):
-    sigma_deg: float = Field(2.0, gt=0)
+    sigma_deg: float = Field(2.0, gt=0, description="sigma of the heading, deg")
 
 
 class CompassRosOptions(BaseModel):

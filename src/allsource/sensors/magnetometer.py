@@ -37,7 +37,7 @@ class MagnetometerNoise(NoiseParams):
     sigma_v: float | None = Field(None, gt=0, description="vertical sigma of a peak, m (default: sigma_h)")
     null_weight: float = Field(0.05, ge=0, lt=1, description="prior probability that no peak is true")
     null_sigma_m: float = Field(100.0, gt=0, description="spread of the no-peak hypothesis, m")
-    max_peaks: int = Field(20, ge=1)
+    max_peaks: int = Field(20, ge=1, description="most peaks of a reading's likelihood kept")
     mixture_kind: Literal["sum", "max"] = Field("sum", description=(
         "sum: EM responsibilities over the peaks (the paper's); max: the most likely peak only"))
 

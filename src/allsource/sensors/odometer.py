@@ -14,7 +14,7 @@ from . import ros_msgs
 
 
 class OdometerNoise(NoiseParams):
-    sigma_mps: float = Field(0.1, gt=0)
+    sigma_mps: float = Field(0.1, gt=0, description="sigma of the forward speed, m/s")
     max_speed_mps: float = Field(150.0, gt=0, description="faster readings are refused (wrong units?)")
 
 

@@ -47,7 +47,8 @@ class PlanarOdometerNoise(NoiseParams):
 
 class PlanarOdometerParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    integration: Literal["exp", "earlier_frame"] = "exp"
+    integration: Literal["exp", "earlier_frame"] = Field(
+        "exp", description="exp: the exact arc of a constant twist; earlier_frame: dx = vx dt, dy = vy dt")
 
 
 def _from_ros(msgtype, msg, t, ctx):
