@@ -121,3 +121,30 @@ def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
         assert r.exit_code == 2 and "source checkout" in r.output, r.output
     monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
     assert cli._checkout() == root
+
+
+def test_run_refuses_an_unknown_sensor_id_before_any_update(tmp_path, monkeypatch):
+    """A log whose odometer is spelt `odometr`: refused before the estimator starts,
+    with the id meant and the rig sensor left without readings; --no-checks runs it."""
+    from allsource.measurement import Measurement, read_log, write_log
+    r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "10",
+                            "--sensors", "imu,gps,odom"])
+    assert r.exit_code == 0, r.output
+    ms = read_log(tmp_path / "sim" / "measurements.parquet")
+    n_odom = sum(m.sensor_id == "odom" for m in ms)
+    write_log(tmp_path / "log.parquet", [Measurement.make("odometr" if m.sensor_id == "odom" else m.sensor_id,
+                                                          m.t_valid, m.value, m.t_arrival) for m in ms])
+    import allsource.runner
+    started = []
+    real_run = allsource.runner.run
+    monkeypatch.setattr(allsource.runner, "run", lambda *a, **k: started.append(1) or real_run(*a, **k))
+    args = ["run", str(tmp_path / "sim" / "rig.yaml"), str(tmp_path / "log.parquet"), "--out", str(tmp_path / "run")]
+    r = runner.invoke(app, args)
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and started == [], r.output
+    assert f"error: odometr: not a sensor of the rig (did you mean 'odom'?): its {n_odom} readings" in text
+    assert "the rig's odom gets no readings from this log" in text and "--no-checks runs it anyway" in text
+    assert not (tmp_path / "run").exists()
+    # overridden: it runs, then exits 1 (the unknown id lost all its readings)
+    r = runner.invoke(app, args + ["--no-checks"])
+    assert started == [1] and r.exit_code == 1 and (tmp_path / "run" / "solutions.csv").exists(), r.output

@@ -5,8 +5,9 @@ Each finding names the likely mistake: a wrong time base (Unix or millisecond
 times), a sensor whose measured rate is not its `rate_hz`, an IMU in g, in
 deg/s, with its gyro and accelerometer columns swapped or in z-down axes, GPS
 fixes given as latitude/longitude, in km or as NED instead of ENU metres, a
-compass in degrees, an odometer in km/h, a barometer in hPa or kPa. Errors
-mean the run would be wrong; warnings that it may be.
+compass in degrees, an odometer in km/h, a barometer in hPa or kPa, and a sensor id
+the rig lacks (with the id likely meant). Errors mean the run would be wrong;
+warnings that it may be.
 """
 
 from __future__ import annotations
@@ -54,13 +55,7 @@ def check_stream(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
             break
         by.setdefault(m.sensor_id, []).append(m)
     cfgs = {s.id: s for s in rig.sensors}
-    unknown = [sid for sid in by if sid not in cfgs]
-    if len(unknown) == 1:
-        out.append(Finding("warning", str(unknown[0]), "not a sensor of the rig: its readings will be rejected"))
-    elif unknown:   # one finding, however many junk ids there are
-        out.append(Finding("warning", "", f"{len(unknown)} sensor ids not in the rig "
-                           f"({', '.join(map(str, unknown[:5]))}{', ...' if len(unknown) > 5 else ''}): "
-                           "their readings will be rejected"))
+    out += _unknown_ids(rig, measurements)
     for sid, ms in by.items():
         cfg = cfgs.get(sid)
         if cfg is None:
@@ -72,6 +67,44 @@ def check_stream(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
             out += check(rig, cfg, first)
     out += _odometer_speed(rig, cfgs, by)
     return out
+
+
+MAX_NAMED = 5   # unknown ids named one by one; more are junk, told in one finding
+
+
+def _unknown_ids(rig: Rig, measurements: list[Measurement]) -> list[Finding]:
+    """Sensor ids of the whole log that the rig lacks: each would lose every reading, so the
+    run is refused; each named with the rig's likeliest id (a typo, a renamed sensor), and
+    the rig's sensors that get no readings from this log."""
+    counts: dict[str, int] = {}
+    for m in measurements:
+        counts[m.sensor_id] = counts.get(m.sensor_id, 0) + 1
+    ids = [s.id for s in rig.sensors]
+    unknown = [sid for sid in counts if sid not in ids]
+    if not unknown:
+        return []
+    silent = [sid for sid in ids if sid not in counts]
+    if len(unknown) > MAX_NAMED:   # one finding, however many junk ids there are
+        return [Finding("error", "", f"{len(unknown)} sensor ids not in the rig "
+                        f"({', '.join(map(str, unknown[:MAX_NAMED]))}, ...): their readings would all be "
+                        "rejected")]
+    out = []
+    for sid in unknown:
+        meant = _closest(str(sid), silent) or _closest(str(sid), ids)
+        hint = f" (did you mean {meant!r}?)" if meant else ""
+        out.append(Finding("error", str(sid), f"not a sensor of the rig{hint}: its {counts[sid]} readings "
+                           f"would all be rejected (the rig's ids: {', '.join(ids) or 'none'})"))
+    if silent:
+        out.append(Finding("error", "", f"the rig's {', '.join(silent)} get{'s' if len(silent) == 1 else ''} "
+                           "no readings from this log"))
+    return out
+
+
+def _closest(word: str, choices: list[str]) -> str | None:
+    import difflib
+    lower = {c.lower(): c for c in choices}
+    hit = difflib.get_close_matches(word.lower(), list(lower), n=1, cutoff=0.6)
+    return lower[hit[0]] if hit else None
 
 
 def _rate(sid: str, rate_hz: float, ts) -> list[Finding]:
