@@ -176,3 +176,31 @@ def test_eval_takes_its_default_alignment_from_truth_json(tmp_path):
     assert r.exit_code == 0 and ate["align"] == "se3" and ate["rms_m"] < 1e-6 and "--align se3" in r.output
     r = runner.invoke(app, args + ["--align", "none"])     # asked for: obeyed
     assert json.loads((tmp_path / "e.json").read_text())["ate"]["align"] == "none"
+
+
+def test_eval_prints_one_headline_and_labels_the_other_figures(tmp_path):
+    """Truth at 1 Hz, estimate at 10 Hz: the headline is the error at every estimate
+    time (truth interpolated); evo's pair-wise ATE, over the 1 in 10 times with a truth
+    pose within --max-diff, is labelled as such, and no note refers to a table not printed."""
+    from allsource.evaluation.metrics import Reference, error_stats
+    tt = np.arange(0.0, 60.0)
+    truth = np.c_[10 * np.cos(tt / 10), 10 * np.sin(tt / 10), 0.1 * tt]
+    t = np.arange(0.0, 59.05, 0.1)
+    rng = np.random.default_rng(3)
+    ref = Reference(tt, truth)
+    est = ref.position(t) + rng.normal(0, 0.3, (len(t), 3))
+    write_tum(tmp_path / "truth.tum", tt, truth, np.tile(np.eye(3), (len(tt), 1, 1)))
+    write_tum(tmp_path / "est.tum", t, est, np.tile(np.eye(3), (len(t), 1, 1)))
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum")])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    st = error_stats(t, est, ref)
+    assert text.count("position error RMS") == 1 and f"position error RMS {st.rms_m:.3f} m" in text
+    assert f"interpolated at each of the {len(t)} estimate times" in text
+    assert "for comparison, the ATE as evo_ape computes it" in text and "over the 60 estimate times" in text
+    assert "only 60 of 591 estimate times" in text and "table above" not in text
+    # another frame: no table, the aligned ATE is the headline
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--align", "se3"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0 and "RMS m" not in text and "position error RMS" not in text, r.output
+    assert text.count("ATE RMS") == 1 and "after the se3 alignment" in text

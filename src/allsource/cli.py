@@ -333,16 +333,26 @@ def evaluate(estimate: Path = typer.Argument(..., help="solutions.txt (per updat
         st = error_stats(t, p, ref, R, C) if align == "none" else None
     except (OSError, ValueError, IndexError, EvaluationError) as e:
         _fail(f"cannot evaluate {estimate} against {truth}: {e}")
-    if st is not None:
-        console.print(stats_table({estimate.name: st}))
+    ate_text = (f"median {res.median_m:.3f} m, p90 {res.p90_m:.3f} m, max {res.max_m:.3f} m over the {res.n} "
+                f"estimate times with a truth pose within --max-diff {max_diff:g} s")
+    if st is not None:   # same frame: the headline is the error at every estimate time
+        console.print(stats_table({estimate.name: st}, f"{estimate.name} against {truth.name}, the truth "
+                                  f"interpolated at each of the {st.n} estimate times"))
+        console.print(f"[bold]position error RMS {st.rms_m:.3f} m[/bold] (the table's RMS: {st.n} estimate times, "
+                      "the truth interpolated at each)", soft_wrap=True, highlight=False)
         for w in consistency_warnings(st):
             console.print(f"[yellow]warning:[/yellow] {w}", soft_wrap=True, highlight=False)
-    console.print(f"ATE ({res.alignment}): RMS {res.rms_m:.3f} m, median {res.median_m:.3f} m, "
-                  f"p90 {res.p90_m:.3f} m, max {res.max_m:.3f} m over {res.n} pairs", soft_wrap=True)
+        console.print(f"for comparison, the ATE as evo_ape computes it (pairs, no interpolation): RMS "
+                      f"{res.rms_m:.3f} m, {ate_text}",
+                      soft_wrap=True, highlight=False)
+    else:                # another frame: the headline is the error after the alignment
+        console.print(f"[bold]ATE RMS {res.rms_m:.3f} m[/bold] after the {align} alignment ({res.alignment}): "
+                      f"{ate_text}", soft_wrap=True, highlight=False)
     if res.n < 0.5 * len(t):
-        console.print(f"[yellow]note:[/yellow] only {res.n} of {len(t)} estimate times have a reference "
-                      f"within --max-diff {max_diff:g} s (the table above interpolates the reference at "
-                      "every time; raise --max-diff for more ATE pairs)", soft_wrap=True, highlight=False)
+        console.print(f"[yellow]note:[/yellow] only {res.n} of {len(t)} estimate times have a truth pose within "
+                      f"--max-diff {max_diff:g} s: the ATE is over those"
+                      + (" (the headline RMS uses every time)" if st is not None else "")
+                      + "; raise --max-diff for more pairs", soft_wrap=True, highlight=False)
     if align == "none" and best.rms_m < 0.5 * res.rms_m:
         console.print(f"[yellow]warning:[/yellow] the best-fit SE(3) alignment ({best.alignment}) brings the "
                       f"RMS from {res.rms_m:.3f} to {best.rms_m:.3f} m: estimate and truth in different "
