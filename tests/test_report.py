@@ -131,6 +131,13 @@ def test_report_in_headless_chromium(selection_run, tmp_path):
             east = page.evaluate("() => { const gd = document.getElementById('fig-error');"
                                  " const tr = gd._fullData.filter(t => t.name === 'online error')[0];"
                                  " return [Array.from(tr.x), Array.from(tr.y)]; }")
+            # the observability index's colour bar: plain numbers, no SI prefix (no "μ")
+            colorbar = page.evaluate("() => Array.from(document.querySelectorAll('#fig-tree0 .colorbar text'))"
+                                     ".map(x => x.textContent)")
+            robust = page.evaluate("() => document.getElementById('fig-error').layout.yaxis.range.slice()")
+            page.locator("#fig-error .updatemenu-button").nth(1).click()   # "y: full range"
+            page.wait_for_timeout(500)
+            full = page.evaluate("() => document.getElementById('fig-error')._fullLayout.yaxis.range.slice()")
             page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
         finally:
             browser.close()
@@ -145,18 +152,56 @@ def test_report_in_headless_chromium(selection_run, tmp_path):
     np.testing.assert_allclose(east[0], t[inside], atol=1e-9)
     np.testing.assert_allclose(east[1], e[inside], atol=1e-9)
     assert (tmp_path / "report.png").stat().st_size > 50_000
+    assert len(colorbar) >= 3 and not any("μ" in x or "µ" in x for x in colorbar), colorbar
+    sig3 = 3 * np.sqrt(read_solutions_csv(d / "run" / "solutions.csv")[4][inside, 0, 0])
+    reach = max(np.abs(e[inside]).max(), sig3.max())
+    assert robust[1] <= reach * 1.2 and full[1] >= reach > 0, (robust, full, reach)   # full: all of it
 
 
 def test_report_and_plots_of_a_short_run(tmp_path):
     """10 s of the demo, no selection: the page holds the run's figures (no tree), and
     `plot` draws the trajectory and the error with its bounds."""
     _ok(["simulate", "demo", "--duration", 10, "--sensors", "imu,gps,baro", "--out", tmp_path / "sim"])
-    _ok(["run", tmp_path / "sim" / "rig.yaml", tmp_path / "sim" / "measurements.parquet", "--out", tmp_path / "run"])
+    out = _ok(["run", tmp_path / "sim" / "rig.yaml", tmp_path / "sim" / "measurements.parquet",
+               "--out", tmp_path / "run"])
+    assert "s wall" in out and "update wall time p50" in out     # the console's time basis ...
     _ok(["report", tmp_path / "run", "--truth", tmp_path / "sim" / "truth.tum"])
     page = (tmp_path / "run" / "report.html").read_text()
     for key in ("trajectory", "error", "nees", "sensors", "latency"):
         assert f'data-report-figure="{key}"' in page
     assert 'data-report-figure="tree0"' not in page
+    # ... is the report's; a title that says what ran on what; no empty header row
+    assert "update wall time p50 / p99 / max (ms)" in page and "CPU p50" not in page
+    assert "<h1>allsource run: demo on measurements.parquet</h1>" in page and "<th></th>" not in page
     _ok(["plot", tmp_path / "run" / "solutions.txt", "--ref", tmp_path / "sim" / "truth.tum", "--out", tmp_path / "p"])
     for name in ("trajectory.png", "position_error.png"):
         assert (tmp_path / "p" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_error_panels_take_a_robust_y_range_with_the_full_one_a_button_away(tmp_path):
+    """A bag-like run: the prior's 25 m bound for the first 3 s, then 0.2 m errors in a 0.6 m
+    bound. The panels span the errors, not the first seconds; the full range is a button."""
+    pytest.importorskip("plotly")
+    from allsource.evaluation.html_report import ROBUST_PCT, RunFiles, fig_error, fig_trajectory, robust_limits
+    from allsource.evaluation.metrics import Reference
+    t = np.arange(0.0, 100.0, 0.5)
+    rng = np.random.default_rng(4)
+    e = rng.normal(0, 0.2, (len(t), 3))
+    sig = np.where(t[:, None] < 3.0, 25.0 / 3, 0.2) * np.ones((1, 3))
+    C = np.einsum("ni,ij->nij", sig ** 2, np.eye(3))
+    truth = np.c_[t, 0.1 * t, 0 * t]
+    rf = RunFiles(t, truth + e, C, (t, truth + 0.5 * e), None, Reference(t, truth))
+    lims = robust_limits(e, 3 * sig)
+    assert all(0.6 <= x <= 1.0 for x in lims), lims      # 3 sigma 0.6 m, the errors 0.2 m: not 25 m
+    fig = fig_error(rf)
+    ranges = [fig.layout[f"yaxis{'' if i == 0 else i + 1}"].range for i in range(3)]
+    assert [tuple(r) for r in ranges] == [(-x, x) for x in lims]
+    robust, full = fig.layout.updatemenus[0].buttons
+    assert robust.label == f"y: {ROBUST_PCT:g}th percentile" and robust.args[0]["yaxis.range"] == list(ranges[0])
+    assert full.label == "y: full range" and full.args[0] == {"yaxis.autorange": True, "yaxis2.autorange": True,
+                                                             "yaxis3.autorange": True}
+    assert [fig.layout[f"yaxis{'' if i == 0 else i + 1}"].title.text for i in range(3)] == [
+        "east (m)", "north (m)", "up (m)"]
+    # truth, smoothed and online differ in dash or marker, not in colour alone
+    styles = [(tr.line.dash, tr.mode, tr.marker.symbol) for tr in fig_trajectory(rf).data if tr.name != "start"]
+    assert len(styles) == 3 and len(set(styles)) == 3 and len({d for d, _, _ in styles}) == 3

@@ -265,8 +265,10 @@ def run(rig: Path = typer.Argument(..., help="rig YAML"), log: Path = typer.Argu
     write_run_record(out / "run.json", run_record(res, r, rig_file=str(rig), log_file=str(log),
                                                  smoother=res.estimator.smoother))
     rt = (ms[-1].t_arrival - ms[0].t_arrival) / res.wall_s if ms else 0.0
-    console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s "
-                  f"(real-time factor {rt:.1f}); wrote {out}/: estimate.tum, estimate.kitti (smoothed), "
+    walls = 1e3 * res.update_walls
+    console.print(f"{len(ms)} readings, {len(res.solutions)} updates in {res.wall_s:.1f} s wall "
+                  f"(real-time factor {rt:.1f}; update wall time p50 {_pct(walls, 50):.1f} ms, p99 "
+                  f"{_pct(walls, 99):.1f} ms); wrote {out}/: estimate.tum, estimate.kitti (smoothed), "
                   "online.tum, solutions.csv, solutions.txt (per update), run.json; "
                   f"`allsource report {out}` makes the HTML page", soft_wrap=True)
     for rs in res.reselections:
@@ -447,8 +449,8 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
     console.print(stats_table(stats, f"demo ({', '.join(ids)})"))
     _health(run_res.estimator)
     rt = res.truth.duration / run_res.wall_s
-    console.print(f"run time {run_res.wall_s:.1f} s, real-time factor {rt:.1f}, "
-                  f"update p50 {1e3 * float(_pct(run_res.update_walls, 50)):.1f} ms")
+    console.print(f"run time {run_res.wall_s:.1f} s wall, real-time factor {rt:.1f}, "
+                  f"update wall time p50 {1e3 * float(_pct(run_res.update_walls, 50)):.1f} ms")
     ts, ps, Rs = run_res.smoothed()
     write_tum(out / "estimate.tum", ts, ps, Rs)
     write_solutions(out / "solutions.txt", run_res.solutions)

@@ -85,14 +85,17 @@ def _layout(fig, title: str, height: int = 420):
 def fig_trajectory(rf: RunFiles):
     import plotly.graph_objects as go
     fig = go.Figure()
+    # told apart at any zoom by colour, dash and marker, not by colour alone: at city scale the
+    # three lie within a line's width of each other
     if rf.truth is not None:
-        fig.add_trace(go.Scatter(x=rf.truth.p[:, 0], y=rf.truth.p[:, 1], name="truth", mode="lines",
-                                 line=dict(color=TRUTH, width=3)))
+        fig.add_trace(go.Scatter(x=rf.truth.p[:, 0], y=rf.truth.p[:, 1], name="truth (solid)", mode="lines",
+                                 line=dict(color=TRUTH, width=4), opacity=0.45))
     if rf.smoothed is not None:
-        fig.add_trace(go.Scatter(x=rf.smoothed[1][:, 0], y=rf.smoothed[1][:, 1], name="smoothed",
-                                 mode="lines", line=dict(color=SMOOTHED, width=1.5)))
-    fig.add_trace(go.Scatter(x=rf.p[:, 0], y=rf.p[:, 1], name="online (per update)", mode="lines+markers",
-                             line=dict(color=ONLINE, width=1), marker=dict(size=3),
+        fig.add_trace(go.Scatter(x=rf.smoothed[1][:, 0], y=rf.smoothed[1][:, 1], name="smoothed (dashed)",
+                                 mode="lines", line=dict(color=SMOOTHED, width=2, dash="dash")))
+    fig.add_trace(go.Scatter(x=rf.p[:, 0], y=rf.p[:, 1], name="online, per update (dotted, circles)",
+                             mode="lines+markers", line=dict(color=ONLINE, width=1.5, dash="dot"),
+                             marker=dict(size=5, symbol="circle-open", maxdisplayed=400),
                              customdata=rf.t, hovertemplate="t %{customdata:.1f} s<br>E %{x:.2f} m"
                              "<br>N %{y:.2f} m<extra>online</extra>"))
     fig.add_trace(go.Scatter(x=rf.p[:1, 0], y=rf.p[:1, 1], name="start", mode="markers",
@@ -123,8 +126,27 @@ def fig_error(rf: RunFiles):
                                  legendgroup="b", showlegend=first, hoverinfo="skip"), i + 1, 1)
         fig.add_trace(go.Scatter(x=t, y=e[:, i], name="online error", mode="lines", legendgroup="e",
                                  showlegend=first, line=dict(color=ONLINE, width=1.2)), i + 1, 1)
+        fig.update_yaxes(title=f"{AXES[i]} (m)", row=i + 1, col=1)
     fig.update_xaxes(title="time (s)", row=3, col=1)
+    robust = {f"yaxis{'' if i == 0 else i + 1}.range": [-lim, lim] for i, lim in enumerate(robust_limits(e, sig3))}
+    full = {f"yaxis{'' if i == 0 else i + 1}.autorange": True for i in range(3)}
+    fig.update_layout(**{k.replace(".", "_"): v for k, v in robust.items()})
+    fig.update_layout(updatemenus=[dict(type="buttons", direction="right", x=1.0, xanchor="right", y=1.09,
+                                        yanchor="bottom", showactive=True, active=0, buttons=[
+        dict(label=f"y: {ROBUST_PCT:g}th percentile", method="relayout", args=[robust]),
+        dict(label="y: full range", method="relayout", args=[full])])])
     return _layout(fig, "Online position error with its 3-sigma bound, per axis", 640)
+
+
+ROBUST_PCT = 95.0   # the error panels' y-range: this percentile of |error| and 3 sigma, per axis
+
+
+def robust_limits(e: np.ndarray, sig3: np.ndarray, pct: float = ROBUST_PCT) -> list[float]:
+    """Half-height of each axis's error panel: the pct-th percentile of the larger of
+    |error| and the 3-sigma bound, plus a margin. The first seconds' wide bound (the
+    prior's 25 m against a bag's 0.2 m errors) no longer flattens the rest."""
+    m = np.maximum(np.abs(e), sig3)
+    return [float(1.15 * max(np.nanpercentile(m[:, i], pct), 1e-6)) if len(m) else 1.0 for i in range(3)]
 
 
 def fig_nees(rf: RunFiles):
@@ -143,11 +165,19 @@ def fig_nees(rf: RunFiles):
     run = np.convolve(np.nan_to_num(nees), np.ones(30) / 30, mode="same") if len(t) >= 30 else nees
     fig.add_trace(go.Scatter(x=t, y=run, name="30-update mean", mode="lines",
                              line=dict(color="#000000", width=2, dash="dot")))
-    fig.add_hline(y=3.0, line=dict(color="#2ca02c", dash="dash"), annotation_text="3 (consistent)")
+    # reference lines as named traces: the legend labels them (add_hline's annotation lands off a log axis)
+    fig.add_trace(_level(t, 3.0, "3: a consistent estimate", dict(color="#2ca02c", dash="dash")))
     _layout(fig, "NEES of the online position (3 is ideal)")
-    fig.update_yaxes(type="log", title="NEES")
+    fig.update_yaxes(type="log", title="NEES (squared error / covariance, 3 dof)")
     fig.update_xaxes(title="time (s)")
     return fig
+
+
+def _level(t, y: float, name: str, line: dict):
+    """A horizontal reference line over the time span, named in the legend."""
+    import plotly.graph_objects as go
+    return go.Scatter(x=[t[0], t[-1]] if len(t) else [], y=[y, y], name=name, mode="lines", line=line,
+                      hoverinfo="name")
 
 
 def fig_sensors(rec: dict):
@@ -167,6 +197,7 @@ def fig_sensors(rec: dict):
                              hovertemplate="%{y}: %{customdata} readings (%{x:.1f} %)<extra>" + name + "</extra>"))
     fig.update_layout(barmode="stack")
     fig.update_xaxes(title="share of the sensor's readings (%)", range=[0, 100])
+    fig.update_yaxes(title="sensor")
     return _layout(fig, "Readings per sensor: accepted and rejected (by reason)", 160 + 40 * len(ids))
 
 
@@ -175,27 +206,31 @@ def fig_latency(rec: dict):
     from plotly.subplots import make_subplots
     u = rec["updates"]
     t, cpu, wall = np.array(u["t_update"]), np.array(u["cpu_ms"]), np.array(u["wall_ms"])
+    # wall time first, as the console prints it (`run`, `demo`); the main thread's CPU beside it
     fig = make_subplots(rows=1, cols=2, column_widths=[0.7, 0.3], subplot_titles=[
-        "per update (ms; red: a selection applied)", "distribution of the CPU time"])
-    fig.add_trace(go.Scatter(x=t, y=wall, name="wall", mode="lines", line=dict(color="#7f7f7f", width=1)), 1, 1)
-    fig.add_trace(go.Scatter(x=t, y=cpu, name="CPU (main thread)", mode="lines",
-                             line=dict(color=SMOOTHED, width=1.2)), 1, 1)
-    fig.add_trace(go.Histogram(x=cpu, name="CPU", marker_color=SMOOTHED, showlegend=False, nbinsx=40), 1, 2)
-    if len(cpu):
-        for q, dash in ((50, "dash"), (99, "dot")):
-            v = float(np.percentile(cpu, q))
-            fig.add_hline(y=v, line=dict(color="#000000", dash=dash, width=1), row=1, col=1,
-                          annotation_text=f"CPU p{q} {v:.1f} ms")
+        "per update (red dotted: a selection applied)", "distribution of the wall time"])
+    fig.add_trace(go.Scatter(x=t, y=wall, name="wall time", mode="lines", line=dict(color=SMOOTHED, width=1.2)),
+                  1, 1)
+    fig.add_trace(go.Scatter(x=t, y=cpu, name="CPU time (main thread)", mode="lines",
+                             line=dict(color="#7f7f7f", width=1, dash="dot")), 1, 1)
+    fig.add_trace(go.Histogram(x=wall, name="wall time", marker_color=SMOOTHED, showlegend=False, nbinsx=40), 1, 2)
+    if len(wall):
+        for q, dash in ((50, "dash"), (99, "dashdot")):
+            v = float(np.percentile(wall, q))
+            fig.add_trace(_level(t, v, f"wall p{q}: {v:.1f} ms", dict(color="#000000", dash=dash, width=1)), 1, 1)
     for sel in rec.get("selections", []):   # a re-selection's result applies from here
         fig.add_vline(x=sel["applied_t"] if sel.get("applied_t") is not None else sel["t"], row=1, col=1,
-                      line=dict(color="#d62728", width=1, dash="dot"))
+                      line=dict(color="#d62728", width=1, dash="dot"), annotation_text="selection",
+                      annotation_font_color="#d62728")
     fig.update_xaxes(title="arrival time (s)", row=1, col=1)
+    fig.update_yaxes(title="ms per update", row=1, col=1)
+    fig.update_yaxes(title="updates", row=1, col=2)
     both = np.r_[cpu, wall]
     both = both[both > 0]
     if len(both):   # a log axis over the data only (an idle update would stretch it to zero)
         fig.update_yaxes(type="log", range=[np.log10(both.min()) - 0.1, np.log10(both.max()) + 0.1], row=1, col=1)
-    fig.update_xaxes(title="ms", row=1, col=2)
-    return _layout(fig, "Update latency")
+    fig.update_xaxes(title="wall time per update (ms)", row=1, col=2)
+    return _layout(fig, "Update latency (wall time, as the console reports it)")
 
 
 def fig_tree(sel: dict):
@@ -235,7 +270,8 @@ def fig_tree(sel: dict):
     cmin, cmax = (min(idx), max(idx)) if idx else (0, 1)
     group("within budget", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is not None,
           size=16, color="index", cmin=cmin, cmax=cmax, colorscale="Viridis",
-          colorbar=dict(title="index"), line=dict(color="#000", width=1))
+          colorbar=dict(title="observability index", exponentformat="e", tickformat=".2~e"),
+          line=dict(color="#000", width=1))
     group("not judged (a superset fits) or failed", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is None,
           size=14, color="#ffffff", line=dict(color="#000", width=1))
     group("over budget", lambda n: not n["within_budget"] and not n["chosen"], size=12, symbol="x",
@@ -243,7 +279,7 @@ def fig_tree(sel: dict):
     group("chosen", lambda n: n["chosen"], size=24, symbol="star", color="#d62728",
           line=dict(color="#000", width=1))
     fig.update_xaxes(visible=False)
-    fig.update_yaxes(title="level", tickvals=[-(i + 1) for i in range(len(tree["levels"]))],
+    fig.update_yaxes(title="level (sensors in the set)", tickvals=[-(i + 1) for i in range(len(tree["levels"]))],
                      ticktext=[str(i + 1) for i in range(len(tree["levels"]))])
     return _layout(fig, f"Selection at {sel['t']:.0f} s ({', '.join(sel['trigger']) or 'start'}): "
                    f"chosen {{{', '.join(sel['chosen'])}}}", 140 + 90 * len(tree["levels"]))
@@ -272,10 +308,11 @@ pre{background:#f7f7f7;padding:8px;white-space:pre-wrap}
 .health{background:#fdecea;border:2px solid #d62728;color:#8b1a1a;padding:10px 14px;font-weight:600}"""
 
 
-def _table(header: list[str], rows: list[list]) -> str:
-    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
+def _table(header: list[str] | None, rows: list[list]) -> str:
+    """An HTML table; header None: rows of name and value, with no header row."""
+    h = "" if header is None else "<tr>" + "".join(f"<th>{html.escape(str(c))}</th>" for c in header) + "</tr>"
     b = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><tr>{h}</tr>{b}</table>"
+    return f"<table>{h}{b}</table>"
 
 
 def _accuracy(rf: RunFiles) -> str:
@@ -296,7 +333,7 @@ def _accuracy(rf: RunFiles) -> str:
 def _facts(rf: RunFiles) -> str:
     rec = rf.record or {}
     rows = [["updates", len(rf.t)], ["time span (s)", f"{rf.t[0]:.1f} to {rf.t[-1]:.1f}" if len(rf.t) else "-"]]
-    for k, name in (("n_readings", "readings"), ("wall_s", "run time (s)"),
+    for k, name in (("n_readings", "readings"), ("wall_s", "run time, wall (s)"),
                     ("real_time_factor", "real-time factor"), ("smoother", "smoother"), ("rig_file", "rig"),
                     ("log_file", "log"), ("scenario", "scenario"), ("allsource", "allsource")):
         if rec.get(k) is not None:
@@ -308,11 +345,23 @@ def _facts(rf: RunFiles) -> str:
     if h:
         rows.append(["health (integrity monitor)", h["status"] if h.get("since") is None
                      else f"{h['status']} from t = {h['since']:.1f} s"])
-    if rec.get("updates", {}).get("cpu_ms"):
-        c = np.array(rec["updates"]["cpu_ms"])
-        rows.append(["update CPU p50 / p99 / max (ms)",
+    if rec.get("updates", {}).get("wall_ms"):
+        c = np.array(rec["updates"]["wall_ms"])
+        rows.append(["update wall time p50 / p99 / max (ms)",
                      " / ".join(f"{np.percentile(c, q):.1f}" for q in (50, 99, 100))])
-    return _table(["", ""], rows)
+    return _table(None, rows)
+
+
+def _title(rf: RunFiles, run_dir: Path) -> str:
+    """What was run on what: the rig's name and the log (or scenario), not the folder's name."""
+    rec = rf.record or {}
+    what = rec.get("rig_name") or (Path(rec["rig_file"]).name if rec.get("rig_file") else None)
+    on = Path(rec["log_file"]).name if rec.get("log_file") else rec.get("scenario")
+    if what and on:
+        return f"allsource run: {what} on {on}"
+    if what or on:
+        return f"allsource run: {what or on}"
+    return f"allsource run in {run_dir}"
 
 
 def _sensor_table(rec: dict) -> str:
@@ -346,7 +395,8 @@ def build_report(run_dir: str | Path, truth: str | Path | None = None, title: st
     if len(rf.t) == 0:
         raise ReportError(f"{run_dir}: solutions.csv has no updates")
     figs: list[tuple[str, str, object]] = [("trajectory", "Trajectory", fig_trajectory(rf))]
-    parts = [f"<h1>{html.escape(title or 'allsource run: ' + Path(run_dir).resolve().name)}</h1>",
+    title = title or _title(rf, Path(run_dir))
+    parts = [f"<h1>{html.escape(title)}</h1>",
              _health_banner(rf.record), _facts(rf)]
     notes = []
     if rf.truth is not None:
@@ -379,7 +429,7 @@ def build_report(run_dir: str | Path, truth: str | Path | None = None, title: st
     note_html = "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
     figure_list = json.dumps([k for k, _, _ in figs])
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>"
-            f"{html.escape(title or 'allsource report')}</title><style>{_CSS}</style>"
+            f"{html.escape(title)}</title><style>{_CSS}</style>"
             f"<script>{get_plotlyjs()}</script></head><body data-figures='{figure_list}'>"
             + "".join(parts) + note_html + "".join(body) + "</body></html>")
 

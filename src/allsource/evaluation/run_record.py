@@ -39,7 +39,7 @@ def run_record(res, rig, **about) -> dict:
     if sols:
         span = sols[-1].t_update - sols[0].t_update
     rec = {
-        "format": FORMAT, "allsource": version, **about,
+        "format": FORMAT, "allsource": version, "rig_name": rig.name, **about,
         "sensors": [{"id": s.id, "type": s.type, "rate_hz": s.rate_hz} for s in rig.sensors],
         "n_readings": int(res.n_measurements), "wall_s": float(res.wall_s),
         "real_time_factor": finite_or_none(span / res.wall_s) if res.wall_s > 0 and span > 0 else None,
