@@ -32,6 +32,7 @@ RANKS = {
     "sim": 6, "gnss": 6, "datasets": 6, "ros": 6, "evaluation": 6, "selection": 6, "sanity": 6,
     "rig_template": 6,
     "runner": 7, "live": 7, "viz": 7,
+    "quickstart_log": 7,   # the quickstart's stand-in logger (allsource example quickstart writes it out)
     "cli": 8,
 }
 

@@ -1,6 +1,9 @@
 """docs/quickstart.md works as written: every command of its bash blocks runs,
 in order, in an empty folder, with the files of its `yaml file=...` blocks
 written where they appear; then the results are checked against the truth.
+Nothing comes from the checkout: the commands are the installed package's (CI
+installs it as the README says, `pip install .` from the clone), the example's
+files come from `allsource example`, the bags from the data folder by name.
 The ROS bag part (one test per bag) needs the real data folder's rosbags/."""
 
 import re
@@ -49,11 +52,6 @@ def _run_part(text: str, cwd: Path, keep=lambda arg: True) -> list[str]:
             r = CliRunner().invoke(app, words[1:])
             assert r.exit_code == 0, f"{arg}\n{r.output}"
             outputs.append(r.output)
-        elif words[0] == "python3" and words[1].startswith("examples/"):
-            p = subprocess.run([sys.executable, str(ROOT / words[1]), *words[2:]], cwd=cwd,
-                               capture_output=True, text=True, timeout=300)
-            assert p.returncode == 0, f"{arg}\n{p.stdout}\n{p.stderr}"
-            outputs.append(p.stdout)
         else:
             raise AssertionError(f"docs/quickstart.md runs a command the test does not know: {arg}")
     return outputs
@@ -68,6 +66,7 @@ def _parts():
 @pytest.fixture(scope="module")
 def own_robot(tmp_path_factory):
     d = tmp_path_factory.mktemp("quickstart")
+    assert list(d.iterdir()) == []
     import os
     old = os.getcwd()
     os.chdir(d)
@@ -76,6 +75,14 @@ def own_robot(tmp_path_factory):
     finally:
         os.chdir(old)
     return d
+
+
+def test_the_quickstart_uses_nothing_of_the_checkout():
+    """Every command is `allsource ...` (no examples/ path), and the install is the README's."""
+    steps = list(_steps(DOC.read_text()))
+    assert all(arg.startswith("allsource ") for kind, arg, _ in steps if kind == "run")
+    assert "python3 -m pip install ." in DOC.read_text() and "pip install allsource" not in DOC.read_text()
+    assert "python3 -m pip install ." in (ROOT / "README.md").read_text()
 
 
 @pytest.mark.slow
@@ -87,14 +94,18 @@ def test_quickstart_own_robot_from_the_template_to_the_report(own_robot):
     # 2 m GNSS sigma, IMU and wheel speed: below the fixes' own error, and honest
     assert len(t) >= 119 and st.rms_m < 1.5 and min(st.coverage_3sigma) >= 0.95, st
     assert (d / "plots" / "trajectory.png").exists() and (d / "run" / "report.html").stat().st_size > 3e6
+    # the docs' figures: online 1.36 m, smoothed 0.76 m (to the printed digit)
+    ts, ps, _ = read_tum(d / "run" / "estimate.tum")
+    assert f"{st.rms_m:.2f}" == "1.36" and f"{error_stats(ts, ps, Reference(tt, pt, Rt)).rms_m:.2f}" == "0.76"
 
 
 @pytest.mark.slow
 def test_geodetic_log_equals_the_enu_log(own_robot, tmp_path):
     """The same readings with the fixes as ENU metres and the rig's GPS in its
-    default (enu) frame: the same trajectory to 1e-6 m."""
-    r = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart_log.py"), "--out", str(tmp_path),
-                        "--enu"], capture_output=True, text=True, timeout=300)
+    default (enu) frame: the same trajectory to 1e-6 m. The logger's script that
+    `allsource example` wrote runs on its own."""
+    r = subprocess.run([sys.executable, str(own_robot / "mine" / "quickstart_log.py"), "--out", str(tmp_path),
+                        "--enu"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     rig = yaml.safe_load((own_robot / "mine" / "rig.yaml").read_text())
     gps = next(s for s in rig["sensors"] if s["id"] == "gps")
@@ -114,9 +125,20 @@ def _ros1_step(arg: str) -> bool:
 
 
 def _bag_part(shared_data, tmp_path, monkeypatch, name, keep):
-    (tmp_path / name).symlink_to(shared_data / "rosbags" / name)
+    """In an empty folder: the bag named bare is read from the data folder's rosbags/."""
     monkeypatch.chdir(tmp_path)
+    assert not (tmp_path / name).exists()
     _run_part(_parts()[1], tmp_path, keep)
+
+
+def test_a_bag_not_found_says_where_the_example_bags_are(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ALLSOURCE_DATA", str(tmp_path / "data"))
+    r = CliRunner().invoke(app, ["bag", "info", "nav2_turtlebot.mcap"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "bag not found: nav2_turtlebot.mcap" in text, r.output
+    assert f"the example bags are looked for in the data folder's rosbags/, {tmp_path / 'data' / 'rosbags'}" in text
+    assert "set ALLSOURCE_DATA" in text
 
 
 @pytest.mark.slow
@@ -137,7 +159,7 @@ def test_quickstart_ros1_bag_of_two_slam_estimates(shared_data, tmp_path, monkey
     # evo's example bag: two SLAM estimates fused; aligned ATE no worse than the
     # worse input and within 5 % of the better (each estimate read from the bag here)
     from allsource.ros.bags import read_poses
-    bag = tmp_path / "ROS_example.bag"
+    bag = shared_data / "rosbags" / "ROS_example.bag"
     tg, pg, _ = read_poses(bag, "groundtruth")
     inputs = [ate(*read_poses(bag, top)[:2], tg, pg, "se3", 0.1)[0].rms_m for top in ("ORB-SLAM", "S-PTAM")]
     te, pe, _ = read_tum(tmp_path / "bag1" / "run" / "estimate.tum")

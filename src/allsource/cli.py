@@ -467,6 +467,29 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="output folder"),
         console.print("  (no HTML report: plotly is not installed)")
 
 
+EXAMPLES = {"quickstart": "docs/quickstart.md: a log of IMU, geodetic GNSS fixes and wheel speed (log.csv), "
+                          "its truth (truth.tum) and the script that wrote them (quickstart_log.py)"}
+
+
+@app.command(epilog=_example("allsource example quickstart --out mine"))
+def example(name: str = typer.Argument(..., help=f"one of: {', '.join(EXAMPLES)}"),
+            out: Path = typer.Option(Path("out/example"), help="output folder")):
+    """The files a walk-through of the docs starts from, shipped with the package (no checkout
+    needed). quickstart: a simulated 120 s drive as your logger would write it, log.csv and
+    truth.tum, and quickstart_log.py, the stand-in logger that made them, to read, edit and rerun."""
+    if name not in EXAMPLES:
+        _fail(f"unknown example {name!r} (known: {', '.join(EXAMPLES)})")
+    _out_dir(out)
+    import shutil
+    from . import quickstart_log
+    info = quickstart_log.make(out)
+    shutil.copyfile(quickstart_log.__file__, out / "quickstart_log.py")
+    console.print(f"wrote {out}/log.csv ({info['readings']} readings), {out}/truth.tum and {out}/quickstart_log.py "
+                  f"(the logger's stand-in: python3 {out}/quickstart_log.py --out {out} writes them again); the robot "
+                  f"starts at t={info['t0']:g} s at {quickstart_log.ORIGIN} (lat, lon, alt), facing east",
+                  soft_wrap=True, highlight=False)
+
+
 def _pct(a, q):
     import numpy as np
     return np.percentile(a, q) if len(a) else float("nan")
@@ -538,6 +561,22 @@ bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True, rich_mar
 app.add_typer(bag_app, name="bag")
 
 
+def _bag(bag: Path) -> Path:
+    """The bag as given, else a bare name found in the data folder's rosbags/ (where the
+    example bags of docs/quickstart.md are), else an error that says where that is."""
+    if bag.exists():
+        return bag
+    from .datasets.paths import shared_data_dir
+    where = shared_data_dir() / "rosbags"
+    if len(bag.parts) == 1 and (where / bag).exists():
+        errors.print(f"note: no {bag} here: reading the example bag {where / bag}", soft_wrap=True,
+                     highlight=False, markup=False)
+        return where / bag
+    held = sorted(x.name for x in where.iterdir()) if where.is_dir() else []
+    _fail(f"bag not found: {bag} (the example bags are looked for in the data folder's rosbags/, {where}: "
+          + (f"it holds {', '.join(held)})" if held else "not there; set ALLSOURCE_DATA to the data folder)"))
+
+
 @bag_app.command("info", epilog=_example("allsource bag info nav2_turtlebot.mcap"))
 def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag folder")):
     """Topics, message types, counts, rates and the time span of a bag."""
@@ -547,7 +586,7 @@ def bag_info(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag fo
     except ImportError as e:
         _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
     try:
-        d = info(bag)
+        d = info(_bag(bag))
     except BagError as e:
         _fail(str(e))
     t = Table(title=f"{bag.name}: {d['duration_s']:.1f} s from {d['start_s']:.3f} (receive time)")
@@ -569,7 +608,7 @@ def bag_template(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 ba
     except ImportError as e:
         _fail(f"bag support needs the ros extra (pip install 'allsource[ros]'): {e}")
     try:
-        text = mapping_template(bag)
+        text = mapping_template(_bag(bag))
     except BagError as e:
         _fail(str(e))
     _emit(text, out)
@@ -592,6 +631,7 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
     from .trajectory_io import write_truth_meta, write_tum
     _out_dir(out)
     try:
+        bag = _bag(bag)
         res, rig, truth = convert(bag, map, truth_topic, bag.stem)
     except (BagError, RigError) as e:
         _fail(str(e))

@@ -3,7 +3,10 @@ measurement log of an IMU (100 Hz), a GNSS receiver giving latitude /
 longitude / altitude (1 Hz) and a wheel-speed odometer (1 Hz),
 and the ground truth as TUM, from a simulated 120 s drive.
 
-    python3 examples/quickstart_log.py --out mine [--enu]
+`allsource example quickstart --out mine` writes its log and truth into mine/
+and a copy of this script beside them, to read and rerun:
+
+    python3 mine/quickstart_log.py --out mine [--enu]
 
 --enu writes the fixes as east/north/up metres at the origin instead (the
 same readings, for comparison). Replace this script with your own data:
