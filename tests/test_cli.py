@@ -74,6 +74,7 @@ def test_bench_of_a_few_seconds(tmp_path):
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "5", "--sensors", "imu,gps",
                             "--smoother", "fixed", "--no-delayed"])
     assert r.exit_code == 0, r.output
+    assert r.stdout.strip().splitlines() == [f"wrote {out}"]     # quiet on stdout: the runs' progress on stderr
     rep = json.loads(out.read_text())
     assert set(rep["runs"]) == {"fixed_lag"} and "delayed" not in rep and rep["machine"]["anchor_before"]
     run = rep["runs"]["fixed_lag"]
@@ -119,6 +120,14 @@ def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
     for cmd in (["bench", "--gnss", "--out", str(tmp_path / "g.json")], ["experiment", "scenario1"]):
         r = runner.invoke(app, cmd)
         assert r.exit_code == 2 and "source checkout" in r.output, r.output
+    # --help outside a checkout: the command's own, naming every experiment and where they are
+    import typer
+    from benchmarks.experiments.cli import app as experiments
+    r = runner.invoke(app, ["experiment", "--help"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0 and "runs benchmarks/experiments/cli.py of a source checkout" in text, r.output
+    names = typer.main.get_command(experiments).commands
+    assert len(names) >= 7 and all(n in text for n in names), (sorted(names), text)
     monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
     assert cli._checkout() == root
 
@@ -148,3 +157,69 @@ def test_run_refuses_an_unknown_sensor_id_before_any_update(tmp_path, monkeypatc
     # overridden: it runs, then exits 1 (the unknown id lost all its readings)
     r = runner.invoke(app, args + ["--no-checks"])
     assert started == [1] and r.exit_code == 1 and (tmp_path / "run" / "solutions.csv").exists(), r.output
+
+
+def _commands(group, path=()):
+    """(path, click command) of every command under a click group."""
+    for name, cmd in sorted(group.commands.items()):
+        yield (*path, name), cmd
+        if hasattr(cmd, "commands"):   # a group (typer's own click)
+            yield from _commands(cmd, (*path, name))
+
+
+def test_every_help_has_an_example_and_no_type_noise():
+    """Each command's --help ends with a command line to run, flags show no `<bool>`, and
+    no --out is required (folders default under out/, single files print unless --out)."""
+    import typer
+    from benchmarks.experiments.cli import app as experiments
+    root = typer.main.get_command(app)
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0 and "Example:" in r.output and "<bool>" not in r.output
+    seen = []
+    for path, cmd in _commands(root):
+        if path[0] in ("bench", "experiment"):   # the checkout's: checked below
+            continue
+        r = runner.invoke(app, [*path, "--help"])
+        assert r.exit_code == 0, (path, r.output)
+        assert "Example:" in r.output and f"allsource {' '.join(path)}" in r.output.split("Example:")[1], path
+        assert "<bool>" not in r.output and "…" not in r.output, (path, r.output)
+        for p in cmd.params:
+            assert not (p.name == "out" and p.required), f"allsource {' '.join(path)}: --out is required"
+        seen.append(path)
+    assert {("run",), ("eval",), ("rig", "template"), ("bag", "convert"), ("dataset", "convert"),
+            ("example",)} <= set(seen)
+    for path, cmd in _commands(typer.main.get_command(experiments)):
+        r = runner.invoke(experiments, [*path, "--help"])
+        assert r.exit_code == 0 and f"allsource experiment {path[0]}" in r.output and "<bool>" not in r.output, path
+    r = runner.invoke(app, ["bench", "--help"])
+    assert r.exit_code == 0 and "allsource bench --startup" in r.output and "<bool>" not in r.output, r.output
+
+
+def test_tables_are_whole_when_piped(tmp_path):
+    """A 12-column table through a pipe on an 80-column setting: every column, no ellipsis."""
+    import os
+    import subprocess
+    import sys
+    from allsource.trajectory_io import write_tum
+    t = np.arange(0.0, 20.0)
+    p = np.c_[t, 0 * t, 0 * t]
+    I = np.tile(np.eye(3), (len(t), 1, 1))
+    write_tum(tmp_path / "truth.tum", t, p, I)
+    write_tum(tmp_path / "a_rather_long_estimate_name.tum", t, p + 0.1, I)
+    r = subprocess.run([sys.executable, "-m", "allsource.cli", "eval", str(tmp_path / "a_rather_long_estimate_name.tum"),
+                        str(tmp_path / "truth.tum")], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "COLUMNS": "80"})
+    assert r.returncode == 0, r.stderr
+    header = next(line for line in r.stdout.splitlines() if "solution" in line)
+    assert "…" not in r.stdout and all(c in header for c in ("RMS m", "horiz. m", "p90 m", "max m", "rot RMS"))
+    assert any("a_rather_long_estimate_name.tum" in line and "0.17" in line for line in r.stdout.splitlines())
+
+
+def test_help_and_version_import_none_of_the_heavy_libraries():
+    """The start-up rule of cli.py: `--help` and `--version` load no numpy, gtsam, plotly,
+    matplotlib, rich, ... (`allsource bench --startup` times them)."""
+    from benchmarks.startup import heavy_imports
+    assert heavy_imports(["--help"]) == []
+    assert heavy_imports(["--version"]) == []
+    # a sub-command's --help loads pydantic only: typer coerces the group's own help flag through it
+    assert heavy_imports(["rig", "template", "--help"]) == ["pydantic"]
