@@ -118,6 +118,8 @@ def test_rig_template_explains_every_key_of_every_type():
     types = default_registry().names()
     text = template(types)
     assert _uncommented_keys(text) == []
+    from allsource.rig_template import UNDOCUMENTED
+    assert UNDOCUMENTED not in text     # every built-in field has a description (the schema's too)
     import yaml
     assert [s["type"] for s in yaml.safe_load(text)["sensors"]] == types
 

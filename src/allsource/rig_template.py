@@ -12,6 +12,7 @@ from .rig import EstimatorConfig, InitialState, Rig, parse_rig
 from .registry import default_registry
 
 INLINE = 100   # a key's comment goes on its line up to this width, else on the lines above
+UNDOCUMENTED = "a field with no description"
 
 
 def template(types: list[str]) -> str:
@@ -65,6 +66,8 @@ def _block(lines: list[str], data: dict, model, indent: str, per_item: dict | No
         lead = indent if first is None or i else indent[:-len(first)] + first
         f = fields.get(key)
         comment = (f.description or "").split(". ")[0] if f is not None else ""
+        # a third-party type's field without a description still gets its line
+        comment = comment or f"{UNDOCUMENTED} of {getattr(model, '__name__', 'this block')}"
         if isinstance(value, dict) and value:
             _line(lines, f"{lead}{key}:", comment, indent)
             _block(lines, value, (per_item or {}).get(key) or _submodel(f), indent + "  ")
@@ -78,8 +81,6 @@ def _block(lines: list[str], data: dict, model, indent: str, per_item: dict | No
 
 
 def _line(lines: list[str], text: str, comment: str, indent: str) -> None:
-    if not comment:   # every key is explained: a new field without a description is caught here
-        raise ValueError(f"the rig template has no description for {text.strip()!r}: give its Field one")
     if len(text) + 4 + len(comment) <= INLINE:
         lines.append(f"{text}  # {comment}")
         return
