@@ -4,12 +4,15 @@ The wall time of `allsource --help`, `allsource --version` and `allsource run --
 each a fresh process of the installed command, beside the interpreter's own start
 (`python -c pass`: the floor no command line goes under) and the machine anchor
 (bench_raw.machine_anchor: how fast the machine is right now). The cases are
-interleaved, so a busy moment of a shared machine hits them alike. Also which of the
-heavy libraries each case imports: none, by the rule at the top of allsource/cli.py.
+interleaved, so a busy moment of a shared machine hits them alike. As an installed
+package runs: with its bytecode cached (pip compiles it at install; a warm-up run writes it
+for an editable install, PYTHONDONTWRITEBYTECODE lifted). Also which of the heavy libraries
+each case imports: none, by the rule at the top of allsource/cli.py.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import statistics
 import subprocess
@@ -41,9 +44,13 @@ def heavy_imports(args: list[str]) -> list[str]:
     return sorted(h for h in HEAVY if h in names)
 
 
+# as a user's shell runs it: bytecode written once and then read, not compiled at every start
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def _wall(cmd: list[str]) -> float:
     t0 = time.perf_counter()
-    subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True, timeout=120)
+    subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True, timeout=120, env=ENV)
     return time.perf_counter() - t0
 
 
@@ -58,14 +65,15 @@ def run_startup(repeats: int = 20, echo=print) -> dict:
     exe = allsource_command()
     cmds = {"python": [sys.executable, "-c", "pass"], **{k: exe + a for k, a in CASES.items()}}
     anchor_before = machine_anchor()
-    for cmd in cmds.values():   # warm the file cache: the first start of a session reads from disk
+    for cmd in cmds.values():   # warm the file cache and write the bytecode
         _wall(cmd)
     times: dict[str, list[float]] = {k: [] for k in cmds}
     for _ in range(repeats):
         for k, cmd in cmds.items():
             times[k].append(_wall(cmd))
     anchor_after = machine_anchor()
-    rep = {"command": exe[0], "repeats": repeats,
+    where = "beside the interpreter" if Path(exe[0]).parent == Path(sys.executable).parent else "on PATH"
+    rep = {"command": f"allsource ({where})", "repeats": repeats, "bytecode": "cached (PYTHONDONTWRITEBYTECODE lifted)",
            "wall": {k: _stats(v) for k, v in times.items()},
            "heavy_imports": {k: heavy_imports(a) for k, a in CASES.items()},
            "machine": {"anchor_before": anchor_before, "anchor_after": anchor_after}}
