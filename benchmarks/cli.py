@@ -172,10 +172,12 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
 
 
 def _done(out: Path, rep: dict, print_json: bool, summary: str = "") -> None:
+    """Write the JSON; stdout says where, or with --print holds the JSON alone (for a pipe)."""
     _write(out, rep, indent=2)
     if print_json:
-        console.print_json(json.dumps(rep))
-    console.print(f"{summary}; wrote {out}" if summary else f"wrote {out}", soft_wrap=True, highlight=False)
+        print(json.dumps(rep, indent=2))
+    (log if print_json else console).print(f"{summary}; wrote {out}" if summary else f"wrote {out}",
+                                           soft_wrap=True, highlight=False)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -76,6 +76,9 @@ def test_bench_of_a_few_seconds(tmp_path):
     assert r.exit_code == 0, r.output
     assert r.stdout.strip().splitlines() == [f"wrote {out}"]     # quiet on stdout: the runs' progress on stderr
     rep = json.loads(out.read_text())
+    r = runner.invoke(app, ["bench", "--out", str(tmp_path / "again.json"), "--duration", "5", "--sensors", "imu,gps",
+                            "--smoother", "fixed", "--no-delayed", "--print"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["runs"]["fixed_lag"]["updates"] == 5, r.stdout   # JSON alone
     assert set(rep["runs"]) == {"fixed_lag"} and "delayed" not in rep and rep["machine"]["anchor_before"]
     run = rep["runs"]["fixed_lag"]
     assert run["updates"] == 5 and run["failed_updates"] == 0 and run["rejections"] == 0
