@@ -7,8 +7,9 @@ bench --startup` measures it), so follow this pattern in every command and sub-c
   and allsource's own modules are imported inside the command that uses them;
 - print through `console` (stdout) and `errors` (stderr): each makes its rich Console on first
   use, as wide as the terminal, or unbounded when the output is piped (no truncated tables);
-- help is click's plain format (no rich: no `<bool>` on the flags); each command passes
-  `epilog=_example(...)`, a command line it can be run with;
+- help is click's plain format (no rich: no `<bool>` on the flags; a group added with
+  `app.add_typer` inherits it); each command and group passes `epilog=_example(...)`, a
+  command line it can be run with (tests/test_cli.py checks every one);
 - `--out` is never required: a command that writes a folder defaults to `out/<command>`, one
   that writes a single text file (a template, a schema) prints it unless given `--out FILE`,
   and missing parent folders are made.
@@ -556,7 +557,7 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
             sk.close()
 
 
-bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True, rich_markup_mode=None,
+bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True,
                       epilog=_example("allsource bag info nav2_turtlebot.mcap"))
 app.add_typer(bag_app, name="bag")
 
@@ -648,7 +649,7 @@ def bag_convert(bag: Path = typer.Argument(..., help="a .bag, .mcap or ROS 2 bag
 
 
 rig_app = typer.Typer(help="Rig files: a template to start from, the JSON Schema.", no_args_is_help=True,
-                      rich_markup_mode=None, epilog=_example("allsource rig template imu,gps,odometer"))
+                      epilog=_example("allsource rig template imu,gps,odometer"))
 app.add_typer(rig_app, name="rig")
 
 

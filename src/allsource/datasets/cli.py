@@ -11,7 +11,7 @@ from ..progress import LazyConsole, help_example as _example
 
 # imports inside the commands: `allsource --help` mounts this group (the pattern of allsource/cli.py)
 app = typer.Typer(help="Real data sets: list them, convert them into a measurement log, rig and truth.",
-                  no_args_is_help=True, rich_markup_mode=None, epilog=_example("allsource dataset list"))
+                  no_args_is_help=True, epilog=_example("allsource dataset list"))
 console = LazyConsole()
 
 
