@@ -179,15 +179,16 @@ def test_report_and_plots_of_a_short_run(tmp_path):
 
 
 def test_error_panels_take_a_robust_y_range_with_the_full_one_a_button_away(tmp_path):
-    """A bag-like run: the prior's 25 m bound for the first 3 s, then 0.2 m errors in a 0.6 m
-    bound. The panels span the errors, not the first seconds; the full range is a button."""
+    """A bag-like run: the prior's 25 m bound for the first 10 s (a tenth of the run), then 0.2 m
+    errors in a 0.6 m bound. The panels span the errors, not the first seconds; the full
+    range is a button."""
     pytest.importorskip("plotly")
-    from allsource.evaluation.html_report import ROBUST_PCT, RunFiles, fig_error, fig_trajectory, robust_limits
+    from allsource.evaluation.html_report import ERROR_PCT, RunFiles, fig_error, fig_trajectory, robust_limits
     from allsource.evaluation.metrics import Reference
     t = np.arange(0.0, 100.0, 0.5)
     rng = np.random.default_rng(4)
     e = rng.normal(0, 0.2, (len(t), 3))
-    sig = np.where(t[:, None] < 3.0, 25.0 / 3, 0.2) * np.ones((1, 3))
+    sig = np.where(t[:, None] < 10.0, 25.0 / 3, 0.2) * np.ones((1, 3))
     C = np.einsum("ni,ij->nij", sig ** 2, np.eye(3))
     truth = np.c_[t, 0.1 * t, 0 * t]
     rf = RunFiles(t, truth + e, C, (t, truth + 0.5 * e), None, Reference(t, truth))
@@ -197,7 +198,7 @@ def test_error_panels_take_a_robust_y_range_with_the_full_one_a_button_away(tmp_
     ranges = [fig.layout[f"yaxis{'' if i == 0 else i + 1}"].range for i in range(3)]
     assert [tuple(r) for r in ranges] == [(-x, x) for x in lims]
     robust, full = fig.layout.updatemenus[0].buttons
-    assert robust.label == f"y: {ROBUST_PCT:g}th percentile" and robust.args[0]["yaxis.range"] == list(ranges[0])
+    assert robust.label == f"y: {ERROR_PCT:g} % of the errors" and robust.args[0]["yaxis.range"] == list(ranges[0])
     assert full.label == "y: full range" and full.args[0] == {"yaxis.autorange": True, "yaxis2.autorange": True,
                                                              "yaxis3.autorange": True}
     assert [fig.layout[f"yaxis{'' if i == 0 else i + 1}"].title.text for i in range(3)] == [

@@ -133,20 +133,24 @@ def fig_error(rf: RunFiles):
     fig.update_layout(**{k.replace(".", "_"): v for k, v in robust.items()})
     fig.update_layout(updatemenus=[dict(type="buttons", direction="right", x=1.0, xanchor="right", y=1.09,
                                         yanchor="bottom", showactive=True, active=0, buttons=[
-        dict(label=f"y: {ROBUST_PCT:g}th percentile", method="relayout", args=[robust]),
+        dict(label=f"y: {ERROR_PCT:g} % of the errors", method="relayout", args=[robust]),
         dict(label="y: full range", method="relayout", args=[full])])])
     return _layout(fig, "Online position error with its 3-sigma bound, per axis", 640)
 
 
-ROBUST_PCT = 95.0   # the error panels' y-range: this percentile of |error| and 3 sigma, per axis
+ERROR_PCT = 98.0   # the error panels' y-range holds this percentile of |error| ...
+BOUND_PCT = 50.0   # ... and of the 3-sigma bound, per axis
 
 
-def robust_limits(e: np.ndarray, sig3: np.ndarray, pct: float = ROBUST_PCT) -> list[float]:
-    """Half-height of each axis's error panel: the pct-th percentile of the larger of
-    |error| and the 3-sigma bound, plus a margin. The first seconds' wide bound (the
-    prior's 25 m against a bag's 0.2 m errors) no longer flattens the rest."""
-    m = np.maximum(np.abs(e), sig3)
-    return [float(1.15 * max(np.nanpercentile(m[:, i], pct), 1e-6)) if len(m) else 1.0 for i in range(3)]
+def robust_limits(e: np.ndarray, sig3: np.ndarray) -> list[float]:
+    """Half-height of each axis's error panel: the larger of the ERROR_PCT-th percentile of
+    |error| and the median 3-sigma bound, plus a margin (at least 1 cm). The first seconds'
+    wide bound (a loose prior's 25 m against a bag's 0.2 m errors, a tenth of a short run)
+    no longer flattens the rest; the panel's button gives the full range."""
+    if not len(e):
+        return [1.0, 1.0, 1.0]
+    return [float(1.15 * max(np.nanpercentile(np.abs(e[:, i]), ERROR_PCT), np.nanpercentile(sig3[:, i], BOUND_PCT),
+                             0.01 / 1.15)) for i in range(3)]
 
 
 def fig_nees(rf: RunFiles):
