@@ -152,7 +152,8 @@ def test_report_in_headless_chromium(selection_run, tmp_path):
     np.testing.assert_allclose(east[0], t[inside], atol=1e-9)
     np.testing.assert_allclose(east[1], e[inside], atol=1e-9)
     assert (tmp_path / "report.png").stat().st_size > 50_000
-    assert len(colorbar) >= 3 and not any("μ" in x or "µ" in x for x in colorbar), colorbar
+    ticks = [x for x in colorbar if x != "observability index"]
+    assert len(ticks) >= 3 and all(float(x.replace("−", "-")) > 0 for x in ticks), colorbar   # no "46.7m", "μ"
     sig3 = 3 * np.sqrt(read_solutions_csv(d / "run" / "solutions.csv")[4][inside, 0, 0])
     reach = max(np.abs(e[inside]).max(), sig3.max())
     assert robust[1] <= reach * 1.2 and full[1] >= reach > 0, (robust, full, reach)   # full: all of it
@@ -206,3 +207,18 @@ def test_error_panels_take_a_robust_y_range_with_the_full_one_a_button_away(tmp_
     # truth, smoothed and online differ in dash or marker, not in colour alone
     styles = [(tr.line.dash, tr.mode, tr.marker.symbol) for tr in fig_trajectory(rf).data if tr.name != "start"]
     assert len(styles) == 3 and len(set(styles)) == 3 and len({d for d, _, _ in styles}) == 3
+
+
+def test_tree_colour_bar_has_no_si_prefix():
+    """An observability index of 1e-4 is dimensionless: its colour bar says 1e-4, never
+    plotly's default "100μ"."""
+    pytest.importorskip("plotly")
+    from allsource.evaluation.html_report import fig_tree
+
+    def node(sensors, parents, index, chosen=False):
+        return {"sensors": sensors, "parents": parents, "index": index, "within_budget": True, "chosen": chosen,
+                "drift_mps": 0.01, "power_w": 1.0, "compute": 1.0, "error": None, "ok": True}
+    sel = {"t": 15.0, "trigger": [], "chosen": ["imu", "gps"], "tree": {"summary": "", "levels": [
+        [node(["imu"], [], 1e-4)], [node(["imu", "gps"], [["imu"]], 3e-4, True), node(["imu", "baro"], [["imu"]], 2e-4)]]}}
+    bars = [tr.marker.colorbar for tr in fig_tree(sel).data if tr.marker is not None and tr.marker.colorbar.title.text]
+    assert len(bars) == 1 and bars[0].exponentformat == "e" and bars[0].title.text == "observability index"

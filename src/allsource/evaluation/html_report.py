@@ -274,7 +274,7 @@ def fig_tree(sel: dict):
     cmin, cmax = (min(idx), max(idx)) if idx else (0, 1)
     group("within budget", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is not None,
           size=16, color="index", cmin=cmin, cmax=cmax, colorscale="Viridis",
-          colorbar=dict(title="observability index", exponentformat="e", tickformat=".2~e"),
+          colorbar=dict(title="observability index", exponentformat="e"),   # no SI prefix: "46.7m" read as metres
           line=dict(color="#000", width=1))
     group("not judged (a superset fits) or failed", lambda n: n["within_budget"] and not n["chosen"] and n["index"] is None,
           size=14, color="#ffffff", line=dict(color="#000", width=1))
