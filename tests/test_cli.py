@@ -224,5 +224,6 @@ def test_help_and_version_import_none_of_the_heavy_libraries():
     from benchmarks.startup import heavy_imports
     assert heavy_imports(["--help"]) == []
     assert heavy_imports(["--version"]) == []
-    # a sub-command's --help loads pydantic only: typer coerces the group's own help flag through it
-    assert heavy_imports(["rig", "template", "--help"]) == ["pydantic"]
+    # a sub-command's, a group's too (typer's own flags given False: cli._plain_flag_defaults)
+    for args in (["run", "--help"], ["rig", "template", "--help"], ["dataset", "--help"]):
+        assert heavy_imports(args) == [], args

@@ -693,5 +693,17 @@ def _mount_optional() -> None:
 
 _mount_optional()
 
+
+def _plain_flag_defaults() -> dict:
+    """click's default_map giving typer's own flags (help, completion) False when not given:
+    typer passes a bool flag's False as it is, but coerces their None through pydantic, whose
+    import would cost every sub-command's --help a tenth of a second. Each group's help flag
+    too, so this runs after every group is added."""
+    groups = {g.name: {"help": False} for g in app.registered_groups if g.name}
+    return {"help": False, "install_completion": False, "show_completion": False, **groups}
+
+
+app.info.context_settings = {**(app.info.context_settings or {}), "default_map": _plain_flag_defaults()}
+
 if __name__ == "__main__":  # pragma: no cover
     app()
