@@ -209,8 +209,8 @@ def test_tables_are_whole_when_piped(tmp_path):
     I = np.tile(np.eye(3), (len(t), 1, 1))
     write_tum(tmp_path / "truth.tum", t, p, I)
     write_tum(tmp_path / "a_rather_long_estimate_name.tum", t, p + 0.1, I)
-    r = subprocess.run([sys.executable, "-m", "allsource.cli", "eval", str(tmp_path / "a_rather_long_estimate_name.tum"),
-                        str(tmp_path / "truth.tum")], capture_output=True, text=True, timeout=120,
+    r = subprocess.run([sys.executable, "-m", "allsource.cli", "eval",
+                        str(tmp_path / "a_rather_long_estimate_name.tum"), str(tmp_path / "truth.tum")], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
     header = next(line for line in r.stdout.splitlines() if "solution" in line)

@@ -219,6 +219,7 @@ def test_tree_colour_bar_has_no_si_prefix():
         return {"sensors": sensors, "parents": parents, "index": index, "within_budget": True, "chosen": chosen,
                 "drift_mps": 0.01, "power_w": 1.0, "compute": 1.0, "error": None, "ok": True}
     sel = {"t": 15.0, "trigger": [], "chosen": ["imu", "gps"], "tree": {"summary": "", "levels": [
-        [node(["imu"], [], 1e-4)], [node(["imu", "gps"], [["imu"]], 3e-4, True), node(["imu", "baro"], [["imu"]], 2e-4)]]}}
+        [node(["imu"], [], 1e-4)],
+        [node(["imu", "gps"], [["imu"]], 3e-4, True), node(["imu", "baro"], [["imu"]], 2e-4)]]}}
     bars = [tr.marker.colorbar for tr in fig_tree(sel).data if tr.marker is not None and tr.marker.colorbar.title.text]
     assert len(bars) == 1 and bars[0].exponentformat == "e" and bars[0].title.text == "observability index"

@@ -32,7 +32,8 @@ def _seed_list(text: str) -> list[int]:
         raise typer.BadParameter(str(e)) from None
 
 
-@app.command("scenario1", epilog=_example("allsource experiment scenario1 --seed 21 --oracle none --out runs/scenario1"))
+@app.command("scenario1", epilog=_example(
+    "allsource experiment scenario1 --seed 21 --oracle none --out runs/scenario1"))
 def scenario1(out: Path = typer.Option(Path("runs/scenario1"), help="output folder"),
               duration: Optional[float] = typer.Option(None, help="route length, s (default: the scenario's 420)"),
               requirement: float = typer.Option(0.075, help="drift-rate requirement, m/s"),
