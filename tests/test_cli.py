@@ -74,7 +74,11 @@ def test_bench_of_a_few_seconds(tmp_path):
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "5", "--sensors", "imu,gps",
                             "--smoother", "fixed", "--no-delayed"])
     assert r.exit_code == 0, r.output
+    assert r.stdout.strip().splitlines() == [f"wrote {out}"]     # quiet on stdout: the runs' progress on stderr
     rep = json.loads(out.read_text())
+    r = runner.invoke(app, ["bench", "--out", str(tmp_path / "again.json"), "--duration", "5", "--sensors", "imu,gps",
+                            "--smoother", "fixed", "--no-delayed", "--print"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["runs"]["fixed_lag"]["updates"] == 5, r.stdout   # JSON alone
     assert set(rep["runs"]) == {"fixed_lag"} and "delayed" not in rep and rep["machine"]["anchor_before"]
     run = rep["runs"]["fixed_lag"]
     assert run["updates"] == 5 and run["failed_updates"] == 0 and run["rejections"] == 0
@@ -119,5 +123,107 @@ def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
     for cmd in (["bench", "--gnss", "--out", str(tmp_path / "g.json")], ["experiment", "scenario1"]):
         r = runner.invoke(app, cmd)
         assert r.exit_code == 2 and "source checkout" in r.output, r.output
+    # --help outside a checkout: the command's own, naming every experiment and where they are
+    import typer
+    from benchmarks.experiments.cli import app as experiments
+    r = runner.invoke(app, ["experiment", "--help"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0 and "runs benchmarks/experiments/cli.py of a source checkout" in text, r.output
+    names = typer.main.get_command(experiments).commands
+    assert len(names) >= 7 and all(n in text for n in names), (sorted(names), text)
     monkeypatch.chdir(root / "docs")    # any folder inside a checkout finds it
     assert cli._checkout() == root
+
+
+def test_run_refuses_an_unknown_sensor_id_before_any_update(tmp_path, monkeypatch):
+    """A log whose odometer is spelt `odometr`: refused before the estimator starts,
+    with the id meant and the rig sensor left without readings; --no-checks runs it."""
+    from allsource.measurement import Measurement, read_log, write_log
+    r = runner.invoke(app, ["simulate", "demo", "--out", str(tmp_path / "sim"), "--duration", "10",
+                            "--sensors", "imu,gps,odom"])
+    assert r.exit_code == 0, r.output
+    ms = read_log(tmp_path / "sim" / "measurements.parquet")
+    n_odom = sum(m.sensor_id == "odom" for m in ms)
+    write_log(tmp_path / "log.parquet", [Measurement.make("odometr" if m.sensor_id == "odom" else m.sensor_id,
+                                                          m.t_valid, m.value, m.t_arrival) for m in ms])
+    import allsource.runner
+    started = []
+    real_run = allsource.runner.run
+    monkeypatch.setattr(allsource.runner, "run", lambda *a, **k: started.append(1) or real_run(*a, **k))
+    args = ["run", str(tmp_path / "sim" / "rig.yaml"), str(tmp_path / "log.parquet"), "--out", str(tmp_path / "run")]
+    r = runner.invoke(app, args)
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and started == [], r.output
+    assert f"error: odometr: not a sensor of the rig (did you mean 'odom'?): its {n_odom} readings" in text
+    assert "the rig's odom gets no readings from this log" in text and "--no-checks runs it anyway" in text
+    assert not (tmp_path / "run").exists()
+    # overridden: it runs, then exits 1 (the unknown id lost all its readings)
+    r = runner.invoke(app, args + ["--no-checks"])
+    assert started == [1] and r.exit_code == 1 and (tmp_path / "run" / "solutions.csv").exists(), r.output
+
+
+def _commands(group, path=()):
+    """(path, click command) of every command under a click group."""
+    for name, cmd in sorted(group.commands.items()):
+        yield (*path, name), cmd
+        if hasattr(cmd, "commands"):   # a group (typer's own click)
+            yield from _commands(cmd, (*path, name))
+
+
+def test_every_help_has_an_example_and_no_type_noise():
+    """Each command's --help ends with a command line to run, flags show no `<bool>`, and
+    no --out is required (folders default under out/, single files print unless --out)."""
+    import typer
+    from benchmarks.experiments.cli import app as experiments
+    root = typer.main.get_command(app)
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0 and "Example:" in r.output and "<bool>" not in r.output
+    seen = []
+    for path, cmd in _commands(root):
+        if path[0] in ("bench", "experiment"):   # the checkout's: checked below
+            continue
+        r = runner.invoke(app, [*path, "--help"])
+        assert r.exit_code == 0, (path, r.output)
+        assert "Example:" in r.output and f"allsource {' '.join(path)}" in r.output.split("Example:")[1], path
+        assert "<bool>" not in r.output and "…" not in r.output, (path, r.output)
+        for p in cmd.params:
+            assert not (p.name == "out" and p.required), f"allsource {' '.join(path)}: --out is required"
+        seen.append(path)
+    assert {("run",), ("eval",), ("rig", "template"), ("bag", "convert"), ("dataset", "convert"),
+            ("example",)} <= set(seen)
+    for path, cmd in _commands(typer.main.get_command(experiments)):
+        r = runner.invoke(experiments, [*path, "--help"])
+        assert r.exit_code == 0 and f"allsource experiment {path[0]}" in r.output and "<bool>" not in r.output, path
+    r = runner.invoke(app, ["bench", "--help"])
+    assert r.exit_code == 0 and "allsource bench --startup" in r.output and "<bool>" not in r.output, r.output
+
+
+def test_tables_are_whole_when_piped(tmp_path):
+    """A 12-column table through a pipe on an 80-column setting: every column, no ellipsis."""
+    import os
+    import subprocess
+    import sys
+    from allsource.trajectory_io import write_tum
+    t = np.arange(0.0, 20.0)
+    p = np.c_[t, 0 * t, 0 * t]
+    I = np.tile(np.eye(3), (len(t), 1, 1))
+    write_tum(tmp_path / "truth.tum", t, p, I)
+    write_tum(tmp_path / "a_rather_long_estimate_name.tum", t, p + 0.1, I)
+    r = subprocess.run([sys.executable, "-m", "allsource.cli", "eval",
+                        str(tmp_path / "a_rather_long_estimate_name.tum"), str(tmp_path / "truth.tum")], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "COLUMNS": "80"})
+    assert r.returncode == 0, r.stderr
+    header = next(line for line in r.stdout.splitlines() if "solution" in line)
+    assert "…" not in r.stdout and all(c in header for c in ("RMS m", "horiz. m", "p90 m", "max m", "rot RMS"))
+    assert any("a_rather_long_estimate_name.tum" in line and "0.17" in line for line in r.stdout.splitlines())
+
+
+def test_help_and_version_import_none_of_the_heavy_libraries():
+    """The start-up rule of cli.py: `--help` and `--version` load no numpy, gtsam, plotly,
+    matplotlib, rich, ... (`allsource bench --startup` times them)."""
+    from benchmarks.startup import heavy_imports
+    assert heavy_imports(["--help"]) == []
+    assert heavy_imports(["--version"]) == []
+    # a sub-command's, a group's too (typer's own flags given False: cli._plain_flag_defaults)
+    for args in (["run", "--help"], ["rig", "template", "--help"], ["dataset", "--help"]):
+        assert heavy_imports(args) == [], args

@@ -72,20 +72,56 @@ def test_eval_aligns_an_estimate_in_another_frame(tmp_path):
     assert r.exit_code == 2 and "--align must be" in r.output
 
 
+def _uncommented_keys(text: str) -> list[str]:
+    """The key lines of a YAML text with no comment on them or on the line above."""
+    lines = text.splitlines()
+    bare = []
+    for i, line in enumerate(lines):
+        body = line.split(" #")[0]
+        if line.lstrip().startswith("#") or ":" not in body:
+            continue
+        if " # " not in line and not (i and lines[i - 1].lstrip().startswith("# ")):
+            bare.append(line)
+    return bare
+
+
 def test_rig_template_is_a_valid_rig_with_every_key_explained(tmp_path):
     import yaml
     from allsource.rig import load_rig
-    r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(tmp_path / "rig.yaml")])
+    out = tmp_path / "newdir" / "deeper" / "rig.yaml"      # folders made as needed
+    r = runner.invoke(app, ["rig", "template", "imu,gps,odometer,gps", "--out", str(out)])
     assert r.exit_code == 0, r.output
-    text = (tmp_path / "rig.yaml").read_text()
-    rig = load_rig(tmp_path / "rig.yaml", default_registry())
+    text = out.read_text()
+    rig = load_rig(out, default_registry())
     assert [s.id for s in rig.sensors] == ["imu", "gps1", "odometer", "gps2"]
     from allsource.sensors.imu import ImuNoiseParams
     assert rig.sensor("imu").noise["gyro_noise_density"] == ImuNoiseParams().gyro_noise_density
-    assert "lag_s: 10.0  # fixed-lag window" in text and "innovation_gate_sigmas: 6.0  #" in text
-    assert set(yaml.safe_load(text)["estimator"]) == set(type(rig.estimator).model_fields)
+    data = yaml.safe_load(text)
+    assert set(data["estimator"]) == set(type(rig.estimator).model_fields)
+    # block style: one key a line, only vectors in brackets, no mapping in braces
+    assert "{" not in "".join(x.split("#")[0] for x in text.splitlines())
+    assert "  - id: imu  # the name the log's sensor_id column uses" in text
+    assert "lag_s: 10.0" in text and "# fixed-lag window, s" in text
+    assert _uncommented_keys(text) == []
+    # the GNSS receivers show the frame option, geodetic named in its comment
+    gps = [s for s in data["sensors"] if s["type"] == "gps"]
+    assert [s["params"] for s in gps] == [{"frame": "enu"}] * 2
+    frame_line = text.splitlines().index("      frame: enu")
+    assert "geodetic" in text.splitlines()[frame_line - 2] + text.splitlines()[frame_line - 1]
+    assert "params: {frame: geodetic}" in text
     r = runner.invoke(app, ["rig", "template", "imu,sonar"])
     assert r.exit_code == 2 and "unknown sensor type(s) sonar" in r.output
+
+
+def test_rig_template_explains_every_key_of_every_type():
+    from allsource.rig_template import template
+    types = default_registry().names()
+    text = template(types)
+    assert _uncommented_keys(text) == []
+    from allsource.rig_template import UNDOCUMENTED
+    assert UNDOCUMENTED not in text     # every built-in field has a description (the schema's too)
+    import yaml
+    assert [s["type"] for s in yaml.safe_load(text)["sensors"]] == types
 
 
 def test_rig_schema_describes_the_rig():
@@ -142,3 +178,31 @@ def test_eval_takes_its_default_alignment_from_truth_json(tmp_path):
     assert r.exit_code == 0 and ate["align"] == "se3" and ate["rms_m"] < 1e-6 and "--align se3" in r.output
     r = runner.invoke(app, args + ["--align", "none"])     # asked for: obeyed
     assert json.loads((tmp_path / "e.json").read_text())["ate"]["align"] == "none"
+
+
+def test_eval_prints_one_headline_and_labels_the_other_figures(tmp_path):
+    """Truth at 1 Hz, estimate at 10 Hz: the headline is the error at every estimate
+    time (truth interpolated); evo's pair-wise ATE, over the 1 in 10 times with a truth
+    pose within --max-diff, is labelled as such, and no note refers to a table not printed."""
+    from allsource.evaluation.metrics import Reference, error_stats
+    tt = np.arange(0.0, 60.0)
+    truth = np.c_[10 * np.cos(tt / 10), 10 * np.sin(tt / 10), 0.1 * tt]
+    t = np.arange(0.0, 59.05, 0.1)
+    rng = np.random.default_rng(3)
+    ref = Reference(tt, truth)
+    est = ref.position(t) + rng.normal(0, 0.3, (len(t), 3))
+    write_tum(tmp_path / "truth.tum", tt, truth, np.tile(np.eye(3), (len(tt), 1, 1)))
+    write_tum(tmp_path / "est.tum", t, est, np.tile(np.eye(3), (len(t), 1, 1)))
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum")])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    st = error_stats(t, est, ref)
+    assert text.count("position error RMS") == 1 and f"position error RMS {st.rms_m:.3f} m" in text
+    assert f"interpolated at each of the {len(t)} estimate times" in text
+    assert "for comparison, the ATE as evo_ape computes it" in text and "over the 60 estimate times" in text
+    assert "only 60 of 591 estimate times" in text and "table above" not in text
+    # another frame: no table, the aligned ATE is the headline
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "truth.tum"), "--align", "se3"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0 and "RMS m" not in text and "position error RMS" not in text, r.output
+    assert text.count("ATE RMS") == 1 and "after the se3 alignment" in text
