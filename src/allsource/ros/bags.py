@@ -160,13 +160,16 @@ def _stamp(msg) -> float | None:
     h = getattr(msg, "header", None)
     if h is None:
         return None
-    return float(h.stamp.sec) + 1e-9 * float(h.stamp.nanosec)
+    st = h.stamp
+    if hasattr(st, "secs"):   # a ROS 1 message of rospy (rosbags' and ROS 2's: sec, nanosec)
+        return float(st.secs) + 1e-9 * float(st.nsecs)
+    return float(st.sec) + 1e-9 * float(st.nanosec)
 
 
 class _TopicContext:
     """The RosContext of one mapped topic and sensor."""
 
-    def __init__(self, converter: "_Converter", options: BaseModel | None):
+    def __init__(self, converter: "MessageConverter", options: BaseModel | None):
         self._converter = converter
         self.options = options
         self.memory: dict = {}
@@ -175,11 +178,65 @@ class _TopicContext:
         return self._converter.local(lat_deg, lon_deg, alt_m)
 
 
-class _Converter:
+def ros2_name(msgtype: str) -> str:
+    """A message type as the sensor types' mappings name it: "sensor_msgs/msg/Imu"
+    (ROS 1 and rospy say "sensor_msgs/Imu")."""
+    pkg, _, name = msgtype.rpartition("/")
+    return msgtype if pkg.endswith("/msg") or not pkg else f"{pkg}/msg/{name}"
+
+
+class MessageConverter:
+    """The messages of a mapping's topics -> Measurements, one message at a
+    time, by each sensor type's own bag mapping: what read_bag does for each
+    message of a bag, and a live node for each message it receives."""
+
     def __init__(self, mapping: BagMapping):
+        self.mapping = mapping
         self.origin = mapping.origin
         self._ros = _ros_types()
+        self._accepts = _accepts()
         self._contexts: dict[str, _TopicContext] = {}
+        self.arrival_clock: dict[str, str] = {}   # topic -> "bag" | "stamp": the clock t_arrival came from
+        self.frames: dict[str, str] = {}          # sensor id -> its messages' frame
+
+    def refuses(self, topic: str, msgtype: str) -> str | None:
+        """Why the topic's message type cannot feed its sensors, or None when it can."""
+        mt = ros2_name(msgtype)
+        if mt not in self._accepts:
+            return (f"{topic}: message type {mt} is not supported "
+                    f"(supported: {', '.join(sorted(self._accepts))})")
+        for tm in self.mapping.feeds(topic):
+            if tm.type not in self._accepts[mt]:
+                return (f"{topic}: a {mt} cannot feed a {tm.type} sensor "
+                        f"(it can feed {', '.join(sorted(self._accepts[mt]))})")
+        return None
+
+    def message(self, topic: str, msgtype: str, msg, t_receive: float) -> tuple[list[Measurement], list[str]]:
+        """The readings one message of a mapped topic makes, received at
+        t_receive (the bag's receive time, or a node's clock), and the reasons
+        of the sensors' readings it could not make."""
+        m = self.mapping
+        stamp = _stamp(msg)
+        t_valid = t_receive if (m.time == "bag" or stamp is None or stamp == 0.0) else stamp
+        same_clock = 0.0 <= t_receive - t_valid <= m.same_clock_s
+        t_arr = t_receive if same_clock else t_valid
+        self.arrival_clock.setdefault(topic, "bag" if same_clock else "stamp")
+        frame = getattr(msg, "child_frame_id", "") or getattr(getattr(msg, "header", None), "frame_id", "")
+        mt = ros2_name(msgtype)
+        readings, refused = [], []
+        for tm in m.feeds(topic):
+            self.frames.setdefault(tm.sensor, frame)
+            out = self._convert(topic + "#" + tm.sensor, mt, msg, t_valid, tm)
+            if isinstance(out, str):
+                refused.append(out)
+                continue
+            value, cov = out
+            v = np.asarray(value, float)
+            if not np.all(np.isfinite(v)):
+                refused.append("non-finite value")
+                continue
+            readings.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr, covariance=cov))
+        return readings, refused
 
     def local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
         import pymap3d as pm
@@ -188,7 +245,7 @@ class _Converter:
         o = self.origin
         return np.array(pm.geodetic2enu(lat_deg, lon_deg, alt_m, o.lat_deg, o.lon_deg, o.alt_m), float)
 
-    def __call__(self, topic: str, msgtype: str, msg, t: float, tm: TopicMap):
+    def _convert(self, topic: str, msgtype: str, msg, t: float, tm: TopicMap):
         """(value, covariance) or a rejection reason string, by the type's own mapping."""
         ctx = self._contexts.get(topic)
         if ctx is None:
@@ -208,7 +265,7 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
         if not p.exists():
             raise BagError(f"bag not found: {p}")
     res = BagResult([])
-    conv = _Converter(m)
+    conv = MessageConverter(m)
     try:
         reader_cm = AnyReader(paths)
         reader = reader_cm.__enter__()
@@ -220,16 +277,10 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
         missing = [t for t in m.topics if t not in in_bag]
         if missing:
             raise BagError(f"topics {missing} not in the bag (it has {sorted(in_bag)})")
-        accepts = _accepts()
         for topic in m.topics:
-            mt = in_bag[topic]
-            if mt not in accepts:
-                raise BagError(f"{topic}: message type {mt} is not supported "
-                               f"(supported: {', '.join(sorted(accepts))})")
-            for tm in m.feeds(topic):
-                if tm.type not in accepts[mt]:
-                    raise BagError(f"{topic}: a {mt} cannot feed a {tm.type} sensor "
-                                   f"(it can feed {', '.join(sorted(accepts[mt]))})")
+            problem = conv.refuses(topic, in_bag[topic])
+            if problem:
+                raise BagError(problem)
         tf_conns = [c for c in reader.connections if c.topic == "/tf_static"]
         # (an empty connection list would mean every connection to rosbags)
         for conn, _, raw in (reader.messages(connections=tf_conns) if tf_conns else ()):
@@ -248,31 +299,17 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
             except Exception as e:
                 res.rejections[(topic, f"undecodable: {type(e).__name__}")] += 1
                 continue
-            t_bag = t_bag_ns * 1e-9
-            stamp = _stamp(msg)
-            t_valid = t_bag if (m.time == "bag" or stamp is None or stamp == 0.0) else stamp
-            same_clock = 0.0 <= t_bag - t_valid <= m.same_clock_s
-            t_arr = t_bag if same_clock else t_valid
-            res.arrival_clock.setdefault(topic, "bag" if same_clock else "stamp")
-            frame = getattr(msg, "child_frame_id", "") or getattr(getattr(msg, "header", None), "frame_id", "")
-            for tm in m.feeds(topic):
-                res.frames.setdefault(tm.sensor, frame)
-                out = conv(topic + "#" + tm.sensor, conn.msgtype, msg, t_valid, tm)
-                if isinstance(out, str):
-                    res.rejections[(topic, out)] += 1
-                    continue
-                value, cov = out
-                v = np.asarray(value, float)
-                if not np.all(np.isfinite(v)):
-                    res.rejections[(topic, "non-finite value")] += 1
-                    continue
-                res.measurements.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr,
-                                                         covariance=cov))
-                res.counts[tm.sensor] += 1
+            readings, refused = conv.message(topic, conn.msgtype, msg, t_bag_ns * 1e-9)
+            for reason in refused:
+                res.rejections[(topic, reason)] += 1
+            for x in readings:
+                res.measurements.append(x)
+                res.counts[x.sensor_id] += 1
     finally:
         reader_cm.__exit__(None, None, None)
     res.measurements = sort_by_arrival(res.measurements)
     res.origin = conv.origin
+    res.arrival_clock, res.frames = conv.arrival_clock, conv.frames
     return res
 
 
