@@ -33,6 +33,7 @@ RANKS = {
     "rig_template": 6,
     "runner": 7, "live": 7, "viz": 7,
     "cli": 8,
+    "node": 8,             # the ROS node: over live, beside the CLI (which imports it in its command)
 }
 
 # pairs ruled out whatever the ranks say
@@ -198,12 +199,23 @@ def test_the_pairs_ruled_out():
     assert not bad, "\n".join(bad)
 
 
+# the one sys.path edit allowed, with its reason: a system folder, never the checkout
+SYS_PATH_EDITS = {
+    ("node/ros1.py", "sys.path.append(str(DEBIAN_ROS))"):
+        "Debian's rospy installs for the system Python only: appended last when rospy is not importable",
+}
+
+
 def test_the_installed_package_does_not_reach_into_the_checkout():
     """benchmarks/ is not installed: no module imports it or edits sys.path to find it."""
     bad = [f"{e}: benchmarks/ is not installed" for e in all_edges() if e.dst is None]
     for f in sorted(SRC.rglob("*.py")):
-        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Attribute) and ast.unparse(node) == "sys.path":
+        tree = ast.parse(f.read_text(encoding="utf-8"))
+        rel = f.relative_to(SRC).as_posix()
+        allowed = {id(n) for call in ast.walk(tree) if isinstance(call, ast.Call)
+                   and (rel, ast.unparse(call)) in SYS_PATH_EDITS for n in ast.walk(call)}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and ast.unparse(node) == "sys.path" and id(node) not in allowed:
                 bad.append(f"src/allsource/{f.relative_to(SRC).as_posix()}:{node.lineno}: {ast.unparse(node)}")
     assert not bad, "\n".join(bad)
 

@@ -481,6 +481,35 @@ def live(rig: Path = typer.Argument(..., help="rig YAML"),
             sk.close()
 
 
+@app.command("ros")
+def ros_node(rig: Path = typer.Argument(..., help="rig YAML"),
+             map: Path = typer.Option(..., "--map", help="topic mapping YAML, as `allsource bag template` writes"),
+             name: str = typer.Option("allsource", help="node name: its topics and services are under /NAME"),
+             map_frame: str = typer.Option("map", help="the navigation frame (ENU at the rig's origin)"),
+             odom_frame: str = typer.Option("odom", help="published equal to the map frame"),
+             base_frame: Optional[str] = typer.Option(None, help="the body frame (default: the mapping's "
+                                                      "base_frame, base_link)"),
+             predict: bool = typer.Option(True, help="publish ~prediction at each IMU reading")):
+    """Run as a ROS 1 node (docs/ros.md): the mapping's topics in; ~odometry at each update,
+    ~prediction at each IMU reading, TF map -> odom -> base, /diagnostics out; ~set_pose and
+    ~plug/SENSOR (std_srvs/SetBool) in. Example: allsource ros rig.yaml --map map.yaml"""
+    from .node.logic import Frames
+    from .registry import default_registry
+    from .rig import RigError, load_rig
+    from .ros.bags import BagError, load_mapping
+    try:
+        from .node.ros1 import run as run_node
+        mapping = load_mapping(map)
+        rig_ = load_rig(rig, default_registry())
+    except (ImportError, BagError, RigError) as e:
+        _fail(str(e))
+    frames = Frames(map_frame, odom_frame, base_frame or mapping.base_frame)
+    try:
+        run_node(rig_, mapping, frames, name, predict)
+    except ImportError as e:
+        _fail(str(e))
+
+
 bag_app = typer.Typer(help="ROS 1 / ROS 2 bags.", no_args_is_help=True)
 app.add_typer(bag_app, name="bag")
 

@@ -179,6 +179,12 @@ class Session:
             msg = parse(raw, n)
         except BadLine as e:
             return [self._error(n, str(e))]
+        return self.take(msg, n)
+
+    def take(self, msg: dict, n: int | None = None) -> list[dict]:
+        """The answers to one parsed message ({"reading": Measurement},
+        {"advance": t} or {"finish": True}; n: its line, if it came on one),
+        for a caller that makes readings itself (a ROS node)."""
         if "finish" in msg:
             return self.finish()
         try:

@@ -211,10 +211,11 @@ class MessageConverter:
                         f"(it can feed {', '.join(sorted(self._accepts[mt]))})")
         return None
 
-    def message(self, topic: str, msgtype: str, msg, t_receive: float) -> tuple[list[Measurement], list[str]]:
+    def message(self, topic: str, msgtype: str, msg,
+                t_receive: float) -> tuple[list[Measurement], list[tuple[str, str]]]:
         """The readings one message of a mapped topic makes, received at
-        t_receive (the bag's receive time, or a node's clock), and the reasons
-        of the sensors' readings it could not make."""
+        t_receive (the bag's receive time, or a node's clock), and the
+        (sensor id, reason) of each reading it could not make."""
         m = self.mapping
         stamp = _stamp(msg)
         t_valid = t_receive if (m.time == "bag" or stamp is None or stamp == 0.0) else stamp
@@ -228,12 +229,12 @@ class MessageConverter:
             self.frames.setdefault(tm.sensor, frame)
             out = self._convert(topic + "#" + tm.sensor, mt, msg, t_valid, tm)
             if isinstance(out, str):
-                refused.append(out)
+                refused.append((tm.sensor, out))
                 continue
             value, cov = out
             v = np.asarray(value, float)
             if not np.all(np.isfinite(v)):
-                refused.append("non-finite value")
+                refused.append((tm.sensor, "non-finite value"))
                 continue
             readings.append(Measurement.make(tm.sensor, t_valid, v, t_arrival=t_arr, covariance=cov))
         return readings, refused
@@ -300,7 +301,7 @@ def read_bag(path: str | Path | list, mapping: str | Path | dict | BagMapping) -
                 res.rejections[(topic, f"undecodable: {type(e).__name__}")] += 1
                 continue
             readings, refused = conv.message(topic, conn.msgtype, msg, t_bag_ns * 1e-9)
-            for reason in refused:
+            for _, reason in refused:
                 res.rejections[(topic, reason)] += 1
             for x in readings:
                 res.measurements.append(x)

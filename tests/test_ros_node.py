@@ -1,0 +1,238 @@
+"""`allsource ros` against a real ROS 1 master: roscore, the node, the
+TurtleBot bag (converted to ROS 1 with rosbags) played by `rosbag play` at
+its real rate, and `rosbag record` of what the node publishes. The node's
+odometry must match `allsource run` on the same bag and rig, its TF tree be
+map -> odom -> base_link with increasing stamps, its diagnostics count the
+rejections, and its services act. Needs Debian's ROS 1 (ros-core,
+python3-rospy and the message packages: .ci/run installs them) and the real
+data folder; skips with the reason otherwise."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import xmlrpc.client
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rosbags")
+
+from allsource.evaluation.metrics import Reference, error_stats  # noqa: E402
+from allsource.trajectory_io import read_solutions, read_tum  # noqa: E402
+
+pytestmark = [pytest.mark.slow, pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")]
+ALLSOURCE = [sys.executable, "-m", "allsource.cli"]
+ROS_TOOLS = ("roscore", "rosbag", "rosservice", "rostopic")
+# a limit on the odometer's turn rate the TurtleBot passes now and then (its fastest turn
+# is 0.98 rad/s): readings refused the same way by `run` and by the node, for the count
+MAX_RATE_RADPS = 0.95
+
+
+def _ros_missing() -> str | None:
+    missing = [t for t in ROS_TOOLS if shutil.which(t) is None]
+    if missing:
+        return f"ROS 1 tools {missing} not installed (Debian: apt-get install ros-core python3-rosbag)"
+    r = subprocess.run([sys.executable, "-c", "from allsource.node.ros1 import import_rospy; import_rospy()"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"rospy cannot be imported: {r.stderr.strip().splitlines()[-1]}"
+    return None
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(p: subprocess.Popen, sig=signal.SIGINT, timeout=20) -> None:
+    """Stop a process started in a session of its own, with its children."""
+    if p.poll() is None:
+        os.killpg(p.pid, sig)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _wait(what: str, ok, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            if ok():
+                return
+        except (OSError, xmlrpc.client.Error):
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _stamp(h) -> float:
+    return h.stamp.sec + 1e-9 * h.stamp.nanosec
+
+
+def _values(status) -> dict:
+    return {kv.key: kv.value for kv in status.values}
+
+
+@pytest.fixture
+def ros_env(tmp_path):
+    why = _ros_missing()
+    if why:
+        pytest.skip(why)
+    port = _free_port()
+    env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}", ROS_HOME=str(tmp_path / "ros"),
+               ROS_LOG_DIR=str(tmp_path / "ros" / "log"), PYTHONUNBUFFERED="1")
+    log = open(tmp_path / "roscore.log", "w")
+    core = subprocess.Popen(["nice", "roscore", "-p", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    master = xmlrpc.client.ServerProxy(env["ROS_MASTER_URI"])
+    try:
+        _wait("roscore", lambda: master.getSystemState("/test")[0] == 1 and core.poll() is None)
+        yield env, master
+    finally:
+        _stop(core)
+        log.close()
+
+
+def _turtlebot_case(shared_data, d: Path) -> dict:
+    """The TurtleBot bag as ROS 1, the template mapping, the converted rig (the
+    odometer's turn-rate limit lowered) and `allsource run`'s results."""
+    from rosbags.convert import convert
+    from rosbags.typesys import Stores, get_typestore
+
+    from allsource.ros.bags import mapping_template
+    bag = d / "turtlebot.bag"
+    convert(srcs=[shared_data / "rosbags" / "nav2_turtlebot.mcap"], dst=bag, dst_storage="sqlite3",
+            dst_version=None, compress=None, compress_mode="file",
+            default_typestore=get_typestore(Stores.ROS2_HUMBLE), typestore=get_typestore(Stores.ROS1_NOETIC),
+            exclude_topics=[], include_topics=["/odom", "/amcl_pose"], exclude_msgtypes=[], include_msgtypes=[])
+    (d / "map.yaml").write_text(mapping_template(bag))
+    r = subprocess.run(ALLSOURCE + ["bag", "convert", str(bag), "--map", str(d / "map.yaml"), "--truth-topic",
+                                    "/amcl_pose", "--out", str(d / "bag")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rig = yaml.safe_load((d / "bag" / "rig.yaml").read_text())
+    odom = next(s for s in rig["sensors"] if s["id"] == "odom")
+    assert odom["type"] == "planar_odometer"
+    odom["noise"] = {"max_rate_radps": MAX_RATE_RADPS}
+    (d / "rig.yaml").write_text(yaml.safe_dump(rig))
+    r = subprocess.run(["nice"] + ALLSOURCE + ["run", str(d / "rig.yaml"), str(d / "bag" / "measurements.parquet"),
+                                               "--out", str(d / "run")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    import json
+    per_sensor = json.loads((d / "run" / "run.json").read_text())["per_sensor"]
+    return {"bag": bag, "rejected": {k: sum(v["rejected"].values()) for k, v in per_sensor.items()}}
+
+
+def _recorded(path: Path) -> dict:
+    from rosbags.highlevel import AnyReader
+    out = {"odometry": [], "tf": [], "diagnostics": []}
+    with AnyReader([path]) as r:
+        for c, _, raw in r.messages():
+            m = r.deserialize(raw, c.msgtype)
+            key = {"/allsource/odometry": "odometry", "/tf": "tf", "/diagnostics": "diagnostics"}[c.topic]
+            out[key].append(m)
+    return out
+
+
+def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_path):
+    env, master = ros_env
+    case = _turtlebot_case(shared_data, tmp_path)
+    assert case["rejected"]["odom"] > 0, case   # the limit refuses some readings, for the count below
+
+    node_log = open(tmp_path / "node.log", "w")
+    node = subprocess.Popen(["nice"] + ALLSOURCE + ["ros", str(tmp_path / "rig.yaml"), "--map",
+                                                    str(tmp_path / "map.yaml")],
+                            env=env, stdout=node_log, stderr=subprocess.STDOUT, start_new_session=True)
+    procs = [node]
+    try:
+        _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/odom")[0] == 1
+              and node.poll() is None, timeout=120)
+        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry", "/tf",
+                                "/diagnostics"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                               start_new_session=True)
+        procs.append(rec)
+
+        _wait("rosbag record", lambda: any(
+            t == "/allsource/odometry" and any("record" in n for n in nodes)
+            for t, nodes in master.getSystemState("/test")[2][1]))
+        play = subprocess.run(["rosbag", "play", "-q", str(case["bag"])], env=env, capture_output=True,
+                              text=True, timeout=300)
+        assert play.returncode == 0, play.stderr
+        time.sleep(2.0)   # the updates due at the bag's end
+        r = subprocess.run(["rosservice", "call", "/allsource/plug/odom", "data: false"], env=env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "success: True" in r.stdout and "odom plugged out" in r.stdout, r
+        r = subprocess.run(["rosservice", "call", "/allsource/plug/nope", "data: true"], env=env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0   # no such service: one per sensor of the rig
+        r = subprocess.run(["rostopic", "pub", "-1", "/allsource/set_pose", "geometry_msgs/PoseWithCovarianceStamped",
+                            "{header: {stamp: {secs: 2000}}, pose: {pose: {position: {x: 1.0, y: 2.0}, "
+                            "orientation: {w: 1.0}}}}"], env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r
+        time.sleep(2.5)   # a diagnostics message after both
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        node_log.close()
+    got = _recorded(tmp_path / "out.bag")
+
+    # odometry: against amcl as `allsource run` is, within 2 %; the same updates within centimetres
+    tt, pt, Rt = read_tum(tmp_path / "bag" / "truth.tum")
+    ref = Reference(tt, pt, Rt)
+    odo = [m for m in got["odometry"] if _stamp(m.header) <= tt[-1]]
+    t = np.array([_stamp(m.header) for m in odo])
+    p = np.array([(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z) for m in odo])
+    tr, pr, Rr, Cr = read_solutions(tmp_path / "run" / "solutions.txt")
+    rms_node, rms_run = error_stats(t, p, ref).rms_m, error_stats(tr, pr, ref).rms_m
+    print(f"online RMS against amcl: node {rms_node:.4f} m over {len(t)} updates, "
+          f"run {rms_run:.4f} m over {len(tr)}")
+    assert abs(rms_node - rms_run) <= 0.02 * rms_run, (rms_node, rms_run)
+    assert len(t) >= 0.9 * len(tr)
+    common, i_node, i_run = np.intersect1d(np.round(t, 6), np.round(tr, 6), return_indices=True)
+    assert len(common) >= 0.8 * len(tr)
+    assert np.abs(p[i_node] - pr[i_run]).max() < 0.05
+    assert all(m.header.frame_id == "map" and m.child_frame_id == "base_link" for m in odo)
+
+    # TF: map -> odom (identity) and odom -> base_link at each update, stamps increasing,
+    # odom -> base_link the published pose
+    assert len(got["tf"]) == len(got["odometry"])
+    last = -np.inf
+    for tf, od in zip(got["tf"], got["odometry"]):
+        (a, b) = tf.transforms
+        assert (a.header.frame_id, a.child_frame_id, b.header.frame_id, b.child_frame_id) == (
+            "map", "odom", "odom", "base_link")
+        ta, tb = _stamp(a.header), _stamp(b.header)
+        assert ta == tb == _stamp(od.header) and ta > last
+        last = ta
+        tr_a = a.transform
+        assert (tr_a.translation.x, tr_a.translation.y, tr_a.translation.z, tr_a.rotation.w) == (0, 0, 0, 1)
+        pos = od.pose.pose.position
+        assert np.allclose([b.transform.translation.x, b.transform.translation.y, b.transform.translation.z],
+                           [pos.x, pos.y, pos.z], atol=1e-9)
+
+    # diagnostics: the rejections per sensor as `run` counts them, the integrity flag, the
+    # latency; then the plug-out and the set_pose
+    def status(arr, name):
+        return next(s for s in arr.status if s.name == name)
+    before = [a for a in got["diagnostics"] if _values(status(a, "allsource: sensor odom"))["plugged in"] == "true"]
+    v_odom = _values(status(before[-1], "allsource: sensor odom"))
+    v_amcl = _values(status(before[-1], "allsource: sensor amcl_pose"))
+    assert int(v_odom["refused"]) == case["rejected"]["odom"], (v_odom, case)
+    assert int(v_amcl["refused"]) == case["rejected"]["amcl_pose"]
+    assert int(v_odom["readings"]) == 2639 and int(v_amcl["readings"]) == 135
+    est = _values(status(before[-1], "allsource: estimator"))
+    assert est["health"] == "ok" and status(before[-1], "allsource: estimator").level == 0
+    assert int(est["updates"]) >= len(t) and 0 < float(est["update latency s"]) <= float(est["max update latency s"])
+    final = got["diagnostics"][-1]
+    assert _values(status(final, "allsource: sensor odom"))["plugged in"] == "false"
+    assert _values(status(final, "allsource: estimator"))["restarts"] == "1"
