@@ -129,6 +129,7 @@ class NodeLogic:
         if active is not None:
             self.est.set_active(active)
         self.session = Session(self.est, self.predict, sinks=(self,), errors=self.errors)
+        self.solved = False   # an update of this estimator made a solution
 
     @property
     def topics(self) -> list[str]:
@@ -216,6 +217,7 @@ class NodeLogic:
     def solution(self, s) -> None:
         """The session's sink: each update as it is made."""
         self.updates += 1
+        self.solved = True
         self.latency_s = float(s.wall_s)
         self.max_latency_s = max(self.max_latency_s, self.latency_s)
         self.lag_s = float(s.t_update - s.t)
@@ -244,8 +246,8 @@ class NodeLogic:
     def diagnostics(self) -> list[Status]:
         est = self.est
         health, reason = est.health, est.health_reason
-        if self.updates == 0:
-            level, msg = WARN, "no update yet"
+        if not self.solved:
+            level, msg = WARN, "no update yet" if self.restarts == 0 else "no update since set_pose"
         elif health == "ok":
             level, msg = OK, "ok"
         else:
