@@ -28,7 +28,7 @@ pytest.importorskip("rosbags")
 from allsource.evaluation.metrics import Reference, error_stats  # noqa: E402
 from allsource.trajectory_io import read_solutions, read_tum  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")]
+pytestmark = pytest.mark.slow
 ALLSOURCE = [sys.executable, "-m", "allsource.cli"]
 ROS_TOOLS = ("roscore", "rosbag", "rosservice", "rostopic")
 # a limit on the odometer's turn rate the TurtleBot passes now and then (its fastest turn
@@ -144,6 +144,7 @@ def _recorded(path: Path) -> dict:
     return out
 
 
+@pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_path):
     env, master = ros_env
     case = _turtlebot_case(shared_data, tmp_path)
@@ -236,3 +237,94 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     final = got["diagnostics"][-1]
     assert _values(status(final, "allsource: sensor odom"))["plugged in"] == "false"
     assert _values(status(final, "allsource: estimator"))["restarts"] == "1"
+
+
+FEEDER = """
+import sys, time
+from allsource.node.ros1 import import_rospy
+rospy = import_rospy()
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from sensor_msgs.msg import Imu
+rospy.init_node("feeder")
+imu = rospy.Publisher("/imu", Imu, queue_size=1000)
+fix = rospy.Publisher("/fix", PoseWithCovarianceStamped, queue_size=100)
+start = rospy.Publisher("/allsource/set_pose", PoseWithCovarianceStamped, queue_size=1, latch=True)
+while min(imu.get_num_connections(), fix.get_num_connections(), start.get_num_connections()) == 0:
+    time.sleep(0.05)
+def pose(t):
+    m = PoseWithCovarianceStamped()
+    m.header.stamp, m.header.frame_id = t, "map"
+    m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.orientation.w = 3.0, 4.0, 1.0
+    m.pose.covariance = [0.25 if i in (0, 7, 14) else 0.0 for i in range(36)]
+    return m
+start.publish(pose(rospy.Time.now()))
+time.sleep(1.0)
+rate = rospy.Rate(100)
+for k in range(int(sys.argv[1])):
+    m = Imu()
+    m.header.stamp, m.header.frame_id = rospy.Time.now(), "base_link"
+    m.linear_acceleration.z = 9.81
+    imu.publish(m)
+    if k % 100 == 0:
+        fix.publish(pose(m.header.stamp))
+    rate.sleep()
+time.sleep(2.0)
+"""
+
+
+def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
+    """A robot standing still, IMU at 100 Hz and a pose fix a second published
+    live (stamps on the node's clock) after a ~set_pose: ~prediction at each IMU
+    reading's stamp once the first update solved, ~odometry each second."""
+    env, master = ros_env
+    rig = {"name": "still", "initial": {"t": 0.0}, "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5},
+           "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
+                       {"id": "gps", "type": "gps", "rate_hz": 1.0, "noise": {"sigma_h": 0.5, "sigma_v": 0.5}}]}
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
+    (tmp_path / "map.yaml").write_text(yaml.safe_dump({"topics": {"/imu": {"sensor": "imu", "type": "imu"},
+                                                                  "/fix": {"sensor": "gps", "type": "gps"}}}))
+    node_log = open(tmp_path / "node.log", "w")
+    node = subprocess.Popen(["nice"] + ALLSOURCE + ["ros", str(tmp_path / "rig.yaml"), "--map",
+                                                    str(tmp_path / "map.yaml")],
+                            env=env, stdout=node_log, stderr=subprocess.STDOUT, start_new_session=True)
+    procs = [node]
+    n_imu = 600
+    try:
+        _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/imu")[0] == 1
+              and node.poll() is None, timeout=120)
+        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry",
+                                "/allsource/prediction", "/imu", "/diagnostics"], env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.STDOUT, start_new_session=True)
+        procs.append(rec)
+        _wait("rosbag record", lambda: any(
+            t == "/allsource/prediction" and any("record" in n for n in nodes)
+            for t, nodes in master.getSystemState("/test")[2][1]))
+        feed = subprocess.run([sys.executable, "-c", FEEDER, str(n_imu)], env=env, capture_output=True, text=True,
+                              timeout=120)
+        assert feed.returncode == 0, feed.stderr
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        node_log.close()
+    from rosbags.highlevel import AnyReader
+    got: dict[str, list] = {}
+    with AnyReader([tmp_path / "out.bag"]) as r:
+        for c, _, raw in r.messages():
+            got.setdefault(c.topic, []).append(r.deserialize(raw, c.msgtype))
+    imu_t = np.array([_stamp(m.header) for m in got["/imu"]])
+    pred = got["/allsource/prediction"]
+    pred_t = np.array([_stamp(m.header) for m in pred])
+    odo = got["/allsource/odometry"]
+    assert len(imu_t) == n_imu and len(odo) >= 4
+    first = _stamp(odo[0].header)
+    after = imu_t[imu_t > first + 0.05]
+    # one prediction per IMU reading after the first solved state, at its stamp
+    print(f"{len(pred)} predictions for {len(after)} IMU readings after the first update, {len(odo)} updates")
+    assert len(pred) >= len(after) and np.all(np.diff(pred_t) > 0)
+    assert np.abs(pred_t[:, None] - imu_t[None, :]).min(axis=1).max() < 1e-6
+    pos = np.array([(m.pose.pose.position.x, m.pose.pose.position.y) for m in pred + odo])
+    assert np.abs(pos - [3.0, 4.0]).max() < 0.5   # standing where set_pose and the fixes say
+    final = {s.name: _values(s) for s in got["/diagnostics"][-1].status}
+    assert final["allsource: estimator"]["restarts"] == "1" and final["allsource: estimator"]["health"] == "ok"
+    assert final["allsource: sensor imu"]["readings"] == str(n_imu)
+    assert final["allsource: sensor imu"]["refused"] == "0"
