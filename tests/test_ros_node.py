@@ -3,9 +3,10 @@ TurtleBot bag (converted to ROS 1 with rosbags) played by `rosbag play` at
 its real rate, and `rosbag record` of what the node publishes. The node's
 odometry must match `allsource run` on the same bag and rig, its TF tree be
 map -> odom -> base_link with increasing stamps, its diagnostics count the
-rejections, and its services act. Needs Debian's ROS 1 (ros-core,
-python3-rospy and the message packages: .ci/run installs them) and the real
-data folder; skips with the reason otherwise."""
+rejections, and its services act; and with an IMU published live, a
+prediction at each IMU reading. Needs Debian's ROS 1 (ros-core, python3-rospy
+and the message packages: .ci/run installs them), the bag test the real data
+folder; each skips with the reason otherwise."""
 
 from __future__ import annotations
 
