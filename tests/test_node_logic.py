@@ -16,15 +16,18 @@ from allsource.ros.bags import load_mapping
 
 IMU_HZ = 100
 T0 = 100.0
-MAPPING = load_mapping({"topics": {"/imu": {"sensor": "imu", "type": "imu"},
-                                   "/fix": {"sensor": "gps", "type": "gps"}}})
+
+
+# an IMU and a pose fix (as a gps); tests/test_ros_node.py runs the node on it too
+STILL_RIG = {"name": "still", "initial": {"t": T0}, "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5},
+             "sensors": [{"id": "imu", "type": "imu", "rate_hz": IMU_HZ},
+                         {"id": "gps", "type": "gps", "rate_hz": 1.0, "noise": {"sigma_h": 0.5, "sigma_v": 0.5}}]}
+STILL_MAPPING = {"topics": {"/imu": {"sensor": "imu", "type": "imu"}, "/fix": {"sensor": "gps", "type": "gps"}}}
+MAPPING = load_mapping(STILL_MAPPING)
 
 
 def _rig():
-    return parse_rig({"name": "still", "initial": {"t": T0},
-                      "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5},
-                      "sensors": [{"id": "imu", "type": "imu", "rate_hz": IMU_HZ},
-                                  {"id": "gps", "type": "gps", "rate_hz": 1.0, "noise": {"sigma_h": 0.5, "sigma_v": 0.5}}]}, "still")
+    return parse_rig(STILL_RIG, "still")
 
 
 def _header(t):

@@ -278,12 +278,9 @@ def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
     live (stamps on the node's clock) after a ~set_pose: ~prediction at each IMU
     reading's stamp once the first update solved, ~odometry each second."""
     env, master = ros_env
-    rig = {"name": "still", "initial": {"t": 0.0}, "estimator": {"output_rate_hz": 1.0, "state_interval_s": 0.5},
-           "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
-                       {"id": "gps", "type": "gps", "rate_hz": 1.0, "noise": {"sigma_h": 0.5, "sigma_v": 0.5}}]}
-    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
-    (tmp_path / "map.yaml").write_text(yaml.safe_dump({"topics": {"/imu": {"sensor": "imu", "type": "imu"},
-                                                                  "/fix": {"sensor": "gps", "type": "gps"}}}))
+    from test_node_logic import STILL_MAPPING, STILL_RIG
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(STILL_RIG))   # its initial state: the set_pose's
+    (tmp_path / "map.yaml").write_text(yaml.safe_dump(STILL_MAPPING))
     node_log = open(tmp_path / "node.log", "w")
     node = subprocess.Popen(["nice"] + ALLSOURCE + ["ros", str(tmp_path / "rig.yaml"), "--map",
                                                     str(tmp_path / "map.yaml")],

@@ -149,14 +149,13 @@ class NodeLogic:
             if self._types[key]:
                 self.errors(self._types[key])
         if self._types[key]:
-            for tm in self.mapping.feeds(topic):
-                self.refused_in_conversion[(tm.sensor, f"message type {msgtype}")] += 1
+            self.refuse(topic, f"message type {msgtype}")
             return []
         try:
             readings, refused = self.conv.message(topic, msgtype, msg, now)
         except Exception as e:  # noqa: BLE001 - a malformed message costs itself, not the node
-            readings, refused = [], [(tm.sensor, f"unreadable: {type(e).__name__}")
-                                     for tm in self.mapping.feeds(topic)]
+            self.refuse(topic, f"unreadable: {type(e).__name__}")
+            return []
         for k in refused:
             self.refused_in_conversion[k] += 1
         out: list[dict] = []
@@ -168,6 +167,11 @@ class NodeLogic:
             self.readings[m.sensor_id] += 1
             out += self.session.take({"reading": m})
         return out
+
+    def refuse(self, topic: str, reason: str) -> None:
+        """Count a message of the topic that made no reading (one the ROS layer could not decode)."""
+        for tm in self.mapping.feeds(topic):
+            self.refused_in_conversion[(tm.sensor, reason)] += 1
 
     def tick(self, now: float) -> list[dict]:
         """The output-rate advance: the answers of the updates due by now."""

@@ -98,13 +98,18 @@ def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", pre
         diag_pub.publish(arr)
 
     def on_message(raw, topic: str) -> None:
+        now = rospy.get_time()
         msgtype = raw._connection_header["type"]
-        cls = classes.get(msgtype)
-        if cls is None:
-            cls = classes[msgtype] = roslib.message.get_message_class(msgtype)
-        msg = cls().deserialize(raw._buff) if cls is not None else None
+        if msgtype not in classes:
+            classes[msgtype] = roslib.message.get_message_class(msgtype)   # None: no package installed for it
+        try:
+            msg = classes[msgtype]().deserialize(raw._buff)
+        except Exception as e:  # noqa: BLE001 - no class, or bytes that are not the type: counted
+            with lock:
+                logic.refuse(topic, f"undecodable {msgtype}: {type(e).__name__}")
+            return
         with lock:
-            publish(logic.message(topic, msgtype, msg, rospy.get_time()))
+            publish(logic.message(topic, msgtype, msg, now))
 
     def on_tick(_event) -> None:
         with lock:
