@@ -168,3 +168,14 @@ def test_a_message_behind_the_last_arrival_is_taken_at_it():
     logic.message("/fix", "geometry_msgs/PoseWithCovarianceStamped", _fix(T0 + 1.0), far + 1.5)   # 0.49 s late
     assert logic.conv.arrival_clock["/fix"] == "stamp" and not logic.rejections()
     assert logic.readings["gps"] == 1
+
+
+def test_with_stamps_on_another_clock_the_tick_waits_for_a_silence():
+    logic = NodeLogic(_rig(), MAPPING, predict=False)
+    far = 1e6
+    for k in range(250):
+        logic.message("/imu", "sensor_msgs/Imu", _imu(T0 + k / IMU_HZ), far + k / IMU_HZ)
+    last = far + 249 / IMU_HZ
+    assert logic.tick(last + 0.9) == []   # readings may still be queued: no extrapolated clock
+    sols = [d for d in logic.tick(last + 1.6) if d["type"] == "solution"]
+    assert [d["t_update"] for d in sols] == pytest.approx([T0 + 3.0, T0 + 4.0])

@@ -6,9 +6,12 @@ version sits over it (ros1.py: rospy) and holds no estimation of its own.
 
 Arrival times: a message's arrival is the node's clock when its stamp is on
 that clock (the bag mapping's same-clock rule), else its stamp; never before
-the previous arrival, since the node receives in arrival order. Between
-readings the output-rate tick moves the estimator's clock on by the node's
-clock since the last reading, so updates come while the sensors are silent.
+the previous arrival, since the node receives in arrival order. The
+output-rate tick moves the estimator's clock on to the node's clock, so
+updates come while the sensors are silent; with stamps on another clock (a
+bag's simulation time), only after a silence of one output period, by the
+node's clock since the last reading: an extrapolated clock would run ahead of
+readings still queued.
 """
 
 from __future__ import annotations
@@ -121,6 +124,7 @@ class NodeLogic:
         self._types: dict[tuple[str, str], str | None] = {}
         self._last_arrival: float | None = None
         self._anchor: tuple[float, float] | None = None   # (node clock, arrival) of the last reading
+        self._same_clock = False   # the last reading's stamp was on the node's clock
         self._start(live_rig(rig))
 
     def _start(self, rig: Rig, active=None) -> None:
@@ -162,6 +166,7 @@ class NodeLogic:
         for m in readings:
             if self._last_arrival is not None and m.t_arrival < self._last_arrival:
                 m = replace(m, t_arrival=self._last_arrival)
+            self._same_clock = m.t_arrival == now
             self._last_arrival = m.t_arrival
             self._anchor = (now, m.t_arrival)
             self.readings[m.sensor_id] += 1
@@ -177,7 +182,10 @@ class NodeLogic:
         """The output-rate advance: the answers of the updates due by now."""
         if self._anchor is None:
             return []
-        t = self._anchor[1] + (now - self._anchor[0])
+        silent = now - self._anchor[0]
+        if not self._same_clock and silent < 1.0 / self.est.cfg.output_rate_hz:
+            return []   # stamps on another clock: the readings move the estimator's clock while they come
+        t = self._anchor[1] + silent
         if t <= self._last_arrival:
             return []
         self._last_arrival = t
