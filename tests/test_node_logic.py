@@ -8,6 +8,7 @@ from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation
 
 from allsource.node.logic import OK, UNKNOWN, WARN, Frames, NodeLogic
@@ -179,3 +180,23 @@ def test_with_stamps_on_another_clock_the_tick_waits_for_a_silence():
     assert logic.tick(last + 0.9) == []   # readings may still be queued: no extrapolated clock
     sols = [d for d in logic.tick(last + 1.6) if d["type"] == "solution"]
     assert [d["t_update"] for d in sols] == pytest.approx([T0 + 3.0, T0 + 4.0])
+
+
+def test_the_command_refuses_a_missing_mapping_before_starting(tmp_path):
+    from typer.testing import CliRunner
+
+    from allsource.cli import app
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(STILL_RIG))
+    res = CliRunner().invoke(app, ["ros", str(tmp_path / "rig.yaml"), "--map", str(tmp_path / "none.yaml")])
+    assert res.exit_code == 2 and "mapping file not found" in res.output
+
+
+def test_without_rospy_the_error_says_what_to_install(tmp_path, monkeypatch):
+    import importlib.util
+
+    from allsource.node import ros1
+    if importlib.util.find_spec("rospy") is not None:
+        pytest.skip("this Python imports rospy itself")
+    monkeypatch.setattr(ros1, "DEBIAN_ROS", tmp_path)   # no Debian packages there either
+    with pytest.raises(ImportError, match="apt-get install ros-core python3-rospy"):
+        ros1.import_rospy()
