@@ -159,16 +159,31 @@ def test_set_pose_starts_again_from_the_pose():
     assert logic.restarts == 1
 
 
-def test_a_message_behind_the_last_arrival_is_taken_at_it():
+def test_with_stamps_on_another_clock_readings_are_taken_in_stamp_order():
     """Stamps on another clock than the node's (a bag's simulation time): the
-    arrival is the stamp, never before the previous arrival."""
+    readings are taken in stamp order with the stamp as arrival, as `allsource
+    run` takes such a bag; one that comes more than reorder_s behind, at the
+    last arrival (not refused)."""
     logic = NodeLogic(_rig(), MAPPING, predict=False)
+    taken = []
+    take = logic.session.take
+    logic.session.take = lambda msg, n=None: taken.append(msg.get("reading")) or take(msg, n)
     far = 1e6   # the node's clock is far from the stamps: not one clock
     for k in range(150):
-        logic.message("/imu", "sensor_msgs/Imu", _imu(T0 + k / IMU_HZ), far + k / IMU_HZ)
-    logic.message("/fix", "geometry_msgs/PoseWithCovarianceStamped", _fix(T0 + 1.0), far + 1.5)   # 0.49 s late
+        t = T0 + k / IMU_HZ
+        logic.message("/imu", "sensor_msgs/Imu", _imu(t), far + t)
+        if k == 110:   # a fix stamped 0.1 s back: within reorder_s
+            logic.message("/fix", "geometry_msgs/PoseWithCovarianceStamped", _fix(T0 + 1.0), far + t)
+    logic.message("/fix", "geometry_msgs/PoseWithCovarianceStamped", _fix(T0 + 0.5), far + T0 + 1.5)   # 1 s back
     assert logic.conv.arrival_clock["/fix"] == "stamp" and not logic.rejections()
-    assert logic.readings["gps"] == 1
+    got = [(m.sensor_id, m.t_valid, m.t_arrival) for m in taken if m is not None]
+    fix = [g for g in got if g[0] == "gps"]
+    assert fix[0][1] == fix[0][2] == T0 + 1.0   # in stamp order: taken at its stamp
+    i = got.index(fix[0])
+    assert got[i - 1][1] <= T0 + 1.0 < got[i + 1][1]
+    assert fix[1][1] == T0 + 0.5 and fix[1][2] == got[got.index(fix[1]) - 1][2] > T0 + 1.2   # at the last arrival
+    assert all(a[2] <= b[2] for a, b in zip(got, got[1:]))   # arrivals never go back
+    assert max(g[1] for g in got) <= T0 + 1.49 - logic.reorder_s + 1e-9   # the newest quarter second held
 
 
 def test_with_stamps_on_another_clock_the_tick_waits_for_a_silence():
@@ -200,3 +215,43 @@ def test_without_rospy_the_error_says_what_to_install(tmp_path, monkeypatch):
     monkeypatch.setattr(ros1, "DEBIAN_ROS", tmp_path)   # no Debian packages there either
     with pytest.raises(ImportError, match="apt-get install ros-core python3-rospy"):
         ros1.import_rospy()
+
+
+def test_with_an_odometry_topic_tf_is_map_odom_from_the_robots_odometry():
+    """amcl's way: the robot's odometry publishes odom -> base, the node map -> odom
+    such that map -> odom -> base is its estimate."""
+    mapping = load_mapping({"topics": {**STILL_MAPPING["topics"], "/odom": {"sensor": "wheel", "type": "odometer"}}})
+    rig = dict(STILL_RIG, sensors=STILL_RIG["sensors"] + [{"id": "wheel", "type": "odometer", "rate_hz": 10.0}])
+    logic = NodeLogic(parse_rig(rig, "still"), mapping, Frames(odom_topic="/odom"), predict=False)
+    with pytest.raises(ValueError, match="not a topic of the mapping"):
+        NodeLogic(parse_rig(rig, "still"), mapping, Frames(odom_topic="/wheel"))
+    # the odometry's frame: rotated 30 degrees and shifted from the map, the robot still
+    q_odom = Rotation.from_euler("z", -30, degrees=True)
+    p_odom = q_odom.apply([-5.0, 2.0, 0.0])
+
+    def odom(t):
+        return NS(header=_header(t), child_frame_id="base_link",
+                  pose=NS(pose=NS(position=NS(x=p_odom[0], y=p_odom[1], z=p_odom[2]),
+                                  orientation=NS(**dict(zip("xyzw", q_odom.as_quat())))),
+                          covariance=[0.0] * 36),
+                  twist=NS(twist=NS(linear=NS(x=0.0, y=0.0, z=0.0), angular=NS(x=0.0, y=0.0, z=0.0)),
+                           covariance=[0.0] * 36))
+    assert logic.transforms({"t": T0, "position": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1]}) == []   # no odometry yet
+    sols = []
+    for k in range(400):
+        t = T0 + k / IMU_HZ
+        sols += logic.message("/imu", "sensor_msgs/Imu", _imu(t), t)
+        if k % 10 == 5:
+            sols += logic.message("/odom", "nav_msgs/Odometry", odom(t), t)
+        if k % IMU_HZ == 0:
+            sols += logic.message("/fix", "geometry_msgs/PoseWithCovarianceStamped", _fix(t), t)
+    sol = [d for d in sols if d["type"] == "solution"][-1]
+    (tf,) = logic.transforms(sol)
+    assert (tf.parent, tf.child, tf.t) == ("map", "odom", sol["t"])
+    R_mo = Rotation.from_quat(tf.quaternion_xyzw)
+    # map -> odom composed with the odometry's odom -> base is the estimate
+    assert np.allclose(R_mo.apply(p_odom) + tf.translation, sol["position"], atol=1e-9)
+    R_est = Rotation.from_quat(sol["quaternion_xyzw"])
+    assert (R_mo * q_odom * R_est.inv()).magnitude() < 1e-9
+    # the odom frame sits where the odometry says: 30 degrees off, the origin at (-5, 2) in odom
+    assert np.degrees(R_mo.as_euler("xyz")[2]) == pytest.approx(30.0, abs=2.0)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from scipy.spatial.transform import Rotation
 
 pytest.importorskip("rosbags")
 
@@ -85,6 +86,14 @@ def _values(status) -> dict:
     return {kv.key: kv.value for kv in status.values}
 
 
+def _xyz(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z])
+
+
+def _quat(q) -> np.ndarray:
+    return np.array([q.x, q.y, q.z, q.w])
+
+
 @pytest.fixture
 def ros_env(tmp_path):
     why = _ros_missing()
@@ -136,12 +145,11 @@ def _turtlebot_case(shared_data, d: Path) -> dict:
 
 def _recorded(path: Path) -> dict:
     from rosbags.highlevel import AnyReader
-    out = {"odometry": [], "tf": [], "diagnostics": []}
+    out = {"odometry": [], "tf": [], "diagnostics": [], "odom": []}
     with AnyReader([path]) as r:
         for c, _, raw in r.messages():
             m = r.deserialize(raw, c.msgtype)
-            key = {"/allsource/odometry": "odometry", "/tf": "tf", "/diagnostics": "diagnostics"}[c.topic]
-            out[key].append(m)
+            out[c.topic.rsplit("/", 1)[-1]].append(m)
     return out
 
 
@@ -153,14 +161,14 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
 
     node_log = open(tmp_path / "node.log", "w")
     node = subprocess.Popen(["nice"] + ALLSOURCE + ["ros", str(tmp_path / "rig.yaml"), "--map",
-                                                    str(tmp_path / "map.yaml")],
+                                                    str(tmp_path / "map.yaml"), "--odom-topic", "/odom"],
                             env=env, stdout=node_log, stderr=subprocess.STDOUT, start_new_session=True)
     procs = [node]
     try:
         _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/odom")[0] == 1
               and node.poll() is None, timeout=120)
         rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry", "/tf",
-                                "/diagnostics"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                                "/diagnostics", "/odom"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                                start_new_session=True)
         procs.append(rec)
 
@@ -205,22 +213,26 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     assert np.abs(p[i_node] - pr[i_run]).max() < 0.05
     assert all(m.header.frame_id == "map" and m.child_frame_id == "base_link" for m in odo)
 
-    # TF: map -> odom (identity) and odom -> base_link at each update, stamps increasing,
-    # odom -> base_link the published pose
+    # TF over the robot's odometry (--odom-topic /odom): map -> odom at each update, stamps
+    # increasing, and map -> odom -> the odometry's base (the /odom message played nearest
+    # in time) the published pose
+    odom_t = np.array([_stamp(m.header) for m in got["odom"]])
+    assert {(m.header.frame_id, m.child_frame_id) for m in got["odom"]} == {("odom", "base_footprint")}
     assert len(got["tf"]) == len(got["odometry"])
-    last = -np.inf
+    last, worst = -np.inf, 0.0
     for tf, od in zip(got["tf"], got["odometry"]):
-        (a, b) = tf.transforms
-        assert (a.header.frame_id, a.child_frame_id, b.header.frame_id, b.child_frame_id) == (
-            "map", "odom", "odom", "base_link")
-        ta, tb = _stamp(a.header), _stamp(b.header)
-        assert ta == tb == _stamp(od.header) and ta > last
+        (a,) = tf.transforms
+        assert (a.header.frame_id, a.child_frame_id) == ("map", "odom")
+        ta = _stamp(a.header)
+        assert ta == _stamp(od.header) and ta > last
         last = ta
-        tr_a = a.transform
-        assert (tr_a.translation.x, tr_a.translation.y, tr_a.translation.z, tr_a.rotation.w) == (0, 0, 0, 1)
-        pos = od.pose.pose.position
-        assert np.allclose([b.transform.translation.x, b.transform.translation.y, b.transform.translation.z],
-                           [pos.x, pos.y, pos.z], atol=1e-9)
+        i = int(np.argmin(np.abs(odom_t - ta)))
+        assert abs(odom_t[i] - ta) < 0.03
+        o = got["odom"][i].pose.pose
+        R_mo = Rotation.from_quat(_quat(a.transform.rotation))
+        pos = R_mo.apply(_xyz(o.position)) + _xyz(a.transform.translation)
+        worst = max(worst, float(np.linalg.norm(pos - _xyz(od.pose.pose.position))))
+    assert worst < 0.02, worst   # within the odometry's motion between samples (0.5 m/s at 27 Hz)
 
     # diagnostics: the rejections per sensor as `run` counts them, the integrity flag, the
     # latency; then the plug-out and the set_pose
@@ -291,7 +303,8 @@ def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
         _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/imu")[0] == 1
               and node.poll() is None, timeout=120)
         rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry",
-                                "/allsource/prediction", "/imu", "/diagnostics"], env=env, stdout=subprocess.DEVNULL,
+                                "/allsource/prediction", "/imu", "/diagnostics", "/tf"], env=env,
+                               stdout=subprocess.DEVNULL,
                                stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(rec)
         _wait("rosbag record", lambda: any(
@@ -322,6 +335,20 @@ def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
     assert np.abs(pred_t[:, None] - imu_t[None, :]).min(axis=1).max() < 1e-6
     pos = np.array([(m.pose.pose.position.x, m.pose.pose.position.y) for m in pred + odo])
     assert np.abs(pos - [3.0, 4.0]).max() < 0.5   # standing where set_pose and the fixes say
+    # TF without an odometry of the robot's: map -> odom the identity, odom -> base_link the
+    # published pose, at each update's stamp, increasing
+    assert len(got["/tf"]) == len(odo)
+    last = -np.inf
+    for tf, od in zip(got["/tf"], odo):
+        (a, b) = tf.transforms
+        assert (a.header.frame_id, a.child_frame_id, b.header.frame_id, b.child_frame_id) == (
+            "map", "odom", "odom", "base_link")
+        ta = _stamp(a.header)
+        assert ta == _stamp(b.header) == _stamp(od.header) and ta > last
+        last = ta
+        assert np.all(_xyz(a.transform.translation) == 0) and np.all(_quat(a.transform.rotation) == [0, 0, 0, 1])
+        assert np.allclose(_xyz(b.transform.translation), _xyz(od.pose.pose.position), atol=1e-9)
+        assert np.allclose(_quat(b.transform.rotation), _quat(od.pose.pose.orientation), atol=1e-9)
     final = {s.name: _values(s) for s in got["/diagnostics"][-1].status}
     assert final["allsource: estimator"]["restarts"] == "1" and final["allsource: estimator"]["health"] == "ok"
     assert final["allsource: sensor imu"]["readings"] == str(n_imu)

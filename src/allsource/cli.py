@@ -486,10 +486,16 @@ def ros_node(rig: Path = typer.Argument(..., help="rig YAML"),
              map: Path = typer.Option(..., "--map", help="topic mapping YAML, as `allsource bag template` writes"),
              name: str = typer.Option("allsource", help="node name: its topics and services are under /NAME"),
              map_frame: str = typer.Option("map", help="the navigation frame (ENU at the rig's origin)"),
-             odom_frame: str = typer.Option("odom", help="published equal to the map frame"),
+             odom_frame: str = typer.Option("odom", help="the odometry frame: equal to the map frame "
+                                            "unless --odom-topic"),
+             odom_topic: Optional[str] = typer.Option(None, help="a mapped topic of the robot's own odometry "
+                                                      "(it publishes odom -> base): the node publishes map -> odom "
+                                                      "only"),
              base_frame: Optional[str] = typer.Option(None, help="the body frame (default: the mapping's "
                                                       "base_frame, base_link)"),
-             predict: bool = typer.Option(True, help="publish ~prediction at each IMU reading")):
+             predict: bool = typer.Option(True, help="publish ~prediction at each IMU reading"),
+             reorder_s: float = typer.Option(0.25, help="stamps on another clock than ROS time: readings are "
+                                             "taken in stamp order, each once one stamped this much later came")):
     """Run as a ROS 1 node (docs/ros.md): the mapping's topics in; ~odometry at each update,
     ~prediction at each IMU reading, TF map -> odom -> base, /diagnostics out; ~set_pose and
     ~plug/SENSOR (std_srvs/SetBool) in. Example: allsource ros rig.yaml --map map.yaml"""
@@ -503,10 +509,10 @@ def ros_node(rig: Path = typer.Argument(..., help="rig YAML"),
         rig_ = load_rig(rig, default_registry())
     except (ImportError, BagError, RigError) as e:
         _fail(str(e))
-    frames = Frames(map_frame, odom_frame, base_frame or mapping.base_frame)
+    frames = Frames(map_frame, odom_frame, base_frame or mapping.base_frame, odom_topic)
     try:
-        run_node(rig_, mapping, frames, name, predict)
-    except ImportError as e:
+        run_node(rig_, mapping, frames, name, predict, reorder_s)
+    except (ImportError, ValueError) as e:
         _fail(str(e))
 
 

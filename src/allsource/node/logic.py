@@ -5,43 +5,57 @@ answers out as plain data that a ROS layer turns into its messages
 version sits over it (ros1.py: rospy) and holds no estimation of its own.
 
 Arrival times: a message's arrival is the node's clock when its stamp is on
-that clock (the bag mapping's same-clock rule), else its stamp; never before
-the previous arrival, since the node receives in arrival order. The
-output-rate tick moves the estimator's clock on to the node's clock, so
-updates come while the sensors are silent; with stamps on another clock (a
-bag's simulation time), only after a silence of one output period, by the
-node's clock since the last reading: an extrapolated clock would run ahead of
-readings still queued.
+that clock (the bag mapping's same-clock rule), and the reading is taken at
+once. With stamps on another clock (a bag recorded in simulation time) the
+node cannot tell when a reading arrived on the stamps' clock: it takes the
+readings in stamp order with the stamp as arrival, as `allsource run` takes
+such a bag, each once a reading stamped `reorder_s` later has come (a
+reading later still is taken at the last arrival: arrivals never go back).
+The output-rate tick moves the estimator's clock on to the node's clock, so
+updates come while the sensors are silent; with stamps on another clock, only
+after a silence of one output period, by the node's clock since the last
+reading, first taking every reading held.
 """
 
 from __future__ import annotations
 
+import bisect
+import heapq
+import itertools
 import math
 import sys
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from ..estimator import Estimator
 from ..live import Session, live_rig
 from ..rig import InitialState, Rig
-from ..ros.bags import BagMapping, MessageConverter
+from ..ros.bags import BagMapping, MessageConverter, ros2_name, stamp_of
+from ..sensors.ros_msgs import pose_of
 
 OK, WARN, ERROR = 0, 1, 2   # diagnostic_msgs/DiagnosticStatus levels
 UNKNOWN = -1.0              # a covariance entry of a quantity not estimated (sensor_msgs' convention)
+REORDER_S = 0.25           # stamps on another clock: how far (s of stamp time) a reading may come behind
+ODOM_POSES = 2000           # odometry poses kept for map -> odom: over a minute at 30 Hz, past any solution's lag
 
 
 @dataclass(frozen=True)
 class Frames:
     """REP-105 frame names. `map` is the navigation frame (ENU at the rig's
-    origin); with no odometry frame of its own, the node publishes `odom`
-    equal to `map` (an identity map -> odom) and the estimate as odom -> base."""
+    origin). With `odom_topic` (a mapped pose topic in the odom frame: the
+    robot's own odometry, which publishes odom -> base itself) the node
+    publishes map -> odom, the estimate composed with that odometry's inverse,
+    as amcl does; without, it has no odometry frame of its own and publishes
+    `odom` equal to `map` (an identity map -> odom) and the estimate as
+    odom -> base."""
     map: str = "map"
     odom: str = "odom"
     base: str = "base_link"
+    odom_topic: str | None = None
 
 
 @dataclass(frozen=True)
@@ -107,7 +121,11 @@ class NodeLogic:
     (`odometry`, `transforms`, `diagnostics`)."""
 
     def __init__(self, rig: Rig, mapping: BagMapping, frames: Frames | None = None, predict: bool = True,
-                 errors: Callable[[str], None] = lambda s: sys.stderr.write(s + "\n")):
+                 errors: Callable[[str], None] = lambda s: sys.stderr.write(s + "\n"), reorder_s: float = REORDER_S):
+        self.reorder_s = reorder_s
+        self._held: list = []   # heap of (t_valid, order, reading): stamps on another clock, in stamp order
+        self._order = itertools.count()
+        self._newest = -math.inf   # the newest stamp held
         self.mapping = mapping
         self.frames = frames or Frames(base=mapping.base_frame)
         self.predict = predict
@@ -125,6 +143,10 @@ class NodeLogic:
         self._last_arrival: float | None = None
         self._anchor: tuple[float, float] | None = None   # (node clock, arrival) of the last reading
         self._same_clock = False   # the last reading's stamp was on the node's clock
+        self._odom: deque = deque(maxlen=ODOM_POSES)   # (t, position, quaternion xyzw) of odom_topic
+        if self.frames.odom_topic is not None and self.frames.odom_topic not in mapping.topics:
+            raise ValueError(f"odom topic {self.frames.odom_topic} is not a topic of the mapping "
+                             f"(it has {', '.join(mapping.topics)})")
         self._start(live_rig(rig))
 
     def _start(self, rig: Rig, active=None) -> None:
@@ -155,6 +177,8 @@ class NodeLogic:
         if self._types[key]:
             self.refuse(topic, f"message type {msgtype}")
             return []
+        if topic == self.frames.odom_topic:
+            self._keep_odom(msgtype, msg, now)
         try:
             readings, refused = self.conv.message(topic, msgtype, msg, now)
         except Exception as e:  # noqa: BLE001 - a malformed message costs itself, not the node
@@ -164,13 +188,30 @@ class NodeLogic:
             self.refused_in_conversion[k] += 1
         out: list[dict] = []
         for m in readings:
-            if self._last_arrival is not None and m.t_arrival < self._last_arrival:
-                m = replace(m, t_arrival=self._last_arrival)
-            self._same_clock = m.t_arrival == now
-            self._last_arrival = m.t_arrival
-            self._anchor = (now, m.t_arrival)
             self.readings[m.sensor_id] += 1
-            out += self.session.take({"reading": m})
+            self._same_clock = m.t_arrival == now
+            if self._same_clock:
+                out += self._release(math.inf) + self._take(m)
+                self._anchor = (now, m.t_arrival)
+                continue
+            heapq.heappush(self._held, (m.t_valid, next(self._order), m))
+            self._newest = max(self._newest, m.t_valid)
+            last = self._last_arrival if self._last_arrival is not None else -math.inf
+            self._anchor = (now, max(self._newest, last))
+            out += self._release(self._newest - self.reorder_s)
+        return out
+
+    def _take(self, m) -> list[dict]:
+        if self._last_arrival is not None and m.t_arrival < self._last_arrival:
+            m = replace(m, t_arrival=self._last_arrival)
+        self._last_arrival = m.t_arrival
+        return self.session.take({"reading": m})
+
+    def _release(self, upto: float) -> list[dict]:
+        """Take the held readings stamped up to `upto`, in stamp order."""
+        out: list[dict] = []
+        while self._held and self._held[0][0] <= upto:
+            out += self._take(heapq.heappop(self._held)[2])
         return out
 
     def refuse(self, topic: str, reason: str) -> None:
@@ -185,11 +226,12 @@ class NodeLogic:
         silent = now - self._anchor[0]
         if not self._same_clock and silent < 1.0 / self.est.cfg.output_rate_hz:
             return []   # stamps on another clock: the readings move the estimator's clock while they come
+        out = self._release(math.inf)
         t = self._anchor[1] + silent
         if t <= self._last_arrival:
-            return []
+            return out
         self._last_arrival = t
-        return self.session.take({"advance": t})
+        return out + self.session.take({"advance": t})
 
     def set_pose(self, t: float, position, quaternion_xyzw, cov6=None) -> str:
         """Start the estimator again from this pose at time t (the rig's other
@@ -209,6 +251,7 @@ class NodeLogic:
         self._earlier_rejections += self.est.rejections
         self._start(self.rig.model_copy(update={"initial": initial}), active=set(self.est.active))
         self._last_arrival = self._anchor = None
+        self._held, self._newest = [], -math.inf   # readings of before the pose are the old estimator's
         self.restarts += 1
         return f"started again at t={t:.3f} from {', '.join(f'{x:.3f}' for x in initial.position)}"
 
@@ -244,11 +287,45 @@ class NodeLogic:
                         _cov6(d["position_cov"], full), tuple(float(x) for x in v_body), _twist_cov(R, full))
 
     def transforms(self, d: dict) -> list[Transform]:
-        """map -> odom (identity: no odometry frame of its own) and odom -> base
-        at a solution's time."""
-        f = self.frames
-        return [Transform(d["t"], f.map, f.odom, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
-                Transform(d["t"], f.odom, f.base, tuple(d["position"]), tuple(d["quaternion_xyzw"]))]
+        """The TF at a solution's time: map -> odom from the odometry of
+        odom_topic (none while it has no pose near that time), else map -> odom
+        the identity and odom -> base the solution."""
+        f, t = self.frames, d["t"]
+        if f.odom_topic is None:
+            return [Transform(t, f.map, f.odom, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+                    Transform(t, f.odom, f.base, tuple(d["position"]), tuple(d["quaternion_xyzw"]))]
+        odom = self._odom_at(t)
+        if odom is None:
+            return []
+        R_mb = Rotation.from_quat(d["quaternion_xyzw"])
+        R_ob = Rotation.from_quat(odom[1])
+        R_mo = R_mb * R_ob.inv()
+        t_mo = np.asarray(d["position"], float) - R_mo.apply(odom[0])
+        return [Transform(t, f.map, f.odom, tuple(float(x) for x in t_mo),
+                          tuple(float(x) for x in R_mo.as_quat()))]
+
+    def _keep_odom(self, msgtype: str, msg, now: float) -> None:
+        try:
+            pos, q, _ = pose_of(msg, ros2_name(msgtype))
+        except (ValueError, AttributeError):
+            return   # not a pose message: refused as the mapping's type says
+        t = stamp_of(msg)
+        t = now if (self.mapping.time == "bag" or not t) else t   # the readings' time of validity
+        self._odom.append((t, (pos.x, pos.y, pos.z), (q.x, q.y, q.z, q.w)))
+
+    def _odom_at(self, t: float):
+        """The odometry pose at t, interpolated between the two poses around it
+        (position linearly, orientation by slerp); None outside them."""
+        ts = [o[0] for o in self._odom]
+        i = bisect.bisect_left(ts, t)
+        if i < len(ts) and ts[i] == t:
+            return self._odom[i][1], self._odom[i][2]
+        if i == 0 or i == len(ts):
+            return None
+        (t0, p0, q0), (t1, p1, q1) = self._odom[i - 1], self._odom[i]
+        w = (t - t0) / (t1 - t0)
+        rot = Slerp([t0, t1], Rotation.from_quat([q0, q1]))([t])[0]
+        return tuple((1 - w) * np.asarray(p0) + w * np.asarray(p1)), tuple(rot.as_quat())
 
     def rejections(self) -> Counter:
         """(sensor, reason) -> readings refused, by the conversion and by the

@@ -3,7 +3,8 @@
 Subscribes to the mapping's topics (any message type: the type comes with
 each connection and the sensor type's bag mapping converts it), publishes
 `~odometry` (nav_msgs/Odometry) at each update, `~prediction` at each IMU
-reading, TF map -> odom -> base, `/diagnostics` once a second and after each
+reading, TF (map -> odom -> base, or map -> odom over the robot's own
+odometry), `/diagnostics` once a second and after each
 service call; `~set_pose` (geometry_msgs/PoseWithCovarianceStamped) starts
 the estimator again from a pose, `~plug/<sensor>` (std_srvs/SetBool) plugs a
 sensor in (true) or out (false). docs/ros.md has the whole interface.
@@ -15,7 +16,7 @@ import sys
 import threading
 from pathlib import Path
 
-from .logic import Frames, NodeLogic
+from .logic import REORDER_S, Frames, NodeLogic
 
 DEBIAN_ROS = Path("/usr/lib/python3/dist-packages")
 
@@ -37,7 +38,8 @@ def import_rospy():
     return rospy
 
 
-def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", predict: bool = True) -> None:
+def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", predict: bool = True,
+        reorder_s: float = REORDER_S) -> None:
     rospy = import_rospy()
     import roslib.message
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -46,8 +48,8 @@ def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", pre
     from std_srvs.srv import SetBool, SetBoolResponse
     from tf2_msgs.msg import TFMessage
 
+    logic = NodeLogic(rig, mapping, frames, predict, rospy.logwarn, reorder_s)   # a bad option stops it here
     rospy.init_node(name)
-    logic = NodeLogic(rig, mapping, frames, predict, errors=rospy.logwarn)
     lock = threading.Lock()   # rospy calls each subscription and service on a thread of its own
     odom_pub = rospy.Publisher("~odometry", Odometry, queue_size=100)
     pred_pub = rospy.Publisher("~prediction", Odometry, queue_size=1000)
@@ -85,7 +87,9 @@ def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", pre
         for d in answers:
             if d["type"] == "solution":
                 odom_pub.publish(odometry(d))
-                tf_pub.publish(transforms(d))
+                tf = transforms(d)
+                if tf.transforms:
+                    tf_pub.publish(tf)
             elif d["type"] == "prediction":
                 pred_pub.publish(odometry(d))
 

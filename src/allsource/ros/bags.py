@@ -156,7 +156,8 @@ class BagResult:
     static_tf: dict[str, tuple] = field(default_factory=dict)  # child frame -> (parent, translation, quat xyzw)
 
 
-def _stamp(msg) -> float | None:
+def stamp_of(msg) -> float | None:
+    """A message's header stamp in seconds (None: it has no header)."""
     h = getattr(msg, "header", None)
     if h is None:
         return None
@@ -217,7 +218,7 @@ class MessageConverter:
         t_receive (the bag's receive time, or a node's clock), and the
         (sensor id, reason) of each reading it could not make."""
         m = self.mapping
-        stamp = _stamp(msg)
+        stamp = stamp_of(msg)
         t_valid = t_receive if (m.time == "bag" or stamp is None or stamp == 0.0) else stamp
         same_clock = 0.0 <= t_receive - t_valid <= m.same_clock_s
         t_arr = t_receive if same_clock else t_valid
@@ -333,7 +334,7 @@ def read_poses(path: str | Path, topic: str, use_bag_time: bool = False):
                 pos, q, _ = pose_of(msg, conn.msgtype)
             except ValueError as e:
                 raise BagError(f"{topic}: {e}") from None
-            st = _stamp(msg)
+            st = stamp_of(msg)
             ts.append(t_bag_ns * 1e-9 if use_bag_time or not st else st)
             ps.append((pos.x, pos.y, pos.z))
             qs.append((q.x, q.y, q.z, q.w))
