@@ -255,3 +255,17 @@ def test_with_an_odometry_topic_tf_is_map_odom_from_the_robots_odometry():
     assert (R_mo * q_odom * R_est.inv()).magnitude() < 1e-9
     # the odom frame sits where the odometry says: 30 degrees off, the origin at (-5, 2) in odom
     assert np.degrees(R_mo.as_euler("xyz")[2]) == pytest.approx(30.0, abs=2.0)
+
+
+def test_a_long_update_is_no_silence_of_the_sensors():
+    """Stamps on another clock: while the node was busy its sensors' messages
+    waited in the queue, so the tick counts the silence from when it was done."""
+    logic = NodeLogic(_rig(), MAPPING, predict=False)
+    far = 1e6
+    for k in range(250):
+        logic.message("/imu", "sensor_msgs/Imu", _imu(T0 + k / IMU_HZ), far + k / IMU_HZ)
+    last = far + 249 / IMU_HZ
+    logic.settled(last + 1.2)   # the last message took 1.2 s
+    assert logic.tick(last + 1.5) == []
+    assert [d["t_update"] for d in logic.tick(last + 2.3) if d["type"] == "solution"] == pytest.approx(
+        [T0 + 3.0, T0 + 4.0])

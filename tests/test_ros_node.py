@@ -245,6 +245,9 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     assert int(v_amcl["refused"]) == case["rejected"]["amcl_pose"]
     assert int(v_odom["readings"]) == 2639 and int(v_amcl["readings"]) == 135
     est = _values(status(before[-1], "allsource: estimator"))
+    print(f"refused: odom {v_odom['refused']} (run {case['rejected']['odom']}); update latency "
+          f"{est['update latency s']} s, max {est['max update latency s']} s; positions on {len(common)} "
+          f"common updates within {np.abs(p[i_node] - pr[i_run]).max():.4f} m")
     assert est["health"] == "ok" and status(before[-1], "allsource: estimator").level == 0
     assert int(est["updates"]) >= len(t) and 0 < float(est["update latency s"]) <= float(est["max update latency s"])
     final = got["diagnostics"][-1]

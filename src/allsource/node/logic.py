@@ -13,8 +13,9 @@ such a bag, each once a reading stamped `reorder_s` later has come (a
 reading later still is taken at the last arrival: arrivals never go back).
 The output-rate tick moves the estimator's clock on to the node's clock, so
 updates come while the sensors are silent; with stamps on another clock, only
-after a silence of one output period, by the node's clock since the last
-reading, first taking every reading held.
+after a silence of one output period since the node finished taking the last
+message, by the node's clock since that message came, first taking every
+reading held.
 """
 
 from __future__ import annotations
@@ -143,6 +144,7 @@ class NodeLogic:
         self._last_arrival: float | None = None
         self._anchor: tuple[float, float] | None = None   # (node clock, arrival) of the last reading
         self._same_clock = False   # the last reading's stamp was on the node's clock
+        self._busy_until = -math.inf   # the node's clock when it last finished taking a message
         self._odom: deque = deque(maxlen=ODOM_POSES)   # (t, position, quaternion xyzw) of odom_topic
         if self.frames.odom_topic is not None and self.frames.odom_topic not in mapping.topics:
             raise ValueError(f"odom topic {self.frames.odom_topic} is not a topic of the mapping "
@@ -214,6 +216,12 @@ class NodeLogic:
             out += self._take(heapq.heappop(self._held)[2])
         return out
 
+    def settled(self, now: float) -> None:
+        """The ROS layer's word that it finished taking a message at `now`: a
+        silence is counted from here, not from the message's receipt (a long
+        update is no silence of the sensors: their messages wait in the queue)."""
+        self._busy_until = now
+
     def refuse(self, topic: str, reason: str) -> None:
         """Count a message of the topic that made no reading (one the ROS layer could not decode)."""
         for tm in self.mapping.feeds(topic):
@@ -223,11 +231,11 @@ class NodeLogic:
         """The output-rate advance: the answers of the updates due by now."""
         if self._anchor is None:
             return []
-        silent = now - self._anchor[0]
+        silent = now - max(self._anchor[0], self._busy_until)
         if not self._same_clock and silent < 1.0 / self.est.cfg.output_rate_hz:
             return []   # stamps on another clock: the readings move the estimator's clock while they come
         out = self._release(math.inf)
-        t = self._anchor[1] + silent
+        t = self._anchor[1] + (now - self._anchor[0])
         if t <= self._last_arrival:
             return out
         self._last_arrival = t

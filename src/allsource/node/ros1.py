@@ -114,6 +114,7 @@ def run(rig, mapping, frames: Frames | None = None, name: str = "allsource", pre
             return
         with lock:
             publish(logic.message(topic, msgtype, msg, now))
+            logic.settled(rospy.get_time())
 
     def on_tick(_event) -> None:
         with lock:
