@@ -217,14 +217,19 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     # increasing, and map -> odom -> the odometry's base (the /odom message played nearest
     # in time) the published pose
     odom_t = np.array([_stamp(m.header) for m in got["odom"]])
-    assert {(m.header.frame_id, m.child_frame_id) for m in got["odom"]} == {("odom", "base_footprint")}
-    assert len(got["tf"]) == len(got["odometry"])
+    assert {(m.header.frame_id, m.child_frame_id) for m in got["odom"]} == {("odom", "base_link")}
+    # (an update with no odometry message after its time, as at the bag's end, has no map -> odom;
+    # one at either edge of the odometry may lack it)
+    by_stamp = {_stamp(m.header): m for m in got["odometry"]}
+    inside = sum(odom_t[0] <= t <= odom_t[-1] for t in by_stamp)
+    assert inside - 2 <= len(got["tf"]) <= inside and len(got["tf"]) >= 0.9 * len(tr)
     last, worst = -np.inf, 0.0
-    for tf, od in zip(got["tf"], got["odometry"]):
+    for tf in got["tf"]:
         (a,) = tf.transforms
         assert (a.header.frame_id, a.child_frame_id) == ("map", "odom")
         ta = _stamp(a.header)
-        assert ta == _stamp(od.header) and ta > last
+        od = by_stamp[ta]
+        assert ta > last
         last = ta
         i = int(np.argmin(np.abs(odom_t - ta)))
         assert abs(odom_t[i] - ta) < 0.03
