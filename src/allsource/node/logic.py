@@ -123,10 +123,6 @@ class NodeLogic:
 
     def __init__(self, rig: Rig, mapping: BagMapping, frames: Frames | None = None, predict: bool = True,
                  errors: Callable[[str], None] = lambda s: sys.stderr.write(s + "\n"), reorder_s: float = REORDER_S):
-        self.reorder_s = reorder_s
-        self._held: list = []   # heap of (t_valid, order, reading): stamps on another clock, in stamp order
-        self._order = itertools.count()
-        self._newest = -math.inf   # the newest stamp held
         self.mapping = mapping
         self.frames = frames or Frames(base=mapping.base_frame)
         self.predict = predict
@@ -145,6 +141,10 @@ class NodeLogic:
         self._anchor: tuple[float, float] | None = None   # (node clock, arrival) of the last reading
         self._same_clock = False   # the last reading's stamp was on the node's clock
         self._busy_until = -math.inf   # the node's clock when it last finished taking a message
+        self.reorder_s = reorder_s
+        self._held: list = []   # heap of (t_valid, order, reading): stamps on another clock, in stamp order
+        self._order = itertools.count()
+        self._newest = -math.inf   # the newest stamp held
         self._odom: deque = deque(maxlen=ODOM_POSES)   # (t, position, quaternion xyzw) of odom_topic
         if self.frames.odom_topic is not None and self.frames.odom_topic not in mapping.topics:
             raise ValueError(f"odom topic {self.frames.odom_topic} is not a topic of the mapping "
