@@ -223,7 +223,7 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     by_stamp = {_stamp(m.header): m for m in got["odometry"]}
     inside = sum(odom_t[0] <= t <= odom_t[-1] for t in by_stamp)
     assert inside - 2 <= len(got["tf"]) <= inside and len(got["tf"]) >= 0.9 * len(tr)
-    last, worst = -np.inf, 0.0
+    last, worst, in_gap = -np.inf, 0.0, 0
     for tf in got["tf"]:
         (a,) = tf.transforms
         assert (a.header.frame_id, a.child_frame_id) == ("map", "odom")
@@ -232,12 +232,14 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
         assert ta > last
         last = ta
         i = int(np.argmin(np.abs(odom_t - ta)))
-        assert abs(odom_t[i] - ta) < 0.03
+        if abs(odom_t[i] - ta) >= 0.03:   # the bag's /odom pauses 1.76 s at 969.6 s: interpolated across
+            in_gap += 1
+            continue
         o = got["odom"][i].pose.pose
         R_mo = Rotation.from_quat(_quat(a.transform.rotation))
         pos = R_mo.apply(_xyz(o.position)) + _xyz(a.transform.translation)
         worst = max(worst, float(np.linalg.norm(pos - _xyz(od.pose.pose.position))))
-    assert worst < 0.02, worst   # within the odometry's motion between samples (0.5 m/s at 27 Hz)
+    assert worst < 0.02 and in_gap <= 2, (worst, in_gap)   # the odometry's motion between samples (0.5 m/s, 27 Hz)
 
     # diagnostics: the rejections per sensor as `run` counts them, the integrity flag, the
     # latency; then the plug-out and the set_pose
