@@ -197,21 +197,26 @@ def parallel_speedup(duration_s: float = 25.0, workers: int = 3, echo=print) -> 
 
 def time_selection(duration_s: float | None = None, workers: int = 3, oracle: bool = True,
                    requirement_mps: float = 0.075, echo=print) -> dict:
-    """Wall time of Scenario 1's selection on the first window: the whole tree,
-    each sensor-count budget (located candidates only), and the exhaustive oracle."""
+    """Wall and CPU time of Scenario 1's selection on the first window: the
+    whole tree, each sensor-count budget (located candidates only), and the
+    exhaustive oracle. CPU counts the candidates' worker processes too: on a
+    shared machine it is the figure that does not depend on the neighbours."""
     sc = build_scenario1(duration_s)
     res = simulate(sc)
     cfg = SelectionConfig(drift_requirement_mps=requirement_mps, workers=workers, replay_params=REPLAY_PARAMS)
     out = {}
     s = select_sensors(res.rig, res.measurements, cfg, evaluate_all=True)
-    out["tree_all_s"] = s.timing["total_s"]
-    echo(f"whole tree, {s.timing['n_evaluated']} nodes: {out['tree_all_s']:.2f} s")
+    out["tree_all_s"], out["tree_all_cpu_s"] = s.timing["total_s"], s.timing["cpu_s"]
+    echo(f"whole tree, {s.timing['n_evaluated']} nodes: {out['tree_all_s']:.2f} s wall, "
+         f"{out['tree_all_cpu_s']:.2f} s CPU")
     for k in range(1, len(res.rig.sensors) + 1):
         s = select_sensors(res.rig, res.measurements, cfg, budget=Budget(max_sensors=k))
-        out[f"k{k}_s"] = s.timing["total_s"]
-        echo(f"  at most {k}: {len(s.candidates)} candidates, {s.timing['total_s']:.2f} s -> {label(s.chosen, SHORT)}")
+        out[f"k{k}_s"], out[f"k{k}_cpu_s"] = s.timing["total_s"], s.timing["cpu_s"]
+        echo(f"  at most {k}: {len(s.candidates)} candidates, {s.timing['total_s']:.2f} s wall, "
+             f"{s.timing['cpu_s']:.2f} s CPU -> {label(s.chosen, SHORT)}")
     if oracle:
         o = oracle_window(res.rig, res.measurements, cfg)
-        out["oracle_s"] = o.wall_s
-        echo(f"exhaustive oracle on the window, {len(o.evals)} subsets: {o.wall_s:.2f} s")
+        out["oracle_s"], out["oracle_cpu_s"] = o.wall_s, o.cpu_s
+        echo(f"exhaustive oracle on the window, {len(o.evals)} subsets: {o.wall_s:.2f} s wall, "
+             f"{o.cpu_s:.2f} s CPU")
     return out

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from .budget import Budget, within_budget
 from .config import SelectionConfig
 from .evaluate import NodeEval
-from .parallel import evaluate_many
+from .parallel import cpu_seconds, evaluate_many
 from .ranking import score_sensors
 from .replay import FullRun, full_runs
 from .select import choose
@@ -42,18 +42,19 @@ class OracleResult:
     chosen: tuple[str, ...]
     reason: str
     wall_s: float
+    cpu_s: float = 0.0
 
 
 def oracle_window(rig, measurements, cfg: SelectionConfig | None = None, available=None,
                   t0: float | None = None, registry=None) -> OracleResult:
     """Every subset within budget judged on the window by the selection's rule."""
     cfg = cfg or SelectionConfig()
-    w = time.perf_counter()
+    w, cpu = time.perf_counter(), cpu_seconds()
     ranking = [r.id for r in score_sensors(rig, None, None, available, registry, pins=cfg.pins)]
     subsets = all_subsets(ranking[0], ranking[1:], cfg.budget, rig)
     evals = evaluate_many(rig, measurements, subsets, cfg, t0, registry=registry)
     chosen, why, _ = choose(evals, cfg.drift_requirement_mps)
-    return OracleResult(evals, chosen, why, time.perf_counter() - w)
+    return OracleResult(evals, chosen, why, time.perf_counter() - w, cpu_seconds() - cpu)
 
 
 def oracle_full(rig, measurements, reference, root: str, others, budget: Budget | None = None,
@@ -74,6 +75,7 @@ class GreedyResult:
     chosen: tuple[str, ...] = ()
     n_evaluated: int = 0
     wall_s: float = 0.0
+    cpu_s: float = 0.0
 
 
 def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None,
@@ -81,7 +83,7 @@ def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None
     """Add, one at a time, the sensor whose addition raises the index most;
     stops when nothing more fits the budget. `chosen` is the last set."""
     cfg = cfg or SelectionConfig()
-    w = time.perf_counter()
+    w, cpu = time.perf_counter(), cpu_seconds()
     ids = [r.id for r in score_sensors(rig, None, None, available, registry, pins=cfg.pins)]
     cur = (ids[0],)
     res = GreedyResult()
@@ -101,4 +103,5 @@ def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None
         cur = best.sensors
     res.chosen = cur
     res.wall_s = time.perf_counter() - w
+    res.cpu_s = cpu_seconds() - cpu
     return res

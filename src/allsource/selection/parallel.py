@@ -14,6 +14,17 @@ from .evaluate import NodeEval, evaluate_subset
 _JOB: dict = {}
 
 
+def cpu_seconds() -> float:
+    """CPU time (user + system) of this process, all its threads, and its
+    children that have ended (a process pool's workers, once the pool is shut
+    down): on a shared machine the wall time says little, the CPU time what
+    the work costs."""
+    import resource
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def limit_blas_threads(n: int = 1) -> bool:
     """Cap OpenBLAS threads in this process. Each candidate's graph is small:
     with the default one BLAS thread per core, two workers on two cores

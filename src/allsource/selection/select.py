@@ -12,7 +12,7 @@ from ..evaluation.run_record import finite_or_none
 from .budget import Budget, subset_cost, within_budget
 from .config import SelectionConfig
 from .evaluate import NodeEval
-from .parallel import evaluate_many
+from .parallel import cpu_seconds, evaluate_many
 from .ranking import RankedSensor, score_sensors
 from .tree import Node, expand_tree, tree_nodes
 
@@ -126,6 +126,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
         cfg = cfg.model_copy(update={"budget": budget})
     t0 = rig.initial.t if t0 is None else t0
     timing = {}
+    cpu = cpu_seconds()
     w = time.perf_counter()
     win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
     ranking = score_sensors(rig, win, cfg.window_s, available, registry, pins=cfg.pins)
@@ -151,6 +152,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     if not within:
         why = f"no tree node fits the budget ({cfg.budget.describe()})"
     timing["total_s"] = timing["rank_tree_s"] + timing["evaluate_s"]
+    timing["cpu_s"] = cpu_seconds() - cpu
     return Selection(cfg, ranking, levels, by, within, meeting, chosen, why, t0, timing, excluded)
 
 
