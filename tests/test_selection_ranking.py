@@ -38,6 +38,14 @@ class _Mag(SensorPlugin):
     info = SensorInfo("unary", "global", ("position",), 3)
 
 
+class _MapMag(_Mag):
+    type_name = "stub_map_magnetometer"
+
+    @classmethod
+    def selection_quality(cls, config, ms, window_s):
+        return None if not ms else 1.0 / (ms[0].value.size // 3)   # one of K peaks is true
+
+
 class _Gps(SensorPlugin):
     type_name = "stub_gps"
     info = SensorInfo("unary", "global", ("position",), 3)
@@ -45,7 +53,7 @@ class _Gps(SensorPlugin):
 
 def _registry():
     reg = SensorRegistry(discover=False)
-    for c in (_Cam, _Lidar, _Compass, _Mag, _Gps):
+    for c in (_Cam, _Lidar, _Compass, _Mag, _MapMag, _Gps):
         reg.register(c)
     reg.register(ImuSensor)
     return reg
@@ -99,6 +107,20 @@ def test_gnss_high_only_with_signal():
     ms = _paper_window() + _readings("gps", 1, 20.0, present=0.25)   # urban canyon: 5 of 20 fixes
     order = rank_sensors(rig, ms, 20.0, registry=_registry())
     assert order.index("gps") > order.index("lidar")
+
+
+def test_ambiguous_absolute_sensor_with_signal_ranks_after_the_imu():
+    # a map-matching magnetometer with 20 peaks a fix (quality 1/20) whose signal is
+    # there: an absolute position sensor, so tier 1 right after the IMU, not last
+    W = 20.0
+    rig = _paper_rig()
+    rig.sensors[-1] = SensorConfig(id="mag", type="stub_map_magnetometer", rate_hz=10)
+    ms = [m for m in _paper_window() if m.sensor_id != "mag"] + _readings("mag", 10, W, value=np.zeros(60))
+    sc = {r.id: r for r in score_sensors(rig, ms, W, registry=_registry())}
+    assert sc["mag"].quality == pytest.approx(0.05) and sc["mag"].signal == pytest.approx(1.0)
+    assert sc["mag"].tier == 1
+    assert rank_sensors(rig, ms, W, registry=_registry()) == [
+        "imu", "mag", "cam_front", "lidar", "cam_left", "cam_right", "compass"]
 
 
 def test_rig_pin_overrides_heuristic():

@@ -41,9 +41,14 @@ class SelectionConfig(BaseModel):
     drift_requirement_mps: float | None = Field(
         10.0 / 600.0, gt=0, description="predicted drift rate must be below this (None: no requirement)")
     budget: Budget = Field(default_factory=Budget)
+    index: Literal["velocity", "sigma_min"] = Field("velocity", description=(
+        "velocity: 1 / trace of the horizontal velocity covariance at the window's end (after the "
+        "window the position error grows by the velocity error times the time); sigma_min: the "
+        "paper's smallest singular value of the grid states' joint information"))
     grid_dt: float = Field(1.0, gt=0, description="spacing of the common state grid for the index")
-    grid_variables: Literal["pose_velocity", "pose"] = "pose_velocity"
-    scaling: IndexScaling = Field(default_factory=IndexScaling)
+    grid_variables: Literal["pose_velocity", "pose"] = Field(
+        "pose_velocity", description="variables of sigma_min (index: sigma_min)")
+    scaling: IndexScaling = Field(default_factory=IndexScaling, description="units of sigma_min")
     replay_factorization: Literal["CHOLESKY", "QR", "rig"] = Field(
         "CHOLESKY", description="iSAM2 factorization of the short replays: Cholesky is ~2x faster than QR "
         "with the same figures over 20 s (falls back to QR if it fails); 'rig' keeps the rig's")

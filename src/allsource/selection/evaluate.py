@@ -4,15 +4,22 @@ A fresh Estimator with only the candidate's sensors replays the window. Two
 figures come out:
 - predicted drift rate: slope of a line fitted to the 3-sigma bound of the
   3D position (3 sqrt(trace P) of each periodic solution) over the window;
-- observability index: the smallest singular value of the information
-  matrix on variables every candidate shares. Subsets create states at
-  different times (one per reading), so before replaying we create a state
-  at each time of a common grid (window start + k * grid_dt) in every
-  candidate's estimator; the index is computed on the joint marginal
-  information (iSAM2 jointMarginalInformation: the Schur complement, i.e.
-  everything else marginalised) of those grid states' pose and velocity,
-  scaled to metres (config.IndexScaling). Identical variables, identical
-  units: the figures compare.
+- index (config.index), on variables every candidate shares: subsets create
+  states at different times (one per reading), so before replaying we create
+  a state at each time of a common grid (window start + k * grid_dt) in every
+  candidate's estimator.
+  - velocity (default): 1 / trace of the marginal covariance of the
+    horizontal velocity of the last grid state, (m/s)^-2. After the window
+    the horizontal position error grows by the velocity error times the
+    time, so this is the inverse of the predicted position variance per
+    squared second of horizon. It ranks subsets by their future error;
+    sigma_min is a worst-direction figure of the whole window, dominated by
+    the heading and the start's prior (docs/selection.md).
+  - sigma_min (the paper's): the smallest singular value of the joint
+    marginal information (iSAM2 jointMarginalInformation: the Schur
+    complement, i.e. everything else marginalised) of the grid states' pose
+    and velocity, scaled to metres (config.IndexScaling).
+  Identical variables, identical units: the figures compare.
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ class NodeEval:
     sensors: tuple[str, ...]
     drift_mps: float = math.nan
     bound0_m: float = math.nan        # fitted 3-sigma bound at the window start
-    index: float = math.nan           # sigma_min of the scaled marginal information
+    index: float = math.nan           # config.index: velocity information or sigma_min
     n_grid: int = 0
     n_states: int = 0
     n_rejected: int = 0
@@ -70,11 +77,25 @@ def _scale_vector(cfg: SelectionConfig, n_grid: int) -> np.ndarray:
 
 
 def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
-    """sigma_min of the scaled joint marginal information of the grid states."""
+    """The configured index on the grid states, and how many of them were solved."""
     states = [est.timeline.find(float(g)) for g in grid]
     states = [s for s in states if s is not None and est.is_solved(s)]
     if not states:
         raise RuntimeError("no grid state was solved")
+    if cfg.index == "velocity":
+        return velocity_information(est, states[-1]), len(states)
+    return sigma_min_index(est, states, cfg), len(states)
+
+
+def velocity_information(est: Estimator, state) -> float:
+    """1 / trace of the horizontal velocity's marginal covariance (the
+    velocity variable is in the navigation frame)."""
+    cov = np.linalg.inv(est.joint_marginal_information([state.vel]))
+    return float(1.0 / np.trace(cov[:2, :2]))
+
+
+def sigma_min_index(est: Estimator, states, cfg: SelectionConfig) -> float:
+    """sigma_min of the scaled joint marginal information of the grid states."""
     keys = []
     for s in states:
         keys.append(s.pose)
@@ -86,7 +107,7 @@ def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[flo
     # symmetric positive semi-definite: the singular values are the eigenvalues
     # (eigvalsh is ~20x faster than svd here once gtsam's threads are up)
     ev = np.linalg.eigvalsh(0.5 * (info + info.T))
-    return float(max(ev[0], 0.0)), len(states)
+    return float(max(ev[0], 0.0))
 
 
 def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = None,

@@ -4,8 +4,11 @@ Order, high to low:
   tier 0  the motion source (IMU): it provides the process model;
   tier 1  absolute position sensors (global, observing position, >= 3 dof)
           whose signal is there (readings in at least `signal_min` of the
-          expected slots of the window) and unambiguous (quality >= 0.5),
-          e.g. GNSS fixes;
+          expected slots of the window), e.g. GNSS fixes or a map-matching
+          magnetometer: they are what bounds the drift over the horizon. An
+          ambiguous one (several candidate peaks a fix) ranks lower within
+          the tier (its quality), not below the relative sensors: its
+          mixture resolves the peaks at the current estimate;
   tier 2  the rest, by score = dof x quality x signal, where dof and the
           kind of information come from the plugin's SensorInfo, signal is the
           fraction of expected readings present in the window (opportunistic
@@ -117,8 +120,7 @@ def score_sensors(rig, measurements=None, window_s: float | None = None,
             q = _quality(cls, cfg, by_sensor[i], window_s)
         if info.factor_class == "motion":
             tier = 0
-        elif (info.information == "global" and "position" in info.observes and info.dof >= 3
-              and sig >= signal_min and q >= 0.5):
+        elif info.information == "global" and "position" in info.observes and info.dof >= 3 and sig >= signal_min:
             tier = 1
         else:
             tier = 2
