@@ -42,7 +42,10 @@ def test_selection_with_count_budget(demo):
                 assert sel.eval_of(n).index >= sel.evals[frozenset(p)].index * (1 - 1e-2)
     # IMU alone drifts fastest; GPS stops the drift (measured 1.25 vs 0.17 m/s)
     assert sel.eval_of(("imu",)).drift_mps > 1.0 > 0.3 > sel.eval_of(("imu", "gps")).drift_mps
-    assert "common grid" in sel.index_note and "m/rad" in sel.index_note
+    assert "horizontal velocity" in sel.index_note
+    paper = select_sensors(demo.rig, demo.measurements, cfg.model_copy(update={"index": "sigma_min"}))
+    assert "common grid" in paper.index_note and "m/rad" in paper.index_note
+    assert paper.eval_of(paper.chosen).index < 1.0 < ch.index   # sigma_min in metres; (m/s)^-2
     # and on the whole 60 s the chosen subset beats the IMU alone by far
     ref = Reference.from_truth(demo.truth)
     chosen = full_run(demo.rig, demo.measurements, sel.chosen, ref)

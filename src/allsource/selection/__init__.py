@@ -1,7 +1,7 @@
 """Constrained optimal sensor selection (paper section IV).
 
 ranking -> ternary tree of candidate subsets -> budget filter -> each
-candidate replayed over a short window (drift rate, observability index)
+candidate replayed over a short window (drift rate, index)
 -> argmax index among those meeting the accuracy requirement. `policy`
 re-runs it on the live estimator's buffered window when sensors come and go,
 degrade (`health`) or the budget changes; `baselines` are the exhaustive

@@ -6,7 +6,7 @@
   by the full-run error against the truth (`oracle_full`, the best subset a
   clairvoyant could pick);
 - greedy: start from the motion source and keep adding the sensor with the
-  largest gain of the observability index while the budget allows.
+  largest gain of the index while the budget allows.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The selection itself (paper Fig. 3): rank, expand the tree, keep the nodes
-within budget, judge them on the window, pick the argmax observability index
+within budget, judge them on the window, pick the argmax index
 among those whose predicted drift rate meets the requirement (or among all
 within budget when none does)."""
 
@@ -97,10 +97,11 @@ class Selection:
 def choose(evals: list[NodeEval], requirement: float | None,
            index_rtol: float = 1e-2) -> tuple[tuple[str, ...], str, list]:
     """Argmax index among the nodes meeting the requirement (all nodes when
-    none does). sigma_min is a worst-direction figure: a sensor that does not
-    touch the worst direction changes it only by linearisation noise
-    and round-off (measured up to 0.5 % between Cholesky and QR), so indices within `index_rtol` of the best are a tie,
-    broken by the lower predicted drift rate."""
+    none does). A sensor that does not touch what the index measures (sigma_min:
+    the worst direction; velocity: the horizontal velocity) changes it only by
+    linearisation noise and round-off (measured up to 0.5 % between Cholesky
+    and QR), so indices within `index_rtol` of the best are a tie, broken by
+    the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
     if not ok:
         return (), "no candidate could be evaluated", []
