@@ -12,9 +12,9 @@ figures come out:
     horizontal velocity of the last grid state, (m/s)^-2. After the window
     the horizontal position error grows by the velocity error times the
     time, so this is the inverse of the predicted position variance per
-    squared second of horizon. It ranks subsets by their future error;
-    sigma_min is a worst-direction figure of the whole window, dominated by
-    the heading and the start's prior (docs/selection.md).
+    squared second of horizon. On Scenario 1 it follows the subsets' full-run
+    RMS more closely than sigma_min, a worst-direction figure of the whole
+    window set by the heading and the start's prior (docs/selection.md).
   - sigma_min (the paper's): the smallest singular value of the joint
     marginal information (iSAM2 jointMarginalInformation: the Schur
     complement, i.e. everything else marginalised) of the grid states' pose
