@@ -1,5 +1,5 @@
 """The selection itself (paper Fig. 3): rank, expand the tree, keep the nodes
-within budget, judge them on the window, pick the argmax observability index
+within budget, judge them on the window, pick the argmax index
 among those whose predicted drift rate meets the requirement (or among all
 within budget when none does)."""
 
@@ -12,7 +12,7 @@ from ..evaluation.run_record import finite_or_none
 from .budget import Budget, subset_cost, within_budget
 from .config import SelectionConfig
 from .evaluate import NodeEval
-from .parallel import evaluate_many
+from .parallel import cpu_seconds, evaluate_many
 from .ranking import RankedSensor, score_sensors
 from .tree import Node, expand_tree, tree_nodes
 
@@ -34,6 +34,9 @@ class Selection:
     @property
     def index_note(self) -> str:
         c = self.config
+        if c.index == "velocity":
+            return (f"index = 1 / trace of the horizontal velocity covariance, (m/s)^-2, of the state at "
+                    f"{self.t0 + c.window_s:g} s (the end of the window from {self.t0:g} s)")
         what = "pose+velocity" if c.grid_variables == "pose_velocity" else "pose"
         return (f"index = sigma_min of the joint marginal information of the {what} of states on a "
                 f"common grid (every {c.grid_dt:g} s over [{self.t0:g}, {self.t0 + c.window_s:g}] s), "
@@ -94,10 +97,11 @@ class Selection:
 def choose(evals: list[NodeEval], requirement: float | None,
            index_rtol: float = 1e-2) -> tuple[tuple[str, ...], str, list]:
     """Argmax index among the nodes meeting the requirement (all nodes when
-    none does). sigma_min is a worst-direction figure: a sensor that does not
-    touch the worst direction changes it only by linearisation noise
-    and round-off (measured up to 0.5 % between Cholesky and QR), so indices within `index_rtol` of the best are a tie,
-    broken by the lower predicted drift rate."""
+    none does). A sensor that does not touch what the index measures (sigma_min:
+    the worst direction; velocity: the horizontal velocity) changes it only by
+    linearisation noise and round-off (measured up to 0.5 % between Cholesky
+    and QR), so indices within `index_rtol` of the best are a tie, broken by
+    the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
     if not ok:
         return (), "no candidate could be evaluated", []
@@ -126,6 +130,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
         cfg = cfg.model_copy(update={"budget": budget})
     t0 = rig.initial.t if t0 is None else t0
     timing = {}
+    cpu = cpu_seconds()
     w = time.perf_counter()
     win = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t0 + cfg.window_s + 1e-9]
     ranking = score_sensors(rig, win, cfg.window_s, available, registry, pins=cfg.pins)
@@ -151,6 +156,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     if not within:
         why = f"no tree node fits the budget ({cfg.budget.describe()})"
     timing["total_s"] = timing["rank_tree_s"] + timing["evaluate_s"]
+    timing["cpu_s"] = cpu_seconds() - cpu
     return Selection(cfg, ranking, levels, by, within, meeting, chosen, why, t0, timing, excluded)
 
 
