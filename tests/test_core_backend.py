@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from allsource.core.backend import isam2_params, make_backend
-from allsource.core.state_graph import relinearize_thresholds
+from allsource.core.state_graph import relinearize_threshold_vectors, relinearize_thresholds
 from allsource.rig import EstimatorConfig
 
 X = lambda i: gtsam.symbol("x", i)  # noqa: E731
@@ -91,3 +91,84 @@ def test_the_window_marginal_is_the_whole_problem_marginal(run):
         assert b.estimate().atPose3(X(i)).equals(_truth(i), 1e-9)
         np.testing.assert_allclose(b.marginal_covariance(X(i)), whole.marginalCovariance(X(i)),
                                    rtol=1e-8, atol=1e-12)
+
+
+# ------------------------------------------------------------------ refresh of frozen variables
+L = lambda i: gtsam.symbol("l", i)  # noqa: E731
+
+
+def _drifting(stale: bool, turn: bool):
+    """A chain whose position fixes pull the window 0.1 m a step along y once it
+    has left states behind, so that the variable next to the marginal (frozen)
+    moves away from where it was linearized. `turn`: the turning chain of poses
+    (a nonlinear problem), else a straight chain of points (linear)."""
+    cfg = EstimatorConfig().resolved("fixed_lag")
+    th = relinearize_threshold_vectors(cfg, ())
+    b = make_backend("fixed_lag", isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True),
+                     th if stale else None)
+    stale_seen, refreshed = [], 0
+    for i in range(N):
+        pull = np.array([0.0, 0.1 * max(i - 5, 0), 0.0])
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if turn:
+            if i == 0:
+                g.add(gtsam.PriorFactorPose3(X(0), _truth(0), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+            else:
+                g.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), _truth(i - 1).between(_truth(i)),
+                                               gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01),
+                                                                                     np.full(3, 0.1)])))
+            g.add(gtsam.GPSFactor(X(i), _truth(i).translation() + pull, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+            v.insert(X(i), _truth(i))
+            key = X(i)
+        else:
+            step = np.array([1.0, 0.0, 0.0])
+            if i == 0:
+                g.add(gtsam.PriorFactorPoint3(L(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+            else:
+                g.add(gtsam.BetweenFactorPoint3(L(i - 1), L(i), step, gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+            g.add(gtsam.PriorFactorPoint3(L(i), i * step + pull, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+            v.insert(L(i), i * step)
+            key = L(i)
+        b.update(g, v, {key: float(i)}, [], cutoff=i - 4.0)
+        fg = b.factors()
+        held = [s for s in range(fg.size()) if fg.exists(s)]
+        moved = b.refresh()
+        if moved is not None:
+            refreshed += 1
+            # every factor held before, marginals included, has its slot in the new backend
+            fg = b.factors()
+            assert sorted(moved) == held
+            assert sorted(moved.values()) == [s for s in range(fg.size()) if fg.exists(s)]
+            assert b.frozen() == set()
+        delta = b._isam.getDelta()
+        stale_seen.append(max((np.max(np.abs(delta.at(k)) / th[chr(gtsam.Symbol(k).chr())])
+                               for k in b.frozen()), default=0.0))
+    return b, refreshed, stale_seen
+
+
+def test_a_refreshed_window_holds_no_stale_frozen_variable():
+    """With the stale thresholds, each update that leaves a frozen state more
+    than its relinearization threshold from its linearization point starts the
+    window afresh, so after every update none is; without them the frozen
+    state of this chain ends up to 2.4 times its threshold away (measured)."""
+    _, refreshed, stale = _drifting(True, turn=True)
+    assert refreshed >= 3, refreshed
+    assert max(stale) <= 1.0, stale
+    _, refreshed, stale = _drifting(False, turn=True)
+    assert refreshed == 0
+    assert max(stale) > 2.0, stale
+
+
+def test_a_refresh_keeps_the_marginal_where_it_was_made():
+    """The marginal factors are read at their own linearization point after a
+    refresh (anchored there, their b shifted to the new point): on a linear
+    problem the refreshed window gives the estimate of the one that never
+    refreshes. Read at the new point as they are, the marginals would move the
+    window by the drift of the frozen variable (measured: 5.6 cm here)."""
+    fresh, refreshed, _ = _drifting(True, turn=False)
+    kept, _, _ = _drifting(False, turn=False)
+    assert refreshed >= 1, refreshed
+    a, b = fresh.estimate(), kept.estimate()
+    assert set(a.keys()) == set(b.keys())
+    for k in a.keys():
+        np.testing.assert_allclose(a.atPoint3(k), b.atPoint3(k), atol=1e-6)

@@ -82,6 +82,13 @@ class Backend(Protocol):
     def frozen(self) -> set[int]:
         """Variables of marginal factors: iSAM2 never relinearizes them again."""
 
+    def refresh(self) -> dict[int, int] | None:
+        """If a frozen variable's estimate has moved from its linearization
+        point by more than its relinearization threshold: start afresh at the
+        current estimate (the marginal factors keep their Jacobians, their
+        right-hand sides shifted to the new point) and return each old factor
+        slot's new one; else None."""
+
     def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 stamps: dict[int, float]) -> list[int]:
         """Start afresh from these factors (a failed update may have left the
@@ -160,6 +167,9 @@ class FullHistoryBackend(_Isam2Readout):
     def frozen(self) -> set[int]:
         return set()
 
+    def refresh(self) -> dict[int, int] | None:
+        return None
+
     def rebuild(self, graph, values, stamps) -> list[int]:
         isam = gtsam.ISAM2(self.params)
         res = isam.update(graph, values)
@@ -173,8 +183,12 @@ class FixedLagBackend(_Isam2Readout):
 
     name = "fixed_lag"
 
-    def __init__(self, params: gtsam.ISAM2Params):
+    def __init__(self, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None):
         self.params = params
+        # per key character, how far a frozen variable may move from its linearization point
+        # before `refresh` starts afresh (None: never)
+        self._stale = stale
+        self.refreshes = 0
         self._new()
 
     def _new(self) -> None:
@@ -224,6 +238,42 @@ class FixedLagBackend(_Isam2Readout):
             self._frozen = set(self._isam.getFixedVariables())
         return self._frozen
 
+    def refresh(self) -> dict[int, int] | None:
+        # a freshly built iSAM2 has no fixed variables. iSAM2's marginal factors carry no
+        # linearization point (they are read in the delta of the frozen point), so each is
+        # anchored at it first: a LinearContainerFactor with its point, linearized at the new
+        # one, keeps its Jacobian and shifts its b (the fixed-Jacobian prior of sliding-window
+        # VIO), while every factor it was made beside relinearizes again
+        if self._stale is None or not self._drifted():
+            return None
+        g = self._smoother.getFactors()
+        lin = self._isam.getLinearizationPoint()
+        slots = [i for i in range(g.size()) if g.exists(i)]
+        graph = gtsam.NonlinearFactorGraph()
+        for i in slots:
+            f = g.at(i)
+            if isinstance(f, gtsam.LinearContainerFactor):
+                # linearized at the point it is read at (a marginal's own, or that of one anchored
+                # before), and anchored there (the container keeps its keys' values only)
+                f = gtsam.LinearContainerFactor(f.linearize(lin), lin)
+            graph.add(f)
+        values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
+        self._new()
+        new = self.update(graph, values, stamps, []).slots
+        self.refreshes += 1
+        return dict(zip(slots, new))
+
+    def _drifted(self) -> bool:
+        frozen = self.frozen()
+        if not frozen:
+            return False
+        delta = self._isam.getDelta()
+        for k in frozen:
+            th = self._stale.get(chr(gtsam.Symbol(k).chr()))
+            if th is not None and delta.exists(k) and np.any(np.abs(delta.at(k)) > th):
+                return True
+        return False
+
     def marginal_factors(self) -> list:
         # we add no LinearContainerFactor ourselves: each one is a marginal
         g = self._smoother.getFactors()
@@ -239,11 +289,12 @@ class FixedLagBackend(_Isam2Readout):
         return len(self._stamps)
 
 
-def make_backend(kind: str, params: gtsam.ISAM2Params) -> Backend:
+def make_backend(kind: str, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None) -> Backend:
+    """`stale`: the fixed lag's thresholds of `FixedLagBackend.refresh` (None: it never refreshes)."""
     if kind == "full":
         return FullHistoryBackend(params)
     if kind == "fixed_lag":
-        return FixedLagBackend(params)
+        return FixedLagBackend(params, stale)
     raise ValueError(f"unknown smoother {kind!r} (full or fixed_lag)")
 
 

@@ -22,7 +22,7 @@ from .backend import Backend, UpdateResult, isam2_params, make_backend
 from .factor_book import STRUCTURAL, FactorBook, FactorHandle
 from .ledger import Ledger
 from .plugins import Plugins
-from .state_graph import StateGraph, relinearize_thresholds
+from .state_graph import StateGraph, relinearize_threshold_vectors, relinearize_thresholds
 from .transaction import Transaction
 
 log = logging.getLogger(__name__)
@@ -83,7 +83,9 @@ class Solver:
         self.ledger = ledger
         self.sensors = sensors
         thresholds = relinearize_thresholds(cfg, sensors.motion.variables)
-        self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"))
+        stale = relinearize_threshold_vectors(cfg, sensors.motion.variables) if cfg.refresh_frozen else None
+        self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
+                                             stale)
         self.records: list[Transaction] | None = [] if record else None
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
@@ -130,6 +132,7 @@ class Solver:
             if res.marginalized:
                 for h in self.graph.forget(res.marginalized, res.edge):
                     self.ledger.count(h.sensor or h.kind, "older than the fixed-lag window", h.t)
+            self._refresh()
         for _ in range(iterations):
             try:
                 self.backend.iterate()
@@ -140,6 +143,16 @@ class Solver:
             if self.records is not None:
                 self.records.append(Transaction())
         return res
+
+    def _refresh(self) -> None:
+        """A backend whose frozen variables went stale starts afresh at the
+        current estimate (`Backend.refresh`): the live factors take their new slots."""
+        moved = self.backend.refresh()
+        if moved is None:
+            return
+        handles = list(self.book.live.values())
+        self.book.recommitted(handles, [moved[h.slot] for h in handles])
+        self._changed()
 
     def _failed(self, txn: Transaction, e: RuntimeError) -> None:
         # the readings' checks should keep this from happening; if it does, no

@@ -48,20 +48,27 @@ def check_variables(variables: tuple[StateVariable, ...]) -> None:
         taken.add(var.symbol)
 
 
-def relinearize_thresholds(cfg, variables: tuple[StateVariable, ...]) -> gtsam.ISAM2ThresholdMap:
+def relinearize_threshold_vectors(cfg, variables: tuple[StateVariable, ...]) -> dict[str, np.ndarray]:
     """iSAM2's relinearization thresholds per key character (a resolved
     EstimatorConfig; `variables`: the motion model's)."""
-    m = gtsam.ISAM2ThresholdMap()
-    m.insert(("x", np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)]))
-    m.insert(("v", np.full(3, cfg.relinearize_velocity_mps)))
+    m = {"x": np.r_[np.full(3, cfg.relinearize_rotation_rad), np.full(3, cfg.relinearize_translation_m)],
+         "v": np.full(3, cfg.relinearize_velocity_mps)}
     for var in variables:
         th = np.asarray(var.threshold(cfg), float)
         if th.shape != (var.dim,):
             raise ValueError(f"motion model variable {var.symbol!r}: a threshold of shape {th.shape} "
                              f"for dimension {var.dim}")
-        m.insert((var.symbol, th))
+        m[var.symbol] = th
     for dim, ch in AUX_CHARS.items():
-        m.insert((ch, np.full(dim, cfg.relinearize_other)))
+        m[ch] = np.full(dim, cfg.relinearize_other)
+    return m
+
+
+def relinearize_thresholds(cfg, variables: tuple[StateVariable, ...]) -> gtsam.ISAM2ThresholdMap:
+    """The same as iSAM2's threshold map."""
+    m = gtsam.ISAM2ThresholdMap()
+    for ch, th in relinearize_threshold_vectors(cfg, variables).items():
+        m.insert((ch, th))
     return m
 
 _AWAITING = None   # a motion segment whose factors are not built yet
