@@ -258,6 +258,66 @@ def test_no_landmark_is_frozen_while_staying_states_observe_it():
     assert worst == 0, worst
 
 
+@pytest.mark.slow
+def test_no_frozen_variable_stays_stale_under_the_fixed_lag():
+    """With the default `marginal` (leaving observations in the marginal, the
+    landmarks they see frozen) and `refresh_frozen`, after every update no
+    variable of a marginal factor is further from its linearization point than
+    its relinearization threshold: the window starts afresh at the current
+    estimate when one is (cameras seed 16, 25 s, no selection; measured: 10
+    refreshes, at most 0.85 of a threshold after an update; without them
+    frozen variables end up to 5.3 thresholds away)."""
+    from allsource.core.state_graph import relinearize_threshold_vectors
+
+    def worst(refresh: bool):
+        sc, ids = _scenario(25.0)
+        sc = sc.model_copy(update={"seed": 16, "estimator": sc.estimator.model_copy(
+            update={"refresh_frozen": refresh})})
+        for s in sc.sensors:
+            if s.type == "camera":
+                s.params["selection"] = {**s.params["selection"], "enabled": False}
+        res = simulate(sc, ids)
+        est = Estimator(res.rig)
+        th = relinearize_threshold_vectors(est.cfg, est.motion.variables)
+        out, landmarks = 0.0, 0   # landmarks: frozen landmarks, summed over the updates
+        for m in res.measurements:
+            if not est.process(m):
+                continue
+            delta = est.backend._isam.getDelta()
+            for k in est.backend.frozen():
+                ch = chr(gtsam.Symbol(k).chr())
+                landmarks += ch == "l"
+                if delta.exists(k):
+                    out = max(out, float(np.max(np.abs(delta.at(k)) / th[ch])))
+        return out, landmarks, getattr(est.backend, "refreshes", 0)
+
+    stale, landmarks, refreshes = worst(True)
+    assert stale <= 1.0, stale
+    assert refreshes >= 5, refreshes
+    stale, landmarks, refreshes = worst(False)
+    assert refreshes == 0 and landmarks > 1000, landmarks   # 1,910 measured
+    assert stale > 3.0, stale
+
+
+@pytest.mark.slow
+def test_imu_and_one_camera_hold_under_the_fixed_lag():
+    """Scenario 1 seed 21, IMU + front camera, its rig (5 s window), 120 s:
+    with the frozen landmarks refreshed the online RMS stays at metres
+    (measured 5.3 m); frozen, the window runs away (776 m)."""
+    def rms(refresh: bool) -> float:
+        sc = load_scenario("scenario1")
+        sc = sc.model_copy(update={"seed": 21, "route": sc.route.model_copy(update={"duration_s": 120.0}),
+                                   "estimator": sc.estimator.model_copy(update={"refresh_frozen": refresh})})
+        res = simulate(sc, ["imu", "cam_front"])
+        sols = [s for s in Estimator(res.rig).run(res.measurements) if s is not None]
+        t = np.array([s.t for s in sols])
+        p = np.array([s.pose.translation() for s in sols])
+        return error_stats(t, p, Reference.from_truth(res.truth)).rms_m
+
+    assert rms(True) < 8.0
+    assert rms(False) > 100.0
+
+
 # ------------------------------------------------------------------ system (simulated)
 def _scenario(duration, cams=("cam_front", "cam_left", "cam_right"), **params):
     sc = load_scenario("cameras")
