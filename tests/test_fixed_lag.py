@@ -113,8 +113,10 @@ def test_smart_factors_do_not_freeze_the_window_poses():
     from benchmarks.experiments.features import _set_selection
     from allsource.sim.scenario import load_scenario, simulate
     sc = load_scenario("cameras")
+    # without the refresh, which would hide what stays frozen between two of them
     sc = _set_selection(sc.model_copy(update={"seed": 16, "route": sc.route.model_copy(
-        update={"duration_s": 40.0})}), False)
+        update={"duration_s": 40.0}), "estimator": sc.estimator.model_copy(update={"refresh_frozen": False})}),
+        False)
     res = simulate(sc)
     est = Estimator(res.rig)
     worst, n = 0, 0
