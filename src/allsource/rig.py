@@ -193,11 +193,13 @@ class EstimatorConfig(_Strict):
     relinearize_skip: int | None = Field(None, ge=1)
     # iSAM2 never relinearizes a variable of a marginal factor again: a landmark whose leaving
     # observations joined the marginal stayed where it was first triangulated while later frames
-    # saw it, and IMU + cameras ran away (docs/cameras.md, "Under the fixed-lag backend")
+    # saw it, and IMU + cameras ran away (docs/cameras.md, "Under the fixed-lag backend"). Off by
+    # default: a refresh costs about one update (the demo, no camera: 2.5x the CPU per update)
     refresh_frozen: bool = Field(
-        True, description="fixed lag: when a variable of a marginal factor has moved from its "
+        False, description="fixed lag: when a variable of a marginal factor has moved from its "
         "linearization point by more than its relinearization threshold, the window starts afresh at "
-        "the current estimate (the marginals keep their Jacobians; false: such variables stay frozen)")
+        "the current estimate (the marginals keep their Jacobians): for IMU + camera rigs without an "
+        "absolute sensor")
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "
