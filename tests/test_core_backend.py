@@ -172,3 +172,25 @@ def test_a_refresh_keeps_the_marginal_where_it_was_made():
     assert set(a.keys()) == set(b.keys())
     for k in a.keys():
         np.testing.assert_allclose(a.atPoint3(k), b.atPoint3(k), atol=1e-6)
+
+
+def test_a_refresh_that_cannot_be_solved_keeps_the_window():
+    """A new window that fails to solve raises, and the backend goes on with
+    the one it had (frozen, with its factors and estimate)."""
+    b, _, _ = _drifting(True, turn=False)
+    before = b.estimate()
+    n = sum(b.factors().exists(s) for s in range(b.factors().size()))
+    b._drifted = lambda: True
+    real = b.update
+
+    def failing(*a, **k):
+        raise RuntimeError("indeterminant system")
+    b.update = failing
+    with pytest.raises(RuntimeError):
+        b.refresh()
+    b.update = real
+    assert sum(b.factors().exists(s) for s in range(b.factors().size())) == n
+    after = b.estimate()
+    for k in before.keys():
+        np.testing.assert_allclose(after.atPoint3(k), before.atPoint3(k), atol=1e-12)
+    assert b.refresh() is not None   # and it still refreshes once the update solves

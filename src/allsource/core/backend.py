@@ -87,7 +87,8 @@ class Backend(Protocol):
         point by more than its relinearization threshold: start afresh at the
         current estimate (the marginal factors keep their Jacobians, their
         right-hand sides shifted to the new point) and return each old factor
-        slot's new one; else None."""
+        slot's new one; else None. If the new window cannot be solved it raises
+        RuntimeError and keeps the old one."""
 
     def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 stamps: dict[int, float]) -> list[int]:
@@ -258,8 +259,14 @@ class FixedLagBackend(_Isam2Readout):
                 f = gtsam.LinearContainerFactor(f.linearize(lin), lin)
             graph.add(f)
         values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
+        old = self._smoother, self._isam, self._stamps, self._newest, self._frozen
         self._new()
-        new = self.update(graph, values, stamps, []).slots
+        try:
+            new = self.update(graph, values, stamps, []).slots
+        except RuntimeError:
+            # the window as it was, frozen but whole: a failed refresh loses nothing
+            self._smoother, self._isam, self._stamps, self._newest, self._frozen = old
+            raise
         self.refreshes += 1
         return dict(zip(slots, new))
 

@@ -147,7 +147,11 @@ class Solver:
     def _refresh(self) -> None:
         """A backend whose frozen variables went stale starts afresh at the
         current estimate (`Backend.refresh`): the live factors take their new slots."""
-        moved = self.backend.refresh()
+        try:
+            moved = self.backend.refresh()
+        except RuntimeError as e:   # the backend kept its window, frozen: go on with it
+            log.warning("refreshing the fixed-lag window failed: %s", str(e).strip().splitlines()[0:1])
+            return
         if moved is None:
             return
         handles = list(self.book.live.values())
