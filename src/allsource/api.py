@@ -256,6 +256,10 @@ class SensorPlugin:
     # note says why (no factor per reading, or a mixture of its own)
     noise_mixture: ClassVar[bool] = True
     noise_mixture_note: ClassVar[str] = ""
+    # True: the type's own variables stay observed after their first observers leave a fixed-lag
+    # window (landmarks), so a linearization point frozen by the marginal goes stale; the
+    # estimator's `refresh_frozen: auto` then refreshes the window (docs/cameras.md)
+    refresh_frozen: ClassVar[bool] = False
     # What the rest of allsource takes from the type's module, each optional:
     # - simulate(truth, config, sim, rig, rng), a classmethod: the simulator model, the type's
     #   readings (a list of Measurement) along the ground truth (allsource.sim_api has its

@@ -201,13 +201,13 @@ class EstimatorConfig(_Strict):
                                          "smoother's default)")
     # iSAM2 never relinearizes a variable of a marginal factor again: a landmark whose leaving
     # observations joined the marginal stayed where it was first triangulated while later frames
-    # saw it, and IMU + cameras ran away (docs/cameras.md, "Under the fixed-lag backend"). Off by
-    # default: a refresh costs about one update (the demo, no camera: 2.5x the CPU per update)
-    refresh_frozen: bool = Field(
-        False, description="fixed lag: when a variable of a marginal factor has moved from its "
+    # saw it, and IMU + cameras ran away (docs/cameras.md, "Under the fixed-lag backend"). A
+    # refresh costs about one update, so `auto` turns it on only for the rigs that need it
+    refresh_frozen: bool | Literal["auto"] = Field(
+        "auto", description="fixed lag: when a variable of a marginal factor has moved from its "
         "linearization point by more than its relinearization threshold, the window starts afresh at "
-        "the current estimate (the marginals keep their Jacobians): for IMU + camera rigs without an "
-        "absolute sensor")
+        "the current estimate (the marginals keep their Jacobians). auto: on when a sensor type of the "
+        "rig keeps variables observed after their first observers leave (cameras' landmarks)")
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "

@@ -73,6 +73,13 @@ def _navigation_frame(pose: gtsam.Pose3) -> np.ndarray:
     return T
 
 
+def _refreshes(cfg, sensors: Plugins) -> bool:
+    """Whether the fixed-lag window is refreshed when a frozen variable goes stale."""
+    if cfg.refresh_frozen == "auto":
+        return any(type(p).refresh_frozen for p in sensors.plugins.values())
+    return bool(cfg.refresh_frozen)
+
+
 class Solver:
     def __init__(self, cfg, smoother: str, graph: StateGraph, book: FactorBook, ledger: Ledger,
                  sensors: Plugins, record: bool = False):
@@ -83,7 +90,7 @@ class Solver:
         self.ledger = ledger
         self.sensors = sensors
         thresholds = relinearize_thresholds(cfg, sensors.motion.variables)
-        stale = relinearize_threshold_vectors(cfg, sensors.motion.variables) if cfg.refresh_frozen else None
+        stale = relinearize_threshold_vectors(cfg, sensors.motion.variables) if _refreshes(cfg, sensors) else None
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
                                              stale)
         self.records: list[Transaction] | None = [] if record else None

@@ -71,6 +71,7 @@ class FrameRecord:
 class CameraSensor(SensorPlugin):
     noise_mixture = False
     noise_mixture_note = "its features become smart factors and landmarks per update, not a factor per reading"
+    refresh_frozen = True   # a landmark outlives the states that first saw it
     type_name = "camera"
     info = SensorInfo("extrinsic", "differential", ("pose",), 6)
     Noise = CameraNoise
