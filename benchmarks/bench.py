@@ -207,7 +207,9 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         rss = np.array(r["rss"])
         span = min(duration, 600.0)
         rp = timed_run(sim.rig, [m for m in sim.measurements if m.t_arrival <= span], sm, record=True)
-        replay_cpu, run_cpu = replay(rp["estimator"]), rp["cpu_s"]
+        # a rebuilt backend (a failed update) is not in the records: such a run has no replay
+        replay_cpu = None if rp["estimator"].failed_updates else replay(rp["estimator"])
+        run_cpu = rp["cpu_s"]
         del rp
         run = {
             "update_cpu_ms": _stats_ms(cpu), "update_wall_ms": _stats_ms(r["upd_wall"]),
@@ -217,7 +219,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                                      "max": int(r["callbacks"].max()) if len(cpu) else 0},
             "rss_mb": [[float(a), float(b)] for a, b in rss],
             "online_rms_m": st.rms_m, "online_nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma),
-            "replay_cpu_s": replay_cpu, "replay_ratio": run_cpu / replay_cpu if replay_cpu > 0 else None,
+            "replay_cpu_s": replay_cpu, "replay_ratio": run_cpu / replay_cpu if replay_cpu else None,
             "replay_span_s": span,
             "failed_updates": len(est.failed_updates), "rejections": sum(est.rejections.values()),
         }

@@ -313,7 +313,7 @@ def test_tracks_reach_stage_2_and_factors_are_in_the_graph(runs_30s):
 def test_stage_3_relative_criterion_adds_pose_only_factors():
     # the marginal criterion (default) is exercised on EuRoC below; in the simulator the
     # marginal carries the 0.5 m initial prior, so test the transition with `relative`
-    sc, ids = _scenario(12.0, ("cam_left",), maturity={"stage3_uncertainty": "relative"})
+    sc, ids = _scenario(12.0, ("cam_left",), maturity={"stage3_uncertainty": "relative", "stages": 3})
     rms, est = _run(sc, ids)
     eng = est.plugins["cam_left"].engine
     assert eng.stage_counts[3] > 10, eng.stage_counts       # measured 28

@@ -74,24 +74,6 @@ def test_cholesky_gives_way_to_qr_and_keeps_every_reading(monkeypatch):
     assert DROPPED not in est.rejections and est.factor_count("gps", window=True) == 4
 
 
-def test_fixed_lag_goes_back_to_cholesky_once_the_failed_window_has_left(monkeypatch):
-    est = Estimator(_rig("CHOLESKY"))   # fixed lag, 10 s window, 1 Hz updates
-    for m in _fixes(0.0, 0.8):
-        est.process(m)
-    _fail_next_update(monkeypatch, est.backend)
-    est.advance(1.0)
-    for t in range(1, 12):   # ten updates with QR (a window's worth), then Cholesky again
-        assert est.backend.params.getFactorization() == "QR"
-        for m in _fixes(t - 0.2, t + 0.8):
-            est.process(m)
-        est.advance(t + 1.0)
-    assert est.backend.params.getFactorization() == "CHOLESKY"   # rebuilt before the update at 12 s
-    assert est.factorization_fallbacks == 1 and est.rebuilds == 2 and len(est.failed_updates) == 1
-    assert DROPPED not in est.rejections
-    assert len(est.solutions) == 12
-    assert abs(est.solutions[-1].pose.translation()).max() < 0.5
-
-
 def test_without_rebuild_the_update_is_dropped_and_counted(monkeypatch):
     est = Estimator(_rig())
     est.rebuild_on_failure = False

@@ -11,7 +11,6 @@ covariances, and the smoothed trajectory.
 from __future__ import annotations
 
 import logging
-import math
 from collections import Counter, deque
 from dataclasses import dataclass
 
@@ -83,7 +82,8 @@ class Solver:
         self.book = book
         self.ledger = ledger
         self.sensors = sensors
-        self.backend: Backend = make_backend(smoother, self._params(cfg.factorization))
+        thresholds = relinearize_thresholds(cfg, sensors.motion.variables)
+        self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"))
         self.records: list[Transaction] | None = [] if record else None
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
@@ -97,27 +97,11 @@ class Solver:
         self.generation = 0   # bumped whenever the estimate changes (caches of it are stale)
         self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
         self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
-        # fixed lag, after Cholesky gave way to QR: updates until the window that failed has left
-        # and Cholesky is tried again (None: not falling back)
-        self._qr_left: int | None = None
-
-    def _params(self, factorization: str) -> gtsam.ISAM2Params:
-        return isam2_params(self.cfg.model_copy(update={"factorization": factorization}),
-                            relinearize_thresholds(self.cfg, self.sensors.motion.variables),
-                            reuse_slots=self.smoother != "full")
 
     # ------------------------------------------------------------------ commit
     def recover(self) -> None:
         """Before an update: a backend found indeterminate when it was read is
-        rebuilt afresh from what it holds, in a new order; one that fell back
-        from Cholesky to QR goes back to Cholesky once the window that failed
-        has left it (QR costs Cholesky's several times over on a camera rig)."""
-        if self._qr_left == 0:
-            self._qr_left = None
-            self.backend.params = self._params(self.cfg.factorization)
-            log.info("back from QR to Cholesky")
-            self.book.take_removals()
-            self._rebuild([], gtsam.Values())
+        rebuilt afresh from what it holds, in a new order."""
         if self._indeterminate is None:
             return
         self.failed_updates.append(f"indeterminate after an update: {' '.join(self._indeterminate)}")
@@ -138,8 +122,6 @@ class Solver:
                 self._failed(txn, e)
                 return None
             self.last_update = res
-            if self._qr_left:
-                self._qr_left -= 1
             self.book.committed(txn.handles, res.slots)
             self.graph.committed.update(txn.values.keys())
             self._changed()
@@ -169,10 +151,11 @@ class Solver:
         if self.backend.params.getFactorization() == "CHOLESKY":
             # Cholesky squares the condition number: what fails it, QR solves. Go on with
             # QR from here (rebuilt with this update's factors, so no reading is lost)
-            self.backend.params = self._params("QR")   # the rebuild makes a new one with these
+            self.backend.params = isam2_params(   # the rebuild makes a new one with these
+                self.cfg.model_copy(update={"factorization": "QR"}),
+                relinearize_thresholds(self.cfg, self.sensors.motion.variables),
+                reuse_slots=self.smoother != "full")
             self.factorization_fallbacks += 1
-            if self.smoother != "full":   # the full history keeps what failed: QR from here on
-                self._qr_left = max(1, math.ceil(self.cfg.lag_s * self.cfg.output_rate_hz))
             log.warning("switched the backend from Cholesky to QR")
             self._rebuild(txn.handles, txn.values, everything=True)
         elif self.rebuild_on_failure:

@@ -18,9 +18,6 @@ estimator:
   relinearize_rotation_rad: 0.01
   relinearize_velocity_mps: 0.1
   relinearize_other: 0.1
-  # Cholesky: the window's elimination is a fifth of QR's (seed 20, 60 s: 5.5 s against 26.2 s of
-  # iSAM2 updates, the same RMS); a failed Cholesky update is redone with QR (core/solver.py)
-  factorization: CHOLESKY
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 0.1
@@ -43,6 +40,9 @@ sensors:
       intrinsics: {fx: 400, fy: 400, cx: 320, cy: 240}
       image_size: [640, 480]
       selection: {enabled: true, max_stage1: 100}
+      # stages 1-2: with IMU + cameras alone no landmark's marginal reaches stage 3's 5 cm (the
+      # initial 0.5 m prior is in it), and its marginal checks were a sixth of the run (seed 20)
+      maturity: {stages: 2}
     cost: {power_w: 2.0, compute: 5.0}
     sim:
       truth: {landmarks_per_m: 5.0, tracks_moving: 90, tracks_stopped: 260}
