@@ -91,3 +91,23 @@ def test_the_window_marginal_is_the_whole_problem_marginal(run):
         assert b.estimate().atPose3(X(i)).equals(_truth(i), 1e-9)
         np.testing.assert_allclose(b.marginal_covariance(X(i)), whole.marginalCovariance(X(i)),
                                    rtol=1e-8, atol=1e-12)
+
+
+def test_a_marginal_cholesky_cannot_take_is_read_by_qr(run):
+    """The marginal is eliminated by Cholesky (cheap); where that fails, iSAM2's own
+    marginalCovariance (the backend's factorization, QR by default) reads it."""
+    _, b, _ = run
+    qr = b._isam.marginalCovariance(X(N - 1))
+
+    class NoCholesky:
+        def __init__(self, isam):
+            self._isam = isam
+
+        def marginalFactor(self, key):
+            raise RuntimeError("Indeterminant linear system detected")
+
+        def __getattr__(self, name):
+            return getattr(self._isam, name)
+
+    b._isam = NoCholesky(b._isam)
+    np.testing.assert_array_equal(b.marginal_covariance(X(N - 1)), qr)

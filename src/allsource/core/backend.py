@@ -119,7 +119,13 @@ class _Isam2Readout:
         return self._isam.calculateEstimate(gtsam.KeyVector(sorted(keys)))
 
     def marginal_covariance(self, key: int) -> np.ndarray:
-        return self._isam.marginalCovariance(key)
+        # the marginal eliminated by Cholesky (the Bayes tree's default), whatever the
+        # factorization: with QR, iSAM2's marginalCovariance eliminates the cliques on the way
+        # by QR, and the newest state's was a third of a camera rig's run. QR where Cholesky fails
+        try:
+            return np.linalg.inv(self._isam.marginalFactor(key).information())
+        except RuntimeError:
+            return self._isam.marginalCovariance(key)
 
     def joint_marginal_information(self, keys: list[int]) -> np.ndarray:
         return self._isam.jointMarginalInformation(gtsam.KeyVector(keys)).fullMatrix()
