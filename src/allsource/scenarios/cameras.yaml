@@ -41,7 +41,7 @@ sensors:
       image_size: [640, 480]
       selection: {enabled: true, max_stage1: 100}
       # stages 1-2: with IMU + cameras alone no landmark's marginal reaches stage 3's 5 cm (the
-      # initial 0.5 m prior is in it), and its marginal checks were a sixth of the run (seed 20)
+      # initial 0.5 m prior is in it), and its marginal checks cost 7 % of the run (seed 20, 60 s)
       maturity: {stages: 2}
     cost: {power_w: 2.0, compute: 5.0}
     sim:
