@@ -194,3 +194,23 @@ def test_a_refresh_that_cannot_be_solved_keeps_the_window():
     for k in before.keys():
         np.testing.assert_allclose(after.atPoint3(k), before.atPoint3(k), atol=1e-12)
     assert b.refresh() is not None   # and it still refreshes once the update solves
+
+
+def test_a_marginal_cholesky_cannot_take_is_read_by_qr(run):
+    """The marginal is eliminated by Cholesky (cheap); where that fails, iSAM2's own
+    marginalCovariance (the backend's factorization, QR by default) reads it."""
+    _, b, _ = run
+    qr = b._isam.marginalCovariance(X(N - 1))
+
+    class NoCholesky:
+        def __init__(self, isam):
+            self._isam = isam
+
+        def marginalFactor(self, key):
+            raise RuntimeError("Indeterminant linear system detected")
+
+        def __getattr__(self, name):
+            return getattr(self._isam, name)
+
+    b._isam = NoCholesky(b._isam)
+    np.testing.assert_array_equal(b.marginal_covariance(X(N - 1)), qr)
