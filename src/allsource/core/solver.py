@@ -74,7 +74,8 @@ def _navigation_frame(pose: gtsam.Pose3) -> np.ndarray:
 
 
 def _refreshes(cfg, sensors: Plugins) -> bool:
-    """Whether the fixed-lag window is refreshed when a frozen variable goes stale."""
+    """Whether the fixed-lag window is refreshed when a frozen variable goes stale
+    (auto: while a sensor of a type that needs it is plugged in)."""
     if cfg.refresh_frozen == "auto":
         return any(type(p).refresh_frozen for p in sensors.plugins.values())
     return bool(cfg.refresh_frozen)
@@ -90,9 +91,10 @@ class Solver:
         self.ledger = ledger
         self.sensors = sensors
         thresholds = relinearize_thresholds(cfg, sensors.motion.variables)
-        stale = relinearize_threshold_vectors(cfg, sensors.motion.variables) if _refreshes(cfg, sensors) else None
+        # the refresh's thresholds are always given: whether it runs is asked at each update,
+        # so a camera plugged in while running turns it on
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
-                                             stale)
+                                             relinearize_threshold_vectors(cfg, sensors.motion.variables))
         self.records: list[Transaction] | None = [] if record else None
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
@@ -154,6 +156,8 @@ class Solver:
     def _refresh(self) -> None:
         """A backend whose frozen variables went stale starts afresh at the
         current estimate (`Backend.refresh`): the live factors take their new slots."""
+        if not _refreshes(self.cfg, self.sensors):
+            return
         try:
             moved = self.backend.refresh()
         except RuntimeError as e:   # the backend kept its window, frozen: go on with it
