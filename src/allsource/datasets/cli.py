@@ -63,12 +63,14 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                                      "(a second time column, as UrbanNav's, is skipped)"),
           mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
+          signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
+                                      "e.g. G:C1C,C:C2I (systems G R E C J)"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
     """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
     Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
     import numpy as np
-    from ..gnss.rinex import RinexError
+    from ..gnss.rinex import RinexError, parse_signals
     from ..gnss.solve import Settings
     from .base import write_dataset
     from .rinex import load_rinex
@@ -81,12 +83,13 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
             lla = np.column_stack([d[:, 0], d[:, -3:]])
             t_range = (float(lla[0, 0]), float(lla[-1, 0]))
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
-                        doppler=doppler, name=obs.stem, mixture=True if mixture else None)
+                        doppler=doppler, name=obs.stem, mixture=True if mixture else None,
+                        signals=parse_signals(signals))
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")
         raise typer.Exit(2)
     for n in ds.notes:
-        console.print(n)
+        console.print(f"[yellow]{n}[/yellow]" if n.startswith("warning:") else n)
     for k, p in paths.items():
         console.print(f"{k}: {p}")

@@ -23,30 +23,33 @@ Tsim Sha Tsui, its surveyed point as truth over GPS seconds 270149-270305.
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pymap3d
 
 from ..geodesy import delta_range_value, ecef_to_nav, enu_from_ecef_rotation, pseudorange_value
-from ..gnss.rinex import read_nav, read_obs
+from ..gnss.rinex import SYSTEM_NAMES, read_nav, read_obs
 from ..gnss.solve import Settings, solve_epoch
 from ..measurement import Measurement
 from ..rig import Origin, parse_rig
 from .base import Dataset, GroundTruth
 from .paths import shared_data_dir
 
-SYSTEM_NAMES = {"G": "GPS", "R": "GLONASS", "E": "Galileo", "C": "BeiDou", "J": "QZSS"}
-
-
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
-               doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None) -> Dataset:
+               doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
+               signals: dict | None = None) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
     `t_range`: (first, last) GPS tow to keep; `obs`: already read observations;
-    `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one)."""
+    `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one);
+    `signals`: {system: code} instead of the default choice (gnss/rinex.py).
+    A system with observations and navigation data that gives no range is
+    named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
     if obs is None:
-        obs = read_obs(obs_path, st.systems, tlim=None if t_range is None else _gps_window(obs_path, t_range))
+        obs = read_obs(obs_path, st.systems, signals,
+                       tlim=None if t_range is None else _gps_window(obs_path, t_range))
     ephs, iono = read_nav(nav_paths)
     iono_coef = iono.get("GPS")
     tows = np.array([obs.tow(i) for i in range(len(obs.t))])
@@ -112,9 +115,42 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
         tt, pt = wls_t, np.full_like(wls_p, np.nan)
     truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)", same_frame=True)
     used = ", ".join(SYSTEM_NAMES.get(s, s) for s in sorted(systems))
-    return Dataset(name, rig, ms, truth, notes=[f"{len(wls_t)} epochs, systems {used}",
-                                                 "wls: the per-epoch weighted least-squares fix"],
-                   extra={"wls": (wls_t, wls_p), "wls_cov": wls_c})
+    sig = ", ".join(f"{SYSTEM_NAMES.get(k, k)} C{v}" for k, v in sorted(obs.signals.items()))
+    counts, dropped = _system_counts(obs, keep, ephs, Counter(m.sensor_id[3:] for m in ms
+                                                              if m.sensor_id.startswith("pr_")))
+    notes = [f"{len(wls_t)} epochs, systems {used}", f"signals {sig} (RINEX {obs.version:g})", counts,
+             "wls: the per-epoch weighted least-squares fix"]
+    notes += [f"warning: {SYSTEM_NAMES.get(k, k)} gives no range: {why}" for k, why in dropped.items()]
+    return Dataset(name, rig, ms, truth, notes=notes,
+                   extra={"wls": (wls_t, wls_p), "wls_cov": wls_c, "dropped": dropped})
+
+
+def _system_counts(obs, keep, ephs, ranges: Counter) -> tuple[str, dict[str, str]]:
+    """The note 'GPS 5120 code observations -> 2421 ranges, ...' and, for each
+    system with observations and broadcast messages but no range, why."""
+    tow = np.array([obs.tow(i) for i in np.flatnonzero(keep)])
+    parts, dropped = [], {}
+    for k in sorted(obs.in_file):
+        cols = [j for j, sv in enumerate(obs.sv) if sv[0] == k]
+        n_obs = int(np.isfinite(obs.code[np.ix_(keep, cols)]).sum()) if cols else 0
+        n_nav = sum(len(v) for sv, v in ephs.by_sv.items() if sv[0] == k)
+        if not n_obs and not n_nav:
+            continue
+        parts.append(f"{SYSTEM_NAMES.get(k, k)} {n_obs} code observations, {n_nav} broadcast messages "
+                     f"-> {ranges.get(k, 0)} ranges")
+        if ranges.get(k, 0) or not n_nav or not obs.in_file[k]:
+            continue
+        if k not in obs.signals:
+            dropped[k] = (f"none of its signals ({', '.join('C' + c for c in obs.in_file[k])}) is one the front "
+                          "end reads; name one with --signals")
+        elif not n_obs:
+            dropped[k] = f"no C{obs.signals[k]} code observation in the epochs read"
+        elif not any(ephs.pick(obs.sv[j], t) is not None for j in cols for t in tow[::max(len(tow) // 20, 1)]):
+            dropped[k] = (f"{n_obs} code observations, {n_nav} broadcast messages, none healthy and within "
+                          "its validity at the epochs (a navigation file of another day?)")
+        else:
+            dropped[k] = f"{n_obs} code observations, all below the elevation or C/N0 mask"
+    return "; ".join(parts), dropped
 
 
 def _gps_window(obs_path, t_range):

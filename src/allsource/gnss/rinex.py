@@ -6,8 +6,13 @@ objects. RINEX 3 navigation records are read here, field by field: georinex
 spare fields (as the Hong Kong SatRef files do); RINEX 2 navigation files go
 through georinex.
 
-Signals read: GPS, Galileo, QZSS and GLONASS C1C/D1C/S1C, BeiDou C1I/D1I/S1I
-(B1I). Another signal can be asked for per system (`signals`).
+Signals: per system the first of `SIGNAL_PRIORITY` that the file's header
+lists (the L1 / E1 / B1I signals first: the broadcast group delay and the
+Klobuchar model are theirs). BeiDou B1I is `C2I` from RINEX 3.03 on and
+`C1I` in 3.02 (where band 1 is B1; from 3.03 band 1 is B1C at 1575.42 MHz).
+Another signal can be asked for per system (`signals`, e.g. {"C": "7I"}):
+its carrier frequency scales the ionosphere and the Doppler; the broadcast
+group delay stays that of the default signal.
 """
 
 from __future__ import annotations
@@ -26,8 +31,25 @@ BDT_EPOCH = np.datetime64("2006-01-01T00:00:00")
 # GPS - UTC leap seconds from each date on
 LEAP_SECONDS = [(np.datetime64("2012-07-01"), 16), (np.datetime64("2015-07-01"), 17),
                 (np.datetime64("2017-01-01"), 18)]
-SIGNALS = {"G": "1C", "E": "1C", "J": "1C", "R": "1C", "C": "1I"}
-FREQ = {"G": 1575.42e6, "E": 1575.42e6, "J": 1575.42e6, "C": 1561.098e6}
+# per system, the codes (band + attribute) in order of preference
+SIGNAL_PRIORITY = {
+    "G": ["1C", "1X", "1L", "1S", "1W", "1P", "2L", "2X", "2S", "2W", "5Q", "5X", "5I"],
+    "J": ["1C", "1X", "1L", "1S", "2L", "2X", "2S", "5Q", "5X", "5I"],
+    "E": ["1C", "1X", "1B", "7Q", "7X", "7I", "5Q", "5X", "5I"],
+    "R": ["1C", "1P", "2C", "2P"],
+    "C": ["2I", "2X", "2Q", "7I", "7X", "7Q", "6I", "6X", "6Q", "1P", "1X", "1D"],
+}
+SIGNAL_PRIORITY_302 = {**SIGNAL_PRIORITY, "C": ["1I", "1X", "1Q", "2I", "2X", "2Q", "7I", "7X", "7Q", "6I",
+                                                "6X", "6Q"]}
+# carrier frequency (Hz) per system and band; GLONASS FDMA bands 1 and 2 by channel (glonass_frequency)
+BANDS = {
+    "G": {"1": 1575.42e6, "2": 1227.60e6, "5": 1176.45e6},
+    "J": {"1": 1575.42e6, "2": 1227.60e6, "5": 1176.45e6, "6": 1278.75e6},
+    "E": {"1": 1575.42e6, "5": 1176.45e6, "7": 1207.14e6, "8": 1191.795e6, "6": 1278.75e6},
+    "C": {"1": 1575.42e6, "2": 1561.098e6, "5": 1176.45e6, "7": 1207.14e6, "8": 1191.795e6, "6": 1268.52e6},
+    "R": {"3": 1202.025e6, "4": 1600.995e6, "6": 1248.06e6},
+}
+SYSTEMS = "GRECJ"
 
 
 class RinexError(ValueError):
@@ -60,8 +82,82 @@ def leap_seconds(t) -> int:
     return n
 
 
-def glonass_frequency(channel: int) -> float:
-    return 1602e6 + channel * 0.5625e6
+def glonass_frequency(channel: int, band: str = "1") -> float:
+    return 1246e6 + channel * 0.4375e6 if band == "2" else 1602e6 + channel * 0.5625e6
+
+
+def carrier_hz(system: str, code: str, version: float, channel: int = 0) -> float:
+    """The carrier frequency of signal `code` (e.g. "2I") of a system in a RINEX `version` file."""
+    band = code[0]
+    if system == "R" and band in "12":
+        return glonass_frequency(channel, band)
+    if system == "C" and band == "1" and version < 3.03:
+        return BANDS["C"]["2"]          # 3.02's band 1 is B1 (B1I)
+    try:
+        return BANDS[system][band]
+    except KeyError:
+        raise RinexError(f"no carrier frequency for {system} band {band}") from None
+
+
+def header_signals(path: Path) -> tuple[float, dict[str, list[str]]]:
+    """The RINEX version and, per system, the codes of its code observations
+    (SYS / # / OBS TYPES, continuation lines included)."""
+    version, types, sys = None, {}, None
+    with open(path, errors="replace") as f:
+        for ln in f:
+            label = ln[60:].strip()
+            if label == "RINEX VERSION / TYPE":
+                try:
+                    version = float(ln[:9])
+                except ValueError:
+                    raise RinexError(f"{path}: unreadable RINEX version {ln[:9].strip()!r}") from None
+            elif label == "SYS / # / OBS TYPES":
+                if ln[0] != " ":
+                    sys = ln[0]
+                types.setdefault(sys, []).extend(ln[7:58].split())
+            elif label == "END OF HEADER":
+                break
+    if version is None:
+        raise RinexError(f"{path}: no RINEX VERSION / TYPE line: not a RINEX file")
+    if version < 3:
+        raise RinexError(f"{path}: RINEX {version:g} observations are not read (RINEX 3.02 to 4 are); "
+                         "convert the file (gfzrnx, RTKLIB convbin)")
+    return version, {k: [t[1:] for t in v if t[0] == "C"] for k, v in types.items() if k}
+
+
+def parse_signals(text: str | None) -> dict[str, str]:
+    """'G:C1C,C:C2I' (or 'G:1C') -> {'G': '1C', 'C': '2I'}."""
+    out = {}
+    for part in filter(None, (p.strip() for p in (text or "").split(","))):
+        sys, _, code = part.partition(":")
+        code = code.strip().upper()
+        code = code[1:] if len(code) == 3 and code[0] == "C" else code
+        if sys.strip().upper() not in SYSTEMS or len(code) != 2 or not code[0].isdigit():
+            raise RinexError(f"signal {part!r}: expected SYSTEM:CODE with a system of {SYSTEMS}, e.g. G:C1C,C:C2I")
+        out[sys.strip().upper()] = code
+    return out
+
+
+def choose_signals(version: float, available: dict[str, list[str]], requested: dict | None = None) -> dict[str, str]:
+    """Per system in the file, the requested code or the first of the priority
+    list it has; a system with none of them is left out (load_rinex counts it)."""
+    prio = SIGNAL_PRIORITY_302 if version < 3.03 else SIGNAL_PRIORITY
+    out = {}
+    for sys, codes in available.items():
+        want = (requested or {}).get(sys)
+        if want is not None:
+            if want not in codes:
+                raise RinexError(f"{SYSTEM_NAMES.get(sys, sys)} signal C{want} is not in the file (it has "
+                                 f"{', '.join('C' + c for c in codes) or 'no code observation'})")
+            out[sys] = want
+        else:
+            best = next((c for c in prio.get(sys, []) if c in codes), None)
+            if best is not None:
+                out[sys] = best
+    return out
+
+
+SYSTEM_NAMES = {"G": "GPS", "R": "GLONASS", "E": "Galileo", "C": "BeiDou", "J": "QZSS"}
 
 
 @dataclass
@@ -74,20 +170,30 @@ class Observations:
     doppler: np.ndarray
     cn0: np.ndarray
     approx_ecef: np.ndarray | None   # the header's APPROX POSITION XYZ
+    version: float
+    signals: dict[str, str]          # system -> code read ("1C")
+    in_file: dict[str, list[str]]    # system -> the code observations the header lists
+
+    def carrier_hz(self, sv: str, channel: int = 0) -> float:
+        return carrier_hz(sv[0], self.signals[sv[0]], self.version, channel)
 
     def tow(self, i: int) -> float:
         return float(self.t[i] - 604800 * (self.t[i] // 604800))
 
 
-def read_obs(path: str | Path, systems: str = "GREC", signals: dict | None = None, tlim=None) -> Observations:
-    """`tlim`: (first, last) datetime64 GPS time to read (georinex skips the rest)."""
+def read_obs(path: str | Path, systems: str = SYSTEMS, signals: dict | None = None, tlim=None) -> Observations:
+    """`signals`: {system: code} to read instead of the default choice;
+    `tlim`: (first, last) datetime64 GPS time to read (georinex skips the rest)."""
     path = Path(path)
     if not path.is_file():
         raise RinexError(f"{path}: no such observation file")
-    sig = {**SIGNALS, **(signals or {})}
-    meas = sorted({f"{k}{sig[s]}" for s in systems for k in "CDS"})
+    version, available = header_signals(path)
+    sig = {k: v for k, v in choose_signals(version, available, signals).items() if k in systems}
+    if not sig:
+        raise RinexError(f"{path}: no code observation of {', '.join(SYSTEM_NAMES.get(s, s) for s in systems)}")
+    meas = sorted({f"{k}{c}" for c in sig.values() for k in "CDS"})
     kw = {} if tlim is None else {"tlim": tuple(np.datetime64(t, "us").astype(object) for t in tlim)}
-    ds = _load(path, use=list(systems), meas=meas, **kw)
+    ds = _load(path, use=sorted(sig), meas=meas, **kw)
     if ds.sizes.get("time", 0) == 0:
         raise RinexError(f"{path}: no observation epoch" + ("" if tlim is None else f" in {tlim[0]} .. {tlim[1]}"))
     if ds.attrs.get("rinextype") != "obs":
@@ -105,7 +211,8 @@ def read_obs(path: str | Path, systems: str = "GREC", signals: dict | None = Non
                 out[k][:, j] = ds[name].sel(sv=s).values
     pos = ds.attrs.get("position")
     approx = None if pos is None or not np.any(pos) else np.asarray(pos, float)
-    return Observations(gps_seconds(ds.time.values), sv, out["C"], out["D"], out["S"], approx)
+    return Observations(gps_seconds(ds.time.values), sv, out["C"], out["D"], out["S"], approx, version, sig,
+                        {k: v for k, v in available.items() if k in systems})
 
 
 def _tow(dt64, epoch) -> float:
@@ -248,4 +355,5 @@ def _message(sv: str, t, r: dict):
                   r.get("Cic", 0.0), r.get("Cis", 0.0), gd if _ok(gd) else 0.0, healthy)
 
 
-__all__ = ["Observations", "RinexError", "gps_seconds", "read_nav", "read_obs"]
+__all__ = ["Observations", "RinexError", "carrier_hz", "choose_signals", "gps_seconds", "header_signals",
+           "parse_signals", "read_nav", "read_obs"]

@@ -21,7 +21,7 @@ import pymap3d
 from ..geodesy import sagnac_corrected
 from .corrections import code_sigma_m, klobuchar_m, saastamoinen_m
 from .ephemeris import C_LIGHT, Ephemerides, satellite_velocity
-from .rinex import FREQ, Observations, glonass_frequency
+from .rinex import SYSTEMS, Observations
 
 
 @dataclass
@@ -50,13 +50,7 @@ class Settings:
     sigma0_m: float = 3.0           # code sigma at zenith and cn0_ref
     cn0_ref: float = 45.0
     doppler_sigma_mps: float = 0.5
-    systems: str = "GREC"
-
-
-def _freq(eph, sv: str) -> float:
-    if sv[0] == "R":
-        return glonass_frequency(eph.channel)
-    return FREQ.get(sv[0], FREQ["G"])
+    systems: str = SYSTEMS
 
 
 def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ecef, st: Settings,
@@ -66,7 +60,7 @@ def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ec
     out = []
     for j, sv in enumerate(obs.sv):
         code, cn0 = obs.code[i, j], obs.cn0[i, j]
-        if sv[0] not in st.systems or not math.isfinite(code) or code < 1e7 or code > 5e7:
+        if sv[0] not in st.systems or sv[0] not in obs.signals or not math.isfinite(code) or code < 1e7 or code > 5e7:
             continue
         if apply_mask and math.isfinite(cn0) and cn0 < st.cn0_mask:
             continue
@@ -86,7 +80,7 @@ def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ec
             az, el = 0.0, math.pi / 2
         if apply_mask and el < math.radians(st.elevation_mask_deg):
             continue
-        f = _freq(eph, sv)
+        f = obs.carrier_hz(sv, eph.channel if sv[0] == "R" else 0)
         io = klobuchar_m(iono_coef, lat, lon, el, az, tow, f) if el > 0 else 0.0
         tr = saastamoinen_m(lat, h, el) if np.linalg.norm(rx_ecef) > 1e6 else 0.0
         dop = obs.doppler[i, j]

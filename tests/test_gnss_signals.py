@@ -1,0 +1,96 @@
+"""The RINEX front end's signal choice per system and RINEX version, the
+--signals option, and the warning for a constellation that gives no range."""
+
+import math
+
+import numpy as np
+import pytest
+
+from allsource.datasets.rinex import _system_counts
+from allsource.gnss.ephemeris import Ephemerides, Kepler
+from allsource.gnss.rinex import (Observations, RinexError, carrier_hz, choose_signals, header_signals,
+                                  parse_signals)
+
+DATA19 = "urbannav_tst2019"
+
+
+def _header(tmp_path, version: str, lines: list[str]):
+    body = [f"{version:>9}           OBSERVATION DATA    M: Mixed".ljust(60) + "RINEX VERSION / TYPE"]
+    body += [ln.ljust(60) + "SYS / # / OBS TYPES" for ln in lines]
+    body.append("".ljust(60) + "END OF HEADER")
+    p = tmp_path / f"h{version}.obs"
+    p.write_text("\n".join(body) + "\n")
+    return p
+
+
+def test_beidou_b1i_label_follows_the_rinex_version(tmp_path):
+    """B1I is C1I in 3.02 and C2I from 3.03 on; both are 1561.098 MHz, while 3.04's C1P is B1C at 1575.42."""
+    v, av = header_signals(_header(tmp_path, "3.02", ["G    4 C1C L1C D1C S1C", "C    8 C1I L1I D1I S1I C7I L7I D7I S7I"]))
+    assert v == 3.02 and av == {"G": ["1C"], "C": ["1I", "7I"]}
+    assert choose_signals(v, av) == {"G": "1C", "C": "1I"}
+    assert carrier_hz("C", "1I", v) == pytest.approx(1561.098e6)
+    v, av = header_signals(_header(tmp_path, "3.03", ["C    4 C2I L2I D2I S2I"]))
+    assert choose_signals(v, av) == {"C": "2I"}
+    v, av = header_signals(_header(tmp_path, "3.04", ["C    8 C1P L1P D1P S1P C2I L2I D2I S2I"]))
+    assert choose_signals(v, av) == {"C": "2I"}                       # B1I first: TGD1 is its group delay
+    assert carrier_hz("C", "1P", v) == pytest.approx(1575.42e6) and carrier_hz("C", "2I", v) == pytest.approx(
+        1561.098e6)
+    # a long list continues on the next line; GLONASS FDMA by channel; 4.00 reads as 3.04
+    v, av = header_signals(_header(tmp_path, "4.00", [
+        "E   16 C1X L1X D1X S1X C5X L5X D5X S5X C7X L7X D7X S7X C8X", "       L8X D8X S8X",
+        "R    8 C2P L2P D2P S2P C1P L1P D1P S1P"]))
+    assert av["E"] == ["1X", "5X", "7X", "8X"] and choose_signals(v, av) == {"E": "1X", "R": "1P"}
+    assert carrier_hz("R", "1C", v, channel=-7) == pytest.approx(1602e6 - 7 * 0.5625e6)
+    assert carrier_hz("R", "2P", v, channel=1) == pytest.approx(1246e6 + 0.4375e6)
+
+
+def test_requested_signals_are_checked(tmp_path):
+    assert parse_signals("G:C1C, c:2i") == {"G": "1C", "C": "2I"} and parse_signals(None) == {}
+    for bad in ("X:C1C", "G:L1C", "GC1C", "G:C1"):
+        with pytest.raises(RinexError, match="SYSTEM:CODE"):
+            parse_signals(bad)
+    v, av = header_signals(_header(tmp_path, "3.03", ["G    4 C1C L1C D1C S1C", "C    8 C2I L2I D2I S2I C7I L7I D7I S7I"]))
+    assert choose_signals(v, av, {"C": "7I"}) == {"G": "1C", "C": "7I"}
+    with pytest.raises(RinexError, match="BeiDou signal C1I is not in the file .it has C2I, C7I"):
+        choose_signals(v, av, {"C": "1I"})
+    (tmp_path / "r2.obs").write_text("     2.11           OBSERVATION DATA    G (GPS)".ljust(60) + "RINEX VERSION / TYPE\n")
+    with pytest.raises(RinexError, match="RINEX 2.11 observations are not read"):
+        header_signals(tmp_path / "r2.obs")
+
+
+def _kepler(sv: str, toe: float) -> Kepler:
+    return Kepler(sv, toe, toe, 0, 0, 0, math.sqrt(26_560e3), 0.0, 0.96, 1.0, 0.5, 0.3, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                  0, True)
+
+
+def test_a_constellation_without_ranges_is_named_with_its_count():
+    """GPS gives ranges; BeiDou has observations and messages, but every message is a day
+    off; Galileo's only signal is one the front end does not choose; QZSS has no messages."""
+    t = 2051 * 604800.0 + 46701.0 + np.arange(5)
+    sv = ["G01", "C11", "J02"]
+    code = np.full((5, 3), 2.2e7)
+    obs = Observations(t, sv, code, code * np.nan, code * 0 + 40.0, None, 3.03, {"G": "1C", "C": "2I", "J": "1C"},
+                       {"G": ["1C"], "C": ["2I"], "E": ["6C"], "J": ["1C"]})
+    ephs = Ephemerides([_kepler("G01", 46800.0), _kepler("C11", 46700.0 + 86400.0), _kepler("E05", 46700.0)])
+    note, dropped = _system_counts(obs, np.ones(5, bool), ephs, {"G": 5})
+    assert set(dropped) == {"C", "E"}
+    assert "5 code observations, 1 broadcast messages, none healthy and within its validity" in dropped["C"]
+    assert "none of its signals (C6C)" in dropped["E"] and "--signals" in dropped["E"]
+    assert "GPS 5 code observations, 1 broadcast messages -> 5 ranges" in note
+    assert "QZSS 5 code observations, 0 broadcast messages -> 0 ranges" in note
+
+
+@pytest.mark.slow
+@pytest.mark.needs_data(f"{DATA19}/COM3_190428_124409.obs", f"{DATA19}/hksc1180.19n", f"{DATA19}/hksc1180.19b")
+def test_urbannav_2019_keeps_gps_and_beidou(shared_data, tmp_path):
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    d = shared_data / DATA19
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
+                                 str(d / "hksc1180.19n"), "--nav", str(d / "hksc1180.19b"), "--out",
+                                 str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert "systems BeiDou, GPS" in r.output and "BeiDou C2I" in r.output and "warning" not in r.output
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
+                                 str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "C1I is not in the file (it has C2I)" in r.output
