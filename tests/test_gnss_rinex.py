@@ -174,7 +174,7 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     (tmp_path / "bad.csv").write_text("1,2\n")
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--truth",
                                  str(tmp_path / "bad.csv"), "--out", str(tmp_path / "b")])
-    assert r.exit_code == 2 and "4 columns" in r.output
+    assert r.exit_code == 2 and "2 columns in no layout" in r.output
 
 
 @pytest.mark.slow

@@ -94,3 +94,72 @@ def test_urbannav_2019_keeps_gps_and_beidou(shared_data, tmp_path):
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "C1I is not in the file (it has C2I)" in r.output
+
+
+# observations of UrbanNav 2019: GPS seconds since 1980 of the first and last epoch (week 2051)
+SPAN19 = (2051 * 604800.0 + 45873.997, 2051 * 604800.0 + 47633.001)
+
+
+def _truth(tmp_path, name: str, rows, header: str | None = None, sep: str = ","):
+    p = tmp_path / name
+    lines = ([header] if header else []) + [sep.join(f"{v:.9f}" for v in r) for r in rows]
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_truth_layouts_are_detected_and_named(tmp_path):
+    import pymap3d
+    from allsource.datasets.gnss_truth import read_truth
+    tow = 46701.0 + np.arange(4)
+    lat, lon, h = 22.30115538 + 1e-5 * np.arange(4), 114.179 + np.zeros(4), 6.6 + np.zeros(4)
+    lla = np.column_stack([lat, lon, h])
+    cases = {
+        "UrbanNav 2019": _truth(tmp_path, "u19.csv", np.column_stack([2051 + 0 * tow, tow, lla])),
+        "UrbanNav 2020": _truth(tmp_path, "u20.csv", np.column_stack([tow, tow, lla])),
+        "seconds of week, lat": _truth(tmp_path, "four.csv", np.column_stack([tow, lla])),
+        "CSV with a header: gps_time_ms (ms), week": _truth(
+            tmp_path, "hdr.csv", np.column_stack([tow * 1e3, 2051 + 0 * tow, lla]),
+            "GPS_Time_ms,Week,Latitude,Longitude,Height"),
+    }
+    for want, path in cases.items():
+        tr = read_truth(path, SPAN19)
+        assert want in tr.layout, (want, tr.layout)
+        np.testing.assert_allclose(tr.t, tow, atol=1e-9)
+        np.testing.assert_allclose(tr.lla, lla, atol=1e-9)
+    # TUM in ECEF with Unix times, and in a local frame with seconds since 1980
+    ecef = np.column_stack(pymap3d.geodetic2ecef(lat, lon, h))
+    unix = tow + 2051 * 604800.0 + 315964800.0 - 18
+    tr = read_truth(_truth(tmp_path, "e.tum", np.column_stack([unix, ecef, np.zeros((4, 3)), np.ones(4)]), sep=" "),
+                    SPAN19)
+    assert tr.layout == "TUM, ECEF positions, times in Unix seconds (UTC)"
+    np.testing.assert_allclose(tr.t, tow, atol=1e-6)
+    np.testing.assert_allclose(tr.lla, lla, atol=1e-6)
+    loc = np.column_stack([np.arange(4.0), np.zeros(4), np.zeros(4)])
+    tr = read_truth(_truth(tmp_path, "l.tum", np.column_stack([tow + 2051 * 604800.0, loc]), sep=" "), SPAN19)
+    assert "local frame" in tr.layout and "GPS seconds since 1980" in tr.layout and tr.lla is None
+    np.testing.assert_allclose(tr.local, loc)
+
+
+def test_truth_off_the_observations_names_the_likely_cause(tmp_path):
+    from allsource.datasets.gnss_truth import TruthError, read_truth
+    tow = 46701.0 + np.arange(20)
+    lla = np.tile([22.3, 114.18, 6.6], (20, 1))
+    cases = {
+        "a week column taken as time": np.column_stack([2051 + 0 * tow, lla]),       # week, lat, lon, h
+        "milliseconds taken as seconds": np.column_stack([tow * 1e3, lla]),
+        "another day or drive": np.column_stack([tow + 40000, lla]),
+    }
+    for why, rows in cases.items():
+        with pytest.raises(TruthError, match=why):
+            read_truth(_truth(tmp_path, "t.csv", rows), SPAN19)
+    wednesday = (SPAN19[0] + 3 * 86400, SPAN19[1] + 3 * 86400)
+    with pytest.raises(TruthError, match="seconds of the day"):
+        read_truth(_truth(tmp_path, "t.csv", np.column_stack([tow, lla])), wednesday)
+    # a 30 s file, its times in UTC where GPS time is meant, just before the first epoch
+    short = np.column_stack([45873.0 - 18 + np.arange(12.0), np.tile([22.3, 114.18, 6.6], (12, 1))])
+    with pytest.raises(TruthError, match="UTC times: GPS time is UTC . 18 s"):
+        read_truth(_truth(tmp_path, "utc.csv", short), SPAN19)
+    with pytest.raises(TruthError, match="2 columns in no layout"):
+        read_truth(_truth(tmp_path, "bad.csv", [[1, 2]]), SPAN19)
+    with pytest.raises(TruthError, match="without a time, latitude"):
+        read_truth(_truth(tmp_path, "h.csv", [[1, 2, 3]], "a,b,c"), SPAN19)

@@ -59,8 +59,9 @@ def convert(name: str = typer.Argument(..., help="data set name (see `allsource 
 def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
           out: Path = typer.Option(Path("out/rinex"), "--out", "-o", help="output folder"),
-          truth: Path = typer.Option(None, help="truth CSV: GPS seconds of week, latitude, longitude, height "
-                                     "(a second time column, as UrbanNav's, is skipped)"),
+          truth: Path = typer.Option(None, help="truth file, its layout detected: UrbanNav 2019 (week, seconds "
+                                     "of week, lat, lon, height) or 2020, tow lat lon height, TUM, a CSV with "
+                                     "a header"),
           mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
@@ -70,21 +71,24 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
     """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
     Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
     import numpy as np
-    from ..gnss.rinex import RinexError, parse_signals
+    from ..gnss.rinex import RinexError, obs_time_span, parse_signals
     from ..gnss.solve import Settings
     from .base import write_dataset
+    from .gnss_truth import read_truth
     from .rinex import load_rinex
-    lla, t_range = None, None
+    lla, local, t_range = None, None, None
     try:
         if truth is not None:
-            d = np.loadtxt(truth, delimiter=",", ndmin=2)
-            if d.shape[1] not in (4, 5):
-                raise ValueError(f"{truth}: 4 columns (tow, lat, lon, height) expected, found {d.shape[1]}")
-            lla = np.column_stack([d[:, 0], d[:, -3:]])
-            t_range = (float(lla[0, 0]), float(lla[-1, 0]))
+            tr = read_truth(truth, obs_time_span(obs))
+            console.print(f"truth: {tr.layout}")
+            t_range = (float(tr.t.min()), float(tr.t.max()))
+            if tr.lla is not None:
+                lla = np.column_stack([tr.t, tr.lla])
+            else:
+                local = (tr.t, tr.local)
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
-                        signals=parse_signals(signals))
+                        signals=parse_signals(signals), truth_local=local)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")

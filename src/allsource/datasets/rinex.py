@@ -30,7 +30,7 @@ import numpy as np
 import pymap3d
 
 from ..geodesy import delta_range_value, ecef_to_nav, enu_from_ecef_rotation, pseudorange_value
-from ..gnss.rinex import SYSTEM_NAMES, read_nav, read_obs
+from ..gnss.rinex import GPS_EPOCH, SYSTEM_NAMES, obs_time_span, read_nav, read_obs
 from ..gnss.solve import Settings, solve_epoch
 from ..measurement import Measurement
 from ..rig import Origin, parse_rig
@@ -39,8 +39,10 @@ from .paths import shared_data_dir
 
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
                doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
-               signals: dict | None = None) -> Dataset:
+               signals: dict | None = None, truth_local: tuple | None = None) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
+    `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
+    estimate is aligned to them);
     `t_range`: (first, last) GPS tow to keep; `obs`: already read observations;
     `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one);
     `signals`: {system: code} instead of the default choice (gnss/rinex.py).
@@ -111,9 +113,13 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     if truth_lla is not None:
         tt = truth_lla[:, 0]
         pt = np.array([ecef_to_nav(pymap3d.geodetic2ecef(*row[1:4]), origin) for row in truth_lla])
+    elif truth_local is not None:
+        tt, pt = truth_local
     else:
         tt, pt = wls_t, np.full_like(wls_p, np.nan)
-    truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)", same_frame=True)
+    truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)"
+                        if truth_local is None else "antenna position in the truth file's own frame",
+                        same_frame=truth_local is None)
     used = ", ".join(SYSTEM_NAMES.get(s, s) for s in sorted(systems))
     sig = ", ".join(f"{SYSTEM_NAMES.get(k, k)} C{v}" for k, v in sorted(obs.signals.items()))
     counts, dropped = _system_counts(obs, keep, ephs, Counter(m.sensor_id[3:] for m in ms
@@ -156,30 +162,21 @@ def _system_counts(obs, keep, ephs, ranges: Counter) -> tuple[str, dict[str, str
 def _gps_window(obs_path, t_range):
     """GPS seconds of week -> datetime64 bounds in the observation file's week
     (from its TIME OF FIRST OBS header line)."""
-    from ..gnss.rinex import GPS_EPOCH, RinexError
-    with open(obs_path, errors="replace") as f:
-        for ln in f:
-            if "TIME OF FIRST OBS" in ln:
-                y, mo, d, h, mi = (int(v) for v in ln.split()[:5])
-                first = np.datetime64(f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}")
-                break
-            if "END OF HEADER" in ln:
-                raise RinexError(f"{obs_path}: no TIME OF FIRST OBS in the header: give no time range")
-    week = (first - GPS_EPOCH) // np.timedelta64(604800, "s")
-    start = GPS_EPOCH + np.timedelta64(int(week) * 604800, "s")
+    first, _ = obs_time_span(obs_path)
+    start = GPS_EPOCH + np.timedelta64(int(first // 604800) * 604800, "s")
     return (start + np.timedelta64(int(np.floor(t_range[0] - 1)), "s"),
             start + np.timedelta64(int(np.ceil(t_range[1] + 1)), "s"))
 
 
 def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None) -> Dataset:
     folder = Path(folder) if folder is not None else shared_data_dir() / "urbannav_tst2"
+    from .gnss_truth import read_truth
     from .paths import require
     obs_path = require(folder / "2020_06_03_TST_03.obs", "UrbanNav TST observations")
     navs = [require(folder / f"hksc155c.20{k}", "UrbanNav TST navigation") for k in "nglb"]
-    gt = np.loadtxt(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), delimiter=",", ndmin=2)
-    truth = np.column_stack([gt[:, 0], gt[:, 2:5]])
-    return load_rinex(obs_path, navs, truth, (float(gt[0, 0]), float(gt[-1, 0])), doppler=doppler,
-                      name="urbannav_tst2", obs=obs, mixture=mixture)
+    tr = read_truth(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), obs_time_span(obs_path))
+    return load_rinex(obs_path, navs, np.column_stack([tr.t, tr.lla]), (float(tr.t[0]), float(tr.t[-1])),
+                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture)
 
 
 __all__ = ["load_rinex", "load_urbannav_tst"]

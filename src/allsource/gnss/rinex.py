@@ -215,6 +215,39 @@ def read_obs(path: str | Path, systems: str = SYSTEMS, signals: dict | None = No
                         {k: v for k, v in available.items() if k in systems})
 
 
+def _epoch_seconds(fields: list[str]) -> float:
+    y, mo, d, h, mi = (int(v) for v in fields[:5])
+    t = np.datetime64(f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}") + np.timedelta64(round(float(fields[5]) * 1e6),
+                                                                                       "us")
+    return float(gps_seconds(np.array([t]))[0])
+
+
+def obs_time_span(path: str | Path) -> tuple[float, float | None]:
+    """First and last epoch (GPS seconds since the GPS epoch) of an observation
+    file: TIME OF FIRST OBS, and TIME OF LAST OBS or else the last epoch line."""
+    first = last = None
+    with open(path, errors="replace") as f:
+        for ln in f:
+            label = ln[60:].strip()
+            try:
+                if label == "TIME OF FIRST OBS":
+                    first = _epoch_seconds(ln.split())
+                elif label == "TIME OF LAST OBS":
+                    last = _epoch_seconds(ln.split())
+            except ValueError:
+                raise RinexError(f"{path}: unreadable {label} line") from None
+            if label == "END OF HEADER":
+                break
+        if first is None:
+            raise RinexError(f"{path}: no TIME OF FIRST OBS in the header")
+        if last is None:
+            f.seek(max(f.seek(0, 2) - 65536, 0))
+            tail = [ln for ln in f.read().splitlines() if ln.startswith("> ")]
+            if tail:
+                last = _epoch_seconds(tail[-1][2:].split())
+    return first, last
+
+
 def _tow(dt64, epoch) -> float:
     s = (np.datetime64(dt64, "ns") - epoch).astype("timedelta64[ns]").astype(np.int64) * 1e-9
     return float(s % 604800.0)
@@ -356,4 +389,4 @@ def _message(sv: str, t, r: dict):
 
 
 __all__ = ["Observations", "RinexError", "carrier_hz", "choose_signals", "gps_seconds", "header_signals",
-           "parse_signals", "read_nav", "read_obs"]
+           "obs_time_span", "parse_signals", "read_nav", "read_obs"]
