@@ -81,16 +81,35 @@ def test_a_constellation_without_ranges_is_named_with_its_count():
 
 
 @pytest.mark.slow
-@pytest.mark.needs_data(f"{DATA19}/COM3_190428_124409.obs", f"{DATA19}/hksc1180.19n", f"{DATA19}/hksc1180.19b")
-def test_urbannav_2019_keeps_gps_and_beidou(shared_data, tmp_path):
+@pytest.mark.needs_data(f"{DATA19}/COM3_190428_124409.obs", f"{DATA19}/hksc1180.19n", f"{DATA19}/hksc1180.19b",
+                        f"{DATA19}/groundTruth_TST.csv")
+def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
+    """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
+    pseudo-ranges and Doppler), then `run` and `eval`, as a user does. Measured: WLS floor
+    2D 23.2 m; online 2D 4.00 m, 3D 12.1 m, 3-sigma coverage 100 / 100 / 99 %
+    (GPS only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
+    import json
     from typer.testing import CliRunner
     from allsource.cli import app
-    d = shared_data / DATA19
+    d, o = shared_data / DATA19, tmp_path / "o"
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
-                                 str(d / "hksc1180.19n"), "--nav", str(d / "hksc1180.19b"), "--out",
-                                 str(tmp_path / "o")])
+                                 str(d / "hksc1180.19n"), "--nav", str(d / "hksc1180.19b"), "--truth",
+                                 str(d / "groundTruth_TST.csv"), "--out", str(o)])
     assert r.exit_code == 0, r.output
-    assert "systems BeiDou, GPS" in r.output and "BeiDou C2I" in r.output and "warning" not in r.output
+    assert "truth: UrbanNav 2019" in r.output and "systems BeiDou, GPS" in r.output and "BeiDou C2I" in r.output
+    assert "warning" not in r.output
+    w = np.loadtxt(o / "wls.csv", delimiter=",")
+    t, p = np.loadtxt(o / "truth.tum")[:, 0], np.loadtxt(o / "truth.tum")[:, 1:4]
+    e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
+    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 23.5                    # the WLS floor
+    r = CliRunner().invoke(app, ["run", str(o / "rig.yaml"), str(o / "measurements.parquet"), "--out", str(o / "run")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["eval", str(o / "run" / "solutions.txt"), str(o / "truth.tum"), "--json",
+                                 str(o / "e.json")])
+    assert r.exit_code == 0, r.output
+    st = json.loads((o / "e.json").read_text())["stats"]
+    assert st["n"] >= 480 and st["horizontal_rms_m"] < 4.4 and st["rms_m"] < 13.5
+    assert min(st["coverage_3sigma"][:2]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "C1I is not in the file (it has C2I)" in r.output
@@ -163,3 +182,12 @@ def test_truth_off_the_observations_names_the_likely_cause(tmp_path):
         read_truth(_truth(tmp_path, "bad.csv", [[1, 2]]), SPAN19)
     with pytest.raises(TruthError, match="without a time, latitude"):
         read_truth(_truth(tmp_path, "h.csv", [[1, 2, 3]], "a,b,c"), SPAN19)
+
+
+def test_robust_option_of_dataset_rinex():
+    from allsource.datasets.cli import _robust_option
+    assert _robust_option("cauchy:1.0") == {"kind": "cauchy", "threshold": 1.0}
+    assert _robust_option("Huber") == {"kind": "huber", "threshold": 1.345} and _robust_option("none") is None
+    for bad in ("median", "cauchy:x", "cauchy:-1"):
+        with pytest.raises(ValueError, match="--robust"):
+            _robust_option(bad)

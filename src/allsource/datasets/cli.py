@@ -55,6 +55,18 @@ def convert(name: str = typer.Argument(..., help="data set name (see `allsource 
         console.print(f"{k}: {p}")
 
 
+def _robust_option(text: str) -> dict | None:
+    """'cauchy:1.0' -> the rig's robust block; 'none' -> None."""
+    from ..rig import RobustLoss
+    if text.strip().lower() == "none":
+        return None
+    kind, _, thr = text.partition(":")
+    try:
+        return RobustLoss(kind=kind.strip().lower(), **({"threshold": float(thr)} if thr else {})).model_dump()
+    except ValueError as e:
+        raise ValueError(f"--robust {text!r}: KIND[:THRESHOLD] or none ({e})") from None
+
+
 @app.command(epilog=_example("allsource dataset rinex TST.obs --nav TST.20n --nav TST.20b --out out/rinex"))
 def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
@@ -63,6 +75,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                                      "of week, lat, lon, height) or 2020, tow lat lon height, TUM, a CSV with "
                                      "a header"),
           mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
+          robust: str = typer.Option("cauchy:1.0", help="robust loss on the pseudo-ranges and Doppler, "
+                                     "KIND[:THRESHOLD in sigmas], or none (Gaussian)"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
@@ -78,6 +92,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
     from .rinex import load_rinex
     lla, local, t_range = None, None, None
     try:
+        loss = _robust_option(robust)
         if truth is not None:
             tr = read_truth(truth, obs_time_span(obs))
             console.print(f"truth: {tr.layout}")
@@ -88,7 +103,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                 local = (tr.t, tr.local)
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
-                        signals=parse_signals(signals), truth_local=local)
+                        signals=parse_signals(signals), truth_local=local, robust=loss)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")

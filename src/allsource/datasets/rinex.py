@@ -37,15 +37,25 @@ from ..rig import Origin, parse_rig
 from .base import Dataset, GroundTruth
 from .paths import shared_data_dir
 
+# Cauchy at 1 sigma on the pseudo-ranges and Doppler: on UrbanNav TST 2019 (a drive) and 2020
+# (static) it beats Gaussian, the adaptive mixture and Cauchy at 1.345 sigma on both;
+# below 1 sigma the 2019 drive gains a little more and the static 2020 height loses
+# (benchmarks/results: the grid of both drives)
+DEFAULT_ROBUST = {"kind": "cauchy", "threshold": 1.0}
+
+
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
                doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
-               signals: dict | None = None, truth_local: tuple | None = None) -> Dataset:
+               signals: dict | None = None, truth_local: tuple | None = None,
+               robust: dict | None = DEFAULT_ROBUST) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
     `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
     estimate is aligned to them);
     `t_range`: (first, last) GPS tow to keep; `obs`: already read observations;
     `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one);
-    `signals`: {system: code} instead of the default choice (gnss/rinex.py).
+    `signals`: {system: code} instead of the default choice (gnss/rinex.py);
+    `robust`: the rig's robust loss on the pseudo-ranges and Doppler (None:
+    Gaussian; with `mixture` the pseudo-ranges take the mixture instead).
     A system with observations and navigation data that gives no range is
     named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
@@ -97,11 +107,12 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     sensors = []
     for s in sorted(systems):
         sensors.append({"id": f"pr_{s}", "type": "pseudorange", "rate_hz": rate,
-                        "noise": {"sigma_m": st.sigma0_m, **clock},
+                        "noise": {"sigma_m": st.sigma0_m, **clock}, "robust": None if mixture else robust,
                         "params": {} if not mixture else {"mixture": {} if mixture is True else mixture}})
         if doppler:
             sensors.append({"id": f"dr_{s}", "type": "delta_range", "rate_hz": rate,
-                            "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "params": {"clock": f"pr_{s}"}})
+                            "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "robust": robust,
+                            "params": {"clock": f"pr_{s}"}})
     sig0 = float(np.sqrt(np.max(np.linalg.eigvalsh(wls_c[0]))))
     rig = parse_rig({
         "name": name, "origin": origin.model_dump(),
@@ -168,7 +179,10 @@ def _gps_window(obs_path, t_range):
             start + np.timedelta64(int(np.ceil(t_range[1] + 1)), "s"))
 
 
-def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None) -> Dataset:
+def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None,
+                      robust: dict | None = None) -> Dataset:
+    """Gaussian (or the mixture) unless `robust` is given: the two solutions
+    `allsource bench --gnss` compares."""
     folder = Path(folder) if folder is not None else shared_data_dir() / "urbannav_tst2"
     from .gnss_truth import read_truth
     from .paths import require
@@ -176,7 +190,7 @@ def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, ob
     navs = [require(folder / f"hksc155c.20{k}", "UrbanNav TST navigation") for k in "nglb"]
     tr = read_truth(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), obs_time_span(obs_path))
     return load_rinex(obs_path, navs, np.column_stack([tr.t, tr.lla]), (float(tr.t[0]), float(tr.t[-1])),
-                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture)
+                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture, robust=robust)
 
 
 __all__ = ["load_rinex", "load_urbannav_tst"]
