@@ -191,3 +191,35 @@ def test_robust_option_of_dataset_rinex():
     for bad in ("median", "cauchy:x", "cauchy:-1"):
         with pytest.raises(ValueError, match="--robust"):
             _robust_option(bad)
+
+
+def test_height_option_of_dataset_rinex():
+    from allsource.datasets.cli import _height_option
+    assert _height_option("7") == (7.0, 5.0) and _height_option("-3.5:2") == (-3.5, 2.0) and _height_option(None) is None
+    for bad in ("x", "7:0", "7:-1", "nan"):
+        with pytest.raises(ValueError, match="--height"):
+            _height_option(bad)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_data(f"{DATA19}/COM3_190428_124409.obs", f"{DATA19}/hksc1180.19n", f"{DATA19}/hksc1180.19b",
+                        f"{DATA19}/groundTruth_TST.csv")
+def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
+    """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m):
+    measured online 2D 3.13 m, 3D 4.04 m (12.1 m without it), coverage 100 / 100 / 99 %."""
+    from allsource.datasets.rinex import load_rinex
+    from allsource.datasets.gnss_truth import read_truth
+    from allsource.gnss.rinex import obs_time_span
+    from allsource.runner import run
+    d = shared_data / DATA19
+    obs = d / "COM3_190428_124409.obs"
+    tr = read_truth(d / "groundTruth_TST.csv", obs_time_span(obs))
+    ds = load_rinex(obs, [d / "hksc1180.19n", d / "hksc1180.19b"], np.column_stack([tr.t, tr.lla]),
+                    (tr.t[0], tr.t[-1]), height=(7.0, 5.0))
+    pl = ds.rig.estimator.planar
+    assert pl is not None and pl.z_m == pytest.approx(7.0 - ds.rig.origin.alt_m) and pl.z_sigma_m == 5.0
+    t, p, _, C = run(ds.rig, ds.measurements).online()
+    e = p - np.column_stack([np.interp(t, ds.truth.t, ds.truth.p[:, i]) for i in range(3)])
+    cover = np.mean(np.abs(e) <= 3 * np.sqrt(np.einsum("nii->ni", C)), axis=0)
+    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.6 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 5.0
+    assert min(cover[:2]) >= 0.95

@@ -3,6 +3,7 @@ Thin: every command calls into allsource.datasets."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -67,6 +68,20 @@ def _robust_option(text: str) -> dict | None:
         raise ValueError(f"--robust {text!r}: KIND[:THRESHOLD] or none ({e})") from None
 
 
+def _height_option(text: str | None) -> tuple[float, float] | None:
+    """'7' or '7:5' -> (7.0, 5.0)."""
+    if text is None:
+        return None
+    h, _, sig = text.partition(":")
+    try:
+        out = (float(h), float(sig) if sig else 5.0)
+    except ValueError:
+        out = (math.nan, math.nan)
+    if not all(map(math.isfinite, out)) or out[1] <= 0:
+        raise ValueError(f"--height {text!r}: HEIGHT[:SIGMA] in metres, sigma above 0")
+    return out
+
+
 @app.command(epilog=_example("allsource dataset rinex TST.obs --nav TST.20n --nav TST.20b --out out/rinex"))
 def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
@@ -77,6 +92,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
           robust: str = typer.Option("cauchy:1.0", help="robust loss on the pseudo-ranges and Doppler, "
                                      "KIND[:THRESHOLD in sigmas], or none (Gaussian)"),
+          height: str = typer.Option(None, help="a ground vehicle: the ellipsoidal height (m) of the road its "
+                                     "antenna stays near, HEIGHT[:SIGMA] (sigma 5 m), held by a soft plane"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
@@ -93,6 +110,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
     lla, local, t_range = None, None, None
     try:
         loss = _robust_option(robust)
+        h = _height_option(height)
         if truth is not None:
             tr = read_truth(truth, obs_time_span(obs))
             console.print(f"truth: {tr.layout}")
@@ -103,7 +121,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                 local = (tr.t, tr.local)
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
-                        signals=parse_signals(signals), truth_local=local, robust=loss)
+                        signals=parse_signals(signals), truth_local=local, robust=loss, height=h)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")

@@ -42,12 +42,13 @@ from .paths import shared_data_dir
 # below 1 sigma the 2019 drive gains a little more and the static 2020 height loses
 # (benchmarks/results: the grid of both drives)
 DEFAULT_ROBUST = {"kind": "cauchy", "threshold": 1.0}
+VEHICLE_TILT_SIGMA_DEG = 5.0     # the vehicle-height plane's roll / pitch: a road's slope, not a level floor
 
 
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
                doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
                signals: dict | None = None, truth_local: tuple | None = None,
-               robust: dict | None = DEFAULT_ROBUST) -> Dataset:
+               robust: dict | None = DEFAULT_ROBUST, height: tuple[float, float] | None = None) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
     `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
     estimate is aligned to them);
@@ -55,7 +56,11 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one);
     `signals`: {system: code} instead of the default choice (gnss/rinex.py);
     `robust`: the rig's robust loss on the pseudo-ranges and Doppler (None:
-    Gaussian; with `mixture` the pseudo-ranges take the mixture instead).
+    Gaussian; with `mixture` the pseudo-ranges take the mixture instead);
+    `height`: (ellipsoidal height m, sigma m) a ground vehicle's antenna stays
+    near: the rig's `estimator.planar` (off by default: the converter cannot
+    know the road's height, and the header's approximate position can be tens
+    of metres off, UrbanNav 2019's by 35 m).
     A system with observations and navigation data that gives no range is
     named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
@@ -116,7 +121,10 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     sig0 = float(np.sqrt(np.max(np.linalg.eigvalsh(wls_c[0]))))
     rig = parse_rig({
         "name": name, "origin": origin.model_dump(),
-        "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0},
+        "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0,
+                      **({} if height is None else {"planar": {
+                          "z_m": height[0] - origin.alt_m, "z_sigma_m": height[1],
+                          "tilt_sigma_deg": VEHICLE_TILT_SIGMA_DEG}})},
         "initial": {"t": float(wls_t[0]), "position": [float(v) for v in wls_p[0]],
                     "position_sigma_m": max(3 * sig0, 10.0), "rotation_sigma_deg": 5.0, "yaw_sigma_deg": 180.0,
                     "velocity_sigma_mps": 2.0},
