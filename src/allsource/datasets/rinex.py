@@ -140,7 +140,8 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
                         if truth_local is None else "antenna position in the truth file's own frame",
                         same_frame=truth_local is None)
     used = ", ".join(SYSTEM_NAMES.get(s, s) for s in sorted(systems))
-    sig = ", ".join(f"{SYSTEM_NAMES.get(k, k)} C{v}" for k, v in sorted(obs.signals.items()))
+    seen = {sv[0] for j, sv in enumerate(obs.sv) if np.isfinite(obs.code[:, j]).any()}
+    sig = ", ".join(f"{SYSTEM_NAMES.get(k, k)} C{v}" for k, v in sorted(obs.signals.items()) if k in seen)
     counts, dropped = _system_counts(obs, keep, ephs, Counter(m.sensor_id[3:] for m in ms
                                                               if m.sensor_id.startswith("pr_")))
     notes = [f"{len(wls_t)} epochs, systems {used}", f"signals {sig} (RINEX {obs.version:g})", counts,
