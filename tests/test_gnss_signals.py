@@ -25,7 +25,8 @@ def _header(tmp_path, version: str, lines: list[str]):
 
 def test_beidou_b1i_label_follows_the_rinex_version(tmp_path):
     """B1I is C1I in 3.02 and C2I from 3.03 on; both are 1561.098 MHz, while 3.04's C1P is B1C at 1575.42."""
-    v, av = header_signals(_header(tmp_path, "3.02", ["G    4 C1C L1C D1C S1C", "C    8 C1I L1I D1I S1I C7I L7I D7I S7I"]))
+    v, av = header_signals(_header(tmp_path, "3.02", ["G    4 C1C L1C D1C S1C",
+                                                      "C    8 C1I L1I D1I S1I C7I L7I D7I S7I"]))
     assert v == 3.02 and av == {"G": ["1C"], "C": ["1I", "7I"]}
     assert choose_signals(v, av) == {"G": "1C", "C": "1I"}
     assert carrier_hz("C", "1I", v) == pytest.approx(1561.098e6)
@@ -49,11 +50,13 @@ def test_requested_signals_are_checked(tmp_path):
     for bad in ("X:C1C", "G:L1C", "GC1C", "G:C1"):
         with pytest.raises(RinexError, match="SYSTEM:CODE"):
             parse_signals(bad)
-    v, av = header_signals(_header(tmp_path, "3.03", ["G    4 C1C L1C D1C S1C", "C    8 C2I L2I D2I S2I C7I L7I D7I S7I"]))
+    v, av = header_signals(_header(tmp_path, "3.03", ["G    4 C1C L1C D1C S1C",
+                                                      "C    8 C2I L2I D2I S2I C7I L7I D7I S7I"]))
     assert choose_signals(v, av, {"C": "7I"}) == {"G": "1C", "C": "7I"}
     with pytest.raises(RinexError, match="BeiDou signal C1I is not in the file .it has C2I, C7I"):
         choose_signals(v, av, {"C": "1I"})
-    (tmp_path / "r2.obs").write_text("     2.11           OBSERVATION DATA    G (GPS)".ljust(60) + "RINEX VERSION / TYPE\n")
+    (tmp_path / "r2.obs").write_text("     2.11           OBSERVATION DATA    G (GPS)".ljust(60)
+                                     + "RINEX VERSION / TYPE\n")
     with pytest.raises(RinexError, match="RINEX 2.11 observations are not read"):
         header_signals(tmp_path / "r2.obs")
 
@@ -195,7 +198,8 @@ def test_robust_option_of_dataset_rinex():
 
 def test_height_option_of_dataset_rinex():
     from allsource.datasets.cli import _height_option
-    assert _height_option("7") == (7.0, 5.0) and _height_option("-3.5:2") == (-3.5, 2.0) and _height_option(None) is None
+    assert _height_option("7") == (7.0, 5.0) and _height_option("-3.5:2") == (-3.5, 2.0)
+    assert _height_option(None) is None
     for bad in ("x", "7:0", "7:-1", "nan"):
         with pytest.raises(ValueError, match="--height"):
             _height_option(bad)
