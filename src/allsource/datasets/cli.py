@@ -3,6 +3,7 @@ Thin: every command calls into allsource.datasets."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -55,38 +56,77 @@ def convert(name: str = typer.Argument(..., help="data set name (see `allsource 
         console.print(f"{k}: {p}")
 
 
+def _robust_option(text: str) -> dict | None:
+    """'cauchy:1.0' -> the rig's robust block; 'none' -> None."""
+    from ..rig import RobustLoss
+    if text.strip().lower() == "none":
+        return None
+    kind, _, thr = text.partition(":")
+    try:
+        return RobustLoss(kind=kind.strip().lower(), **({"threshold": float(thr)} if thr else {})).model_dump()
+    except ValueError as e:
+        raise ValueError(f"--robust {text!r}: KIND[:THRESHOLD] or none ({e})") from None
+
+
+def _height_option(text: str | None) -> tuple[float, float] | None:
+    """'7' or '7:5' -> (7.0, 5.0)."""
+    if text is None:
+        return None
+    h, _, sig = text.partition(":")
+    try:
+        out = (float(h), float(sig) if sig else 5.0)
+    except ValueError:
+        out = (math.nan, math.nan)
+    if not all(map(math.isfinite, out)) or out[1] <= 0:
+        raise ValueError(f"--height {text!r}: HEIGHT[:SIGMA] in metres, sigma above 0")
+    return out
+
+
 @app.command(epilog=_example("allsource dataset rinex TST.obs --nav TST.20n --nav TST.20b --out out/rinex"))
 def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           nav: list[Path] = typer.Option(..., "--nav", help="broadcast navigation file (repeat for each)"),
           out: Path = typer.Option(Path("out/rinex"), "--out", "-o", help="output folder"),
-          truth: Path = typer.Option(None, help="truth CSV: GPS seconds of week, latitude, longitude, height "
-                                     "(a second time column, as UrbanNav's, is skipped)"),
+          truth: Path = typer.Option(None, help="truth file, its layout detected: UrbanNav 2019 (week, seconds "
+                                     "of week, lat, lon, height) or 2020, tow lat lon height, TUM, a CSV with "
+                                     "a header"),
           mixture: bool = typer.Option(False, "--mixture", help="the adaptive Gaussian mixture on the pseudo-ranges"),
+          robust: str = typer.Option("cauchy:1.0", help="robust loss on the pseudo-ranges and Doppler, "
+                                     "KIND[:THRESHOLD in sigmas], or none (Gaussian)"),
+          height: str = typer.Option(None, help="a ground vehicle: the ellipsoidal height (m) of the road its "
+                                     "antenna stays near, HEIGHT[:SIGMA] (sigma 5 m), held by a soft plane"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
+          signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
+                                      "e.g. G:C1C,C:C2I (systems G R E C J)"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
     """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
     Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
     import numpy as np
-    from ..gnss.rinex import RinexError
+    from ..gnss.rinex import RinexError, obs_time_span, parse_signals
     from ..gnss.solve import Settings
     from .base import write_dataset
+    from .gnss_truth import read_truth
     from .rinex import load_rinex
-    lla, t_range = None, None
+    lla, local, t_range = None, None, None
     try:
+        loss = _robust_option(robust)
+        h = _height_option(height)
         if truth is not None:
-            d = np.loadtxt(truth, delimiter=",", ndmin=2)
-            if d.shape[1] not in (4, 5):
-                raise ValueError(f"{truth}: 4 columns (tow, lat, lon, height) expected, found {d.shape[1]}")
-            lla = np.column_stack([d[:, 0], d[:, -3:]])
-            t_range = (float(lla[0, 0]), float(lla[-1, 0]))
+            tr = read_truth(truth, obs_time_span(obs))
+            console.print(f"truth: {tr.layout}")
+            t_range = (float(tr.t.min()), float(tr.t.max()))
+            if tr.lla is not None:
+                lla = np.column_stack([tr.t, tr.lla])
+            else:
+                local = (tr.t, tr.local)
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
-                        doppler=doppler, name=obs.stem, mixture=True if mixture else None)
+                        doppler=doppler, name=obs.stem, mixture=True if mixture else None,
+                        signals=parse_signals(signals), truth_local=local, robust=loss, height=h)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")
         raise typer.Exit(2)
     for n in ds.notes:
-        console.print(n)
+        console.print(f"[yellow]{n}[/yellow]" if n.startswith("warning:") else n)
     for k, p in paths.items():
         console.print(f"{k}: {p}")

@@ -23,30 +23,50 @@ Tsim Sha Tsui, its surveyed point as truth over GPS seconds 270149-270305.
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pymap3d
 
 from ..geodesy import delta_range_value, ecef_to_nav, enu_from_ecef_rotation, pseudorange_value
-from ..gnss.rinex import read_nav, read_obs
+from ..gnss.rinex import GPS_EPOCH, SYSTEM_NAMES, obs_time_span, read_nav, read_obs
 from ..gnss.solve import Settings, solve_epoch
 from ..measurement import Measurement
 from ..rig import Origin, parse_rig
 from .base import Dataset, GroundTruth
 from .paths import shared_data_dir
 
-SYSTEM_NAMES = {"G": "GPS", "R": "GLONASS", "E": "Galileo", "C": "BeiDou", "J": "QZSS"}
+# Cauchy at 1 sigma on the pseudo-ranges and Doppler: on UrbanNav TST 2019 (a drive) and 2020
+# (static) it beats Gaussian, the adaptive mixture and Cauchy at 1.345 sigma on both;
+# below 1 sigma the 2019 drive gains a little more and the static 2020 height loses
+# (benchmarks/results: the grid of both drives)
+DEFAULT_ROBUST = {"kind": "cauchy", "threshold": 1.0}
+VEHICLE_TILT_SIGMA_DEG = 5.0     # the vehicle-height plane's roll / pitch: a road's slope, not a level floor
 
 
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
-               doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None) -> Dataset:
+               doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
+               signals: dict | None = None, truth_local: tuple | None = None,
+               robust: dict | None = DEFAULT_ROBUST, height: tuple[float, float] | None = None) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
+    `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
+    estimate is aligned to them);
     `t_range`: (first, last) GPS tow to keep; `obs`: already read observations;
-    `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one)."""
+    `mixture`: the pseudo-ranges' `params.mixture` (True: the default adaptive one);
+    `signals`: {system: code} instead of the default choice (gnss/rinex.py);
+    `robust`: the rig's robust loss on the pseudo-ranges and Doppler (None:
+    Gaussian; with `mixture` the pseudo-ranges take the mixture instead);
+    `height`: (ellipsoidal height m, sigma m) a ground vehicle's antenna stays
+    near: the rig's `estimator.planar` (off by default: the converter cannot
+    know the road's height, and the header's approximate position can be tens
+    of metres off, UrbanNav 2019's by 35 m).
+    A system with observations and navigation data that gives no range is
+    named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
     if obs is None:
-        obs = read_obs(obs_path, st.systems, tlim=None if t_range is None else _gps_window(obs_path, t_range))
+        obs = read_obs(obs_path, st.systems, signals,
+                       tlim=None if t_range is None else _gps_window(obs_path, t_range))
     ephs, iono = read_nav(nav_paths)
     iono_coef = iono.get("GPS")
     tows = np.array([obs.tow(i) for i in range(len(obs.t))])
@@ -92,15 +112,19 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     sensors = []
     for s in sorted(systems):
         sensors.append({"id": f"pr_{s}", "type": "pseudorange", "rate_hz": rate,
-                        "noise": {"sigma_m": st.sigma0_m, **clock},
+                        "noise": {"sigma_m": st.sigma0_m, **clock}, "robust": None if mixture else robust,
                         "params": {} if not mixture else {"mixture": {} if mixture is True else mixture}})
         if doppler:
             sensors.append({"id": f"dr_{s}", "type": "delta_range", "rate_hz": rate,
-                            "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "params": {"clock": f"pr_{s}"}})
+                            "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "robust": robust,
+                            "params": {"clock": f"pr_{s}"}})
     sig0 = float(np.sqrt(np.max(np.linalg.eigvalsh(wls_c[0]))))
     rig = parse_rig({
         "name": name, "origin": origin.model_dump(),
-        "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0},
+        "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0,
+                      **({} if height is None else {"planar": {
+                          "z_m": height[0] - origin.alt_m, "z_sigma_m": height[1],
+                          "tilt_sigma_deg": VEHICLE_TILT_SIGMA_DEG}})},
         "initial": {"t": float(wls_t[0]), "position": [float(v) for v in wls_p[0]],
                     "position_sigma_m": max(3 * sig0, 10.0), "rotation_sigma_deg": 5.0, "yaw_sigma_deg": 180.0,
                     "velocity_sigma_mps": 2.0},
@@ -108,42 +132,74 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     if truth_lla is not None:
         tt = truth_lla[:, 0]
         pt = np.array([ecef_to_nav(pymap3d.geodetic2ecef(*row[1:4]), origin) for row in truth_lla])
+    elif truth_local is not None:
+        tt, pt = truth_local
     else:
         tt, pt = wls_t, np.full_like(wls_p, np.nan)
-    truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)", same_frame=True)
+    truth = GroundTruth(tt, pt, None, frame="antenna position in the rig's ENU frame (no orientation)"
+                        if truth_local is None else "antenna position in the truth file's own frame",
+                        same_frame=truth_local is None)
     used = ", ".join(SYSTEM_NAMES.get(s, s) for s in sorted(systems))
-    return Dataset(name, rig, ms, truth, notes=[f"{len(wls_t)} epochs, systems {used}",
-                                                 "wls: the per-epoch weighted least-squares fix"],
-                   extra={"wls": (wls_t, wls_p), "wls_cov": wls_c})
+    seen = {sv[0] for j, sv in enumerate(obs.sv) if np.isfinite(obs.code[:, j]).any()}
+    sig = ", ".join(f"{SYSTEM_NAMES.get(k, k)} C{v}" for k, v in sorted(obs.signals.items()) if k in seen)
+    counts, dropped = _system_counts(obs, keep, ephs, Counter(m.sensor_id[3:] for m in ms
+                                                              if m.sensor_id.startswith("pr_")))
+    notes = [f"{len(wls_t)} epochs, systems {used}", f"signals {sig} (RINEX {obs.version:g})", counts,
+             "wls: the per-epoch weighted least-squares fix"]
+    notes += [f"warning: {SYSTEM_NAMES.get(k, k)} gives no range: {why}" for k, why in dropped.items()]
+    return Dataset(name, rig, ms, truth, notes=notes,
+                   extra={"wls": (wls_t, wls_p), "wls_cov": wls_c, "dropped": dropped})
+
+
+def _system_counts(obs, keep, ephs, ranges: Counter) -> tuple[str, dict[str, str]]:
+    """The note 'GPS 5120 code observations -> 2421 ranges, ...' and, for each
+    system with observations and broadcast messages but no range, why."""
+    tow = np.array([obs.tow(i) for i in np.flatnonzero(keep)])
+    parts, dropped = [], {}
+    for k in sorted(obs.in_file):
+        cols = [j for j, sv in enumerate(obs.sv) if sv[0] == k]
+        n_obs = int(np.isfinite(obs.code[np.ix_(keep, cols)]).sum()) if cols else 0
+        n_nav = sum(len(v) for sv, v in ephs.by_sv.items() if sv[0] == k)
+        if not n_obs and not n_nav:
+            continue
+        parts.append(f"{SYSTEM_NAMES.get(k, k)} {n_obs} code observations, {n_nav} broadcast messages "
+                     f"-> {ranges.get(k, 0)} ranges")
+        if ranges.get(k, 0) or not n_nav or not obs.in_file[k]:
+            continue
+        if k not in obs.signals:
+            dropped[k] = (f"none of its signals ({', '.join('C' + c for c in obs.in_file[k])}) is one the front "
+                          "end reads; name one with --signals")
+        elif not n_obs:
+            dropped[k] = f"no C{obs.signals[k]} code observation in the epochs read"
+        elif not any(ephs.pick(obs.sv[j], t) is not None for j in cols for t in tow[::max(len(tow) // 20, 1)]):
+            dropped[k] = (f"{n_obs} code observations, {n_nav} broadcast messages, none healthy and within "
+                          "its validity at the epochs (a navigation file of another day?)")
+        else:
+            dropped[k] = f"{n_obs} code observations, all below the elevation or C/N0 mask"
+    return "; ".join(parts), dropped
 
 
 def _gps_window(obs_path, t_range):
     """GPS seconds of week -> datetime64 bounds in the observation file's week
     (from its TIME OF FIRST OBS header line)."""
-    from ..gnss.rinex import GPS_EPOCH, RinexError
-    with open(obs_path, errors="replace") as f:
-        for ln in f:
-            if "TIME OF FIRST OBS" in ln:
-                y, mo, d, h, mi = (int(v) for v in ln.split()[:5])
-                first = np.datetime64(f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}")
-                break
-            if "END OF HEADER" in ln:
-                raise RinexError(f"{obs_path}: no TIME OF FIRST OBS in the header: give no time range")
-    week = (first - GPS_EPOCH) // np.timedelta64(604800, "s")
-    start = GPS_EPOCH + np.timedelta64(int(week) * 604800, "s")
+    first, _ = obs_time_span(obs_path)
+    start = GPS_EPOCH + np.timedelta64(int(first // 604800) * 604800, "s")
     return (start + np.timedelta64(int(np.floor(t_range[0] - 1)), "s"),
             start + np.timedelta64(int(np.ceil(t_range[1] + 1)), "s"))
 
 
-def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None) -> Dataset:
+def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None,
+                      robust: dict | None = None) -> Dataset:
+    """Gaussian (or the mixture) unless `robust` is given: the two solutions
+    `allsource bench --gnss` compares."""
     folder = Path(folder) if folder is not None else shared_data_dir() / "urbannav_tst2"
+    from .gnss_truth import read_truth
     from .paths import require
     obs_path = require(folder / "2020_06_03_TST_03.obs", "UrbanNav TST observations")
     navs = [require(folder / f"hksc155c.20{k}", "UrbanNav TST navigation") for k in "nglb"]
-    gt = np.loadtxt(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), delimiter=",", ndmin=2)
-    truth = np.column_stack([gt[:, 0], gt[:, 2:5]])
-    return load_rinex(obs_path, navs, truth, (float(gt[0, 0]), float(gt[-1, 0])), doppler=doppler,
-                      name="urbannav_tst2", obs=obs, mixture=mixture)
+    tr = read_truth(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), obs_time_span(obs_path))
+    return load_rinex(obs_path, navs, np.column_stack([tr.t, tr.lla]), (float(tr.t[0]), float(tr.t[-1])),
+                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture, robust=robust)
 
 
 __all__ = ["load_rinex", "load_urbannav_tst"]
