@@ -193,6 +193,15 @@ class FactorContext(Protocol):
         """False once the state has been marginalized (fixed-lag backend): a
         new factor must not touch it."""
 
+    def states(self, until: float) -> list[StateKeys]:
+        """The window's states up to time `until`, in time order (in before_update)."""
+
+    @property
+    def settled(self) -> float:
+        """No state at or before this time will be created any more (in
+        before_update: the horizon, or earlier while a nearest-state reading
+        still waits for its neighbourhood)."""
+
     def leaving(self, state: StateKeys) -> bool:
         """True if the current update (in before_update) marginalizes the state."""
 
@@ -241,9 +250,12 @@ class SensorPlugin:
     # the type's `params` model (None: the plugin reads config.params itself)
     Params: ClassVar[type[BaseModel] | None] = None
     value_size: ClassVar[int | None] = None  # None: variable length, checked by `check`
-    # how a reading meets the timeline: "own_state" (paper III-C: a state at its time) or
+    # how a reading meets the timeline: "own_state" (paper III-C: a state at its time),
     # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
-    # then bridge ctx.offset(t)). The first is the type's default; the rig may pick another
+    # then bridge ctx.offset(t)) or "composed" (no state of its own: `factors` only records the
+    # reading, and before_update composes the readings between consecutive states into one
+    # factor per segment, ctx.states and ctx.settled). The first is the type's default; the rig
+    # may pick another
     attach_modes: ClassVar[tuple[str, ...]] = ("own_state",)
     # True: one reading per time of validity, each with noise of its own (a fix, not one of a
     # time's several ranges or features): a second reading at the same time is refused, and
@@ -283,6 +295,11 @@ class SensorPlugin:
     @property
     def id(self) -> str:
         return self.config.id
+
+    @property
+    def attach_mode(self) -> str:
+        """How its readings meet the timeline: the rig's `attach`, else the type's default."""
+        return self.config.attach or self.attach_modes[0]
 
     @classmethod
     def validate_noise(cls, noise: dict) -> NoiseParams:

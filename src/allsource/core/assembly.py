@@ -50,6 +50,7 @@ class Assembly:
         self.duplicates = Duplicates(cfg.max_delay_s)
         self.last_valid = rig.initial.t   # the latest time of validity attached
         self.cutoff: float | None = None   # the current update's cutoff, once known
+        self.settled = rig.initial.t   # no state at or before it will be made any more (this update's)
         self._deferred: list[Measurement] = []   # readings of nearest-state sensors not attached yet
 
     # ------------------------------------------------------------------ a reading
@@ -84,8 +85,9 @@ class Assembly:
             self._deferred.append(m)
             self.duplicates.remember(m)
             return
-        for t in plugin.times(m):  # create or insert the states first (a split may be needed)
-            self.graph.state_at(t)
+        if m.sensor_id not in self.sensors.composed:   # composed: recorded, no state of its own
+            for t in plugin.times(m):  # create or insert the states first (a split may be needed)
+                self.graph.state_at(t)
         self._make_factors(m, plugin, PluginContext(self, plugin))
         self.duplicates.remember(m)   # after its factors: a refused reading's copy is not a duplicate
 
@@ -138,7 +140,11 @@ class Assembly:
         reading at all can arrive any more."""
         g = self.graph
         g.make_fillers(horizon)
+        if self.sensors.composed & self.sensors.active and horizon > g.timeline.first.t:
+            # composed readings reach the horizon: a state there keeps the solution current
+            g.state_at(horizon)
         self._attach_deferred(math.inf if final else horizon)
+        self.settled = min([horizon] + [m.t_valid for m in self._deferred])
         until = math.inf if final or self.full else horizon
         g.horizon = horizon   # stamps of new plugin variables and of the bias chains' heads
         g.build_segments(math.inf if final else horizon, self.sensors.motion_id in self.sensors.active, until)

@@ -87,6 +87,13 @@ class PluginContext:
     def in_window(self, state: StateKeys) -> bool:
         return self._asm.graph.is_live(state.pose)
 
+    def states(self, until: float) -> list[StateKeys]:
+        return self._asm.graph.timeline.until(until)
+
+    @property
+    def settled(self) -> float:
+        return self._asm.settled
+
     def leaving(self, state: StateKeys) -> bool:
         c = self._asm.cutoff
         return c is not None and state.t < c

@@ -33,6 +33,7 @@ class Plugins:
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
         self.active: set[str] = set()
         self.nearest: set[str] = set()               # sensors whose readings use the nearest state
+        self.composed: set[str] = set()              # sensors whose readings make no state (composed)
         self.motion_id: str | None = None
         self.motion = None
         self.noise_mixtures = NoiseMixtures()        # the rig's `mixture` of each sensor that has one
@@ -59,6 +60,9 @@ class Plugins:
         if mode not in cls.attach_modes:
             raise ValueError(f"sensor {sc.id!r}: a {sc.type} cannot attach to the {mode!r} state "
                              f"(it can: {', '.join(cls.attach_modes)})")
+        if sc.has_mixture and mode == "composed":
+            raise ValueError(f"sensor {sc.id!r}: attach: composed takes no `mixture` (its factor composes "
+                             "many readings; use `robust`, applied to the composition, or attach: own_state)")
         if sc.has_mixture and not cls.noise_mixture:
             raise ValueError(f"sensor {sc.id!r}: a {sc.type} takes no `mixture` ({cls.noise_mixture_note})")
         plugin = cls(sc, self.rig)
@@ -75,6 +79,8 @@ class Plugins:
         self.noise_mixtures.add(sc.id, sc.mixture)
         if mode == "nearest":
             self.nearest.add(sc.id)
+        elif mode == "composed":
+            self.composed.add(sc.id)
         if sc.enabled:
             self.active.add(sc.id)
         return plugin

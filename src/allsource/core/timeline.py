@@ -55,6 +55,10 @@ class Timeline:
         nxt = self._states[i] if i < len(self._states) else None
         return prev, nxt
 
+    def until(self, t: float) -> list[StateKeys]:
+        """The states at or before time t, in time order."""
+        return self._states[:bisect.bisect_right(self._times, t)]
+
     def after(self, s: StateKeys) -> StateKeys | None:
         i = bisect.bisect_right(self._times, s.t)
         return self._states[i] if i < len(self._states) else None

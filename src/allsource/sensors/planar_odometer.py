@@ -1,17 +1,30 @@
 """Planar twist odometer: the most common ground-robot sensor. Value:
     [vx_mps, vy_mps, wz_radps]
 body-frame velocity in the ground plane and turn rate, as a wheel odometer or
-a ROS `Odometry` twist gives them. Each reading and the one before it of this
-sensor make a relative pose between their two states, integrated over the
-interval with the later reading's twist held constant:
+a ROS `Odometry` twist gives them. A reading's twist is held over the
+interval from the reading before it:
 - `integration: exp` (default): the exact arc of a constant twist (Pose2 exponential);
-- `integration: earlier_frame`: dx = vx dt, dy = vy dt in the earlier state's
-  heading frame, dyaw = wz dt (how some data sets, e.g. libRSF's M3500, build it).
-The factor is GTSAM's BetweenFactorPose3 (C++, no Python callback): x, y and yaw
-from the twist's noise times dt, and the motion out of the ground plane (z,
-roll, pitch) held tight per step, so a robot with no IMU stays on
-its plane (`planar_sigma_m`, `planar_sigma_rad`). A reading's covariance (3x3, diagonal or one variance) is of
-(vx, vy, wz); its diagonal is used.
+- `integration: earlier_frame`: dx = vx dt, dy = vy dt in the earlier heading
+  frame, dyaw = wz dt (how some data sets, e.g. libRSF's M3500, build it).
+Two ways to meet the timeline (`attach`):
+- `composed` (default): no state per reading. At each update the readings
+  between two consecutive states of the estimator's grid are composed into
+  one relative pose with its propagated covariance
+  (factors/planar_increment.py), the way the IMU is preintegrated; a
+  segment's factor is final once a reading at or after its end state is
+  valid before the data horizon and no state can still be inserted in it
+  (ctx.settled); until then the newest segment holds the last twist to its
+  end, and is rebuilt and replaced as readings come. Built only from readings
+  valid before the horizon, so a late reading lands in the same factors as in
+  order. A robust loss applies to the composition.
+- `own_state` (paper III-C): a state at every reading, a factor between it and
+  the reading before.
+The factor is GTSAM's BetweenFactorPose3 (C++, no Python callback): x, y and
+yaw from the twist's noise, and the motion out of the ground plane (z, roll,
+pitch) held tight per reading (`planar_sigma_m`, `planar_sigma_rad`; a
+composed factor allows the sum of its readings' variances), so a robot with
+no IMU stays on its plane. A reading's covariance (3x3, diagonal
+or one variance) is of (vx, vy, wz); its diagonal is used.
 
 From a bag: the twist of an Odometry (its covariance's vx, vy, wz diagonal) or
 a TwistStamped. Simulated: the mean twist over each interval, as wheel
@@ -20,7 +33,9 @@ previous reading, over dt), plus white noise."""
 
 from __future__ import annotations
 
+import bisect
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 import gtsam
@@ -28,6 +43,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..api import SIGMA_FLOOR_RATIO, NoiseParams, Reject, RosMapping, SensorInfo, SensorPlugin
+from ..factors.planar_increment import between_factor, compose
 from ..noise.robust import apply_robust
 from ..sim_api import emit, sample_times
 from . import ros_msgs
@@ -38,8 +54,8 @@ class PlanarOdometerNoise(NoiseParams):
     sigma_wz_radps: float = Field(0.01, gt=0, description="turn-rate noise, rad/s")
     # tight on the tilt: nothing else holds roll and pitch without an IMU, and a tilt random
     # walk turns distance into height (0.01 rad a step: 33 m of height error over 780 m)
-    planar_sigma_m: float = Field(0.01, gt=0, description="height change allowed per step, m")
-    planar_sigma_rad: float = Field(1e-4, gt=0, description="roll and pitch change allowed per step, rad")
+    planar_sigma_m: float = Field(0.01, gt=0, description="height change allowed per reading, m")
+    planar_sigma_rad: float = Field(1e-4, gt=0, description="roll and pitch change allowed per reading, rad")
     max_speed_mps: float = Field(50.0, gt=0, description="faster readings are refused (wrong units?)")
     max_rate_radps: float = Field(10.0, gt=0, description="faster turns are refused (deg/s given as rad/s?)")
     max_step_s: float = Field(2.0, gt=0, description="readings farther apart than this are not integrated")
@@ -60,6 +76,15 @@ def _from_ros(msgtype, msg, t, ctx):
     return [tw.linear.x, tw.linear.y, tw.angular.z], cov
 
 
+@dataclass
+class _Segment:
+    """The composed factor of the readings between two consecutive states."""
+    t: float             # its first state's time
+    handle: object       # None: no factor (a gap in the readings)
+    final: bool          # False: the newest readings are still to come; rebuilt as they do
+    used: tuple          # the readings it was built from (the times of the first and the last)
+
+
 class PlanarOdometerSensor(SensorPlugin):
     type_name = "planar_odometer"
     info = SensorInfo("binary", "differential", ("speed", "yaw"), 3)
@@ -68,10 +93,16 @@ class PlanarOdometerSensor(SensorPlugin):
     value_size = 3
     template_rate_hz = 1.0
     ros = RosMapping(ros_msgs.TWISTS, _from_ros, suggested=ros_msgs.TWISTS)
+    # a state per 27-100 Hz reading made ground robots slower than real time
+    attach_modes = ("composed", "own_state")
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
-        self._times: list[float] = []   # valid times of the readings taken, in order
+        self._times: list[float] = []   # own_state: valid times of the readings taken, in order
+        # composed: the readings (t, vx, vy, wz, sigma vx, sigma vy, sigma wz) in time order
+        self._readings: list[tuple[float, ...]] = []
+        self._rt: list[float] = []      # their times
+        self._segments: dict[tuple[int, int], _Segment] = {}
 
     def check(self, m):
         vx, vy, wz = (float(x) for x in m.value)
@@ -89,7 +120,26 @@ class PlanarOdometerSensor(SensorPlugin):
         p = self._prev(m.t_valid)
         return (m.t_valid,) if p is None else (p, m.t_valid)
 
+    def _sigmas(self, m) -> np.ndarray:
+        """The reading's (vx, vy, wz) sigmas: its own covariance's, else the rig's."""
+        n = self.noise
+        sv = np.array([n.sigma_v_mps, n.sigma_v_mps, n.sigma_wz_radps])
+        C = m.covariance_matrix()
+        if C is None:
+            return sv
+        own = np.sqrt(np.maximum(np.diag(C), 0.0))
+        if np.any(own < SIGMA_FLOOR_RATIO * sv):
+            raise Reject("covariance far below the sensor's noise (a variance given as a sigma? "
+                         "wrong units?)", f"sigmas {np.round(own, 6)} against the rig's {sv}")
+        return own
+
     def factors(self, m, ctx):
+        if self.attach_mode == "composed":   # recorded: composed at the update (before_update)
+            entry = (m.t_valid, *(float(x) for x in m.value), *self._sigmas(m))
+            i = bisect.bisect_right(self._readings, entry)
+            self._readings.insert(i, entry)
+            self._rt.insert(i, m.t_valid)
+            return []
         t = m.t_valid
         tp = self._prev(t)
         self._times.append(t)
@@ -110,19 +160,75 @@ class PlanarOdometerSensor(SensorPlugin):
         else:
             dx, dy, dyaw = vx * dt, vy * dt, wz * dt
         n = self.noise
-        sv = np.array([n.sigma_v_mps, n.sigma_v_mps, n.sigma_wz_radps])
-        C = m.covariance_matrix()
-        if C is not None:
-            own = np.sqrt(np.maximum(np.diag(C), 0.0))
-            if np.any(own < SIGMA_FLOOR_RATIO * sv):
-                raise Reject("covariance far below the sensor's noise (a variance given as a sigma? "
-                             "wrong units?)", f"sigmas {np.round(own, 6)} against the rig's {sv}")
-            sv = own
+        sv = self._sigmas(m)
         pr, pz = n.planar_sigma_rad, n.planar_sigma_m
         model = apply_robust(gtsam.noiseModel.Diagonal.Sigmas(
             np.r_[pr, pr, sv[2] * dt, sv[0] * dt, sv[1] * dt, pz]), self.config.robust)
         rel = gtsam.Pose3(gtsam.Rot3.Rz(dyaw), np.array([dx, dy, 0.0]))
         return [gtsam.BetweenFactorPose3(si.pose, sj.pose, rel, model)]
+
+    # ------------------------------------------------------------------ composed
+    def before_update(self, ctx, horizon: float) -> None:
+        """The composed factor of each segment between consecutive settled
+        states that has none, or a provisional one whose readings changed."""
+        if self.attach_mode != "composed":
+            return
+        known = bisect.bisect_right(self._rt, horizon)   # valid before the horizon: all arrived
+        states = ctx.states(ctx.settled)
+        for a, b in zip(states, states[1:]):
+            seg = self._segments.get((a.index, b.index))
+            if seg is not None and seg.final:
+                continue
+            pieces, final, used = self._pieces(a.t, b.t, known, horizon)
+            if seg is not None:
+                if seg.used == used and seg.final == final:
+                    continue
+                ctx.remove_factor(seg.handle)
+            handle = None
+            if pieces:
+                T, P = compose(pieces, self.params.integration)
+                n = self.noise
+                steps = math.sqrt(sum(dt / span for _, _, dt, span in pieces))   # as many readings' freedom
+                f = between_factor(a.pose, b.pose, T, P, steps * n.planar_sigma_rad, steps * n.planar_sigma_m,
+                                   lambda base: apply_robust(base, self.config.robust))
+                handle = ctx.add_factor(f, t=b.t)
+            self._segments[(a.index, b.index)] = _Segment(a.t, handle, final, used)
+
+    def _pieces(self, ta: float, tb: float, known: int, horizon: float):
+        """(pieces, final, used): the (twist, sigmas, dt, span) pieces of the known
+        readings over [ta, tb] (None: none), whether they are all there is to
+        know, and the readings they came from. A reading's twist holds from the
+        reading before it; the newest known one's is held on to tb until the
+        next one comes (provisional); a gap longer than max_step_s breaks the
+        segment (final, no pieces)."""
+        r, gap = self._readings, self.noise.max_step_s
+        j0 = bisect.bisect_right(self._rt, ta, 0, known)
+        if j0 == 0:   # nothing before ta: the motion from ta on is not known
+            return None, True, ()
+        pieces = []
+        for k in range(j0, known):
+            t0, t1 = r[k - 1][0], r[k][0]
+            used = (r[j0 - 1][0], t1)
+            if t1 - t0 > gap:
+                return None, True, used
+            dt = min(t1, tb) - max(t0, ta)
+            if dt > 0:
+                pieces.append((np.array(r[k][1:4]), np.array(r[k][4:7]), dt, t1 - t0))
+            if t1 >= tb:
+                return pieces, True, used
+        last = r[known - 1]
+        used = (r[j0 - 1][0], last[0])
+        if horizon - last[0] >= gap:   # the next reading comes after a gap
+            return None, True, used
+        dt = tb - max(last[0], ta)
+        span = last[0] - r[known - 2][0] if known > 1 else dt   # the next reading's, as the last one's
+        pieces.append((np.array(last[1:4]), np.array(last[4:7]), dt, max(span, dt)))
+        return pieces, False, used
+
+    def purge(self, t: float) -> None:
+        i = max(bisect.bisect_right(self._rt, t) - 1, 0)   # the reading before t starts the first piece
+        del self._readings[:i], self._rt[:i]
+        self._segments = {k: s for k, s in self._segments.items() if s.t >= t}
 
     @classmethod
     def simulate(cls, truth, cfg, sim, rig, rng):
