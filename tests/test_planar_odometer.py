@@ -48,10 +48,11 @@ def test_dead_reckoning_is_covered_by_its_covariance(drive):
 
 
 def test_integration_is_the_arc_of_a_constant_twist():
-    """exp: the relative pose is Pose2.Expmap(twist dt); earlier_frame: v dt and wz dt."""
+    """A state per reading: exp makes the relative pose Pose2.Expmap(twist dt);
+    earlier_frame v dt and wz dt."""
     from allsource.rig import parse_rig
     for mode in ("exp", "earlier_frame"):
-        rig = parse_rig({"sensors": [{**PODO, "params": {"integration": mode}}]})
+        rig = parse_rig({"sensors": [{**PODO, "attach": "own_state", "params": {"integration": mode}}]})
         p = PlanarOdometerSensor(rig.sensors[0], rig)
 
         class Ctx:
