@@ -71,7 +71,8 @@ def load_m3500(kind: Literal["heavy-tailed", "multimodal", "skewed"] = "heavy-ta
                     "rpy_deg": [0.0, 0.0, math.degrees(yaw0)], "position_sigma_m": 0.01,
                     "rotation_sigma_deg": 0.5, "velocity_sigma_mps": 2.0},
         "sensors": [
-            {"id": "odometry", "type": "planar_odometer", "rate_hz": 1.0,
+            # libRSF's pose graph: a state at every odometry pose (the ranges' times)
+            {"id": "odometry", "type": "planar_odometer", "rate_hz": 1.0, "attach": "own_state",
              "params": {"integration": "earlier_frame"}},
             {"id": "ranges", "type": "ranging", "rate_hz": len(rng) / max(t1 - t0, 1e-9),
              "noise": {"sigma_m": 1.0}, "robust": rob},
