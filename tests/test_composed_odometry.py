@@ -28,19 +28,46 @@ def _twists(n: int, seed: int = 3) -> np.ndarray:
                  0.5 * np.sin(np.linspace(0, 3, n))]
 
 
+def _arrays(u: np.ndarray, dt: float = 0.05):
+    n = len(u)
+    return u, np.tile(SIG, (n, 1)), np.full(n, dt), np.full(n, dt)
+
+
+@pytest.mark.parametrize("integration", ["exp", "earlier_frame"])
+def test_composition_is_gtsams_pose2_step_by_step(integration):
+    """The vectorized composition against GTSAM's Pose2, one step at a time (compose
+    the increments, carry the covariance with Ad(d^-1) and add each step's noise through
+    ExpmapDerivative): the same to 1e-12 m / 1e-15 of covariance."""
+    u = _twists(50)
+    T, P = compose(*_arrays(u), integration)
+    Tr, Pr = gtsam.Pose2(), np.zeros((3, 3))
+    for x in u:
+        if integration == "exp":
+            d, J = gtsam.Pose2.Expmap(x * 0.05), gtsam.Pose2.ExpmapDerivative(x * 0.05)
+        else:
+            d = gtsam.Pose2(*(x * 0.05))
+            c, s_ = math.cos(x[2] * 0.05), math.sin(x[2] * 0.05)
+            J = np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
+        A = d.inverse().AdjointMap()
+        JS = J * (SIG * 0.05)
+        Pr = A @ Pr @ A.T + JS @ JS.T
+        Tr = Tr.compose(d)
+    assert gtsam.Pose2.Logmap(Tr.between(T)) == pytest.approx(np.zeros(3), abs=1e-12)
+    np.testing.assert_allclose(P, Pr, rtol=1e-9, atol=1e-15)
+
+
 @pytest.mark.parametrize("integration", ["exp", "earlier_frame"])
 def test_composed_covariance_against_monte_carlo(integration):
     """The propagated covariance of 20 readings (1 s) against 4000 compositions of
     noisy twists (fixed seed): each standard deviation within 5 % (the Monte Carlo's
     own spread is about 1.1 %), the correlations within 0.05."""
     u = _twists(20)
-    pieces = [(x, SIG, 0.05, 0.05) for x in u]
-    T, P = compose(pieces, integration)
+    T, P = compose(*_arrays(u), integration)
     rng = np.random.default_rng(7)
     xs = []
     for _ in range(4000):
-        noisy = [(x + SIG * rng.standard_normal(3), SIG, 0.05, 0.05) for x in u]
-        xs.append(gtsam.Pose2.Logmap(T.between(compose(noisy, integration)[0])))
+        noisy = u + SIG * rng.standard_normal(u.shape)
+        xs.append(gtsam.Pose2.Logmap(T.between(compose(*_arrays(noisy), integration)[0])))
     C = np.cov(np.array(xs).T)
     sd, sd_mc = np.sqrt(np.diag(P)), np.sqrt(np.diag(C))
     np.testing.assert_allclose(sd, sd_mc, rtol=0.05)
@@ -55,7 +82,7 @@ def test_composed_factor_gives_the_chain_estimate():
     the only difference: it is linearized at each of them)."""
     u = _twists(40)
     dt = 0.05
-    T, P = compose([(x, SIG, dt, dt) for x in u])
+    T, P = compose(*_arrays(u, dt))
     fix = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
     start = gtsam.Pose2(1.0, 2.0, 0.3)
     end_fix = start.compose(T).compose(gtsam.Pose2(0.4, -0.3, 0.05))   # disagrees with the odometry
@@ -90,16 +117,16 @@ def test_composed_factor_gives_the_chain_estimate():
 def test_split_reading_keeps_its_variance():
     """A reading split between two segments gives each piece its share of the
     variance: the two pieces' variances add up to the whole reading's."""
-    x = np.array([1.0, 0.0, 0.0])
-    _, whole = compose([(x, SIG, 0.1, 0.1)])
-    _, first = compose([(x, SIG, 0.03, 0.1)])
-    _, second = compose([(x, SIG, 0.07, 0.1)])
+    x, S = np.array([[1.0, 0.0, 0.0]]), SIG[None, :]
+    _, whole = compose(x, S, np.array([0.1]), np.array([0.1]))
+    _, first = compose(x, S, np.array([0.03]), np.array([0.1]))
+    _, second = compose(x, S, np.array([0.07]), np.array([0.1]))
     for i in (0, 2):   # along the track and the heading (the lateral one also takes the heading's lever)
         assert first[i, i] + second[i, i] == pytest.approx(whole[i, i], rel=1e-12)
 
 
 def test_between_factor_places_the_planar_covariance():
-    T, P = compose([(x, SIG, 0.05, 0.05) for x in _twists(10)])
+    T, P = compose(*_arrays(_twists(10)))
     f = between_factor(1, 2, T, P, 1e-4, 0.01)
     m = f.measured()
     assert (m.x(), m.y(), m.rotation().yaw()) == pytest.approx((T.x(), T.y(), T.theta()), abs=1e-12)

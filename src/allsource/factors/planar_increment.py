@@ -19,9 +19,6 @@ Python callback), its out-of-plane motion held by the planar sigmas.
 
 from __future__ import annotations
 
-import math
-from typing import Sequence
-
 import gtsam
 import numpy as np
 
@@ -29,30 +26,69 @@ import numpy as np
 _IN_POSE3 = [3, 4, 2]
 
 
-def step(twist: np.ndarray, dt: float, integration: str) -> tuple[gtsam.Pose2, np.ndarray]:
-    """The increment of a twist held for dt, and its derivative (3x3) with
-    respect to the increment's parameters (twist x dt) in its own frame."""
-    u = np.asarray(twist, float) * dt
+def _right_jacobian(u: np.ndarray) -> np.ndarray:
+    """Pose2's ExpmapDerivative of each row of u (n x 3), GTSAM's right
+    Jacobian, with its small-angle series below 1e-3 rad."""
+    r1, r2, th = u[:, 0], u[:, 1], u[:, 2]
+    s, c = np.sin(th), np.cos(th)
+    small = np.abs(th) < 1e-3
+    t = np.where(small, 1.0, th)
+    a = np.where(small, 1 - th ** 2 / 6, s / t)
+    b = np.where(small, th / 2 - th ** 3 / 24, (1 - c) / t)
+    J = np.zeros((len(u), 3, 3))
+    J[:, 0, 0] = J[:, 1, 1] = a
+    J[:, 0, 1], J[:, 1, 0] = b, -b
+    J[:, 0, 2] = np.where(small, -r2 / 2 + r1 * th / 6 + r2 * th ** 2 / 24, (th * r1 - r2 + r2 * c - r1 * s) / t ** 2)
+    J[:, 1, 2] = np.where(small, r1 / 2 + r2 * th / 6 - r1 * th ** 2 / 24, (r1 + th * r2 - r1 * c - r2 * s) / t ** 2)
+    J[:, 2, 2] = 1.0
+    return J
+
+
+def _adjoint(x: np.ndarray, y: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """Pose2's AdjointMap of each pose (x, y, th)."""
+    c, s = np.cos(th), np.sin(th)
+    A = np.zeros((len(th), 3, 3))
+    A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = c, -s, y
+    A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = s, c, -x
+    A[:, 2, 2] = 1.0
+    return A
+
+
+def compose(twists: np.ndarray, sigmas: np.ndarray, dt: np.ndarray, span: np.ndarray,
+            integration: str = "exp") -> tuple[gtsam.Pose2, np.ndarray]:
+    """The composed increment of n pieces, in order: twist and twist sigmas
+    (n x 3), duration dt and the interval of the reading each is part of
+    (`span`, n); and its covariance (3x3, Pose2 tangent [x, y, theta]).
+    Vectorized over the pieces (a Python loop of GTSAM calls made the cost
+    follow the odometry's rate); tests check it against GTSAM's Pose2."""
+    u = np.asarray(twists, float) * np.asarray(dt, float)[:, None]
+    th = u[:, 2]
     if integration == "exp":
-        return gtsam.Pose2.Expmap(u), gtsam.Pose2.ExpmapDerivative(u)
-    c, s = math.cos(u[2]), math.sin(u[2])
-    return gtsam.Pose2(u[0], u[1], u[2]), np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def compose(pieces: Sequence[tuple[np.ndarray, np.ndarray, float, float]], integration: str = "exp"
-            ) -> tuple[gtsam.Pose2, np.ndarray]:
-    """The composed increment of (twist, twist sigmas, dt, span) pieces, in
-    order (`span`: the interval of the reading the piece is part of), and its
-    covariance (3x3, Pose2 tangent [x, y, theta])."""
-    T = gtsam.Pose2()
-    P = np.zeros((3, 3))
-    for twist, sigmas, dt, span in pieces:
-        d, J = step(twist, dt, integration)
-        A = d.inverse().AdjointMap()
-        JS = J * (np.asarray(sigmas, float) * math.sqrt(dt * span))
-        P = A @ P @ A.T + JS @ JS.T
-        T = T.compose(d)
-    return T, P
+        c, s = np.cos(th), np.sin(th)
+        small = np.abs(th) < 1e-3
+        t = np.where(small, 1.0, th)
+        a = np.where(small, 1 - th ** 2 / 6, s / t)
+        b = np.where(small, th / 2 - th ** 3 / 24, (1 - c) / t)
+        dx, dy = a * u[:, 0] - b * u[:, 1], b * u[:, 0] + a * u[:, 1]
+        J = _right_jacobian(u)
+    else:
+        dx, dy = u[:, 0], u[:, 1]
+        c, s = np.cos(th), np.sin(th)
+        J = np.zeros((len(th), 3, 3))
+        J[:, 0, 0] = J[:, 1, 1] = c
+        J[:, 0, 1], J[:, 1, 0] = s, -s
+        J[:, 2, 2] = 1.0
+    heading = np.cumsum(th)
+    before = heading - th   # the heading each piece starts from
+    cb, sb = np.cos(before), np.sin(before)
+    X, Y = np.cumsum(cb * dx - sb * dy), np.cumsum(sb * dx + cb * dy)
+    # xi_n = Ad(T_n^-1) sum_k Ad(T_k) J_k n_k: each piece's noise carried to the end frame
+    JS = J * (np.asarray(sigmas, float) * np.sqrt(np.asarray(dt, float) * np.asarray(span, float))[:, None])[:, None, :]
+    G = _adjoint(X, Y, heading) @ JS
+    M = np.einsum("nij,nkj->ik", G, G)
+    T = gtsam.Pose2(float(X[-1]), float(Y[-1]), float(heading[-1]))
+    A = T.inverse().AdjointMap()
+    return T, A @ M @ A.T
 
 
 def between_factor(key_a: int, key_b: int, increment: gtsam.Pose2, covariance: np.ndarray,

@@ -185,45 +185,45 @@ class PlanarOdometerSensor(SensorPlugin):
                     continue
                 ctx.remove_factor(seg.handle)
             handle = None
-            if pieces:
-                T, P = compose(pieces, self.params.integration)
+            if pieces is not None:
+                T, P = compose(*pieces, self.params.integration)
                 n = self.noise
-                steps = math.sqrt(sum(dt / span for _, _, dt, span in pieces))   # as many readings' freedom
+                steps = math.sqrt(np.sum(pieces[2] / pieces[3]))   # as many readings' freedom
                 f = between_factor(a.pose, b.pose, T, P, steps * n.planar_sigma_rad, steps * n.planar_sigma_m,
                                    lambda base: apply_robust(base, self.config.robust))
                 handle = ctx.add_factor(f, t=b.t)
             self._segments[(a.index, b.index)] = _Segment(a.t, handle, final, used)
 
     def _pieces(self, ta: float, tb: float, known: int, horizon: float):
-        """(pieces, final, used): the (twist, sigmas, dt, span) pieces of the known
-        readings over [ta, tb] (None: none), whether they are all there is to
-        know, and the readings they came from. A reading's twist holds from the
-        reading before it; the newest known one's is held on to tb until the
-        next one comes (provisional); a gap longer than max_step_s breaks the
-        segment (final, no pieces)."""
-        r, gap = self._readings, self.noise.max_step_s
-        j0 = bisect.bisect_right(self._rt, ta, 0, known)
+        """(pieces, final, used): the pieces of the known readings over [ta, tb]
+        (twists, sigmas, dt, span: compose's arguments; None: none), whether they
+        are all there is to know, and the readings they came from. A reading's
+        twist holds from the reading before it; the newest known one's is held
+        on to tb until the next one comes (provisional); a gap longer than
+        max_step_s breaks the segment (final, no pieces)."""
+        rt = self._rt
+        j0 = bisect.bisect_right(rt, ta, 0, known)
         if j0 == 0:   # nothing before ta: the motion from ta on is not known
             return None, True, ()
-        pieces = []
-        for k in range(j0, known):
-            t0, t1 = r[k - 1][0], r[k][0]
-            used = (r[j0 - 1][0], t1)
-            if t1 - t0 > gap:
-                return None, True, used
-            dt = min(t1, tb) - max(t0, ta)
-            if dt > 0:
-                pieces.append((np.array(r[k][1:4]), np.array(r[k][4:7]), dt, t1 - t0))
-            if t1 >= tb:
-                return pieces, True, used
-        last = r[known - 1]
-        used = (r[j0 - 1][0], last[0])
-        if horizon - last[0] >= gap:   # the next reading comes after a gap
+        k = bisect.bisect_left(rt, tb, j0, known)   # the first reading at or after tb
+        final = k < known
+        R = np.array(self._readings[j0 - 1:k + 1 if final else known])
+        t = R[:, 0]
+        used = (t[0], t[-1])
+        span = np.diff(t)
+        if np.any(span > self.noise.max_step_s) or (
+                not final and horizon - t[-1] >= self.noise.max_step_s):   # a gap (the next one after it)
             return None, True, used
-        dt = tb - max(last[0], ta)
-        span = last[0] - r[known - 2][0] if known > 1 else dt   # the next reading's, as the last one's
-        pieces.append((np.array(last[1:4]), np.array(last[4:7]), dt, max(span, dt)))
-        return pieces, False, used
+        dt = np.minimum(t[1:], tb) - np.maximum(t[:-1], ta)
+        twists, sigmas = R[1:, 1:4], R[1:, 4:7]
+        if not final:   # the newest twist held to tb, its variance as of an interval like the last
+            dt = np.r_[dt, tb - max(t[-1], ta)]
+            span = np.r_[span, max(span[-1] if len(span) else 0.0, dt[-1])]
+            twists, sigmas = np.vstack([twists, R[-1:, 1:4]]), np.vstack([sigmas, R[-1:, 4:7]])
+        keep = dt > 0
+        if not np.any(keep):
+            return None, final, used
+        return (twists[keep], sigmas[keep], dt[keep], span[keep]), final, used
 
     def purge(self, t: float) -> None:
         i = max(bisect.bisect_right(self._rt, t) - 1, 0)   # the reading before t starts the first piece
