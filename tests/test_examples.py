@@ -43,7 +43,7 @@ def test_plug_and_play_example():
 @pytest.mark.needs_data("rosbags/nav2_turtlebot.mcap")
 def test_ros_bag_example(shared_data, tmp_path):
     """The library walk-through gives the CLI's figure on the TurtleBot bag
-    (online 0.22 m, smoothed 0.14 m against amcl)."""
+    (online 0.22 m, smoothed 0.13 m against amcl)."""
     r = _load("ros_bag").main(shared_data / "rosbags" / "nav2_turtlebot.mcap", "/amcl_pose", tmp_path)
     assert set(r["sensors"]) == {"amcl_pose", "odom"} and not r["rejections"]
     assert r["online_rms_m"] <= 0.3 and r["smoothed_rms_m"] <= 0.2, r

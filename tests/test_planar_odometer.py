@@ -28,7 +28,7 @@ def drive():
 @pytest.mark.slow
 def test_twist_odometry_and_gps_without_an_imu(drive):
     """GPS + the twist odometer, no IMU, 120 s of a flat city drive: RMS 0.83 m,
-    95 % of the headings within 1.3 deg (measured), real-time factor about 75:
+    95 % of the headings within 1.3 deg (measured), real-time factor about 100:
     the heading comes from the turn rate, which the speed-only odometer lacks."""
     est, e = run(drive, ["podo", "gps"])
     assert not est.rejections and not est.failed_updates
@@ -40,7 +40,8 @@ def test_twist_odometry_and_gps_without_an_imu(drive):
 @pytest.mark.slow
 def test_dead_reckoning_is_covered_by_its_covariance(drive):
     """The twist odometer alone after 120 s (780 m): the error is inside 3 sigma
-    (measured 6.7 m against sigmas 1.6 / 4.1 m east / north)."""
+    (measured 4.5 m against sigmas 2.4 / 5.9 m east / north; a state per reading: 6.7 m
+    against 1.6 / 4.1 m)."""
     est, e = run(drive, ["podo"])
     sig = np.sqrt(np.diag(est.solutions[-1].position_cov))
     assert np.all(np.abs(e["pos"][-1]) <= 3 * sig), (e["pos"][-1], sig)
