@@ -52,6 +52,7 @@ class Assembly:
         self.cutoff: float | None = None   # the current update's cutoff, once known
         self.settled = rig.initial.t   # no state at or before it will be made any more (this update's)
         self._deferred: list[Measurement] = []   # readings of nearest-state sensors not attached yet
+        self._composed: list[float] = []   # times of the composed readings since the last update's horizon
 
     # ------------------------------------------------------------------ a reading
     def attach(self, m: Measurement) -> None:
@@ -85,7 +86,9 @@ class Assembly:
             self._deferred.append(m)
             self.duplicates.remember(m)
             return
-        if m.sensor_id not in self.sensors.composed:   # composed: recorded, no state of its own
+        if m.sensor_id in self.sensors.composed:   # recorded, no state of its own
+            self._composed.append(m.t_valid)
+        else:
             for t in plugin.times(m):  # create or insert the states first (a split may be needed)
                 self.graph.state_at(t)
         self._make_factors(m, plugin, PluginContext(self, plugin))
@@ -139,10 +142,13 @@ class Assembly:
         `horizon`: no reading valid before it can still arrive. `final`: no
         reading at all can arrive any more."""
         g = self.graph
+        newest = max((t for t in self._composed if t <= horizon), default=None)
+        self._composed = [t for t in self._composed if t > horizon]
+        if newest is not None and newest > g.timeline.first.t:
+            # a state at the newest composed reading the horizon covers keeps the solution current
+            # (every reading before the horizon is in, so which one it is does not depend on the order)
+            g.state_at(newest)
         g.make_fillers(horizon)
-        if self.sensors.composed & self.sensors.active and horizon > g.timeline.first.t:
-            # composed readings reach the horizon: a state there keeps the solution current
-            g.state_at(horizon)
         self._attach_deferred(math.inf if final else horizon)
         self.settled = min([horizon] + [m.t_valid for m in self._deferred])
         until = math.inf if final or self.full else horizon
