@@ -13,8 +13,9 @@ n_k the twist's noise and J_k the increment's derivative in its own frame
 `earlier_frame`), so the covariance propagates as
 P_k = A P A^T + dt span J S J^T: a reading's error holds over its whole
 interval (`span`), so a reading split between two segments gives each piece
-its share of the variance (dt / span of dt = span), not of independent noise. The result is one GTSAM BetweenFactorPose3 (no
-Python callback), its out-of-plane motion held by the planar sigmas.
+its share of the variance, not that of independent noise. The result is one
+GTSAM BetweenFactorPose3 (no Python callback), its out-of-plane motion held by
+the planar sigmas.
 """
 
 from __future__ import annotations
@@ -26,15 +27,22 @@ import numpy as np
 _IN_POSE3 = [3, 4, 2]
 
 
-def _right_jacobian(u: np.ndarray) -> np.ndarray:
-    """Pose2's ExpmapDerivative of each row of u (n x 3), GTSAM's right
-    Jacobian, with its small-angle series below 1e-3 rad."""
-    r1, r2, th = u[:, 0], u[:, 1], u[:, 2]
-    s, c = np.sin(th), np.cos(th)
+def _arc_terms(th: np.ndarray):
+    """sin(th)/th and (1 - cos(th))/th, with their series below 1e-3 rad; and
+    th where it is not small (1 where it is), for the divisions."""
     small = np.abs(th) < 1e-3
     t = np.where(small, 1.0, th)
-    a = np.where(small, 1 - th ** 2 / 6, s / t)
-    b = np.where(small, th / 2 - th ** 3 / 24, (1 - c) / t)
+    a = np.where(small, 1 - th ** 2 / 6, np.sin(th) / t)
+    b = np.where(small, th / 2 - th ** 3 / 24, (1 - np.cos(th)) / t)
+    return a, b, small, t
+
+
+def _right_jacobian(u: np.ndarray) -> np.ndarray:
+    """Pose2's ExpmapDerivative of each row of u (n x 3), GTSAM's right
+    Jacobian (more accurate than GTSAM's own below 1e-5 rad)."""
+    r1, r2, th = u[:, 0], u[:, 1], u[:, 2]
+    s, c = np.sin(th), np.cos(th)
+    a, b, small, t = _arc_terms(th)
     J = np.zeros((len(u), 3, 3))
     J[:, 0, 0] = J[:, 1, 1] = a
     J[:, 0, 1], J[:, 1, 0] = b, -b
@@ -64,11 +72,7 @@ def compose(twists: np.ndarray, sigmas: np.ndarray, dt: np.ndarray, span: np.nda
     u = np.asarray(twists, float) * np.asarray(dt, float)[:, None]
     th = u[:, 2]
     if integration == "exp":
-        c, s = np.cos(th), np.sin(th)
-        small = np.abs(th) < 1e-3
-        t = np.where(small, 1.0, th)
-        a = np.where(small, 1 - th ** 2 / 6, s / t)
-        b = np.where(small, th / 2 - th ** 3 / 24, (1 - c) / t)
+        a, b, _, _ = _arc_terms(th)
         dx, dy = a * u[:, 0] - b * u[:, 1], b * u[:, 0] + a * u[:, 1]
         J = _right_jacobian(u)
     else:
@@ -83,7 +87,8 @@ def compose(twists: np.ndarray, sigmas: np.ndarray, dt: np.ndarray, span: np.nda
     cb, sb = np.cos(before), np.sin(before)
     X, Y = np.cumsum(cb * dx - sb * dy), np.cumsum(sb * dx + cb * dy)
     # xi_n = Ad(T_n^-1) sum_k Ad(T_k) J_k n_k: each piece's noise carried to the end frame
-    JS = J * (np.asarray(sigmas, float) * np.sqrt(np.asarray(dt, float) * np.asarray(span, float))[:, None])[:, None, :]
+    scale = np.sqrt(np.asarray(dt, float) * np.asarray(span, float))
+    JS = J * (np.asarray(sigmas, float) * scale[:, None])[:, None, :]
     G = _adjoint(X, Y, heading) @ JS
     M = np.einsum("nij,nkj->ik", G, G)
     T = gtsam.Pose2(float(X[-1]), float(Y[-1]), float(heading[-1]))

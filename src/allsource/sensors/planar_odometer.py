@@ -13,10 +13,10 @@ Two ways to meet the timeline (`attach`):
   (factors/planar_increment.py), the way the IMU is preintegrated; a
   segment's factor is final once a reading at or after its end state is
   valid before the data horizon and no state can still be inserted in it
-  (ctx.settled); until then the newest segment holds the last twist to its
-  end, and is rebuilt and replaced as readings come. Built only from readings
-  valid before the horizon, so a late reading lands in the same factors as in
-  order. A robust loss applies to the composition.
+  (ctx.settled); until then (a state past the newest reading) it holds the
+  last twist to its end, and is rebuilt and replaced as readings come. Built
+  only from readings valid before the horizon, so a late reading lands in the
+  same factors as in order. A robust loss applies to the composition.
 - `own_state` (paper III-C): a state at every reading, a factor between it and
   the reading before.
 The factor is GTSAM's BetweenFactorPose3 (C++, no Python callback): x, y and
