@@ -50,7 +50,9 @@ class Assembly:
         self.duplicates = Duplicates(cfg.max_delay_s)
         self.last_valid = rig.initial.t   # the latest time of validity attached
         self.cutoff: float | None = None   # the current update's cutoff, once known
+        self.settled = rig.initial.t   # no state at or before it will be made any more (this update's)
         self._deferred: list[Measurement] = []   # readings of nearest-state sensors not attached yet
+        self._composed: list[float] = []   # times of the composed readings since the last update's horizon
 
     # ------------------------------------------------------------------ a reading
     def attach(self, m: Measurement) -> None:
@@ -84,8 +86,11 @@ class Assembly:
             self._deferred.append(m)
             self.duplicates.remember(m)
             return
-        for t in plugin.times(m):  # create or insert the states first (a split may be needed)
-            self.graph.state_at(t)
+        if m.sensor_id in self.sensors.composed:   # recorded, no state of its own
+            self._composed.append(m.t_valid)
+        else:
+            for t in plugin.times(m):  # create or insert the states first (a split may be needed)
+                self.graph.state_at(t)
         self._make_factors(m, plugin, PluginContext(self, plugin))
         self.duplicates.remember(m)   # after its factors: a refused reading's copy is not a duplicate
 
@@ -137,8 +142,15 @@ class Assembly:
         `horizon`: no reading valid before it can still arrive. `final`: no
         reading at all can arrive any more."""
         g = self.graph
+        newest = max((t for t in self._composed if t <= horizon), default=None)
+        self._composed = [t for t in self._composed if t > horizon]
+        if newest is not None and newest > g.timeline.first.t:
+            # a state at the newest composed reading the horizon covers keeps the solution current
+            # (every reading before the horizon is in, so which one it is does not depend on the order)
+            g.state_at(newest)
         g.make_fillers(horizon)
         self._attach_deferred(math.inf if final else horizon)
+        self.settled = min([horizon] + [m.t_valid for m in self._deferred])
         until = math.inf if final or self.full else horizon
         g.horizon = horizon   # stamps of new plugin variables and of the bias chains' heads
         g.build_segments(math.inf if final else horizon, self.sensors.motion_id in self.sensors.active, until)
