@@ -1,6 +1,6 @@
 """`allsource bench ...`: the command line of the bench (the installed CLI
 runs it as `python -m benchmarks.cli` in the source checkout). Thin: every
-mode is one call into bench.py, contract.py, compare.py, bench_real.py or live_memory.py."""
+mode is one call into bench.py, contract.py, compare.py, bench_real.py, lag_sweep.py or live_memory.py."""
 
 from __future__ import annotations
 
@@ -35,7 +35,9 @@ def _sensor_list(s: Optional[str]):
 
 @app.command(epilog=help_example("allsource bench --duration 60 --smoother fixed --out out/bench.json",
                                  "allsource bench --startup --out out/startup.json",
-                                 "allsource bench --contract 1000 --out out/contract.json"))
+                                 "allsource bench --contract 1000 --out out/contract.json",
+                                 "allsource bench --sweep lag --lags 2,5,10,30 --out out/lags.json",
+                                 "allsource bench --sweep lag --rig rig.yaml --log log.csv --truth truth.tum"))
 def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
           print_json: bool = typer.Option(False, "--print", help="also print the JSON on stdout"),
           startup: bool = typer.Option(False, "--startup", help="instead: the wall time of `allsource --help`, "
@@ -78,10 +80,26 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
           integrity: Optional[str] = typer.Option(None, help="instead: the integrity monitor on good runs "
                                                   "(false alarms, statistics against their bounds, its cost): "
                                                   "';'-separated name[:seed[:duration_s]], or 'default' (the "
-                                                  "demo, Scenario 1 seeds 21-23, cameras seed 20 180 s)")):
+                                                  "demo, Scenario 1 seeds 21-23, cameras seed 20 180 s)"),
+          sweep: Optional[str] = typer.Option(None, help="instead: 'lag': online RMS and per-update cost at "
+                                              "each of --lags, on --scenario or on --rig/--log, and the "
+                                              "shortest lag within 2 % of the longest's RMS "
+                                              "(benchmarks/lag_sweep.py)"),
+          lags: Optional[str] = typer.Option(None, help="with --sweep lag: comma-separated window lengths, s "
+                                             "(default 2,5,10,20,30)"),
+          rig: Optional[Path] = typer.Option(None, help="with --sweep lag: your rig YAML (with --log)"),
+          log_file: Optional[Path] = typer.Option(None, "--log", help="with --sweep lag: your measurement log "
+                                                  "(with --rig)"),
+          truth: Optional[Path] = typer.Option(None, help="with --sweep lag --rig: ground truth, TUM (as "
+                                               "`allsource eval` reads it); without it, cost and the "
+                                               "solution's own spread only")):
     """Measure the estimator: per-update CPU and wall p50/p90/p99/max, real-time factor,
     memory over time, CustomFactor callbacks, replay ratio, overhead against a hand-written
     GTSAM loop (demo), delayed/in-order. Writes JSON to --out; the progress goes to stderr."""
+    if sweep is not None:
+        _lag_sweep(sweep, lags, rig, log_file, truth, scenario, _sensor_list(sensors), duration, seed,
+                   out, print_json)
+        return
     if startup:
         from .startup import run_startup
         try:
@@ -178,6 +196,29 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
     if real:
         report["real"] = run_real_bench(out_md=real_md, echo=lambda s: log.print(s))
     _done(out, report, print_json)
+
+
+def _lag_sweep(sweep, lags, rig, log_file, truth, scenario, sensors, duration, seed, out, print_json) -> None:
+    from . import lag_sweep
+    if sweep != "lag":
+        _fail(f"--sweep knows only 'lag' (got {sweep!r})")
+    if (rig is None) != (log_file is None):
+        _fail("--rig and --log go together")
+    if truth is not None and rig is None:
+        _fail("--truth goes with --rig and --log (a scenario has its own)")
+    try:
+        lag_values = lag_sweep.parse_lags(lags)
+        if rig is not None:
+            inputs = lag_sweep.log_inputs(rig, log_file, truth)
+        else:
+            inputs = lag_sweep.scenario_inputs(scenario, sensors, duration, seed)
+    except (ValueError, OSError) as e:   # RigError, LogFormatError, a bad truth file
+        _fail(str(e))
+    r, ms, ref, aligned, source = inputs
+    rep = lag_sweep.run_sweep(r, ms, lag_values, ref, aligned, source,
+                              echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
+    rec = rep["recommendation"]
+    _done(out, rep, print_json, "no lag ran" if rec["lag_s"] is None else f"suggested lag {rec['lag_s']:g} s")
 
 
 def _done(out: Path, rep: dict, print_json: bool, summary: str = "") -> None:
