@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from allsource.estimator import Estimator
+
 from .bench import _stats_ms, timed_run
 from .bench_raw import machine_anchor
 
@@ -33,7 +35,8 @@ def rule(with_truth: bool) -> str:
     what = "online RMS against the truth" if with_truth else "median 1-sigma position spread (no truth)"
     return (f"the shortest lag that ran without a failed update whose {what} is within "
             f"{100 * RMS_TOLERANCE:g} % of that of the longest such lag; cost_ratio: its scaled per-update "
-            "CPU p50 over the longest lag's")
+            "CPU p50 over the longest lag's (cost_ratio_p99, run_cpu_ratio: the same for the p99 and the "
+            "whole run's CPU)")
 
 
 def parse_lags(text: str | None) -> list[float]:
@@ -74,11 +77,13 @@ def _positions(sols) -> dict:
 
 def run_lag(rig, measurements, lag_s: float, ref=None, aligned: bool = False) -> tuple[dict, dict]:
     """One lag: its figures, and its online positions by time (empty when refused)."""
-    anchor_before = machine_anchor()["update_cpu_p50_ms"]
-    try:
-        r = timed_run(with_lag(rig, lag_s), measurements, "fixed_lag")
-    except ValueError as e:   # the estimator refuses a lag shorter than the rig needs
+    rig = with_lag(rig, lag_s)
+    try:   # the estimator refuses a lag shorter than the rig needs when it is built
+        Estimator(rig, smoother="fixed_lag")
+    except ValueError as e:
         return {"lag_s": lag_s, "refused": str(e)}, {}
+    anchor_before = machine_anchor()["update_cpu_p50_ms"]
+    r = timed_run(rig, measurements, "fixed_lag")
     anchor_after = machine_anchor()["update_cpu_p50_ms"]
     est = r["estimator"]
     sols = est.solutions
@@ -86,11 +91,11 @@ def run_lag(rig, measurements, lag_s: float, ref=None, aligned: bool = False) ->
     anchor = 0.5 * (anchor_before + anchor_after)
     cpu = _stats_ms(r["cpu"])
     sigma = [float(np.sqrt(np.trace(s.position_cov))) for s in sols]
+    scale = QUIET_ANCHOR_MS / anchor
     entry = {"lag_s": lag_s, "refused": None,
-             "update_cpu_ms": cpu,
-             "update_cpu_ms_scaled": {k: v * QUIET_ANCHOR_MS / anchor for k, v in cpu.items()},
+             "update_cpu_ms": cpu, "update_cpu_ms_scaled": {k: v * scale for k, v in cpu.items()},
              "anchor_ms": [anchor_before, anchor_after],
-             "run_cpu_s": r["cpu_s"], "run_wall_s": r["wall_s"],
+             "run_cpu_s": r["cpu_s"], "run_cpu_s_scaled": r["cpu_s"] * scale, "run_wall_s": r["wall_s"],
              "real_time_factor": span / r["wall_s"] if r["wall_s"] > 0 else None,
              "updates": len(r["cpu"]), "states_in_window": len(est.timeline),
              "failed_updates": len(est.failed_updates), "health": est.health,
@@ -111,8 +116,14 @@ def recommend(entries: list[dict], with_truth: bool) -> dict:
     pick = min((e for e in ran if e[key] <= (1 + RMS_TOLERANCE) * longest[key]), key=lambda e: e["lag_s"])
     return {"rule": rule(with_truth), "criterion": key, "lag_s": pick["lag_s"], "longest_lag_s": longest["lag_s"],
             "value": pick[key], "longest_value": longest[key], "value_ratio": pick[key] / longest[key],
-            "cost_ratio": (pick["update_cpu_ms_scaled"]["p50"] / longest["update_cpu_ms_scaled"]["p50"]
-                           if longest["update_cpu_ms_scaled"].get("p50") else None)}
+            "cost_ratio": _ratio(pick["update_cpu_ms_scaled"].get("p50"), longest["update_cpu_ms_scaled"].get("p50")),
+            "cost_ratio_p99": _ratio(pick["update_cpu_ms_scaled"].get("p99"),
+                                     longest["update_cpu_ms_scaled"].get("p99")),
+            "run_cpu_ratio": _ratio(pick["run_cpu_s_scaled"], longest["run_cpu_s_scaled"])}
+
+
+def _ratio(a, b):
+    return a / b if a is not None and b else None
 
 
 def scenario_inputs(name: str, sensors=None, duration_s=None, seed=None):
@@ -208,7 +219,7 @@ def table(rep: dict) -> str:
         rows.append(f"no recommendation: {rec['reason']}")
     else:
         rows.append(f"suggested lag {rec['lag_s']:g} s: {rec['criterion']} {rec['value']:.3f} against "
-                    f"{rec['longest_value']:.3f} at {rec['longest_lag_s']:g} s, per-update cost "
-                    + (f"{rec['cost_ratio']:.2f}x" if rec["cost_ratio"] is not None else "-")
-                    + f" (rule: {rec['rule']})")
+                    f"{rec['longest_value']:.3f} at {rec['longest_lag_s']:g} s; its cost over the longest lag's: "
+                    f"per-update p50 {_fmt(rec['cost_ratio'], '.2f')}x, p99 {_fmt(rec['cost_ratio_p99'], '.2f')}x, "
+                    f"run {_fmt(rec['run_cpu_ratio'], '.2f')}x (rule: {rec['rule']})")
     return "\n".join(rows)
