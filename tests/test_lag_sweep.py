@@ -51,6 +51,26 @@ def test_rule_picks_the_shortest_lag_within_two_percent_of_the_longest():
     assert rec["lag_s"] is None and "no lag ran" in rec["reason"]
 
 
+def test_truth_in_another_frame_is_aligned_first():
+    """A truth whose truth.json says another frame: the RMS after the SE(3) alignment
+    `allsource eval` makes, without NEES or coverage (they need the rig's frame)."""
+    from types import SimpleNamespace
+
+    import gtsam
+    from allsource.evaluation.metrics import Reference
+    t = np.arange(0.0, 60.0)
+    p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])
+    ref = Reference(t, p)
+    # the estimate: the truth in a frame turned 30 deg and shifted 5 m, 0.1 m off along x
+    T = gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(30)), np.array([5.0, 0.0, 0.0]))
+    sols = [SimpleNamespace(t=ti, pose=gtsam.Pose3(gtsam.Rot3(), T.transformFrom(pi) + [0.1, 0, 0]),
+                            position_cov=np.eye(3)) for ti, pi in zip(t, p)]
+    same = lag_sweep._online_stats(sols, ref, aligned=False)
+    other = lag_sweep._online_stats(sols, ref, aligned=True)
+    assert same["online_rms_m"] > 4.0 and "online_nees" in same
+    assert other["online_rms_m"] < 0.1 and "online_nees" not in other and "se3" in other["rms_after"]
+
+
 def test_sweep_on_a_short_demo_reports_each_lag_and_the_refused_one():
     rig, ms, ref, aligned, source = lag_sweep.scenario_inputs("demo", duration_s=30.0)
     rep = lag_sweep.run_sweep(rig, ms, [10.0, 1.0, 2.0], ref, aligned, source)
