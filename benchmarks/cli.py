@@ -206,6 +206,8 @@ def _lag_sweep(sweep, lags, rig, log_file, truth, scenario, sensors, duration, s
         _fail("--rig and --log go together")
     if truth is not None and rig is None:
         _fail("--truth goes with --rig and --log (a scenario has its own)")
+    if rig is not None and (sensors or duration is not None or seed is not None):
+        _fail("--sensors, --duration and --seed go with --scenario, not with --rig and --log")
     try:
         lag_values = lag_sweep.parse_lags(lags)
         if rig is not None:

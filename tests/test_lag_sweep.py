@@ -126,6 +126,7 @@ def test_sweep_options_refused_with_a_reason(tmp_path):
                       (["--sweep", "lag", "--rig", "r.yaml"], "go together"),
                       (["--sweep", "lag", "--truth", "t.tum"], "goes with --rig"),
                       (["--sweep", "lag", "--lags", "2,a"], "--lags"),
+                      (["--sweep", "lag", "--rig", "r.yaml", "--log", "l.csv", "--seed", "3"], "go with --scenario"),
                       (["--sweep", "lag", "--rig", str(tmp_path / "none.yaml"), "--log", "none.csv"], "none.yaml")):
         r = runner.invoke(app, [*args, "--out", out])
         assert r.exit_code == 2 and msg in r.output, (args, r.output)
