@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 
 from allsource.core.backend import isam2_params, make_backend
-from allsource.core.state_graph import relinearize_thresholds
+from allsource.core.state_graph import relinearize_threshold_vectors, relinearize_thresholds
 from allsource.estimator import Estimator
 from allsource.progress import progress_bar
 from allsource.sim.delivery import with_latency
@@ -93,11 +93,23 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
 def replay(est: Estimator) -> float:
     """Main-thread CPU of feeding the recorded updates to a bare backend of the
     same kind, with the same per-update readout (latest pose and its marginal)."""
+    return replayed(est)[1]
+
+
+def replayed(est: Estimator):
+    """The bare backend fed the recorded updates, and the CPU it took (`replay`)."""
     b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
-                                                est.smoother != "full"))
+                                                est.smoother != "full"),
+                     relinearize_threshold_vectors(est.cfg, est.motion.variables))
     c0 = time.thread_time()
     newest = None
     for r in est.records:
+        if r.refresh:
+            # the run's later removals name the slots of its refreshed window: the replay
+            # refreshes where the run did, or its slots would name other factors
+            if b.refresh() is None:
+                raise RuntimeError("the replay did not refresh its window where the run did")
+            continue
         b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff)
         for k in r.values.keys():
             if gtsam.Symbol(k).chr() == ord("x"):
@@ -108,7 +120,7 @@ def replay(est: Estimator) -> float:
                 b.marginal_covariance(newest)
             except (RuntimeError, IndexError):   # marginalized since
                 newest = None
-    return time.thread_time() - c0
+    return b, time.thread_time() - c0
 
 
 RAW_SENSORS = {"imu", "gps", "baro", "compass", "odom"}   # the demo's, which bench_raw.py builds by hand

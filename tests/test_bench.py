@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
 from allsource.sim.scenario import load_scenario, simulate
-from benchmarks.bench import timed_run
+from benchmarks.bench import replayed, timed_run
 from benchmarks.bench_raw import machine_anchor
 
 
@@ -53,3 +54,24 @@ def test_reporting_passes_every_reading_and_reports_stream_time():
     seen = []
     assert list(reporting(ms, seen.append, offset=100.0, every=4)) == ms
     assert seen == [100.0, 102.0, 104.0]
+
+
+@pytest.mark.slow
+def test_the_replay_refreshes_where_a_camera_run_did():
+    """A camera rig refreshes its fixed-lag window (new slots for every factor):
+    the replay must refresh at the same updates, or the run's later removals
+    name slots of other factors (GTSAM then crashes the process). Replayed,
+    the bare backend ends at the run's estimate."""
+    sc = load_scenario("cameras")
+    sc.route.duration_s = 15.0
+    sim = simulate(sc)
+    est = timed_run(sim.rig, sim.measurements, "fixed_lag", record=True)["estimator"]
+    marks = sum(r.refresh for r in est.records)
+    assert marks == est.backend.refreshes >= 2, marks
+    b, cpu = replayed(est)
+    assert cpu > 0 and b.refreshes == marks
+    a, r = est.backend.estimate(), b.estimate()
+    keys = [k for k in a.keys() if chr(gtsam.Symbol(k).chr()) == "x"]
+    assert keys and set(keys) <= set(r.keys())
+    err = max(np.max(np.abs(a.atPose3(k).translation() - r.atPose3(k).translation())) for k in keys)
+    assert err < 1e-9, err

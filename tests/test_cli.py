@@ -227,3 +227,17 @@ def test_help_and_version_import_none_of_the_heavy_libraries():
     # a sub-command's, a group's too (typer's own flags given False: cli._plain_flag_defaults)
     for args in (["run", "--help"], ["rig", "template", "--help"], ["dataset", "--help"]):
         assert heavy_imports(args) == [], args
+
+
+def test_a_benchmark_killed_by_a_signal_says_so(monkeypatch):
+    """A benchmark process that dies of a signal (a crash in a C++ library) is
+    named, with the shell's exit code, not passed on as a bare negative code."""
+    import subprocess
+    class Killed:
+        stdout = iter(())
+        stderr = iter(())
+        def wait(self):
+            return -11
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: Killed())
+    r = runner.invoke(app, ["bench", "--duration", "1"])
+    assert r.exit_code == 139 and "died of SIGSEGV" in r.output, r.output

@@ -32,10 +32,10 @@ console = LazyConsole()
 errors = LazyConsole(stderr=True)   # errors and refusals: stderr, as tools do
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str, code: int = 2) -> None:
     from rich.markup import escape
     errors.print(f"[red]error:[/red] {escape(msg)}", soft_wrap=True, markup=True, highlight=False)   # one line
-    raise typer.Exit(2)
+    raise typer.Exit(code)
 
 
 
@@ -86,6 +86,13 @@ def _run_in_checkout(ctx: typer.Context, module: str) -> None:
             sys.stdout.write(line)
         err.join()
         code = p.wait()
+    if code < 0:   # killed by a signal: say which, and exit as a shell would (128 + signal)
+        import signal
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        _fail(f"benchmarks/{module.replace('.', '/')}.py died of {name}", 128 - code)
     raise typer.Exit(code)
 
 

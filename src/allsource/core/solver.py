@@ -165,6 +165,8 @@ class Solver:
             return
         if moved is None:
             return
+        if self.records is not None:
+            self.records.append(Transaction(refresh=True))
         handles = list(self.book.live.values())
         self.book.recommitted(handles, [moved[h.slot] for h in handles])
         self._changed()

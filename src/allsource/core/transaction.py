@@ -19,3 +19,4 @@ class Transaction:
     stamps: dict[int, float] = field(default_factory=dict)       # window time of new or refreshed keys
     removed: list[int] = field(default_factory=list)             # backend slots of factors removed
     cutoff: float | None = None                                  # None: nothing leaves the window
+    refresh: bool = False    # in a solver's records only: the backend started afresh here
