@@ -626,3 +626,39 @@ def test_a_triangulation_that_comes_out_nan_is_rejected(monkeypatch):
     assert eng.triangulate(tr, Ctx()) is not None   # the real thing works
     monkeypatch.setattr(mat.gtsam, "triangulatePoint3", lambda *a: np.array([np.nan, np.nan, np.nan]))
     assert eng.triangulate(tr, Ctx()) is None and eng.rejected_triangulations == 1
+
+
+@pytest.mark.slow
+def test_a_cholesky_failure_falls_back_to_qr_for_one_window_only():
+    """Cholesky fails on an ill-conditioned window (cameras seed 15 at 44 s): the
+    update is redone by QR, and the first refresh once that window's states have
+    all left starts the window with Cholesky again. Injected here: one failed
+    update at 5 s. The run ends with Cholesky, its online RMS within 1.3x of the
+    clean run's (the rebuild after the failure moves the window by up to 0.7 m
+    for a few seconds: measured 0.17 m RMS apart)."""
+    sc = load_scenario("cameras")
+    sc.route.duration_s = 25.0
+    sc.estimator.factorization = "CHOLESKY"
+    sim = simulate(sc)
+
+    def run(inject: bool):
+        est = Estimator(sim.rig)
+        b = est.backend
+        update, failed = b.update, []
+
+        def failing(graph, values, stamps, removed, cutoff=None):
+            if inject and not failed and stamps and max(stamps.values()) >= 5.0:
+                failed.append(max(stamps.values()))
+                raise RuntimeError("Indeterminant linear system detected while working near variable x20")
+            return update(graph, values, stamps, removed, cutoff)
+        b.update = failing
+        sols = [s for s in est.run(sim.measurements) if s is not None]
+        return est, error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref).rms_m
+
+    ref = Reference.from_truth(sim.truth)
+    clean, rms0 = run(False)
+    est, rms1 = run(True)
+    assert clean.factorization_fallbacks == 0 and est.factorization_fallbacks == 1
+    assert est.backend._smoother.params().getFactorization() == "CHOLESKY"
+    assert est.backend.refreshes > 0
+    assert rms1 < 1.3 * rms0, (rms0, rms1)

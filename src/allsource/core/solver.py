@@ -101,6 +101,7 @@ class Solver:
         self.failed_updates: list[str] = []   # backend errors the estimator went on after
         self.rebuilds = 0                      # backend rebuilt after a failed update
         self.factorization_fallbacks = 0       # Cholesky failed, QR took over
+        self._qr_until: float | None = None    # QR since Cholesky failed on the window up to this time
         # False: a caller that discards a run with a failed update anyway (a selection window)
         # saves the rebuild, a batch solve of the whole graph
         self.rebuild_on_failure = True
@@ -153,16 +154,33 @@ class Solver:
                 self.records.append(Transaction())
         return res
 
+    def _params(self, factorization: str) -> gtsam.ISAM2Params:
+        return isam2_params(self.cfg.model_copy(update={"factorization": factorization}),
+                            relinearize_thresholds(self.cfg, self.sensors.motion.variables),
+                            reuse_slots=self.smoother != "full")
+
     def _refresh(self) -> None:
         """A backend whose frozen variables went stale starts afresh at the
-        current estimate (`Backend.refresh`): the live factors take their new slots."""
+        current estimate (`Backend.refresh`): the live factors take their new slots.
+        A refresh after Cholesky failed, once the states of that window have left,
+        starts with Cholesky again (the ill-conditioned window is gone)."""
         if not _refreshes(self.cfg, self.sensors):
             return
+        first = self.graph.timeline.first
+        back = self._qr_until is not None and first is not None and first.t > self._qr_until
+        if back:
+            self.backend.params = self._params(self.cfg.factorization)
         try:
             moved = self.backend.refresh()
         except RuntimeError as e:   # the backend kept its window, frozen: go on with it
             log.warning("refreshing the fixed-lag window failed: %s", str(e).strip().splitlines()[0:1])
-            return
+            moved = None
+        if back:
+            if moved is None:   # the window was not rebuilt: it is still QR's
+                self.backend.params = self._params("QR")
+            else:
+                self._qr_until = None
+                log.info("back to Cholesky: the window it failed on has left")
         if moved is None:
             return
         if self.records is not None:
@@ -180,11 +198,10 @@ class Solver:
                   dict(Counter(h.kind for h in txn.handles)), str(e).strip().splitlines()[0:2])
         if self.backend.params.getFactorization() == "CHOLESKY":
             # Cholesky squares the condition number: what fails it, QR solves. Go on with
-            # QR from here (rebuilt with this update's factors, so no reading is lost)
-            self.backend.params = isam2_params(   # the rebuild makes a new one with these
-                self.cfg.model_copy(update={"factorization": "QR"}),
-                relinearize_thresholds(self.cfg, self.sensors.motion.variables),
-                reuse_slots=self.smoother != "full")
+            # QR (rebuilt with this update's factors, so no reading is lost) until the
+            # states of this window have left (`_refresh`)
+            self.backend.params = self._params("QR")   # the rebuild makes a new one with these
+            self._qr_until = max(txn.stamps.values(), default=max((s.t for s in self.graph.timeline), default=0.0))
             self.factorization_fallbacks += 1
             log.warning("switched the backend from Cholesky to QR")
             self._rebuild(txn.handles, txn.values, everything=True)
