@@ -583,6 +583,7 @@ def test_a_failed_update_with_cameras_is_rebuilt_and_the_run_goes_on():
             return getattr(self.backend, name)
 
     res = simulate(load_draw("cameras", 10.0, 11))
+    res.rig.estimator.factorization = "QR"   # Cholesky's fallback is rebuilt with every factor
     ref = Reference.from_truth(res.truth)
     rms = {}
     for fail in (False, True):

@@ -18,6 +18,9 @@ estimator:
   relinearize_rotation_rad: 0.01
   relinearize_velocity_mps: 0.1
   relinearize_other: 0.1
+  # the refreshed window stays well conditioned: Cholesky takes half of QR's time (QR
+  # redoes an update Cholesky fails, for that window only; docs/cameras.md)
+  factorization: CHOLESKY
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 0.1
