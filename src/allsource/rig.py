@@ -234,16 +234,30 @@ class EstimatorConfig(_Strict):
     cv_accel_sigma: float = Field(2.0, gt=0, description=(
         "white-acceleration density of the motion model without an IMU, m/s^2/sqrt(Hz): a ground robot's "
         "accelerations (0.5 fought a car's turns and made dead reckoning overconfident)"))
+    cv_up_accel_sigma: float | None = Field(None, gt=0, description=(
+        "the motion model's white-acceleration density along the up axis, m/s^2/sqrt(Hz) (None: "
+        "cv_accel_sigma's): a ground vehicle accelerates up and down far less than it turns and brakes"))
     cv_rot_sigma_deg: float = Field(5.0, gt=0, description="rotation random walk, deg/sqrt(s)")
     integrity: "Integrity" = Field(default_factory=lambda: Integrity(), description=(
         "the integrity monitor's bounds (a run whose estimate disagrees with its data is flagged)"))
     planar: "Planar | None" = Field(None, description=(
         "ground robots and 2D data: every state's height, roll and pitch held by a soft prior (None: off)"))
 
+    vertical_speed_sigma_mps: float | None = Field(None, gt=0, description=(
+        "a ground vehicle whose road height is not known: every state's velocity along the navigation "
+        "frame's up axis held near zero with this sigma (a road's grade times the speed: 5 % at 10 m/s is "
+        "0.5 m/s), so the height follows the motion model as a slow random walk instead of wandering "
+        "with each fix (None: off)"))
+
     def state_constraints(self) -> list:
         """What the estimator puts on every state it makes: callables from the
-        state's keys to a factor (the plane, when set)."""
-        return [self.planar.factor] if self.planar is not None else []
+        state's keys to a factor (the plane, the vertical speed, when set)."""
+        out = [self.planar.factor] if self.planar is not None else []
+        if self.vertical_speed_sigma_mps is not None:
+            from .factors.planar import vertical_speed_prior
+            sigma = self.vertical_speed_sigma_mps
+            out.append(lambda s: vertical_speed_prior(s.vel, sigma))
+        return out
 
 
 class Integrity(_Strict):

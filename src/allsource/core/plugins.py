@@ -39,7 +39,8 @@ class Plugins:
         for sc in rig.sensors:
             self._make(sc)
         if self.motion is None:
-            self.motion = ConstantVelocityModel(cfg.cv_accel_sigma, math.radians(cfg.cv_rot_sigma_deg))
+            self.motion = ConstantVelocityModel(cfg.cv_accel_sigma, math.radians(cfg.cv_rot_sigma_deg),
+                                                up_accel_density=cfg.cv_up_accel_sigma)
         self._check_lag()
 
     def _check_lag(self) -> None:

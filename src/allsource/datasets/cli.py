@@ -94,6 +94,9 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                                      "KIND[:THRESHOLD in sigmas], or none (Gaussian)"),
           height: str = typer.Option(None, help="a ground vehicle: the ellipsoidal height (m) of the road its "
                                      "antenna stays near, HEIGHT[:SIGMA] (sigma 5 m), held by a soft plane"),
+          ground_vehicle: bool = typer.Option(True, help="a ground vehicle: its vertical speed held near zero "
+                                              "(sigma 0.3 m/s) and its up acceleration 0.3 m/s^2/sqrt(Hz), "
+                                              "no road height needed; --no-ground-vehicle for a drone"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
@@ -106,7 +109,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
     from ..gnss.solve import Settings
     from .base import write_dataset
     from .gnss_truth import read_truth
-    from .rinex import load_rinex
+    from .rinex import GROUND_VEHICLE, load_rinex
     lla, local, t_range = None, None, None
     try:
         loss = _robust_option(robust)
@@ -121,7 +124,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                 local = (tr.t, tr.local)
         ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
-                        signals=parse_signals(signals), truth_local=local, robust=loss, height=h)
+                        signals=parse_signals(signals), truth_local=local, robust=loss, height=h,
+                        vehicle=GROUND_VEHICLE if ground_vehicle else None)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")

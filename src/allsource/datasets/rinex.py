@@ -43,12 +43,19 @@ from .paths import shared_data_dir
 # (benchmarks/results: the grid of both drives)
 DEFAULT_ROBUST = {"kind": "cauchy", "threshold": 1.0}
 VEHICLE_TILT_SIGMA_DEG = 5.0     # the vehicle-height plane's roll / pitch: a road's slope, not a level floor
+# A ground vehicle without a known road height: the vertical speed held near zero (0.3 m/s:
+# a 3 % grade at 10 m/s; UrbanNav 2019's truth: RMS 0.16 m/s, 99 % under 0.54 m/s) and the up
+# axis's white acceleration a fraction of the horizontal 2 m/s^2/sqrt(Hz). On the 2019 drive
+# the pair beats either alone and looser values; the static 2020 receiver gains too
+# (benchmarks/results: the grid of both drives)
+GROUND_VEHICLE = {"vertical_speed_sigma_mps": 0.3, "cv_up_accel_sigma": 0.3}
 
 
 def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Settings | None = None,
                doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
                signals: dict | None = None, truth_local: tuple | None = None,
-               robust: dict | None = DEFAULT_ROBUST, height: tuple[float, float] | None = None) -> Dataset:
+               robust: dict | None = DEFAULT_ROBUST, height: tuple[float, float] | None = None,
+               vehicle: dict | None = GROUND_VEHICLE) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
     `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
     estimate is aligned to them);
@@ -60,7 +67,9 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     `height`: (ellipsoidal height m, sigma m) a ground vehicle's antenna stays
     near: the rig's `estimator.planar` (off by default: the converter cannot
     know the road's height, and the header's approximate position can be tens
-    of metres off, UrbanNav 2019's by 35 m).
+    of metres off, UrbanNav 2019's by 35 m);
+    `vehicle`: the estimator settings of a ground vehicle whose road height is
+    not known (None: none, for a drone or a receiver carried by hand).
     A system with observations and navigation data that gives no range is
     named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
@@ -122,6 +131,7 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     rig = parse_rig({
         "name": name, "origin": origin.model_dump(),
         "estimator": {"output_rate_hz": min(rate, 1.0), "state_interval_s": 1.0 / rate, "max_delay_s": 30.0,
+                      **(vehicle or {}),
                       **({} if height is None else {"planar": {
                           "z_m": height[0] - origin.alt_m, "z_sigma_m": height[1],
                           "tilt_sigma_deg": VEHICLE_TILT_SIGMA_DEG}})},
@@ -189,9 +199,10 @@ def _gps_window(obs_path, t_range):
 
 
 def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, obs=None, mixture=None,
-                      robust: dict | None = None) -> Dataset:
-    """Gaussian (or the mixture) unless `robust` is given: the two solutions
-    `allsource bench --gnss` compares."""
+                      robust: dict | None = None, vehicle: dict | None = None) -> Dataset:
+    """Gaussian (or the mixture) unless `robust` is given, and no vertical
+    constraint unless `vehicle` is: the two solutions `allsource bench --gnss`
+    compares."""
     folder = Path(folder) if folder is not None else shared_data_dir() / "urbannav_tst2"
     from .gnss_truth import read_truth
     from .paths import require
@@ -199,7 +210,8 @@ def load_urbannav_tst(folder: str | Path | None = None, doppler: bool = True, ob
     navs = [require(folder / f"hksc155c.20{k}", "UrbanNav TST navigation") for k in "nglb"]
     tr = read_truth(require(folder / "groundTruth_TST.csv", "UrbanNav TST truth"), obs_time_span(obs_path))
     return load_rinex(obs_path, navs, np.column_stack([tr.t, tr.lla]), (float(tr.t[0]), float(tr.t[-1])),
-                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture, robust=robust)
+                      doppler=doppler, name="urbannav_tst2", obs=obs, mixture=mixture, robust=robust,
+                      vehicle=vehicle)
 
 
 __all__ = ["load_rinex", "load_urbannav_tst"]

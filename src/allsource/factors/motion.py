@@ -34,18 +34,19 @@ def cv_error(dt: float, pose_i: gtsam.Pose3, v_i, pose_j: gtsam.Pose3, v_j,
     return e
 
 
-def cv_noise(dt: float, accel_density: float, rot_density: float) -> gtsam.noiseModel.Base:
-    """Covariance over dt: rotation random walk, and white acceleration on [p; v]."""
-    q = accel_density ** 2
+def cv_noise(dt: float, accel_density, rot_density: float) -> gtsam.noiseModel.Base:
+    """Covariance over dt: rotation random walk, and white acceleration on [p; v]
+    (`accel_density`: one for every axis, or east, north, up)."""
+    Q = np.diag(np.broadcast_to(np.square(accel_density), 3))
     I3, Z3 = np.eye(3), np.zeros((3, 3))
     cov = np.block([[rot_density ** 2 * dt * I3, Z3, Z3],
-                    [Z3, q * dt ** 3 / 3 * I3, q * dt ** 2 / 2 * I3],
-                    [Z3, q * dt ** 2 / 2 * I3, q * dt * I3]])
+                    [Z3, Q * dt ** 3 / 3, Q * dt ** 2 / 2],
+                    [Z3, Q * dt ** 2 / 2, Q * dt]])
     return gtsam.noiseModel.Gaussian.Covariance(cov + 1e-12 * np.eye(9))
 
 
 def constant_velocity_factor(xi: int, vi: int, xj: int, vj: int, dt: float,
-                             accel_density: float, rot_density_rad: float) -> gtsam.CustomFactor:
+                             accel_density, rot_density_rad: float) -> gtsam.CustomFactor:
     dt = max(dt, 1e-6)
 
     def err(this: gtsam.CustomFactor, values: gtsam.Values, jac):

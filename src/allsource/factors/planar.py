@@ -90,3 +90,11 @@ def plane_factor(pose_key: int, z0: float, z_sigma: float, tilt_sigma_rad: float
     def err(this, values, jac):
         return plane_error(values.atPose3(this.keys()[0]), z0, jac)
     return custom_factor(noise, [pose_key], err)
+
+
+def vertical_speed_prior(vel_key: int, sigma_mps: float) -> gtsam.PriorFactorVector:
+    """A ground vehicle's velocity along the navigation frame's up axis near
+    zero: GTSAM's vector prior with zero precision on east and north, so it
+    holds the vertical speed only."""
+    noise = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, sigma_mps ** -2]))
+    return gtsam.PriorFactorVector(vel_key, np.zeros(3), noise)

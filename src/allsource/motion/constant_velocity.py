@@ -27,8 +27,11 @@ class _Segment:
 
 
 class ConstantVelocityModel:
-    def __init__(self, accel_density: float, rot_density_rad: float, carried: tuple[StateVariable, ...] = ()):
-        self.accel_density = accel_density
+    def __init__(self, accel_density: float, rot_density_rad: float, carried: tuple[StateVariable, ...] = (),
+                 up_accel_density: float | None = None):
+        """`up_accel_density`: the up axis's own (a ground vehicle's), None: `accel_density`."""
+        self.accel_density = accel_density if up_accel_density is None else (
+            np.array([accel_density, accel_density, up_accel_density]))
         self.rot_density = rot_density_rad
         # the variables of the model it bridges for (the states carry them)
         self.variables = tuple(carried)
