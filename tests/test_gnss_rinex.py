@@ -154,6 +154,7 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
 def test_dataset_rinex_command(shared_data, tmp_path):
+    import json
     from typer.testing import CliRunner
     from allsource.cli import app
     from allsource.trajectory_io import read_tum
@@ -167,6 +168,23 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     pr = [s for s in rig.sensors if s.type == "pseudorange"]
     # priors that fit a free-running receiver clock (UrbanNav's: 3.8 ms, 199 m/s)
     assert pr and all(s.noise["clock_bias_prior_m"] >= 1e7 and s.noise["clock_drift_prior_mps"] >= 1000 for s in pr)
+    # the static receiver with the default rig: measured online 2D 2.64 m, 3D 3.23 m, coverage
+    # 100 % (2.80 / 3.81 m with --no-ground-vehicle)
+    o = tmp_path / "o"
+    r = CliRunner().invoke(app, ["run", str(o / "rig.yaml"), str(o / "measurements.parquet"), "--out", str(o / "run")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["eval", str(o / "run" / "solutions.txt"), str(o / "truth.tum"), "--json",
+                                 str(o / "e.json")])
+    assert r.exit_code == 0, r.output
+    st = json.loads((o / "e.json").read_text())["stats"]
+    assert st["horizontal_rms_m"] < 2.9 and st["rms_m"] < 3.6 and min(st["coverage_3sigma"]) >= 0.95
+    # a ground vehicle by default; --no-ground-vehicle leaves its settings out
+    assert (rig.estimator.vertical_speed_sigma_mps, rig.estimator.cv_up_accel_sigma) == (0.3, 0.3)
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--no-ground-vehicle",
+                                 "--out", str(tmp_path / "n")])
+    assert r.exit_code == 0, r.output
+    free = load_rig(tmp_path / "n" / "rig.yaml").estimator
+    assert free.vertical_speed_sigma_mps is None and free.cv_up_accel_sigma is None
     t, p, R = read_tum(tmp_path / "o" / "truth.tum")
     assert R is None and len(t) == 157 and np.abs(p).max() < 1e-6     # the surveyed point is the origin
     w = np.loadtxt(tmp_path / "o" / "wls.csv", delimiter=",")

@@ -88,9 +88,10 @@ def test_a_constellation_without_ranges_is_named_with_its_count():
                         f"{DATA19}/groundTruth_TST.csv")
 def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
-    pseudo-ranges and Doppler), then `run` and `eval`, as a user does. Measured: WLS floor
-    2D 23.2 m; online 2D 4.00 m, 3D 12.1 m, 3-sigma coverage 100 / 100 / 99 %
-    (GPS only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
+    pseudo-ranges and Doppler, the ground vehicle's vertical speed and up acceleration), then
+    `run` and `eval`, as a user does. Measured: WLS floor 2D 23.2 m; online 2D 3.38 m, 3D
+    9.02 m, 3-sigma coverage 100 / 100 / 100 % (--no-ground-vehicle: 4.00 / 12.1 m; GPS
+    only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
     import json
     from typer.testing import CliRunner
     from allsource.cli import app
@@ -111,8 +112,8 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
                                  str(o / "e.json")])
     assert r.exit_code == 0, r.output
     st = json.loads((o / "e.json").read_text())["stats"]
-    assert st["n"] >= 480 and st["horizontal_rms_m"] < 4.4 and st["rms_m"] < 13.5
-    assert min(st["coverage_3sigma"][:2]) >= 0.95
+    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.5
+    assert min(st["coverage_3sigma"]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "C1I is not in the file (it has C2I)" in r.output
@@ -209,8 +210,9 @@ def test_height_option_of_dataset_rinex():
 @pytest.mark.needs_data(f"{DATA19}/COM3_190428_124409.obs", f"{DATA19}/hksc1180.19n", f"{DATA19}/hksc1180.19b",
                         f"{DATA19}/groundTruth_TST.csv")
 def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
-    """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m):
-    measured online 2D 3.13 m, 3D 4.04 m (12.1 m without it), coverage 100 / 100 / 99 %."""
+    """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m)
+    with the ground vehicle's defaults: measured online 2D 2.95 m, 3D 3.88 m (9.02 m
+    without it), coverage 100 / 100 / 81 %."""
     from allsource.datasets.rinex import load_rinex
     from allsource.datasets.gnss_truth import read_truth
     from allsource.gnss.rinex import obs_time_span
@@ -225,5 +227,5 @@ def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     t, p, _, C = run(ds.rig, ds.measurements).online()
     e = p - np.column_stack([np.interp(t, ds.truth.t, ds.truth.p[:, i]) for i in range(3)])
     cover = np.mean(np.abs(e) <= 3 * np.sqrt(np.einsum("nii->ni", C)), axis=0)
-    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.6 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 5.0
+    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.2 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 4.3
     assert min(cover[:2]) >= 0.95
