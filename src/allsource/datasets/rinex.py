@@ -45,9 +45,10 @@ DEFAULT_ROBUST = {"kind": "cauchy", "threshold": 1.0}
 VEHICLE_TILT_SIGMA_DEG = 5.0     # the vehicle-height plane's roll / pitch: a road's slope, not a level floor
 # A ground vehicle without a known road height: the vertical speed held near zero (0.3 m/s:
 # a 3 % grade at 10 m/s; UrbanNav 2019's truth: RMS 0.16 m/s, 99 % under 0.54 m/s) and the up
-# axis's white acceleration a fraction of the horizontal 2 m/s^2/sqrt(Hz). On the 2019 drive
-# the pair beats either alone and looser values; the static 2020 receiver gains too
-# (benchmarks/results: the grid of both drives)
+# axis's white acceleration well below the horizontal 2 m/s^2/sqrt(Hz) (the 2019 truth's
+# vertical acceleration is a quarter of each horizontal axis's, 0.11 against 0.47 m/s^2 RMS).
+# On the 2019 drive the pair beats either alone and looser values; the static 2020
+# receiver gains too (benchmarks/results: the grid of both drives)
 GROUND_VEHICLE = {"vertical_speed_sigma_mps": 0.3, "cv_up_accel_sigma": 0.3}
 
 
