@@ -8,6 +8,9 @@ information into them. Here the error depends on the poses only through the
 horizontal position of the sensor and the yaw of its x axis, so its
 information has no component along altitude, roll or pitch (checked in
 tests/test_sensors_more.py).
+
+Also a ground vehicle's priors on one state: the soft plane of estimator.planar
+(a known road height) and the vertical speed near zero (an unknown one).
 """
 
 from __future__ import annotations
