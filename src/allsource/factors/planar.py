@@ -8,6 +8,9 @@ information into them. Here the error depends on the poses only through the
 horizontal position of the sensor and the yaw of its x axis, so its
 information has no component along altitude, roll or pitch (checked in
 tests/test_sensors_more.py).
+
+Also a ground vehicle's priors on one state: the soft plane of estimator.planar
+(a known road height) and the vertical speed near zero (an unknown one).
 """
 
 from __future__ import annotations
@@ -90,3 +93,11 @@ def plane_factor(pose_key: int, z0: float, z_sigma: float, tilt_sigma_rad: float
     def err(this, values, jac):
         return plane_error(values.atPose3(this.keys()[0]), z0, jac)
     return custom_factor(noise, [pose_key], err)
+
+
+def vertical_speed_prior(vel_key: int, sigma_mps: float) -> gtsam.PriorFactorVector:
+    """A ground vehicle's velocity along the navigation frame's up axis near
+    zero: GTSAM's vector prior with zero precision on east and north, so it
+    holds the vertical speed only."""
+    noise = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, sigma_mps ** -2]))
+    return gtsam.PriorFactorVector(vel_key, np.zeros(3), noise)
