@@ -78,6 +78,13 @@ def _wait(what: str, ok, timeout: float = 60.0) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _recording(master, topics) -> bool:
+    """rosbag record subscribed to every topic (it subscribes one by one: a topic it
+    reaches late would miss the first messages)."""
+    subscribed = {t for t, nodes in master.getSystemState("/test")[2][1] if any("record" in n for n in nodes)}
+    return subscribed >= set(topics)
+
+
 def _stamp(h) -> float:
     return h.stamp.sec + 1e-9 * h.stamp.nanosec
 
@@ -167,14 +174,11 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
     try:
         _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/odom")[0] == 1
               and node.poll() is None, timeout=120)
-        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry", "/tf",
-                                "/diagnostics", "/odom"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                               start_new_session=True)
+        topics = ["/allsource/odometry", "/tf", "/diagnostics", "/odom"]
+        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), *topics], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(rec)
-
-        _wait("rosbag record", lambda: any(
-            t == "/allsource/odometry" and any("record" in n for n in nodes)
-            for t, nodes in master.getSystemState("/test")[2][1]))
+        _wait("rosbag record", lambda: _recording(master, topics))
         play = subprocess.run(["rosbag", "play", "-q", str(case["bag"])], env=env, capture_output=True,
                               text=True, timeout=300)
         assert play.returncode == 0, play.stderr
@@ -312,14 +316,12 @@ def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
     try:
         _wait("the node's services", lambda: master.lookupService("/test", "/allsource/plug/imu")[0] == 1
               and node.poll() is None, timeout=120)
-        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), "/allsource/odometry",
-                                "/allsource/prediction", "/imu", "/diagnostics", "/tf"], env=env,
+        topics = ["/allsource/odometry", "/allsource/prediction", "/imu", "/diagnostics", "/tf"]
+        rec = subprocess.Popen(["rosbag", "record", "-O", str(tmp_path / "out.bag"), *topics], env=env,
                                stdout=subprocess.DEVNULL,
                                stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(rec)
-        _wait("rosbag record", lambda: any(
-            t == "/allsource/prediction" and any("record" in n for n in nodes)
-            for t, nodes in master.getSystemState("/test")[2][1]))
+        _wait("rosbag record", lambda: _recording(master, topics))
         feed = subprocess.run([sys.executable, "-c", FEEDER, str(n_imu)], env=env, capture_output=True, text=True,
                               timeout=120)
         assert feed.returncode == 0, feed.stderr
