@@ -153,7 +153,7 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
 
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
-def test_dataset_rinex_command(shared_data, tmp_path):
+def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
     import json
     from typer.testing import CliRunner
     from allsource.cli import app
@@ -178,13 +178,20 @@ def test_dataset_rinex_command(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     st = json.loads((o / "e.json").read_text())["stats"]
     assert st["horizontal_rms_m"] < 2.9 and st["rms_m"] < 3.6 and min(st["coverage_3sigma"]) >= 0.95
-    # a ground vehicle by default; --no-ground-vehicle leaves its settings out
+    # a ground vehicle by default; --no-ground-vehicle passes no vehicle settings to the
+    # converter (which then writes none: load_urbannav_tst's rigs)
     assert (rig.estimator.vertical_speed_sigma_mps, rig.estimator.cv_up_accel_sigma) == (0.3, 0.3)
+    import allsource.datasets.rinex as rinex_module
+    asked = {}
+
+    def stop(*a, **k):
+        asked.update(k)
+        raise ValueError("stopped here")
+    monkeypatch.setattr(rinex_module, "load_rinex", stop)
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--no-ground-vehicle",
                                  "--out", str(tmp_path / "n")])
-    assert r.exit_code == 0, r.output
-    free = load_rig(tmp_path / "n" / "rig.yaml").estimator
-    assert free.vertical_speed_sigma_mps is None and free.cv_up_accel_sigma is None
+    assert r.exit_code == 2 and "stopped here" in r.output and asked["vehicle"] is None
+    monkeypatch.undo()
     t, p, R = read_tum(tmp_path / "o" / "truth.tum")
     assert R is None and len(t) == 157 and np.abs(p).max() < 1e-6     # the surveyed point is the origin
     w = np.loadtxt(tmp_path / "o" / "wls.csv", delimiter=",")
