@@ -90,14 +90,10 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
             "upd_wall": np.array([s.wall_s for s in sols]), "callbacks": np.array([s.callbacks for s in sols])}
 
 
-def replay(est: Estimator) -> float:
-    """Main-thread CPU of feeding the recorded updates to a bare backend of the
-    same kind, with the same per-update readout (latest pose and its marginal)."""
-    return replayed(est)[1]
-
-
-def replayed(est: Estimator):
-    """The bare backend fed the recorded updates, and the CPU it took (`replay`)."""
+def replay(est: Estimator):
+    """The recorded updates fed to a bare backend of the same kind, with the same
+    per-update readout (latest pose and its marginal): the backend, and the
+    main-thread CPU it took."""
     b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
                                                 est.smoother != "full"),
                      relinearize_threshold_vectors(est.cfg, est.motion.variables))
@@ -221,7 +217,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         span = min(duration, 600.0)
         rp = timed_run(sim.rig, [m for m in sim.measurements if m.t_arrival <= span], sm, record=True)
         # a rebuilt backend (a failed update) is not in the records: such a run has no replay
-        replay_cpu = None if rp["estimator"].failed_updates else replay(rp["estimator"])
+        replay_cpu = None if rp["estimator"].failed_updates else replay(rp["estimator"])[1]
         run_cpu = rp["cpu_s"]
         del rp
         run = {

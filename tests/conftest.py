@@ -42,6 +42,21 @@ def gtsam_data() -> Path:
     return GTSAM_DATA
 
 
+def cli_run_and_eval(folder: Path) -> dict:
+    """`allsource run` on a converted folder's rig and log, then `allsource eval` against
+    its truth, as a user does: eval's stats."""
+    import json
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    r = CliRunner().invoke(app, ["run", str(folder / "rig.yaml"), str(folder / "measurements.parquet"),
+                                 "--out", str(folder / "run")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["eval", str(folder / "run" / "solutions.txt"), str(folder / "truth.tum"),
+                                 "--json", str(folder / "e.json")])
+    assert r.exit_code == 0, r.output
+    return json.loads((folder / "e.json").read_text())["stats"]
+
+
 def numerical_jacobians(f, args, eps=1e-6):
     """Central differences of f(*args) -> vector, w.r.t. each argument on its
     manifold: Pose3 / Rot3 by retract (GTSAM's right perturbation), vectors

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from allsource.sim.scenario import load_scenario, simulate
-from benchmarks.bench import replayed, timed_run
+from benchmarks.bench import replay, timed_run
 from benchmarks.bench_raw import machine_anchor
 
 
@@ -68,7 +68,7 @@ def test_the_replay_refreshes_where_a_camera_run_did():
     est = timed_run(sim.rig, sim.measurements, "fixed_lag", record=True)["estimator"]
     marks = sum(r.refresh for r in est.records)
     assert marks == est.backend.refreshes >= 2, marks
-    b, cpu = replayed(est)
+    b, cpu = replay(est)
     assert cpu > 0 and b.refreshes == marks
     a, r = est.backend.estimate(), b.estimate()
     keys = [k for k in a.keys() if chr(gtsam.Symbol(k).chr()) == "x"]

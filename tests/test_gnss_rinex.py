@@ -13,7 +13,7 @@ from allsource.gnss.corrections import klobuchar_m, saastamoinen_m
 from allsource.gnss.ephemeris import KEPLER_CONSTANTS, Kepler
 from allsource.gnss.rinex import RinexError, read_nav, read_obs
 from allsource.noise.scalar_mixture import ScalarMixture, parse_mixture
-from conftest import numerical_jacobians
+from conftest import cli_run_and_eval, numerical_jacobians
 
 DATA = "urbannav_tst2"
 NAVS = [f"hksc155c.20{k}" for k in "nglb"]
@@ -154,7 +154,6 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
 def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
-    import json
     from typer.testing import CliRunner
     from allsource.cli import app
     from allsource.trajectory_io import read_tum
@@ -171,12 +170,7 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
     # the static receiver with the default rig: measured online 2D 2.64 m, 3D 3.23 m, coverage
     # 100 % (2.80 / 3.81 m with --no-ground-vehicle)
     o = tmp_path / "o"
-    r = CliRunner().invoke(app, ["run", str(o / "rig.yaml"), str(o / "measurements.parquet"), "--out", str(o / "run")])
-    assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(app, ["eval", str(o / "run" / "solutions.txt"), str(o / "truth.tum"), "--json",
-                                 str(o / "e.json")])
-    assert r.exit_code == 0, r.output
-    st = json.loads((o / "e.json").read_text())["stats"]
+    st = cli_run_and_eval(o)
     assert st["horizontal_rms_m"] < 2.9 and st["rms_m"] < 3.6 and min(st["coverage_3sigma"]) >= 0.95
     # a ground vehicle by default; --no-ground-vehicle passes no vehicle settings to the
     # converter (which then writes none: load_urbannav_tst's rigs)

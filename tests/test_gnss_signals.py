@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import cli_run_and_eval
 
 from allsource.datasets.rinex import _system_counts
 from allsource.gnss.ephemeris import Ephemerides, Kepler
@@ -92,7 +93,6 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     `run` and `eval`, as a user does. Measured: WLS floor 2D 23.2 m; online 2D 3.38 m, 3D
     9.02 m, 3-sigma coverage 100 / 100 / 100 % (--no-ground-vehicle: 4.00 / 12.1 m; GPS
     only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
-    import json
     from typer.testing import CliRunner
     from allsource.cli import app
     d, o = shared_data / DATA19, tmp_path / "o"
@@ -106,12 +106,7 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     t, p = np.loadtxt(o / "truth.tum")[:, 0], np.loadtxt(o / "truth.tum")[:, 1:4]
     e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
     assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 23.5                    # the WLS floor
-    r = CliRunner().invoke(app, ["run", str(o / "rig.yaml"), str(o / "measurements.parquet"), "--out", str(o / "run")])
-    assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(app, ["eval", str(o / "run" / "solutions.txt"), str(o / "truth.tum"), "--json",
-                                 str(o / "e.json")])
-    assert r.exit_code == 0, r.output
-    st = json.loads((o / "e.json").read_text())["stats"]
+    st = cli_run_and_eval(o)
     assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.5
     assert min(st["coverage_3sigma"]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
