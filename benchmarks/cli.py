@@ -61,6 +61,10 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                           "before: the rate they are refused at and the memory kept"),
           outage: int = typer.Option(0, help="instead: covariance consistency over a 120 s GPS loss, this many "
                                      "seeds of the demo (IMU + GPS)"),
+          gnss_outliers: Optional[str] = typer.Option(None, help="instead: the innovation gate alone against "
+                                                      "5 % of the GPS fixes moved 50-500 m, the demo on these "
+                                                      "seeds (e.g. 11-20), clean and with the outliers "
+                                                      "(benchmarks/gate_sweep.py); exit 1 when a seed fails"),
           live_hours: float = typer.Option(0.0, help="instead: resident memory of a simulated live session of "
                                            "this many hours fed at full speed (benchmarks/live_memory.py)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
@@ -184,6 +188,13 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"mean NEES {rep['mean_nees']:.2f}, pooled 3-sigma cover "
                       f"{[round(c, 3) for c in rep['pooled_coverage_3sigma']]}; wrote {out}")
         return
+    if gnss_outliers:
+        from .gate_sweep import run_gate_sweep
+        rep = run_gate_sweep(gnss_outliers, out.parent / "gnss_outliers", duration, echo=lambda s: log.print(s))
+        _write(out, rep, indent=2)
+        console.print(f"{rep['passed']} of {len(rep['seeds'])} seeds within {rep['limit']:g}x their clean RMS "
+                      f"({rep['ratio_min']:.3f}-{rep['ratio_max']:.3f}x); wrote {out}")
+        raise typer.Exit(0 if rep["passed"] == len(rep["seeds"]) else 1)
     from .bench import run_bench
     if real:
         from .bench_real import run_real_bench   # before the hours of runs

@@ -53,9 +53,11 @@ def test_barometer_outliers_are_gated(demo60):
     assert sum(rej.values()) == len(bad), rej
 
 
-def _demo(seed: int, outliers: bool):
-    """The demo's five sensors, 400 s; with 5 % of the GPS fixes moved 50-500 m."""
+def _demo(seed: int, outliers: bool, duration_s: float | None = None):
+    """The demo's five sensors (400 s); with 5 % of the GPS fixes moved 50-500 m."""
     sc = load_scenario("demo")
+    if duration_s is not None:
+        sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": duration_s})})
     out = {"outlier_rate": 0.05, "outlier_m": [50.0, 500.0]}
     sensors = [s.model_copy(update={"sim": s.sim.model_copy(update={"truth": {**s.sim.truth, **out}})})
                if outliers and s.id == "gps" else s for s in sc.sensors]
@@ -63,15 +65,30 @@ def _demo(seed: int, outliers: bool):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", range(11, 21))
-def test_gnss_outliers_with_the_gate_alone_on_every_seed(seed):
+@pytest.mark.parametrize("seed", [11, 20])
+def test_gnss_outliers_with_the_gate_alone(seed):
     """5 % of the fixes moved 50-500 m (the simulator's outlier option), no
-    robust loss, the demo's five sensors: each seed within 1.5x its clean run
-    (measured 0.97-1.06x over seeds 11-20; seed 22: 0.917 m against 0.881 m).
-    Only GPS readings refused."""
+    robust loss, the demo's five sensors over 400 s: within 1.5x the clean run
+    (all ten seeds 11-20: `allsource bench --gnss-outliers 11-20`, measured
+    0.97-1.06x). Only GPS readings refused."""
     clean = _demo(seed, False)
     bad = _demo(seed, True)
     r_clean, _ = _rms(clean, clean.measurements)
     r_bad, rej = _rms(bad, bad.measurements)
     assert r_bad <= 1.5 * r_clean, (r_bad, r_clean)
     assert {k.split(":")[0] for k in rej} <= {"gps"}, rej
+
+
+@pytest.mark.slow
+def test_the_bench_sweep_gives_the_runs_figures(tmp_path):
+    """`bench --gnss-outliers` through the batch: its figures are a direct run's."""
+    from benchmarks.gate_sweep import run_gate_sweep
+    rep = run_gate_sweep("13", tmp_path, duration_s=60.0, workers=1)
+    (row,) = rep["seeds"]
+    for outliers, key in ((False, "rms_clean_m"), (True, "rms_outliers_m")):
+        sim = _demo(13, outliers, 60.0)
+        rms, rej = _rms(sim, sim.measurements)
+        assert abs(row[key] - rms) < 1e-9, (key, row[key], rms)
+        assert sum(rej.values()) == sum((row["refused"] if outliers else row["refused_clean"]).values())
+    assert row["refused"] and set(row["refused"]) == {"gps"} and not row["refused_clean"]
+    assert rep["passed"] == 1 and row["ratio"] == row["rms_outliers_m"] / row["rms_clean_m"]

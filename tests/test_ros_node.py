@@ -10,6 +10,7 @@ folder; each skips with the reason otherwise."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -56,7 +57,8 @@ def _free_port() -> int:
 
 
 def _stop(p: subprocess.Popen, sig=signal.SIGINT, timeout=20) -> None:
-    """Stop a process started in a session of its own, with its children."""
+    """Stop a process started in a session of its own, with its children, and wait
+    for all of them (`rosbag record` closes its bag in a child after the script exits)."""
     if p.poll() is None:
         os.killpg(p.pid, sig)
         try:
@@ -64,6 +66,34 @@ def _stop(p: subprocess.Popen, sig=signal.SIGINT, timeout=20) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
+    end = time.monotonic() + timeout
+    while _group_running(p.pid) and time.monotonic() < end:
+        time.sleep(0.05)
+    if _group_running(p.pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+def _group_running(pgid: int) -> bool:
+    """A process of the group that is not a zombie (a zombie may wait long for its reaper)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            return True
+    return False
+
+
+def _stop_node_then_recorder(procs: list[subprocess.Popen]) -> None:
+    """The node first, so that nothing it publishes is in flight when the recorder
+    stops (its wall-clock tick can publish an update at any moment), then the rest."""
+    _stop(procs[0])
+    if len(procs) > 1:
+        time.sleep(1.0)   # the node's last messages reach the recorder
+    for p in procs[1:]:
+        _stop(p)
 
 
 def _wait(what: str, ok, timeout: float = 60.0) -> None:
@@ -195,8 +225,7 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
         assert r.returncode == 0, r
         time.sleep(2.5)   # a diagnostics message after both
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        _stop_node_then_recorder(procs)
         node_log.close()
     got = _recorded(tmp_path / "out.bag")
 
@@ -326,8 +355,7 @@ def test_the_node_predicts_at_each_imu_reading(ros_env, tmp_path):
                               timeout=120)
         assert feed.returncode == 0, feed.stderr
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        _stop_node_then_recorder(procs)
         node_log.close()
     from rosbags.highlevel import AnyReader
     got: dict[str, list] = {}

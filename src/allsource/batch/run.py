@@ -81,6 +81,15 @@ def _pct_ms(x, q) -> float | None:
     return 1e3 * float(np.percentile(x, q)) if len(x) else None
 
 
+def _per_sensor(rejections: dict[str, int]) -> dict[str, int]:
+    """Counts by "sensor: reason" summed per sensor."""
+    out: dict[str, int] = {}
+    for key, n in rejections.items():
+        sensor = key.split(":", 1)[0]
+        out[sensor] = out.get(sensor, 0) + int(n)
+    return dict(sorted(out.items()))
+
+
 def figures(res, measurements, truth, window) -> dict:
     """The row's figures of a finished run: cost, rejections, integrity and,
     with a truth, the online solutions' accuracy and consistency (inside
@@ -93,7 +102,9 @@ def figures(res, measurements, truth, window) -> dict:
            "wall_s": float(res.wall_s), "real_time_factor": float(span / res.wall_s) if res.wall_s > 0 else None,
            "update_cpu_p50_ms": _pct_ms(cpu, 50), "update_cpu_p99_ms": _pct_ms(cpu, 99),
            "update_wall_p50_ms": _pct_ms(wall, 50), "update_wall_p99_ms": _pct_ms(wall, 99),
-           "rejections": int(sum(res.rejections.values())), "failed_updates": len(est.failed_updates),
+           "rejections": int(sum(res.rejections.values())),
+           "rejections_by_sensor": json.dumps(_per_sensor(res.rejections)),
+           "failed_updates": len(est.failed_updates),
            "health": est.health, "health_reason": est.health_reason or None,
            "health_since": est.health_since}
     if truth is None or not res.solutions:

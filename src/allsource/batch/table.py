@@ -19,7 +19,7 @@ COLUMNS = {
     "n_judged": pa.int64(), "nees_mean": pa.float64(), "coverage_e": pa.float64(), "coverage_n": pa.float64(),
     "coverage_u": pa.float64(), "max_axis_error_m": pa.float64(), "max_error_over_sigma": pa.float64(),
     "health": pa.string(), "health_reason": pa.string(), "health_since": pa.float64(),
-    "rejections": pa.int64(), "failed_updates": pa.int64(), "n_readings": pa.int64(), "n_updates": pa.int64(),
+    "rejections": pa.int64(), "rejections_by_sensor": pa.string(), "failed_updates": pa.int64(), "n_readings": pa.int64(), "n_updates": pa.int64(),
     "data_s": pa.float64(), "wall_s": pa.float64(), "real_time_factor": pa.float64(),
     "update_cpu_p50_ms": pa.float64(), "update_cpu_p99_ms": pa.float64(),
     "update_wall_p50_ms": pa.float64(), "update_wall_p99_ms": pa.float64(),
