@@ -73,6 +73,34 @@ def test_two_readings_in_a_row_beyond_it_overrule_it(gate):
     assert not gate.ledger.counts
 
 
+def test_two_outliers_in_a_row_that_disagree_with_each_other_do_not_overrule_it(gate):
+    # 10 m east, then 10 m west: each ~99 in chi-square, their difference ~198 against the
+    # bound 43.5; an estimate gone wrong would move both alike (the test above)
+    first, f1 = _reading(0.1, 10.0)
+    second, f2 = _reading(1.1, -10.0)
+    assert gate.screen(first, f1) == []
+    assert gate.screen(second, f2) == []   # the first refused, the second held in turn
+    (t, msg), = gate.ledger.examples[("gps", "beyond the innovation gate")]
+    assert t == first.t_valid and "the next reading disagrees with it too" in msg
+    good, fg = _reading(2.1, 0.3)
+    assert gate.screen(good, fg) == [(good, fg)]
+    assert gate.ledger.counts == {("gps", "beyond the innovation gate"): 2} and not gate.overruled
+
+
+def test_disagreeing_readings_are_refused_only_up_to_the_reopen_count(gate):
+    # an estimate no reading agrees with and readings that disagree with each other: after
+    # `innovation_gate_reopen` refused in a row, the next pair is taken (2 here: from the 5th
+    # reading on, the bound scales with the sensor's median chi-square and lets them in)
+    n = 2
+    gate.cfg = EstimatorConfig(innovation_gate_reopen=n)
+    taken = []
+    for i in range(n + 2):
+        m, fs = _reading(0.1 + i, 10.0 * (-1) ** i)
+        taken += gate.screen(m, fs)
+    assert gate.ledger.counts == {("gps", "beyond the innovation gate"): n}
+    assert len(taken) == 2 and gate.overruled["gps"] == 2   # the held one taken, and the overrule
+
+
 def test_a_reading_far_beyond_it_is_refused_at_once(gate):
     far, ff = _reading(0.1, 1e3)    # chi-square ~1e6, bound 1.0e4 at 100 sigma
     assert gate.screen(far, ff) == []

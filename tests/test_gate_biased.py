@@ -65,17 +65,20 @@ def _demo(seed: int, outliers: bool, duration_s: float | None = None):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [11, 20])
-def test_gnss_outliers_with_the_gate_alone(seed):
+@pytest.mark.parametrize("seed, duration_s, limit", [(11, None, 1.5), (16, 200.0, 1.1)])
+def test_gnss_outliers_with_the_gate_alone(seed, duration_s, limit):
     """5 % of the fixes moved 50-500 m (the simulator's outlier option), no
-    robust loss, the demo's five sensors over 400 s: within 1.5x the clean run
-    (all ten seeds 11-20: `allsource bench --gnss-outliers 11-20`, measured
-    0.97-1.06x). Only GPS readings refused."""
-    clean = _demo(seed, False)
-    bad = _demo(seed, True)
+    robust loss, the demo's five sensors: within `limit` of the clean run
+    (all ten seeds 11-20 over 400 s: `allsource bench --gnss-outliers 11-20`).
+    Only GPS readings refused. Seed 16 over 200 s has two outliers in a row
+    (113 and 114 s): taken as "the estimate is the likelier culprit", they
+    put it 20 m off (RMS 3.50 m against 1.02 m clean); they disagree with each
+    other as much as with the estimate, so both are refused (1.01 m)."""
+    clean = _demo(seed, False, duration_s)
+    bad = _demo(seed, True, duration_s)
     r_clean, _ = _rms(clean, clean.measurements)
     r_bad, rej = _rms(bad, bad.measurements)
-    assert r_bad <= 1.5 * r_clean, (r_bad, r_clean)
+    assert r_bad <= limit * r_clean, (r_bad, r_clean)
     assert {k.split(":")[0] for k in rej} <= {"gps"}, rej
 
 

@@ -242,21 +242,23 @@ def test_a_value_that_would_poison_the_estimate_is_refused(bad, reason):
 
 
 def test_readings_held_by_the_gate_are_all_taken_when_it_reopens():
-    # a gate no fix can pass (its bound is ~1e-20): each held fix goes in with the next, which
-    # fails too (two in a row: the estimate is the likelier culprit), the last one at the end.
-    # A held reading is refused only when a later one passes. Nothing is lost: the answer is
-    # the ungated one
+    # a gate no fix can pass (its bound is ~1e-20): each fix is held, and refused when the next
+    # fails in a way of its own (their difference is beyond the bound too), until
+    # `innovation_gate_reopen` (5) are refused in a row; from then on each held fix goes in with
+    # the next (two in a row: the estimate is the likelier culprit), the last one at the end
     rng = np.random.default_rng(3)
     ms = [M.make("gps", m.t_valid, rng.normal(0, 0.5, 3)) if m.sensor_id == "gps" else m
           for m in _good(t_end=13.0)]   # 13 fixes, all gated (the first against the prior)
     ungated = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": None}})
     est = _run(ms, {**RIG, "estimator": {"innovation_gate_sigmas": 1e-9}})
-    assert est.gate_overruled["gps"] == 13 and not est.rejections
-    # the same fixes, added late (they left the fixed-lag window linearized elsewhere): within
-    # 2 cm of the ungated answer; with the held fixes lost it is 0.5 m off
+    assert est.gate_overruled["gps"] == 8 and dict(est.rejections) == {("gps", "beyond the innovation gate"): 5}
+    assert all("the next reading disagrees with it too" in ex for _, ex in
+               est.intake.ledger.examples[("gps", "beyond the innovation gate")])
+    # the 8 fixes taken, added late (they left the fixed-lag window linearized elsewhere): within
+    # 4 cm of the ungated answer (measured 2.9 cm); with one fix alone it is 0.99 m off
     one_fix = _run([m for m in ms if m.sensor_id != "gps" or m.t_valid < 1.0])
     assert np.linalg.norm(_final(one_fix) - _final(ungated)) > 0.3
-    np.testing.assert_allclose(_final(est), _final(ungated), atol=0.02)
+    np.testing.assert_allclose(_final(est), _final(ungated), atol=0.04)
 
 
 def test_the_gate_can_be_turned_off():

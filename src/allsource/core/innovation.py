@@ -16,8 +16,9 @@ they bound their own influence; nor are factors on other variables
 The bound scales with the median chi-square of the sensor's recent readings
 (see `bound`). Beyond it a reading is held, not refused, until the sensor's
 next reading decides: refused if that one passes (the estimate was right and
-it was the odd one), taken with it if that one fails too (two in a row: the
-estimate is the likelier culprit), taken anyway after the hold time or before
+it was the odd one), taken with it if that one fails too in the same way
+(two in a row: the estimate is the likelier culprit), refused if that one
+fails in a way of its own (two outliers: that one is held in turn), taken anyway after the hold time or before
 its state leaves the window. A sensor slower than the hold time is not held
 (nothing could decide in time). Beyond the far bound (100 sigma) a reading is
 refused at once, unless `reopen` were refused in a row.
@@ -94,9 +95,16 @@ def gateable(factors, pose_key: int, vel_key: int, blocks=()) -> bool:
     return True
 
 
-def chi_square(factors, values: gtsam.Values, P: np.ndarray, cols: dict[int, slice]) -> tuple[float, int]:
-    """Summed over the factors of one reading (they share P, whose rows and
-    columns `cols` assigns to each key)."""
+def chi_square(b: np.ndarray, S: np.ndarray) -> float:
+    """b' S^-1 b (inf where it is not finite)."""
+    x = float(b @ np.linalg.solve(S, b))
+    return x if math.isfinite(x) else math.inf
+
+
+def innovation(factors, values: gtsam.Values, P: np.ndarray, cols: dict[int, slice]) -> tuple[np.ndarray, np.ndarray]:
+    """One reading's whitened innovation b and its covariance S = I + A P A',
+    over its factors (they share P, whose rows and columns `cols` assigns to
+    each key)."""
     n = max(c.stop for c in cols.values())
     rows_A, rows_b = [], []
     for f in factors:
@@ -112,9 +120,19 @@ def chi_square(factors, values: gtsam.Values, P: np.ndarray, cols: dict[int, sli
         rows_b.append(b)
     A = np.vstack(rows_A)
     b = np.concatenate(rows_b)
-    S = np.eye(len(b)) + A @ P @ A.T
-    x = float(b @ np.linalg.solve(S, b))
-    return (x if math.isfinite(x) else math.inf), len(b)
+    return b, np.eye(len(b)) + A @ P @ A.T
+
+
+def disagreement(first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray]) -> float | None:
+    """Chi-square of the difference of two readings' innovations (b, S) of one
+    sensor, or None when their dimensions differ. An estimate gone wrong
+    moves both innovations alike (a small difference); two outliers of their
+    own do not. S1 + S2 ignores the two predictions' correlation, which only
+    makes the difference look smaller."""
+    (b1, S1), (b2, S2) = first, second
+    if b1.shape != b2.shape:
+        return None
+    return chi_square(b2 - b1, S1 + S2)
 
 
 class InnovationGate:
@@ -151,7 +169,8 @@ class InnovationGate:
         pred = self._predicted(s, blocks)
         if pred is None:
             return [(m, factors)]
-        x, dof = chi_square(factors, *pred)
+        b, S = innovation(factors, *pred)
+        x, dof = chi_square(b, S), len(b)
         sid = m.sensor_id
         recent = self._nis.setdefault(sid, deque(maxlen=HISTORY))
         limit = bound(sig, dof, recent)   # from the readings before this one
@@ -163,7 +182,7 @@ class InnovationGate:
             # the estimate agrees with this reading: a held one still beyond the bound was the
             # odd one out; one within it (the bound grew) is taken
             taken = []
-            for hm, fs, hx, hdof in self._gated.pop(sid):
+            for hm, fs, hx, hdof, _ in self._gated.pop(sid):
                 b = bound(sig, hdof, recent)
                 if hx <= b:
                     taken.append(self._overrule(hm, fs))
@@ -180,12 +199,25 @@ class InnovationGate:
         rate = self.sensors.plugins[sid].config.rate_hz
         if rate and 1.0 / rate > self.cfg.innovation_gate_hold_s:
             return [(m, factors)]   # no next reading can come in time to decide: holding would only delay it
-        if held:   # two in a row disagree with the estimate: the estimate is the likelier culprit
+        if held:
+            (hm, fs, hx, hdof, hinn), = held
+            d = disagreement(hinn, (b, S))
+            if (d is not None and d > bound(sig, dof, recent)
+                    and self._refused_in_a_row.get(sid, 0) < self.cfg.innovation_gate_reopen):
+                # two in a row beyond the gate that disagree with each other as well: outliers
+                # of their own, not an estimate gone wrong; the held one is refused, this one held
+                self._refused_in_a_row[sid] = self._refused_in_a_row.get(sid, 0) + 1
+                self.ledger.reject(hm, "beyond the innovation gate",
+                                   f"chi-square {hx:.4g} with {hdof} dof; the next reading disagrees "
+                                   f"with it too (chi-square {d:.4g})")
+                self._gated[sid] = [(m, factors, x, dof, (b, S))]
+                return []
+            # two in a row disagree with the estimate alike: the estimate is the likelier culprit
             log.info("%s: two readings in a row beyond the innovation gate: taking them", sid)
-            taken = [self._overrule(hm, fs) for hm, fs, _, _ in self._gated.pop(sid)]
+            taken = [self._overrule(hm, fs) for hm, fs, *_ in self._gated.pop(sid)]
             self.overruled[sid] += 1
             return taken + [(m, factors)]
-        held.append((m, factors, x, dof))
+        held.append((m, factors, x, dof, (b, S)))
         return []
 
     def take_chi_squares(self) -> list[tuple[str, float, int]]:
@@ -201,7 +233,7 @@ class InnovationGate:
         for sid in [k for k, h in self._gated.items() if h and h[0][0].t_valid < before]:
             held = self._gated.pop(sid)
             if sid in self.sensors.plugins and sid in self.sensors.active:
-                out += [self._overrule(hm, fs) for hm, fs, _, _ in held]
+                out += [self._overrule(hm, fs) for hm, fs, *_ in held]
             else:
                 for hm, *_ in held:
                     self.ledger.reject(hm, "sensor removed while the innovation gate held it")
