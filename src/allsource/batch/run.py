@@ -51,21 +51,22 @@ def _simulated(scenario_json: str, sensors: tuple[str, ...] | None):
 
 
 def load_input(inp: RunInput, registry=None):
-    """(rig, measurements in arrival order, truth (t, p, R) or None)."""
+    """(rig, measurements in arrival order, truth (t, p, R) or None, whether the
+    truth is in the rig's frame)."""
     from ..measurement import read_log, sort_by_arrival
     if inp.kind == "scenario":
         sim = _simulated(json.dumps(inp.scenario, sort_keys=True), inp.sim_sensors)
-        return sim.rig, sim.measurements, (sim.truth.t, sim.truth.p, sim.truth.R)
+        return sim.rig, sim.measurements, (sim.truth.t, sim.truth.p, sim.truth.R), True
     if inp.kind == "log":
         from ..rig import load_rig
-        from ..trajectory_io import read_tum
+        from ..trajectory_io import read_truth_meta, read_tum
         truth = read_tum(inp.truth) if inp.truth is not None else None
-        return load_rig(inp.rig, registry), sort_by_arrival(read_log(inp.log)), truth
+        meta = read_truth_meta(inp.truth) if inp.truth is not None else None
+        return (load_rig(inp.rig, registry), sort_by_arrival(read_log(inp.log)), truth,
+                meta is None or meta["same_frame"])
     from .. import datasets
     ds = datasets.load(inp.dataset, **inp.options)
-    # a truth in another frame needs an alignment first: no accuracy figures then
-    truth = (ds.truth.t, ds.truth.p, ds.truth.R) if ds.truth.same_frame else None
-    return ds.rig, sort_by_arrival(ds.measurements), truth
+    return ds.rig, sort_by_arrival(ds.measurements), (ds.truth.t, ds.truth.p, ds.truth.R), ds.truth.same_frame
 
 
 def _outage_schedule(rig, outages):
@@ -81,41 +82,54 @@ def _pct_ms(x, q) -> float | None:
     return 1e3 * float(np.percentile(x, q)) if len(x) else None
 
 
-def figures(res, measurements, truth, window) -> dict:
-    """The row's figures of a finished run: cost, rejections, integrity and,
-    with a truth, the online solutions' accuracy and consistency (inside
-    `window` when given)."""
-    from ..evaluation.metrics import Reference, error_stats, position_errors
+def figures(res, measurements, truth, window, cpu_s: float, same_frame: bool = True) -> dict:
+    """The row's figures of a finished run: cost (`cpu_s`: the run's main-thread
+    CPU), rejections, integrity, the online position's spread and, with a truth,
+    the online solutions' accuracy (inside `window` when given)."""
     est = res.estimator
     cpu, wall = np.array([s.cpu_s for s in res.solutions]), res.update_walls
     span = measurements[-1].t_arrival - measurements[0].t_arrival if measurements else 0.0
+    sigma = [float(np.sqrt(np.trace(s.position_cov))) for s in res.solutions]
     row = {"n_readings": len(measurements), "n_updates": len(res.solutions), "data_s": float(span),
            "wall_s": float(res.wall_s), "real_time_factor": float(span / res.wall_s) if res.wall_s > 0 else None,
-           "update_cpu_p50_ms": _pct_ms(cpu, 50), "update_cpu_p99_ms": _pct_ms(cpu, 99),
+           "run_cpu_s": float(cpu_s), "update_cpu_p50_ms": _pct_ms(cpu, 50), "update_cpu_p99_ms": _pct_ms(cpu, 99),
+           "update_cpu_max_ms": _pct_ms(cpu, 100),
            "update_wall_p50_ms": _pct_ms(wall, 50), "update_wall_p99_ms": _pct_ms(wall, 99),
            "rejections": int(sum(res.rejections.values())), "failed_updates": len(est.failed_updates),
            "health": est.health, "health_reason": est.health_reason or None,
-           "health_since": est.health_since}
-    if truth is None or not res.solutions:
-        return row
+           "health_since": est.health_since, "states_in_window": len(est.timeline),
+           "position_sigma_median_m": float(np.median(sigma)) if sigma else None}
+    if truth is not None and res.solutions:
+        row.update(accuracy(*res.online(), truth, window, same_frame))
+    return row
+
+
+def accuracy(t, p, R, C, truth, window=None, same_frame: bool = True) -> dict:
+    """Online solutions (arrays) against the truth (t, p, R): in the rig's frame,
+    the error figures with NEES and coverage, inside `window` when given; in
+    another frame, the RMS after the SE(3) alignment `allsource eval` makes
+    (NEES and coverage need the rig's frame). {} when no solution is judged."""
+    from ..evaluation.metrics import Reference, error_stats, position_errors
     ref = Reference(*truth)
-    t, p, R, C = res.online()
     keep = (t >= ref.t[0]) & (t <= ref.t[-1])
     if window is not None:
         keep &= (t > window[0]) & (t < window[1])
     if not keep.any():
-        return row
+        return {}
+    if not same_frame:
+        from ..evaluation.align import ate
+        res, _, _ = ate(t[keep], p[keep], ref.t, ref.p, "se3", 0.01)
+        return {"aligned_rms_m": res.rms_m}
     st = error_stats(t[keep], p[keep], ref, R[keep], C[keep])
     e = np.abs(position_errors(t[keep], p[keep], ref))
     s = np.sqrt(np.maximum(np.einsum("nii->ni", C[keep]), 0.0))
     cover = st.coverage_3sigma or (None, None, None)
-    row.update({"n_judged": st.n, "rms_m": st.rms_m, "horizontal_rms_m": st.horizontal_rms_m,
-                "vertical_rms_m": st.vertical_rms_m, "median_m": st.median_m, "p90_m": st.p90_m,
-                "max_m": st.max_m, "rot_rms_deg": st.rot_rms_deg, "nees_mean": st.nees_mean,
-                "coverage_e": cover[0], "coverage_n": cover[1], "coverage_u": cover[2],
-                "max_axis_error_m": float(e.max()),
-                "max_error_over_sigma": float((e / np.where(s > 0, s, np.nan)).max())})
-    return row
+    return {"n_judged": st.n, "rms_m": st.rms_m, "horizontal_rms_m": st.horizontal_rms_m,
+            "vertical_rms_m": st.vertical_rms_m, "median_m": st.median_m, "p90_m": st.p90_m,
+            "max_m": st.max_m, "rot_rms_deg": st.rot_rms_deg, "nees_mean": st.nees_mean,
+            "coverage_e": cover[0], "coverage_n": cover[1], "coverage_u": cover[2],
+            "max_axis_error_m": float(e.max()),
+            "max_error_over_sigma": float((e / np.where(s > 0, s, np.nan)).max())}
 
 
 def describe(spec: RunSpec) -> dict:
@@ -126,7 +140,7 @@ def describe(spec: RunSpec) -> dict:
             "sensors": None if v.sensors is None else ",".join(v.sensors)}
 
 
-def _write_folder(folder: Path, res, rig, spec: RunSpec, truth) -> None:
+def _write_folder(folder: Path, res, rig, spec: RunSpec, truth, same_frame: bool) -> None:
     from ..evaluation.run_record import run_record, write_run_record
     from ..trajectory_io import write_solutions_csv, write_tum
     folder.mkdir(parents=True)
@@ -135,7 +149,7 @@ def _write_folder(folder: Path, res, rig, spec: RunSpec, truth) -> None:
     write_run_record(folder / "run.json", run_record(res, rig, batch_run=spec.key, input=spec.input.label,
                                                      variant=spec.variant.label, log_file=spec.input.log,
                                                      rig_file=spec.input.rig, smoother=res.estimator.smoother))
-    if truth is not None and spec.input.truth is None:   # made here (a simulation, a data set): kept
+    if truth is not None and same_frame and spec.input.truth is None:   # made here (a simulation, a data set)
         write_tum(folder / "truth.tum", *truth)
     if spec.settings.report and res.solutions:
         from ..evaluation.html_report import write_report
@@ -154,20 +168,21 @@ def run_one(spec: RunSpec, runs_dir: str | Path) -> dict:
     tmp = runs_dir / f".tmp-{spec.key}-{os.getpid()}"
     try:
         registry = default_registry()
-        rig, ms, truth = load_input(spec.input, registry)
+        rig, ms, truth, same_frame = load_input(spec.input, registry)
         rig = apply_variant(rig, spec.variant, registry)
         if spec.variant.sensors is not None:
             keep = set(spec.variant.sensors)
             ms = [m for m in ms if m.sensor_id in keep]
         if not ms:
             raise ValueError("no readings to run on")
+        c0 = time.thread_time()
         res = run(rig, ms, schedule=_outage_schedule(rig, spec.settings.outages),
                   smoother=spec.settings.smoother, sinks=[_Deadline(spec.settings.time_limit_s)])
-        row.update(figures(res, ms, truth, spec.settings.window_s))
+        row.update(figures(res, ms, truth, spec.settings.window_s, time.thread_time() - c0, same_frame))
         row.update(status="ok", failure=None,
                    report=f"{RUNS}/{spec.key}/report.html" if spec.settings.report else None)
         shutil.rmtree(tmp, ignore_errors=True)
-        _write_folder(tmp, res, rig, spec, truth)
+        _write_folder(tmp, res, rig, spec, truth, same_frame)
     except RunTimeout as e:
         row.update(status="timeout", failure=str(e))
     except Exception as e:  # noqa: BLE001 - a run's failure is its row, the batch goes on
@@ -193,4 +208,4 @@ def cached_row(spec: RunSpec, runs_dir: str | Path) -> dict | None:
         return None
 
 
-__all__ = ["PLOTLY_JS", "RUNS", "RunTimeout", "cached_row", "describe", "figures", "load_input", "run_one"]
+__all__ = ["PLOTLY_JS", "RUNS", "RunTimeout", "accuracy", "cached_row", "describe", "figures", "load_input", "run_one"]

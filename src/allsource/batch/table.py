@@ -18,12 +18,13 @@ COLUMNS = {
     "median_m": pa.float64(), "p90_m": pa.float64(), "max_m": pa.float64(), "rot_rms_deg": pa.float64(),
     "n_judged": pa.int64(), "nees_mean": pa.float64(), "coverage_e": pa.float64(), "coverage_n": pa.float64(),
     "coverage_u": pa.float64(), "max_axis_error_m": pa.float64(), "max_error_over_sigma": pa.float64(),
+    "aligned_rms_m": pa.float64(), "position_sigma_median_m": pa.float64(),
     "health": pa.string(), "health_reason": pa.string(), "health_since": pa.float64(),
     "rejections": pa.int64(), "failed_updates": pa.int64(), "n_readings": pa.int64(), "n_updates": pa.int64(),
-    "data_s": pa.float64(), "wall_s": pa.float64(), "real_time_factor": pa.float64(),
-    "update_cpu_p50_ms": pa.float64(), "update_cpu_p99_ms": pa.float64(),
+    "data_s": pa.float64(), "wall_s": pa.float64(), "real_time_factor": pa.float64(), "run_cpu_s": pa.float64(),
+    "update_cpu_p50_ms": pa.float64(), "update_cpu_p99_ms": pa.float64(), "update_cpu_max_ms": pa.float64(),
     "update_wall_p50_ms": pa.float64(), "update_wall_p99_ms": pa.float64(),
-    "run_wall_s": pa.float64(), "peak_rss_mb": pa.float64(), "report": pa.string(),
+    "states_in_window": pa.int64(), "run_wall_s": pa.float64(), "peak_rss_mb": pa.float64(), "report": pa.string(),
 }
 SCHEMA = pa.schema(list(COLUMNS.items()))
 
