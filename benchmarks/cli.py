@@ -211,14 +211,14 @@ def _lag_sweep(sweep, lags, rig, log_file, truth, scenario, sensors, duration, s
     try:
         lag_values = lag_sweep.parse_lags(lags)
         if rig is not None:
-            inputs = lag_sweep.log_inputs(rig, log_file, truth)
+            inp, source = lag_sweep.log_input(rig, log_file, truth)
         else:
-            inputs = lag_sweep.scenario_inputs(scenario, sensors, duration, seed)
-    except (ValueError, OSError) as e:   # RigError, LogFormatError, a bad truth file
+            inp, source = lag_sweep.scenario_input(scenario, sensors, duration, seed)
+        # the runs' batch beside the JSON: its table, summary and cache (a rerun reuses them)
+        rep = lag_sweep.run_sweep(inp, lag_values, out.parent / f"{out.stem}.batch", source,
+                                  echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
+    except (ValueError, OSError) as e:   # PlanError, RigError, a missing log, a bad truth file
         _fail(str(e))
-    r, ms, ref, aligned, source = inputs
-    rep = lag_sweep.run_sweep(r, ms, lag_values, ref, aligned, source,
-                              echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
     rec = rep["recommendation"]
     _done(out, rep, print_json, "no lag ran" if rec["lag_s"] is None else f"suggested lag {rec['lag_s']:g} s")
 

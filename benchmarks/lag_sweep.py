@@ -1,12 +1,12 @@
 """`allsource bench --sweep lag`: online accuracy and per-update cost across
 fixed-lag window lengths, for a scenario or a user's rig and log.
 
-Each lag is one fixed-lag run of the same readings in this process (bench.py's
-`timed_run`), the lags in increasing order, the machine anchor timed before and
-after each run so that their costs can be read on one scale although the
-machine's speed drifts. A lag the rig cannot use (shorter than its largest
-latency + state_interval_s + one output period) is reported as refused, with
-the estimator's reason.
+The lags are one batch (`allsource.batch`): a variant over the rig's
+`estimator.lag_s`, one fixed-lag run per lag of the same input, cached under
+its content key in the batch folder, which holds the batch's results table and
+HTML summary. A lag the rig cannot use (shorter than its largest latency +
+state_interval_s + one output period) is the batch's failed run, reported as
+refused with the estimator's reason.
 
 The recommendation is a rule applied to the numbers, stated in the JSON: the
 shortest lag whose online RMS (with a truth) or position spread (without) is
@@ -19,11 +19,11 @@ tracks; it is a suggestion to check, not a proof.
 
 from __future__ import annotations
 
+import glob
+from pathlib import Path
+
 import numpy as np
 
-from allsource.estimator import Estimator
-
-from .bench import _stats_ms, timed_run
 from .bench_raw import machine_anchor
 
 DEFAULT_LAGS = (2.0, 5.0, 10.0, 20.0, 30.0)
@@ -52,59 +52,6 @@ def parse_lags(text: str | None) -> list[float]:
     return lags
 
 
-def with_lag(rig, lag_s: float):
-    return rig.model_copy(update={"estimator": rig.estimator.model_copy(update={"lag_s": float(lag_s)})})
-
-
-def _online_stats(sols, ref, aligned: bool) -> dict:
-    """Online error figures against the reference: in the rig's frame, RMS, NEES and
-    3-sigma coverage; in another frame (`aligned`), the RMS after the SE(3) alignment
-    `allsource eval` makes, without the covariance figures."""
-    t = np.array([s.t for s in sols])
-    p = np.array([s.pose.translation() for s in sols])
-    if aligned:
-        from allsource.evaluation.align import ate
-        res, _, _ = ate(t, p, ref.t, ref.p, "se3", 0.01)
-        return {"online_rms_m": res.rms_m, "rms_after": "se3 alignment (the truth is in another frame)"}
-    from allsource.evaluation.metrics import error_stats
-    st = error_stats(t, p, ref, None, [s.position_cov for s in sols])
-    return {"online_rms_m": st.rms_m, "online_nees": st.nees_mean, "coverage_3sigma": list(st.coverage_3sigma)}
-
-
-def _positions(sols) -> dict:
-    return {round(float(s.t), 6): s.pose.translation() for s in sols}
-
-
-def run_lag(rig, measurements, lag_s: float, ref=None, aligned: bool = False) -> tuple[dict, dict]:
-    """One lag: its figures, and its online positions by time (empty when refused)."""
-    rig = with_lag(rig, lag_s)
-    try:   # the estimator refuses a lag shorter than the rig needs when it is built
-        Estimator(rig, smoother="fixed_lag")
-    except ValueError as e:
-        return {"lag_s": lag_s, "refused": str(e)}, {}
-    anchor_before = machine_anchor()["update_cpu_p50_ms"]
-    r = timed_run(rig, measurements, "fixed_lag")
-    anchor_after = machine_anchor()["update_cpu_p50_ms"]
-    est = r["estimator"]
-    sols = est.solutions
-    span = float(measurements[-1].t_arrival - measurements[0].t_arrival)
-    anchor = 0.5 * (anchor_before + anchor_after)
-    cpu = _stats_ms(r["cpu"])
-    sigma = [float(np.sqrt(np.trace(s.position_cov))) for s in sols]
-    scale = QUIET_ANCHOR_MS / anchor
-    entry = {"lag_s": lag_s, "refused": None,
-             "update_cpu_ms": cpu, "update_cpu_ms_scaled": {k: v * scale for k, v in cpu.items()},
-             "anchor_ms": [anchor_before, anchor_after],
-             "run_cpu_s": r["cpu_s"], "run_cpu_s_scaled": r["cpu_s"] * scale, "run_wall_s": r["wall_s"],
-             "real_time_factor": span / r["wall_s"] if r["wall_s"] > 0 else None,
-             "updates": len(r["cpu"]), "states_in_window": len(est.timeline),
-             "failed_updates": len(est.failed_updates), "health": est.health,
-             "position_sigma_m_median": float(np.median(sigma)) if sigma else None}
-    if ref is not None and sols:
-        entry.update(_online_stats(sols, ref, aligned))
-    return entry, _positions(sols)
-
-
 def recommend(entries: list[dict], with_truth: bool) -> dict:
     """The rule (`rule`) applied to the entries of a sweep."""
     key = "online_rms_m" if with_truth else "position_sigma_m_median"
@@ -126,78 +73,126 @@ def _ratio(a, b):
     return a / b if a is not None and b else None
 
 
-def scenario_inputs(name: str, sensors=None, duration_s=None, seed=None):
-    """A scenario's rig, readings and truth (a built-in name or a YAML file)."""
-    from allsource.evaluation.metrics import Reference
-    from allsource.sim.scenario import simulate
+NO_LIMIT_S = 1e9   # the sweep stops no run: the batch's time limit, out of reach
+
+
+def scenario_input(name: str, sensors=None, duration_s=None, seed=None) -> tuple[dict, dict]:
+    """A scenario (a built-in name or a YAML file) as the batch's input, and the
+    sweep's account of it."""
     from .bench import _scenario
-    sc = _scenario(name, duration_s, seed)
-    sim = simulate(sc, sensors)
-    return (sim.rig, sim.measurements, Reference.from_truth(sim.truth), False,
-            {"scenario": sc.name, "seed": sc.seed, "duration_s": sim.truth.duration,
-             "sensors": [s.id for s in sim.rig.sensors]})
+    sc = _scenario(name, duration_s, seed)   # the scenario's own seed unless one is given
+    inp = {"scenario": str(Path(name).resolve()) if name.endswith((".yaml", ".yml")) else name,
+           "seeds": [sc.seed], "duration_s": sc.route.duration_s}
+    if sensors:
+        inp["sensors"] = list(sensors)
+    return inp, {"scenario": sc.name, "seed": sc.seed, "duration_s": sc.route.duration_s,
+                 "sensors": [s.id for s in sc.sensors if not sensors or s.id in sensors]}
 
 
-def log_inputs(rig_path, log_path, truth_path=None):
-    """A user's rig and log, read as `allsource run` reads them, and a truth in a
-    format `allsource eval` reads (TUM, its truth.json saying the frame), or None.
-    Raises RigError, LogFormatError, OSError or ValueError with the file's problem."""
-    from allsource.measurement import read_log, sort_by_arrival
+def log_input(rig_path, log_path, truth_path=None) -> tuple[dict, dict]:
+    """A user's rig and log, read in each run as `allsource run` reads them, and a
+    truth in a format `allsource eval` reads (TUM, its truth.json saying the frame:
+    in another frame the RMS follows an SE(3) alignment), or None. The rig and the
+    truth are read here, so that their problems are told before any run (RigError,
+    OSError, ValueError)."""
     from allsource.registry import default_registry
     from allsource.rig import load_rig
+    from allsource.trajectory_io import read_tum
     rig = load_rig(rig_path, default_registry())
-    ms = sort_by_arrival(read_log(log_path))
-    if not ms:
-        raise ValueError(f"{log_path}: the log has no readings")
-    ref, aligned = None, False
+    if not Path(log_path).is_file():
+        raise ValueError(f"{log_path}: no such log file")
     if truth_path is not None:
-        from allsource.evaluation.metrics import Reference
-        from allsource.trajectory_io import read_truth_meta, read_tum
-        ref = Reference(*read_tum(truth_path))
-        meta = read_truth_meta(truth_path)
-        aligned = meta is not None and not meta["same_frame"]
-    return rig, ms, ref, aligned, {"rig": str(rig_path), "log": str(log_path),
-                                   "truth": None if truth_path is None else str(truth_path),
-                                   "sensors": [s.id for s in rig.sensors]}
+        read_tum(truth_path)
+    inp = {"logs": glob.escape(str(Path(log_path).resolve())), "rig": str(Path(rig_path).resolve()),
+           "truth": None if truth_path is None else str(Path(truth_path).resolve())}
+    return inp, {"rig": str(rig_path), "log": str(log_path), "truth": None if truth_path is None else str(truth_path),
+                 "sensors": [s.id for s in rig.sensors]}
 
 
-def run_sweep(rig, measurements, lags, ref=None, aligned: bool = False, source: dict | None = None,
-              echo=None) -> dict:
-    """Every lag of `lags` on the same readings, in increasing order."""
-    entries, positions = [], {}
-    for lag in sorted(lags):
-        if echo:
-            echo(f"lag {lag:g} s: running {len(measurements)} readings")
-        entry, positions[lag] = run_lag(rig, measurements, lag, ref, aligned)
-        entries.append(entry)
+def _entry(lag: float, row: dict, scale: float | None) -> dict:
+    """A lag's figures from its batch row; `scale` (x QUIET_ANCHOR_MS / anchor) for a
+    run timed in this process, None for one taken from the cache."""
+    if row["status"] != "ok":
+        return {"lag_s": lag, "refused": row["failure"], "run": row["run"]}
+    cpu = {"p50": row["update_cpu_p50_ms"], "p99": row["update_cpu_p99_ms"], "max": row["update_cpu_max_ms"]}
+    e = {"lag_s": lag, "refused": None, "run": row["run"], "timed_in_this_sweep": scale is not None,
+         "update_cpu_ms": cpu, "update_cpu_ms_scaled": {k: v * scale for k, v in cpu.items()} if scale else {},
+         "run_cpu_s": row["run_cpu_s"], "run_cpu_s_scaled": row["run_cpu_s"] * scale if scale else None,
+         "run_wall_s": row["wall_s"], "real_time_factor": row["real_time_factor"], "updates": row["n_updates"],
+         "states_in_window": row["states_in_window"], "failed_updates": row["failed_updates"],
+         "health": row["health"], "position_sigma_m_median": row["position_sigma_median_m"]}
+    if row.get("aligned_rms_m") is not None:
+        e.update(online_rms_m=row["aligned_rms_m"], rms_after="se3 alignment (the truth is in another frame)")
+    elif row.get("rms_m") is not None:
+        e.update(online_rms_m=row["rms_m"], online_nees=row["nees_mean"],
+                 coverage_3sigma=[row["coverage_e"], row["coverage_n"], row["coverage_u"]])
+    return e
+
+
+def _positions(run_dir: Path) -> dict:
+    from allsource.trajectory_io import read_solutions_csv
+    t, p, *_ = read_solutions_csv(run_dir / "solutions.csv")
+    return {round(float(ti), 6): pi for ti, pi in zip(t, p)}
+
+
+def run_sweep(inp: dict, lags, out, source: dict | None = None, echo=None) -> dict:
+    """Every lag of `lags` on the input `inp` (a batch plan's input), as one batch
+    in the folder `out`. Raises PlanError (a ValueError) when the input cannot be
+    run."""
+    from allsource.batch import code_version, expand, parse_plan, run_batch
+    from allsource.batch.run import RUNS
+    lags = sorted(lags)
+    plan = parse_plan({"name": "lag sweep", "inputs": [inp],
+                       "variants": {"overrides": {"estimator.lag_s": [float(x) for x in lags]}},
+                       "settings": {"smoother": "fixed_lag", "report": False, "time_limit_s": NO_LIMIT_S}})
+    specs = expand(plan, Path.cwd(), code_version())
+    if echo:
+        echo(f"lags {', '.join(f'{x:g}' for x in lags)} s: {len(specs)} runs in {out}")
+    # one run after another in this process (the serial executor), the lags in increasing
+    # order, the anchor timed before and after: the cost ratios between lags are only
+    # read within one process (across processes on a shared machine they mean little)
+    anchor_before = machine_anchor()["update_cpu_p50_ms"]
+    res = run_batch(specs, out, plan.name, workers=1, progress=echo is not None)
+    anchor_after = machine_anchor()["update_cpu_p50_ms"]
+    scale = QUIET_ANCHOR_MS / (0.5 * (anchor_before + anchor_after))
+    ran = set(res.ran)
+    entries = [_entry(lag, row, scale if row["run"] in ran else None) for lag, row in zip(lags, res.rows)]
     done = [e for e in entries if e["refused"] is None]
     if done:   # how far each lag's online positions are from the longest lag's (needs no truth)
+        positions = {e["lag_s"]: _positions(Path(out) / RUNS / e["run"]) for e in done}
         far = positions[max(e["lag_s"] for e in done)]
         for e in done:
             d = [np.linalg.norm(p - far[t]) for t, p in positions[e["lag_s"]].items() if t in far]
             e["online_difference_to_longest_m"] = {"rms": float(np.sqrt(np.mean(np.square(d)))) if d else None,
                                                    "max": float(max(d)) if d else None, "n": len(d)}
-    out = {"source": source or {}, "truth": ref is not None, "lags": entries,
-           "recommendation": recommend(entries, ref is not None),
-           "order": "the lags in increasing order, one fixed-lag run each in this process, the machine anchor "
-                    "(bench_raw.machine_anchor, per-update CPU p50) timed before and after each run",
-           "notes": ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
-                     f"update_cpu_ms_scaled: x {QUIET_ANCHOR_MS} / the mean of the anchors before and after the "
-                     "run (a quiet machine's figure); real_time_factor: the log's span over the run's wall time; "
-                     "states_in_window: at the end of the run; position_sigma_m_median: the median over the "
-                     "updates of sqrt(trace) of the newest position's covariance; "
-                     "online_difference_to_longest_m: the online positions against the longest lag's at the "
-                     "same update times")}
-    if ref is None:
-        out["notes"] += ("; no truth given: no RMS, NEES or coverage, the rule uses the solution's own spread, "
-                         "which says how sure the estimator is, not how right")
+    truth = inp.get("truth") is not None or "scenario" in inp
+    out_rep = {"source": source or {}, "truth": truth, "lags": entries,
+               "recommendation": recommend(entries, truth), "anchor_ms": [anchor_before, anchor_after],
+               "batch": {"folder": str(out), "summary": str(res.paths["summary"]),
+                         "table": str(res.paths["parquet"]), "ran": len(res.ran), "from_cache": len(res.reused)},
+               "order": "one batch, its runs one after another in this process (the serial executor), the lags in "
+                        "increasing order, the machine anchor (bench_raw.machine_anchor, per-update CPU p50) timed "
+                        "before and after the batch",
+               "notes": ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
+                         f"update_cpu_ms_scaled: x {QUIET_ANCHOR_MS} / the mean of the anchors before and after the "
+                         "batch (a quiet machine's figure), for the lags run in this sweep only: a lag taken from "
+                         "the batch's cache was timed by another process, against which a ratio means little "
+                         "(an empty batch folder times every lag again); run_cpu_s: the run's main-thread CPU; "
+                         "real_time_factor: the log's span over the run's wall time; states_in_window: at the end "
+                         "of the run; position_sigma_m_median: the median over the updates of sqrt(trace) of the "
+                         "newest position's covariance; online_difference_to_longest_m: the online positions "
+                         "against the longest lag's at the same update times; refused: the run's failure (the "
+                         "estimator's reason for a lag too short)")}
+    if not truth:
+        out_rep["notes"] += ("; no truth given: no RMS, NEES or coverage, the rule uses the solution's own spread, "
+                             "which says how sure the estimator is, not how right")
     if echo:
-        echo(table(out))
-    return out
+        echo(table(out_rep))
+    return out_rep
 
 
 def _fmt(v, spec: str) -> str:
-    return format(v, spec) if v is not None else "-"
+    return format(v, spec) if v is not None else "-".rjust(int(spec.split(".")[0] or 0))
 
 
 def table(rep: dict) -> str:
@@ -210,10 +205,14 @@ def table(rep: dict) -> str:
             continue
         c, f = e["update_cpu_ms"], _fmt
         rows.append(f"{e['lag_s']:>6g} {f(e.get('online_rms_m'), '7.3f')} {f(e.get('online_nees'), '6.2f')} "
-                    f"{f(e['position_sigma_m_median'], '8.3f')} {c.get('p50', float('nan')):7.2f} "
-                    f"{c.get('p99', float('nan')):7.2f} {c.get('max', float('nan')):7.2f} "
-                    f"{e['update_cpu_ms_scaled'].get('p50', float('nan')):10.2f} {f(e['real_time_factor'], '6.1f')} "
+                    f"{f(e['position_sigma_m_median'], '8.3f')} {f(c['p50'], '7.2f')} {f(c['p99'], '7.2f')} "
+                    f"{f(c['max'], '7.2f')} {f(e['update_cpu_ms_scaled'].get('p50'), '10.2f')} "
+                    f"{f(e['real_time_factor'], '6.1f')} "
                     f"{e['states_in_window']:>6} {e['failed_updates']:>6}  {e['health']}")
+    cached = [e["lag_s"] for e in rep["lags"] if e["refused"] is None and not e["timed_in_this_sweep"]]
+    if cached:
+        rows.append(f"lags {', '.join(f'{x:g}' for x in cached)} s from the batch's cache, timed by another process: "
+                    f"no scaled figures (remove {rep['batch']['folder']} to time every lag again)")
     rec = rep["recommendation"]
     if rec["lag_s"] is None:
         rows.append(f"no recommendation: {rec['reason']}")

@@ -147,10 +147,36 @@ def test_results_table_and_run_folders(small_batch):
         assert 0.2 < r["rms_m"] < 3.0 and 0.3 < r["nees_mean"] < 10.0
         assert all(0.8 <= r[f"coverage_{a}"] <= 1.0 for a in "enu")
         assert r["real_time_factor"] > 1 and r["update_cpu_p99_ms"] >= r["update_cpu_p50_ms"] > 0
+        assert r["update_cpu_max_ms"] >= r["update_cpu_p99_ms"] and r["run_cpu_s"] > 0
+        # the 10 s window's states: one a second, and one per reading of the barometer's 5 Hz
+        assert r["states_in_window"] == (56 if "baro" in r["sensors"] else 12)
+        assert 0.2 < r["position_sigma_median_m"] < 5.0   # metre-level, like the error
+        assert r["aligned_rms_m"] is None   # the truth is in the rig's frame
         assert (out / r["report"]).is_file()
     # the barometer's variant holds the barometer's readings, the other not
     rec = {s.variant.sensors: json.loads((out / "runs" / s.key / "run.json").read_text()) for s in specs[:2]}
     assert "baro" not in rec[("imu", "gps")]["per_sensor"] and rec[("imu", "gps", "baro")]["per_sensor"]["baro"]
+
+
+def test_a_truth_in_another_frame_is_aligned_first():
+    """A truth whose frame is not the rig's: the RMS after the SE(3) alignment
+    `allsource eval` makes, without NEES or coverage (they need the rig's frame)."""
+    import gtsam
+    from allsource.batch.run import accuracy
+    t = np.arange(0.0, 60.0)
+    p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])
+    R = np.repeat(np.eye(3)[None], len(t), axis=0)
+    # the estimate: the truth in a frame turned 30 deg and shifted 5 m, 0.1 m off along x
+    T = gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(30)), np.array([5.0, 0.0, 0.0]))
+    est = np.array([T.transformFrom(pi) + [0.1, 0, 0] for pi in p])
+    C = np.repeat(np.eye(3)[None], len(t), axis=0)
+    same = accuracy(t, est, R, C, (t, p, R), same_frame=True)
+    other = accuracy(t, est, R, C, (t, p, R), same_frame=False)
+    assert same["rms_m"] > 4.0 and same["nees_mean"] > 16.0 and "aligned_rms_m" not in same
+    assert other == {"aligned_rms_m": pytest.approx(0.0, abs=0.1)}
+    # nothing inside the truth's span or the window: no figures
+    assert accuracy(t + 100.0, est, R, C, (t, p, R)) == {}
+    assert accuracy(t, est, R, C, (t, p, R), window=(70.0, 80.0)) == {}
 
 
 def test_a_failing_run_and_one_over_its_limit_are_recorded(tmp_path):

@@ -1,5 +1,7 @@
-"""`allsource bench --sweep lag` (benchmarks/lag_sweep.py): one run per lag, the
-refused ones with their reason, and the rule's pick (no timing assertions)."""
+"""`allsource bench --sweep lag` (benchmarks/lag_sweep.py): one batch of a run per
+lag, the refused ones with their reason, the figures those of the readings run
+at that lag, the cache reused without timing it again, and the rule's pick (no
+timing assertions)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from allsource.batch.table import read_table
 from benchmarks import lag_sweep
 from benchmarks.cli import app
 
@@ -51,29 +54,17 @@ def test_rule_picks_the_shortest_lag_within_two_percent_of_the_longest():
     assert rec["lag_s"] is None and "no lag ran" in rec["reason"]
 
 
-def test_truth_in_another_frame_is_aligned_first():
-    """A truth whose truth.json says another frame: the RMS after the SE(3) alignment
-    `allsource eval` makes, without NEES or coverage (they need the rig's frame)."""
-    from types import SimpleNamespace
-
-    import gtsam
-    from allsource.evaluation.metrics import Reference
-    t = np.arange(0.0, 60.0)
-    p = np.column_stack([10 * np.cos(t / 10), 10 * np.sin(t / 10), 0.1 * t])
-    ref = Reference(t, p)
-    # the estimate: the truth in a frame turned 30 deg and shifted 5 m, 0.1 m off along x
-    T = gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(30)), np.array([5.0, 0.0, 0.0]))
-    sols = [SimpleNamespace(t=ti, pose=gtsam.Pose3(gtsam.Rot3(), T.transformFrom(pi) + [0.1, 0, 0]),
-                            position_cov=np.eye(3)) for ti, pi in zip(t, p)]
-    same = lag_sweep._online_stats(sols, ref, aligned=False)
-    other = lag_sweep._online_stats(sols, ref, aligned=True)
-    assert same["online_rms_m"] > 4.0 and "online_nees" in same
-    assert other["online_rms_m"] < 0.1 and "online_nees" not in other and "se3" in other["rms_after"]
+def _with_lag(rig, lag_s):
+    return rig.model_copy(update={"estimator": rig.estimator.model_copy(update={"lag_s": lag_s})})
 
 
-def test_sweep_on_a_short_demo_reports_each_lag_and_the_refused_one():
-    rig, ms, ref, aligned, source = lag_sweep.scenario_inputs("demo", duration_s=30.0)
-    rep = lag_sweep.run_sweep(rig, ms, [10.0, 1.0, 2.0], ref, aligned, source)
+def test_sweep_on_a_short_demo_is_one_batch_with_the_figures_of_each_lag(tmp_path):
+    from allsource.evaluation.metrics import Reference, error_stats
+    from allsource.runner import run
+    from allsource.sim.scenario import simulate
+    from benchmarks.bench import _scenario
+    inp, source = lag_sweep.scenario_input("demo", duration_s=30.0)
+    rep = lag_sweep.run_sweep(inp, [10.0, 1.0, 2.0], tmp_path / "b", source)
     assert [e["lag_s"] for e in rep["lags"]] == [1.0, 2.0, 10.0] and rep["truth"] is True
     short, two, ten = rep["lags"]
     # the demo has no latency, 1 s states and 1 Hz output: it needs 2 s
@@ -82,8 +73,19 @@ def test_sweep_on_a_short_demo_reports_each_lag_and_the_refused_one():
         assert e["refused"] is None and e["failed_updates"] == 0 and e["health"] == "ok"
         assert np.isfinite(e["online_rms_m"]) and 0.2 < e["online_rms_m"] < 3.0, e
         assert np.isfinite(e["online_nees"]) and len(e["coverage_3sigma"]) == 3
-        assert e["updates"] >= 29 and len(e["anchor_ms"]) == 2
+        assert e["updates"] >= 29 and e["timed_in_this_sweep"] and e["run_cpu_s"] > 0
         assert e["update_cpu_ms"]["p50"] <= e["update_cpu_ms"]["p99"] <= e["update_cpu_ms"]["max"]
+        assert e["update_cpu_ms_scaled"]["p50"] > 0 and e["run_cpu_s_scaled"] > 0
+    assert len(rep["anchor_ms"]) == 2 and min(rep["anchor_ms"]) > 0
+    # the figures are those of the same readings run at that lag (the sweep's loop before the batch)
+    sim = simulate(_scenario("demo", 30.0, None))
+    for e in (two, ten):
+        res = run(_with_lag(sim.rig, e["lag_s"]), sim.measurements, smoother="fixed_lag")
+        t, p, R, C = res.online()
+        st = error_stats(t, p, Reference.from_truth(sim.truth), R, C)
+        assert e["online_rms_m"] == pytest.approx(st.rms_m, abs=1e-12)
+        assert e["online_nees"] == pytest.approx(st.nees_mean, rel=1e-12)
+        assert e["states_in_window"] == len(res.estimator.timeline) and e["updates"] == len(res.solutions)
     # a longer window holds more states; the longest lag agrees with itself
     assert ten["states_in_window"] > two["states_in_window"]
     assert ten["online_difference_to_longest_m"]["rms"] == 0.0 and two["online_difference_to_longest_m"]["n"] >= 29
@@ -94,12 +96,26 @@ def test_sweep_on_a_short_demo_reports_each_lag_and_the_refused_one():
                                               if want == 2.0 else 1.0)
     text = lag_sweep.table(rep)
     assert "refused" in text and f"suggested lag {want:g} s" in text
+    # the batch: a row per lag in its table (the refused one failed with the estimator's reason), a summary
+    rows = read_table(tmp_path / "b" / "results.parquet")
+    assert [json.loads(r["overrides"]) for r in rows] == [{"estimator.lag_s": x} for x in (1.0, 2.0, 10.0)]
+    assert [r["status"] for r in rows] == ["failed", "ok", "ok"] and "too short" in rows[0]["failure"]
+    assert [r["rms_m"] for r in rows[1:]] == [two["online_rms_m"], ten["online_rms_m"]]
+    assert (tmp_path / "b" / "summary.html").is_file() and rep["batch"]["ran"] == 3
+    # again: the runs come from the cache with the same figures, and without scaled costs (another process's)
+    again = lag_sweep.run_sweep(inp, [1.0, 2.0, 10.0], tmp_path / "b", source)
+    assert again["batch"]["from_cache"] == 2 and again["batch"]["ran"] == 1   # a failed run is tried again
+    for a, b in zip(again["lags"][1:], rep["lags"][1:]):
+        assert a["online_rms_m"] == b["online_rms_m"] and a["update_cpu_ms"] == b["update_cpu_ms"]
+        assert not a["timed_in_this_sweep"] and a["update_cpu_ms_scaled"] == {} and a["run_cpu_s_scaled"] is None
+    assert again["recommendation"]["lag_s"] == want and again["recommendation"]["cost_ratio"] is None
+    assert "from the batch's cache" in lag_sweep.table(again)
 
 
 @pytest.mark.slow
 def test_sweep_of_a_rig_and_log_with_and_without_truth(tmp_path):
-    from allsource.evaluation.metrics import Reference
     from allsource.sim.scenario import simulate
+    from allsource.trajectory_io import write_truth_meta
     from benchmarks.bench import _scenario
     sim = simulate(_scenario("demo", 20.0, None), ["imu", "gps"])
     paths = sim.write(tmp_path / "sim")
@@ -107,10 +123,13 @@ def test_sweep_of_a_rig_and_log_with_and_without_truth(tmp_path):
     r = runner.invoke(app, [*args, "--truth", str(paths["truth"]), "--out", str(tmp_path / "t.json")])
     assert r.exit_code == 0, r.output
     with_truth = json.loads((tmp_path / "t.json").read_text())
-    # the files give the figures of the same readings run in this process
-    direct = lag_sweep.run_sweep(sim.rig, sim.measurements, [2.0, 10.0], Reference.from_truth(sim.truth))
+    assert (tmp_path / "t.batch" / "summary.html").is_file()
+    # the files give the figures of the same readings simulated in the batch
+    inp, source = lag_sweep.scenario_input("demo", ["imu", "gps"], 20.0)
+    direct = lag_sweep.run_sweep(inp, [2.0, 10.0], tmp_path / "direct", source)
     for a, b in zip(with_truth["lags"], direct["lags"]):
         assert a["online_rms_m"] == pytest.approx(b["online_rms_m"], abs=1e-6)
+        assert a["online_nees"] == pytest.approx(b["online_nees"], rel=1e-6)
     assert with_truth["source"]["truth"] == str(paths["truth"]) and with_truth["truth"] is True
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "n.json")])
     assert r.exit_code == 0, r.output
@@ -118,6 +137,16 @@ def test_sweep_of_a_rig_and_log_with_and_without_truth(tmp_path):
     assert bare["truth"] is False and "no truth given" in bare["notes"]
     assert all("online_rms_m" not in e and e["position_sigma_m_median"] > 0 for e in bare["lags"])
     assert bare["recommendation"]["criterion"] == "position_sigma_m_median"
+    # a truth whose truth.json says another frame: the RMS after an SE(3) alignment, no NEES
+    # (the frame is part of the runs' content key: the same-frame runs are not reused)
+    write_truth_meta(paths["truth"], "another", False)
+    r = runner.invoke(app, [*args, "--truth", str(paths["truth"]), "--out", str(tmp_path / "t.json")])
+    assert r.exit_code == 0, r.output
+    other = json.loads((tmp_path / "t.json").read_text())
+    assert other["batch"]["from_cache"] == 0
+    for a, b in zip(other["lags"], with_truth["lags"]):
+        assert "se3" in a["rms_after"] and "online_nees" not in a
+        assert a["online_rms_m"] <= b["online_rms_m"] + 1e-9   # the best-fitting frame errs no more
 
 
 def test_sweep_options_refused_with_a_reason(tmp_path):

@@ -238,11 +238,13 @@ def _file_digest(path: str | None) -> str | None:
 
 
 def content_key(inp: RunInput, variant: Variant, settings: Settings, code: str) -> str:
-    """What a run's result depends on: the input's content (a log's and rig's
-    bytes; a simulation's scenario and seed), the variant, the settings that
+    """What a run's result depends on: the input's content (a log's, rig's and
+    truth's bytes, the truth's frame; a simulation's scenario and seed), the variant, the settings that
     change the result (not the time limit) and the code (`code`)."""
     if inp.kind == "log":
-        ident = {"log": _file_digest(inp.log), "rig": _file_digest(inp.rig), "truth": _file_digest(inp.truth)}
+        from ..trajectory_io import read_truth_meta
+        ident = {"log": _file_digest(inp.log), "rig": _file_digest(inp.rig), "truth": _file_digest(inp.truth),
+                 "truth_frame": None if inp.truth is None else read_truth_meta(inp.truth)}
     else:
         ident = inp.model_dump(exclude={"label"})
     return _digest(code, ident, variant.model_dump(), settings.model_dump(exclude={"time_limit_s"}))[:20]
