@@ -20,6 +20,7 @@ tracks; it is a suggestion to check, not a proof.
 from __future__ import annotations
 
 import glob
+import json
 from pathlib import Path
 
 import numpy as np
@@ -141,9 +142,8 @@ def run_sweep(inp: dict, lags, out, source: dict | None = None, echo=None) -> di
     run."""
     from allsource.batch import code_version, expand, parse_plan, run_batch
     from allsource.batch.run import RUNS
-    lags = sorted(lags)
-    plan = parse_plan({"name": "lag sweep", "inputs": [inp],
-                       "variants": {"overrides": {"estimator.lag_s": [float(x) for x in lags]}},
+    lags = sorted({float(x) for x in lags})
+    plan = parse_plan({"name": "lag sweep", "inputs": [inp], "variants": {"overrides": {"estimator.lag_s": lags}},
                        "settings": {"smoother": "fixed_lag", "report": False, "time_limit_s": NO_LIMIT_S}})
     specs = expand(plan, Path.cwd(), code_version())
     if echo:
@@ -156,7 +156,8 @@ def run_sweep(inp: dict, lags, out, source: dict | None = None, echo=None) -> di
     anchor_after = machine_anchor()["update_cpu_p50_ms"]
     scale = QUIET_ANCHOR_MS / (0.5 * (anchor_before + anchor_after))
     ran = set(res.ran)
-    entries = [_entry(lag, row, scale if row["run"] in ran else None) for lag, row in zip(lags, res.rows)]
+    entries = [_entry(json.loads(row["overrides"])["estimator.lag_s"], row, scale if row["run"] in ran else None)
+               for row in res.rows]
     done = [e for e in entries if e["refused"] is None]
     if done:   # how far each lag's online positions are from the longest lag's (needs no truth)
         positions = {e["lag_s"]: _positions(Path(out) / RUNS / e["run"]) for e in done}
