@@ -125,15 +125,15 @@ def _errors(t, p, ref_t, ref_p):
 
 @pytest.mark.slow
 def test_urbannav_wls_floor_and_fused_solutions(urbannav):
-    """Against the surveyed point: the per-epoch WLS fix (the floor), the graph
-    with pseudo-ranges and Doppler (Gaussian), and with the adaptive mixture.
-    Measured: 2D RMS 3.74 / 3.71 / 3.25 m, 3D 8.19 / 6.32 / 4.68 m; 3-sigma
-    coverage of each horizontal axis 96-100 %."""
+    """Against the surveyed point: the per-epoch WLS fix (the floor, screened), the
+    graph with pseudo-ranges and Doppler (Gaussian: every range, none screened), and
+    with the adaptive mixture. Measured: 2D RMS 3.17 / 3.71 / 3.25 m, 3D 6.17 / 6.32 /
+    4.68 m; 3-sigma coverage of each horizontal axis 96-100 %."""
     from allsource.runner import run
     g = urbannav[None]
     tw, pw = g.extra["wls"]
     _, hw, dw = _errors(tw, pw, g.truth.t, g.truth.p)
-    assert len(tw) == 157 and np.sqrt(np.mean(hw ** 2)) < 5.0      # the WLS floor itself
+    assert len(tw) == 157 and np.sqrt(np.mean(hw ** 2)) < 3.4      # the WLS floor itself (3.74 m unscreened)
     sensors = {s.id for s in g.rig.sensors}
     assert sensors == {f"{k}_{s}" for k in ("pr", "dr") for s in "CEGR"}
     out = {}
@@ -146,7 +146,8 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
         out[mix] = (np.sqrt(np.mean(h ** 2)), np.sqrt(np.mean(d ** 2)), np.mean(np.abs(e) <= 3 * sig, axis=0))
     (h_g, d_g, cov_g), (h_m, d_m, cov_m) = out[None], out[True]
     rms_w = np.sqrt(np.mean(dw ** 2))
-    assert h_g <= 1.02 * np.sqrt(np.mean(hw ** 2)) and d_g < 0.9 * rms_w     # fusing beats the floor in 3D
+    assert h_g < 1.25 * np.sqrt(np.mean(hw ** 2)) and d_g < 1.1 * rms_w       # Gaussian near the floor
+    assert d_m < 0.85 * rms_w                                                 # the mixture beats it in 3D
     assert h_m < 0.9 * h_g and d_m < 0.85 * d_g                               # the mixture beats Gaussian
     assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
 
@@ -199,7 +200,8 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
-    """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture)."""
+    """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture); 3D
+    measured 6.17 / 6.32 / 4.68 m."""
     import json
     from typer.testing import CliRunner
     from allsource.cli import app
@@ -207,33 +209,65 @@ def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "g.json").read_text())
     assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
-    assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < rep["wls"]["3d"]["rms_m"]
+    assert rep["mixture"]["3d"]["rms_m"] < 0.85 * min(rep["gaussian"]["3d"]["rms_m"], rep["wls"]["3d"]["rms_m"])
 
 
-def test_wls_fix_recovers_the_receiver_and_one_clock_per_system():
-    """Exact pseudo-ranges of eight satellites (GPS and Galileo, Earth rotation during
-    the signal's flight included) to a receiver in Hong Kong, with a different receiver
-    clock per system: the weighted least squares from the Earth's centre finds them."""
-    import pymap3d
-    from allsource.gnss.solve import SatRecord, wls_fix
+GEOMETRY = [(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]
+
+
+def _ranges_to(rx, clocks, errors=None):
+    """Pseudo-ranges of eight satellites (GPS and Galileo in turn, Earth rotation during
+    the signal's flight included) to the receiver at ECEF rx, plus errors (m)."""
+    from allsource.gnss.solve import SatRecord
     from allsource.geodesy import sagnac_corrected
-    rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
     up = rx / np.linalg.norm(rx)
     east = np.cross([0.0, 0.0, 1.0], up)
     east /= np.linalg.norm(east)
     north = np.cross(up, east)
-    clocks = {"G": 1234.5, "E": -321.0}
     recs = []
-    for k, (az, el) in enumerate([(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]):
+    for k, (az, el) in enumerate(GEOMETRY):
         a, e = np.radians(az), np.radians(el)
         los = np.cos(e) * (np.sin(a) * east + np.cos(a) * north) + np.sin(e) * up
         sat = rx + 2.2e7 * los
         system = "GE"[k % 2]
         rho = np.linalg.norm(sagnac_corrected(sat, rx)[0] - rx) + clocks[system]
+        rho += 0.0 if errors is None else errors[k]
         recs.append(SatRecord(f"{system}{k + 1:02d}", rho, sat, np.zeros(3), np.nan, e, a, 45.0, 3.0, 0.0, 0.0))
+    return recs
+
+
+def test_wls_fix_recovers_the_receiver_and_one_clock_per_system():
+    """Exact pseudo-ranges to a receiver in Hong Kong, with a different receiver clock
+    per system: the weighted least squares from the Earth's centre finds them."""
+    import pymap3d
+    from allsource.gnss.solve import wls_fix
+    rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
+    clocks = {"G": 1234.5, "E": -321.0}
+    recs = _ranges_to(rx, clocks)
     fix = wls_fix(recs)
     assert fix is not None and fix.n_sats == 8
     np.testing.assert_allclose(fix.ecef, rx, atol=1e-3)
     assert fix.clocks == pytest.approx(clocks, abs=1e-3)
     assert np.all(np.linalg.eigvalsh(fix.cov) > 0) and np.abs(fix.residuals).max() < 1e-3
     assert wls_fix(recs[:4]) is None          # five unknowns (position and two clocks), four ranges
+
+
+def test_screened_fix_drops_a_long_range_and_keeps_clean_ones():
+    """Eight ranges with 1 m noise (seed 3), one of them NLOS-like, 40 m long: the plain
+    fix is pulled 28 m, the screened one drops that range and is the fix of the other
+    seven; without the long range the test does not fire."""
+    import pymap3d
+    from allsource.gnss.solve import screened_fix, wls_fix
+    rx = np.array(pymap3d.geodetic2ecef(22.30, 114.17, 20.0))
+    noise = np.random.default_rng(3).normal(0.0, 1.0, len(GEOMETRY))
+    long = noise.copy()
+    long[3] += 40.0
+    recs = _ranges_to(rx, {"G": 1234.5, "E": -321.0}, long)
+    plain, screened = wls_fix(recs), screened_fix(recs)
+    assert np.linalg.norm(plain.ecef - rx) > 20.0
+    assert screened.excluded == ("E04",) and screened.n_sats == 7
+    np.testing.assert_allclose(screened.ecef, wls_fix(recs[:3] + recs[4:]).ecef, atol=1e-6)
+    clean = screened_fix(_ranges_to(rx, {"G": 1234.5, "E": -321.0}, noise))
+    assert clean.excluded == () and clean.n_sats == 8
+    assert screened_fix(recs, alpha=0.0).excluded == ()       # alpha 0: no screening
+    np.testing.assert_allclose(screened_fix(recs, alpha=0.0).ecef, plain.ecef, atol=1e-9)

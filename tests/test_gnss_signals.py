@@ -90,9 +90,10 @@ def test_a_constellation_without_ranges_is_named_with_its_count():
 def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
     pseudo-ranges and Doppler, the ground vehicle's vertical speed and up acceleration), then
-    `run` and `eval`, as a user does. Measured: WLS floor 2D 23.2 m; online 2D 3.38 m, 3D
-    9.02 m, 3-sigma coverage 100 / 100 / 100 % (--no-ground-vehicle: 4.00 / 12.1 m; GPS
-    only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
+    `run` and `eval`, as a user does. Measured: WLS floor 2D 20.4 m (screened; 23.2 m
+    plain); online 2D 3.34 m, 3D 8.81 m, 3-sigma coverage 100 / 100 / 100 %
+    (--no-ground-vehicle: 4.00 / 12.1 m; GPS only, Gaussian, as the converter read it
+    before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
     from typer.testing import CliRunner
     from allsource.cli import app
     d, o = shared_data / DATA19, tmp_path / "o"
@@ -105,7 +106,7 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     w = np.loadtxt(o / "wls.csv", delimiter=",")
     t, p = np.loadtxt(o / "truth.tum")[:, 0], np.loadtxt(o / "truth.tum")[:, 1:4]
     e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
-    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 23.5                    # the WLS floor
+    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 21.5                    # the WLS floor
     st = cli_run_and_eval(o)
     assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.5
     assert min(st["coverage_3sigma"]) >= 0.95

@@ -8,6 +8,15 @@ the range rate from the Doppler, and the range's sigma. The weighted
 least-squares fix (position and one receiver clock per constellation) is the
 floor every fused solution is compared with; its records also seed the
 receiver position the corrections need.
+
+The fix screens its ranges as receiver autonomous integrity monitoring does:
+while the whitened residuals fail a chi-square test, the range with the largest
+standardized residual leaves the fix (not the readings: the fused solution
+weighs every range with its own loss). The test takes the sigmas at half: the
+elevation / C/N0 sigmas are relative weights, and a clean epoch's a-posteriori
+variance factor is 0.22-0.27 on both UrbanNav drives, so at full sigma the test
+almost never fires (1 epoch in 500). On UrbanNav 2019 the screened floor is
+20.4 m 2D against 23.2 m, on 2020 3.17 m against 3.74 (benchmarks/results).
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
+from scipy.stats import chi2
 
 from ..geodesy import sagnac_corrected
 from .corrections import code_sigma_m, klobuchar_m, saastamoinen_m
@@ -51,6 +61,8 @@ class Settings:
     cn0_ref: float = 45.0
     doppler_sigma_mps: float = 0.5
     systems: str = SYSTEMS
+    screen_alpha: float = 0.01        # false-alarm rate of the fix's chi-square test (0: no screening)
+    screen_sigma_ratio: float = 0.5   # the test's sigma over the weighting sigma
 
 
 def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ecef, st: Settings,
@@ -96,7 +108,9 @@ class Fix:
     cov: np.ndarray            # 3x3, ECEF
     clocks: dict[str, float]   # system -> c * clock offset, m
     n_sats: int
-    residuals: np.ndarray
+    residuals: np.ndarray      # m, in the order of the records
+    leverage: np.ndarray       # the hat matrix's diagonal: a residual's variance is sigma^2 (1 - leverage)
+    excluded: tuple[str, ...] = ()
 
 
 def wls_fix(recs: list[SatRecord], x0=None, iterations: int = 10) -> Fix | None:
@@ -126,10 +140,39 @@ def wls_fix(recs: list[SatRecord], x0=None, iterations: int = 10) -> Fix | None:
             break
     Hw = H * w[:, None]
     try:
-        cov = np.linalg.inv(Hw.T @ Hw)[:3, :3]
+        info_inv = np.linalg.inv(Hw.T @ Hw)
     except np.linalg.LinAlgError:
         return None
-    return Fix(x[:3].copy(), cov, {s: float(x[3 + i]) for i, s in enumerate(systems)}, len(recs), res)
+    leverage = np.einsum("ij,jk,ik->i", Hw, info_inv, Hw)
+    return Fix(x[:3].copy(), info_inv[:3, :3], {s: float(x[3 + i]) for i, s in enumerate(systems)}, len(recs), res,
+               leverage)
+
+
+def screened_fix(recs: list[SatRecord], x0=None, alpha: float = 0.01, sigma_ratio: float = 0.5) -> Fix | None:
+    """wls_fix, then while the residuals whitened by sigma_ratio x sigma fail the
+    chi-square test at false-alarm rate alpha, the range with the largest
+    standardized residual out, as long as the rest still has a range more than
+    unknowns."""
+    fix, out = wls_fix(recs, x0), []
+    while fix is not None and alpha > 0:
+        n = 3 + len({r.system for r in recs})
+        if len(recs) <= n:
+            break
+        z = fix.residuals / (sigma_ratio * np.array([r.sigma_m for r in recs]))
+        if z @ z <= chi2.ppf(1 - alpha, len(recs) - n):
+            break
+        k = int(np.argmax(np.abs(z) / np.sqrt(np.clip(1 - fix.leverage, 1e-6, None))))
+        rest = recs[:k] + recs[k + 1:]
+        if len(rest) < 3 + len({r.system for r in rest}):
+            break
+        refit = wls_fix(rest, fix.ecef)
+        if refit is None:
+            break
+        out.append(recs[k].sv)
+        recs, fix = rest, refit
+    if fix is not None:
+        fix.excluded = tuple(out)
+    return fix
 
 
 def solve_epoch(obs: Observations, i: int, ephs, iono, st: Settings, x0=None):
@@ -141,11 +184,11 @@ def solve_epoch(obs: Observations, i: int, ephs, iono, st: Settings, x0=None):
             return [], None
         x0 = rough.ecef
     recs = epoch_records(obs, i, ephs, iono, x0, st)
-    fix = wls_fix(recs, x0)
+    fix = screened_fix(recs, x0, st.screen_alpha, st.screen_sigma_ratio)
     if fix is not None and np.linalg.norm(fix.ecef - x0) > 100:   # corrections at the better place
         recs = epoch_records(obs, i, ephs, iono, fix.ecef, st)
-        fix = wls_fix(recs, fix.ecef)
+        fix = screened_fix(recs, fix.ecef, st.screen_alpha, st.screen_sigma_ratio)
     return recs, fix
 
 
-__all__ = ["Fix", "SatRecord", "Settings", "epoch_records", "solve_epoch", "wls_fix"]
+__all__ = ["Fix", "SatRecord", "Settings", "epoch_records", "screened_fix", "solve_epoch", "wls_fix"]
