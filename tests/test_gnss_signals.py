@@ -108,7 +108,7 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
     assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 21.5                    # the WLS floor
     st = cli_run_and_eval(o)
-    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.5
+    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.0
     assert min(st["coverage_3sigma"]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])

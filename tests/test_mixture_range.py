@@ -68,3 +68,49 @@ def test_m3500_skewed_ranges_with_the_adaptive_mixture(shared_data):
     assert p.refits >= 20
     assert p.mixture.mu.max() > 3.0 and p.mixture.w[int(np.argmax(p.mixture.mu))] > 0.3
     assert mixed < 0.35 and mixed < 0.8 * cauchy, (mixed, cauchy)
+
+
+class _Window:
+    """A smoother's window as the mixture sees it: states 0..n, those below `edge` marginalized."""
+
+    def __init__(self):
+        self.edge, self.shift = 0, 0.0
+
+    def in_window(self, s):
+        return s >= self.edge
+
+    def estimate(self, s):
+        return (self.shift,) if self.in_window(s) else None
+
+
+def test_window_source_refits_on_the_window_at_the_current_estimate():
+    """libRSF's way (source window): the readings in the window re-evaluated at each refit,
+    those that left it at their last value; stream takes each residual once."""
+    from allsource.noise.scalar_mixture import make_mixture
+    rng = np.random.default_rng(5)
+    e = np.where(rng.random(400) < 0.25, rng.normal(4.0, 1.0, 400), rng.normal(0.0, 1.0, 400))
+    mixes = {src: make_mixture({"source": src, "window": 200, "every": 50,
+                                "components": [(0.7, 0.0, 1.0), (0.3, 1.0, 3.0)]}) for src in ("stream", "window")}
+    ctx = _Window()
+    for k in range(400):                         # one reading per state; the smoother keeps 50 states
+        for m in mixes.values():
+            m.hold(k, float(e[k]))
+        ctx.edge = max(k - 49, 0)
+        for m in mixes.values():
+            m.learn(ctx, lambda est, r: r - est[0])
+    win, stream = mixes["window"], mixes["stream"]
+    assert len(win.live) == 50 and len(win.residuals) == 200 and win.refits == stream.refits == 7
+    for m in (win, stream):                      # both find the NLOS component: 25 % at +4
+        assert abs(m.mixture.w[1] - 0.25) < 0.08 and abs(m.mixture.mu[1] - 4.0) < 0.5
+    ctx.shift = 1.0                              # the estimate moves: only the window's residuals follow
+    win.since_fit = stream.since_fit = 50
+    win.learn(ctx, lambda est, r: r - est[0])
+    np.testing.assert_allclose(win._fit_input()[-50:], e[-50:] - 1.0)
+    np.testing.assert_allclose(win._fit_input()[:150], e[200:350])
+    np.testing.assert_allclose(stream._fit_input(), e[-200:])
+
+
+def test_the_rigs_generic_mixture_takes_no_window_source():
+    from allsource.core.noise_mixtures import NoiseMixtures
+    with pytest.raises(ValueError, match="source 'window' is for a ranging or pseudo-range"):
+        NoiseMixtures().add("gps", {"source": "window"})

@@ -24,6 +24,9 @@ class NoiseMixtures:
 
     def add(self, sensor_id: str, raw) -> None:
         mix = make_mixture(raw, GENERIC_MIXTURE, f"sensor {sensor_id!r}: mixture")
+        if mix is not None and mix.cfg.source != "stream":
+            raise ValueError(f"sensor {sensor_id!r}: mixture: source {mix.cfg.source!r} is for a ranging or "
+                             "pseudo-range sensor's params.mixture; the rig's mixture takes each residual once")
         if mix is not None:
             self.by_sensor[sensor_id] = mix
             self._pending[sensor_id] = []

@@ -13,7 +13,12 @@ e = measured - predicted; a component with a positive mean is a biased one
 - `max` (Olson and Agarwal's max-mixture): only the most likely component.
 
 `fit` is a 1-D EM over a window of residuals; the sensor refits as the run
-goes, so the components follow the data (docs/sensors.md, ranging).
+goes, so the components follow the data (docs/sensors.md, ranging). Where
+the residuals come from (`source`): `stream`, each reading's residual taken
+once, when its state is first solved; `window`, as libRSF's self-tuning
+mixtures do (Pfeifer and Protzel, ICRA 2019), the readings still in the
+smoother's window re-evaluated at the current estimate at every refit, the
+older ones at their last value.
 """
 
 from __future__ import annotations
@@ -97,6 +102,10 @@ class MixtureParams(BaseModel):
     adapt: bool = Field(True, description="refit the components by EM to the sensor's recent residuals")
     window: int = Field(500, ge=20, description="residuals the refit uses")
     every: int = Field(100, ge=1, description="readings between refits")
+    source: Literal["stream", "window"] = Field("stream", description=(
+        "stream: each reading's residual once, when its state is first solved; window: the readings "
+        "still in the smoother's window re-evaluated at the current estimate at each refit (libRSF's "
+        "way), the older ones at their last value"))
     zero_core: bool = Field(True, description=(
         "keep the first component's mean at 0 in the refits: the line-of-sight core of an unbiased "
         "sensor (learning from residuals against its own estimate, a free core mean drifts)"))
@@ -127,6 +136,7 @@ class AdaptiveMixture:
         self.since_fit = 0
         self.refits = 0
         self.pending: list = []   # (state, data) of readings whose state is not solved yet
+        self.live: list = []      # source window: [state, data, last residual] of solved readings in the window
 
     def hold(self, state, *data) -> None:
         self.pending.append((state, data))
@@ -134,7 +144,8 @@ class AdaptiveMixture:
     def learn(self, ctx, residual) -> None:
         """Take the residuals of the held readings whose states are solved,
         `residual((pose, velocity), *data)` (None: not solvable yet, kept); a
-        reading whose state left the window is dropped. Then refit if due."""
+        reading whose state left the window unsolved is dropped. Then refit if
+        due."""
         keep = []
         for s, data in self.pending:
             if not ctx.in_window(s):
@@ -143,10 +154,36 @@ class AdaptiveMixture:
             r = None if est is None else residual(est, *data)
             if r is None:
                 keep.append((s, data))
+            elif self.cfg.source == "window":
+                self.live.append([s, data, float(r)])
+                self.since_fit += 1
             else:
                 self.add(r)
         self.pending = keep
+        if self.cfg.source == "window":
+            self._reevaluate(ctx, residual)
         self.maybe_refit()
+
+    def _reevaluate(self, ctx, residual) -> None:
+        """The window's solved readings at the current estimate; those whose
+        state left the window join the fixed residuals at their last value."""
+        live = []
+        for item in self.live:
+            s, data, _ = item
+            est = ctx.estimate(s) if ctx.in_window(s) else None
+            r = None if est is None else residual(est, *data)
+            if r is None:
+                self.residuals.append(item[2])
+            else:
+                item[2] = float(r)
+                live.append(item)
+        self.live = live
+
+    def _fit_input(self) -> np.ndarray:
+        """The window's newest readings, then the fixed residuals before them, `window` in all."""
+        recent = [item[2] for item in self.live][-self.cfg.window:]
+        older = list(self.residuals)[max(len(self.residuals) - (self.cfg.window - len(recent)), 0):]
+        return np.array(older + recent, float)
 
     def add(self, r: float) -> None:
         self.residuals.append(float(r))
@@ -154,10 +191,12 @@ class AdaptiveMixture:
 
     def maybe_refit(self) -> bool:
         c = self.cfg
-        if not (c.adapt and self.since_fit >= c.every and len(self.residuals) >= c.window // 2):
+        if not (c.adapt and self.since_fit >= c.every):
             return False
-        new = self.mixture.fit(np.array(self.residuals), min_sigma=c.min_sigma, zero_first=c.zero_core,
-                               max_first_sigma=c.max_core_sigma)
+        e = self._fit_input()
+        if len(e) < c.window // 2:
+            return False
+        new = self.mixture.fit(e, min_sigma=c.min_sigma, zero_first=c.zero_core, max_first_sigma=c.max_core_sigma)
         self.mixture.w, self.mixture.mu, self.mixture.sigma = new.w, new.mu, new.sigma
         self.since_fit = 0
         self.refits += 1
