@@ -126,9 +126,10 @@ def _errors(t, p, ref_t, ref_p):
 @pytest.mark.slow
 def test_urbannav_wls_floor_and_fused_solutions(urbannav):
     """Against the surveyed point: the per-epoch WLS fix (the floor, screened), the
-    graph with pseudo-ranges and Doppler (Gaussian: every range, none screened), and
-    with the adaptive mixture. Measured: 2D RMS 3.17 / 3.71 / 3.25 m, 3D 6.17 / 6.32 /
-    4.68 m; 3-sigma coverage of each horizontal axis 96-100 %."""
+    graph with pseudo-ranges (those the fix screens out left out) and Doppler, Gaussian,
+    and with the adaptive mixture. Measured: 2D RMS 3.17 / 3.17 / 3.08 m, 3D 6.17 / 4.41 /
+    4.27 m; 3-sigma coverage 100 % (with every range, the graph's: 3.71 / 3.25 m 2D, 6.32 /
+    4.68 m 3D)."""
     from allsource.runner import run
     g = urbannav[None]
     tw, pw = g.extra["wls"]
@@ -146,9 +147,8 @@ def test_urbannav_wls_floor_and_fused_solutions(urbannav):
         out[mix] = (np.sqrt(np.mean(h ** 2)), np.sqrt(np.mean(d ** 2)), np.mean(np.abs(e) <= 3 * sig, axis=0))
     (h_g, d_g, cov_g), (h_m, d_m, cov_m) = out[None], out[True]
     rms_w = np.sqrt(np.mean(dw ** 2))
-    assert h_g < 1.25 * np.sqrt(np.mean(hw ** 2)) and d_g < 1.1 * rms_w       # Gaussian near the floor
-    assert d_m < 0.85 * rms_w                                                 # the mixture beats it in 3D
-    assert h_m < 0.9 * h_g and d_m < 0.85 * d_g                               # the mixture beats Gaussian
+    assert h_g < 1.05 * np.sqrt(np.mean(hw ** 2)) and d_g < 0.8 * rms_w       # fusing beats the floor in 3D
+    assert h_m < 0.99 * h_g and d_m < 0.99 * d_g                              # the mixture beats Gaussian
     assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
 
 
@@ -168,24 +168,27 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
     pr = [s for s in rig.sensors if s.type == "pseudorange"]
     # priors that fit a free-running receiver clock (UrbanNav's: 3.8 ms, 199 m/s)
     assert pr and all(s.noise["clock_bias_prior_m"] >= 1e7 and s.noise["clock_drift_prior_mps"] >= 1000 for s in pr)
-    # the static receiver with the default rig: measured online 2D 2.64 m, 3D 3.23 m, coverage
-    # 100 % (2.80 / 3.81 m with --no-ground-vehicle)
+    # the static receiver with the default rig: measured online 2D 2.57 m, 3D 3.00 m, coverage
+    # 100 % (2.64 / 3.23 m with --keep-screened); GLONASS 33 ranges screened out
     o = tmp_path / "o"
     st = cli_run_and_eval(o)
-    assert st["horizontal_rms_m"] < 2.9 and st["rms_m"] < 3.6 and min(st["coverage_3sigma"]) >= 0.95
+    assert st["horizontal_rms_m"] < 2.8 and st["rms_m"] < 3.3 and min(st["coverage_3sigma"]) >= 0.95
+    assert "GLONASS 33 ranges" in r.output
     # a ground vehicle by default; --no-ground-vehicle passes no vehicle settings to the
-    # converter (which then writes none: load_urbannav_tst's rigs)
+    # converter (which then writes none: load_urbannav_tst's rigs); --keep-screened keeps the
+    # screened ranges as readings
     assert (rig.estimator.vertical_speed_sigma_mps, rig.estimator.cv_up_accel_sigma) == (0.3, 0.3)
     import allsource.datasets.rinex as rinex_module
     asked = {}
 
     def stop(*a, **k):
-        asked.update(k)
+        asked.update(k, settings=a[4])
         raise ValueError("stopped here")
     monkeypatch.setattr(rinex_module, "load_rinex", stop)
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--no-ground-vehicle",
-                                 "--out", str(tmp_path / "n")])
+                                 "--keep-screened", "--out", str(tmp_path / "n")])
     assert r.exit_code == 2 and "stopped here" in r.output and asked["vehicle"] is None
+    assert asked["settings"].drop_screened is False
     monkeypatch.undo()
     t, p, R = read_tum(tmp_path / "o" / "truth.tum")
     assert R is None and len(t) == 157 and np.abs(p).max() < 1e-6     # the surveyed point is the origin
@@ -201,7 +204,7 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture); 3D
-    measured 6.17 / 6.32 / 4.68 m."""
+    measured 6.17 / 4.41 / 4.27 m."""
     import json
     from typer.testing import CliRunner
     from allsource.cli import app
@@ -209,7 +212,7 @@ def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "g.json").read_text())
     assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
-    assert rep["mixture"]["3d"]["rms_m"] < 0.85 * min(rep["gaussian"]["3d"]["rms_m"], rep["wls"]["3d"]["rms_m"])
+    assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < 0.8 * rep["wls"]["3d"]["rms_m"]
 
 
 GEOMETRY = [(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]

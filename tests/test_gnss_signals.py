@@ -91,7 +91,8 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
     pseudo-ranges and Doppler, the ground vehicle's vertical speed and up acceleration), then
     `run` and `eval`, as a user does. Measured: WLS floor 2D 20.4 m (screened; 23.2 m
-    plain); online 2D 3.34 m, 3D 8.81 m, 3-sigma coverage 100 / 100 / 100 %
+    plain); online 2D 3.27 m, 3D 8.00 m, 3-sigma coverage 100 / 100 / 100 % (3.34 / 8.81 m
+    with the screened ranges kept as readings; 3.38 / 9.02 m with the fix unscreened)
     (--no-ground-vehicle: 4.00 / 12.1 m; GPS only, Gaussian, as the converter read it
     before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
     from typer.testing import CliRunner
@@ -103,12 +104,13 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     assert "truth: UrbanNav 2019" in r.output and "systems BeiDou, GPS" in r.output and "BeiDou C2I" in r.output
     assert "warning" not in r.output
+    assert "screened out by the fix's chi-square test (their Doppler kept): BeiDou 180 ranges, GPS 91" in r.output
     w = np.loadtxt(o / "wls.csv", delimiter=",")
     t, p = np.loadtxt(o / "truth.tum")[:, 0], np.loadtxt(o / "truth.tum")[:, 1:4]
     e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
     assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 21.5                    # the WLS floor
     st = cli_run_and_eval(o)
-    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.0
+    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.5 and st["rms_m"] < 8.5
     assert min(st["coverage_3sigma"]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])

@@ -100,6 +100,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
+          keep_screened: bool = typer.Option(False, help="write the ranges the per-epoch fix's chi-square "
+                                             "test screens out as readings too (default: left out, counted)"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
     """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
@@ -122,7 +124,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                 lla = np.column_stack([tr.t, tr.lla])
             else:
                 local = (tr.t, tr.local)
-        ds = load_rinex(obs, nav, lla, t_range, Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask),
+        st = Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask, drop_screened=not keep_screened)
+        ds = load_rinex(obs, nav, lla, t_range, st,
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
                         signals=parse_signals(signals), truth_local=local, robust=loss, height=h,
                         vehicle=GROUND_VEHICLE if ground_vehicle else None)

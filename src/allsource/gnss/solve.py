@@ -11,8 +11,9 @@ receiver position the corrections need.
 
 The fix screens its ranges as receiver autonomous integrity monitoring does:
 while the whitened residuals fail a chi-square test, the range with the largest
-standardized residual leaves the fix (not the readings: the fused solution
-weighs every range with its own loss). The test takes the sigmas at half: the
+standardized residual leaves the fix (and, by default, the readings: the fused
+solution weighs its ranges with its own loss; the converter leaves the screened ones
+out, `Settings.drop_screened`). The test takes the sigmas at half: the
 elevation / C/N0 sigmas are relative weights, and a clean epoch's a-posteriori
 variance factor is 0.22-0.27 on both UrbanNav drives, so at full sigma the test
 almost never fires (1 epoch in 500). On UrbanNav 2019 the screened floor is
@@ -63,6 +64,7 @@ class Settings:
     systems: str = SYSTEMS
     screen_alpha: float = 0.01        # false-alarm rate of the fix's chi-square test (0: no screening)
     screen_sigma_ratio: float = 0.5   # the test's sigma over the weighting sigma
+    drop_screened: bool = True        # the ranges the fix screens out are not readings (their Doppler is)
 
 
 def epoch_records(obs: Observations, i: int, ephs: Ephemerides, iono_coef, rx_ecef, st: Settings,
