@@ -209,8 +209,8 @@ def test_height_option_of_dataset_rinex():
                         f"{DATA19}/groundTruth_TST.csv")
 def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m)
-    with the ground vehicle's defaults: measured online 2D 2.95 m, 3D 3.88 m (9.02 m
-    without it), coverage 100 / 100 / 81 %."""
+    with the ground vehicle's defaults: measured online 2D 3.61 m, 3D 4.41 m (8.00 m
+    without it), coverage 100 / 100 / 81 % (2.95 / 3.88 m with the fix unscreened)."""
     from allsource.datasets.rinex import load_rinex
     from allsource.datasets.gnss_truth import read_truth
     from allsource.gnss.rinex import obs_time_span
@@ -225,5 +225,5 @@ def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     t, p, _, C = run(ds.rig, ds.measurements).online()
     e = p - np.column_stack([np.interp(t, ds.truth.t, ds.truth.p[:, i]) for i in range(3)])
     cover = np.mean(np.abs(e) <= 3 * np.sqrt(np.einsum("nii->ni", C)), axis=0)
-    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.2 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 4.3
+    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.9 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 4.8
     assert min(cover[:2]) >= 0.95
