@@ -175,8 +175,8 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
     assert st["horizontal_rms_m"] < 2.8 and st["rms_m"] < 3.3 and min(st["coverage_3sigma"]) >= 0.95
     assert "GLONASS 33 ranges" in r.output
     # a ground vehicle by default; --no-ground-vehicle passes no vehicle settings to the
-    # converter (which then writes none: load_urbannav_tst's rigs); --keep-screened keeps the
-    # screened ranges as readings
+    # converter (which then writes none: load_urbannav_tst's rigs); --keep-screened, or
+    # --height, keeps the screened ranges as readings
     assert (rig.estimator.vertical_speed_sigma_mps, rig.estimator.cv_up_accel_sigma) == (0.3, 0.3)
     import allsource.datasets.rinex as rinex_module
     asked = {}
@@ -189,6 +189,9 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
                                  "--keep-screened", "--out", str(tmp_path / "n")])
     assert r.exit_code == 2 and "stopped here" in r.output and asked["vehicle"] is None
     assert asked["settings"].drop_screened is False
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--height", "7",
+                                 "--out", str(tmp_path / "n")])
+    assert r.exit_code == 2 and asked["settings"].drop_screened is False     # kept with --height
     monkeypatch.undo()
     t, p, R = read_tum(tmp_path / "o" / "truth.tum")
     assert R is None and len(t) == 157 and np.abs(p).max() < 1e-6     # the surveyed point is the origin

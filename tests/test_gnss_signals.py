@@ -209,21 +209,23 @@ def test_height_option_of_dataset_rinex():
                         f"{DATA19}/groundTruth_TST.csv")
 def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m)
-    with the ground vehicle's defaults: measured online 2D 3.61 m, 3D 4.41 m (8.00 m
-    without it), coverage 100 / 100 / 81 % (2.95 / 3.88 m with the fix unscreened)."""
+    with the ground vehicle's defaults and every range a reading (`dataset rinex` keeps
+    the screened ones with --height): measured online 2D 2.96 m, 3D 3.89 m (8.00 m
+    without it), coverage 100 / 100 / 81 % (3.61 / 4.41 m with the screened ranges out)."""
     from allsource.datasets.rinex import load_rinex
     from allsource.datasets.gnss_truth import read_truth
     from allsource.gnss.rinex import obs_time_span
+    from allsource.gnss.solve import Settings
     from allsource.runner import run
     d = shared_data / DATA19
     obs = d / "COM3_190428_124409.obs"
     tr = read_truth(d / "groundTruth_TST.csv", obs_time_span(obs))
     ds = load_rinex(obs, [d / "hksc1180.19n", d / "hksc1180.19b"], np.column_stack([tr.t, tr.lla]),
-                    (tr.t[0], tr.t[-1]), height=(7.0, 5.0))
+                    (tr.t[0], tr.t[-1]), settings=Settings(drop_screened=False), height=(7.0, 5.0))
     pl = ds.rig.estimator.planar
     assert pl is not None and pl.z_m == pytest.approx(7.0 - ds.rig.origin.alt_m) and pl.z_sigma_m == 5.0
     t, p, _, C = run(ds.rig, ds.measurements).online()
     e = p - np.column_stack([np.interp(t, ds.truth.t, ds.truth.p[:, i]) for i in range(3)])
     cover = np.mean(np.abs(e) <= 3 * np.sqrt(np.einsum("nii->ni", C)), axis=0)
-    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.9 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 4.8
+    assert np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1))) < 3.2 and np.sqrt(np.mean(np.sum(e ** 2, 1))) < 4.3
     assert min(cover[:2]) >= 0.95

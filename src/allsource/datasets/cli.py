@@ -101,7 +101,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
           keep_screened: bool = typer.Option(False, help="write the ranges the per-epoch fix's chi-square "
-                                             "test screens out as readings too (default: left out, counted)"),
+                                             "test screens out as readings too (default: left out, counted; "
+                                             "kept with --height, whose plane lets the graph weigh them)"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
     """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
@@ -124,7 +125,10 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                 lla = np.column_stack([tr.t, tr.lla])
             else:
                 local = (tr.t, tr.local)
-        st = Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask, drop_screened=not keep_screened)
+        # the fix screens without the road's height: with the plane, the graph's own loss does
+        # better with every range (UrbanNav 2019: 2.96 / 3.89 m against 3.61 / 4.41 m screened)
+        st = Settings(elevation_mask_deg=elevation_mask, cn0_mask=cn0_mask,
+                      drop_screened=not keep_screened and h is None)
         ds = load_rinex(obs, nav, lla, t_range, st,
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
                         signals=parse_signals(signals), truth_local=local, robust=loss, height=h,

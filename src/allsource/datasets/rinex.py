@@ -10,7 +10,7 @@ gnss/corrections.py). The per-epoch weighted least-squares fix is kept as
 the floor (`wls` in Dataset.extra, written as wls.csv); the ranges its
 chi-square test screens out are left out of the readings (counted in a note
 and extra["screened"]; `Settings.drop_screened`): on UrbanNav 2019 the online
-3D RMS goes from 8.81 to 7.99 m with them out, on 2020 from 3.23 to 2.99 m.
+3D RMS goes from 8.81 to 8.00 m with them out, on 2020 from 3.23 to 3.00 m.
 
 Times are GPS seconds of the week (the receiver's epochs). The clock priors
 fit real receivers: a consumer receiver's clock runs free by milliseconds

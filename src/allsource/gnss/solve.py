@@ -11,9 +11,8 @@ receiver position the corrections need.
 
 The fix screens its ranges as receiver autonomous integrity monitoring does:
 while the whitened residuals fail a chi-square test, the range with the largest
-standardized residual leaves the fix (and, by default, the readings: the fused
-solution weighs its ranges with its own loss; the converter leaves the screened ones
-out, `Settings.drop_screened`). The test takes the sigmas at half: the
+standardized residual leaves the fix (the converter leaves it out of the
+readings too, `Settings.drop_screened`). The test takes the sigmas at half: the
 elevation / C/N0 sigmas are relative weights, and a clean epoch's a-posteriori
 variance factor is 0.22-0.27 on both UrbanNav drives, so at full sigma the test
 almost never fires (1 epoch in 500). On UrbanNav 2019 the screened floor is
@@ -153,8 +152,8 @@ def wls_fix(recs: list[SatRecord], x0=None, iterations: int = 10) -> Fix | None:
 def screened_fix(recs: list[SatRecord], x0=None, alpha: float = 0.01, sigma_ratio: float = 0.5) -> Fix | None:
     """wls_fix, then while the residuals whitened by sigma_ratio x sigma fail the
     chi-square test at false-alarm rate alpha, the range with the largest
-    standardized residual out, as long as the rest still has a range more than
-    unknowns."""
+    standardized residual out, as long as the rest can still be solved (a test
+    needs a range more than unknowns)."""
     fix, out = wls_fix(recs, x0), []
     while fix is not None and alpha > 0:
         n = 3 + len({r.system for r in recs})
