@@ -90,9 +90,11 @@ def test_a_constellation_without_ranges_is_named_with_its_count():
 def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
     pseudo-ranges and Doppler, the ground vehicle's vertical speed and up acceleration), then
-    `run` and `eval`, as a user does. Measured: WLS floor 2D 23.2 m; online 2D 3.38 m, 3D
-    9.02 m, 3-sigma coverage 100 / 100 / 100 % (--no-ground-vehicle: 4.00 / 12.1 m; GPS
-    only, Gaussian, as the converter read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
+    `run` and `eval`, as a user does. Measured: WLS floor 2D 20.4 m (screened; 23.2 m
+    plain); online 2D 3.27 m, 3D 8.00 m, 3-sigma coverage 100 / 100 / 100 % (3.34 / 8.81 m
+    with the screened ranges kept as readings; 3.38 / 9.02 m with the fix unscreened)
+    (--no-ground-vehicle: 4.00 / 12.1 m; GPS only, Gaussian, as the converter read it
+    before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
     from typer.testing import CliRunner
     from allsource.cli import app
     d, o = shared_data / DATA19, tmp_path / "o"
@@ -102,12 +104,13 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     assert "truth: UrbanNav 2019" in r.output and "systems BeiDou, GPS" in r.output and "BeiDou C2I" in r.output
     assert "warning" not in r.output
+    assert "screened out by the fix's chi-square test (their Doppler kept): BeiDou 180 ranges, GPS 91" in r.output
     w = np.loadtxt(o / "wls.csv", delimiter=",")
     t, p = np.loadtxt(o / "truth.tum")[:, 0], np.loadtxt(o / "truth.tum")[:, 1:4]
     e = w[:, 1:3] - np.column_stack([np.interp(w[:, 0], t, p[:, i]) for i in range(2)])
-    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 23.5                    # the WLS floor
+    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 21.5                    # the WLS floor
     st = cli_run_and_eval(o)
-    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.6 and st["rms_m"] < 9.5
+    assert st["n"] >= 480 and st["horizontal_rms_m"] < 3.5 and st["rms_m"] < 8.5
     assert min(st["coverage_3sigma"]) >= 0.95
     r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "COM3_190428_124409.obs"), "--nav",
                                  str(d / "hksc1180.19n"), "--signals", "C:C1I", "--out", str(tmp_path / "b")])
@@ -206,17 +209,19 @@ def test_height_option_of_dataset_rinex():
                         f"{DATA19}/groundTruth_TST.csv")
 def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m)
-    with the ground vehicle's defaults: measured online 2D 2.95 m, 3D 3.88 m (9.02 m
-    without it), coverage 100 / 100 / 81 %."""
+    with the ground vehicle's defaults and every range a reading (`dataset rinex` keeps
+    the screened ones with --height): measured online 2D 2.96 m, 3D 3.89 m (8.00 m
+    without it), coverage 100 / 100 / 81 % (3.61 / 4.41 m with the screened ranges out)."""
     from allsource.datasets.rinex import load_rinex
     from allsource.datasets.gnss_truth import read_truth
     from allsource.gnss.rinex import obs_time_span
+    from allsource.gnss.solve import Settings
     from allsource.runner import run
     d = shared_data / DATA19
     obs = d / "COM3_190428_124409.obs"
     tr = read_truth(d / "groundTruth_TST.csv", obs_time_span(obs))
     ds = load_rinex(obs, [d / "hksc1180.19n", d / "hksc1180.19b"], np.column_stack([tr.t, tr.lla]),
-                    (tr.t[0], tr.t[-1]), height=(7.0, 5.0))
+                    (tr.t[0], tr.t[-1]), settings=Settings(drop_screened=False), height=(7.0, 5.0))
     pl = ds.rig.estimator.planar
     assert pl is not None and pl.z_m == pytest.approx(7.0 - ds.rig.origin.alt_m) and pl.z_sigma_m == 5.0
     t, p, _, C = run(ds.rig, ds.measurements).online()
