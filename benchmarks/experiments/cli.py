@@ -80,6 +80,27 @@ def scenario2(out: Path = typer.Option(Path("runs/scenario2"), help="output fold
     run_scenario2(out, duration, ks, workers=workers, seed=seed, echo=typer.echo)
 
 
+@app.command("selection-index", epilog=_example(
+    "allsource experiment selection-index --seeds 31,32 --duration 120 --out runs/selection-index"))
+def selection_index(seeds: str = typer.Option(..., help="comma-separated seeds of Scenario 1"),
+                    duration: Optional[float] = typer.Option(120.0, help="route length, s"),
+                    out: Path = typer.Option(Path("runs/selection-index"), help="output folder (a folder per "
+                                             "seed: its window figures and full-run cache, so a rerun resumes)"),
+                    workers: int = typer.Option(1, min=1, help="processes for the window replays and full runs "
+                                                "(full runs use at most 2)"),
+                    full_runs_cache: Optional[Path] = typer.Option(
+                        None, help="another full-runs folder of the same seed (e.g. scenario1's "
+                        "OUT/full_runs), read only: its finished runs of this draw and code are reused")):
+    """Candidate observability indices against the full-run RMS of every Scenario-1 subset:
+    Spearman, and the tree, greedy and exhaustive selection with each index."""
+    seed_list = _seed_list(seeds)
+    if full_runs_cache is not None and len(seed_list) != 1:
+        raise typer.BadParameter("a full-runs cache belongs to one seed: give one seed with --full-runs-cache")
+    _quiet()
+    from .selection_index import run_selection_index
+    run_selection_index(out, seed_list, duration, workers, full_runs_cache, echo=typer.echo)
+
+
 @app.command("scenario1-timing", epilog=_example("allsource experiment scenario1-timing --workers 2"))
 def scenario1_timing(workers: int = typer.Option(3, min=1), oracle: bool = typer.Option(True)):
     """Time Scenario 1's selection: whole tree, each budget, exhaustive oracle."""

@@ -155,10 +155,13 @@ def run_scenario1(out: str | Path = "runs/scenario1", duration_s: float | None =
     return result
 
 
-def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int) -> dict[frozenset, FullRun]:
+def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int,
+                    reuse: Path | None = None) -> dict[frozenset, FullRun]:
     """The full-history run of every subset (as selection.replay.full_run judges one),
     as one `allsource batch` in `out`: cached under each run's content key, so a stopped
-    experiment resumes, and a rerun of the same scenario only redoes the selection."""
+    experiment resumes, and a rerun of the same scenario only redoes the selection.
+    `reuse`: another such folder, read only: its finished runs of the same draw and
+    code are copied in (whatever order it listed a subset's sensors in)."""
     import yaml
     from allsource.batch import code_version, expand, parse_plan, run_batch
     out.mkdir(parents=True, exist_ok=True)
@@ -166,7 +169,10 @@ def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int) -> dict[froz
     plan = parse_plan({"name": f"{sc.name} seed {sc.seed}: full runs", "inputs": [
         {"scenario": "scenario.yaml", "seeds": [sc.seed]}], "variants": {"sensors": [list(s) for s in subsets]},
         "settings": {"smoother": "full", "report": False}})
-    res = run_batch(expand(plan, out, code_version()), out, plan.name, workers=workers)
+    specs = expand(plan, out, code_version())
+    if reuse is not None:
+        copy_finished_runs(specs, Path(reuse), out, code_version())
+    res = run_batch(specs, out, plan.name, workers=workers)
 
     def full_run(r) -> FullRun:
         error = r["failure"] or (f"{r['failed_updates']} failed iSAM2 updates" if r["failed_updates"] else None)
@@ -175,6 +181,37 @@ def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int) -> dict[froz
                                            vertical_rms_m=r["vertical_rms_m"])
         return FullRun(tuple(r["sensors"].split(",")), st, r["run_wall_s"], error)
     return {frozenset(r["sensors"].split(",")): full_run(r) for r in res.rows}
+
+
+def copy_finished_runs(specs, src: Path, out: Path, code: str) -> int:
+    """Copy into out/runs the runs of `specs` that `src` (another full-runs
+    folder, not written to) finished: a run there counts only if its content key
+    is the one this draw, these settings and this code give its subset."""
+    import shutil
+    from allsource.batch.plan import Variant, content_key
+    from allsource.batch.run import RUNS, cached_row
+    found = {}
+    for row_file in sorted((src / RUNS).glob("*/row.json")):
+        row = json.loads(row_file.read_text())
+        if row.get("status") != "ok" or not row.get("sensors"):
+            continue
+        sensors = tuple(row["sensors"].split(","))
+        s0 = specs[0]
+        if content_key(s0.input, Variant(sensors=sensors), s0.settings, code) == row_file.parent.name:
+            found[frozenset(sensors)] = row_file.parent
+    n = 0
+    for s in specs:
+        folder = found.get(frozenset(s.variant.sensors))
+        if folder is None or cached_row(s, out / RUNS) is not None:
+            continue
+        tmp = out / RUNS / f".tmp-{s.key}"
+        shutil.copytree(folder, tmp, dirs_exist_ok=True)
+        row = json.loads((tmp / "row.json").read_text())
+        row.update(run=s.key, sensors=",".join(s.variant.sensors), variant=s.variant.label)
+        (tmp / "row.json").write_text(json.dumps(row, allow_nan=True))
+        tmp.rename(out / RUNS / s.key)
+        n += 1
+    return n
 
 
 def run_scenario1_seeds(out: str | Path, seeds: list[int], duration_s: float | None = None,

@@ -85,16 +85,26 @@ def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None
     cfg = cfg or SelectionConfig()
     w, cpu = time.perf_counter(), cpu_seconds()
     ids = [r.id for r in score_sensors(rig, None, None, available, registry, pins=cfg.pins)]
+    res = greedy_steps(ids, lambda subsets: evaluate_many(rig, measurements, subsets, cfg, t0, registry=registry),
+                       lambda s: within_budget(rig, s, cfg.budget))
+    res.wall_s = time.perf_counter() - w
+    res.cpu_s = cpu_seconds() - cpu
+    return res
+
+
+def greedy_steps(ids, judge, fits) -> GreedyResult:
+    """The greedy path from ids[0] alone: `judge(subsets) -> NodeEvals` scores
+    the candidates (a replay, or figures already at hand), `fits(subset)` is the
+    budget."""
     cur = (ids[0],)
     res = GreedyResult()
-    first = evaluate_many(rig, measurements, [cur], cfg, t0, registry=registry)[0]
-    res.steps.append(first)
+    res.steps.append(judge([cur])[0])
     res.n_evaluated = 1
     while True:
-        cand = [cur + (s,) for s in ids if s not in cur and within_budget(rig, cur + (s,), cfg.budget)]
+        cand = [cur + (s,) for s in ids if s not in cur and fits(cur + (s,))]
         if not cand:
             break
-        ev = [e for e in evaluate_many(rig, measurements, cand, cfg, t0, registry=registry) if e.ok]
+        ev = [e for e in judge(cand) if e.ok]
         res.n_evaluated += len(cand)
         if not ev:
             break
@@ -102,6 +112,4 @@ def greedy(rig, measurements, cfg: SelectionConfig | None = None, available=None
         res.steps.append(best)
         cur = best.sensors
     res.chosen = cur
-    res.wall_s = time.perf_counter() - w
-    res.cpu_s = cpu_seconds() - cpu
     return res

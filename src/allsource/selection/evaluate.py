@@ -20,6 +20,8 @@ figures come out:
     complement, i.e. everything else marginalised) of the grid states' pose
     and velocity, scaled to metres (config.IndexScaling).
   Identical variables, identical units: the figures compare.
+A `probe` (est, grid states) -> dict may read more from the replayed graph
+(NodeEval.extra): a study of candidate indices takes them all from one replay.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class NodeEval:
     error: str | None = None
     bound_t: list = field(default_factory=list)
     bound_m: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)   # what a probe read from the replay
 
     @property
     def ok(self) -> bool:
@@ -76,12 +79,17 @@ def _scale_vector(cfg: SelectionConfig, n_grid: int) -> np.ndarray:
     return np.tile(per, n_grid)
 
 
-def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
-    """The configured index on the grid states, and how many of them were solved."""
+def solved_grid_states(est: Estimator, grid) -> list:
     states = [est.timeline.find(float(g)) for g in grid]
     states = [s for s in states if s is not None and est.is_solved(s)]
     if not states:
         raise RuntimeError("no grid state was solved")
+    return states
+
+
+def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
+    """The configured index on the grid states, and how many of them were solved."""
+    states = solved_grid_states(est, grid)
     if cfg.index == "velocity":
         return velocity_information(est, states[-1]), len(states)
     return sigma_min_index(est, states, cfg), len(states)
@@ -111,9 +119,10 @@ def sigma_min_index(est: Estimator, states, cfg: SelectionConfig) -> float:
 
 
 def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = None,
-                    t0: float | None = None, registry=None) -> NodeEval:
+                    t0: float | None = None, registry=None, probe=None) -> NodeEval:
     """Replay the window with only `sensors` and return drift rate and index.
-    The rig's `initial` is the prior at the window start (t0 defaults to it)."""
+    The rig's `initial` is the prior at the window start (t0 defaults to it).
+    `probe(est, grid_states) -> dict`, if given, fills NodeEval.extra."""
     cfg = cfg or SelectionConfig()
     w0 = time.perf_counter()
     fact = cfg.replay_factorization
@@ -123,11 +132,11 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
         est_log.setLevel(logging.CRITICAL)
     try:
         out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry,
-                        None if fact == "rig" else fact)
+                        None if fact == "rig" else fact, probe)
     finally:
         est_log.setLevel(level)
     if out.error is not None and fact == "CHOLESKY":   # indeterminant system: QR copes
-        out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry, "QR")
+        out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry, "QR", probe)
     out.wall_s = time.perf_counter() - w0
     return out
 
@@ -141,7 +150,7 @@ def _merge(base: dict, patch: dict | None) -> dict:
     return out
 
 
-def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> NodeEval:
+def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization, probe=None) -> NodeEval:
     out = NodeEval(sensors)
     try:
         t0 = rig.initial.t if t0 is None else t0
@@ -171,6 +180,8 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization) -> N
         out.bound_t, out.bound_m = t.tolist(), b.tolist()
         out.index, out.n_grid = observability_index(est, grid, cfg)
         out.n_states = est.n_states
+        if probe is not None:
+            out.extra = probe(est, solved_grid_states(est, grid))
         out.n_rejected = sum(est.rejections.values())
     except Exception as e:  # one failing candidate must not sink the selection
         out.error = f"{type(e).__name__}: {e}"

@@ -60,20 +60,22 @@ def limit_blas_threads(n: int = 1) -> bool:
     return done
 
 
-def _init(rig, measurements, cfg, t0, registry):
+def _init(rig, measurements, cfg, t0, registry, probe=None):
     limit_blas_threads(1)
-    _JOB.update(rig=rig, measurements=measurements, cfg=cfg, t0=t0, registry=registry)
+    _JOB.update(rig=rig, measurements=measurements, cfg=cfg, t0=t0, registry=registry, probe=probe)
 
 
 def _one(sensors) -> NodeEval:
-    return evaluate_subset(_JOB["rig"], _JOB["measurements"], sensors, _JOB["cfg"], _JOB["t0"], _JOB["registry"])
+    return evaluate_subset(_JOB["rig"], _JOB["measurements"], sensors, _JOB["cfg"], _JOB["t0"], _JOB["registry"],
+                           _JOB["probe"])
 
 
 def evaluate_many(rig, measurements, subsets, cfg: SelectionConfig | None = None,
                   t0: float | None = None, executor: str | None = None,
-                  workers: int | None = None, registry=None) -> list[NodeEval]:
+                  workers: int | None = None, registry=None, probe=None) -> list[NodeEval]:
     """NodeEvals in the order of `subsets`. `registry`: a custom SensorRegistry
-    (its plugin classes reach the workers by fork, or by pickling for Ray)."""
+    (its plugin classes reach the workers by fork, or by pickling for Ray);
+    `probe`: as evaluate_subset's (a module-level function, for the workers)."""
     cfg = cfg or SelectionConfig()
     executor = executor or cfg.executor
     workers = workers or cfg.workers
@@ -83,7 +85,7 @@ def evaluate_many(rig, measurements, subsets, cfg: SelectionConfig | None = None
         t1 = t0 + cfg.window_s + 1e-9
         measurements = [m for m in measurements if t0 - 1e-9 <= m.t_valid <= t1]
     if executor == "serial" or workers <= 1 or len(subsets) <= 1:
-        return [evaluate_subset(rig, measurements, s, cfg, t0, registry) for s in subsets]
+        return [evaluate_subset(rig, measurements, s, cfg, t0, registry, probe) for s in subsets]
     if executor == "process":
         # fork hands the window to each worker without pickling it per task
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
@@ -91,15 +93,15 @@ def evaluate_many(rig, measurements, subsets, cfg: SelectionConfig | None = None
         # ones, so the workers finish together instead of waiting on one big graph
         order = sorted(range(len(subsets)), key=lambda i: -len(subsets[i]))
         with ProcessPoolExecutor(min(workers, len(subsets)), mp_context=ctx, initializer=_init,
-                                 initargs=(rig, measurements, cfg, t0, registry)) as ex:
+                                 initargs=(rig, measurements, cfg, t0, registry, probe)) as ex:
             done = dict(zip(order, ex.map(_one, [subsets[i] for i in order])))
         return [done[i] for i in range(len(subsets))]
     if executor == "ray":
-        return _ray_many(rig, measurements, subsets, cfg, t0, registry)
+        return _ray_many(rig, measurements, subsets, cfg, t0, registry, probe)
     raise ValueError(f"unknown executor {executor!r} (serial, process, ray)")
 
 
-def _ray_many(rig, measurements, subsets, cfg, t0, registry=None) -> list[NodeEval]:
+def _ray_many(rig, measurements, subsets, cfg, t0, registry=None, probe=None) -> list[NodeEval]:
     try:
         import ray
     except ImportError:
@@ -108,12 +110,12 @@ def _ray_many(rig, measurements, subsets, cfg, t0, registry=None) -> list[NodeEv
     if not ray.is_initialized():
         ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True,
                  log_to_driver=False)
-    job = ray.put((rig, measurements, cfg, t0, registry))
+    job = ray.put((rig, measurements, cfg, t0, registry, probe))
 
     @ray.remote
     def run(job, sensors):
         limit_blas_threads(1)
-        r, ms, c, t, reg = job
-        return evaluate_subset(r, ms, sensors, c, t, reg)
+        r, ms, c, t, reg, pr = job
+        return evaluate_subset(r, ms, sensors, c, t, reg, pr)
 
     return ray.get([run.remote(job, s) for s in subsets])

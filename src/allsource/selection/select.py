@@ -116,6 +116,15 @@ def choose(evals: list[NodeEval], requirement: float | None,
     return best.sensors, why, [e.sensors for e in meeting]
 
 
+def locate(nodes: list[Node], rig, cfg: SelectionConfig) -> list[tuple[str, ...]]:
+    """The tree nodes the selection judges: those within budget (config.locate)."""
+    within = [n.sensors for n in nodes if within_budget(rig, n.sensors, cfg.budget)]
+    if cfg.locate == "maximal":
+        keys = [frozenset(s) for s in within]
+        within = [s for s, k in zip(within, keys) if not any(k < o for o in keys)]
+    return within
+
+
 def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, available=None,
                    t0: float | None = None, evaluate_all: bool = False,
                    budget: Budget | None = None, registry=None) -> Selection:
@@ -142,10 +151,7 @@ def select_sensors(rig, measurements, cfg: SelectionConfig | None = None, availa
     levels = expand_tree(ids, cfg.max_nodes, cfg.branching)
     timing["rank_tree_s"] = time.perf_counter() - w
     nodes = tree_nodes(levels)
-    within = [n.sensors for n in nodes if within_budget(rig, n.sensors, cfg.budget)]
-    if cfg.locate == "maximal":
-        keys = [frozenset(s) for s in within]
-        within = [s for s, k in zip(within, keys) if not any(k < o for o in keys)]
+    within = locate(nodes, rig, cfg)
     todo = [n.sensors for n in nodes] if evaluate_all else within
     w = time.perf_counter()
     evals = evaluate_many(rig, win, todo, cfg, t0, registry=registry)
@@ -165,4 +171,4 @@ def describe_cost(rig, sensors) -> str:
     return f"{c.n} sensors, {c.power_w:g} W, compute {c.compute:g}"
 
 
-__all__ = ["Selection", "choose", "describe_cost", "select_sensors"]
+__all__ = ["Selection", "choose", "describe_cost", "locate", "select_sensors"]

@@ -1,0 +1,96 @@
+"""`allsource experiment selection-index` on a tiny case: Scenario 1's IMU with
+the lidar, the compass and the magnetometer (8 subsets), 12 s of route, an 8 s
+window. With so few sensors more is clearly better: the lidar bounds the
+position, the magnetometer fixes it, the compass the heading."""
+
+import json
+import math
+
+import pytest
+
+from benchmarks.experiments import selection_index as si
+from benchmarks.experiments.scenario1 import build_scenario1, full_runs_batch
+from allsource.selection.config import SelectionConfig
+from allsource.selection.select import select_sensors
+from allsource.sim.scenario import simulate
+
+IDS = ("imu", "lidar2d", "compass", "mag")
+
+
+def _tiny():
+    sc = build_scenario1(12.0, 5)
+    sc.sensors = [s for s in sc.sensors if s.id in IDS]
+    return sc
+
+
+CFG = SelectionConfig(window_s=8.0, drift_requirement_mps=si.REQUIREMENT_MPS, executor="serial")
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("selidx")
+    return out, si.run_seed(out / "seed_5", _tiny(), CFG, echo=lambda *a: None)
+
+
+def test_every_subset_with_the_imu_is_judged(study):
+    _, r = study
+    assert len(r["subsets"]) == 8 and all(x["sensors"][0] == "imu" for x in r["subsets"])
+    assert all(x["error"] is None and math.isfinite(x["rms_m"]) for x in r["subsets"])
+    rms = {frozenset(x["sensors"]): x["rms_m"] for x in r["subsets"]}
+    # the IMU alone drifts metres in 12 s; with the lidar and the magnetometer it stays near 1 m
+    assert rms[frozenset({"imu"})] > 5.0 and rms[frozenset(IDS)] < 1.5
+
+
+def test_indices_are_the_selections_own(study):
+    """The paper's sigma_min and the velocity index of the study are what
+    `select_sensors` reports for the same subset on the same window."""
+    _, r = study
+    res = simulate(_tiny())
+    fig = {frozenset(x["sensors"]): x for x in r["subsets"]}
+    for index in ("sigma_min", "velocity"):
+        sel = select_sensors(res.rig, res.measurements, CFG.model_copy(update={"index": index}), evaluate_all=True)
+        for key, ev in sel.evals.items():
+            assert ev.ok
+            assert fig[key][index] == pytest.approx(ev.index, rel=1e-9)
+
+
+def test_spearman_sign_and_checks(study):
+    _, r = study
+    for name, x in r["indices"].items():
+        assert -1.0 <= x["spearman"] <= 1.0, name
+        t = x["tree"]["today"]
+        assert t["n_levels"] == 4 and len(t["per_budget"]) == 4
+        assert all(p["regret"] >= 1.0 - 1e-12 for p in t["per_budget"])
+        assert t["per_budget"][-1]["regret"] == 1.0      # at k = 4 every method takes all sensors
+        assert len(x["greedy"]["per_budget"]) == 4 and len(x["exhaustive"]["per_budget"]) == 4
+    # more sensors clearly better: a larger velocity index, a lower RMS (measured -0.95)
+    assert r["indices"]["velocity"]["spearman"] < -0.8
+    assert r["indices"]["sigma_min"]["spearman"] < -0.8
+    # the paper's ranking has no absolute tier: the magnetometer is not second there
+    assert r["rankings"]["today"][:2] == ["imu", "mag"] and r["rankings"]["paper"][1] != "mag"
+
+
+def test_aggregate_and_table(study):
+    out, r = study
+    agg = si.aggregate({5: r})
+    assert agg["velocity"]["mean_spearman"] == r["indices"]["velocity"]["spearman"]
+    assert agg["velocity"]["tree_today"]["levels_won"] == [r["indices"]["velocity"]["tree"]["today"]["levels_won"]]
+    text = si.format_markdown({5: r}, agg)
+    assert text.count("\n| {") == 8 and "| {IMU} |" in text
+    assert json.loads((out / "seed_5" / "selection_index.json").read_text())["seed"] == 5
+
+
+def test_full_runs_reused_from_another_folder(study, tmp_path):
+    """A full-runs folder that listed the sensors in another order is reused,
+    read only: the same rows, no run made again."""
+    out, r = study
+    src = out / "seed_5" / "full_runs"
+    before = sorted(p.name for p in (src / "runs").iterdir())
+    subsets = [tuple(reversed(x["sensors"])) for x in r["subsets"]]
+    runs = full_runs_batch(_tiny(), subsets, tmp_path / "full_runs", 1, reuse=src)
+    assert sorted(p.name for p in (src / "runs").iterdir()) == before
+    rms = {frozenset(x["sensors"]): x["rms_m"] for x in r["subsets"]}
+    assert {k: v.rms for k, v in runs.items()} == rms
+    walls = sorted(json.loads(p.read_text())["run_wall_s"] for p in (src / "runs").glob("*/row.json"))
+    assert sorted(json.loads(p.read_text())["run_wall_s"]
+                  for p in (tmp_path / "full_runs" / "runs").glob("*/row.json")) == walls
