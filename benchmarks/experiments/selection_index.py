@@ -291,6 +291,15 @@ def format_markdown(per_seed: dict[int, dict], agg: dict) -> str:
             cells = [_f(per_seed[s]["indices"][name][m]["median_regret"]) for s in seeds]
             lines.append(f"| {name} | {m} on the window | " + " | ".join(cells)
                          + f" | {_f(agg[name][m]['median_regret'])} |")
+    default = SelectionConfig().index
+    for s in seeds:
+        r = per_seed[s]
+        short = " > ".join(SHORT.get(i, i) for i in r["rankings"]["today"])
+        lines += ["", f"#### Seed {s}: the selection's picks per budget ({default} index, ranking {short})", "",
+                  "| k | pick | RMS m | best k-subset | RMS m | regret |", "|---|---|---|---|---|---|"]
+        for p in r["indices"][default]["tree"]["today"]["per_budget"]:
+            lines.append(f"| {p['k']} | {label(p['pick'], SHORT)} | {_f(p['rms_m'], '.2f')} | "
+                         f"{label(p['best'] or (), SHORT)} | {_f(p['best_rms_m'], '.2f')} | {_f(p['regret'])} |")
     for s in seeds:
         r = per_seed[s]
         lines += ["", f"#### Seed {s}: every subset (with the IMU), by {r['route_s']:.0f} s RMS", "",
