@@ -13,7 +13,8 @@ over seeds x budgets, the levels won per seed and the mean Spearman.
 
 A seed's window figures are kept in <out>/seed_<n>/window.json and its full
 runs in the batch cache <out>/seed_<n>/full_runs, so a rerun (or one with more
-seeds) only makes what is missing.
+seeds) only makes what is missing (the window figures are not keyed by the
+code: remove a seed's window.json to replay it with other code).
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ def tree_checks(evals, runs, ranking, rig, cfg) -> dict:
     for lv in levels:
         mark = choose([evals[n.key] for n in lv], None)[0]
         rms = [runs[n.key].rms for n in lv]
-        won.append(bool(runs[frozenset(mark)].rms <= min(rms) + 1e-9))
+        won.append(bool(mark) and runs[frozenset(mark)].rms <= min(rms) + 1e-9)
     picks = []
     for k in range(1, len(ranking) + 1):
         c = cfg.model_copy(update={"budget": Budget(max_sensors=k)})
