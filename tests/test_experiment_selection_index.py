@@ -94,3 +94,30 @@ def test_full_runs_reused_from_another_folder(study, tmp_path):
     walls = sorted(json.loads(p.read_text())["run_wall_s"] for p in (src / "runs").glob("*/row.json"))
     assert sorted(json.loads(p.read_text())["run_wall_s"]
                   for p in (tmp_path / "full_runs" / "runs").glob("*/row.json")) == walls
+
+
+def test_tables_from_the_caches_are_the_studys(study):
+    """The seed's tables made again from its window figures and full-runs folder
+    (read only, no replay) are the study's own."""
+    out, r = study
+    folder = out / "seed_5"
+    window = json.loads((folder / "window.json").read_text())
+    runs = si.cached_full_runs(folder / "full_runs", [w["sensors"] for w in window])
+    again = si.seed_result(simulate(_tiny()), 5, window, runs, CFG, {})
+    assert again["indices"] == r["indices"] and again["rankings"] == r["rankings"]
+    with pytest.raises(ValueError, match="no full run of 1 subsets"):
+        si.cached_full_runs(folder / "full_runs", [w["sensors"] for w in window] + [["imu", "cam_front"]])
+
+
+def test_dead_reckoned_variance_by_hand():
+    """IMU + Lidar2D on seed 33 (rounded): 376 m^2 of horizontal position
+    variance 100 s ahead, 7.49 m/s, heading sd 0.99 deg (var 3.0e-4 rad^2).
+    The heading adds (7.49 x 100)^2 x 3.0e-4 = 168.3003 m^2: 1 deg at 7.5 m/s
+    is 13 m sideways after 100 s."""
+    w = {"pos_cov_ahead_trace_xy": 376.0, "speed_mps": 7.49, "yaw_var": 3.0e-4}
+    assert si.HORIZON_S == 100.0
+    assert si.dead_reckoned_variance(w) == pytest.approx(544.3003, rel=1e-12)
+    assert si.INDICES["dead_reckoning"][1](w, 120.0) == pytest.approx(1 / 544.3003, rel=1e-12)
+    # no heading error: the position covariance ahead alone, as inv_pos_cov_ahead
+    still = {**w, "yaw_var": 0.0}
+    assert si.INDICES["dead_reckoning"][1](still, 120.0) == si.INDICES["inv_pos_cov_ahead"][1](still, 120.0)

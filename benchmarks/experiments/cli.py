@@ -90,15 +90,23 @@ def selection_index(seeds: str = typer.Option(..., help="comma-separated seeds o
                                                 "(full runs use at most 2)"),
                     full_runs_cache: Optional[Path] = typer.Option(
                         None, help="another full-runs folder of the same seed (e.g. scenario1's "
-                        "OUT/full_runs), read only: its finished runs of this draw and code are reused")):
+                        "OUT/full_runs), read only: its finished runs of this draw and code are reused"),
+                    from_study: Optional[Path] = typer.Option(
+                        None, help="a finished study's folder, read only: every index's tables from its window "
+                        "figures and full runs, whatever code made them (no replay, no full run)")):
     """Candidate observability indices against the full-run RMS of every Scenario-1 subset:
     Spearman, and the tree, greedy and exhaustive selection with each index."""
     seed_list = _seed_list(seeds)
     if full_runs_cache is not None and len(seed_list) != 1:
         raise typer.BadParameter("a full-runs cache belongs to one seed: give one seed with --full-runs-cache")
+    if from_study is not None and full_runs_cache is not None:
+        raise typer.BadParameter("--from-study makes no run: it takes no --full-runs-cache")
     _quiet()
-    from .selection_index import run_selection_index
-    run_selection_index(out, seed_list, duration, workers, full_runs_cache, echo=typer.echo)
+    from .selection_index import run_selection_index, tables_from_cache
+    if from_study is not None:
+        tables_from_cache(from_study, seed_list, out, duration, echo=typer.echo)
+    else:
+        run_selection_index(out, seed_list, duration, workers, full_runs_cache, echo=typer.echo)
 
 
 @app.command("scenario1-timing", epilog=_example("allsource experiment scenario1-timing --workers 2"))

@@ -173,14 +173,15 @@ def full_runs_batch(sc: Scenario, subsets, out: Path, workers: int,
     if reuse is not None:
         copy_finished_runs(specs, Path(reuse), out, code_version())
     res = run_batch(specs, out, plan.name, workers=workers)
+    return {frozenset(r["sensors"].split(",")): full_run_of_row(r) for r in res.rows}
 
-    def full_run(r) -> FullRun:
-        error = r["failure"] or (f"{r['failed_updates']} failed iSAM2 updates" if r["failed_updates"] else None)
-        st = None if error else ErrorStats(r["n_judged"], r["rms_m"], r["median_m"], r["p90_m"], r["max_m"],
-                                           horizontal_rms_m=r["horizontal_rms_m"],
-                                           vertical_rms_m=r["vertical_rms_m"])
-        return FullRun(tuple(r["sensors"].split(",")), st, r["run_wall_s"], error)
-    return {frozenset(r["sensors"].split(",")): full_run(r) for r in res.rows}
+
+def full_run_of_row(r: dict) -> FullRun:
+    """A batch row (a run's row.json) as the selection's FullRun."""
+    error = r["failure"] or (f"{r['failed_updates']} failed iSAM2 updates" if r["failed_updates"] else None)
+    st = None if error else ErrorStats(r["n_judged"], r["rms_m"], r["median_m"], r["p90_m"], r["max_m"],
+                                       horizontal_rms_m=r["horizontal_rms_m"], vertical_rms_m=r["vertical_rms_m"])
+    return FullRun(tuple(r["sensors"].split(",")), st, r["run_wall_s"], error)
 
 
 def copy_finished_runs(specs, src: Path, out: Path, code: str) -> int:

@@ -38,7 +38,7 @@ from allsource.selection.select import choose, locate
 from allsource.selection.tree import expand_tree, tree_nodes
 from allsource.sim.scenario import simulate
 from .report import label
-from .scenario1 import REPLAY_PARAMS, SHORT, build_scenario1, full_runs_batch
+from .scenario1 import REPLAY_PARAMS, SHORT, build_scenario1, full_run_of_row, full_runs_batch
 
 REQUIREMENT_MPS = 0.075          # the scenario1 experiment's drift requirement
 HORIZON_S = 100.0                # dead-reckoning horizon of the predicted position covariance
@@ -73,6 +73,18 @@ def probe(est, states) -> dict:
             "vel_trace_xy": float(np.trace(V[:2, :2])), "yaw_var": float(cov[2, 2]), "speed_mps": speed}
 
 
+def dead_reckoned_variance(w: dict) -> float:
+    """Horizontal position variance (m^2) H = HORIZON_S after the window if the
+    state went on unaided from the window's end: position, velocity and their
+    cross-covariance give P + H(C + C^T) + H^2 V (the kept
+    `pos_cov_ahead_trace_xy`); a heading error dpsi turns the track by dpsi, a
+    lateral error of v H dpsi at H, so (v H)^2 var(yaw). No free weight: both
+    terms are the variance at the same H (averaged over [0, H] the velocity and
+    heading terms both take 1/3, so their ratio stays; only P and C would weigh
+    more, and the window figures do not keep them apart)."""
+    return w["pos_cov_ahead_trace_xy"] + (w["speed_mps"] * HORIZON_S) ** 2 * w["yaw_var"]
+
+
 def _inv(x: float) -> float:
     return 1.0 / x if x > 0 and math.isfinite(x) else math.nan
 
@@ -96,6 +108,9 @@ INDICES = {
     "velocity_heading": (f"velocity with the heading: 1 / (tr V_xy + {HEADING_WEIGHT:g} v^2 var(yaw))",
                          lambda w, route_s: _inv(w["vel_trace_xy"]
                                                  + HEADING_WEIGHT * w["speed_mps"] ** 2 * w["yaw_var"])),
+    "dead_reckoning": (f"1 / horizontal position variance dead-reckoned {HORIZON_S:g} s after the window, with "
+                       "the heading: tr[P + H(C + C^T) + H^2 V]_xy + (v H)^2 var(yaw)",
+                       lambda w, route_s: _inv(dead_reckoned_variance(w))),
 }
 RANKINGS = {"paper": "the paper's heuristic (no absolute tier)", "today": "absolute first (today's)"}
 
@@ -177,9 +192,14 @@ def _spearman(x, y) -> float:
     return float(spearmanr(x[ok], y[ok]).statistic)
 
 
+def _horizontal_rms(run) -> float:
+    return run.stats.horizontal_rms_m if run.stats is not None else math.nan
+
+
 def study_seed(window: list[dict], runs, order, ranks: dict, rig, cfg, route_s: float) -> dict:
     """Every index's Spearman figures and checks on one seed's figures."""
     rms = {frozenset(w["sensors"]): runs[frozenset(w["sensors"])].rms for w in window}
+    rms_h = {k: _horizontal_rms(runs[k]) for k in rms}
     sizes = sorted({len(w["sensors"]) for w in window})
     out = {}
     for name in INDICES:
@@ -191,6 +211,7 @@ def study_seed(window: list[dict], runs, order, ranks: dict, rig, cfg, route_s: 
             if len(ks) >= 3:
                 within[k] = _spearman([ev[key].index for key in ks], [rms[key] for key in ks])
         out[name] = {"spearman": _spearman([ev[key].index for key in keys], [rms[key] for key in keys]),
+                     "spearman_horizontal": _spearman([ev[key].index for key in keys], [rms_h[key] for key in keys]),
                      "spearman_by_size": within,
                      "tree": {r: tree_checks(ev, runs, ranks[r], rig, cfg) for r in RANKINGS},
                      **baseline_checks(ev, runs, order, rig, cfg)}
@@ -207,7 +228,6 @@ def run_seed(out: Path, sc, cfg: SelectionConfig, reuse: Path | None = None, ech
     out.mkdir(parents=True, exist_ok=True)
     seed = sc.seed
     res = simulate(sc)
-    route_s = float(res.truth.t[-1] - res.rig.initial.t)
     ids = [s.id for s in res.rig.sensors]
     subsets = all_subsets(ids[0], ids[1:], Budget(), res.rig)
     cache = out / "window.json"
@@ -227,14 +247,54 @@ def run_seed(out: Path, sc, cfg: SelectionConfig, reuse: Path | None = None, ech
     timing["full_runs_wall_s"], timing["full_runs_cpu_s"] = time.perf_counter() - w, cpu_seconds() - c
     echo(f"seed {seed}: full runs of {len(subsets)} subsets, {timing['full_runs_wall_s']:.0f} s wall, "
          f"{timing['full_runs_cpu_s']:.0f} s CPU (cached runs cost nothing)")
-    ranks = rankings(res, cfg)
-    order = [r.id for r in score_sensors(res.rig, None, None, pins=cfg.pins)]
-    result = {"seed": seed, "route_s": route_s, "rankings": ranks, "timing": timing,
-              "subsets": [{**w, "rms_m": runs[frozenset(w["sensors"])].rms,
-                           "full_run_error": runs[frozenset(w["sensors"])].error} for w in window],
-              "indices": study_seed(window, runs, order, ranks, res.rig, cfg, route_s)}
+    result = seed_result(res, sc.seed, window, runs, cfg, timing)
     (out / "selection_index.json").write_text(json.dumps(result, indent=1, default=float))
     return result
+
+
+def seed_result(res, seed: int, window: list[dict], runs, cfg: SelectionConfig, timing: dict) -> dict:
+    """One seed's study from its window figures and full runs (`res`: the draw, for the rig and the ranking)."""
+    route_s = float(res.truth.t[-1] - res.rig.initial.t)
+    ranks = rankings(res, cfg)
+    order = [r.id for r in score_sensors(res.rig, None, None, pins=cfg.pins)]
+    return {"seed": seed, "route_s": route_s, "rankings": ranks, "timing": timing,
+            "subsets": [{**w, "rms_m": runs[frozenset(w["sensors"])].rms,
+                         "horizontal_rms_m": _horizontal_rms(runs[frozenset(w["sensors"])]),
+                         "full_run_error": runs[frozenset(w["sensors"])].error} for w in window],
+            "indices": study_seed(window, runs, order, ranks, res.rig, cfg, route_s)}
+
+
+def cached_full_runs(folder: Path, subsets) -> dict:
+    """The finished full runs in a full-runs folder (its runs/*/row.json), read
+    only and whatever code made them: one row per subset, else an error."""
+    rows = {}
+    for f in sorted((Path(folder) / "runs").glob("*/row.json")):
+        row = json.loads(f.read_text())
+        key = frozenset(row["sensors"].split(","))
+        if key in rows:
+            raise ValueError(f"{folder}: two runs of {sorted(key)}; keep one full-runs folder per code")
+        rows[key] = full_run_of_row(row)
+    missing = [s for s in subsets if frozenset(s) not in rows]
+    if missing:
+        raise ValueError(f"{folder}: no full run of {len(missing)} subsets, e.g. {list(missing[0])}")
+    return rows
+
+
+def tables_from_cache(src: str | Path, seeds: list[int], out: str | Path, duration_s: float | None = 120.0,
+                      echo=print) -> dict:
+    """The study's tables for `seeds` from a finished study in `src` (its
+    seed_<n>/window.json and seed_<n>/full_runs, read only; no replay, no full
+    run): every index of INDICES, including ones added since, into `out`."""
+    src = Path(src)
+    cfg = selection_config()
+    per_seed = {}
+    for s in seeds:
+        sc = build_scenario1(duration_s, s)
+        res = simulate(sc)
+        window = json.loads((src / f"seed_{s}" / "window.json").read_text())
+        runs = cached_full_runs(src / f"seed_{s}" / "full_runs", [w["sensors"] for w in window])
+        per_seed[s] = seed_result(res, s, window, runs, cfg, {})
+    return write_study(out, seeds, duration_s, per_seed, echo)
 
 
 def aggregate(per_seed: dict[int, dict]) -> dict:
@@ -250,7 +310,8 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
                                     "median_regret": _median_regret(t)}
         for m in ("greedy", "exhaustive"):
             methods[m] = {"median_regret": _median_regret([x[m] for x in r])}
-        out[name] = {"mean_spearman": float(np.nanmean([x["spearman"] for x in r])), **methods}
+        out[name] = {"mean_spearman": float(np.nanmean([x["spearman"] for x in r])),
+                     "mean_spearman_horizontal": float(np.nanmean([x["spearman_horizontal"] for x in r])), **methods}
     return out
 
 
@@ -270,6 +331,12 @@ def format_markdown(per_seed: dict[int, dict], agg: dict) -> str:
     for name, (desc, _) in INDICES.items():
         lines.append(f"| {desc} | " + " | ".join(_f(per_seed[s]["indices"][name]["spearman"]) for s in seeds)
                      + f" | {_f(agg[name]['mean_spearman'])} |")
+    lines += ["", "### Spearman with the full-run horizontal RMS, all subsets", "",
+              "| index " + head + " | mean |", "|---" * (len(seeds) + 2) + "|"]
+    for name, (desc, _) in INDICES.items():
+        lines.append(f"| {desc} | " + " | ".join(_f(per_seed[s]["indices"][name]["spearman_horizontal"])
+                                                  for s in seeds)
+                     + f" | {_f(agg[name]['mean_spearman_horizontal'])} |")
     sizes = sorted({int(k) for s in seeds for k in per_seed[s]["indices"]["velocity"]["spearman_by_size"]})
     lines += ["", "### Within one size (Spearman over the k-subsets)", "",
               "| index | seed | " + " | ".join(f"k={k}" for k in sizes) + " |", "|---" * (len(sizes) + 2) + "|"]
@@ -324,6 +391,13 @@ def run_selection_index(out: str | Path, seeds: list[int], duration_s: float | N
     out = Path(out)
     cfg = selection_config(workers)
     per_seed = {s: run_seed(out / f"seed_{s}", build_scenario1(duration_s, s), cfg, reuse, echo) for s in seeds}
+    return write_study(out, seeds, duration_s, per_seed, echo)
+
+
+def write_study(out: str | Path, seeds: list[int], duration_s: float | None, per_seed: dict, echo=print) -> dict:
+    """The seeds' aggregate and tables: <out>/selection_index.json and .md."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     agg = aggregate(per_seed)
     text = format_markdown(per_seed, agg)
     (out / "selection_index.json").write_text(json.dumps(
