@@ -121,3 +121,9 @@ def test_dead_reckoned_variance_by_hand():
     # no heading error: the position covariance ahead alone, as inv_pos_cov_ahead
     still = {**w, "yaw_var": 0.0}
     assert si.INDICES["dead_reckoning"][1](still, 120.0) == si.INDICES["inv_pos_cov_ahead"][1](still, 120.0)
+
+
+def test_tables_from_a_study_do_not_write_into_it(study):
+    out, _ = study
+    with pytest.raises(ValueError, match="read only"):
+        si.tables_from_cache(out, [5], out)

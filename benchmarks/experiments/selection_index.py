@@ -15,6 +15,9 @@ A seed's window figures are kept in <out>/seed_<n>/window.json and its full
 runs in the batch cache <out>/seed_<n>/full_runs, so a rerun (or one with more
 seeds) only makes what is missing (the window figures are not keyed by the
 code: remove a seed's window.json to replay it with other code).
+`tables_from_cache` makes every index's tables from a finished study's
+folder, read only, with no replay and no full run (an index added since is
+judged on the same figures).
 """
 
 from __future__ import annotations
@@ -286,6 +289,8 @@ def tables_from_cache(src: str | Path, seeds: list[int], out: str | Path, durati
     seed_<n>/window.json and seed_<n>/full_runs, read only; no replay, no full
     run): every index of INDICES, including ones added since, into `out`."""
     src = Path(src)
+    if Path(out).resolve() == src.resolve():
+        raise ValueError(f"{src} is read only here: give another output folder")
     cfg = selection_config()
     per_seed = {}
     for s in seeds:
