@@ -102,11 +102,12 @@ def mixture_pseudorange_error(pose: gtsam.Pose3, clock: np.ndarray, sat: np.ndar
     z = (rho - predicted) / sigma (the reading's own sigma; a component with a
     positive mean is a signal that came the long way, NLOS): one row per
     component, sqrt(g_k) (z - mu_k) / s_k with the sign of predicted - rho,
-    the responsibilities g_k held constant in the Jacobian (EM's M-step)."""
+    the row weights g_k (ScalarMixture.row_weights) held constant in the
+    Jacobian (EM's M-step)."""
     jac = None if jacobians is None else [None, None]
     e = pseudorange_error(pose, clock, sat, rho, arm, jac)[0]
     z = -e / sigma
-    g = mix.weights(z) if g is None else g
+    g = mix.row_weights(z)[0] if g is None else g
     sq = np.sqrt(g) / mix.sigma
     res = -sq * (z - mix.mu)
     if jacobians is not None:
@@ -122,7 +123,7 @@ def mixture_pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, a
         k = this.keys()
         return mixture_pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, sigma, mix, jac)
 
-    return custom_factor(gtsam.noiseModel.Unit.Create(mix.k), [pose_key, clock_key], err)
+    return custom_factor(mix.noise_model(mix.k), [pose_key, clock_key], err)
 
 
 def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, sat, sat_vel, arm,

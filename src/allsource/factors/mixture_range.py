@@ -2,8 +2,8 @@
 
 Keys: the pose and the beacon (a Point3 variable, as GTSAM's RangeFactor3D).
 e = z - |p_s - b|, p_s = p + R arm; the residual is the mixture's stacked
-[sqrt(g_k) (e - mu_k) / s_k] (one row per component, g_k held constant in the
-Jacobian). The mixture object is shared: when the sensor refits it, every
+[sqrt(g_k) (e - mu_k) / s_k] (one row per component, the row weights g_k
+held constant in the Jacobian). The mixture object is shared: when the sensor refits it, every
 factor uses the new components at its next linearization."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def mixture_range_error(pose: gtsam.Pose3, b: np.ndarray, z: float, arm: np.ndar
     d = pa - np.asarray(b, float)
     r = float(np.linalg.norm(d))
     e = z - r
-    g = mix.weights(e) if g is None else g
+    g = mix.row_weights(e)[0] if g is None else g
     sq = np.sqrt(g) / mix.sigma
     res = -sq * (e - mix.mu)          # = sq (r - z + mu): increases with the predicted range
     if jacobians is not None:
@@ -35,4 +35,4 @@ def mixture_range_error(pose: gtsam.Pose3, b: np.ndarray, z: float, arm: np.ndar
 def mixture_range_factor(pose_key: int, beacon_key: int, z: float, arm: np.ndarray, mix: ScalarMixture):
     def err(this, values, jacobians):
         return mixture_range_error(values.atPose3(pose_key), values.atPoint3(beacon_key), z, arm, mix, jacobians)
-    return custom_factor(gtsam.noiseModel.Unit.Create(mix.k), [pose_key, beacon_key], err)
+    return custom_factor(mix.noise_model(mix.k), [pose_key, beacon_key], err)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from ..noise.scalar_mixture import ScalarMixture, posterior_weights
+from ..noise.scalar_mixture import ScalarMixture
 from .custom import custom_factor
 
 
@@ -54,7 +54,7 @@ def mixture_rows(w: np.ndarray, mix: ScalarMixture, g: np.ndarray | None = None)
     that came out long, as in the scalar mixtures). Component-major: rows
     k*d .. k*d + d - 1 are component k's."""
     if g is None:
-        g = posterior_weights(mix.log_densities(-w), mix.kind)
+        g = mix.row_weights(-w)
     sq = np.sqrt(g) / mix.sigma                       # (d, K)
     return (sq * (w[:, None] + mix.mu)).T.reshape(-1), sq
 
@@ -81,4 +81,4 @@ def with_mixture(inner: gtsam.NonlinearFactor, mix: ScalarMixture) -> gtsam.Cust
             jac[i] = (sq.T[:, :, None] * A[None, :, :]).reshape(K * d, A.shape[1])
         return r
 
-    return custom_factor(gtsam.noiseModel.Unit.Create(K * d), keys, err)
+    return custom_factor(mix.noise_model(K * d), keys, err)

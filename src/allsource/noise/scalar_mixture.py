@@ -12,6 +12,17 @@ e = measured - predicted; a component with a positive mean is a biased one
   constant in the Jacobian: the M-step of EM;
 - `max` (Olson and Agarwal's max-mixture): only the most likely component.
 
+A component after the first may be a Cauchy one (`nlos_family: cauchy`):
+log density log w_k - log(pi s_k) - log(1 + d^2), d = (e - mu_k) / s_k, a far
+tail that is not quadratic (a Gaussian mixture's cost grows as d^2 at its
+widest component, while NLOS errors in an urban canyon reach tens of sigmas).
+Its row also carries the IRLS weight 2 / (1 + d^2) of log(1 + d^2), held
+constant in the Jacobian like the responsibility, and EM fits it as a Student
+t with one degree of freedom (the same weight on each residual). Or the whole
+mixture's cost may be wrapped in GTSAM's Cauchy (`tail_cauchy`): the stacked
+rows' norm is about the residual in units of the responsible component's
+sigma, far out the widest's, and beyond the threshold the cost grows as a log.
+
 `fit` is a 1-D EM over a window of residuals; the sensor refits as the run
 goes, so the components follow the data (docs/sensors.md, ranging). Where
 the residuals come from (`source`): `stream`, each reading's residual taken
@@ -27,10 +38,12 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
+import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 _LOG2PI = np.log(2 * np.pi)
+_LOGPI = np.log(np.pi)
 
 
 def posterior_weights(log_terms, kind: Literal["sum", "max"] = "sum") -> np.ndarray:
@@ -53,20 +66,49 @@ class ScalarMixture:
     mu: np.ndarray
     sigma: np.ndarray
     kind: Literal["sum", "max"] = "sum"
+    cauchy: np.ndarray | None = None   # per component: a Cauchy one (None: all Gaussian)
+    tail: float | None = None          # threshold of GTSAM's Cauchy around the stacked rows (None: none)
+
+    def __post_init__(self):
+        if self.cauchy is None:
+            self.cauchy = np.zeros(len(self.w), bool)
 
     @property
     def k(self) -> int:
         return len(self.w)
 
+    def noise_model(self, rows: int) -> gtsam.noiseModel.Base:
+        """The noise model of a factor whose `rows` are this mixture's whitened ones."""
+        unit = gtsam.noiseModel.Unit.Create(rows)
+        if self.tail is None:
+            return unit
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.tail), unit)
+
+    def _z(self, e) -> np.ndarray:
+        return (np.atleast_1d(np.asarray(e, float))[:, None] - self.mu) / self.sigma
+
     def log_densities(self, e) -> np.ndarray:
-        """(N, K) log w_k N(e; mu_k, s_k)."""
-        e = np.atleast_1d(np.asarray(e, float))[:, None]
-        z = (e - self.mu) / self.sigma
-        return np.log(self.w) - 0.5 * z * z - np.log(self.sigma) - 0.5 * _LOG2PI
+        """(N, K) log w_k p_k(e): a Gaussian's, or a Cauchy's for a Cauchy component."""
+        z = self._z(e)
+        gauss = -0.5 * z * z - 0.5 * _LOG2PI
+        if self.cauchy.any():
+            gauss = np.where(self.cauchy, -np.log1p(z * z) - _LOGPI, gauss)
+        return np.log(self.w) - np.log(self.sigma) + gauss
+
+    def _irls(self, e) -> np.ndarray:
+        """(N, K) each component's IRLS weight at e: 1 for a Gaussian, 2 / (1 + d^2) for a Cauchy."""
+        z = self._z(e)
+        return np.where(self.cauchy, 2.0 / (1.0 + z * z), 1.0)
 
     def weights(self, e: float) -> np.ndarray:
         """Responsibilities (sum) or the one-hot most likely component (max) at e."""
         return posterior_weights(self.log_densities(e)[0], self.kind)
+
+    def row_weights(self, e) -> np.ndarray:
+        """(N, K) the weights a factor holds in its Jacobian: the responsibility
+        (or the one-hot component), times a Cauchy component's IRLS weight."""
+        g = posterior_weights(self.log_densities(e), self.kind)
+        return g * self._irls(e) if self.cauchy.any() else g
 
     def fit(self, e, iterations: int = 30, min_sigma: float = 1e-3, zero_first: bool = False,
             max_first_sigma: float | None = None) -> "ScalarMixture":
@@ -75,19 +117,21 @@ class ScalarMixture:
         e = np.asarray(e, float)
         w, mu, s = self.w.copy(), self.mu.copy(), self.sigma.copy()
         for _ in range(iterations):
-            m = ScalarMixture(w, mu, s)
+            m = ScalarMixture(w, mu, s, cauchy=self.cauchy)
             lg = m.log_densities(e)
             g = np.exp(lg - lg.max(axis=1, keepdims=True))
             g /= g.sum(axis=1, keepdims=True)
             n = g.sum(axis=0) + 1e-12
             w = n / n.sum()
-            mu = (g * e[:, None]).sum(axis=0) / n
+            gu = g * m._irls(e)   # a Cauchy component: the t's latent precision on each residual
+            mu = (gu * e[:, None]).sum(axis=0) / (gu.sum(axis=0) + 1e-12)
             if zero_first:
                 mu[0] = 0.0
-            s = np.sqrt(np.maximum((g * (e[:, None] - mu) ** 2).sum(axis=0) / n, min_sigma ** 2))
+            s = np.sqrt(np.maximum((gu * (e[:, None] - mu) ** 2).sum(axis=0) / n, min_sigma ** 2))
             if max_first_sigma is not None:
                 s[0] = min(s[0], max_first_sigma)
-        return ScalarMixture(np.maximum(w, 1e-6) / np.maximum(w, 1e-6).sum(), mu, s, self.kind)
+        return ScalarMixture(np.maximum(w, 1e-6) / np.maximum(w, 1e-6).sum(), mu, s, self.kind, self.cauchy,
+                             self.tail)
 
 
 class MixtureParams(BaseModel):
@@ -114,12 +158,19 @@ class MixtureParams(BaseModel):
     min_sigma: float = Field(1e-3, gt=0, description=(
         "smallest component sigma a refit may give: residuals of a fitted graph understate the noise "
         "(the estimate absorbs part of it, and errors correlated in time look like precision)"))
+    nlos_family: Literal["gaussian", "cauchy"] = Field("gaussian", description=(
+        "the family of the components after the first (the core stays Gaussian): cauchy gives them a "
+        "far tail that is not quadratic, for errors tens of sigmas out"))
+    tail_cauchy: float | None = Field(None, gt=0, description=(
+        "wrap the mixture's cost in GTSAM's Cauchy at this threshold, in units of the responsible "
+        "component's sigma (far out, the widest's): beyond it the cost grows as a log (None: no wrap)"))
 
     def mixture(self) -> ScalarMixture:
         c = np.array(self.components, float)
         if c.ndim != 2 or c.shape[1] != 3 or np.any(c[:, 0] <= 0) or np.any(c[:, 2] <= 0):
             raise ValueError("components are (weight > 0, mean, sigma > 0) triples")
-        return ScalarMixture(c[:, 0] / c[:, 0].sum(), c[:, 1], c[:, 2], self.kind)
+        cauchy = np.arange(len(c)) > 0 if self.nlos_family == "cauchy" else None
+        return ScalarMixture(c[:, 0] / c[:, 0].sum(), c[:, 1], c[:, 2], self.kind, cauchy, self.tail_cauchy)
 
 
 class AdaptiveMixture:
