@@ -19,20 +19,42 @@ DATA = "urbannav_tst2"
 NAVS = [f"hksc155c.20{k}" for k in "nglb"]
 
 
-def test_mixture_pseudorange_jacobians_match_numerical_ones():
-    mix = ScalarMixture(np.array([0.8, 0.2]), np.array([0.0, 2.0]), np.array([1.0, 5.0]))
+@pytest.mark.parametrize("cauchy", [None, np.array([False, True])])
+def test_mixture_pseudorange_jacobians_match_numerical_ones(cauchy):
+    mix = ScalarMixture(np.array([0.8, 0.2]), np.array([0.0, 2.0]), np.array([1.0, 5.0]), cauchy=cauchy)
     pose = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, -0.1, 0.2), np.array([1.0, -2.0, 0.5]))
     clock = np.array([120.0, 3.0])
     sat = np.array([120.0, -90.0, 210.0])   # near: central differences of a 2e7 m range lose 7 digits
     arm = np.array([0.2, 0.1, 0.3])
     rho = float(np.linalg.norm(sat - pose.transformFrom(arm))) + 120.0 + 7.0   # 7 m long: NLOS-like
-    g = mix.weights(7.0 / 3.0)
+    g = mix.row_weights(7.0 / 3.0)[0]   # the E-step (and a Cauchy row's IRLS weight), held fixed
     J = [None, None]
     mixture_pseudorange_error(pose, clock, sat, rho, arm, 3.0, mix, J, g)
     num = numerical_jacobians(lambda p, c: mixture_pseudorange_error(p, c, sat, rho, arm, 3.0, mix, None, g),
                               [pose, clock])
     np.testing.assert_allclose(J[0], num[0], atol=1e-6)
     np.testing.assert_allclose(J[1], num[1], atol=1e-6)
+
+
+def test_a_unit_mixture_in_a_cauchy_tail_is_the_cauchy_loss():
+    """tail_cauchy: the stacked rows in GTSAM's Cauchy. One component N(0, 1) in units of the
+    reading's sigma, wrapped at 1, is the plain pseudo-range factor with Cauchy at 1 sigma."""
+    from allsource.factors.gnss import mixture_pseudorange_factor, pseudorange_factor
+    from allsource.noise.robust import apply_robust
+    from allsource.rig import RobustLoss
+    mix = parse_mixture({"mixture": {"components": [(1.0, 0.0, 1.0)], "tail_cauchy": 1.0}}).mixture
+    sat, arm = np.array([1.2e7, -3e6, 2.1e7]), np.zeros(3)
+    pose = gtsam.Pose3(gtsam.Rot3(), np.array([10.0, -4.0, 2.0]))
+    plain = pseudorange_factor(0, 1, 0.0, sat, arm, apply_robust(gtsam.noiseModel.Isotropic.Sigma(1, 3.0),
+                                                                      RobustLoss(kind="cauchy", threshold=1.0)))
+    mixed = mixture_pseudorange_factor(0, 1, 0.0, sat, arm, 3.0, mix)
+    r = float(np.linalg.norm(sat - pose.translation()))
+    for off in (0.5, 4.0, 60.0):                            # metres long: 1/6 to 20 sigmas
+        v = gtsam.Values()
+        v.insert(0, pose)
+        v.insert(1, np.array([-r - off, 0.0]))
+        assert mixed.error(v) == pytest.approx(plain.error(v), rel=1e-9)
+        assert mixed.error(v) == pytest.approx(0.5 * np.log1p((off / 3.0) ** 2), rel=1e-6)
 
 
 def test_mixture_settings_are_checked():
@@ -43,6 +65,12 @@ def test_mixture_settings_are_checked():
         parse_mixture({"mixture": {"kind": "median"}})
     with pytest.raises(ValueError, match="params.mixture"):
         parse_mixture({"mixture": {"components": [(0.5, 0.0, -1.0)]}})
+    m = parse_mixture({"mixture": {"nlos_family": "cauchy", "tail_cauchy": 1.0}}).mixture
+    assert list(m.cauchy) == [False, True] and m.tail == 1.0
+    with pytest.raises(ValueError, match="nlos_family"):
+        parse_mixture({"mixture": {"nlos_family": "student"}})
+    with pytest.raises(ValueError, match="tail_cauchy"):
+        parse_mixture({"mixture": {"tail_cauchy": 0.0}})
 
 
 def test_kepler_orbit_closes_after_one_period():

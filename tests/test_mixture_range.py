@@ -42,6 +42,32 @@ def test_em_recovers_a_biased_component():
     assert fit.sigma[i] == pytest.approx(1.5, abs=0.1) and fit.sigma[1 - i] == pytest.approx(0.2, abs=0.02)
 
 
+def test_em_fits_a_cauchy_nlos_component_where_a_gaussian_one_blows_up():
+    # 30 % of the ranges with a Cauchy error (+4 m, scale 1.5 m): the Gaussian mixture's wide
+    # component widens to tens of metres to take the tail; a Cauchy one finds the scale
+    rng = np.random.default_rng(0)
+    e = np.r_[rng.normal(0.0, 0.2, 7000), 4.0 + 1.5 * rng.standard_cauchy(3000)]
+    start = dict(w=np.array([0.7, 0.3]), mu=np.array([0.0, 1.0]), sigma=np.array([0.3, 3.0]))
+    heavy = ScalarMixture(**start, cauchy=np.array([False, True])).fit(e, iterations=100)
+    assert heavy.w[1] == pytest.approx(0.3, abs=0.02) and heavy.mu[1] == pytest.approx(4.0, abs=0.15)
+    assert heavy.sigma[1] == pytest.approx(1.5, abs=0.1) and heavy.sigma[0] == pytest.approx(0.2, abs=0.02)
+    assert ScalarMixture(**start).fit(e, iterations=100).sigma[1] > 20.0
+
+
+def test_cauchy_component_density_and_row_weights():
+    from scipy import stats
+    mix = ScalarMixture(np.array([0.6, 0.4]), np.array([0.0, 3.0]), np.array([1.0, 2.0]),
+                        cauchy=np.array([False, True]))
+    e = np.array([-1.0, 0.5, 3.0, 40.0])
+    np.testing.assert_allclose(mix.log_densities(e), np.column_stack([
+        np.log(0.6) + stats.norm.logpdf(e, 0.0, 1.0), np.log(0.4) + stats.cauchy.logpdf(e, 3.0, 2.0)]), rtol=1e-12)
+    g = np.array([mix.weights(x) for x in e])
+    d = (e - 3.0) / 2.0
+    np.testing.assert_allclose(mix.row_weights(e), g * np.column_stack([np.ones(4), 2.0 / (1.0 + d * d)]))
+    plain = ScalarMixture(mix.w, mix.mu, mix.sigma)          # all Gaussian: the responsibilities
+    np.testing.assert_array_equal(plain.row_weights(e), np.array([plain.weights(x) for x in e]))
+
+
 @pytest.mark.slow
 @pytest.mark.needs_data("librsf_ranging_m3500/M3500_skewed_Input.txt")
 def test_m3500_skewed_ranges_with_the_adaptive_mixture(shared_data):
