@@ -90,10 +90,10 @@ class ScalarMixture:
     def log_densities(self, e) -> np.ndarray:
         """(N, K) log w_k p_k(e): a Gaussian's, or a Cauchy's for a Cauchy component."""
         z = self._z(e)
-        gauss = -0.5 * z * z - 0.5 * _LOG2PI
+        out = np.log(self.w) - 0.5 * z * z - np.log(self.sigma) - 0.5 * _LOG2PI
         if self.cauchy.any():
-            gauss = np.where(self.cauchy, -np.log1p(z * z) - _LOGPI, gauss)
-        return np.log(self.w) - np.log(self.sigma) + gauss
+            out = np.where(self.cauchy, np.log(self.w) - np.log1p(z * z) - np.log(self.sigma) - _LOGPI, out)
+        return out
 
     def _irls(self, e) -> np.ndarray:
         """(N, K) each component's IRLS weight at e: 1 for a Gaussian, 2 / (1 + d^2) for a Cauchy."""
