@@ -232,6 +232,35 @@ def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
+def test_heavy_tailed_mixture_against_cauchy_on_urbannav_2020(shared_data, tmp_path):
+    """The converter's rig, its pseudo-range Cauchy at 1 sigma replaced by the mixture with
+    Cauchy NLOS components wrapped in Cauchy at 1: measured online 2.563 / 2.951 m against
+    Cauchy's 2.573 / 2.999 m, coverage 100 % (UrbanNav 2019: 3.260 / 8.001 against 3.270 / 8.002)."""
+    import shutil
+    import yaml
+    from typer.testing import CliRunner
+    from allsource.cli import app
+    d = shared_data / DATA
+    navs = [a for n in NAVS for a in ("--nav", str(d / n))]
+    o, m = tmp_path / "o", tmp_path / "m"
+    r = CliRunner().invoke(app, ["dataset", "rinex", str(d / "2020_06_03_TST_03.obs"), *navs, "--truth",
+                                 str(d / "groundTruth_TST.csv"), "--out", str(o)])
+    assert r.exit_code == 0, r.output
+    shutil.copytree(o, m)
+    rig = yaml.safe_load((o / "rig.yaml").read_text())
+    for s in rig["sensors"]:
+        if s["type"] == "pseudorange":
+            s["robust"] = None
+            s["params"] = {**(s.get("params") or {}), "mixture": {"nlos_family": "cauchy", "tail_cauchy": 1.0}}
+    (m / "rig.yaml").write_text(yaml.safe_dump(rig, sort_keys=False))
+    cauchy, mixed = cli_run_and_eval(o), cli_run_and_eval(m)
+    assert mixed["horizontal_rms_m"] <= cauchy["horizontal_rms_m"] + 0.002, (mixed, cauchy)
+    assert mixed["rms_m"] < cauchy["rms_m"] - 0.02, (mixed, cauchy)
+    assert mixed["rms_m"] < 3.0 and min(mixed["coverage_3sigma"]) >= 0.95
+
+
+@pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture); 3D
