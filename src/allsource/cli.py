@@ -758,8 +758,9 @@ def rig_schema(out: Optional[Path] = typer.Option(None, help="write here instead
                              "allsource experiment scenario2 --seed 22"))
 def experiment(ctx: typer.Context):
     """The paper's experiments on the simulator: scenario1 (the ternary tree, Fig. 6), scenario2
-    (live re-selection, Fig. 9), scenario1-timing, scenario2-timing, speedup, features (the
-    cameras' measurement selection, Fig. 8), euroc-vio. Runs the source checkout's benchmarks/."""
+    (live re-selection, Fig. 9), selection-index (candidate indices against the exhaustive
+    oracle), scenario1-timing, scenario2-timing, speedup, features (the cameras' measurement
+    selection, Fig. 8), euroc-vio. Runs the source checkout's benchmarks/."""
     _run_in_checkout(ctx, "experiments.cli")
 
 
