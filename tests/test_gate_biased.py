@@ -65,11 +65,12 @@ def _demo(seed: int, outliers: bool, duration_s: float | None = None):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed, duration_s, limit", [(11, None, 1.5), (16, 200.0, 1.1)])
+@pytest.mark.parametrize("seed, duration_s, limit", [(11, 200.0, 1.1), (16, 200.0, 1.1)])
 def test_gnss_outliers_with_the_gate_alone(seed, duration_s, limit):
     """5 % of the fixes moved 50-500 m (the simulator's outlier option), no
-    robust loss, the demo's five sensors: within `limit` of the clean run
-    (all ten seeds 11-20 over 400 s: `allsource bench --gnss-outliers 11-20`).
+    robust loss, the demo's five sensors over 200 s: within `limit` of the
+    clean run (measured 1.012x on seed 11; all ten seeds 11-20 over 400 s:
+    `allsource bench --gnss-outliers 11-20`, 0.969-1.065x).
     Only GPS readings refused. Seed 16 over 200 s has two outliers in a row
     (113 and 114 s): taken as "the estimate is the likelier culprit", they
     put it 20 m off (RMS 3.50 m against 1.02 m clean); they disagree with each
