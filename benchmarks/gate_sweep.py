@@ -32,8 +32,9 @@ def _scenarios(folder: Path) -> dict[str, tuple[str, str]]:
     return files
 
 
-def run_gate_sweep(seeds: str | list[int] = "11-20", out: str | Path = "runs/gnss_outliers", duration_s: float | None = None,
-                   workers: int | None = None, limit: float = LIMIT, echo=None) -> dict:
+def run_gate_sweep(seeds: str | list[int] = "11-20", out: str | Path = "runs/gnss_outliers",
+                   duration_s: float | None = None, workers: int | None = None, limit: float = LIMIT,
+                   echo=None) -> dict:
     from allsource.batch import code_version, expand, parse_plan, run_batch
     out = Path(out)
     files = _scenarios(out)

@@ -192,12 +192,12 @@ def copy_finished_runs(specs, src: Path, out: Path, code: str) -> int:
     from allsource.batch.plan import Variant, content_key
     from allsource.batch.run import RUNS, cached_row
     found = {}
+    s0 = specs[0]   # the draw and settings every run of the plan shares
     for row_file in sorted((src / RUNS).glob("*/row.json")):
         row = json.loads(row_file.read_text())
         if row.get("status") != "ok" or not row.get("sensors"):
             continue
         sensors = tuple(row["sensors"].split(","))
-        s0 = specs[0]
         if content_key(s0.input, Variant(sensors=sensors), s0.settings, code) == row_file.parent.name:
             found[frozenset(sensors)] = row_file.parent
     n = 0

@@ -82,15 +82,6 @@ def _pct_ms(x, q) -> float | None:
     return 1e3 * float(np.percentile(x, q)) if len(x) else None
 
 
-def _per_sensor(rejections: dict[str, int]) -> dict[str, int]:
-    """Counts by "sensor: reason" summed per sensor."""
-    out: dict[str, int] = {}
-    for key, n in rejections.items():
-        sensor = key.split(":", 1)[0]
-        out[sensor] = out.get(sensor, 0) + int(n)
-    return dict(sorted(out.items()))
-
-
 def figures(res, measurements, truth, window, cpu_s: float, same_frame: bool = True) -> dict:
     """The row's figures of a finished run: cost (`cpu_s`: the run's main-thread
     CPU), rejections, integrity, the online position's spread and, with a truth,
@@ -105,7 +96,8 @@ def figures(res, measurements, truth, window, cpu_s: float, same_frame: bool = T
            "update_cpu_max_ms": _pct_ms(cpu, 100),
            "update_wall_p50_ms": _pct_ms(wall, 50), "update_wall_p99_ms": _pct_ms(wall, 99),
            "rejections": int(sum(res.rejections.values())),
-           "rejections_by_sensor": json.dumps(_per_sensor(res.rejections)),
+           "rejections_by_sensor": json.dumps({sid: sum(rej.values()) for sid, (_, rej)
+                                               in sorted(res.per_sensor().items()) if rej}),
            "failed_updates": len(est.failed_updates),
            "health": est.health, "health_reason": est.health_reason or None,
            "health_since": est.health_since, "states_in_window": len(est.timeline),

@@ -18,8 +18,8 @@ The bound scales with the median chi-square of the sensor's recent readings
 next reading decides: refused if that one passes (the estimate was right and
 it was the odd one), taken with it if that one fails too in the same way
 (two in a row: the estimate is the likelier culprit), refused if that one
-fails in a way of its own (two outliers: that one is held in turn), taken anyway after the hold time or before
-its state leaves the window. A sensor slower than the hold time is not held
+fails in a way of its own (two outliers: that one is held in turn), taken
+anyway after the hold time or before its state leaves the window. A sensor slower than the hold time is not held
 (nothing could decide in time). Beyond the far bound (100 sigma) a reading is
 refused at once, unless `reopen` were refused in a row.
 """
@@ -101,7 +101,8 @@ def chi_square(b: np.ndarray, S: np.ndarray) -> float:
     return x if math.isfinite(x) else math.inf
 
 
-def innovation(factors, values: gtsam.Values, P: np.ndarray, cols: dict[int, slice]) -> tuple[np.ndarray, np.ndarray]:
+def innovation(factors, values: gtsam.Values, P: np.ndarray,
+               cols: dict[int, slice]) -> tuple[np.ndarray, np.ndarray]:
     """One reading's whitened innovation b and its covariance S = I + A P A',
     over its factors (they share P, whose rows and columns `cols` assigns to
     each key)."""
@@ -183,12 +184,12 @@ class InnovationGate:
             # odd one out; one within it (the bound grew) is taken
             taken = []
             for hm, fs, hx, hdof, _ in self._gated.pop(sid):
-                b = bound(sig, hdof, recent)
-                if hx <= b:
+                held_limit = bound(sig, hdof, recent)
+                if hx <= held_limit:
                     taken.append(self._overrule(hm, fs))
                 else:
                     self.ledger.reject(hm, "beyond the innovation gate",
-                                       f"chi-square {hx:.4g} with {hdof} dof, bound {b:.3g}")
+                                       f"chi-square {hx:.4g} with {hdof} dof, bound {held_limit:.3g}")
             return taken + [(m, factors)]
         far = self.cfg.innovation_refuse_sigmas
         if (far is not None and x > bound(far, dof, recent)
