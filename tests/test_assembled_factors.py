@@ -162,13 +162,28 @@ def test_pseudorange_factor():
     _check(f, _values(X1=_pose(), C1=np.array([150.0, 0.4])), [X1, C1], info, eps=1e-3)
 
 
+def test_pseudorange_factor_with_an_inter_system_bias():
+    noise, info = _diag([3.0])
+    f = pseudorange_factor(X1, C1, 2.43e7, _satellite(), ARM, noise, C2)
+    pose = _pose()
+    values = _values(X1=pose, C1=np.array([150.0, 0.4]), C2=np.array([-37.5]))
+    _check(f, values, [X1, C1, C2], info, eps=1e-3)
+    # the bias adds to the clock's: moving 10 m from one to the other leaves the error
+    moved = _values(X1=pose, C1=np.array([160.0, 0.4]), C2=np.array([-47.5]))
+    assert f.unwhitenedError(moved)[0] == pytest.approx(f.unwhitenedError(values)[0], abs=1e-6)
+
+
 @pytest.mark.parametrize("kind", ["sum", "max"])
-def test_mixture_pseudorange_factor(kind):
-    f = mixture_pseudorange_factor(X1, C1, 2.43e7, _satellite(), ARM, 3.0, _mixture(kind))
+@pytest.mark.parametrize("isb", [None, 25.0])
+def test_mixture_pseudorange_factor(kind, isb):
+    f = mixture_pseudorange_factor(X1, C1, 2.43e7, _satellite(), ARM, 3.0, _mixture(kind),
+                                   None if isb is None else C2)
     pose = _pose()
     # the clock bias that puts the reading 2 sigmas (6 m) long: both components matter
-    bias = 2.43e7 - np.linalg.norm(_satellite() - pose.transformFrom(ARM)) - 6.0
-    _check(f, _values(X1=pose, C1=np.array([bias, 0.4])), [X1, C1], np.eye(2), eps=1e-3)
+    bias = 2.43e7 - np.linalg.norm(_satellite() - pose.transformFrom(ARM)) - 6.0 - (isb or 0.0)
+    kv = {"X1": pose, "C1": np.array([bias, 0.4])} | ({} if isb is None else {"C2": np.array([isb])})
+    keys = [X1, C1] + ([] if isb is None else [C2])
+    _check(f, _values(**kv), keys, np.eye(2), eps=1e-3)
 
 
 def test_range_rate_factor():

@@ -228,6 +228,44 @@ def test_delta_range_shares_the_pseudorange_clock(drive):
     assert rms(e["vel"]) < 0.5 * rms(e_pr["vel"])  # measured 0.038 vs 0.26 m/s
 
 
+def test_two_constellations_share_one_receiver_clock():
+    """Constellation b (2 satellites) on constellation a's receiver clock
+    (3 satellites), with a true inter-system bias of 30 m: one [bias, drift]
+    chain for the receiver, a scalar bias chain for b (estimated 30.18 m), and
+    a delta-range naming b's sensor lands on a's clock. On the same readings,
+    a clock per constellation gives 4.08 m 3D RMS, the shared clock 2.19 m
+    (measured, seed 12; 0.65 m with the Doppler)."""
+    a = {"id": "pr_a", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0},
+         "sim": {"truth": {"satellites": [20, 17, 16]}}}
+    b = {"id": "pr_b", "type": "pseudorange", "rate_hz": 1, "noise": {"sigma_m": 3.0}, "params": {"clock": "pr_a"},
+         "sim": {"truth": {"satellites": [13, 0], "inter_system_bias_m": 30.0}}}
+    d = {"id": "dr", "type": "delta_range", "rate_hz": 1, "noise": {"sigma_mps": 0.05}, "params": {"clock": "pr_b"}}
+    res = simulate(scenario([a, b, d], duration_s=90.0, seed=12))
+    est, e = run(res, ["imu", "pr_a", "pr_b"])
+    values = est.estimate_values()
+    isb = [values.atVector(k) for k in est.bias_keys("pr_b").values()]
+    assert all(v.shape == (1,) and abs(v[0] - 30.0) < 1.5 for v in isb), isb
+    assert all(values.atVector(k).shape == (2,) for k in est.bias_keys("pr_a").values())
+    own = res.rig.model_copy(update={"sensors": [s.model_copy(update={"params": {}}) if s.id == "pr_b" else s
+                                                 for s in res.rig.sensors]})
+    _, e_own = run(dataclasses.replace(res, rig=own), ["imu", "pr_a", "pr_b"])
+    assert rms(e["pos"]) <= 3.0 and rms(e["pos"]) < 0.7 * rms(e_own["pos"]), (rms(e["pos"]), rms(e_own["pos"]))
+    est_d, e_d = run(res, ["imu", "pr_a", "pr_b", "dr"])
+    assert est_d.bias_keys("dr") == {} and rms(e_d["vel"]) < 0.05   # measured 0.032 m/s
+    # 90 links and a prior on each of the two chains
+    assert est_d.factor_count("bias") == 2 * 91
+
+
+def test_a_receiver_clock_loop_is_refused():
+    a = {"id": "pr_a", "type": "pseudorange", "rate_hz": 1, "params": {"clock": "pr_b"}}
+    b = {"id": "pr_b", "type": "pseudorange", "rate_hz": 1, "params": {"clock": "pr_a"}}
+    sc = scenario([a, b])
+    rig = {k: v for k, v in sc.model_dump().items() if k not in ("seed", "route", "schedule")}
+    rig["sensors"] = [{k: v for k, v in s.items() if k != "sim"} for s in rig["sensors"]]
+    with pytest.raises(RigError, match=r"params.clock makes a loop \(pr_a -> pr_b -> pr_a\)"):
+        parse_rig(rig, registry=default_registry())
+
+
 # ------------------------------------------------------------------ lidar 2D
 def _euler_jacobian(pose: gtsam.Pose3) -> np.ndarray:
     """d(x, y, z, yaw, pitch, roll) / d(body tangent [w, t]), numerically."""

@@ -98,6 +98,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                                               "(sigma 0.3 m/s) and its up acceleration 0.3 m/s^2/sqrt(Hz), "
                                               "no road height needed; --no-ground-vehicle for a drone"),
           doppler: bool = typer.Option(True, help="Doppler as delta_range readings"),
+          clock_per_system: bool = typer.Option(False, help="a receiver clock per constellation instead of "
+                                                "one clock with an inter-system bias per other constellation"),
           signals: str = typer.Option(None, help="code signal per system instead of the default choice, "
                                       "e.g. G:C1C,C:C2I (systems G R E C J)"),
           keep_screened: bool = typer.Option(False, help="write the ranges the per-epoch fix's chi-square "
@@ -105,8 +107,8 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
                                              "kept with --height, whose plane lets the graph weigh them)"),
           elevation_mask: float = typer.Option(15.0, help="degrees"),
           cn0_mask: float = typer.Option(20.0, help="dB-Hz")) -> None:
-    """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock per constellation) and
-    Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
+    """Raw GNSS into a log and rig: corrected pseudo-ranges (one receiver clock, an inter-system bias per
+    other constellation) and Doppler per satellite, each with its elevation / C/N0 sigma, and the per-epoch WLS fix (wls.csv)."""
     import numpy as np
     from ..gnss.rinex import RinexError, obs_time_span, parse_signals
     from ..gnss.solve import Settings
@@ -132,7 +134,7 @@ def rinex(obs: Path = typer.Argument(..., help="RINEX 3 observation file"),
         ds = load_rinex(obs, nav, lla, t_range, st,
                         doppler=doppler, name=obs.stem, mixture=True if mixture else None,
                         signals=parse_signals(signals), truth_local=local, robust=loss, height=h,
-                        vehicle=GROUND_VEHICLE if ground_vehicle else None)
+                        vehicle=GROUND_VEHICLE if ground_vehicle else None, shared_clock=not clock_per_system)
         paths = write_dataset(ds, out)
     except (RinexError, ValueError, OSError) as e:
         console.print(f"[red]{e}[/red]")

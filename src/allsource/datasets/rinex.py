@@ -2,9 +2,12 @@
 into a measurement log and a rig.
 
 Each satellite's corrected code range becomes a `pseudorange` reading of
-the sensor `pr_<system>` (one receiver clock per constellation: its
-inter-system bias is that clock's difference), its Doppler a
-`delta_range` reading of `dr_<system>` on the same clock's drift. Each
+the sensor `pr_<system>`, its Doppler a `delta_range` reading of
+`dr_<system>`. The receiver has one clock, [bias, drift], the blocks of
+the reference constellation's sensor (GPS when present); every other
+constellation's pseudo-range sensor names it (`params.clock`) and carries
+its inter-system bias as a scalar random walk, and every Doppler sensor
+observes the one drift. Each
 reading carries its own variance (elevation and C/N0 weighting,
 gnss/corrections.py). The per-epoch weighted least-squares fix is kept as
 the floor (`wls` in Dataset.extra, written as wls.csv); the ranges its
@@ -59,7 +62,7 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
                doppler: bool = True, name: str = "rinex", obs=None, mixture: dict | bool | None = None,
                signals: dict | None = None, truth_local: tuple | None = None,
                robust: dict | None = DEFAULT_ROBUST, height: tuple[float, float] | None = None,
-               vehicle: dict | None = GROUND_VEHICLE) -> Dataset:
+               vehicle: dict | None = GROUND_VEHICLE, shared_clock: bool = True) -> Dataset:
     """`truth_lla`: (N, 4) [gps tow, lat, lon, height] rows, or None;
     `truth_local`: (t, (N, 3)) positions in a frame of their own instead (the
     estimate is aligned to them);
@@ -73,7 +76,9 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     know the road's height, and the header's approximate position can be tens
     of metres off, UrbanNav 2019's by 35 m);
     `vehicle`: the estimator settings of a ground vehicle whose road height is
-    not known (None: none, for a drone or a receiver carried by hand).
+    not known (None: none, for a drone or a receiver carried by hand);
+    `shared_clock`: one receiver clock and an inter-system bias per other
+    constellation (False: a clock per constellation, each with its own drift).
     A system with observations and navigation data that gives no range is
     named in a warning note (and in extra["dropped"]) with its count."""
     st = settings or Settings()
@@ -126,14 +131,19 @@ def load_rinex(obs_path, nav_paths, truth_lla=None, t_range=None, settings: Sett
     rate = 1.0 / max(float(np.median(np.diff(wls_t))), 1e-3) if len(wls_t) > 1 else 1.0
     clock = {"clock_bias_prior_m": 1e7, "clock_drift_prior_mps": 1000.0, "clock_drift_rw": 0.2}
     sensors = []
-    for s in sorted(systems):
+    ref = "G" if "G" in systems else min(systems)
+    for s in sorted(systems, key=lambda k: k != ref):   # the receiver clock's sensor first
+        own = s == ref or not shared_clock
+        params = {} if own else {"clock": f"pr_{ref}"}
+        if mixture:
+            params["mixture"] = {} if mixture is True else mixture
         sensors.append({"id": f"pr_{s}", "type": "pseudorange", "rate_hz": rate,
-                        "noise": {"sigma_m": st.sigma0_m, **clock}, "robust": None if mixture else robust,
-                        "params": {} if not mixture else {"mixture": {} if mixture is True else mixture}})
+                        "noise": {"sigma_m": st.sigma0_m, **(clock if own else {})},
+                        "robust": None if mixture else robust, "params": params})
         if doppler:
             sensors.append({"id": f"dr_{s}", "type": "delta_range", "rate_hz": rate,
                             "noise": {"sigma_mps": st.doppler_sigma_mps, **clock}, "robust": robust,
-                            "params": {"clock": f"pr_{s}"}})
+                            "params": {"clock": f"pr_{ref if shared_clock else s}"}})
     sig0 = float(np.sqrt(np.max(np.linalg.eigvalsh(wls_c[0]))))
     rig = parse_rig({
         "name": name, "origin": origin.model_dump(),

@@ -8,7 +8,9 @@ scalar biases. Our receiver clock is one bias block per state holding
 two-state clock model, which a scalar block cannot carry. The measurement
 model is GTSAM's (range plus c * clock bias, lever arm rotated into the
 navigation frame; the test checks the residual against PseudorangeFactorArm),
-with the clock in metres so the problem stays well scaled.
+with the clock in metres so the problem stays well scaled. A constellation
+that shares another's receiver clock adds its inter-system bias, a scalar
+block of its own, to the range (the optional third key).
 """
 
 from __future__ import annotations
@@ -29,16 +31,18 @@ def antenna_position(pose: gtsam.Pose3, arm: np.ndarray):
 
 
 def pseudorange_error(pose: gtsam.Pose3, clock: np.ndarray, sat: np.ndarray, rho: float,
-                      arm: np.ndarray, jacobians=None) -> np.ndarray:
-    """e = |sat - (p + R arm)| + clock[0] - rho (m)."""
+                      arm: np.ndarray, jacobians=None, isb: np.ndarray | None = None) -> np.ndarray:
+    """e = |sat - (p + R arm)| + clock[0] (+ isb[0]) - rho (m)."""
     pa, Jp = antenna_position(pose, arm)
     d = sat - pa
     r = np.linalg.norm(d)
-    e = r + clock[0] - rho
+    e = r + clock[0] - rho + (0.0 if isb is None else isb[0])
     if jacobians is not None:
         u = d / r
         jacobians[0] = (-u @ Jp).reshape(1, 6)
         jacobians[1] = np.array([[1.0, 0.0]])
+        if isb is not None:
+            jacobians[2] = np.array([[1.0]])
     return np.array([e])
 
 
@@ -86,44 +90,52 @@ def clock_noise(dt: float, bias_rw: float, drift_rw: float) -> gtsam.noiseModel.
     return gtsam.noiseModel.Gaussian.Covariance(Q)
 
 
-def pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, noise) -> gtsam.CustomFactor:
+def _isb(values, k):
+    return values.atVector(k[2]) if len(k) > 2 else None
+
+
+def pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, noise,
+                       isb_key: int | None = None) -> gtsam.CustomFactor:
     sat, arm = np.asarray(sat, float), np.asarray(arm, float)
 
     def err(this, values, jac):
         k = this.keys()
-        return pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, jac)
+        return pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, jac, _isb(values, k))
 
-    return custom_factor(noise, [pose_key, clock_key], err)
+    return custom_factor(noise, [pose_key, clock_key] + ([] if isb_key is None else [isb_key]), err)
 
 
 def mixture_pseudorange_error(pose: gtsam.Pose3, clock: np.ndarray, sat: np.ndarray, rho: float, arm: np.ndarray,
-                              sigma: float, mix, jacobians=None, g=None) -> np.ndarray:
+                              sigma: float, mix, jacobians=None, g=None, isb: np.ndarray | None = None) -> np.ndarray:
     """The pseudo-range residual under a scalar Gaussian mixture on
     z = (rho - predicted) / sigma (the reading's own sigma; a component with a
     positive mean is a signal that came the long way, NLOS): one row per
     component, sqrt(g_k) (z - mu_k) / s_k with the sign of predicted - rho,
     the row weights g_k (ScalarMixture.row_weights) held constant in the
     Jacobian (EM's M-step)."""
-    jac = None if jacobians is None else [None, None]
-    e = pseudorange_error(pose, clock, sat, rho, arm, jac)[0]
+    jac = None if jacobians is None else [None] * len(jacobians)
+    e = pseudorange_error(pose, clock, sat, rho, arm, jac, isb)[0]
     z = -e / sigma
     g = mix.row_weights(z)[0] if g is None else g
     sq = np.sqrt(g) / mix.sigma
     res = -sq * (z - mix.mu)
     if jacobians is not None:
-        jacobians[0] = np.outer(sq / sigma, jac[0][0])
-        jacobians[1] = np.outer(sq / sigma, jac[1][0])
+        for i, J in enumerate(jac):
+            jacobians[i] = np.outer(sq / sigma, J[0])
     return res
 
 
-def mixture_pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, sigma: float, mix):
+def mixture_pseudorange_factor(pose_key: int, clock_key: int, rho: float, sat, arm, sigma: float, mix,
+                               isb_key: int | None = None):
     sat, arm = np.asarray(sat, float), np.asarray(arm, float)
 
     def err(this, values, jac):
         k = this.keys()
-        return mixture_pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, sigma, mix, jac)
+        return mixture_pseudorange_error(values.atPose3(k[0]), values.atVector(k[1]), sat, rho, arm, sigma, mix,
+                                         jac, isb=_isb(values, k))
 
-    return custom_factor(mix.noise_model(mix.k), [pose_key, clock_key], err)
+    return custom_factor(mix.noise_model(mix.k), [pose_key, clock_key] + ([] if isb_key is None else [isb_key]),
+                         err)
 
 
 def range_rate_factor(pose_key: int, vel_key: int, clock_key: int, rate: float, sat, sat_vel, arm,

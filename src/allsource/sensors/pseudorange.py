@@ -8,7 +8,10 @@ time (m; the source applies the Earth-rotation correction when it converts
 from ECEF, see geodesy.py). The receiver clock is this sensor's
 bias block, one per state with a reading: [bias_m, drift_mps] (c * clock offset, c * clock rate),
 chained by the two-state clock model (white frequency noise `clock_bias_rw`,
-random-walk frequency noise `clock_drift_rw`).
+random-walk frequency noise `clock_drift_rw`). A constellation on another's
+receiver clock, `params: {clock: <pseudorange sensor id>}`, puts its ranges
+on that sensor's clock blocks and its own blocks hold its inter-system bias
+[isb_m] (a random walk, `isb_rw`): one oscillator, one drift, per receiver.
 
 Delta-range, type "delta_range". One reading per satellite:
     value = [range_rate_mps, sat_e, sat_n, sat_u, sat_ve, sat_vn, sat_vu (, w_x, w_y, w_z)]
@@ -36,10 +39,11 @@ taken as exact.
 Simulated (the sky: gnss_sim.py): the satellites of a circular-orbit
 constellation above the elevation mask, sim.truth satellites (int: the N
 highest, default 8; or a list of numbers 0..23) and elevation_mask_deg (10);
-the receiver clock of the clock sensor (a delta-range's `params.clock`, else
-its own), shared by every model that names it; outlier_rate / outlier_m [lo,
-hi] gives exactly that fraction of the pseudo-ranges a positive NLOS delay
-lo..hi. A delta-range sensor with a lever arm also reports the true body
+the receiver clock of the clock sensor (`params.clock` followed to its end,
+else its own), shared by every model that names it, plus sim.truth
+inter_system_bias_m (30) for a pseudo-range on another's clock;
+outlier_rate / outlier_m [lo, hi] gives exactly that fraction of the
+pseudo-ranges a positive NLOS delay lo..hi. A delta-range sensor with a lever arm also reports the true body
 angular rate (for w x arm).
 """
 
@@ -84,6 +88,54 @@ def _sigma_from(m, default: float) -> float:
     """The reading's own sigma (covariance [0, 0]) or the rig's."""
     c = m.covariance_matrix()
     return float(np.sqrt(c[0, 0])) if c is not None else default
+
+
+def receiver_clock(config, rig) -> str:
+    """The id of the pseudo-range sensor whose [bias, drift] blocks are the
+    receiver clock of sensor `config`: its `params.clock`, followed to the
+    sensor that names none (a constellation that shares another's clock), or
+    its own id without one (or when the named sensor is not in the rig, said in
+    the log)."""
+    types = {s.id: s for s in rig.sensors}
+    cid, seen = config.id, [config.id]
+    while True:
+        nxt = ((config if cid == config.id else types[cid]).params or {}).get("clock")
+        if nxt is None:
+            return cid
+        if not isinstance(nxt, str):
+            raise ValueError(f"sensor {cid!r}: params.clock must be a sensor id, got {nxt!r}")
+        if nxt not in types:
+            log.warning("sensor %r: clock sensor %r is not in the rig; using a clock of its own", cid, nxt)
+            return cid
+        if types[nxt].type != "pseudorange":
+            raise ValueError(f"sensor {cid!r}: params.clock {nxt!r} is a {types[nxt].type!r} sensor, "
+                             "not a pseudorange one")
+        if nxt in seen:
+            raise ValueError(f"sensor {config.id!r}: params.clock makes a loop ({' -> '.join(seen + [nxt])})")
+        seen.append(nxt)
+        cid = nxt
+
+
+def isb_block(n: "PseudorangeNoise") -> BiasBlock:
+    """The inter-system bias (m) of a constellation on another's receiver clock:
+    a random walk (hardware delays drift with temperature, slowly)."""
+    return BiasBlock(
+        initial=np.zeros(1),
+        prior=lambda k: gtsam.PriorFactorVector(k, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, n.isb_prior_m)),
+        between=lambda a, b, dt: gtsam.BetweenFactorVector(
+            a, b, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, n.isb_rw * np.sqrt(max(dt, 1e-6)))))
+
+
+def _simulated_clock(truth, cfg, noise, sim, rig):
+    """The true receiver clock of sensor `cfg` (`noise` its own ClockNoise)
+    and, for a pseudo-range sensor on another's clock, its inter-system bias
+    (m, sim.truth inter_system_bias_m, default 30)."""
+    cid = cfg.id if rig is None else receiver_clock(cfg, rig)
+    if cid == cfg.id:
+        return gnss_sim.clock_truth(truth, cid, noise), 0.0
+    clock = gnss_sim.clock_truth(truth, cid, PseudorangeSensor.validate_noise(rig.sensor(cid).noise))
+    own = (cfg.params or {}).get("clock") is not None and cfg.type == "pseudorange"
+    return clock, float(sim.truth.get("inter_system_bias_m", 30.0)) if own else 0.0
 
 
 class _ClockUser:
@@ -143,6 +195,9 @@ class PseudorangeNoise(ClockNoise):
         "clock is a whole number of milliseconds (c * 1 ms = 299.79 km) to within this is repaired, one "
         "off by more than this but not a whole number is refused, and a step on which every reading of "
         "an epoch agrees is applied to the readings after it (None: no repair)")
+    isb_prior_m: float = Field(1e4, gt=0, description="with params.clock: sigma of the initial inter-system bias, m")
+    isb_rw: float = Field(0.01, gt=0, description="with params.clock: random walk of the inter-system bias, "
+                          "m/sqrt(s)")
 
 
 # in units of each reading's sigma: a line-of-sight and a biased (NLOS) component; the
@@ -170,6 +225,10 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         self._votes: tuple[float, list[float]] | None = None   # (epoch, each reading's offset, ms)
         self._epoch = None   # (the previous epoch's state, the current epoch's)
         self.adaptive = parse_mixture(config.params, DEFAULT_MIXTURE)
+        # on another sensor's receiver clock, this sensor's own blocks are its inter-system bias
+        self.clock_id = receiver_clock(config, rig)
+        self.shares_clock = self.clock_id != self.id
+        self._last_isb: int | None = None
 
     def _jump_at(self, t: float) -> float:
         """The receiver clock steps (m) up to time t, repaired."""
@@ -234,11 +293,28 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         return None
 
     def bias_block(self):
-        return clock_block(self.noise)
+        return isb_block(self.noise) if self.shares_clock else clock_block(self.noise)
+
+    def _isb(self, ctx, s, guess: float) -> tuple[int | None, float]:
+        """This state's inter-system bias key and value (None, 0 on a clock of
+        its own), a new block warm-started from the last one, else from
+        `guess` (this reading's offset from the receiver clock, when known)."""
+        if not self.shares_clock:
+            return None, 0.0
+        ki = ctx.bias_key(self.id, s)
+        v = float(np.ravel(ctx.value(ki))[0])
+        if v == 0.0:
+            last = None if self._last_isb is None else ctx.value(self._last_isb)
+            g = float(np.ravel(last)[0]) if last is not None and np.ravel(last)[0] != 0.0 else guess
+            if g is not None and g != 0.0:
+                v = g
+                ctx.insert_value(ki, np.array([v]))
+        self._last_isb = ki
+        return ki, v
 
     def factors(self, m, ctx):
         s = ctx.state(m.t_valid)
-        kc = ctx.bias_key(self.id, s)
+        kc = ctx.bias_key(self.clock_id, s)
         rho, sat = float(m.value[0]), m.value[1:4]
         est = ctx.estimate(s)
         p = est[0].transformFrom(self._arm) if est else np.asarray(self.rig.initial.position, float)
@@ -251,37 +327,41 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         predicted = self._predicted_clock(ctx, s.t)
         self._open_epoch(m.t_valid)
         rho -= self._jump_at(m.t_valid)
+        clk = np.ravel(ctx.value(kc))
+        ki, isb = self._isb(ctx, s, rho - float(np.linalg.norm(sat - p)) - clk[0] if clk[0] != 0.0 else None)
         if predicted is not None and near is not None:
             pn = near[0].transformFrom(self._arm)
-            rho -= self._clock_offset(m.t_valid, rho - float(np.linalg.norm(sat - pn)) - predicted)
-        self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p))})
+            rho -= self._clock_offset(m.t_valid, rho - float(np.linalg.norm(sat - pn)) - predicted - isb)
+        self._warm_start(ctx, kc, s.t, {0: rho - float(np.linalg.norm(sat - p)) - isb})
         sigma = _sigma_from(m, self.noise.sigma_m)
         if self.adaptive is not None:
-            self.adaptive.hold(s, kc, rho, np.asarray(sat, float), sigma)
-            return [mixture_pseudorange_factor(s.pose, kc, rho, sat, self._arm, sigma, self.adaptive.mixture)]
-        return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, self.noise_model([sigma]))]
+            self.adaptive.hold(s, kc, ki, rho, np.asarray(sat, float), sigma)
+            return [mixture_pseudorange_factor(s.pose, kc, rho, sat, self._arm, sigma, self.adaptive.mixture, ki)]
+        return [pseudorange_factor(s.pose, kc, rho, sat, self._arm, self.noise_model([sigma]), ki)]
 
     def before_update(self, ctx, horizon: float) -> None:
         """Whitened residuals of the readings whose states are solved; refit the mixture."""
         if self.adaptive is None:
             return
 
-        def residual(est, kc, rho, sat, sigma):
+        def residual(est, kc, ki, rho, sat, sigma):
             clk = ctx.value(kc)
-            if clk is None:
+            isb = 0.0 if ki is None else ctx.value(ki)
+            if clk is None or isb is None:
                 return None
-            return (rho - float(np.linalg.norm(sat - est[0].transformFrom(self._arm))) - float(np.ravel(clk)[0])) / sigma
+            offset = float(np.ravel(clk)[0]) + float(np.ravel(isb)[0])
+            return (rho - float(np.linalg.norm(sat - est[0].transformFrom(self._arm))) - offset) / sigma
         self.adaptive.learn(ctx, residual)
 
 
     @classmethod
     def simulate(cls, truth, cfg, sim, rig, rng):
         n = cls.validate_noise(cfg.noise)
-        clock = gnss_sim.clock_truth(truth, cfg.id, n)
+        clock, isb = _simulated_clock(truth, cfg, n, sim, rig)
         ts, vals = [], []
         for ti, pa, _, _, ids, sp, _ in gnss_sim.epochs(truth, sample_times(truth, cfg, sim), cfg, sim, rig):
             for i in ids:
-                rho = np.linalg.norm(sp[i] - pa) + clock.bias(ti) + rng.normal(0, n.sigma_m)
+                rho = np.linalg.norm(sp[i] - pa) + clock.bias(ti) + isb + rng.normal(0, n.sigma_m)
                 ts.append(ti)
                 vals.append(np.r_[rho, sp[i]])
         vals = np.asarray(vals).reshape(-1, 4)
@@ -304,20 +384,7 @@ class DeltaRangeSensor(SensorPlugin, _ClockUser):
         super().__init__(config, rig)
         self._arm = np.asarray(config.extrinsic.translation, float)
         self._init_clock()
-        clock = (config.params or {}).get("clock")
-        self.clock_id = self.id
-        if clock is not None:
-            ids = {s.id: s.type for s in rig.sensors}
-            if not isinstance(clock, str):
-                raise ValueError(f"sensor {self.id!r}: params.clock must be a sensor id, got {clock!r}")
-            if clock not in ids:
-                log.warning("sensor %r: clock sensor %r is not in the rig; using a clock of its own",
-                            self.id, clock)
-            elif ids[clock] != "pseudorange":
-                raise ValueError(f"sensor {self.id!r}: params.clock {clock!r} is a {ids[clock]!r} "
-                                 "sensor, not a pseudorange one")
-            else:
-                self.clock_id = clock
+        self.clock_id = receiver_clock(config, rig)
 
     def check(self, m):
         if m.value.size not in (7, 10):
@@ -347,12 +414,7 @@ class DeltaRangeSensor(SensorPlugin, _ClockUser):
     @classmethod
     def simulate(cls, truth, cfg, sim, rig, rng):
         n = cls.validate_noise(cfg.noise)
-        clock_cfg, clock_noise = cfg, n
-        cid = (cfg.params or {}).get("clock")
-        if cid is not None and cid in {s.id for s in rig.sensors} and rig.sensor(cid).type == "pseudorange":
-            clock_cfg = rig.sensor(cid)
-            clock_noise = PseudorangeSensor.validate_noise(clock_cfg.noise)
-        clock = gnss_sim.clock_truth(truth, clock_cfg.id, clock_noise)
+        clock, _ = _simulated_clock(truth, cfg, n, sim, rig)
         R_arm = np.asarray(cfg.extrinsic.translation, float)
         with_rate = bool(np.any(R_arm != 0))
         ts, vals = [], []
