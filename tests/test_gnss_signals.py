@@ -91,10 +91,10 @@ def test_urbannav_2019_from_the_command_line(shared_data, tmp_path):
     """`dataset rinex` with its defaults (GPS C1C + BeiDou C2I, Cauchy at 1 sigma on the
     pseudo-ranges and Doppler, the ground vehicle's vertical speed and up acceleration), then
     `run` and `eval`, as a user does. Measured: WLS floor 2D 20.4 m (screened; 23.2 m
-    plain); online 2D 3.27 m, 3D 8.00 m, 3-sigma coverage 100 / 100 / 100 % (3.34 / 8.81 m
-    with the screened ranges kept as readings; 3.38 / 9.02 m with the fix unscreened)
-    (--no-ground-vehicle: 4.00 / 12.1 m; GPS only, Gaussian, as the converter read it
-    before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
+    plain); online 2D 3.19 m, 3D 7.98 m, 3-sigma coverage 99 / 100 / 100 % (3.19 / 8.77 m
+    with the screened ranges kept as readings; a clock per constellation, --clock-per-system,
+    3.27 / 8.00 m) (--no-ground-vehicle: 3.54 / 10.47 m; GPS only, Gaussian, as the converter
+    read it before: 26.5 / 50.8 m, 66 / 84 / 60 %)."""
     from typer.testing import CliRunner
     from allsource.cli import app
     d, o = shared_data / DATA19, tmp_path / "o"
@@ -210,8 +210,8 @@ def test_height_option_of_dataset_rinex():
 def test_urbannav_2019_with_the_vehicle_height(shared_data, tmp_path):
     """--height 7:5 (the road's ellipsoidal height known to 5 m; the truth's runs 4.7-14.1 m)
     with the ground vehicle's defaults and every range a reading (`dataset rinex` keeps
-    the screened ones with --height): measured online 2D 2.96 m, 3D 3.89 m (8.00 m
-    without it), coverage 100 / 100 / 81 % (3.61 / 4.41 m with the screened ranges out)."""
+    the screened ones with --height): measured online 2D 2.78 m, 3D 3.76 m (7.98 m
+    without it), coverage 100 / 100 / 81 % (a clock per constellation: 2.96 / 3.89 m)."""
     from allsource.datasets.rinex import load_rinex
     from allsource.datasets.gnss_truth import read_truth
     from allsource.gnss.rinex import obs_time_span
