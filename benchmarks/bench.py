@@ -119,6 +119,55 @@ def replay(est: Estimator):
     return b, time.thread_time() - c0
 
 
+def parse_sensor_sets(text: str) -> list[list[str]]:
+    """'imu,gps;imu,gps,baro' -> [['imu', 'gps'], ['imu', 'gps', 'baro']]; ValueError on an empty set."""
+    sets = [[x.strip() for x in part.split(",") if x.strip()] for part in text.split(";")]
+    if len(sets) < 2 or not all(sets):
+        raise ValueError(f"sensor sets are ';'-separated lists of comma-separated ids, two at least (got {text!r})")
+    return sets
+
+
+def run_sensor_sets(scenario: str, sets: list[list[str]], duration_s: float | None = None,
+                    seed: int | None = None, repeats: int = 2, echo=None) -> dict:
+    """Fixed-lag runs of each sensor set of a scenario, alternated `repeats` times in
+    this process: the per-update CPU of each set pooled over its runs, and its p50 over
+    the first set's (the machine's drift falls on every set alike)."""
+    from allsource.evaluation.metrics import Reference, error_stats
+    from .bench_raw import machine_anchor
+    sc = _scenario(scenario, duration_s, seed)
+    sims = [simulate(sc, s) for s in sets]
+    anchor_before = machine_anchor()
+    cpu: list[list[np.ndarray]] = [[] for _ in sets]
+    rows = [{} for _ in sets]
+    for rep in range(repeats):
+        for i, sim in enumerate(sims):
+            r = timed_run(sim.rig, sim.measurements, "fixed_lag")
+            est = r.pop("estimator")
+            cpu[i].append(r["cpu"])
+            if rep == 0:
+                sols = est.solutions
+                st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols],
+                                 Reference.from_truth(sim.truth), None, [s.position_cov for s in sols])
+                rows[i] = {"sensors": [s.id for s in sim.rig.sensors], "states": est.n_states,
+                           "states_in_window": len(est.timeline), "online_rms_m": st.rms_m,
+                           "rejections": sum(est.rejections.values())}
+            rows[i].setdefault("run_cpu_s", []).append(r["cpu_s"])
+            if echo:
+                echo(f"run {rep + 1}/{repeats}, {','.join(sets[i])}: p50 {1e3 * np.median(r['cpu']):.2f} ms")
+            del est
+    for row, c in zip(rows, cpu):
+        row["update_cpu_ms"] = _stats_ms(np.concatenate(c))
+        row["update_cpu_p50_ms_per_run"] = [float(1e3 * np.median(x)) for x in c]
+    base = rows[0]["update_cpu_ms"]["p50"]
+    for row in rows:
+        row["p50_over_first"] = row["update_cpu_ms"]["p50"] / base
+    return {"scenario": sc.name, "seed": sc.seed, "duration_s": sims[0].truth.duration, "repeats": repeats,
+            "sets": rows, "machine": {"anchor_before": anchor_before, "anchor_after": machine_anchor()},
+            "notes": "update_cpu_ms: main-thread CPU per periodic update of the fixed-lag runs, pooled over the "
+                     "repeats; the sets' runs alternate in one process; machine.anchor_*: bench_raw."
+                     "machine_anchor's per-update CPU before and after"}
+
+
 RAW_SENSORS = {"imu", "gps", "baro", "compass", "odom"}   # the demo's, which bench_raw.py builds by hand
 
 

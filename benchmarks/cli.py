@@ -37,6 +37,7 @@ def _sensor_list(s: Optional[str]):
                                  "allsource bench --startup --out out/startup.json",
                                  "allsource bench --contract 1000 --out out/contract.json",
                                  "allsource bench --sweep lag --lags 2,5,10,30 --out out/lags.json",
+                                 "allsource bench --sensors 'imu,gps;imu,gps,baro,compass,odom' --out out/sets.json",
                                  "allsource bench --sweep lag --rig rig.yaml --log log.csv --truth truth.tum"))
 def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to write"),
           print_json: bool = typer.Option(False, "--print", help="also print the JSON on stdout"),
@@ -44,7 +45,10 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                        "`--version` and `run --help` (fresh processes of the installed "
                                        "command), the interpreter's own start and the machine anchor"),
           scenario: str = typer.Option("demo", help="scenario to run: demo, scenario1, cameras, ... or a YAML file"),
-          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all)"),
+          sensors: Optional[str] = typer.Option(None, help="comma-separated sensor ids (default: all); "
+                                                "several sets ';'-separated: instead, fixed-lag runs of each "
+                                                "set alternated in one process, per-update CPU against the "
+                                                "first set's"),
           duration: Optional[float] = typer.Option(None, help="set the route to this many seconds"),
           seed: Optional[int] = typer.Option(None, help="the scenario's random seed"),
           smoother: str = typer.Option("both", help="fixed (fixed-lag), full (full history), or both"),
@@ -195,6 +199,9 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['passed']} of {len(rep['seeds'])} seeds within {rep['limit']:g}x their clean RMS "
                       f"({rep['ratio_min']:.3f}-{rep['ratio_max']:.3f}x); wrote {out}")
         raise typer.Exit(0 if rep["passed"] == len(rep["seeds"]) else 1)
+    if sensors and ";" in sensors:
+        _sensor_sets(sensors, scenario, duration, seed, out, print_json)
+        return
     from .bench import run_bench
     if real:
         from .bench_real import run_real_bench   # before the hours of runs
@@ -232,6 +239,19 @@ def _lag_sweep(sweep, lags, rig, log_file, truth, scenario, sensors, duration, s
         _fail(str(e))
     rec = rep["recommendation"]
     _done(out, rep, print_json, "no lag ran" if rec["lag_s"] is None else f"suggested lag {rec['lag_s']:g} s")
+
+
+def _sensor_sets(sensors, scenario, duration, seed, out, print_json) -> None:
+    from .bench import parse_sensor_sets, run_sensor_sets
+    try:
+        sets = parse_sensor_sets(sensors)
+        rep = run_sensor_sets(scenario, sets, duration, seed, echo=lambda s: log.print(s))
+    except ValueError as e:   # a bad set, an unknown sensor id
+        _fail(str(e))
+    a = rep["machine"]
+    _done(out, rep, print_json, "; ".join(f"{','.join(r['sensors'])}: p50 {r['update_cpu_ms']['p50']:.2f} ms "
+                                          f"({r['p50_over_first']:.2f}x)" for r in rep["sets"])
+          + f"; anchor {a['anchor_before']['update_cpu_p50_ms']:.2f}-{a['anchor_after']['update_cpu_p50_ms']:.2f} ms")
 
 
 def _done(out: Path, rep: dict, print_json: bool, summary: str = "") -> None:

@@ -151,12 +151,14 @@ class FactorContext(Protocol):
 
     def state(self, t: float) -> StateKeys:
         """Keys of the state at time t, created (or inserted) if needed. For a
-        sensor that attaches to the nearest state, that state (see offset)."""
+        sensor that attaches to the nearest state or to the grid, that state
+        (see offset)."""
 
     def offset(self, t: float) -> float:
         """t minus the time of the state that state(t) gave: 0 for a reading with
-        its own state; for one attached to the nearest state, the interval the
-        factor must bridge (with the state's velocity, say)."""
+        its own state; for one attached to the nearest state or to the grid, the
+        interval the factor must bridge (with the state's velocity, say: for a
+        grid reading the state has its estimate when `factors` runs)."""
 
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         """Key of this sensor's bias block on `state`, created if needed."""
@@ -251,11 +253,12 @@ class SensorPlugin:
     Params: ClassVar[type[BaseModel] | None] = None
     value_size: ClassVar[int | None] = None  # None: variable length, checked by `check`
     # how a reading meets the timeline: "own_state" (paper III-C: a state at its time),
-    # "nearest" (an existing state within estimator.nearest_state_s; the plugin's factors
-    # then bridge ctx.offset(t)) or "composed" (no state of its own: `factors` only records the
-    # reading, and before_update composes the readings between consecutive states into one
-    # factor per segment, ctx.states and ctx.settled). The first is the type's default; the rig
-    # may pick another
+    # "grid" (the nearest state of the estimator's grid, within state_interval_s / 2; the
+    # plugin's factors then bridge ctx.offset(t)), "nearest" (an existing state within
+    # estimator.nearest_state_s, bridged the same way) or "composed" (no state of its own:
+    # `factors` only records the reading, and before_update composes the readings between
+    # consecutive states into one factor per segment, ctx.states and ctx.settled). The first
+    # is the type's default; the rig may pick another
     attach_modes: ClassVar[tuple[str, ...]] = ("own_state",)
     # True: one reading per time of validity, each with noise of its own (a fix, not one of a
     # time's several ranges or features): a second reading at the same time is refused, and

@@ -83,9 +83,11 @@ class SensorConfig(_Strict):
     cost: Cost = Field(default_factory=Cost, description="what the sensor costs the selection's budget")
     enabled: bool = Field(True, description="false: in the rig, but its readings are not used")
     params: dict = Field(default_factory=dict, description="type-specific, non-noise settings")
-    attach: Literal["own_state", "nearest", "composed"] | None = Field(
-        None, description="own_state: a navigation state per reading; nearest: the nearest existing "
-        "state (high-rate aiding, e.g. the 10 Hz magnetometer); composed: no state of its own, the "
+    attach: Literal["own_state", "grid", "nearest", "composed"] | None = Field(
+        None, description="own_state: a navigation state per reading; grid: the nearest state of the "
+        "estimator's grid, within state_interval_s / 2, bridged by the motion (the barometer); nearest: "
+        "the nearest existing state within nearest_state_s (high-rate aiding, e.g. the 10 Hz "
+        "magnetometer); composed: no state of its own, the "
         "readings between two consecutive states composed into one factor (wheel odometry); None: "
         "the sensor type's default")
 

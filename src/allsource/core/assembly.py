@@ -4,10 +4,13 @@ periodic update seals them into a Transaction for the solver.
 `attach` gives a reading its states (inserting one inside a motion segment if
 it is late, paper III-C), has its plugin make the factors, passes them
 through the innovation gate (or the sensor's noise mixture) into the factor
-book. A sensor that attaches to the nearest state waits until every state near
-its reading exists. At an update, `prepare` makes the fillers, attaches the
-waiting readings, builds the motion segments whose data is complete and runs
-the plugins' before_update hooks; `seal` takes the factors whose variables are
+book. A sensor that attaches to the nearest state, or to the grid's (the
+nearest within half the state interval), waits until every state near its
+reading exists. At an update, `prepare` makes the fillers, attaches the
+waiting nearest-state readings, picks the grid readings' states, builds the
+motion segments whose data is complete, makes the grid readings' factors (their
+bridge reads the state's estimate, which a new state has once its segment is
+built) and runs the plugins' before_update hooks; `seal` takes the factors whose variables are
 ready, with their initial values and window stamps.
 """
 
@@ -52,6 +55,7 @@ class Assembly:
         self.cutoff: float | None = None   # the current update's cutoff, once known
         self.settled = rig.initial.t   # no state at or before it will be made any more (this update's)
         self._deferred: list[Measurement] = []   # readings of nearest-state sensors not attached yet
+        self._gridded: list[Measurement] = []    # readings of grid sensors not attached yet
         self._composed: list[float] = []   # times of the composed readings since the last update's horizon
 
     # ------------------------------------------------------------------ a reading
@@ -86,6 +90,10 @@ class Assembly:
             self._deferred.append(m)
             self.duplicates.remember(m)
             return
+        if m.sensor_id in self.sensors.grid:
+            self._gridded.append(m)
+            self.duplicates.remember(m)
+            return
         if m.sensor_id in self.sensors.composed:   # recorded, no state of its own
             self._composed.append(m.t_valid)
         else:
@@ -116,7 +124,10 @@ class Assembly:
                          else "before the first state")
 
     def _attach_nearest(self, m: Measurement) -> None:
-        s = self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s) or self.graph.state_at(m.t_valid)
+        self._attach_to(m, self.graph.nearest_state(m.t_valid, self.cfg.nearest_state_s)
+                        or self.graph.state_at(m.t_valid))
+
+    def _attach_to(self, m: Measurement, s) -> None:
         plugin = self.sensors.plugins[m.sensor_id]
         self._make_factors(m, plugin, PluginContext(self, plugin, (m.t_valid, s)))
 
@@ -150,10 +161,13 @@ class Assembly:
             g.state_at(newest)
         g.make_fillers(horizon)
         self._attach_deferred(math.inf if final else horizon)
-        self.settled = min([horizon] + [m.t_valid for m in self._deferred])
+        gridded = self._grid_states(math.inf if final else horizon)
+        self.settled = min([horizon] + [m.t_valid for m in self._deferred + self._gridded])
         until = math.inf if final or self.full else horizon
         g.horizon = horizon   # stamps of new plugin variables and of the bias chains' heads
         g.build_segments(math.inf if final else horizon, self.sensors.motion_id in self.sensors.active, until)
+        for m, s in gridded:
+            self._guarded(m, lambda m, s=s: self._attach_to(m, s))
         cutoff = None if self.full or final else horizon - self.cfg.lag_s
         self.cutoff = cutoff   # plugins may ask which states this update marginalizes
         wait = horizon - self.cfg.innovation_gate_hold_s
@@ -180,6 +194,31 @@ class Assembly:
         self._deferred = [m for m in self._deferred if m.t_valid + r > horizon]
         for m in due:
             self._guarded(m, self._attach_nearest)
+
+    def _grid_states(self, horizon: float) -> list[tuple[Measurement, object]]:
+        """The states of the grid readings whose neighbourhood is complete (the
+        horizon half a state interval past them), as (reading, state). The
+        fillers leave no gap longer than state_interval_s up to the horizon, so
+        a state lies within half of it; one of its own only past the last state
+        (the final update)."""
+        r = self.grid_radius
+        due = sorted((m for m in self._gridded if m.t_valid + r <= horizon), key=lambda m: m.t_valid)
+        if not due:
+            return []
+        self._gridded = [m for m in self._gridded if m.t_valid + r > horizon]
+        out = []
+        for m in due:
+            try:
+                out.append((m, self.graph.nearest_state(m.t_valid, r) or self.graph.state_at(m.t_valid)))
+            except Reject as e:   # before the first state
+                self.ledger.reject(m, *e.args)
+        return out
+
+    @property
+    def grid_radius(self) -> float:
+        """How far a grid reading may be from its state: half the state interval
+        (and the merge tolerance, for a reading halfway)."""
+        return 0.5 * self.cfg.state_interval_s + max(self.cfg.state_merge_s, 1e-9)
 
     def seal(self, cutoff: float | None) -> Transaction:
         """The factors whose variables are all ready, their new values and stamps,

@@ -33,6 +33,7 @@ class Plugins:
         self.plugins: dict[str, SensorPlugin] = {}   # every sensor known, active or not
         self.active: set[str] = set()
         self.nearest: set[str] = set()               # sensors whose readings use the nearest state
+        self.grid: set[str] = set()                  # sensors whose readings use the nearest grid state
         self.composed: set[str] = set()              # sensors whose readings make no state (composed)
         self.motion_id: str | None = None
         self.motion = None
@@ -80,6 +81,11 @@ class Plugins:
         self.noise_mixtures.add(sc.id, sc.mixture)
         if mode == "nearest":
             self.nearest.add(sc.id)
+        elif mode == "grid" and self.smoother != "full":
+            # the bridge reads the state's estimate: the fixed lag's commits stop at the data
+            # horizon, so it does not depend on the arrival order; the full history's estimate
+            # does, so there a grid reading keeps a state of its own
+            self.grid.add(sc.id)
         elif mode == "composed":
             self.composed.add(sc.id)
         if sc.enabled:

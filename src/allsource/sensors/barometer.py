@@ -1,6 +1,12 @@
 """Barometer. Value: [pressure_pa]. GTSAM's BarometricFactor with the
 barometer's own bias block (metres of height), carried only on states with
-barometer readings and linked by a random walk (paper III-B). From a bag: a
+barometer readings and linked by a random walk (paper III-B). By default a
+reading makes no state of its own (`attach: grid`): it goes to the nearest
+state of the estimator's grid, its height carried over the offset dt (at most
+state_interval_s / 2) by that state's vertical velocity estimate, h - v_z dt.
+What the bridge leaves out: the velocity's error and the vertical
+acceleration, sigma_vz |dt| + a_z dt^2 / 2, 2.5 cm at 0.05 m/s and 1 cm at
+0.1 m/s^2 over 0.5 s, against the barometer's 0.5 m. From a bag: a
 FluidPressure. Simulated: the standard atmosphere at the true height, plus a
 random-walk bias (its start from sim.truth bias_m) and white noise."""
 
@@ -10,7 +16,7 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..api import BiasBlock, NoiseParams, RosMapping, SensorInfo, SensorPlugin
+from ..api import BiasBlock, NoiseParams, Reject, RosMapping, SensorInfo, SensorPlugin
 from ..sim_api import emit, sample_times
 from . import ros_msgs
 
@@ -32,6 +38,9 @@ class BarometerSensor(SensorPlugin):
     value_size = 1
     template_rate_hz = 5.0
     ros = RosMapping((ros_msgs.FLUID_PRESSURE,), _from_ros, suggested=(ros_msgs.FLUID_PRESSURE,))
+    # 5 Hz readings on 1 Hz states: a state each made the window 4.7x as large (56 states
+    # against 12) for a height a vertical velocity carries over half a second
+    attach_modes = ("grid", "own_state")
 
     def __init__(self, config, rig):
         super().__init__(config, rig)
@@ -55,8 +64,14 @@ class BarometerSensor(SensorPlugin):
 
     def factors(self, m, ctx):
         s = ctx.state(m.t_valid)
-        kb = ctx.bias_key(self.id, s)
         h = self._conv.heightOut(m.value[0] / 1000.0) - self._alt0
+        dt = ctx.offset(m.t_valid)
+        if dt:
+            est = ctx.estimate(s)
+            if est is None:
+                raise Reject("no estimate to bridge", f"state at {s.t:.3f} s has no estimate yet")
+            h -= float(est[1][2]) * dt
+        kb = ctx.bias_key(self.id, s)
         return [gtsam.BarometricFactor(s.pose, kb, self._conv.baroOut(h), self.noise_model([self.noise.sigma_m], m))]
 
     @classmethod
