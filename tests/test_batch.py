@@ -148,8 +148,9 @@ def test_results_table_and_run_folders(small_batch):
         assert all(0.8 <= r[f"coverage_{a}"] <= 1.0 for a in "enu")
         assert r["real_time_factor"] > 1 and r["update_cpu_p99_ms"] >= r["update_cpu_p50_ms"] > 0
         assert r["update_cpu_max_ms"] >= r["update_cpu_p99_ms"] and r["run_cpu_s"] > 0
-        # the 10 s window's states: one a second, and one per reading of the barometer's 5 Hz
-        assert r["states_in_window"] == (56 if "baro" in r["sensors"] else 12)
+        # the 10 s window's states: one a second, with the barometer or without (its 5 Hz
+        # readings attach to the grid; a state each made 56)
+        assert r["states_in_window"] == 12
         assert 0.2 < r["position_sigma_median_m"] < 5.0   # metre-level, like the error
         assert r["aligned_rms_m"] is None   # the truth is in the rig's frame
         assert (out / r["report"]).is_file()

@@ -11,11 +11,16 @@ import pytest
 from allsource.estimator import Estimator
 from allsource.measurement import Measurement as M
 from allsource.rig import parse_rig
+from allsource.sensors.barometer import height_to_pressure_pa
 
 RIG = {"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
        "sensors": [{"id": "imu", "type": "imu", "rate_hz": 100},
                    {"id": "gps", "type": "gps", "rate_hz": 1},
                    {"id": "baro", "type": "barometer", "rate_hz": 5}]}
+# the pressure at the origin's height: a barometer that agrees with the standing GPS (95 kPa,
+# 40 m up, was 8 sigma of the bias prior away, which the innovation gate refused a reading of
+# while the first readings were all on one state)
+P_ORIGIN = height_to_pressure_pa(500.0)
 
 
 def _est(rig=RIG) -> Estimator:
@@ -65,7 +70,7 @@ def _good(t_end=8.0):
         if k % 100 == 1:
             ms.append(M.make("gps", t, [0.0, 0.0, 0.0]))
         if k % 20 == 5:
-            ms.append(M.make("baro", t, [95000.0]))
+            ms.append(M.make("baro", t, [P_ORIGIN]))
     return ms
 
 
@@ -106,7 +111,7 @@ def test_a_reading_older_than_the_window_after_the_updates_it_makes_due_is_refus
     clean = _play(good, rig)
     t = 7.005
     # inside the window now, behind it once the updates due at its arrival (1.5 s ahead) ran
-    bad = M.make("baro", 4.6, [95000.0], t_arrival=t + 1.5)
+    bad = M.make("baro", 4.6, [P_ORIGIN], t_arrival=t + 1.5)
     est = _play(_insert_after(good, t, bad), rig)
     assert dict(est.rejections) == {("baro", "older than the fixed-lag window"): 1}
     assert np.abs(_positions(est) - _positions(clean)).max() <= 1e-9
