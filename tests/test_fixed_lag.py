@@ -24,11 +24,13 @@ def sim120():
 def test_window_stays_bounded_and_the_trajectory_is_whole(sim120):
     res = run(sim120.rig, sim120.measurements)
     est = res.estimator
-    assert est.smoother == "fixed_lag" and est.n_states > 500
-    # 10 s lag at 5 states a second (the barometer), plus the horizon: about 60 states
-    assert len(est.timeline) < 80
+    assert est.smoother == "fixed_lag" and est.n_states > 100
+    # 10 s lag at a state a second (the 5 Hz barometer attaches to the grid), plus the
+    # horizon: 12 states measured
+    assert len(est.timeline) < 20
     assert len(est.motion.samples) < 1500            # raw IMU samples: the window's, not the run's
-    assert est.book.count() < 600 and est.factor_count() > 2000
+    # the window's factors against the run's: measured 117 against 1208
+    assert est.book.count() < 150 and est.factor_count() > 1000
     assert len(res.trajectory) == est.n_states       # marginalized states keep their estimate
     t = [x[0] for x in res.trajectory]
     assert t == sorted(t)
