@@ -5,11 +5,13 @@ What the estimator adds around GTSAM (the input gate, the state graph, the
 factor book, plugin dispatch) is its CPU over this loop's, both run in one
 process. The loop is what a user would write for this one rig and nothing
 else: in-order readings without latency, a state at every distinct time of
-validity of a non-IMU reading (the barometer's 5 Hz makes one at least every
-second, so no fillers are needed), a CombinedImuFactor preintegrated from
-the raw samples (zero-order hold, at the prior bias) once the samples reach
-the next state, GPSFactorArm, BarometricFactor on a bias chain, the yaw and
-speed CustomFactors, `gtsam.IncrementalFixedLagSmoother` with the
+validity of a GPS, compass or odometer reading (1 Hz: no fillers are needed),
+a CombinedImuFactor preintegrated from the raw samples (zero-order hold, at
+the prior bias) once the samples reach the next state, GPSFactorArm, the
+barometer's readings on the nearest state within half a second, once the
+update's time is half a second past them, their height bridged by the
+state's vertical velocity (a BarometricFactor on a bias block per state, the
+blocks chained), the yaw and speed CustomFactors, `gtsam.IncrementalFixedLagSmoother` with the
 estimator's lag and relinearization settings, and at every update the newest
 pose, velocity and position covariance.
 """
@@ -86,6 +88,8 @@ def raw_demo_run(rig, measurements) -> dict:
     imu_t, imu_v = [], []
     built = 0                           # last state whose incoming segment exists
     last_baro = None                    # (time, key) of the newest barometer bias block
+    baro_blocks: dict[int, int] = {}    # state -> its barometer bias block
+    baro_wait: list = []                # barometer readings not attached yet
     n_h = 0
     cpu, sols = [], []
     next_tick = ini.t + 1.0 / cfg.output_rate_hz
@@ -102,17 +106,20 @@ def raw_demo_run(rig, measurements) -> dict:
         return pim
 
     def sensor_factors(i, m):
-        nonlocal last_baro, n_h
-        t = times[i]
         if m.sensor_id == "gps":
             graph.add(gtsam.GPSFactorArm(X(i), m.value, gps_arm, gps_noise))
         elif m.sensor_id == "compass":
             graph.add(yaw_factor(X(i), float(m.value[0]), yaw_noise))
         elif m.sensor_id == "odom":
             graph.add(speed_factor(X(i), V(i), float(m.value[0]), speed_noise))
-        elif m.sensor_id == "baro":
+
+    def baro_factor(i, m, vz):
+        nonlocal last_baro, n_h
+        t = times[i]
+        kb = baro_blocks.get(i)
+        if kb is None:
             n_h += 1
-            kb = H(n_h)
+            kb = baro_blocks[i] = H(n_h)
             values.insert(kb, 0.0)
             stamps[kb] = t
             if last_baro is None:
@@ -121,8 +128,8 @@ def raw_demo_run(rig, measurements) -> dict:
                 graph.add(gtsam.BetweenFactorDouble(last_baro[1], kb, 0.0, gtsam.noiseModel.Isotropic.Sigma(
                     1, n["baro"]["bias_rw"] * math.sqrt(max(t - last_baro[0], 1e-6)))))
             last_baro = (t, kb)
-            h = conv.heightOut(m.value[0] / 1000.0) - alt0
-            graph.add(gtsam.BarometricFactor(X(i), kb, conv.baroOut(h), baro_noise))
+        h = conv.heightOut(m.value[0] / 1000.0) - alt0 - vz * (m.t_valid - t)
+        graph.add(gtsam.BarometricFactor(X(i), kb, conv.baroOut(h), baro_noise))
 
     def tick(T):
         nonlocal built, graph, values, stamps
@@ -141,6 +148,12 @@ def raw_demo_run(rig, measurements) -> dict:
             for m in readings.pop(b, []):
                 sensor_factors(b, m)
             built = b
+        while baro_wait and baro_wait[0].t_valid + 0.5 <= T:
+            m = baro_wait.pop(0)
+            j = bisect.bisect_left(times, m.t_valid, hi=built + 1)
+            i = min((k for k in (j - 1, j) if 0 <= k <= built), key=lambda k: abs(times[k] - m.t_valid))
+            vel = guess[i][1] if i in guess else smoother.calculateEstimateVector(V(i))
+            baro_factor(i, m, float(vel[2]))
         smoother.update(graph, values, stamps)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         isam = smoother.getISAM2()
@@ -162,6 +175,8 @@ def raw_demo_run(rig, measurements) -> dict:
         if m.sensor_id == "imu":
             imu_t.append(m.t_valid)
             imu_v.append(np.asarray(m.value, float))
+        elif m.sensor_id == "baro":
+            baro_wait.append(m)
         else:
             if abs(m.t_valid - times[-1]) > cfg.state_merge_s:
                 times.append(m.t_valid)

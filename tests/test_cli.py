@@ -21,7 +21,8 @@ def test_simulate_run_eval(tmp_path):
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     est = np.loadtxt(tmp_path / "run" / "estimate.tum")
-    assert est.shape[1] == 8 and len(est) > 200  # a state per barometer reading (5 Hz)
+    # a state a second (41 over 40 s): the 5 Hz barometer attaches to the grid
+    assert est.shape[1] == 8 and len(est) == 41
     r = runner.invoke(app, ["eval", str(tmp_path / "run" / "solutions.txt"), str(tmp_path / "sim" / "truth.tum"),
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
