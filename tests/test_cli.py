@@ -27,7 +27,7 @@ def test_simulate_run_eval(tmp_path):
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
-    # the files the CLI wrote give the figure it printed: measured 1.32 m RMS, 100 % 3-sigma cover
+    # the files the CLI wrote give the figure it printed: measured 1.33 m RMS, 100 % 3-sigma cover
     from allsource.evaluation.metrics import Reference, error_stats
     from allsource.trajectory_io import read_solutions, read_tum
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
