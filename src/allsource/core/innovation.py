@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import statistics
 from collections import Counter, deque
 from typing import TYPE_CHECKING
 
@@ -62,7 +63,8 @@ def bound(sigmas: float, dof: int, recent) -> float:
     (an IMU noise set too low) is not something a single reading can be an
     outlier from: only a reading far out of line with the sensor's own recent
     innovations is."""
-    scale = max(1.0, float(np.median(recent))) if len(recent) >= MIN_HISTORY else 1.0
+    # statistics' median: numpy's takes 15 us on 20 floats, per reading (in the update for a grid sensor)
+    scale = max(1.0, statistics.median(recent)) if len(recent) >= MIN_HISTORY else 1.0
     return threshold(sigmas, dof) * scale
 
 
