@@ -75,3 +75,24 @@ def test_the_replay_refreshes_where_a_camera_run_did():
     assert keys and set(keys) <= set(r.keys())
     err = max(np.max(np.abs(a.atPose3(k).translation() - r.atPose3(k).translation())) for k in keys)
     assert err < 1e-9, err
+
+
+def test_sensor_sets_parse_and_refuse_one_set():
+    from benchmarks.bench import parse_sensor_sets
+    assert parse_sensor_sets("imu,gps; imu,gps,baro") == [["imu", "gps"], ["imu", "gps", "baro"]]
+    for bad in ("imu,gps", "imu,gps;", ";imu"):
+        with pytest.raises(ValueError, match="two at least"):
+            parse_sensor_sets(bad)
+
+
+@pytest.mark.slow
+def test_sensor_sets_alternate_in_one_process():
+    from benchmarks.bench import run_sensor_sets
+    rep = run_sensor_sets("demo", [["imu", "gps"], ["imu", "gps", "baro"]], duration_s=20.0, repeats=2)
+    first, second = rep["sets"]
+    assert first["sensors"] == ["imu", "gps"] and second["sensors"] == ["imu", "gps", "baro"]
+    assert first["p50_over_first"] == 1.0 and second["p50_over_first"] > 0
+    for row in rep["sets"]:
+        assert len(row["update_cpu_p50_ms_per_run"]) == len(row["run_cpu_s"]) == 2
+        assert row["states_in_window"] == 12 and row["rejections"] == 0   # the barometer on the grid
+        assert 0.2 < row["online_rms_m"] < 3.0
