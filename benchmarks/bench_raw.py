@@ -123,7 +123,8 @@ def raw_demo_run(rig, measurements) -> dict:
             values.insert(kb, 0.0)
             stamps[kb] = t
             if last_baro is None:
-                graph.add(gtsam.PriorFactorDouble(kb, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, n["baro"]["bias_prior_m"])))
+                graph.add(gtsam.PriorFactorDouble(kb, 0.0, gtsam.noiseModel.Isotropic.Sigma(
+                    1, n["baro"]["bias_prior_m"])))
             else:
                 graph.add(gtsam.BetweenFactorDouble(last_baro[1], kb, 0.0, gtsam.noiseModel.Isotropic.Sigma(
                     1, n["baro"]["bias_rw"] * math.sqrt(max(t - last_baro[0], 1e-6)))))
