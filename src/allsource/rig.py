@@ -85,11 +85,11 @@ class SensorConfig(_Strict):
     params: dict = Field(default_factory=dict, description="type-specific, non-noise settings")
     attach: Literal["own_state", "grid", "nearest", "composed"] | None = Field(
         None, description="own_state: a navigation state per reading; grid: the nearest state of the "
-        "estimator's grid, within state_interval_s / 2, bridged by the motion (the barometer); nearest: "
-        "the nearest existing state within nearest_state_s (high-rate aiding, e.g. the 10 Hz "
-        "magnetometer); composed: no state of its own, the "
-        "readings between two consecutive states composed into one factor (wheel odometry); None: "
-        "the sensor type's default")
+        "estimator's grid, within state_interval_s / 2, bridged by the state's velocity (the "
+        "barometer; the full-history smoother gives it a state of its own); nearest: the nearest "
+        "existing state within nearest_state_s (high-rate aiding, e.g. the 10 Hz magnetometer); "
+        "composed: no state of its own, the readings between two consecutive states composed into "
+        "one factor (wheel odometry); None: the sensor type's default")
 
     @property
     def has_mixture(self) -> bool:

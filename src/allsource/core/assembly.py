@@ -8,10 +8,11 @@ book. A sensor that attaches to the nearest state, or to the grid's (the
 nearest within half the state interval), waits until every state near its
 reading exists. At an update, `prepare` makes the fillers, attaches the
 waiting nearest-state readings, picks the grid readings' states, builds the
-motion segments whose data is complete, makes the grid readings' factors (their
-bridge reads the state's estimate, which a new state has once its segment is
-built) and runs the plugins' before_update hooks; `seal` takes the factors whose variables are
-ready, with their initial values and window stamps.
+motion segments whose data is complete, makes the grid readings' factors
+(their bridge reads the state's estimate, which a new state has once its
+segment is built) and runs the plugins' before_update hooks; `seal` takes the
+factors whose variables are ready, with their initial values and window
+stamps.
 """
 
 from __future__ import annotations
