@@ -101,9 +101,10 @@ def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
 @pytest.mark.slow
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     """On the demo's five sensors the bench runs bench_raw.py's hand-written GTSAM loop too.
-    It builds the same graph (same factor types and window), so it gives the same answer:
-    measured 60 s, online RMS 1.178 m (estimator) and 1.153 m (loop: it solves a state once the
-    IMU reaches it, the estimator 0.1 s later, when no sample can fill a hole any more)."""
+    It builds the same graph (same factor types and window, the barometer on the nearest 1 Hz
+    state), so it gives the same answer: measured 60 s, online RMS 1.180 m (estimator) and
+    1.155 m (loop: it solves a state once the IMU reaches it, the estimator 0.1 s later, when
+    no sample can fill a hole any more)."""
     out = tmp_path / "bench.json"
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "60", "--smoother", "fixed", "--no-delayed"])
     assert r.exit_code == 0, r.output

@@ -69,8 +69,9 @@ def test_fixed_lag_in_order_and_delayed_agree(sensors):
     updates the latency allows, so each state leaves the window with the same data
     whatever the arrival order. What is left is iSAM2 taking another path to it: each
     state must leave at a converged linearization point, which the fixed lag's default
-    relinearization threshold of 1 cm gives (measured 0.0 m for IMU + GPS, 1.1e-9 m with
-    five sensors over 60 s; with 5 cm, 6.0e-5 m)."""
+    relinearization threshold of 1 cm gives (measured 0.0 m for IMU + GPS, 3.1e-11 m with
+    five sensors over 60 s, the barometer on the grid; with a state per barometer reading
+    2.6e-9 m, and with 5 cm 6.0e-5 m)."""
     margin = 1e-6
     sim = simulate(_short(60), sensors)
     r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False))
