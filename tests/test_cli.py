@@ -21,12 +21,13 @@ def test_simulate_run_eval(tmp_path):
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     est = np.loadtxt(tmp_path / "run" / "estimate.tum")
-    assert est.shape[1] == 8 and len(est) > 200  # a state per barometer reading (5 Hz)
+    # a state a second (41 over 40 s): the 5 Hz barometer attaches to the grid
+    assert est.shape[1] == 8 and len(est) == 41
     r = runner.invoke(app, ["eval", str(tmp_path / "run" / "solutions.txt"), str(tmp_path / "sim" / "truth.tum"),
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     assert "RMS" in r.output and (tmp_path / "run" / "position_error.png").exists()
-    # the files the CLI wrote give the figure it printed: measured 1.32 m RMS, 100 % 3-sigma cover
+    # the files the CLI wrote give the figure it printed: measured 1.33 m RMS, 100 % 3-sigma cover
     from allsource.evaluation.metrics import Reference, error_stats
     from allsource.trajectory_io import read_solutions, read_tum
     t, p, R, C = read_solutions(tmp_path / "run" / "solutions.txt")
@@ -100,9 +101,10 @@ def test_scenario1_seeds_option_rejects_bad_lists(tmp_path):
 @pytest.mark.slow
 def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     """On the demo's five sensors the bench runs bench_raw.py's hand-written GTSAM loop too.
-    It builds the same graph (same factor types and window), so it gives the same answer:
-    measured 60 s, online RMS 1.178 m (estimator) and 1.153 m (loop: it solves a state once the
-    IMU reaches it, the estimator 0.1 s later, when no sample can fill a hole any more)."""
+    It builds the same graph (same factor types and window, the barometer on the nearest 1 Hz
+    state), so it gives the same answer: measured 60 s, online RMS 1.180 m (estimator) and
+    1.155 m (loop: it solves a state once the IMU reaches it, the estimator 0.1 s later, when
+    no sample can fill a hole any more)."""
     out = tmp_path / "bench.json"
     r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "60", "--smoother", "fixed", "--no-delayed"])
     assert r.exit_code == 0, r.output
