@@ -214,6 +214,15 @@ class EstimatorConfig(_Strict):
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "
         "9x9 of rotation, position and velocity (one joint marginal per update more)")
+    # GTSAM reads a marginal from the Bayes tree through its root: where the root holds the
+    # landmarks (a camera rig at a stop: 800-900 dimensions) it eliminates them again, cubic
+    # in the root's size, for the newest pose alone (docs/cameras.md, "Cost of the `cameras`
+    # scenario")
+    covariance_readout: Literal["bayes_tree", "window"] = Field(
+        "bayes_tree", description="how the newest state's position covariance is read: from the "
+        "Bayes tree (GTSAM's marginal), or by eliminating the window's linear factors again with the "
+        "states last and the newest state at the end (the same system, a few times faster when the "
+        "window holds hundreds of landmarks, slower for a window of states alone)")
     optimizer: Literal["gauss_newton", "dogleg"] = Field(
         "gauss_newton", description="iSAM2's step: Gauss-Newton, or Powell's dogleg (a trust region: a "
         "step that would increase the error is shortened)")

@@ -64,6 +64,11 @@ class Backend(Protocol):
     def marginal_covariance(self, key: int) -> np.ndarray:
         ...
 
+    def window_marginal_covariance(self, key: int, later: list[int], last: list[int]) -> np.ndarray:
+        """The marginal covariance of `key` (one of `last`) from the window's factors
+        linearized where the backend holds them, eliminated afresh: the keys of `later`
+        after all others, then those of `last`, in their order."""
+
     def joint_marginal_information(self, keys: list[int]) -> np.ndarray:
         ...
 
@@ -134,6 +139,24 @@ class _Isam2Readout:
             return np.linalg.inv(self._isam.marginalFactor(key).information())
         except RuntimeError:
             return self._isam.marginalCovariance(key)
+
+    def window_marginal_covariance(self, key: int, later: list[int], last: list[int]) -> np.ndarray:
+        # the system the Bayes tree was made from (every factor linearized at the linearization
+        # point; the marginals are linear already), eliminated with the landmarks and other
+        # variables that are not states first: the root then holds the newest states only, and
+        # the marginal is read from it instead of from a root of hundreds of landmarks
+        lin = self._isam.getLinearizationPoint()
+        linear = self._isam.getFactorsUnsafe().linearize(lin)
+        tail = [k for k in last if lin.exists(k)]
+        colamd = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
+            linear, gtsam.KeyVector([k for k in later if lin.exists(k)] + tail))
+        ordering = gtsam.Ordering()
+        for i in range(colamd.size()):
+            if colamd.at(i) not in tail:
+                ordering.push_back(colamd.at(i))
+        for k in tail:
+            ordering.push_back(k)
+        return np.linalg.inv(linear.eliminateMultifrontal(ordering).marginalFactor(key).information())
 
     def joint_marginal_information(self, keys: list[int]) -> np.ndarray:
         return self._isam.jointMarginalInformation(gtsam.KeyVector(keys)).fullMatrix()

@@ -347,7 +347,16 @@ class Solver:
         (the Pose3 marginal is in the body frame)."""
         pose = self.backend.value(s.pose, "calculateEstimatePose3")
         R = pose.rotation().matrix()
-        return R @ self.backend.marginal_covariance(s.pose)[3:, 3:] @ R.T
+        return R @ self._pose_marginal(s)[3:, 3:] @ R.T
+
+    def _pose_marginal(self, s: StateKeys) -> np.ndarray:
+        if self.cfg.covariance_readout == "window":
+            states = [k for w in self.graph.timeline for k in (w.pose, w.vel, *w.motion)]
+            try:
+                return self.backend.window_marginal_covariance(s.pose, states, [s.pose, s.vel, *s.motion])
+            except RuntimeError as e:   # an indeterminate system in this order: the Bayes tree's
+                log.warning("the window's marginal of state %d failed: %s", s.index, str(e).strip().splitlines()[0:1])
+        return self.backend.marginal_covariance(s.pose)
 
     def batch_estimate(self, max_iterations: int = 100) -> gtsam.Values:
         """Converged batch (Levenberg-Marquardt) solution of the graph the

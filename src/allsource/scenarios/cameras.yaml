@@ -21,6 +21,10 @@ estimator:
   # the refreshed window stays well conditioned: Cholesky takes half of QR's time (QR
   # redoes an update Cholesky fails, for that window only; docs/cameras.md)
   factorization: CHOLESKY
+  # the newest pose's covariance from the window eliminated again with the landmarks first:
+  # GTSAM's marginal goes through a Bayes-tree root of hundreds of landmarks at a stop
+  # (docs/cameras.md)
+  covariance_readout: window
 initial:
   position_sigma_m: 0.5
   rotation_sigma_deg: 0.1
