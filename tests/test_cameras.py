@@ -663,3 +663,36 @@ def test_a_cholesky_failure_falls_back_to_qr_for_one_window_only():
     assert est.backend._smoother.params().getFactorization() == "CHOLESKY"
     assert est.backend.refreshes > 0
     assert rms1 < 1.3 * rms0, (rms0, rms1)
+
+
+@pytest.mark.slow
+def test_the_window_readout_gives_the_bayes_trees_covariance():
+    """`covariance_readout: window` (the cameras scenario's) reads the newest pose's
+    covariance by eliminating the window again with the states last: at every update
+    it is the Bayes tree's marginal to 1e-5 relative (cameras seed 20, 40 s, the stop
+    from 35 s in it; measured at most 2e-7, the two eliminations' rounding on an
+    ill-conditioned window), and the positions are those of the Bayes tree's readout."""
+    sc, ids = _scenario(40.0)
+    sc = sc.model_copy(update={"seed": 20})
+    res = simulate(sc, ids)
+    runs = {}
+    for readout in ("window", "bayes_tree"):
+        rig = res.rig.model_copy(update={"estimator": res.rig.estimator.model_copy(
+            update={"covariance_readout": readout})})
+        est = Estimator(rig)
+        worst, checked = 0.0, 0
+        for m in res.measurements:
+            if est.process(m) and readout == "window":
+                s = est.solver.latest_solved()
+                window = est.solver.position_covariance(s)
+                R = est.backend.value(s.pose, "calculateEstimatePose3").rotation().matrix()
+                tree = R @ est.backend.marginal_covariance(s.pose)[3:, 3:] @ R.T
+                worst = max(worst, float(np.abs(window - tree).max() / np.abs(tree).max()))
+                checked += 1
+        est.finish()
+        runs[readout] = np.array([s.pose.translation() for s in est.solutions])
+        if readout == "window":
+            assert checked >= 35, checked
+            assert worst <= 1e-5, worst
+    assert runs["window"].shape == runs["bayes_tree"].shape
+    assert np.array_equal(runs["window"], runs["bayes_tree"])
