@@ -4,6 +4,7 @@ giving way to QR) so the states still get solved and the run goes on."""
 
 import logging
 
+import numpy as np
 import pytest
 
 from allsource.core.transaction import Transaction
@@ -14,9 +15,9 @@ from allsource.rig import parse_rig
 DROPPED = ("gps", "dropped: iSAM2 update failed")
 
 
-def _rig(factorization="QR"):
+def _rig(factorization="QR", **estimator):
     return parse_rig({"origin": {"lat_deg": 48.0, "lon_deg": 11.0, "alt_m": 500.0},
-                      "estimator": {"factorization": factorization},
+                      "estimator": {"factorization": factorization, **estimator},
                       "sensors": [{"id": "gps", "type": "gps", "rate_hz": 5}]})
 
 
@@ -89,3 +90,28 @@ def test_an_empty_transaction_commits_nothing():
     est = Estimator(_rig())
     assert est.solver.commit(Transaction()) is None
     assert est.last_update is None and not est.failed_updates
+
+
+def _covariances(rig, monkeypatch=None):
+    est = Estimator(rig)
+    if monkeypatch is not None:   # the window's elimination raises, as on an indeterminate system
+        def fail(*args, **kw):
+            raise RuntimeError("Indeterminate linear system detected near x3")
+        monkeypatch.setattr(est.backend, "window_marginal_covariance", fail)
+    for m in _fixes(0.0, 14.8):
+        est.process(m)
+    est.advance(15.0)
+    return [s.position_cov for s in est.solutions]
+
+
+def test_the_window_readout_is_the_bayes_trees_and_falls_back_to_it(monkeypatch):
+    """`covariance_readout: window` on a window of states alone: the Bayes tree's
+    covariance at every update (the fixed lag's 10 s window full after 10 s), and the
+    Bayes tree's exactly where the window's elimination fails."""
+    tree = _covariances(_rig())
+    window = _covariances(_rig(covariance_readout="window"))
+    assert len(window) == len(tree) == 15
+    for a, b in zip(window, tree):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=0.0)
+    fallen = _covariances(_rig(covariance_readout="window"), monkeypatch)
+    assert all(np.array_equal(a, b) for a, b in zip(fallen, tree))

@@ -355,7 +355,8 @@ class Solver:
             try:
                 return self.backend.window_marginal_covariance(s.pose, states, [s.pose, s.vel, *s.motion])
             except RuntimeError as e:   # an indeterminate system in this order: the Bayes tree's
-                log.warning("the window's marginal of state %d failed: %s", s.index, str(e).strip().splitlines()[0:1])
+                log.warning("the window's marginal of state %d failed: %s", s.index,
+                            str(e).strip().splitlines()[0:1])
         return self.backend.marginal_covariance(s.pose)
 
     def batch_estimate(self, max_iterations: int = 100) -> gtsam.Values:
