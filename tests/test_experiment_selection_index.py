@@ -123,6 +123,18 @@ def test_dead_reckoned_variance_by_hand():
     assert si.INDICES["dead_reckoning"][1](still, 120.0) == si.INDICES["inv_pos_cov_ahead"][1](still, 120.0)
 
 
+def test_dead_reckoned_variance_in_3d():
+    """The same, with the vertical: 376 m^2 horizontal and 2100 m^2 vertical ahead
+    (a planar lidar sees no height) gives 2476 + 168.3003 m^2; window figures kept
+    before the probe kept the vertical give no index (NaN), not a wrong one."""
+    w = {"pos_cov_ahead_trace_xy": 376.0, "pos_cov_ahead_trace": 2476.0, "speed_mps": 7.49, "yaw_var": 3.0e-4}
+    assert si.dead_reckoned_variance_3d(w) == pytest.approx(2644.3003, rel=1e-12)
+    assert si.INDICES["dead_reckoning_3d"][1](w, 120.0) == pytest.approx(1 / 2644.3003, rel=1e-12)
+    old = {k: v for k, v in w.items() if k != "pos_cov_ahead_trace"}
+    assert math.isnan(si.INDICES["dead_reckoning_3d"][1](old, 120.0))
+    assert math.isnan(si.INDICES["velocity_3d"][1](old, 120.0))
+
+
 def test_tables_from_a_study_do_not_write_into_it(study):
     out, _ = study
     with pytest.raises(ValueError, match="read only"):

@@ -73,6 +73,7 @@ def probe(est, states) -> dict:
             "velocity": velocity_information(est, last),
             "pos_cov_max_eig": float(np.linalg.eigvalsh(P)[-1]),
             "pos_cov_ahead_trace_xy": float(np.trace(ahead[:2, :2])),
+            "pos_cov_ahead_trace": float(np.trace(ahead)), "vel_trace": float(np.trace(V)),
             "vel_trace_xy": float(np.trace(V[:2, :2])), "yaw_var": float(cov[2, 2]), "speed_mps": speed}
 
 
@@ -86,6 +87,14 @@ def dead_reckoned_variance(w: dict) -> float:
     heading terms both take 1/3, so their ratio stays; only P and C would weigh
     more, and the window figures do not keep them apart)."""
     return w["pos_cov_ahead_trace_xy"] + (w["speed_mps"] * HORIZON_S) ** 2 * w["yaw_var"]
+
+
+def dead_reckoned_variance_3d(w: dict) -> float:
+    """dead_reckoned_variance with the vertical too: a subset that holds the
+    horizontal and lets the height go (a planar lidar's) is judged by the 3-D
+    error the full runs are ranked by. NaN for window figures kept before the
+    probe kept the vertical."""
+    return w.get("pos_cov_ahead_trace", math.nan) + (w["speed_mps"] * HORIZON_S) ** 2 * w["yaw_var"]
 
 
 def _inv(x: float) -> float:
@@ -114,6 +123,11 @@ INDICES = {
     "dead_reckoning": (f"1 / horizontal position variance dead-reckoned {HORIZON_S:g} s after the window, with "
                        "the heading: tr[P + H(C + C^T) + H^2 V]_xy + (v H)^2 var(yaw)",
                        lambda w, route_s: _inv(dead_reckoned_variance(w))),
+    "velocity_3d": ("1 / trace of the 3-D velocity covariance at the window's end",
+                    lambda w, route_s: _inv(w.get("vel_trace", math.nan))),
+    "dead_reckoning_3d": (f"1 / 3-D position variance dead-reckoned {HORIZON_S:g} s after the window, with "
+                          "the heading: tr[P + H(C + C^T) + H^2 V] + (v H)^2 var(yaw)",
+                          lambda w, route_s: _inv(dead_reckoned_variance_3d(w))),
 }
 RANKINGS = {"paper": "the paper's heuristic (no absolute tier)", "today": "absolute first (today's)"}
 
