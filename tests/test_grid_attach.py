@@ -4,14 +4,14 @@ import gtsam
 import numpy as np
 import pytest
 
+from arrival_order import runs_in_both_orders
+
 from allsource.api import Reject, StateKeys
 from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
 from allsource.measurement import Measurement
 from allsource.rig import parse_rig
-from allsource.runner import run
 from allsource.sensors.barometer import BarometerSensor, height_to_pressure_pa
-from allsource.sim.delivery import with_latency
 from allsource.sim.scenario import load_scenario, simulate
 
 SENSORS = ["imu", "gps", "baro", "compass", "odom"]
@@ -111,15 +111,10 @@ def test_grid_attachment_does_not_depend_on_the_arrival_order():
     """A grid reading waits until the horizon is half a state interval past it, and its
     bridge reads an estimate that the fixed lag's commits, stopped at the data horizon,
     make the same whatever the order."""
-    sim = _demo(40.0)
-    r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=5, delayed=False))
-    r_d = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=5, delayed=True))
+    r_in, r_d, gap = runs_in_both_orders(_demo(40.0), 2.0, seed=5)
     assert not r_in.rejections and not r_d.rejections
     assert r_in.estimator.n_states == r_d.estimator.n_states == 41
-    a = {round(t, 6): p.translation() for t, p, _ in r_in.estimator.trajectory(batch=True)}
-    b = {round(t, 6): p.translation() for t, p, _ in r_d.estimator.trajectory(batch=True)}
-    assert a.keys() == b.keys()
-    assert max(np.linalg.norm(a[t] - b[t]) for t in a) < 1e-6
+    assert gap < 1e-6
 
 
 def test_a_sensor_that_cannot_bridge_is_refused_the_grid():

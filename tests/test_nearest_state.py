@@ -1,12 +1,11 @@
 """High-rate aiding readings attached to the nearest state (rig `attach`)."""
 
-import numpy as np
 import pytest
+
+from arrival_order import runs_in_both_orders
 
 from allsource.estimator import Estimator
 from allsource.evaluation.metrics import Reference, error_stats
-from allsource.runner import run
-from allsource.sim.delivery import with_latency
 from allsource.sim.scenario import load_scenario, simulate
 
 SENSORS = ["imu", "mag", "compass", "odom"]
@@ -51,14 +50,9 @@ def test_magnetometer_costs_no_state_and_gives_the_same_answer():
 @pytest.mark.slow
 def test_nearest_attachment_does_not_depend_on_the_arrival_order():
     """A reading waits until every state within nearest_state_s of it is known."""
-    sim = _sim(40.0)
-    r_in = run(*with_latency(sim.rig, sim.measurements, 0.5, seed=3, delayed=False))
-    r_d = run(*with_latency(sim.rig, sim.measurements, 0.5, seed=3, delayed=True))
+    r_in, r_d, gap = runs_in_both_orders(_sim(40.0), 0.5, seed=3)
     assert not r_in.rejections and not r_d.rejections
-    a = {round(t, 6): p.translation() for t, p, _ in r_in.estimator.trajectory(batch=True)}
-    b = {round(t, 6): p.translation() for t, p, _ in r_d.estimator.trajectory(batch=True)}
-    assert a.keys() == b.keys()
-    assert max(np.linalg.norm(a[t] - b[t]) for t in a) < 1e-6
+    assert gap < 1e-6
 
 
 def test_a_sensor_that_cannot_bridge_is_refused_nearest():
