@@ -4,35 +4,28 @@ import gtsam
 import numpy as np
 import pytest
 
-from arrival_order import runs_in_both_orders
+from attach_support import online_stats, runs_in_both_orders, short_route, with_attach
 
 from allsource.api import Reject, StateKeys
 from allsource.estimator import Estimator
-from allsource.evaluation.metrics import Reference, error_stats
 from allsource.measurement import Measurement
 from allsource.rig import parse_rig
 from allsource.sensors.barometer import BarometerSensor, height_to_pressure_pa
-from allsource.sim.scenario import load_scenario, simulate
 
 SENSORS = ["imu", "gps", "baro", "compass", "odom"]
 ALT0 = 30.0   # the demo's origin
 
 
 def _demo(seconds):
-    sc = load_scenario("demo")
-    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": seconds})})
-    return simulate(sc, SENSORS)
+    return short_route("demo", seconds, SENSORS)
 
 
 def _baro(rig, mode):
-    return rig.model_copy(update={"sensors": [s.model_copy(update={"attach": mode}) if s.id == "baro" else s
-                                              for s in rig.sensors]})
+    return with_attach(rig, "baro", mode)
 
 
 def _online_rms(est, truth):
-    sols = est.solutions
-    return error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(truth),
-                       None, [s.position_cov for s in sols]).rms_m
+    return online_stats(est, truth).rms_m
 
 
 class _Ctx:
@@ -118,8 +111,5 @@ def test_grid_attachment_does_not_depend_on_the_arrival_order():
 
 
 def test_a_sensor_that_cannot_bridge_is_refused_the_grid():
-    sim = _demo(5.0)
-    rig = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"attach": "grid"}) if s.id == "compass"
-                                                 else s for s in sim.rig.sensors]})
     with pytest.raises(ValueError, match="compass.*cannot attach"):
-        Estimator(rig)
+        Estimator(with_attach(_demo(5.0).rig, "compass", "grid"))

@@ -2,30 +2,23 @@
 
 import pytest
 
-from arrival_order import runs_in_both_orders
+from attach_support import online_stats, runs_in_both_orders, short_route, with_attach
 
 from allsource.estimator import Estimator
-from allsource.evaluation.metrics import Reference, error_stats
-from allsource.sim.scenario import load_scenario, simulate
 
 SENSORS = ["imu", "mag", "compass", "odom"]
 
 
 def _sim(seconds=60.0):
-    sc = load_scenario("scenario2")
-    sc = sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": seconds}), "schedule": {}})
-    return simulate(sc, SENSORS)
+    return short_route("scenario2", seconds, SENSORS, schedule={})
 
 
 def _attach(rig, mode):
-    return rig.model_copy(update={"sensors": [s.model_copy(update={"attach": mode}) if s.id == "mag" else s
-                                              for s in rig.sensors]})
+    return with_attach(rig, "mag", mode)
 
 
 def _online(est, truth):
-    sols = est.solutions
-    return error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(truth),
-                       None, [s.position_cov for s in sols])
+    return online_stats(est, truth)
 
 
 @pytest.mark.slow
@@ -56,8 +49,5 @@ def test_nearest_attachment_does_not_depend_on_the_arrival_order():
 
 
 def test_a_sensor_that_cannot_bridge_is_refused_nearest():
-    sim = _sim(5.0)
-    rig = sim.rig.model_copy(update={"sensors": [s.model_copy(update={"attach": "nearest"}) if s.id == "odom"
-                                                 else s for s in sim.rig.sensors]})
     with pytest.raises(ValueError, match="odom.*cannot attach"):
-        Estimator(rig)
+        Estimator(with_attach(_sim(5.0).rig, "odom", "nearest"))
