@@ -168,7 +168,8 @@ def run_sensor_sets(scenario: str, sets: list[list[str]], duration_s: float | No
                      "machine_anchor's per-update CPU before and after"}
 
 
-RAW_SENSORS = {"imu", "gps", "baro", "compass", "odom"}   # the demo's, which bench_raw.py builds by hand
+# the demo's, which bench_raw.py builds by hand: IMU + GPS and any of the others
+RAW_SENSORS = {"imu", "gps", "baro", "compass", "odom"}
 
 
 def overhead(rig, measurements, ref, repeats: int = 2) -> dict:
@@ -312,7 +313,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
             echo(f"  {sm}: p50/p99 {run['update_cpu_ms']['p50']:.1f}/{run['update_cpu_ms']['p99']:.1f} ms, "
                  f"RTF {run['real_time_factor']:.1f}, RMS {st.rms_m:.3f} m")
         del est
-    if "fixed_lag" in smoothers and set(out["sensors"]) == RAW_SENSORS:
+    if "fixed_lag" in smoothers and {"imu", "gps"} <= set(out["sensors"]) <= RAW_SENSORS:
         if echo:
             echo("overhead against the hand-written GTSAM loop (bench_raw.py)")
         out["overhead"] = overhead(sim.rig, [m for m in sim.measurements if m.t_arrival <= 600.0], ref)
@@ -335,7 +336,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                     "updates with the per-update readout (preintegration and factor building are ours); "
                     "rss_mb: [arrival time s, resident MB] through the run (includes the simulation); "
                     "overhead: the estimator's CPU over bench_raw.py's hand-written GTSAM loop building the "
-                    "same graph with the same backend and readout (demo sensors only), alternated in-process; "
+                    "same graph with the same backend and readout (the demo's IMU + GPS and any of its other sensors), alternated in-process; "
                     "machine.anchor_*: bench_raw.machine_anchor's per-update CPU before and after the runs (the "
                     "machine's speed then: issue 16 measured 0.50 ms); history_check (runs of 30 min or more): "
                     "the last 20 minutes' p50 in the whole run over that of a run started 20 minutes before the "

@@ -49,19 +49,20 @@ def H(i):
 
 
 def raw_demo_run(rig, measurements) -> dict:
-    """Run the demo's readings (IMU, gps, baro, compass, odom; in arrival
-    order, no latency) through the hand-written loop."""
+    """Run the demo's readings (IMU, gps and any of baro, compass, odom; in
+    arrival order, no latency) through the hand-written loop."""
     cfg = rig.estimator.resolved("fixed_lag")
     sc = {s.id: s for s in rig.sensors}
     imu_noise = ImuNoiseParams.model_validate(sc["imu"].noise)
     params = preintegration_params(imu_noise)
     bias0 = gtsam.imuBias.ConstantBias()
-    n = {k: sc[k].noise for k in ("gps", "baro", "compass", "odom")}
+    # the rig's sensors among the demo's: IMU + GPS and any of the others
+    n = {k: sc[k].noise for k in ("gps", "baro", "compass", "odom") if k in sc}
     gps_arm = np.asarray(sc["gps"].extrinsic.translation, float)
     gps_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([n["gps"]["sigma_h"]] * 2 + [n["gps"]["sigma_v"]]))
-    baro_noise = gtsam.noiseModel.Isotropic.Sigma(1, n["baro"]["sigma_m"])
-    yaw_noise = gtsam.noiseModel.Isotropic.Sigma(1, math.radians(n["compass"]["sigma_deg"]))
-    speed_noise = gtsam.noiseModel.Isotropic.Sigma(1, n["odom"]["sigma_mps"])
+    baro_noise = "baro" in n and gtsam.noiseModel.Isotropic.Sigma(1, n["baro"]["sigma_m"])
+    yaw_noise = "compass" in n and gtsam.noiseModel.Isotropic.Sigma(1, math.radians(n["compass"]["sigma_deg"]))
+    speed_noise = "odom" in n and gtsam.noiseModel.Isotropic.Sigma(1, n["odom"]["sigma_mps"])
     conv = gtsam.BarometricFactor(0, 1, 101.325, gtsam.noiseModel.Unit.Create(1))
     alt0 = rig.origin.alt_m if rig.origin is not None else 0.0
 
