@@ -199,3 +199,39 @@ def test_the_rig_plane_is_a_state_constraint():
     v.insert(s.pose, gtsam.Pose3(gtsam.Rot3(), np.array([4.0, 5.0, 1.7])))
     # 0.2 m off the plane, sigma 0.01 m: 0.5 * 20^2
     assert f.error(v) == pytest.approx(200.0, rel=1e-9)
+
+
+def _imu_keys(i: int, t: float) -> StateKeys:
+    return StateKeys(i, t, gtsam.symbol("x", i), gtsam.symbol("v", i), (gtsam.symbol("b", i),))
+
+
+@pytest.mark.parametrize("late_sample", [False, True])
+def test_a_segment_reuses_the_gate_s_propagation_only_over_the_same_samples(late_sample):
+    """The innovation gate's propagation over a span is that segment's
+    preintegration when no sample came into it since; with one more sample
+    inside, the segment is integrated again."""
+    rng = np.random.default_rng(3)
+    samples = [(float(t), rng.normal([0.1, -0.2, 9.81], 0.3).tolist(), rng.normal(0, 0.05, 3).tolist())
+               for t in np.arange(0.0, 1.0, 0.01)]
+
+    def model(upto):
+        m = ImuMotionModel(ImuNoiseParams(), None, 2.0, 0.1)
+        for t, acc, gyr in samples:
+            if t < upto:
+                m.add_sample(t, acc, gyr)
+        return m
+    a, b = _imu_keys(0, 0.0), _imu_keys(1, 0.5)
+    reused = model(0.455 if late_sample else 0.5)   # the samples before b.t, all or but the last five
+    reused.propagate(gtsam.Pose3(), np.zeros(3), (gtsam.imuBias.ConstantBias(),), a.t, b.t)
+    propagated = reused._propagated[(a.t, b.t)][0]
+    for t, acc, gyr in samples:
+        if t > reused.samples.last_time:
+            reused.add_sample(t, acc, gyr)
+    fresh = model(1.0)
+    seg, ref = reused.segment(a, b, 10.0, True), fresh.segment(a, b, 10.0, True)
+    # a reused preintegration, or a fresh one: the same, bit for bit
+    assert np.array_equal(seg.pim.preintMeasCov(), ref.pim.preintMeasCov())
+    assert np.array_equal(seg.pim.deltaPij(), ref.pim.deltaPij())
+    assert (seg.pim is propagated) == (not late_sample)
+    assert seg.pim.deltaTij() == pytest.approx(0.5, abs=1e-12)
+    assert not reused._propagated   # taken, or found stale and dropped

@@ -148,6 +148,8 @@ class ImuMotionModel:
         self.samples = ImuSamples()
         self._cache: dict[tuple[float, float], gtsam.PreintegratedCombinedMeasurements] = {}
         self._prop: tuple | None = None   # (ta, tb, preintegration, reusable) of the last propagate()
+        # propagations that may serve as a segment's preintegration, with the samples they used
+        self._propagated: dict[tuple[float, float], tuple] = {}
         # over a hole in the samples: constant velocity, the bias held by its random walk
         self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad, self.variables)
 
@@ -170,8 +172,9 @@ class ImuMotionModel:
 
     def purge(self, t: float) -> None:
         self.samples.drop_before(t)
-        for k in [k for k in self._cache if k[0] < t]:
-            del self._cache[k]
+        for cache in (self._cache, self._propagated):
+            for k in [k for k in cache if k[0] < t]:
+                del cache[k]
 
     def propagate(self, pose, vel, own, ta: float, tb: float):
         """Preintegrate the samples after ta (the last one held to tb). Predictions
@@ -179,9 +182,16 @@ class ImuMotionModel:
         extend one preintegration instead of redoing it."""
         c = self._prop
         if c is not None and c[0] == ta and c[1] <= tb and c[3]:
-            pim = self._integrate(c[1], tb, c[2]) if tb > c[1] else c[2]
+            if tb > c[1]:
+                self._propagated.pop((c[0], c[1]), None)   # extended in place: no longer that span's
+                pim = self._integrate(c[1], tb, c[2])
+            else:
+                pim = c[2]
         else:
             pim = self._integrate(ta, tb)
+            # the innovation gate predicts a reading's state from the latest solved one: that
+            # span is often the next segment, whose preintegration this then is
+            self._propagated[(ta, tb)] = (pim, self._used(ta, tb))
         # reusable only if no sample was held past the data (later samples would change it)
         self._prop = (ta, tb, pim, tb <= self.samples.last_time)
         nav = pim.predict(gtsam.NavState(pose, vel), own[0])
@@ -222,8 +232,24 @@ class ImuMotionModel:
         key = (a.t, b.t)
         pim = self._cache.get(key)
         if pim is None:
-            pim = self._cache[key] = self._integrate(a.t, b.t)
+            done = self._propagated.pop(key, None)
+            # a propagation over the same samples is the same preintegration, bit for bit
+            # (unless propagate() may still extend it in place)
+            reuse = (done is not None and done[1] == self._used(a.t, b.t)
+                     and not (self._prop is not None and self._prop[2] is done[0] and self._prop[3]))
+            pim = self._cache[key] = done[0] if reuse else self._integrate(a.t, b.t)
         return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.motion[0], b.motion[0], pim)])
+
+    def _used(self, ta: float, tb: float) -> tuple:
+        """What _integrate(ta, tb) reads: the times of its first sample and of the
+        last one before tb. Samples only come in time order, so the same two
+        times mean the same samples in between."""
+        t = self.samples.t
+        if not len(t):
+            return ()
+        k0 = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
+        k1 = int(np.searchsorted(t, tb, side="left")) - 1
+        return float(t[k0]), float(t[k1]) if k1 >= 0 else None
 
     def _integrate(self, ta: float, tb: float, pim=None):
         """Preintegrate [ta, tb] (into `pim` when given: it continues one that ends at ta)."""
