@@ -115,3 +115,45 @@ def test_a_duplicate_is_refused_and_counted_once():
     assert est.clock == 0.6
     est.finish()
     assert est.factor_count("gps") == 1 and est.factor_count("barometer") == 1
+
+
+def _full_checks_pass(m, plugin, clock, cfg) -> bool:
+    from allsource.core.input_gate import check_age, check_arrival, check_reading, unknown_covariance
+    try:
+        check_arrival(m, clock, cfg)
+        if unknown_covariance(m):
+            return False   # taken, but with the rig's noise: not as it is
+        check_reading(m, plugin, True)
+        check_age(m, clock, cfg)
+    except Reject:
+        return False
+    return True
+
+
+def test_the_cheap_test_of_a_reading_passes_only_what_every_check_passes(intake):
+    """input_gate.passes, the intake's test of the common case, never takes a
+    reading one of the checks would refuse or change: times, values and
+    covariances at and past each bound, in every type the contract names."""
+    from allsource.core.input_gate import VALUE_LIMIT, passes
+    cfg, plugin = intake.cfg, intake.sensors.plugins["gps"]
+    clock = 100.0
+    times = [100.0, 99.0, 100.0 - 1e-9, 100.0 - 2e-9, 100.0 + cfg.max_clock_jump_s,
+             100.0 + cfg.max_clock_jump_s + 1e-6, 100.0 - cfg.max_delay_s, 100.0 - cfg.max_delay_s - 1e-6,
+             math.nan, math.inf, -math.inf, 100, 1e300]
+    values = [np.zeros(3), np.full(3, VALUE_LIMIT), np.array([0.0, -VALUE_LIMIT, 1.0]),
+              np.array([0.0, 0.0, VALUE_LIMIT * (1 + 1e-15)]), np.array([1.0, math.nan, 1.0]),
+              np.array([math.nan, 1.0, 1.0]), np.array([1.0, 1.0, math.inf]), np.array([1e308, 1e308, -1e308]),
+              np.zeros(3, np.float32), np.zeros(3, int), np.zeros(3, complex), np.zeros(2), np.zeros(4),
+              np.zeros((3, 1)), np.array([0.0, 0.0, 0.0], ">f8"), [0.0, 0.0, 0.0], np.empty(0)]
+    covariances = [None, np.ones(3), np.zeros(3)]
+    taken = 0
+    for tv in times:
+        for ta in times:
+            for v in values:
+                for c in covariances:
+                    m = M("gps", tv, ta, v, c)
+                    if passes(m, plugin, clock, cfg):
+                        taken += 1
+                        assert _full_checks_pass(m, plugin, clock, cfg), m
+    plain = M("gps", 100.0, 100.0, np.zeros(3))
+    assert passes(plain, plugin, clock, cfg) and taken > 10

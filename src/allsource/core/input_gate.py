@@ -113,6 +113,34 @@ def check_reading(m: Measurement, plugin, active: bool) -> None:
             raise Reject("covariance degenerate (a sigma below 1e-9 or condition number above 1e12)")
 
 
+_F64 = np.dtype(np.float64)
+
+
+def passes(m: Measurement, plugin, clock: float, cfg) -> bool:
+    """True only when check_arrival, unknown_covariance, check_reading and
+    check_age would all take m as it is, for an active sensor's plugin: the
+    common case (float times, a float64 value, no covariance) tested cheaply, as
+    this runs for every reading, IMU samples at 100-1000 Hz among them. False
+    says nothing: those checks then run and name the reason, if there is one."""
+    ta, tv = m.t_arrival, m.t_valid
+    if type(ta) is not float or type(tv) is not float or m.covariance is not None:
+        return False
+    if not (clock - 1e-9 <= ta <= clock + cfg.max_clock_jump_s and tv <= ta + 1e-9
+            and tv >= max(clock, ta) - cfg.max_delay_s and math.isfinite(tv) and math.isfinite(ta)):
+        return False
+    v = m.value
+    if type(v) is not np.ndarray or v.dtype is not _F64 or v.ndim != 1:
+        return False
+    size = plugin.value_size
+    if size is not None and v.size != size:
+        return False
+    if not v.size:
+        return True
+    a = v.tolist()
+    total = sum(a)   # a NaN or an infinity makes it one; so does an overflow (a value far out of range)
+    return total - total == 0.0 and max(a) <= VALUE_LIMIT and min(a) >= -VALUE_LIMIT
+
+
 def check_age(m: Measurement, clock: float, cfg) -> None:
     """Against the clock as it will be once this reading arrived."""
     if m.t_valid < max(clock, m.t_arrival) - cfg.max_delay_s:

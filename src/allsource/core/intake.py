@@ -13,13 +13,13 @@ duplicate, one before the window), so it makes no update due either.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import (UNKNOWN_SENSOR, Repeats, check_age, check_arrival, check_reading, finite_time,
+from .input_gate import (UNKNOWN_SENSOR, Repeats, check_age, check_arrival, check_reading, finite_time, passes,
                          unknown_covariance)
 from .ledger import Ledger, category
 from .plugins import Plugins
@@ -50,23 +50,33 @@ class Intake:
         self._held: list[Measurement] = []   # readings far ahead of the clock, until confirmed
         self._contradicted = 0   # readings since that arrived well before them
 
-    def admit(self, m: Measurement) -> Iterator[Measurement]:
+    def admit(self, m: Measurement) -> Iterable[Measurement]:
         """The readings whose arrival time is confirmed by m, in arrival order
         (held ones, then m itself unless it is held or refused); the clock
         moves to each as it is handed on."""
-        if type(m.sensor_id) is str and m.sensor_id not in self.sensors.plugins:
-            self.ledger.reject(m, UNKNOWN_SENSOR)   # whatever its time: cheap, as junk ids come in floods
-            return
+        m = self._checked(m)
+        if m is None:
+            return ()
+        if self._held:
+            return self._with_held(m)
+        if self._ahead(m):
+            if not self._refused(m):
+                self._held.append(m)   # until another sensor, or advance(), confirms its time
+            return ()
+        return () if self._refused(m) else (self._pass(m),)
+
+    def _checked(self, m: Measurement) -> Measurement | None:
+        """m as taken (float times, the rig's noise for an unknown covariance) once
+        the checks of it on its own passed; None when refused (counted)."""
+        sid = m.sensor_id
+        plugin = self.sensors.plugins.get(sid) if type(sid) is str else None
         try:
-            check_arrival(m, self.clock, self.cfg)
-            if type(m.t_valid) is not float or type(m.t_arrival) is not float:   # an int, a Fraction
-                m = replace(m, t_valid=float(m.t_valid), t_arrival=float(m.t_arrival))
-            plugin = self.sensors.plugins.get(m.sensor_id)
-            if unknown_covariance(m):
-                m = replace(m, covariance=None)
-                self.ledger.substitute(m, RIG_NOISE)
-            check_reading(m, plugin, m.sensor_id in self.sensors.active)
-            check_age(m, self.clock, self.cfg)
+            if plugin is None or sid not in self.sensors.active or not passes(m, plugin, self.clock, self.cfg):
+                if type(sid) is str and plugin is None:
+                    self.ledger.reject(m, UNKNOWN_SENSOR)   # whatever its time: cheap, as junk ids come in floods
+                    return None
+                m = self._checked_in_full(m)
+                plugin = self.sensors.plugins.get(m.sensor_id)
             reason = plugin.check(m)
             if reason:   # a plugin's reason may carry the values: count it by kind
                 raise Reject(category(reason), reason)
@@ -74,16 +84,32 @@ class Intake:
                 self.repeats.check(m)
         except Reject as r:
             self.ledger.reject(m, *r.args)
-            return
+            return None
         except Exception as e:  # a value numpy cannot read, say
             self.ledger.reject(m, f"unreadable reading ({type(e).__name__})", str(e))
-            return
-        if self._held and self._refused(m):   # a refused reading confirms no held one
+            return None
+        return m
+
+    def _checked_in_full(self, m: Measurement) -> Measurement:
+        """input_gate.py's checks one by one, each refusal with its reason."""
+        check_arrival(m, self.clock, self.cfg)
+        if type(m.t_valid) is not float or type(m.t_arrival) is not float:   # an int, a Fraction
+            m = replace(m, t_valid=float(m.t_valid), t_arrival=float(m.t_arrival))
+        plugin = self.sensors.plugins.get(m.sensor_id)
+        if unknown_covariance(m):
+            m = replace(m, covariance=None)
+            self.ledger.substitute(m, RIG_NOISE)
+        check_reading(m, plugin, m.sensor_id in self.sensors.active)
+        check_age(m, self.clock, self.cfg)
+        return m
+
+    def _with_held(self, m: Measurement) -> Iterator[Measurement]:
+        if self._refused(m):   # a refused reading confirms no held one
             return
         yield from self._release(m)
         if self._ahead(m):
             if not self._refused(m):
-                self._held.append(m)   # until another sensor, or advance(), confirms its time
+                self._held.append(m)
             return
         if not self._refused(m):
             yield self._pass(m)

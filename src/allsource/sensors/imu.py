@@ -44,6 +44,7 @@ class ImuSamples:
         self._v = np.empty((1024, 6))
         self._i0 = 0   # first live sample
         self._n = 0    # end of the live samples
+        self.last_time = -math.inf   # of the newest sample (a float: every sample is checked against it)
 
     def __len__(self) -> int:
         return self._n - self._i0
@@ -56,13 +57,9 @@ class ImuSamples:
     def v(self) -> np.ndarray:
         return self._v[self._i0: self._n]
 
-    @property
-    def last_time(self) -> float:
-        return self._t[self._n - 1] if len(self) else -np.inf
-
     def add(self, t: float, acc, gyr=None) -> None:
         """A sample: specific force and angular rate, or one 6-vector [acc, gyr]."""
-        if self._n > self._i0 and t <= self._t[self._n - 1]:
+        if t <= self.last_time:
             raise ValueError(f"IMU sample at {t:.6f} s is not after the previous one ({self.last_time:.6f} s)")
         if self._n == len(self._t):
             live = len(self)
@@ -71,6 +68,7 @@ class ImuSamples:
             t_new[:live], v_new[:live] = self.t, self.v
             self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
         self._t[self._n] = t
+        self.last_time = float(t)
         if gyr is None:
             self._v[self._n] = acc
         else:
@@ -266,14 +264,12 @@ class ImuMotionModel:
         if k < n and t[k] >= tb and tb - ta > 1e-9:   # no sample inside: the next one holds
             pim.integrateMeasurement(v[k, :3], v[k, 3:], tb - ta)
             return pim
-        first = True
-        while k < n and t[k] < tb:
-            start = ta if first else max(t[k], ta)
-            first = False
-            end = min(t[k + 1], tb) if k + 1 < n else tb
-            if end - start > 1e-9:
-                pim.integrateMeasurement(v[k, :3], v[k, 3:], end - start)
-            k += 1
+        k1 = int(np.searchsorted(t, tb, side="left"))   # samples k..k1-1 start before tb
+        # sample k from ta, each later one from its own time (after ta), each until the next or tb
+        dts = np.diff(np.concatenate(([ta], t[k + 1:k1], [tb]))).tolist() if k1 > k else ()
+        for acc, gyr, dt in zip(v[k:k1, :3], v[k:k1, 3:], dts):
+            if dt > 1e-9:
+                pim.integrateMeasurement(acc, gyr, dt)
         return pim
 
 
@@ -301,19 +297,18 @@ class ImuSensor(SensorPlugin):
         est = rig.estimator
         self._model = ImuMotionModel(self.noise, config.extrinsic.pose3(), est.cv_accel_sigma,
                                      math.radians(est.cv_rot_sigma_deg))
+        self._accel_range, self._gyro_range = self.noise.accel_range_mps2, self.noise.gyro_range_radps
 
     def motion_model(self):
         return self._model
 
     def check(self, m):
-        n = self.noise
-        a = m.value.tolist()   # plain floats: this runs 100 times a second
-        if max(abs(a[0]), abs(a[1]), abs(a[2])) > n.accel_range_mps2:
+        a = m.value.tolist()   # plain floats: this runs 100-1000 times a second
+        if max(abs(a[0]), abs(a[1]), abs(a[2])) > self._accel_range:
             return "specific force beyond the IMU's range (accel_range_mps2)"
-        if max(abs(a[3]), abs(a[4]), abs(a[5])) > n.gyro_range_radps:
+        if max(abs(a[3]), abs(a[4]), abs(a[5])) > self._gyro_range:
             return "angular rate beyond the IMU's range (gyro_range_radps)"
-        last = self._model.samples.last_time
-        if last is not None and m.t_valid <= last:
+        if m.t_valid <= self._model.samples.last_time:
             return "IMU sample not after the previous one"
         return None
 
