@@ -144,6 +144,8 @@ class Assembly:
             self._add(m, factors)
 
     def _add(self, m: Measurement, factors: list) -> None:
+        if not factors:   # a composed reading, recorded by its plugin
+            return
         ctx = PluginContext(self, self.sensors.plugins[m.sensor_id])
         for f in factors:
             ctx.add_factor(f, m.t_valid)

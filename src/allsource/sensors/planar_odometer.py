@@ -103,9 +103,11 @@ class PlanarOdometerSensor(SensorPlugin):
         self._readings: list[tuple[float, ...]] = []
         self._rt: list[float] = []      # their times
         self._segments: dict[tuple[int, int], _Segment] = {}
+        n = self.noise
+        self._rig_sigmas = (n.sigma_v_mps, n.sigma_v_mps, n.sigma_wz_radps)   # of a reading without covariance
 
     def check(self, m):
-        vx, vy, wz = (float(x) for x in m.value)
+        vx, vy, wz = m.value.tolist()   # plain floats: this runs for every reading, at up to 100 Hz and more
         if math.hypot(vx, vy) > self.noise.max_speed_mps:
             return f"speed {math.hypot(vx, vy):.4g} m/s beyond max_speed_mps (wrong units?)"
         if abs(wz) > self.noise.max_rate_radps:
@@ -135,7 +137,8 @@ class PlanarOdometerSensor(SensorPlugin):
 
     def factors(self, m, ctx):
         if self.attach_mode == "composed":   # recorded: composed at the update (before_update)
-            entry = (m.t_valid, *(float(x) for x in m.value), *self._sigmas(m))
+            sigmas = self._rig_sigmas if m.covariance is None else tuple(self._sigmas(m).tolist())
+            entry = (m.t_valid, *m.value.tolist(), *sigmas)
             i = bisect.bisect_right(self._readings, entry)
             self._readings.insert(i, entry)
             self._rt.insert(i, m.t_valid)
