@@ -134,6 +134,8 @@ class Assembly:
 
     def _make_factors(self, m: Measurement, plugin: SensorPlugin, ctx: PluginContext) -> None:
         factors = list(plugin.factors(m, ctx))
+        if not factors:   # a composed reading, recorded by its plugin; nothing to gate or wrap
+            return
         mixtures = self.sensors.noise_mixtures
         if m.sensor_id in mixtures:   # not one Gaussian: no chi-square gate
             self._add(m, mixtures.wrap(m.sensor_id, m.t_valid, factors))
@@ -144,8 +146,6 @@ class Assembly:
             self._add(m, factors)
 
     def _add(self, m: Measurement, factors: list) -> None:
-        if not factors:   # a composed reading, recorded by its plugin
-            return
         ctx = PluginContext(self, self.sensors.plugins[m.sensor_id])
         for f in factors:
             ctx.add_factor(f, m.t_valid)
