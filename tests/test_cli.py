@@ -113,6 +113,20 @@ def test_bench_overhead_against_the_hand_written_loop(tmp_path):
     assert abs(ov["estimator_rms_m"] - ov["raw_rms_m"]) < 0.05 * ov["raw_rms_m"], ov
 
 
+@pytest.mark.slow
+def test_bench_overhead_of_imu_and_gps_alone(tmp_path):
+    """`--sensors imu,gps` gets the overhead against the loop too, which then builds IMU +
+    GPS only: measured 60 s, online RMS 1.618 m (estimator) and 1.615 m (loop)."""
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "--out", str(out), "--duration", "60", "--sensors", "imu,gps",
+                            "--smoother", "fixed", "--no-delayed"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(out.read_text())
+    ov = rep["overhead"]
+    assert rep["sensors"] == ["imu", "gps"] and ov["raw_cpu_s"] > 0 and ov["estimator_cpu_s"] > 0
+    assert abs(ov["estimator_rms_m"] - ov["raw_rms_m"]) < 0.05 * ov["raw_rms_m"], ov
+
+
 def test_benchmarks_need_a_source_checkout(tmp_path, monkeypatch):
     """benchmarks/ (the bench, experiments, real-data bench) is not installed: found from
     the current directory or beside an editable install, else a clear error."""
