@@ -188,7 +188,10 @@ class ImuMotionModel:
         else:
             pim = self._integrate(ta, tb)
             # the innovation gate predicts a reading's state from the latest solved one: that
-            # span is often the next segment, whose preintegration this then is
+            # span is often the next segment, whose preintegration this then is. One from an
+            # earlier state is stale: that state's segments were built before a later one was solved
+            for k in [k for k in self._propagated if k[0] < ta]:
+                del self._propagated[k]
             self._propagated[(ta, tb)] = (pim, self._used(ta, tb))
         # reusable only if no sample was held past the data (later samples would change it)
         self._prop = (ta, tb, pim, tb <= self.samples.last_time)
