@@ -134,6 +134,8 @@ class Assembly:
 
     def _make_factors(self, m: Measurement, plugin: SensorPlugin, ctx: PluginContext) -> None:
         factors = list(plugin.factors(m, ctx))
+        if not factors:   # a composed reading, recorded by its plugin; nothing to gate or wrap
+            return
         mixtures = self.sensors.noise_mixtures
         if m.sensor_id in mixtures:   # not one Gaussian: no chi-square gate
             self._add(m, mixtures.wrap(m.sensor_id, m.t_valid, factors))

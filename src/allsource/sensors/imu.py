@@ -44,6 +44,7 @@ class ImuSamples:
         self._v = np.empty((1024, 6))
         self._i0 = 0   # first live sample
         self._n = 0    # end of the live samples
+        self.last_time = -math.inf   # of the newest sample (a float: every sample is checked against it)
 
     def __len__(self) -> int:
         return self._n - self._i0
@@ -56,13 +57,9 @@ class ImuSamples:
     def v(self) -> np.ndarray:
         return self._v[self._i0: self._n]
 
-    @property
-    def last_time(self) -> float:
-        return self._t[self._n - 1] if len(self) else -np.inf
-
     def add(self, t: float, acc, gyr=None) -> None:
         """A sample: specific force and angular rate, or one 6-vector [acc, gyr]."""
-        if self._n > self._i0 and t <= self._t[self._n - 1]:
+        if t <= self.last_time:
             raise ValueError(f"IMU sample at {t:.6f} s is not after the previous one ({self.last_time:.6f} s)")
         if self._n == len(self._t):
             live = len(self)
@@ -71,6 +68,7 @@ class ImuSamples:
             t_new[:live], v_new[:live] = self.t, self.v
             self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
         self._t[self._n] = t
+        self.last_time = float(t)
         if gyr is None:
             self._v[self._n] = acc
         else:
@@ -148,6 +146,8 @@ class ImuMotionModel:
         self.samples = ImuSamples()
         self._cache: dict[tuple[float, float], gtsam.PreintegratedCombinedMeasurements] = {}
         self._prop: tuple | None = None   # (ta, tb, preintegration, reusable) of the last propagate()
+        # propagations that may serve as a segment's preintegration, with the samples they used
+        self._propagated: dict[tuple[float, float], tuple] = {}
         # over a hole in the samples: constant velocity, the bias held by its random walk
         self.bridge = ConstantVelocityModel(cv_accel_sigma, cv_rot_sigma_rad, self.variables)
 
@@ -170,8 +170,9 @@ class ImuMotionModel:
 
     def purge(self, t: float) -> None:
         self.samples.drop_before(t)
-        for k in [k for k in self._cache if k[0] < t]:
-            del self._cache[k]
+        for cache in (self._cache, self._propagated):
+            for k in [k for k in cache if k[0] < t]:
+                del cache[k]
 
     def propagate(self, pose, vel, own, ta: float, tb: float):
         """Preintegrate the samples after ta (the last one held to tb). Predictions
@@ -179,9 +180,19 @@ class ImuMotionModel:
         extend one preintegration instead of redoing it."""
         c = self._prop
         if c is not None and c[0] == ta and c[1] <= tb and c[3]:
-            pim = self._integrate(c[1], tb, c[2]) if tb > c[1] else c[2]
+            if tb > c[1]:
+                self._propagated.pop((c[0], c[1]), None)   # extended in place: no longer that span's
+                pim = self._integrate(c[1], tb, c[2])
+            else:
+                pim = c[2]
         else:
             pim = self._integrate(ta, tb)
+            # the innovation gate predicts a reading's state from the latest solved one: that
+            # span is often the next segment, whose preintegration this then is. One from an
+            # earlier state is stale: that state's segments were built before a later one was solved
+            for k in [k for k in self._propagated if k[0] < ta]:
+                del self._propagated[k]
+            self._propagated[(ta, tb)] = (pim, self._used(ta, tb))
         # reusable only if no sample was held past the data (later samples would change it)
         self._prop = (ta, tb, pim, tb <= self.samples.last_time)
         nav = pim.predict(gtsam.NavState(pose, vel), own[0])
@@ -222,8 +233,24 @@ class ImuMotionModel:
         key = (a.t, b.t)
         pim = self._cache.get(key)
         if pim is None:
-            pim = self._cache[key] = self._integrate(a.t, b.t)
+            done = self._propagated.pop(key, None)
+            # a propagation over the same samples is the same preintegration, bit for bit
+            # (unless propagate() may still extend it in place)
+            reuse = (done is not None and done[1] == self._used(a.t, b.t)
+                     and not (self._prop is not None and self._prop[2] is done[0] and self._prop[3]))
+            pim = self._cache[key] = done[0] if reuse else self._integrate(a.t, b.t)
         return _ImuSegment(pim, [gtsam.CombinedImuFactor(a.pose, a.vel, b.pose, b.vel, a.motion[0], b.motion[0], pim)])
+
+    def _used(self, ta: float, tb: float) -> tuple:
+        """What _integrate(ta, tb) reads: the times of its first sample and of the
+        last one before tb. Samples only come in time order, so the same two
+        times mean the same samples in between."""
+        t = self.samples.t
+        if not len(t):
+            return ()
+        k0 = max(int(np.searchsorted(t, ta, side="right")) - 1, 0)
+        k1 = int(np.searchsorted(t, tb, side="left")) - 1
+        return float(t[k0]), float(t[k1]) if k1 >= 0 else None
 
     def _integrate(self, ta: float, tb: float, pim=None):
         """Preintegrate [ta, tb] (into `pim` when given: it continues one that ends at ta)."""
@@ -240,14 +267,12 @@ class ImuMotionModel:
         if k < n and t[k] >= tb and tb - ta > 1e-9:   # no sample inside: the next one holds
             pim.integrateMeasurement(v[k, :3], v[k, 3:], tb - ta)
             return pim
-        first = True
-        while k < n and t[k] < tb:
-            start = ta if first else max(t[k], ta)
-            first = False
-            end = min(t[k + 1], tb) if k + 1 < n else tb
-            if end - start > 1e-9:
-                pim.integrateMeasurement(v[k, :3], v[k, 3:], end - start)
-            k += 1
+        k1 = int(np.searchsorted(t, tb, side="left"))   # samples k..k1-1 start before tb
+        # sample k from ta, each later one from its own time (after ta), each until the next or tb
+        dts = np.diff(np.concatenate(([ta], t[k + 1:k1], [tb]))).tolist() if k1 > k else ()
+        for acc, gyr, dt in zip(v[k:k1, :3], v[k:k1, 3:], dts):
+            if dt > 1e-9:
+                pim.integrateMeasurement(acc, gyr, dt)
         return pim
 
 
@@ -275,19 +300,18 @@ class ImuSensor(SensorPlugin):
         est = rig.estimator
         self._model = ImuMotionModel(self.noise, config.extrinsic.pose3(), est.cv_accel_sigma,
                                      math.radians(est.cv_rot_sigma_deg))
+        self._accel_range, self._gyro_range = self.noise.accel_range_mps2, self.noise.gyro_range_radps
 
     def motion_model(self):
         return self._model
 
     def check(self, m):
-        n = self.noise
-        a = m.value.tolist()   # plain floats: this runs 100 times a second
-        if max(abs(a[0]), abs(a[1]), abs(a[2])) > n.accel_range_mps2:
+        a = m.value.tolist()   # plain floats: this runs 100-1000 times a second
+        if max(abs(a[0]), abs(a[1]), abs(a[2])) > self._accel_range:
             return "specific force beyond the IMU's range (accel_range_mps2)"
-        if max(abs(a[3]), abs(a[4]), abs(a[5])) > n.gyro_range_radps:
+        if max(abs(a[3]), abs(a[4]), abs(a[5])) > self._gyro_range:
             return "angular rate beyond the IMU's range (gyro_range_radps)"
-        last = self._model.samples.last_time
-        if last is not None and m.t_valid <= last:
+        if m.t_valid <= self._model.samples.last_time:
             return "IMU sample not after the previous one"
         return None
 
