@@ -136,50 +136,6 @@ def test_consecutive_broadcast_messages_agree(shared_data):
         assert np.median(dp) < lim and np.median(dc) < 1.0, (sys, np.median(dp), np.median(dc))
 
 
-@pytest.fixture(scope="module")
-def urbannav():
-    from conftest import SHARED_DATA
-    folder = SHARED_DATA / DATA
-    if not (folder / "2020_06_03_TST_03.obs").exists():
-        pytest.skip(f"real data {folder} is absent")
-    from allsource.datasets.rinex import load_urbannav_tst
-    return {mix: load_urbannav_tst(folder, mixture=mix) for mix in (None, True)}
-
-
-def _errors(t, p, ref_t, ref_p):
-    e = p - np.column_stack([np.interp(t, ref_t, ref_p[:, i]) for i in range(3)])
-    return e, np.linalg.norm(e[:, :2], axis=1), np.linalg.norm(e, axis=1)
-
-
-@pytest.mark.slow
-def test_urbannav_wls_floor_and_fused_solutions(urbannav):
-    """Against the surveyed point: the per-epoch WLS fix (the floor, screened), the
-    graph with pseudo-ranges (those the fix screens out left out) and Doppler, Gaussian,
-    and with the adaptive mixture, on one receiver clock with an inter-system bias per
-    other constellation. Measured: 2D RMS 3.17 / 3.15 / 3.09 m, 3D 6.17 / 5.23 / 4.91 m;
-    3-sigma coverage 100 % (a clock per constellation: 3.17 / 3.08 m 2D, 4.41 / 4.27 m 3D)."""
-    from allsource.runner import run
-    g = urbannav[None]
-    tw, pw = g.extra["wls"]
-    _, hw, dw = _errors(tw, pw, g.truth.t, g.truth.p)
-    assert len(tw) == 157 and np.sqrt(np.mean(hw ** 2)) < 3.4      # the WLS floor itself (3.74 m unscreened)
-    sensors = {s.id for s in g.rig.sensors}
-    assert sensors == {f"{k}_{s}" for k in ("pr", "dr") for s in "CEGR"}
-    out = {}
-    for mix, ds in urbannav.items():
-        res = run(ds.rig, ds.measurements)
-        assert not res.rejections, res.rejections
-        t, p, _, C = res.online()
-        e, h, d = _errors(t, p, ds.truth.t, ds.truth.p)
-        sig = np.sqrt(np.einsum("nii->ni", C))
-        out[mix] = (np.sqrt(np.mean(h ** 2)), np.sqrt(np.mean(d ** 2)), np.mean(np.abs(e) <= 3 * sig, axis=0))
-    (h_g, d_g, cov_g), (h_m, d_m, cov_m) = out[None], out[True]
-    rms_w = np.sqrt(np.mean(dw ** 2))
-    assert h_g < 1.05 * np.sqrt(np.mean(hw ** 2)) and d_g < 0.9 * rms_w       # fusing beats the floor in 3D
-    assert h_m < 0.99 * h_g and d_m < 0.99 * d_g                              # the mixture beats Gaussian
-    assert min(cov_g[:2]) >= 0.9 and min(cov_m[:2]) >= 0.9                    # and stays honest
-
-
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs", f"{DATA}/groundTruth_TST.csv")
 def test_dataset_rinex_command(shared_data, tmp_path, monkeypatch):
@@ -268,8 +224,12 @@ def test_heavy_tailed_mixture_against_cauchy_on_urbannav_2020(shared_data, tmp_p
 @pytest.mark.slow
 @pytest.mark.needs_data(f"{DATA}/2020_06_03_TST_03.obs")
 def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
-    """`allsource bench --gnss`: the UrbanNav table's JSON (WLS, Gaussian, mixture); 3D
-    measured 6.17 / 5.23 / 4.91 m."""
+    """`allsource bench --gnss` against the surveyed point: the per-epoch WLS fix (the
+    floor, screened), the graph with pseudo-ranges (those the fix screens out left out)
+    and Doppler, Gaussian, and with the adaptive mixture, on one receiver clock with an
+    inter-system bias per other constellation. Measured: 2D RMS 3.17 / 3.15 / 3.09 m, 3D
+    6.17 / 5.23 / 4.91 m; 3-sigma coverage 100 % (a clock per constellation: 3.17 / 3.08 m
+    2D, 4.41 / 4.27 m 3D)."""
     import json
     from typer.testing import CliRunner
     from allsource.cli import app
@@ -277,7 +237,12 @@ def test_bench_gnss_writes_the_three_solutions(shared_data, tmp_path):
     assert r.exit_code == 0, r.output
     rep = json.loads((tmp_path / "g.json").read_text())
     assert set(rep) == {"wls", "gaussian", "mixture"} and all(rep[k]["epochs"] >= 150 for k in rep)
-    assert rep["mixture"]["3d"]["rms_m"] < rep["gaussian"]["3d"]["rms_m"] < 0.9 * rep["wls"]["3d"]["rms_m"]
+    w, g, m = rep["wls"], rep["gaussian"], rep["mixture"]
+    assert w["2d"]["rms_m"] < 3.4                                      # the WLS floor itself (3.74 m unscreened)
+    assert g["2d"]["rms_m"] < 1.05 * w["2d"]["rms_m"] and g["3d"]["rms_m"] < 0.9 * w["3d"]["rms_m"]
+    assert m["2d"]["rms_m"] < 0.99 * g["2d"]["rms_m"] and m["3d"]["rms_m"] < 0.99 * g["3d"]["rms_m"]
+    assert min(g["cover_3sigma_enu"][:2]) >= 0.9 and min(m["cover_3sigma_enu"][:2]) >= 0.9   # and stays honest
+    assert not g["rejections"] and not m["rejections"]
 
 
 GEOMETRY = [(0, 70), (45, 30), (100, 50), (160, 20), (200, 60), (250, 35), (300, 25), (340, 45)]
