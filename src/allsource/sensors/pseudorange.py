@@ -295,19 +295,22 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
     def bias_block(self):
         return isb_block(self.noise) if self.shares_clock else clock_block(self.noise)
 
-    def _isb(self, ctx, s, guess: float) -> tuple[int | None, float]:
+    def _isb(self, ctx, s, kc: int, offset) -> tuple[int | None, float]:
         """This state's inter-system bias key and value (None, 0 on a clock of
         its own), a new block warm-started from the last one, else from
-        `guess` (this reading's offset from the receiver clock, when known)."""
+        `offset()` (this reading's rho - range) less the receiver clock, once solved."""
         if not self.shares_clock:
             return None, 0.0
         ki = ctx.bias_key(self.id, s)
         v = float(np.ravel(ctx.value(ki))[0])
         if v == 0.0:
             last = None if self._last_isb is None else ctx.value(self._last_isb)
-            g = float(np.ravel(last)[0]) if last is not None and np.ravel(last)[0] != 0.0 else guess
-            if g is not None and g != 0.0:
-                v = g
+            if last is not None and np.ravel(last)[0] != 0.0:
+                v = float(np.ravel(last)[0])
+            else:
+                clk = float(np.ravel(ctx.value(kc))[0])
+                v = offset() - clk if clk != 0.0 else 0.0
+            if v != 0.0:
                 ctx.insert_value(ki, np.array([v]))
         self._last_isb = ki
         return ki, v
@@ -327,8 +330,7 @@ class PseudorangeSensor(SensorPlugin, _ClockUser):
         predicted = self._predicted_clock(ctx, s.t)
         self._open_epoch(m.t_valid)
         rho -= self._jump_at(m.t_valid)
-        clk = np.ravel(ctx.value(kc))
-        ki, isb = self._isb(ctx, s, rho - float(np.linalg.norm(sat - p)) - clk[0] if clk[0] != 0.0 else None)
+        ki, isb = self._isb(ctx, s, kc, lambda: rho - float(np.linalg.norm(sat - p)))
         if predicted is not None and near is not None:
             pn = near[0].transformFrom(self._arm)
             rho -= self._clock_offset(m.t_valid, rho - float(np.linalg.norm(sat - pn)) - predicted - isb)
