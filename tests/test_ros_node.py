@@ -1,6 +1,6 @@
 """`allsource ros` against a real ROS 1 master: roscore, the node, the
 TurtleBot bag (converted to ROS 1 with rosbags) played by `rosbag play` at
-its real rate, and `rosbag record` of what the node publishes. The node's
+four times its real rate, and `rosbag record` of what the node publishes. The node's
 odometry must match `allsource run` on the same bag and rig, its TF tree be
 map -> odom -> base_link with increasing stamps, its diagnostics count the
 rejections, and its services act; and with an IMU published live, a
@@ -37,6 +37,9 @@ ROS_TOOLS = ("roscore", "rosbag", "rosservice", "rostopic")
 # a limit on the odometer's turn rate the TurtleBot passes now and then (its fastest turn
 # is 0.98 rad/s): readings refused the same way by `run` and by the node, for the count
 MAX_RATE_RADPS = 0.95
+# the bag is played this many times faster than recorded (the node keeps up with far more;
+# its subscriptions queue without limit, so a slow moment delays, never drops, a reading)
+PLAY_RATE = 4
 
 
 def _ros_missing() -> str | None:
@@ -209,7 +212,7 @@ def test_the_node_on_the_turtlebot_bag_matches_run(shared_data, ros_env, tmp_pat
                                stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(rec)
         _wait("rosbag record", lambda: _recording(master, topics))
-        play = subprocess.run(["rosbag", "play", "-q", str(case["bag"])], env=env, capture_output=True,
+        play = subprocess.run(["rosbag", "play", "-q", "-r", str(PLAY_RATE), str(case["bag"])], env=env, capture_output=True,
                               text=True, timeout=300)
         assert play.returncode == 0, play.stderr
         time.sleep(2.0)   # the updates due at the bag's end
