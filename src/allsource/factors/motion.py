@@ -24,13 +24,17 @@ def cv_error(dt: float, pose_i: gtsam.Pose3, v_i, pose_j: gtsam.Pose3, v_j,
     p_i, p_j = pose_i.translation(), pose_j.translation()
     e = np.concatenate([er, p_j - p_i - v_i * dt, v_j - v_i])
     if jacobians is not None:
+        # filled in place: np.block would cost twice the rest of the callback
         Jinv = gtsam.Rot3.LogmapDerivative(er)
-        Mi, Mj = Ri.matrix(), Rj.matrix()
-        I3, Z3 = np.eye(3), np.zeros((3, 3))
-        jacobians[0] = np.block([[-Jinv @ Rij.matrix().T, Z3], [Z3, -Mi], [Z3, Z3]])
-        jacobians[1] = np.vstack([Z3, -dt * I3, -I3])
-        jacobians[2] = np.block([[Jinv, Z3], [Z3, Mj], [Z3, Z3]])
-        jacobians[3] = np.vstack([Z3, Z3, I3])
+        J0, J1, J2, J3 = np.zeros((9, 6)), np.zeros((9, 3)), np.zeros((9, 6)), np.zeros((9, 3))
+        J0[:3, :3] = -Jinv @ Rij.matrix().T
+        J0[3:6, 3:] = -Ri.matrix()
+        J1[3:6] = -dt * np.eye(3)
+        J1[6:] = -np.eye(3)
+        J2[:3, :3] = Jinv
+        J2[3:6, 3:] = Rj.matrix()
+        J3[6:] = np.eye(3)
+        jacobians[0], jacobians[1], jacobians[2], jacobians[3] = J0, J1, J2, J3
     return e
 
 
