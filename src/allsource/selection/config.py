@@ -50,8 +50,10 @@ class SelectionConfig(BaseModel):
         "pose_velocity", description="variables of sigma_min (index: sigma_min)")
     scaling: IndexScaling = Field(default_factory=IndexScaling, description="units of sigma_min")
     replay_factorization: Literal["CHOLESKY", "QR", "rig"] = Field(
-        "CHOLESKY", description="iSAM2 factorization of the short replays: Cholesky is ~2x faster than QR "
-        "with the same figures over 20 s (falls back to QR if it fails); 'rig' keeps the rig's")
+        "QR", description="iSAM2 factorization of the short replays. QR: on Scenario 1's windows Cholesky "
+        "failed on most candidates (an indeterminate system: it squares the condition number) and each was "
+        "replayed again with QR, while a QR replay costs no more and gives the figures of the others to "
+        "1e-7; CHOLESKY: Cholesky first, replayed with QR if it fails; 'rig' keeps the rig's")
     locate: Literal["maximal", "all"] = Field(
         "maximal", description="maximal: only within-budget nodes with no within-budget superset in the "
         "tree (information only grows with sensors, so a superset that fits dominates; for a sensor-count "

@@ -158,8 +158,12 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization, prob
         upd = {"sensors": [s.model_copy(update={"enabled": True,
                                                 "params": _merge(s.params, cfg.replay_params.get(s.type))})
                            for s in sub.sensors]}
+        # the integrity monitor only reads (the estimate is the same without it): the
+        # candidate's figures do not use its verdict
+        back = {"integrity": sub.estimator.integrity.model_copy(update={"enabled": False})}
         if factorization is not None:
-            upd["estimator"] = sub.estimator.model_copy(update={"factorization": factorization})
+            back["factorization"] = factorization
+        upd["estimator"] = sub.estimator.model_copy(update=back)
         sub = sub.model_copy(update=upd)
         # the window's grid states must all stay in the graph: no marginalization here
         est = Estimator(sub, registry=registry, smoother="full")
@@ -169,7 +173,10 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization, prob
             est.state_at(float(g))
         for m in window_of(measurements, sensors, t0, cfg.window_s):
             est.process(m)
-        est.finish()
+            if est.failed_updates:   # the rest of the window would be replayed for nothing
+                break
+        else:
+            est.finish()
         if est.failed_updates:   # the graph lost factors: not this subset's answer (Cholesky: retry with QR)
             raise RuntimeError(est.failed_updates[0])
         sols = [s for s in est.solutions if s is not None]
