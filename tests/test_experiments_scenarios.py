@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from benchmarks.experiments.report import draw_tree, format_regret, format_tree, tree_rows
-from benchmarks.experiments.scenario1 import build_scenario1
+from benchmarks.experiments.scenario1 import build_scenario1, wall_on_cores
 from benchmarks.experiments.scenario2 import build_scenario2, schedule_changes
 from allsource.selection.config import SelectionConfig
 from allsource.selection.select import select_sensors
@@ -39,6 +39,18 @@ def test_scenario2_file_and_schedule():
 
 
 @pytest.mark.slow
+def test_wall_on_cores_shares_two_cores_among_the_workers():
+    # three equal candidates, three workers: each runs at 2/3 of a core
+    assert wall_on_cores([1.0, 1.0, 1.0], 3) == pytest.approx(1.5)
+    # 3, 2 and 1 s: all at 2/3 until the 1 s one ends (1.5 s), then 1 and 2 s left at full speed
+    assert wall_on_cores([1.0, 3.0, 2.0], 3) == pytest.approx(3.5)
+    # two workers, longest first: 3 s on one, 2 + 1 s on the other
+    assert wall_on_cores([1.0, 3.0, 2.0], 2) == pytest.approx(3.0)
+    assert wall_on_cores([1.0, 3.0, 2.0], 1) == pytest.approx(6.0)
+    assert wall_on_cores([0.5], 3) == pytest.approx(0.5)
+    assert wall_on_cores([], 3) == 0.0
+
+
 def test_report_on_small_tree(tmp_path):
     sc = load_scenario("demo")
     sc.route.duration_s = 25.0

@@ -247,12 +247,34 @@ def parallel_speedup(duration_s: float = 25.0, workers: int = 3, echo=print) -> 
     return out
 
 
+def wall_on_cores(cpu_s, workers: int, cores: float = 2.0) -> float:
+    """Wall time of jobs of `cpu_s` CPU seconds each on `workers` processes that
+    share `cores` free cores evenly, handed out longest first (as evaluate_many
+    does): the wall time of a selection on an otherwise idle machine, from CPU
+    times measured on a shared one."""
+    todo = sorted(cpu_s, reverse=True)
+    running: list[float] = []
+    t = 0.0
+    while todo or running:
+        while todo and len(running) < workers:
+            running.append(todo.pop(0))
+        rate = min(1.0, cores / len(running))   # of a core, per running process
+        first = min(running)
+        t += first / rate
+        running = [r - first for r in running]
+        running.remove(0.0)
+    return t
+
+
 def time_selection(duration_s: float | None = None, workers: int = 3, oracle: bool = True,
                    requirement_mps: float = 0.075, echo=print) -> dict:
     """Wall and CPU time of Scenario 1's selection on the first window: the
     whole tree, each sensor-count budget (located candidates only), and the
     exhaustive oracle. CPU counts the candidates' worker processes too: on a
-    shared machine it is the figure that does not depend on the neighbours."""
+    shared machine it is the figure that does not depend on the neighbours.
+    Per budget also the longest candidate's CPU and the wall time on 2 free
+    cores that the candidates' CPU times give (wall_on_cores, plus the ranking
+    and the process pool's start-up, the CPU not spent in a candidate)."""
     sc = build_scenario1(duration_s)
     res = simulate(sc)
     cfg = SelectionConfig(drift_requirement_mps=requirement_mps, workers=workers, replay_params=REPLAY_PARAMS)
@@ -263,9 +285,15 @@ def time_selection(duration_s: float | None = None, workers: int = 3, oracle: bo
          f"{out['tree_all_cpu_s']:.2f} s CPU")
     for k in range(1, len(res.rig.sensors) + 1):
         s = select_sensors(res.rig, res.measurements, cfg, budget=Budget(max_sensors=k))
+        cpus = [s.evals[frozenset(c)].cpu_s for c in s.candidates]
+        rest = max(s.timing["cpu_s"] - sum(cpus), 0.0)
+        idle = wall_on_cores(cpus, workers) + rest
         out[f"k{k}_s"], out[f"k{k}_cpu_s"] = s.timing["total_s"], s.timing["cpu_s"]
+        out[f"k{k}_longest_cpu_s"], out[f"k{k}_idle_2core_s"] = max(cpus, default=0.0), idle
         echo(f"  at most {k}: {len(s.candidates)} candidates, {s.timing['total_s']:.2f} s wall, "
-             f"{s.timing['cpu_s']:.2f} s CPU -> {label(s.chosen, SHORT)}")
+             f"{s.timing['cpu_s']:.2f} s CPU (longest candidate {max(cpus, default=0.0):.2f}, "
+             f"outside the candidates {rest:.2f}; on 2 free cores ~{idle:.2f} s wall) "
+             f"-> {label(s.chosen, SHORT)}")
     if oracle:
         o = oracle_window(res.rig, res.measurements, cfg)
         out["oracle_s"], out["oracle_cpu_s"] = o.wall_s, o.cpu_s

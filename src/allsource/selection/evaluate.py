@@ -48,6 +48,7 @@ class NodeEval:
     n_states: int = 0
     n_rejected: int = 0
     wall_s: float = 0.0
+    cpu_s: float = 0.0                # CPU time of the replay (its process, all threads)
     error: str | None = None
     bound_t: list = field(default_factory=list)
     bound_m: list = field(default_factory=list)
@@ -124,7 +125,7 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
     The rig's `initial` is the prior at the window start (t0 defaults to it).
     `probe(est, grid_states) -> dict`, if given, fills NodeEval.extra."""
     cfg = cfg or SelectionConfig()
-    w0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     fact = cfg.replay_factorization
     est_log = logging.getLogger("allsource.core")
     level = est_log.level
@@ -137,7 +138,7 @@ def evaluate_subset(rig, measurements, sensors, cfg: SelectionConfig | None = No
         est_log.setLevel(level)
     if out.error is not None and fact == "CHOLESKY":   # indeterminant system: QR copes
         out = _evaluate(rig, measurements, tuple(sensors), cfg, t0, registry, "QR", probe)
-    out.wall_s = time.perf_counter() - w0
+    out.wall_s, out.cpu_s = time.perf_counter() - w0, time.process_time() - c0
     return out
 
 
@@ -150,33 +151,46 @@ def _merge(base: dict, patch: dict | None) -> dict:
     return out
 
 
+def replay_rig(rig, sensors, cfg: SelectionConfig, factorization: str | None = None):
+    """The rig a candidate's replay runs: only `sensors`, all enabled, with the
+    replay's params patches and `factorization` (None: the rig's)."""
+    sub = rig.with_sensors(sensors)
+    # the integrity monitor only reads (the estimate is the same without it), and no
+    # figure of a candidate uses its verdict
+    back = {"integrity": sub.estimator.integrity.model_copy(update={"enabled": False})}
+    if factorization is not None:
+        back["factorization"] = factorization
+    return sub.model_copy(update={
+        "sensors": [s.model_copy(update={"enabled": True, "params": _merge(s.params, cfg.replay_params.get(s.type))})
+                    for s in sub.sensors],
+        "estimator": sub.estimator.model_copy(update=back)})
+
+
+def replay_window(sub, measurements, cfg: SelectionConfig, t0: float, registry=None) -> tuple[Estimator, np.ndarray]:
+    """A full-history estimator of rig `sub` with the common grid's states that
+    has taken the readings of sub's sensors in the window, and the grid. It stops
+    at the first failed update (the candidate is not judged then: the rest of
+    the window would be replayed for nothing)."""
+    # the window's grid states must all stay in the graph: no marginalization here
+    est = Estimator(sub, registry=registry, smoother="full")
+    est.rebuild_on_failure = False   # a window with a failed update is not used
+    grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
+    for g in grid[1:]:
+        est.state_at(float(g))
+    for m in window_of(measurements, [s.id for s in sub.sensors], t0, cfg.window_s):
+        est.process(m)
+        if est.failed_updates:
+            break
+    else:
+        est.finish()
+    return est, grid
+
+
 def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization, probe=None) -> NodeEval:
     out = NodeEval(sensors)
     try:
         t0 = rig.initial.t if t0 is None else t0
-        sub = rig.with_sensors(sensors)
-        upd = {"sensors": [s.model_copy(update={"enabled": True,
-                                                "params": _merge(s.params, cfg.replay_params.get(s.type))})
-                           for s in sub.sensors]}
-        # the integrity monitor only reads (the estimate is the same without it): the
-        # candidate's figures do not use its verdict
-        back = {"integrity": sub.estimator.integrity.model_copy(update={"enabled": False})}
-        if factorization is not None:
-            back["factorization"] = factorization
-        upd["estimator"] = sub.estimator.model_copy(update=back)
-        sub = sub.model_copy(update=upd)
-        # the window's grid states must all stay in the graph: no marginalization here
-        est = Estimator(sub, registry=registry, smoother="full")
-        est.rebuild_on_failure = False   # a window with a failed update is not used (below)
-        grid = grid_times(t0, cfg.window_s, cfg.grid_dt)
-        for g in grid[1:]:
-            est.state_at(float(g))
-        for m in window_of(measurements, sensors, t0, cfg.window_s):
-            est.process(m)
-            if est.failed_updates:   # the rest of the window would be replayed for nothing
-                break
-        else:
-            est.finish()
+        est, grid = replay_window(replay_rig(rig, sensors, cfg, factorization), measurements, cfg, t0, registry)
         if est.failed_updates:   # the graph lost factors: not this subset's answer (Cholesky: retry with QR)
             raise RuntimeError(est.failed_updates[0])
         sols = [s for s in est.solutions if s is not None]
