@@ -96,3 +96,44 @@ def test_the_bench_sweep_gives_the_runs_figures(tmp_path):
         assert sum(rej.values()) == sum((row["refused"] if outliers else row["refused_clean"]).values())
     assert row["refused"] and set(row["refused"]) == {"gps"} and not row["refused_clean"]
     assert rep["passed"] == 1 and row["ratio"] == row["rms_outliers_m"] / row["rms_clean_m"]
+
+
+class _NoCache(dict):
+    def get(self, key, default=None):
+        return default
+
+
+def _gated_run(rig, ms, cache: bool):
+    from allsource.estimator import Estimator
+    est = Estimator(rig, smoother="full")
+    if not cache:
+        est.innovation._joint_cache = _NoCache()
+    backend, reads = est.solver.backend, []
+    joint = backend.joint_marginal_covariance
+    backend.joint_marginal_covariance = lambda keys: reads.append(keys) or joint(keys)
+    for m in ms:
+        est.process(m)
+    sols = [s for s in est.solutions if s is not None]
+    return np.array([s.pose.translation() for s in sols]), np.array([s.position_cov for s in sols]), len(reads), est
+
+
+def test_readings_between_two_updates_share_the_latest_states_joint_marginal():
+    """Scenario 2's barometer (25 Hz, a state per reading, a bias block) is
+    gated against the latest solved state propagated to each reading: the
+    joint marginal of that state and the bias is read once per update, and
+    the estimate is the same as when it is read for every reading. Measured
+    over the first 6 s: 5 reads against 125."""
+    from allsource.sim.scenario import load_scenario
+    sc = load_scenario("scenario2")
+    sc.route.duration_s = 6.0
+    sim = simulate(sc)
+    keep = {"imu", "baro", "pseudorange"}
+    rig = sim.rig.with_sensors(keep)
+    rig = rig.model_copy(update={"sensors": [s.model_copy(update={"enabled": True}) for s in rig.sensors]})
+    ms = [m for m in sim.measurements if m.sensor_id in keep]
+    p1, c1, n1, est = _gated_run(rig, ms, cache=True)
+    p0, c0, n0, _ = _gated_run(rig, ms, cache=False)
+    assert sum(est.innovation._nis.get("baro", ())) > 0   # the barometer's readings were gated
+    np.testing.assert_array_equal(p1, p0)
+    np.testing.assert_array_equal(c1, c0)
+    assert len(p1) >= 5 and n1 < n0 / 10, (n1, n0)

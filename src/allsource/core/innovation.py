@@ -156,6 +156,10 @@ class InnovationGate:
         self._refused_in_a_row: dict[str, int] = {}   # sensor -> readings refused far beyond the gate
         self._pred_cache: dict[int, tuple] = {}   # state index -> prediction, at _pred_generation
         self._pred_generation = -1
+        # (latest solved state index, anchors) -> their joint marginal, at _pred_generation: the
+        # readings that make states of their own between two updates (a 25 Hz barometer) are all
+        # propagated from the same one
+        self._joint_cache: dict[tuple, np.ndarray] = {}
         self._chi_squares: list[tuple[str, float, int]] = []   # screened since take_chi_squares
 
     def screen(self, m: Measurement, factors: list) -> list[tuple[Measurement, list]]:
@@ -253,6 +257,7 @@ class InnovationGate:
         or None when there is no cheap one."""
         if self._pred_generation != self.solver.generation:   # the estimate changed
             self._pred_cache.clear()
+            self._joint_cache.clear()
             self._pred_generation = self.solver.generation
         hit = self._pred_cache.get((s.index, blocks))
         if hit is not None:
@@ -318,7 +323,10 @@ class InnovationGate:
         """Pose, velocity and the joint tangent-space covariance of the state
         at t and the blocks `anchors`, from the latest solved state's."""
         pose, vel, own = self.solver.read_state(latest)
-        J = self.solver.backend.joint_marginal_covariance([latest.pose, latest.vel, *anchors])
+        J = self._joint_cache.get((latest.index, tuple(anchors)))
+        if J is None:
+            J = self.solver.backend.joint_marginal_covariance([latest.pose, latest.vel, *anchors])
+            self._joint_cache[(latest.index, tuple(anchors))] = J
         p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, latest.t, t)
         M = np.eye(len(J))
         M[:9, :9] = _body_frame(p) @ F @ _body_frame(pose).T
