@@ -99,9 +99,8 @@ def choose(evals: list[NodeEval], requirement: float | None,
     """Argmax index among the nodes meeting the requirement (all nodes when
     none does). A sensor that does not touch what the index measures (sigma_min:
     the worst direction; velocity: the horizontal velocity) changes it only by
-    linearisation noise and round-off (measured up to 0.5 % between Cholesky
-    and QR), so indices within `index_rtol` of the best are a tie, broken by
-    the lower predicted drift rate."""
+    the linearization points it moves, so indices within `index_rtol` of the
+    best are a tie, broken by the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
     if not ok:
         return (), "no candidate could be evaluated", []
