@@ -696,3 +696,46 @@ def test_the_window_readout_gives_the_bayes_trees_covariance():
             assert worst <= 1e-5, worst
     assert runs["window"].shape == runs["bayes_tree"].shape
     assert np.array_equal(runs["window"], runs["bayes_tree"])
+
+
+def test_a_camera_shares_one_noise_model_per_dimension():
+    """Every projection factor of a camera gets the same (robust) model: one per dimension."""
+    from allsource.noise.robust import apply_robust
+    from allsource.rig import RobustLoss
+    from allsource.vision.maturity import CameraModel
+    robust = RobustLoss(kind="huber", threshold=2.0)
+    cam = CameraModel(gtsam.Cal3_S2(400, 400, 0, 320, 240), gtsam.Pose3(), 1.5,
+                      robust=lambda base: apply_robust(base, robust))
+    n2 = cam.noise(2)
+    assert cam.noise(2) is n2 and cam.noise(3) is not n2
+    assert n2.dim() == 2 and cam.noise(3).dim() == 3
+    # the shared model whitens as a fresh one does: a 3-sigma residual, Huber-weighted above 2
+    fresh = apply_robust(gtsam.noiseModel.Isotropic.Sigma(2, 1.5), robust)
+    r = np.array([4.5, 0.0])
+    assert n2.loss(n2.mahalanobisDistance(r)) == pytest.approx(fresh.loss(fresh.mahalanobisDistance(r)), rel=1e-12)
+    assert n2.mahalanobisDistance(r) == pytest.approx(3.0, rel=1e-12)
+
+
+def test_the_cached_context_keeps_methods_and_reads_properties_afresh():
+    """The maturity engine's context wrapper binds a method once but reads a property each time."""
+    from allsource.vision.maturity import _CachedEstimates
+
+    class Ctx:
+        settled = 1.0
+        calls = 0
+
+        def estimate(self, state):
+            Ctx.calls += 1
+            return ("pose", state.index)
+
+        def in_window(self, state):
+            return state.index > 0
+
+    inner = Ctx()
+    ctx = _CachedEstimates(inner)
+    s = StateKeys(3, 0.0, 10, 11)
+    assert ctx.in_window(s) and "in_window" in vars(ctx)
+    assert ctx.estimate(s) == ctx.estimate(s) == ("pose", 3) and Ctx.calls == 1
+    assert ctx.settled == 1.0
+    inner.settled = 2.0
+    assert ctx.settled == 2.0 and "settled" not in vars(ctx)

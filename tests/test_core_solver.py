@@ -115,3 +115,30 @@ def test_the_window_readout_is_the_bayes_trees_and_falls_back_to_it(monkeypatch)
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=0.0)
     fallen = _covariances(_rig(covariance_readout="window"), monkeypatch)
     assert all(np.array_equal(a, b) for a, b in zip(fallen, tree))
+
+
+def _book_with_three_priors():
+    import gtsam
+    from allsource.core.factor_book import FactorBook
+    book = FactorBook()
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
+    hs = [book.add(gtsam.PriorFactorDouble(k, 0.0, noise), "prior") for k in (1, 2, 2)]
+    book.committed(hs, [4, 7, 9])
+    book.pending.clear()
+    return book, hs
+
+
+def test_a_refresh_reslots_the_live_factors_as_a_full_recommit_would():
+    """A refresh commits the same live factors to a new backend: `reslotted` gives the
+    slots, handles and index by key that `recommitted` gives, without rebuilding the index."""
+    moved = {4: 0, 7: 2, 9: 1}
+    a, ha = _book_with_three_priors()
+    b, hb = _book_with_three_priors()
+    a.reslotted(moved)
+    b.recommitted(hb, [moved[h.slot] for h in hb])
+    assert [h.slot for h in ha] == [h.slot for h in hb] == [0, 2, 1]
+    assert {s: ha.index(h) for s, h in a.live.items()} == {s: hb.index(h) for s, h in b.live.items()}
+    assert {k: {ha.index(h) for h in v} for k, v in a._by_key.items()} == {1: {0}, 2: {1, 2}}
+    assert a.count("prior") == 3 and a.total("prior") == 3
+    # the index still serves the marginalization: the two factors on key 2 leave with it
+    assert sorted(h.slot for h in a.marginalized([2])) == [1, 2] and list(a.live) == [0]

@@ -108,6 +108,15 @@ class FactorBook:
         self.committed(handles, slots)
         self._total = total
 
+    def reslotted(self, moved: dict[int, int]) -> None:
+        """The same live factors in a new backend (a refresh): only their slots change, so
+        the index by key stays as it is (rebuilding it was a tenth of a refresh)."""
+        live = {}
+        for slot, h in self.live.items():
+            h.slot = moved[slot]
+            live[h.slot] = h
+        self.live = live
+
     def dropped(self, handles: list[FactorHandle]) -> None:
         """Factors taken for an update that failed and will not be committed: a
         plugin that later removes one (a camera replacing a smart factor) must

@@ -185,8 +185,7 @@ class Solver:
             return
         if self.records is not None:
             self.records.append(Transaction(refresh=True))
-        handles = list(self.book.live.values())
-        self.book.recommitted(handles, [moved[h.slot] for h in handles])
+        self.book.reslotted(moved)
         self._changed()
 
     def _failed(self, txn: Transaction, e: RuntimeError) -> None:

@@ -25,7 +25,7 @@ Stage 3: once the landmark's uncertainty (largest standard deviation; by
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import gtsam
@@ -92,6 +92,7 @@ class CameraModel:
     sigma: float                       # measurement noise, in the measurement's units
     baseline: float | None = None      # stereo: right camera along the left camera's x axis
     robust: object | None = None       # callable(base noise) -> noise, the rig's robust loss
+    _noise: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def stereo(self) -> bool:
@@ -102,8 +103,13 @@ class CameraModel:
         return np.asarray(self.K.vector(), float)  # fx, fy, s, cx, cy
 
     def noise(self, dim: int):
-        base = gtsam.noiseModel.Isotropic.Sigma(dim, self.sigma)
-        return self.robust(base) if self.robust is not None else base
+        # one model per dimension, shared by every factor: a camera makes thousands of factors
+        # an update, and GTSAM's factors only read their noise model
+        n = self._noise.get(dim)
+        if n is None:
+            base = gtsam.noiseModel.Isotropic.Sigma(dim, self.sigma)
+            n = self._noise[dim] = self.robust(base) if self.robust is not None else base
+        return n
 
     def camera_poses(self, body: gtsam.Pose3) -> list[gtsam.Pose3]:
         left = body.compose(self.body_P_cam)
@@ -538,4 +544,7 @@ class _CachedEstimates:
         return e
 
     def __getattr__(self, name):
-        return getattr(self._ctx, name)
+        attr = getattr(self._ctx, name)
+        if callable(attr):   # a method: later calls skip __getattr__ (thousands an update)
+            setattr(self, name, attr)
+        return attr
