@@ -60,9 +60,11 @@ class Assembly:
         self._composed: list[float] = []   # times of the composed readings since the last update's horizon
 
     # ------------------------------------------------------------------ a reading
-    def attach(self, m: Measurement) -> None:
-        """One reading in (its arrival confirmed): its factors, or a counted rejection."""
-        if self._guarded(m, self._attach_own) and m.t_valid > self.last_valid:
+    def attach(self, m: Measurement, screened: bool = False) -> None:
+        """One reading in (its arrival confirmed): its factors, or a counted rejection.
+        `screened`: refusal(m, None) passed on the window as it is now, so its
+        checks are not repeated (they run for every reading, IMU samples among them)."""
+        if self._guarded(m, self._attach_screened if screened else self._attach_own) and m.t_valid > self.last_valid:
             self.last_valid = m.t_valid
 
     def _guarded(self, m: Measurement, step) -> bool:
@@ -78,15 +80,17 @@ class Assembly:
         return False
 
     def _attach_own(self, m: Measurement) -> None:
+        self._screen(m, None)
+        self._attach_screened(m)
+
+    def _attach_screened(self, m: Measurement) -> None:
         plugin = self.sensors.plugins[m.sensor_id]   # checked on its own by the intake: value, age, type
-        self._check_window(m, None)
         if m.sensor_id == self.sensors.motion_id:
             try:
                 plugin.ingest(m)
             except ValueError as e:
                 raise Reject(category(str(e)), str(e)) from None
             return
-        self.duplicates.check(m, self.intake.clock, plugin.one_reading_per_time)
         if m.sensor_id in self.sensors.nearest:   # attached once every state near it is known
             self._deferred.append(m)
             self.duplicates.remember(m)
@@ -109,14 +113,18 @@ class Assembly:
         neither the clock nor the updates. The motion source's own order is its
         plugin's to judge, at attach."""
         try:
-            self._check_window(m, cutoff)
-            if m.sensor_id != self.sensors.motion_id:
-                # the memory is kept on the confirmed clock: a reading far ahead of it (held, or a
-                # wrong stamp) must not age the remembered readings out
-                self.duplicates.check(m, self.intake.clock, self.sensors.plugins[m.sensor_id].one_reading_per_time)
+            self._screen(m, cutoff)
         except Reject as r:
             return r
         return None
+
+    def _screen(self, m: Measurement, cutoff: float | None) -> None:
+        """The window's and the duplicates' checks of m (a Reject)."""
+        self._check_window(m, cutoff)
+        if m.sensor_id != self.sensors.motion_id:
+            # the memory is kept on the confirmed clock: a reading far ahead of it (held, or a
+            # wrong stamp) must not age the remembered readings out
+            self.duplicates.check(m, self.intake.clock, self.sensors.plugins[m.sensor_id].one_reading_per_time)
 
     def _check_window(self, m: Measurement, cutoff: float | None) -> None:
         first, moved = self.graph.first_after(cutoff)

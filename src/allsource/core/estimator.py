@@ -82,8 +82,10 @@ class Estimator:
         return sols + self.scheduler.run_due(t, inclusive=True)
 
     def _take(self, m: Measurement) -> list[Solution]:
+        tick = self.scheduler.next_tick
         sols = self.scheduler.run_due(m.t_arrival)   # the update at T takes every reading that arrived by T
-        self.assembly.attach(m)
+        # the intake screened m just now (assembly.refusal): with no update run since, on this same window
+        self.assembly.attach(m, screened=self.scheduler.next_tick == tick)
         return sols
 
     def finish(self, iterations: int = 5) -> list[Solution]:
