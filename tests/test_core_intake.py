@@ -157,3 +157,57 @@ def test_the_cheap_test_of_a_reading_passes_only_what_every_check_passes(intake)
                         assert _full_checks_pass(m, plugin, clock, cfg), m
     plain = M("gps", 100.0, 100.0, np.zeros(3))
     assert passes(plain, plugin, clock, cfg) and taken > 10
+
+
+def _junk_stream():
+    """The demo's IMU + GPS over 30 s, every 7th GPS fix and every 500th IMU
+    sample re-sent, and copies of every 5th GPS fix as if valid 9.999 s before
+    their arrival (delayed, within max_delay_s: they split segments)."""
+    from dataclasses import replace
+
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("demo")
+    sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})}), ["imu", "gps"])
+    out, n_gps, n_imu = [], 0, 0
+    for m in sim.measurements:
+        out.append(m)
+        if m.sensor_id == "gps":
+            n_gps += 1
+            if n_gps % 7 == 0:
+                out.append(m)
+            if m.t_valid > 14.0 and n_gps % 5 == 0:
+                out.append(replace(m, t_valid=m.t_arrival - 9.999))
+        elif n_imu % 500 == 0:
+            out.append(m)
+        n_imu += m.sensor_id == "imu"
+    return sim.rig, out
+
+
+def test_a_screened_reading_is_refused_for_what_the_full_checks_refuse(monkeypatch):
+    """Nearly every reading reaches the assembly screened (refusal() passed on the
+    same window) and skips the repeated checks; the same stream with the checks
+    repeated at attach gives the same refusals and the same estimate."""
+    from allsource.core.assembly import Assembly
+    rig, stream = _junk_stream()
+    attach = Assembly.attach
+    screened = []
+
+    def counted(self, m, screened_=False):
+        screened.append(screened_)
+        attach(self, m, screened_)
+
+    def runs():
+        est = Estimator(rig, smoother="fixed_lag")
+        for m in stream:
+            est.process(m)
+        est.finish()
+        return est.rejections, est.trajectory()[-1][1].translation()
+
+    monkeypatch.setattr(Assembly, "attach", lambda self, m, screened=False: counted(self, m, screened))
+    fast, p_fast = runs()
+    assert sum(screened) > 0.95 * len(screened)
+    monkeypatch.setattr(Assembly, "attach", lambda self, m, screened=False: attach(self, m, False))
+    full, p_full = runs()
+    assert fast == full == {("gps", "duplicate reading (same time and value)"): 4,
+                            ("imu", "IMU sample not after the previous one"): 7}
+    assert np.array_equal(p_fast, p_full)
