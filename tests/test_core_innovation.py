@@ -144,3 +144,29 @@ def test_a_bias_block_is_carried_through_its_chain():
     out, order = gate._carried(v2, P[:9, :9], [S.pose, S.vel], None, b)
     assert order == [S.pose, S.vel, b] and v2.atDouble(b) == pytest.approx(0.0)
     assert out[9, 9] == pytest.approx(9.0) and not out[:9, 9].any()
+
+
+def test_a_propagated_prediction_carries_the_joint_covariance_into_the_reading_s_body_frame():
+    """The prediction from the latest solved state (pose, velocity and a bias
+    block: 10 x 10) is M J M' + Q: M is the motion model's F between the two
+    poses' body frames, the identity on the block; Q is in the predicted pose's
+    body frame and leaves the block alone. Random F, Q and J, rotated poses: equal
+    to the explicit products to round-off."""
+    from allsource.core.innovation import _body_frame
+    rng = np.random.default_rng(7)
+    L = rng.normal(size=(10, 10))
+    J = L @ L.T
+    F, W = rng.normal(size=(9, 9)), rng.normal(size=(9, 9))
+    Q = W @ W.T
+    pose = gtsam.Pose3(gtsam.Rot3.Ypr(0.4, 0.2, -0.3), np.zeros(3))
+    p = gtsam.Pose3(gtsam.Rot3.Ypr(-1.1, 0.1, 0.5), np.array([5.0, 1.0, 0.0]))
+    solver = SimpleNamespace(read_state=lambda s: (pose, np.zeros(3), ()),
+                             backend=SimpleNamespace(joint_marginal_covariance=lambda keys: J))
+    motion = SimpleNamespace(propagate=lambda *a: (p, np.ones(3), F, Q))
+    gate = InnovationGate(EstimatorConfig(), None, None, solver, SimpleNamespace(motion=motion), Ledger())
+    _, _, P = gate._propagated(S, 1.0, [gtsam.symbol("b", 0)])
+    M = np.eye(10)
+    M[:9, :9] = _body_frame(p) @ F @ _body_frame(pose).T
+    Qb = np.zeros((10, 10))
+    Qb[:9, :9] = _body_frame(p) @ Q @ _body_frame(p).T
+    np.testing.assert_allclose(P, M @ J @ M.T + Qb, rtol=1e-12, atol=1e-12 * np.abs(P).max())

@@ -235,3 +235,36 @@ def test_a_segment_reuses_the_gate_s_propagation_only_over_the_same_samples(late
     assert (seg.pim is propagated) == (not late_sample)
     assert seg.pim.deltaTij() == pytest.approx(0.5, abs=1e-12)
     assert not reused._propagated   # taken, or found stale and dropped
+
+
+def test_the_imu_propagation_s_jacobian_and_noise_are_those_of_its_preintegration():
+    """propagate's F is the Jacobian of the predicted [rotation, position, velocity]
+    (rotation on the right, position and velocity in the navigation frame) with
+    respect to the same at the start, numerically to 1e-6 over 0.5 s of samples
+    with zero bias; its Q is the preintegration's covariance with position and
+    velocity turned into the navigation frame, G C G' with G = diag(I, R, R)."""
+    rng = np.random.default_rng(5)
+    m = ImuMotionModel(ImuNoiseParams(), None, 2.0, 0.1)
+    for t in np.arange(0.0, 0.6, 0.01):
+        m.add_sample(float(t), rng.normal([0.3, -0.2, 9.81], 0.5), rng.normal(0, 0.2, 3))
+    pose = gtsam.Pose3(gtsam.Rot3.Ypr(0.7, -0.2, 0.1), np.array([10.0, -4.0, 2.0]))
+    vel, own = np.array([3.0, 1.0, -0.5]), (gtsam.imuBias.ConstantBias(),)
+    p, v, F, Q = m.propagate(pose, vel, own, 0.0, 0.5)
+
+    def state(pose_, vel_):
+        q, w, *_ = m.propagate(pose_, vel_, own, 0.0, 0.5)
+        return q, w
+    h = 1e-6
+    num = np.zeros((9, 9))
+    for i in range(9):
+        d = np.zeros(9)
+        d[i] = h
+        R = pose.rotation().compose(gtsam.Rot3.Expmap(d[:3]))
+        q, w = state(gtsam.Pose3(R, pose.translation() + d[3:6]), vel + d[6:])
+        num[:, i] = np.r_[gtsam.Rot3.Logmap(p.rotation().between(q.rotation())),
+                          q.translation() - p.translation(), w - v] / h
+    np.testing.assert_allclose(F, num, atol=1e-6 * np.abs(F).max())
+    G = np.eye(9)
+    G[3:6, 3:6] = G[6:9, 6:9] = pose.rotation().matrix()
+    C = m._propagated[(0.0, 0.5)][0].preintMeasCov()[:9, :9]
+    np.testing.assert_allclose(Q, G @ C @ G.T, rtol=1e-12, atol=1e-15 * np.abs(Q).max())

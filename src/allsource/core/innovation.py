@@ -328,12 +328,21 @@ class InnovationGate:
             J = self.solver.backend.joint_marginal_covariance([latest.pose, latest.vel, *anchors])
             self._joint_cache[(latest.index, tuple(anchors))] = J
         p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, latest.t, t)
-        M = np.eye(len(J))
-        M[:9, :9] = _body_frame(p) @ F @ _body_frame(pose).T
-        Qb = np.zeros_like(J)
-        Ti = _body_frame(p)
-        Qb[:9, :9] = Ti @ Q @ Ti.T
-        return p, v, M @ J @ M.T + Qb
+        # M J M' + Q with M = [body(p) F body(pose)', 0; 0, I] and Q in p's body frame, on the
+        # blocks that differ from the identity: a reading's prediction is a few dozen small
+        # numpy operations, each of a few microseconds
+        Rt = p.rotation().matrix().T
+        M = F.copy()
+        M[3:6] = Rt @ M[3:6]
+        M[:, 3:6] = M[:, 3:6] @ pose.rotation().matrix()
+        P = J.copy()
+        P[:9] = M @ J[:9]
+        P[:, :9] = P[:, :9] @ M.T
+        Qb = Q.copy()
+        Qb[3:6] = Rt @ Qb[3:6]
+        Qb[:, 3:6] = Qb[:, 3:6] @ Rt.T
+        P[:9, :9] += Qb
+        return p, v, P
 
     def _carried(self, v: gtsam.Values, P: np.ndarray, order: list[int], a: int | None, b: int):
         """The prediction of bias block b from block a (None: from the chain's

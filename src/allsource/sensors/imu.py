@@ -197,18 +197,17 @@ class ImuMotionModel:
         self._prop = (ta, tb, pim, tb <= self.samples.last_time)
         nav = pim.predict(gtsam.NavState(pose, vel), own[0])
         R = pose.rotation().matrix()
-        dR = pim.deltaRij().matrix()
-        dt = tb - ta
         F = np.eye(9)
-        F[0:3, 0:3] = dR.T
+        F[0:3, 0:3] = pim.deltaRij().matrix().T
         F[3:6, 0:3] = -R @ _skew(pim.deltaPij())
-        F[3:6, 6:9] = dt * np.eye(3)
+        F[_DP, _DV] = tb - ta
         F[6:9, 0:3] = -R @ _skew(pim.deltaVij())
-        C = pim.preintMeasCov()[:9, :9]     # [rotation, position, velocity] in the frame at ta
-        G = np.eye(9)
-        G[3:6, 3:6] = R
-        G[6:9, 6:9] = R
-        return nav.pose(), np.asarray(nav.velocity()), F, G @ C @ G.T
+        # [rotation, position, velocity] in the frame at ta, position and velocity turned by R
+        # (G C G' with G = diag(I, R, R), one batched product per side)
+        Q = pim.preintMeasCov()[:9, :9].copy()
+        Q[3:9] = (R @ Q[3:9].reshape(2, 3, 9)).reshape(6, 9)
+        Q[:, 3:9] = (Q[:, 3:9].reshape(9, 2, 3) @ R.T).reshape(9, 6)
+        return nav.pose(), np.asarray(nav.velocity()), F, Q
 
     # --- samples -----------------------------------------------------------
     def add_sample(self, t: float, acc, gyr=None) -> None:
@@ -279,6 +278,9 @@ class ImuMotionModel:
 def _from_ros(msgtype, msg, t, ctx):
     a, g = msg.linear_acceleration, msg.angular_velocity
     return [a.x, a.y, a.z, g.x, g.y, g.z], None
+
+
+_DP, _DV = [3, 4, 5], [6, 7, 8]   # the position-by-velocity diagonal of propagate's F
 
 
 def _skew(v):
