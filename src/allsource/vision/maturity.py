@@ -145,8 +145,10 @@ class MaturityEngine:
         self.dropped_observations = 0   # from states that left: trimmed smart factors, dropped landmark rays
         self.reanchored_observations = 0   # moved onto a staying state (_window_edge)
         self._held: dict[int, tuple] = {}   # state index -> (state, tracks with a projection factor on it)
-        self._K_inv = np.linalg.inv(cam.K.K())
+        self._K = cam.K.K()
+        self._K_inv = np.linalg.inv(self._K)
         self._frames: dict[int, list] = {}
+        self._tried: dict[int, np.ndarray | None] = {}   # uid -> triangulate(), of this update's stage-1 tracks
         self._smart: dict[int, Track] = {}   # tracks with a smart factor (uid -> track)
         self._landmarks: dict[int, Track] = {}   # tracks with a landmark observed in the window (uid -> track)
 
@@ -189,53 +191,86 @@ class MaturityEngine:
         track's observations count (used or not): triangulating adds nothing to
         the graph, and a track whose observations the selection skipped must
         still be able to mature."""
-        # decided frames only, whose state is still in the window and whose ray no marginal
-        # holds already: the landmark's own factors must carry the parallax that placed it
-        used = [o for o in track.obs if o.used is not None and not o.consumed and ctx.in_window(o.state)]
+        return self.triangulate_many([track], ctx)[0]
+
+    def triangulate_many(self, tracks: list[Track], ctx) -> list[np.ndarray | None]:
+        """triangulate() of each track. The rays, the parallax test and the
+        reprojection check of all tracks are computed together: per track, a
+        dozen small numpy calls cost more than the arithmetic (most tries end
+        before triangulating). The products whose rounding depends on how the rows
+        are batched (the rays' dot with the first, the mean squared error) are
+        still taken per track, so each decision and point is the per-track one."""
         p = self.p
-        if len(used) < p.stage2_min_observations:
-            return None
+        out: list[np.ndarray | None] = [None] * len(tracks)
+        frames, zs, spans = [], [], []   # per ray: (rotation, centre, pose), (u, v); per track: its rows
+        for i, tr in enumerate(tracks):
+            # decided frames only, whose state is still in the window and whose ray no marginal
+            # holds already: the landmark's own factors must carry the parallax that placed it
+            used = [o for o in tr.obs if o.used is not None and not o.consumed and ctx.in_window(o.state)]
+            if len(used) < p.stage2_min_observations:
+                continue
+            start = len(frames)
+            for o in used:
+                cams = self._camera_frames(o.state, ctx)
+                if cams is None:
+                    del frames[start:], zs[start:]
+                    break
+                frames.extend(cams)
+                zs.extend(self.cam.split(o.z))
+            else:
+                spans.append((i, start, len(frames)))
+        if not spans:
+            return out
+        R = np.array([f[0] for f in frames])
+        Z = np.array(zs)
         # bearing rays in the navigation frame: parallax from the widest pair with the first
-        # (from cached camera poses: most tries end here)
-        rots, centres, poses, zs = [], [], [], []
-        for o in used:
-            cams = self._camera_frames(o.state, ctx)
-            if cams is None:
-                return None
-            for (R, c, P), z in zip(cams, self.cam.split(o.z)):
-                rots.append(R)
-                centres.append(c)
-                poses.append(P)
-                zs.append(z)
-        R, C, Z = np.asarray(rots), np.asarray(centres), np.asarray(zs)
         uv1 = np.column_stack([Z, np.ones(len(Z))]) @ self._K_inv.T
         rays = np.einsum("nij,nj->ni", R, uv1)
         rays /= np.linalg.norm(rays, axis=1)[:, None]
-        cosang = np.clip(rays @ rays[0], -1.0, 1.0)
-        if np.degrees(np.arccos(cosang.min())) < p.stage2_min_parallax_deg and not self.cam.stereo:
-            return None
-        try:
-            pt = np.asarray(gtsam.triangulatePoint3(poses, self.cam.K, zs, 1e-9, True), float)
-        except RuntimeError:
-            self.rejected_triangulations += 1
-            return None
-        if not self._fits(pt, R, C, Z):
-            self.rejected_triangulations += 1
-            return None
-        return pt
+        min_cos = np.array([(rays[a:b] @ rays[a]).min() for _, a, b in spans])
+        wide = np.degrees(np.arccos(np.clip(min_cos, -1.0, 1.0))) >= p.stage2_min_parallax_deg
+        points, rows = [], []
+        for (i, a, b), w in zip(spans, wide):
+            if not (w or self.cam.stereo):
+                continue
+            try:
+                pt = np.asarray(gtsam.triangulatePoint3([f[2] for f in frames[a:b]], self.cam.K, zs[a:b],
+                                                        1e-9, True), float)
+            except RuntimeError:
+                self.rejected_triangulations += 1
+                continue
+            if not np.all(np.isfinite(pt)):   # a degenerate set of rays: NaN would pass every check
+                self.rejected_triangulations += 1
+                continue
+            points.append((i, pt))
+            rows.append(np.arange(a, b))
+        if not points:
+            return out
+        sizes = [len(r) for r in rows]
+        rows = np.concatenate(rows)
+        C = np.array([frames[k][1] for k in rows])
+        fits = self._fits(np.repeat([pt for _, pt in points], sizes, axis=0), R[rows], C, Z[rows], sizes)
+        for (i, pt), ok in zip(points, fits):
+            if ok:
+                out[i] = pt
+            else:
+                self.rejected_triangulations += 1
+        return out
 
-    def _fits(self, pt: np.ndarray, R: np.ndarray, C: np.ndarray, Z: np.ndarray) -> bool:
-        """A finite point in front of every camera within range, reprojecting to
-        within stage2_max_reprojection sigmas (RMS)."""
+    def _fits(self, pts: np.ndarray, R: np.ndarray, C: np.ndarray, Z: np.ndarray, sizes: list[int]) -> list[bool]:
+        """Per point (its rays `sizes` rows each): in front of every camera within
+        range, reprojecting to within stage2_max_reprojection sigmas (RMS)."""
         p = self.p
-        if not np.all(np.isfinite(pt)):   # a degenerate set of rays: NaN would pass every check below
-            return False
-        pc = np.matmul((pt[None] - C)[:, None, :], R)[:, 0]   # R^T (p - c): the point in each camera
-        if np.any(pc[:, 2] < p.min_depth_m) or np.any(np.linalg.norm(pc, axis=1) > p.max_distance_m):
-            return False
-        uv = (pc / pc[:, 2:3]) @ self.cam.K.K().T
-        rms = np.sqrt(np.mean(np.sum(np.square(uv[:, :2] - Z), axis=1)))
-        return bool(rms <= p.stage2_max_reprojection * self.cam.sigma)
+        pc = np.matmul((pts - C)[:, None, :], R)[:, 0]   # R^T (p - c): the point in each camera
+        bad = (pc[:, 2] < p.min_depth_m) | (np.linalg.norm(pc, axis=1) > p.max_distance_m)
+        with np.errstate(divide="ignore", invalid="ignore"):   # a point behind a camera is bad already
+            uv = (pc / pc[:, 2:3]) @ self._K.T
+        err2 = np.sum(np.square(uv[:, :2] - Z), axis=1)
+        starts = np.cumsum(sizes) - sizes
+        thr = p.stage2_max_reprojection * self.cam.sigma
+        # the mean per point: a segmented sum adds in another order than np.mean does
+        return [not b and bool(np.sqrt(np.mean(err2[a:a + n])) <= thr)
+                for a, n, b in zip(starts, sizes, np.logical_or.reduceat(bad, starts))]
 
     def _camera_frames(self, state, ctx):
         """(navigation-frame rotation, centre, pose) of each physical camera at a state (cached per update)."""
@@ -306,13 +341,19 @@ class MaturityEngine:
         ctx = _CachedEstimates(ctx)  # tracks share states: one estimate lookup per state and update
         self._frames: dict[int, list] = {}
         self._checks_left = self.p.stage3_checks_per_update
+        self._tried = {}
         for uid, tr in list(self._landmarks.items()):
             # observed last before the window's start: under the fixed lag it has left with it
             if tr.landmark is None or tr.graph_t < since:
                 del self._landmarks[uid]
+        due = {tr.uid for tr in tracks if tr.stage == 1 and self._stage1_due(tr, ctx)}
+        if self.p.max_landmarks is None:   # under a budget, whether a track is tried depends on those before it
+            cand = [tr for tr in tracks if tr.uid in due and self._may_promote(tr)]
+            self._tried = dict(zip((tr.uid for tr in cand), self.triangulate_many(cand, ctx)))
         for tr in tracks:
             if tr.stage == 1:
-                self._stage1(tr, ctx)
+                if tr.uid in due:
+                    self._stage1(tr, ctx)
             elif tr.stage == 2:
                 self._stage2(tr, ctx)
             else:
@@ -412,9 +453,11 @@ class MaturityEngine:
         self._held.setdefault(stay.index, (stay, set()))[1].add(tr)
         self.reanchored_observations += 1
 
-    def _stage1(self, tr: Track, ctx) -> None:
+    def _stage1_due(self, tr: Track, ctx) -> bool:
+        """Whether a frame was decided since stage 1 last looked at the track;
+        if so, first forget a smart factor the window marginalized."""
         if tr.decided == tr.decided_seen:
-            return
+            return False
         tr.decided_seen = tr.decided
         if tr.smart is not None and not ctx.live(tr.smart):
             # the fixed-lag window marginalized it (its oldest pose left): what it held is in
@@ -422,10 +465,18 @@ class MaturityEngine:
             for o in tr.smart_obs:
                 o.consumed = True
             tr.smart, tr.smart_size, tr.smart_obs = None, 0, []
+        return True
+
+    def _may_promote(self, tr: Track) -> bool:
         # only a track the selection uses now may become a landmark: an unselected feature
         # must cost nothing, and a landmark variable is what the inference time is spent on
-        if self.p.stages >= 2 and self._room() and any(o.used and not o.in_graph for o in tr.obs):
-            pt = self.triangulate(tr, ctx)
+        return self.p.stages >= 2 and any(o.used and not o.in_graph for o in tr.obs)
+
+    def _stage1(self, tr: Track, ctx) -> None:
+        """A due track (_stage1_due): promoted if it triangulates, else its smart factor renewed."""
+        if self._room() and self._may_promote(tr):
+            # tried with the others at the start of the update, unless it came back to stage 1 since
+            pt = self._tried.pop(tr.uid) if tr.uid in self._tried else self.triangulate(tr, ctx)
             if pt is not None:
                 self._promote(tr, pt, ctx)
                 return
@@ -498,7 +549,8 @@ class MaturityEngine:
             return
         if ctx.value(tr.landmark) is None:   # the landmark left the fixed-lag window
             self._restart(tr)
-            self._stage1(tr, ctx)
+            if self._stage1_due(tr, ctx):
+                self._stage1(tr, ctx)
             return
         n_in = sum(o.in_graph for o in tr.obs)
         if self.p.stages >= 3 and n_in >= self.p.stage3_min_observations and n_in >= tr.next_check:
