@@ -739,3 +739,90 @@ def test_the_cached_context_keeps_methods_and_reads_properties_afresh():
     assert ctx.settled == 1.0
     inner.settled = 2.0
     assert ctx.settled == 2.0 and "settled" not in vars(ctx)
+
+
+def _triangulate_one_track(eng, track, ctx):
+    """The per-track triangulation that triangulate_many replaced (the reference)."""
+    p, K = eng.p, eng.cam.K.K()
+    used = [o for o in track.obs if o.used is not None and not o.consumed and ctx.in_window(o.state)]
+    if len(used) < p.stage2_min_observations:
+        return None, False
+    rows = []
+    for o in used:
+        est = ctx.estimate(o.state)
+        if est is None:
+            return None, False
+        P = est[0].compose(eng.cam.body_P_cam)
+        rows.append((P.rotation().matrix(), np.asarray(P.translation(), float), P, np.asarray(o.z[:2], float)))
+    R, C, Z = (np.asarray([r[k] for r in rows]) for k in (0, 1, 3))
+    rays = np.einsum("nij,nj->ni", R, np.column_stack([Z, np.ones(len(Z))]) @ np.linalg.inv(K).T)
+    rays /= np.linalg.norm(rays, axis=1)[:, None]
+    if np.degrees(np.arccos(np.clip(rays @ rays[0], -1.0, 1.0).min())) < p.stage2_min_parallax_deg:
+        return None, False
+    try:
+        pt = np.asarray(gtsam.triangulatePoint3([r[2] for r in rows], eng.cam.K, [r[3] for r in rows], 1e-9, True))
+    except RuntimeError:
+        return None, True
+    if not np.all(np.isfinite(pt)):
+        return None, True
+    pc = np.matmul((pt[None] - C)[:, None, :], R)[:, 0]
+    if np.any(pc[:, 2] < p.min_depth_m) or np.any(np.linalg.norm(pc, axis=1) > p.max_distance_m):
+        return None, True
+    uv = (pc / pc[:, 2:3]) @ K.T
+    if np.sqrt(np.mean(np.sum(np.square(uv[:, :2] - Z), axis=1))) > p.stage2_max_reprojection * eng.cam.sigma:
+        return None, True
+    return pt, False
+
+
+def test_the_batched_triangulation_equals_the_per_track_one():
+    """triangulate_many computes all tracks' rays and checks at once: the same
+    points bit for bit and the same rejections as one track at a time, on tracks
+    that end at every check (too few rays, an unsolved state, too little
+    parallax, too far, a 15 px outlier, undecided or consumed observations)."""
+    from allsource.vision.maturity import CameraModel, MaturityEngine, MaturityParams
+    from allsource.vision.tracks import Observation, Track
+    rng = np.random.default_rng(5)
+    cam = CameraModel(gtsam.Cal3_S2(*K5), B_P_C, 1.0)
+    bodies = {i: gtsam.Pose3(gtsam.Rot3.Ypr(0.02 * i, 0.01 * np.sin(i), 0.0), np.array([0.8 * i, 0.1 * i, 0.0]))
+              for i in range(12)}
+
+    class Ctx:
+        def in_window(self, s):
+            return s.index >= 1
+
+        def estimate(self, s):
+            return None if s.index == 11 else (bodies[s.index], np.zeros(3))
+
+    tracks = []
+    for uid in range(120):
+        kind = uid % 6   # 1: no baseline, 2: too far, 3: an outlier, 4: undecided, 5: consumed ray
+        first = int(rng.integers(0, 5))
+        n = int(rng.integers(2, 8)) if kind else 1 + int(rng.integers(3, 7))
+        ids = range(first, first + n) if kind != 1 else [first] * n   # kind 1: no baseline
+        dist = 50.0 if kind == 2 else rng.uniform(10.0, 40.0)
+        side = 70.0 if kind == 2 else rng.uniform(-8, 8)   # kind 2: 86 m away, beyond max_distance_m
+        X = bodies[first].compose(B_P_C).transformFrom(np.array([side, rng.uniform(-4, 4), dist]))
+        tr = Track(uid, uid)
+        for k, i in enumerate(ids):
+            P = bodies[i].compose(B_P_C)
+            z = gtsam.PinholeCameraCal3_S2(P, cam.K).project(X) + rng.normal(0.0, 0.7, 2)
+            if kind == 3 and k == 1:
+                z = z + np.array([15.0, 0.0])   # an outlier
+            o = Observation(_state(i, 0.25 * i), z, used=bool(rng.random() < 0.8))
+            o.used = None if kind == 4 and k == n - 1 else o.used
+            o.consumed = kind == 5 and k == 0
+            tr.obs.append(o)
+        tracks.append(tr)
+
+    eng = MaturityEngine(cam, MaturityParams())
+    got = eng.triangulate_many(tracks, Ctx())
+    ref = [_triangulate_one_track(eng, tr, Ctx()) for tr in tracks]
+    for g, (r, _) in zip(got, ref):
+        assert (g is None) == (r is None)
+        if g is not None:
+            np.testing.assert_array_equal(g, r)
+    assert eng.rejected_triangulations == sum(rej for _, rej in ref)
+    # every outcome occurs (measured: 16 points, 16 rejected after triangulating, 88 not tried)
+    rejected_kinds = {tr.uid % 6 for tr, (_, rej) in zip(tracks, ref) if rej}
+    assert sum(g is not None for g in got) >= 10 and {2, 3} <= rejected_kinds, rejected_kinds
+    assert any(r is None and not rej for r, rej in ref)
