@@ -346,6 +346,7 @@ class MaturityEngine:
             # observed last before the window's start: under the fixed lag it has left with it
             if tr.landmark is None or tr.graph_t < since:
                 del self._landmarks[uid]
+        # the stage-1 bookkeeping of every track first, so that their tries can be computed together
         due = {tr.uid for tr in tracks if tr.stage == 1 and self._stage1_due(tr, ctx)}
         if self.p.max_landmarks is None:   # under a budget, whether a track is tried depends on those before it
             cand = [tr for tr in tracks if tr.uid in due and self._may_promote(tr)]
