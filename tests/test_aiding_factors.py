@@ -7,7 +7,8 @@ import pytest
 
 from allsource.factors.gnss import (clock_between_error, clock_noise, pseudorange_error,
                                     range_rate_error)
-from allsource.factors.planar import planar_between_error
+from allsource.factors.heading import _skew, wrap_angle
+from allsource.factors.planar import planar_between_error, planar_between_factor
 from allsource.factors.tdoa import tdoa_error
 from allsource.factors.whitened import whitened_error, with_robust
 from conftest import numerical_jacobians
@@ -153,3 +154,37 @@ def test_sagnac_correction_matches_the_closed_form():
     v = pseudorange_value(2.2e7, sat, rx, origin)
     assert abs(np.linalg.norm(v[1:4]) - np.linalg.norm(corr - rx)) < 1e-3  # receiver at the ENU origin
     np.testing.assert_allclose(ecef_to_nav(rx, origin), 0, atol=1e-6)
+
+
+def _planar_reference(pose, R_bs, t_bs):
+    """`_planar` as the explicit products (-R [x_s]x, stacked), no precomputed skews."""
+    R = pose.rotation().matrix()
+    c = R @ R_bs[:, 0]
+    n2 = max(c[0] ** 2 + c[1] ** 2, 1e-12)
+    dyaw = np.hstack([np.array([-c[1], c[0], 0.0]) / n2 @ (-R @ _skew(R_bs[:, 0])), np.zeros(3)])
+    Jxy = np.hstack([-R @ _skew(t_bs), R])[:2]
+    return (pose.translation() + R @ t_bs)[:2], np.arctan2(c[1], c[0]), Jxy, dyaw
+
+
+@pytest.mark.parametrize("trial", range(4))
+def test_planar_between_factor_equals_explicit_products(trial):
+    """The factor's skews made once give the explicit products' error and
+    Jacobians to the bit (the online figures must not move)."""
+    pi, pj = _pose(), _pose()
+    T = gtsam.Pose3(gtsam.Rot3.Expmap(RNG.normal(0, 0.2, 3)), RNG.normal(0, 1, 3)) if trial % 2 else gtsam.Pose3()
+    R_bs, t_bs = T.rotation().matrix(), np.asarray(T.translation(), float)
+    meas = RNG.normal(0, 2, 3)
+    xy_i, yaw_i, Jxy_i, dyaw_i = _planar_reference(pi, R_bs, t_bs)
+    xy_j, yaw_j, Jxy_j, dyaw_j = _planar_reference(pj, R_bs, t_bs)
+    c, s = np.cos(yaw_i), np.sin(yaw_i)
+    C, dC, d = np.array([[c, s], [-s, c]]), np.array([[-s, c], [-c, -s]]), xy_j - xy_i
+    e_ref = np.r_[C @ d - meas[:2], wrap_angle(yaw_j - yaw_i - meas[2])]
+    Ji = np.vstack([np.outer(dC @ d, dyaw_i) - C @ Jxy_i, -dyaw_i])
+    Jj = np.vstack([C @ Jxy_j, dyaw_j])
+    f = planar_between_factor(1, 2, meas, gtsam.noiseModel.Unit.Create(3), T)
+    v = gtsam.Values()
+    v.insert(1, pi)
+    v.insert(2, pj)
+    np.testing.assert_array_equal(f.unwhitenedError(v), e_ref)
+    lin = f.linearize(v)
+    np.testing.assert_array_equal(lin.jacobian()[0], np.hstack([Ji, Jj]))

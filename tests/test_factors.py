@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from allsource.factors.heading import yaw_error, yaw_factor
+from allsource.factors.heading import _skew, yaw_error, yaw_factor
 from allsource.factors.motion import constant_velocity_factor, cv_error
 from allsource.factors.speed import speed_error
 from conftest import numerical_jacobians
@@ -63,3 +63,20 @@ def test_constant_velocity_zero_error_on_straight_motion():
     v.insert(1, gtsam.Pose3()); v.insert(2, np.array([2.0, 0, 0]))
     v.insert(3, gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0, 0]))); v.insert(4, np.array([2.0, 0, 0]))
     assert all(f.error(v) < 1e-9 for f in fs)
+
+
+@pytest.mark.parametrize("trial", range(4))
+def test_yaw_factor_equals_explicit_products(trial):
+    """The factor's skew made once gives the explicit -R [x_s]x product's
+    Jacobian to the bit (the online figures must not move)."""
+    pose = _pose()
+    R_bs = gtsam.Rot3.Expmap(RNG.normal(0, 0.3, 3)).matrix() if trial % 2 else np.eye(3)
+    R = pose.rotation().matrix()
+    c = R @ R_bs[:, 0]
+    dyaw_dc = np.array([-c[1], c[0], 0.0]) / max(c[0] ** 2 + c[1] ** 2, 1e-12)
+    J_ref = np.hstack([dyaw_dc @ (-R @ _skew(R_bs[:, 0])), np.zeros(3)]).reshape(1, 6)
+    f = yaw_factor(1, 0.3, gtsam.noiseModel.Unit.Create(1), R_bs)
+    v = gtsam.Values()
+    v.insert(1, pose)
+    np.testing.assert_array_equal(f.linearize(v).jacobian()[0], J_ref)
+    np.testing.assert_array_equal(f.unwhitenedError(v), yaw_error(pose, 0.3, R_bs))

@@ -22,32 +22,46 @@ from .heading import _skew, wrap_angle
 from .custom import custom_factor
 
 
-def _planar(pose: gtsam.Pose3, T_bs_R: np.ndarray, T_bs_t: np.ndarray):
-    """Sensor (x, y), yaw of its x axis, and their 3x6 Jacobian w.r.t. the pose."""
+def _planar(pose: gtsam.Pose3, T_bs_R: np.ndarray, T_bs_t: np.ndarray, minus_skews):
+    """Sensor (x, y), yaw of its x axis, and their 3x6 Jacobian w.r.t. the pose.
+    `minus_skews`: -[x_s]x and -[t_bs]x, which a factor computes once (`_minus_skews`)."""
+    xs = T_bs_R[:, 0]
+    mx, mt = minus_skews
     R = pose.rotation().matrix()
     ps = pose.translation() + R @ T_bs_t
-    xs = T_bs_R[:, 0]
     c = R @ xs
     yaw = np.arctan2(c[1], c[0])
     n2 = max(c[0] ** 2 + c[1] ** 2, 1e-12)
-    dyaw = np.hstack([np.array([-c[1], c[0], 0.0]) / n2 @ (-R @ _skew(xs)), np.zeros(3)])
-    Jxy = np.hstack([-R @ _skew(T_bs_t), R])[:2]
+    # filled in place: np.hstack per callback was a tenth of the callback's time
+    dyaw = np.zeros(6)
+    dyaw[:3] = np.array([-c[1], c[0], 0.0]) / n2 @ (R @ mx)
+    Jxy = np.empty((2, 6))
+    Jxy[:, :3] = (R @ mt)[:2]
+    Jxy[:, 3:] = R[:2]
     return ps[:2], yaw, Jxy, dyaw
 
 
+def _minus_skews(T_bs_R: np.ndarray, T_bs_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """-[x_s]x and -[t_bs]x of `_planar` (negation is exact: -(R S) = R (-S) to the bit)."""
+    return -_skew(T_bs_R[:, 0]), -_skew(T_bs_t)
+
+
 def planar_between_error(pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, meas: np.ndarray,
-                         R_bs: np.ndarray, t_bs: np.ndarray, jacobians=None) -> np.ndarray:
+                         R_bs: np.ndarray, t_bs: np.ndarray, jacobians=None, minus_skews=None) -> np.ndarray:
     """e = [Rot2(yaw_i)^T (xy_j - xy_i) - meas[:2], wrap(yaw_j - yaw_i - meas[2])]."""
-    xy_i, yaw_i, Jxy_i, dyaw_i = _planar(pose_i, R_bs, t_bs)
-    xy_j, yaw_j, Jxy_j, dyaw_j = _planar(pose_j, R_bs, t_bs)
+    minus_skews = _minus_skews(R_bs, t_bs) if minus_skews is None else minus_skews
+    xy_i, yaw_i, Jxy_i, dyaw_i = _planar(pose_i, R_bs, t_bs, minus_skews)
+    xy_j, yaw_j, Jxy_j, dyaw_j = _planar(pose_j, R_bs, t_bs, minus_skews)
     c, s = np.cos(yaw_i), np.sin(yaw_i)
     C = np.array([[c, s], [-s, c]])
     dC = np.array([[-s, c], [-c, -s]])
     d = xy_j - xy_i
-    e = np.r_[C @ d - meas[:2], wrap_angle(yaw_j - yaw_i - meas[2])]
+    e = np.empty(3)
+    e[:2] = C @ d - meas[:2]
+    e[2] = wrap_angle(yaw_j - yaw_i - meas[2])
     if jacobians is not None:
         Ji = np.zeros((3, 6))
-        Ji[:2] = np.outer(dC @ d, dyaw_i) - C @ Jxy_i
+        Ji[:2] = (dC @ d)[:, None] * dyaw_i - C @ Jxy_i
         Ji[2] = -dyaw_i
         Jj = np.zeros((3, 6))
         Jj[:2] = C @ Jxy_j
@@ -60,10 +74,12 @@ def planar_between_factor(key_i: int, key_j: int, meas, noise, body_T_sensor: gt
     meas = np.asarray(meas, float)
     T = body_T_sensor or gtsam.Pose3()
     R_bs, t_bs = T.rotation().matrix(), np.asarray(T.translation(), float)
+    minus_skews = _minus_skews(R_bs, t_bs)   # constant: not rebuilt at every callback
 
     def err(this, values, jac):
         k = this.keys()
-        return planar_between_error(values.atPose3(k[0]), values.atPose3(k[1]), meas, R_bs, t_bs, jac)
+        return planar_between_error(values.atPose3(k[0]), values.atPose3(k[1]), meas, R_bs, t_bs, jac,
+                                    minus_skews)
 
     return custom_factor(noise, [key_i, key_j], err)
 
