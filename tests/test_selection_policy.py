@@ -122,12 +122,17 @@ def test_background_reselection_keeps_the_updates_going(monkeypatch):
     started = None
     for m in res.measurements:
         live.process(m)
-        if live._running is not None and started is None:
-            started = len(est.solutions)
-        if started is not None and len(est.solutions) >= started + 3:
-            _GATE.set()
         if live._running is None:
             started = None
+            _GATE.clear()   # the next re-selection waits for its own three updates
+            continue
+        if started is None:
+            started = len(est.solutions)
+        if len(est.solutions) >= started + 3:
+            _GATE.set()
+            # the feed (not the estimator) waits for the worker now: on a slow machine the
+            # stream would otherwise run out before the result is applied
+            live._running["future"].result(timeout=60)
     live.close()
     est.finish()
     assert len(live.reselections) == 2, [(r.t, r.chosen) for r in live.reselections]
