@@ -323,10 +323,11 @@ class InnovationGate:
         """Pose, velocity and the joint tangent-space covariance of the state
         at t and the blocks `anchors`, from the latest solved state's."""
         pose, vel, own = self.solver.read_state(latest)
-        J = self._joint_cache.get((latest.index, tuple(anchors)))
+        key = (latest.index, tuple(anchors))
+        J = self._joint_cache.get(key)
         if J is None:
-            J = self.solver.backend.joint_marginal_covariance([latest.pose, latest.vel, *anchors])
-            self._joint_cache[(latest.index, tuple(anchors))] = J
+            J = self._joint_cache[key] = self.solver.backend.joint_marginal_covariance(
+                [latest.pose, latest.vel, *anchors])
         p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, latest.t, t)
         # M J M' + Q with M = [body(p) F body(pose)', 0; 0, I] and Q in p's body frame, on the
         # blocks that differ from the identity: a reading's prediction is a few dozen small

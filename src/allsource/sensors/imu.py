@@ -200,7 +200,7 @@ class ImuMotionModel:
         F = np.eye(9)
         F[0:3, 0:3] = pim.deltaRij().matrix().T
         F[3:6, 0:3] = -R @ _skew(pim.deltaPij())
-        F[_DP, _DV] = tb - ta
+        np.fill_diagonal(F[3:6, 6:9], tb - ta)
         F[6:9, 0:3] = -R @ _skew(pim.deltaVij())
         # [rotation, position, velocity] in the frame at ta, position and velocity turned by R
         # (G C G' with G = diag(I, R, R), one batched product per side)
@@ -278,9 +278,6 @@ class ImuMotionModel:
 def _from_ros(msgtype, msg, t, ctx):
     a, g = msg.linear_acceleration, msg.angular_velocity
     return [a.x, a.y, a.z, g.x, g.y, g.z], None
-
-
-_DP, _DV = [3, 4, 5], [6, 7, 8]   # the position-by-velocity diagonal of propagate's F
 
 
 def _skew(v):
