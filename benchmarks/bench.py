@@ -22,6 +22,7 @@ from allsource.core.backend import isam2_params, make_backend
 from allsource.core.state_graph import relinearize_threshold_vectors, relinearize_thresholds
 from allsource.estimator import Estimator
 from allsource.progress import progress_bar
+from allsource.runner import log_out_of_collector
 from allsource.sim.delivery import with_latency
 from allsource.sim.scenario import load_scenario, simulate
 
@@ -65,21 +66,22 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
     est = Estimator(_with_smoother(rig, smoother), record=record)
     rss, next_rss = [], -np.inf
     anchors, next_anchor, aside_wall, aside_cpu = [], -np.inf if anchor_every_s else np.inf, 0.0, 0.0
-    w0, c0 = time.perf_counter(), time.thread_time()
-    for i, m in enumerate(measurements):
-        est.process(m)
-        if m.t_arrival >= next_rss:
-            rss.append((float(m.t_arrival), rss_mb()))
-            next_rss = m.t_arrival + rss_every_s
-        if m.t_arrival >= next_anchor:
-            aw, ac = time.perf_counter(), time.thread_time()
-            anchors.append((float(m.t_arrival), machine_anchor(300)["update_cpu_p50_ms"]))
-            aside_wall += time.perf_counter() - aw
-            aside_cpu += time.thread_time() - ac
-            next_anchor = m.t_arrival + anchor_every_s
-        if progress is not None and i % 5000 == 0:
-            progress(m.t_arrival)
-    est.finish()
+    with log_out_of_collector():   # as `allsource run` does: the collector's passes scan no log
+        w0, c0 = time.perf_counter(), time.thread_time()
+        for i, m in enumerate(measurements):
+            est.process(m)
+            if m.t_arrival >= next_rss:
+                rss.append((float(m.t_arrival), rss_mb()))
+                next_rss = m.t_arrival + rss_every_s
+            if m.t_arrival >= next_anchor:
+                aw, ac = time.perf_counter(), time.thread_time()
+                anchors.append((float(m.t_arrival), machine_anchor(300)["update_cpu_p50_ms"]))
+                aside_wall += time.perf_counter() - aw
+                aside_cpu += time.thread_time() - ac
+                next_anchor = m.t_arrival + anchor_every_s
+            if progress is not None and i % 5000 == 0:
+                progress(m.t_arrival)
+        est.finish()
     rss.append((float(est.clock), rss_mb()))
     wall, cpu = time.perf_counter() - w0 - aside_wall, time.thread_time() - c0 - aside_cpu
     if anchor_every_s:
@@ -182,7 +184,8 @@ def overhead(rig, measurements, ref, repeats: int = 2) -> dict:
         e = timed_run(rig, measurements, "fixed_lag")
         est_cpu.append(e["cpu_s"])
         est_p50.append(float(np.median(e["cpu"])))
-        r = raw_demo_run(rig, measurements)
+        with log_out_of_collector():   # on the same terms as the estimator's run
+            r = raw_demo_run(rig, measurements)
         raw_cpu.append(r["cpu_s"])
         raw_p50.append(float(np.median(r["cpu"])))
     sols = e["estimator"].solutions

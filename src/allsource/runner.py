@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import gc
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,6 +14,30 @@ from .estimator import Estimator, Solution
 from .core.input_gate import NOT_ACTIVE
 from .measurement import Measurement
 from .rig import Rig
+
+
+_frozen_depth = 0
+
+
+@contextmanager
+def log_out_of_collector():
+    """Keep what exists now (a whole log read into memory, hundreds of thousands
+    of readings) out of the passes of Python's cyclic garbage collector. Every
+    full pass scans each tracked object: with the `cameras` scenario's 180 s log
+    held, one pass took 150 ms inside an update. Frozen, a pass scans only what
+    the estimator made since; a frozen reading is still freed when the last
+    reference to it goes. Re-entrant."""
+    global _frozen_depth
+    if _frozen_depth == 0:
+        gc.collect()
+        gc.freeze()
+    _frozen_depth += 1
+    try:
+        yield
+    finally:
+        _frozen_depth -= 1
+        if _frozen_depth == 0:
+            gc.unfreeze()
 
 
 @dataclass
@@ -80,7 +106,7 @@ def run(rig: Rig, measurements: list[Measurement], progress: bool = False,
                     sk.solution(sol)
     from .progress import progress_bar   # redrawn only here: no thread inside the timed updates
     try:
-        with progress_bar("estimating", len(measurements), enabled=progress) as bar:
+        with log_out_of_collector(), progress_bar("estimating", len(measurements), enabled=progress) as bar:
             for i, m in enumerate(measurements):
                 while events and events[0][0] <= m.t_arrival:
                     events.pop(0)[1](est)
