@@ -89,7 +89,8 @@ def timed_run(rig, measurements, smoother: str, record: bool = False, rss_every_
     sols = est.solutions
     return {"estimator": est, "wall_s": wall, "cpu_s": cpu, "rss": rss, "anchors": anchors,
             "t": np.array([s.t_update for s in sols]), "cpu": np.array([s.cpu_s for s in sols]),
-            "upd_wall": np.array([s.wall_s for s in sols]), "callbacks": np.array([s.callbacks for s in sols])}
+            "upd_wall": np.array([s.wall_s for s in sols]), "callbacks": np.array([s.callbacks for s in sols]),
+            "after": np.array([s.after_cpu_s for s in sols])}
 
 
 def replay(est: Estimator):
@@ -275,6 +276,7 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         del rp
         run = {
             "update_cpu_ms": _stats_ms(cpu), "update_wall_ms": _stats_ms(r["upd_wall"]),
+            "after_update_cpu_ms": _stats_ms(r["after"]), "update_and_after_cpu_ms": _stats_ms(cpu + r["after"]),
             "run_wall_s": r["wall_s"], "run_cpu_s": r["cpu_s"], "real_time_factor": duration / r["wall_s"],
             "updates": len(cpu), "states": est.n_states, "states_in_window": len(est.timeline),
             "callbacks_per_update": {"mean": float(r["callbacks"].mean()) if len(cpu) else 0.0,
@@ -313,7 +315,9 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
                 run["rss_growth_min30_to_end_mb"] = float(rss[-1, 1] - rss[sel][0, 1])
         out["runs"][sm] = run
         if echo:
-            echo(f"  {sm}: p50/p99 {run['update_cpu_ms']['p50']:.1f}/{run['update_cpu_ms']['p99']:.1f} ms, "
+            both = run["update_and_after_cpu_ms"]
+            echo(f"  {sm}: p50/p99 {run['update_cpu_ms']['p50']:.1f}/{run['update_cpu_ms']['p99']:.1f} ms "
+                 f"(with the work after the solution {both['p50']:.1f}/{both['p99']:.1f}), "
                  f"RTF {run['real_time_factor']:.1f}, RMS {st.rms_m:.3f} m")
         del est
     if "fixed_lag" in smoothers and {"imu", "gps"} <= set(out["sensors"]) <= RAW_SENSORS:
@@ -334,7 +338,9 @@ def run_bench(scenario: str = "demo", sensors: list[str] | None = None, latency_
         }
     out["machine"] = {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
                       "cpus": os.cpu_count(), "anchor_before": anchor_before, "anchor_after": machine_anchor()}
-    out["notes"] = ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time); "
+    out["notes"] = ("update_cpu_ms: main-thread CPU per periodic update (time.thread_time), up to its solution; "
+                    "after_update_cpu_ms: the work run once the solution is out, before the next update (the "
+                    "refresh of a stale window); update_and_after_cpu_ms: the two summed per update; "
                     "replay_ratio: whole-run CPU / CPU of a bare backend of the same kind fed the recorded "
                     "updates with the per-update readout (preintegration and factor building are ours); "
                     "rss_mb: [arrival time s, resident MB] through the run (includes the simulation); "

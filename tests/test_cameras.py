@@ -299,6 +299,52 @@ def test_no_frozen_variable_stays_stale_under_the_fixed_lag():
     assert stale > 3.0, stale
 
 
+def test_the_refresh_runs_after_the_solution_and_the_next_update_is_made_in_it():
+    """A refresh runs once its update's solution is made (`Solver.after_solution`),
+    so the solution's latency does not carry the batch. The next update is made
+    in the refreshed window, as when the refresh ran inside the update: run
+    both ways (cameras, 20 s), every solution of an update that did not refresh
+    and the final smoothed trajectory are the same to 1e-9 m; a refreshing
+    update's solution is read from the window before the refresh."""
+    sc = load_scenario("cameras")
+    sc.route.duration_s = 20.0
+    sim = simulate(sc)
+
+    def run(inside: bool):
+        est = Estimator(sim.rig)
+        solver = est.solver
+        if inside:   # the refresh before the solution is read, inside the update's latency
+            solution, after = solver.solution, solver.after_solution
+            solver.solution = lambda t: (after(), solution(t))[1]
+            solver.after_solution = lambda: None
+        refreshed, n = [], 0
+        for m in sim.measurements:
+            for sol in est.process(m):
+                refreshed.append(est.backend.refreshes > n)
+                n = est.backend.refreshes
+        est.finish()
+        return est, refreshed
+
+    after, refreshed = run(False)
+    inside, refreshed_inside = run(True)
+    assert refreshed == refreshed_inside and sum(refreshed) >= 3, refreshed
+    sols_a, sols_i = list(after.solutions), list(inside.solutions)
+    assert len(sols_a) == len(sols_i)
+    same = [i for i, r in enumerate(refreshed) if not r]
+    for i in same:
+        np.testing.assert_allclose(sols_a[i].pose.translation(), sols_i[i].pose.translation(), atol=1e-9)
+    # those that refreshed were read before it (measured: up to 1.1 m apart here; over seed
+    # 20's 180 s their RMS is 0.738 m read before the refresh, 0.733 m after)
+    moved = [float(np.max(np.abs(sols_a[i].pose.translation() - sols_i[i].pose.translation())))
+             for i, r in enumerate(refreshed) if r]
+    assert max(moved) > 1e-6, moved
+    # the work after the solution is timed apart: the refreshing updates have it
+    assert all(sols_a[i].after_cpu_s > 0 for i, r in enumerate(refreshed) if r)
+    ta, ti = after.trajectory(), inside.trajectory()
+    assert len(ta) == len(ti)
+    assert max(float(np.max(np.abs(a[1].translation() - b[1].translation()))) for a, b in zip(ta, ti)) < 1e-9
+
+
 @pytest.mark.slow
 def test_imu_and_one_camera_hold_under_the_fixed_lag():
     """Scenario 1 seed 21, IMU + front camera, its rig (5 s window), 120 s:

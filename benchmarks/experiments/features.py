@@ -67,22 +67,25 @@ def _set_tracker(sc, settings: dict | None):
 class _CpuTimedEstimator(Estimator):
     """Records the CPU time of each periodic update (on a shared machine the
     wall time of an update also counts the other processes), and of its iSAM2
-    commit alone: the inference proper, without the cameras' own work
-    (selection, triangulation, factor building) and the solution's readout."""
+    commit alone, with the window's refresh after it: the inference proper,
+    without the cameras' own work (selection, triangulation, factor building)
+    and the solution's readout."""
 
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
         self.cpu_s: list[float] = []
         self.isam_cpu_s: list[float] = []
         self._isam_s = 0.0
-        commit, tick = self.solver.commit, self.scheduler.tick
+        commit, after, tick = self.solver.commit, self.solver.after_solution, self.scheduler.tick
 
-        def timed_commit(*a, **k):
-            t0 = time.process_time()
-            try:
-                return commit(*a, **k)
-            finally:
-                self._isam_s += time.process_time() - t0
+        def timed(f):
+            def g(*a, **k):
+                t0 = time.process_time()
+                try:
+                    return f(*a, **k)
+                finally:
+                    self._isam_s += time.process_time() - t0
+            return g
 
         def timed_tick(*a, **k):
             self._isam_s = 0.0
@@ -93,8 +96,10 @@ class _CpuTimedEstimator(Estimator):
                 self.isam_cpu_s.append(self._isam_s)
             return sol
 
-        # the stages' own entry points: the scheduler ticks, the solver commits
-        self.solver.commit, self.scheduler.tick = timed_commit, timed_tick
+        # the stages' own entry points: the scheduler ticks, the solver commits and refreshes
+        # its window after the solution (a tick's time holds both)
+        self.solver.commit, self.solver.after_solution = timed(commit), timed(after)
+        self.scheduler.tick = timed_tick
 
 
 def run_one(sc, sensors=None, label: str = "run") -> dict:

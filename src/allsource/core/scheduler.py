@@ -65,8 +65,12 @@ class Scheduler:
         if sol is not None:
             self.integrity.check(sol, handles)
             sol.wall_s, sol.cpu_s = time.perf_counter() - t0, time.thread_time() - c0
-            sol.callbacks = callbacks() - n0
             self.solutions.append(sol)
+        c1 = time.thread_time()
+        self.solver.after_solution()
+        if sol is not None:
+            sol.after_cpu_s = time.thread_time() - c1
+            sol.callbacks = callbacks() - n0
         return sol
 
     def commit(self, cutoff: float | None = None, iterations: int = 0) -> list[FactorHandle]:

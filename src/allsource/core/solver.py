@@ -39,7 +39,10 @@ class Solution:
     position_cov: np.ndarray  # 3x3, navigation frame
     wall_s: float            # time the update took
     cpu_s: float = 0.0       # main-thread CPU time of the update
-    callbacks: int = 0       # Python CustomFactor evaluations it made
+    callbacks: int = 0       # Python CustomFactor evaluations it made (with the work after it)
+    # main-thread CPU of the work run once the solution was made, before the next update
+    # (the refresh of a window this update left stale: `Solver.after_solution`)
+    after_cpu_s: float = 0.0
     # 9x9 [rotation (body), position, velocity (navigation frame)], with
     # estimator.solution_covariance: full (else None: the position block only)
     covariance: np.ndarray | None = None
@@ -142,7 +145,8 @@ class Solver:
             if res.marginalized:
                 for h in self.graph.forget(res.marginalized, res.edge):
                     self.ledger.count(h.sensor or h.kind, "older than the fixed-lag window", h.t)
-            self._refresh()
+            if iterations:   # the final update: no solution waits, the iterations go on afresh
+                self._refresh()
         for _ in range(iterations):
             try:
                 self.backend.iterate()
@@ -158,6 +162,14 @@ class Solver:
         return isam2_params(self.cfg.model_copy(update={"factorization": factorization}),
                             relinearize_thresholds(self.cfg, self.sensors.motion.variables),
                             reuse_slots=self.smoother != "full")
+
+    def after_solution(self) -> None:
+        """Work that changes no solution already made, run once the update's is
+        out: a window this update left stale starts afresh (`_refresh`). The next
+        update is made in the refreshed window, as when the refresh ran inside
+        this one; only this update's solution is read before it, and its
+        latency does not carry the batch elimination."""
+        self._refresh()
 
     def _refresh(self) -> None:
         """A backend whose frozen variables went stale starts afresh at the
