@@ -142,3 +142,29 @@ def test_a_refresh_reslots_the_live_factors_as_a_full_recommit_would():
     assert a.count("prior") == 3 and a.total("prior") == 3
     # the index still serves the marginalization: the two factors on key 2 leave with it
     assert sorted(h.slot for h in a.marginalized([2])) == [1, 2] and list(a.live) == [0]
+
+
+def test_a_log_held_whole_is_kept_out_of_the_collectors_passes():
+    """`allsource run` and the bench hold a whole log in memory while it runs: it
+    is frozen out of the cyclic collector's passes (re-entrant), and a reading
+    of it is still freed when its last reference goes."""
+    import gc
+    import weakref
+
+    from allsource.runner import log_out_of_collector
+
+    class Reading:   # a tracked object with a weak reference to watch it go
+        pass
+
+    log = [Reading() for _ in range(1000)]
+    watch = weakref.ref(log[0])
+    assert gc.get_freeze_count() == 0
+    with log_out_of_collector():
+        frozen = gc.get_freeze_count()
+        assert frozen >= len(log)
+        with log_out_of_collector():
+            assert gc.get_freeze_count() == frozen
+        assert gc.get_freeze_count() == frozen   # the inner exit does not thaw the outer
+        del log[0]
+        assert watch() is None
+    assert gc.get_freeze_count() == 0
