@@ -81,6 +81,9 @@ class StateVariable:
     initial: Any
     prior: Callable[[int, Any], gtsam.NonlinearFactor]
     between: Callable[[int, int, float], gtsam.NonlinearFactor]
+    # how moving the whole map moves it (core/gauge.py): "invariant" (a bias), or "velocity" /
+    # "point" for a vector of the navigation frame
+    gauge: str = "invariant"
 
     def read(self, values: gtsam.Values, key: int):
         """Its value in `values`."""
@@ -163,12 +166,16 @@ class FactorContext(Protocol):
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         """Key of this sensor's bias block on `state`, created if needed."""
 
-    def new_key(self, dim: int = 3, persistent: bool = False) -> int:
+    def new_key(self, dim: int = 3, persistent: bool = False, gauge: str | None = None) -> int:
         """A fresh key for a variable the plugin owns (e.g. a landmark), of
         tangent dimension `dim` (3 for a Point3 or an OrientedPlane3). It leaves
         the fixed-lag window with the last state its factors touch (value() is
         None after that), unless `persistent` (a map variable: a beacon, a
-        plane, which stays)."""
+        plane, which stays). `gauge`: how moving the whole map (a translation,
+        a rotation about the up axis) moves the variable: "point" (a Point3 in
+        the navigation frame), "invariant" (a bias, a clock), None (not known:
+        a refreshed fixed-lag window then keeps the Jacobians of the marginals
+        on it as they were made; core/gauge.py)."""
 
     def insert_value(self, key: int, value: Any) -> None:
         """Initial value for a variable the plugin created with new_key()."""

@@ -19,10 +19,12 @@ early: the same states leave the window in an in-order and a delayed run.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import gtsam
 import numpy as np
+
+from .gauge import AnchoredMarginal, anchored as anchored_marginal
 
 # typed readers of one variable, tried in turn (the wrapper has one per type)
 _GETTERS = ("calculateEstimatePoint3", "calculateEstimateVector", "calculateEstimateConstantBias",
@@ -213,11 +215,16 @@ class FixedLagBackend(_Isam2Readout):
 
     name = "fixed_lag"
 
-    def __init__(self, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None):
+    def __init__(self, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None,
+                 kind_of: Callable[[int], str | None] | None = None):
         self.params = params
         # per key character, how far a frozen variable may move from its linearization point
         # before `refresh` starts afresh (None: never)
         self._stale = stale
+        # a key's kind for the gauge (core/gauge.py; None: unknown). Given, a refresh anchors
+        # each marginal so that it answers the gauge as where it was made
+        self._kind_of = kind_of
+        self._anchored: dict[int, AnchoredMarginal] = {}   # id of its factor -> the marginal
         self.refreshes = 0
         self._new()
 
@@ -280,12 +287,20 @@ class FixedLagBackend(_Isam2Readout):
         lin = self._isam.getLinearizationPoint()
         slots = [i for i in range(g.size()) if g.exists(i)]
         graph = gtsam.NonlinearFactorGraph()
+        anchored = {}
         for i in slots:
             f = g.at(i)
             if isinstance(f, gtsam.LinearContainerFactor):
                 # linearized at the point it is read at (a marginal's own, or that of one anchored
-                # before), and anchored there (the container keeps its keys' values only)
-                f = gtsam.LinearContainerFactor(f.linearize(lin), lin)
+                # before), and anchored there (the container keeps its keys' values only); with
+                # the keys' kinds, one whose Jacobian keeps its answer to the gauge
+                lf = f.linearize(lin)
+                m = None if self._kind_of is None else anchored_marginal(lf, lin, self._kind_of)
+                f = gtsam.LinearContainerFactor(lf, lin) if m is None else m.factor
+                if m is not None:
+                    anchored[id(m.factor)] = m
+            elif id(f) in self._anchored:
+                anchored[id(f)] = self._anchored[id(f)]
             graph.add(f)
         values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
         old = self._smoother, self._isam, self._stamps, self._newest, self._frozen
@@ -296,6 +311,7 @@ class FixedLagBackend(_Isam2Readout):
             # the window as it was, frozen but whole: a failed refresh loses nothing
             self._smoother, self._isam, self._stamps, self._newest, self._frozen = old
             raise
+        self._anchored = anchored   # those the window holds (the others left with their states)
         self.refreshes += 1
         return dict(zip(slots, new))
 
@@ -311,10 +327,11 @@ class FixedLagBackend(_Isam2Readout):
         return False
 
     def marginal_factors(self) -> list:
-        # we add no LinearContainerFactor ourselves: each one is a marginal
+        # we add no LinearContainerFactor ourselves: each one is a marginal, as is each
+        # marginal a refresh anchored
         g = self._smoother.getFactors()
-        return [g.at(i) for i in range(g.size())
-                if g.exists(i) and isinstance(g.at(i), gtsam.LinearContainerFactor)]
+        out = [g.at(i) for i in range(g.size()) if g.exists(i)]
+        return [f for f in out if isinstance(f, gtsam.LinearContainerFactor) or id(f) in self._anchored]
 
     def rebuild(self, graph, values, stamps) -> list[int]:
         self._new()
@@ -325,12 +342,14 @@ class FixedLagBackend(_Isam2Readout):
         return len(self._stamps)
 
 
-def make_backend(kind: str, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None) -> Backend:
-    """`stale`: the fixed lag's thresholds of `FixedLagBackend.refresh` (None: it never refreshes)."""
+def make_backend(kind: str, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None,
+                 kind_of: Callable[[int], str | None] | None = None) -> Backend:
+    """`stale`: the fixed lag's thresholds of `FixedLagBackend.refresh` (None: it never refreshes);
+    `kind_of`: a key's kind for the gauge (core/gauge.py), which its refresh keeps."""
     if kind == "full":
         return FullHistoryBackend(params)
     if kind == "fixed_lag":
-        return FixedLagBackend(params, stale)
+        return FixedLagBackend(params, stale, kind_of)
     raise ValueError(f"unknown smoother {kind!r} (full or fixed_lag)")
 
 

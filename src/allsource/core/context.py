@@ -38,8 +38,8 @@ class PluginContext:
     def bias_key(self, sensor_id: str, state: StateKeys) -> int:
         return self._asm.graph.bias_key(self._asm.sensors.plugins[sensor_id], state)
 
-    def new_key(self, dim: int = 3, persistent: bool = False) -> int:
-        return self._asm.graph.new_key(dim, persistent=persistent)
+    def new_key(self, dim: int = 3, persistent: bool = False, gauge: str | None = None) -> int:
+        return self._asm.graph.new_key(dim, persistent=persistent, gauge=gauge)
 
     def insert_value(self, key: int, value) -> None:
         dim = value.dim() if hasattr(value, "dim") else int(np.size(value))

@@ -97,7 +97,8 @@ class Solver:
         # the refresh's thresholds are always given: whether it runs is asked at each update,
         # so a camera plugged in while running turns it on
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
-                                             relinearize_threshold_vectors(cfg, sensors.motion.variables))
+                                             relinearize_threshold_vectors(cfg, sensors.motion.variables),
+                                             graph.kind_of)
         self.records: list[Transaction] | None = [] if record else None
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..api import Reject, MotionModel, SensorPlugin, StateKeys, StateVariable
 from .factor_book import FactorBook, FactorHandle
+from .gauge import KINDS as GAUGE_KINDS
 from .timeline import SegmentChain, Timeline
 
 _X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose
@@ -101,6 +102,8 @@ class StateGraph:
         self.free: set[int] = set()               # plugin variables whose stamp follows their factors
         self.block_state: dict[int, StateKeys] = {}   # bias block key -> its state
         self.persistent: set[int] = set()          # map variables kept in the window
+        self.gauge: dict[int, str] = {}            # plugin variables' kinds for the gauge, where known
+        self._motion_var = {var.symbol: var for var in motion.variables}
         self.chains: dict[str, _BiasChain] = {}
         self.by_index: dict[int, StateKeys] = {}
         self.edge = -math.inf                     # states before this were marginalized
@@ -122,10 +125,14 @@ class StateGraph:
             self.book.add(constraint(s), "constraint", t=t)
         return s
 
-    def new_key(self, dim: int = 3, t: float | None = None, persistent: bool = False) -> int:
+    def new_key(self, dim: int = 3, t: float | None = None, persistent: bool = False,
+                gauge: str | None = None) -> int:
         """A fresh key for a plugin-owned variable of tangent dimension `dim`;
         its window stamp follows the states its factors touch. `persistent`: a
-        map variable (a beacon, a plane) that stays in the window for the run."""
+        map variable (a beacon, a plane) that stays in the window for the run;
+        `gauge`: its kind for the gauge (core/gauge.py; None: not known)."""
+        if gauge is not None and gauge not in GAUGE_KINDS:
+            raise ValueError(f"gauge {gauge!r}: one of {', '.join(GAUGE_KINDS)} or None")
         if dim not in AUX_CHARS:
             raise ValueError(f"plugin variables of dimension {dim} are not supported (1..9)")
         self._n_aux += 1
@@ -136,7 +143,21 @@ class StateGraph:
         self.free.add(k)
         if persistent:
             self.persistent.add(k)
+        if gauge is not None:
+            self.gauge[k] = gauge
         return k
+
+    def kind_of(self, key: int) -> str | None:
+        """A live key's kind for the gauge (core/gauge.py), None if not known."""
+        ch = chr(gtsam.Symbol(key).chr())
+        if ch == "x":
+            return "pose"
+        if ch == "v":
+            return "velocity"
+        var = self._motion_var.get(ch)
+        if var is not None:
+            return var.gauge
+        return self.gauge.get(key)
 
     @property
     def n_states(self) -> int:
@@ -274,7 +295,7 @@ class StateGraph:
             return key
         spec = plugin.bias_block()
         key = self.new_key(int(np.size(spec.initial)) if not hasattr(spec.initial, "dim") else spec.initial.dim(),
-                           s.t)
+                           s.t, gauge="invariant")   # a sensor's bias or clock: the map moving moves none
         self.free.discard(key)    # a block lives and goes with its state
         self.block_state[key] = s
         bc.by_state[s.index] = key
@@ -352,6 +373,7 @@ class StateGraph:
             self.free.discard(k)
             self.block_state.pop(k, None)
             self.persistent.discard(k)
+            self.gauge.pop(k, None)
         self.book.marginalized(keys)
         lost = self.book.take_pending(lambda k: k in keys)
         gone = {s.index for s in dropped}

@@ -77,7 +77,7 @@ class RangingSensor(SensorPlugin):
         tag = tuple(np.round(b, 3))
         k = self._beacons.get(tag)
         if k is None:
-            k = self._beacons[tag] = ctx.new_key(3, persistent=True)
+            k = self._beacons[tag] = ctx.new_key(3, persistent=True, gauge="point")
             ctx.insert_value(k, np.asarray(b, float))
             out.append(gtsam.PriorFactorPoint3(k, np.asarray(b, float),
                                                gtsam.noiseModel.Isotropic.Sigma(3, self.noise.beacon_sigma_m)))

@@ -511,7 +511,7 @@ class MaturityEngine:
         if tr.smart is not None:
             ctx.remove_factor(tr.smart)
             tr.smart = None
-        key = ctx.new_key()
+        key = ctx.new_key(gauge="point")
         ctx.insert_value(key, gtsam.Point3(pt))
         anchor = next(o for o in tr.obs if o.used is not None and ctx.in_window(o.state)).state
         body, _ = ctx.estimate(anchor)

@@ -1,0 +1,161 @@
+"""The window's gauge, and marginals that keep their answer to it.
+
+A rig of an IMU and relative sensors (cameras, scan matching) observes
+neither where the map is nor which way it faces: a translation of every
+variable together and a rotation of all of them about the up axis (the
+gauge) change no such factor's error. What the window knows along the gauge
+came from a few readings (the first state's prior, a compass, a fix) and
+sits in the fixed-lag marginal, a linear factor made at the linearization
+point of its variables.
+
+A refreshed window (`FixedLagBackend.refresh`) relinearizes those variables
+while the marginal keeps its Jacobian. At the new point the gauge's
+directions in the variables' tangents are not those the Jacobian was made
+at, so the marginal gains information along them that no reading gave:
+Scenario 1 seed 21, IMU + three cameras + 2D lidar (no heading sensor),
+reported a heading sigma of 0.15 deg where its only heading information,
+the first state's prior, gives 1 deg, and left the truth by 30 m in 120 s
+(docs/cameras.md, "Under the fixed-lag backend").
+
+`AnchoredMarginal` holds such a factor as a nonlinear one: its error is the
+linear factor's at the point it was made (as `gtsam.LinearContainerFactor`
+reads it), and its Jacobian at any point answers the gauge as it did there,
+every other direction with the error's own derivative (the
+observability-constrained Jacobian of OC-VINS, Hesch et al. 2014).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+UP = np.array([0.0, 0.0, 1.0])   # the navigation frame's up axis (the IMU's gravity is -UP)
+# a variable's kind says how the gauge moves it: a Pose3 (tangent [rotation, translation] in its
+# body frame), a velocity or a point in the navigation frame, or not at all (a bias)
+KINDS = ("pose", "velocity", "point", "invariant")
+_READ = {"pose": "atPose3", "velocity": "atVector", "point": "atPoint3"}
+
+
+def directions(kind: str, value) -> np.ndarray:
+    """The gauge's 4 directions (translation along x, y, z of the navigation
+    frame, rotation about its up axis through its origin) in the tangent of
+    one variable of this kind at `value`: a (dim, 4) matrix."""
+    if kind == "pose":
+        R, t = value.rotation().matrix(), value.translation()
+        N = np.zeros((6, 4))
+        N[3:, :3] = R.T
+        N[:3, 3] = R.T @ UP
+        N[3:, 3] = R.T @ np.cross(UP, t)
+        return N
+    if kind == "velocity":
+        N = np.zeros((3, 4))
+        N[:, 3] = np.cross(UP, value)
+        return N
+    if kind == "point":
+        N = np.zeros((3, 4))
+        N[:, :3] = np.eye(3)
+        N[:, 3] = np.cross(UP, value)
+        return N
+    if kind == "invariant":
+        return np.zeros((_dim(value), 4))
+    raise ValueError(f"unknown variable kind {kind!r} (one of {', '.join(KINDS)})")
+
+
+def _dim(value) -> int:
+    if isinstance(value, (gtsam.Pose3, gtsam.imuBias.ConstantBias)):
+        return 6
+    return int(np.size(value))
+
+
+def _reader(kind: str, values: gtsam.Values, key: int) -> str:
+    if kind in _READ:
+        return _READ[kind]
+    for getter in ("atConstantBias", "atPoint3", "atVector", "atDouble"):
+        try:
+            getattr(values, getter)(key)
+            return getter
+        except RuntimeError:
+            continue
+    raise TypeError(f"no reader for the value of key {gtsam.DefaultKeyFormatter(key)}")
+
+
+def _local(a, b) -> np.ndarray:
+    """b - a in a's tangent (GTSAM's localCoordinates), with its derivative in b's tangent."""
+    if isinstance(a, gtsam.Pose3):
+        d = a.localCoordinates(b)
+        return d, gtsam.Pose3.LogmapDerivative(d)
+    if isinstance(a, gtsam.imuBias.ConstantBias):
+        return a.localCoordinates(b), None
+    d = np.atleast_1d(np.asarray(b, float) - np.asarray(a, float))
+    return d, None
+
+
+class AnchoredMarginal:
+    """A marginal factor (`gtsam.GaussianFactor` on the tangent at `point`)
+    as a nonlinear factor whose answer to the gauge stays that at `point`.
+
+    error(x) = A local(point, x) - b. Its Jacobian at x is A D(x) (D: the
+    derivative of local at x, the identity but for poses) on the directions
+    orthogonal to the gauge's N(x), and A N(point) on N(x), so a window
+    relinearized around it gains no gauge information from it.
+    """
+
+    def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
+        jf = gtsam.JacobianFactor(factor)
+        self.keys = [int(k) for k in jf.keys()]
+        self.A, self.b = jf.jacobian()   # whitened
+        self.kinds = [kinds[k] for k in self.keys]
+        self.getters = [_reader(kind, point, k) for kind, k in zip(self.kinds, self.keys)]
+        self.point = [getattr(point, g)(k) for g, k in zip(self.getters, self.keys)]
+        dims = [_dim(v) for v in self.point]
+        self.offsets = np.cumsum([0] + dims)
+        if self.offsets[-1] != self.A.shape[1]:
+            raise ValueError("the marginal's columns do not match its variables' dimensions")
+        self.response = self.A @ self._directions(self.point)   # A N(point): what it knows of the gauge
+        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.A.shape[0]), self.keys, self._error)
+
+    def _directions(self, values: list) -> np.ndarray:
+        return np.vstack([directions(kind, v) for kind, v in zip(self.kinds, values)])
+
+    def values(self, x: gtsam.Values) -> list:
+        return [getattr(x, g)(k) for g, k in zip(self.getters, self.keys)]
+
+    def _error(self, this, x: gtsam.Values, H=None):
+        vals = self.values(x)
+        parts = [_local(a, v) for a, v in zip(self.point, vals)]
+        err = self.A @ np.concatenate([p[0] for p in parts]) - self.b
+        if H is not None:
+            J = self.jacobian(vals, parts)
+            for i in range(len(self.keys)):
+                H[i] = J[:, self.offsets[i]:self.offsets[i + 1]]
+        return err
+
+    def jacobian(self, vals: list, parts=None) -> np.ndarray:
+        """The Jacobian at the variables' values `vals` (in key order)."""
+        if parts is None:
+            parts = [_local(a, v) for a, v in zip(self.point, vals)]
+        AD = self.A.copy()
+        for i, (_, D) in enumerate(parts):
+            if D is not None:
+                s = slice(self.offsets[i], self.offsets[i + 1])
+                AD[:, s] = self.A[:, s] @ D
+        N = self._directions(vals)
+        G = N.T @ N
+        if np.linalg.matrix_rank(G) < 4:   # no pose, velocity or point moved by the gauge
+            return AD
+        return AD + (self.response - AD @ N) @ np.linalg.solve(G, N.T)
+
+
+def anchored(factor: gtsam.GaussianFactor, point: gtsam.Values,
+             kind_of: Callable[[int], str | None]) -> AnchoredMarginal | None:
+    """The factor anchored at `point`, or None when a variable's kind is not known
+    (it is then left as it is: a `LinearContainerFactor` with its fixed Jacobian)."""
+    kinds = {}
+    for k in factor.keys():
+        kind = kind_of(int(k))
+        if kind is None:
+            return None
+        kinds[int(k)] = kind
+    return AnchoredMarginal(factor, point, kinds)

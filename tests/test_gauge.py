@@ -1,0 +1,125 @@
+"""The gauge-anchored marginal (core/gauge.py): its Jacobian against numerical
+differences, its answer to the gauge, and what a refreshed window knows of
+its heading."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from allsource.core.gauge import AnchoredMarginal, UP, anchored, directions
+
+X, V, B, L = (lambda i, c=c: gtsam.symbol(c, i) for c in "xvbl")
+KINDS = {X(0): "pose", V(0): "velocity", B(0): "invariant", L(0): "point", X(1): "pose"}
+
+
+def _values(rng, scale=1.0) -> gtsam.Values:
+    v = gtsam.Values()
+    for i in (0, 1):
+        v.insert(X(i), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * scale),
+                                   rng.normal(size=3) * 20 * scale))
+    v.insert(V(0), rng.normal(size=3) * 5)
+    v.insert(B(0), gtsam.imuBias.ConstantBias(rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.01))
+    v.insert(L(0), rng.normal(size=3) * 30)
+    return v
+
+
+def _marginal(rng) -> gtsam.JacobianFactor:
+    """A dense linear factor on the five keys (6+3+6+3+6 = 24 columns, 30 rows)."""
+    g = gtsam.GaussianFactorGraph()
+    dims = {X(0): 6, V(0): 3, B(0): 6, L(0): 3, X(1): 6}
+    keys = list(dims)
+    for a in range(0, len(keys), 2):   # a whole factor from blocks of up to three keys, stacked
+        ks = keys[a:a + 3]
+        blocks = [rng.normal(size=(6, dims[k])) for k in ks]
+        args = [x for k, A in zip(ks, blocks) for x in (k, A)]
+        g.add(gtsam.JacobianFactor(*args, rng.normal(size=6), gtsam.noiseModel.Unit.Create(6)))
+    return gtsam.JacobianFactor(g)
+
+
+def _local_tangent(values: gtsam.Values, keys, xi: np.ndarray) -> gtsam.Values:
+    """values with every key moved by its part of xi (retract)."""
+    out = gtsam.Values()
+    o = 0
+    for k in keys:
+        ch = chr(gtsam.Symbol(k).chr())
+        if ch == "x":
+            out.insert(k, values.atPose3(k).retract(xi[o:o + 6]))
+            o += 6
+        elif ch == "b":
+            out.insert(k, values.atConstantBias(k).retract(xi[o:o + 6]))
+            o += 6
+        else:
+            out.insert(k, values.atPoint3(k) + xi[o:o + 3])
+            o += 3
+    return out
+
+
+def _numerical(m: AnchoredMarginal, x: gtsam.Values, h=1e-6) -> np.ndarray:
+    n = int(m.offsets[-1])
+    J = np.zeros((m.A.shape[0], n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        J[:, i] = (m.factor.unwhitenedError(_local_tangent(x, m.keys, e))
+                   - m.factor.unwhitenedError(_local_tangent(x, m.keys, -e))) / (2 * h)
+    return J
+
+
+def _jacobian(m: AnchoredMarginal, x: gtsam.Values) -> np.ndarray:
+    return m.factor.linearize(x).jacobian()[0]
+
+
+def test_at_its_point_it_is_the_linear_factor_and_its_jacobian_is_numerical():
+    rng = np.random.default_rng(3)
+    point = _values(rng)
+    jf = _marginal(rng)
+    m = AnchoredMarginal(jf, point, KINDS)
+    A, b = jf.jacobian()
+    np.testing.assert_allclose(m.factor.unwhitenedError(point), -b, atol=1e-12)
+    np.testing.assert_allclose(_jacobian(m, point), A, atol=1e-9)
+    np.testing.assert_allclose(_numerical(m, point), A, atol=1e-6)
+
+
+def test_away_from_its_point_it_answers_the_gauge_as_there_and_all_else_numerically():
+    """At another point (rotations of up to a radian, positions tens of metres
+    off): the Jacobian along the gauge's four directions there is A N(point),
+    and on every direction orthogonal to them it is the numerical derivative."""
+    rng = np.random.default_rng(4)
+    point = _values(rng)
+    m = AnchoredMarginal(_marginal(rng), point, KINDS)
+    for trial in range(3):
+        x = _local_tangent(point, m.keys, rng.normal(size=int(m.offsets[-1])) * 0.5)
+        J, num = _jacobian(m, x), _numerical(m, x)
+        N = np.vstack([directions(KINDS[k], v) for k, v in zip(m.keys, m.values(x))])
+        N0 = np.vstack([directions(KINDS[k], v) for k, v in zip(m.keys, m.point)])
+        P = np.eye(len(N)) - N @ np.linalg.solve(N.T @ N, N.T)
+        np.testing.assert_allclose(J @ P, num @ P, atol=1e-5)
+        np.testing.assert_allclose(J @ N, m.A @ N0, atol=1e-8)
+        assert np.abs((num - J) @ N).max() > 1e-3   # the error's own derivative along the gauge differs
+
+
+def test_the_gauge_moves_a_pose_as_a_rotation_about_up_and_a_translation():
+    rng = np.random.default_rng(5)
+    pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3) * 10)
+    N = directions("pose", pose)
+    g = np.array([3e-4, -2e-4, 5e-4, 1e-5])   # a small translation and yaw (first order)
+    Rz = gtsam.Rot3.Rz(g[3])
+    moved = gtsam.Pose3(Rz.compose(pose.rotation()), Rz.rotate(pose.translation()) + g[:3])
+    np.testing.assert_allclose(pose.localCoordinates(moved), N @ g, atol=1e-8)
+    p = rng.normal(size=3) * 10
+    np.testing.assert_allclose(directions("point", p) @ g, Rz.rotate(p) + g[:3] - p, atol=1e-8)
+    np.testing.assert_allclose(directions("velocity", p)[:, 3], np.cross(UP, p))
+    assert not directions("invariant", np.zeros(6)).any()
+    with pytest.raises(ValueError):
+        directions("plane", p)
+
+
+def test_an_unknown_kind_leaves_the_marginal_as_it_is():
+    rng = np.random.default_rng(6)
+    point = _values(rng)
+    kinds = dict(KINDS)
+    assert anchored(_marginal(rng), point, kinds.get) is not None
+    del kinds[L(0)]
+    assert anchored(_marginal(rng), point, kinds.get) is None
