@@ -596,14 +596,14 @@ def test_imu_plus_one_camera_is_consistent():
     sols = [s for s in est.run([m for m in res.measurements if m.sensor_id in keep]) if s is not None]
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
-    # measured with the refreshed window (the default for a camera rig): RMS 5.40 m, NEES 11.3
-    # (3 is ideal; east / north 7.2 / 6.5): the refreshed marginal keeps its Jacobians while the
-    # window relinearizes beside it, and gains information on the unobservable heading and
-    # position (docs/cameras.md, "Known limitations"); 3-sigma cover 70 / 81 / 100 %. The frozen
-    # window gave 6.79 m, NEES 5.52, cover 92 / 100 / 100 %
+    # measured with the refreshed window (the default for a camera rig), its marginals anchored
+    # to the gauge (core/gauge.py): RMS 6.75 m, NEES 5.73 (3 is ideal), 3-sigma cover
+    # 93 / 100 / 100 %. Read at the new point as they are, the marginals gained information on
+    # the unobservable heading and position: 5.38 m, NEES 11.2, cover 74 / 81 / 100 %. The
+    # frozen window gave 6.79 m, NEES 5.52, cover 92 / 100 / 100 %
     assert st.rms_m < 9.0, st
-    assert st.nees_mean < 13.0, st
-    assert min(st.coverage_3sigma) >= 0.6, st
+    assert st.nees_mean < 8.0, st
+    assert min(st.coverage_3sigma) >= 0.85, st
 
 
 @pytest.mark.slow

@@ -123,3 +123,44 @@ def test_an_unknown_kind_leaves_the_marginal_as_it_is():
     assert anchored(_marginal(rng), point, kinds.get) is not None
     del kinds[L(0)]
     assert anchored(_marginal(rng), point, kinds.get) is None
+
+
+def _heading_sigmas(seconds: float, gauge: bool):
+    """Scenario 1 seed 21, IMU + left camera + 2D lidar (nothing observes the heading)
+    under the fixed lag and its refresh: the heading sigma of every solution, degrees,
+    and the run's RMS."""
+    from allsource.estimator import Estimator
+    from allsource.evaluation.metrics import Reference, position_errors
+    from allsource.sim.scenario import simulate
+    from benchmarks.experiments.scenario1 import build_scenario1
+
+    sim = simulate(build_scenario1(seconds, seed=21))
+    keep = {"imu", "cam_left", "lidar2d"}
+    rig = sim.rig.model_copy(update={
+        "sensors": [s for s in sim.rig.sensors if s.id in keep],
+        "estimator": sim.rig.estimator.model_copy(update={"smoother": "fixed_lag", "solution_covariance": "full"})})
+    est = Estimator(rig)
+    if not gauge:
+        est.solver.backend._kind_of = None
+    sols = [s for s in est.run([m for m in sim.measurements if m.sensor_id in keep]) if s is not None]
+    assert est.solver.backend.refreshes > 10
+    up = [s.pose.rotation().unrotate(UP) for s in sols]   # the up axis in the body frame
+    sig = np.degrees([np.sqrt(u @ s.covariance[:3, :3] @ u) for u, s in zip(up, sols)])
+    e = position_errors(np.array([s.t for s in sols]), np.array([s.pose.translation() for s in sols]),
+                        Reference.from_truth(sim.truth))
+    return sig, float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+@pytest.mark.slow
+def test_a_refreshed_window_knows_no_more_of_its_heading_than_its_first_prior():
+    """With no heading sensor, the heading's only information is the first state's
+    prior (1 deg): the window may lose it, never gain. Anchored to the gauge, the
+    refreshed window keeps at least 0.9 of it; with the marginals' Jacobians read at
+    the new point as they are, it fell to 0.22 deg within 60 s and the run left the
+    truth (measured on 120 s: 6.67 m against 2.04 m and the full history's 2.16 m)."""
+    sig, rms = _heading_sigmas(60.0, gauge=True)
+    assert sig.min() >= 0.9 * sig[0], (sig.min(), sig[0])
+    plain, rms_plain = _heading_sigmas(60.0, gauge=False)
+    assert plain.min() < 0.6 * plain[0], (plain.min(), plain[0])
+    print(f"heading sigma: first {sig[0]:.2f}, least {sig.min():.2f} deg anchored, {plain.min():.2f} plain; "
+          f"RMS {rms:.2f} / {rms_plain:.2f} m")
