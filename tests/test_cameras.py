@@ -597,8 +597,8 @@ def test_imu_plus_one_camera_is_consistent():
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], Reference.from_truth(res.truth),
                      None, [s.position_cov for s in sols])
     # measured with the refreshed window (the default for a camera rig), its marginals anchored
-    # to the gauge (core/gauge.py): RMS 6.75 m, NEES 5.73 (3 is ideal), 3-sigma cover
-    # 93 / 100 / 100 %. Read at the new point as they are, the marginals gained information on
+    # to the gauge (core/gauge.py): RMS 6.88 m, NEES 5.68 (3 is ideal), 3-sigma cover
+    # 92 / 100 / 100 %. Read at the new point as they are, the marginals gained information on
     # the unobservable heading and position: 5.38 m, NEES 11.2, cover 74 / 81 / 100 %. The
     # frozen window gave 6.79 m, NEES 5.52, cover 92 / 100 / 100 %
     assert st.rms_m < 9.0, st

@@ -82,22 +82,22 @@ def test_at_its_point_it_is_the_linear_factor_and_its_jacobian_is_numerical():
     np.testing.assert_allclose(_numerical(m, point), A, atol=1e-6)
 
 
-def test_away_from_its_point_it_answers_the_gauge_as_there_and_all_else_numerically():
+def test_away_from_its_point_it_answers_the_heading_as_there_and_all_else_numerically():
     """At another point (rotations of up to a radian, positions tens of metres
-    off): the Jacobian along the gauge's four directions there is A N(point),
-    and on every direction orthogonal to them it is the numerical derivative."""
+    off): the Jacobian along the rotation about up there is A n(point), and on
+    every direction orthogonal to it the numerical derivative."""
     rng = np.random.default_rng(4)
     point = _values(rng)
     m = AnchoredMarginal(_marginal(rng), point, KINDS)
     for trial in range(3):
         x = _local_tangent(point, m.keys, rng.normal(size=int(m.offsets[-1])) * 0.5)
         J, num = _jacobian(m, x), _numerical(m, x)
-        N = np.vstack([directions(KINDS[k], v) for k, v in zip(m.keys, m.values(x))])
-        N0 = np.vstack([directions(KINDS[k], v) for k, v in zip(m.keys, m.point)])
-        P = np.eye(len(N)) - N @ np.linalg.solve(N.T @ N, N.T)
+        n = np.concatenate([directions(KINDS[k], v)[:, 3] for k, v in zip(m.keys, m.values(x))])
+        n0 = np.concatenate([directions(KINDS[k], v)[:, 3] for k, v in zip(m.keys, m.point)])
+        P = np.eye(len(n)) - np.outer(n, n) / (n @ n)
         np.testing.assert_allclose(J @ P, num @ P, atol=1e-5)
-        np.testing.assert_allclose(J @ N, m.A @ N0, atol=1e-8)
-        assert np.abs((num - J) @ N).max() > 1e-3   # the error's own derivative along the gauge differs
+        np.testing.assert_allclose(J @ n, m.A @ n0, atol=1e-8)
+        assert np.abs((num - J) @ n).max() > 1e-3   # the error's own derivative along it differs
 
 
 def test_the_gauge_moves_a_pose_as_a_rotation_about_up_and_a_translation():

@@ -19,9 +19,17 @@ the first state's prior, gives 1 deg, and left the truth by 30 m in 120 s
 
 `AnchoredMarginal` holds such a factor as a nonlinear one: its error is the
 linear factor's at the point it was made (as `gtsam.LinearContainerFactor`
-reads it), and its Jacobian at any point answers the gauge as it did there,
-every other direction with the error's own derivative (the
-observability-constrained Jacobian of OC-VINS, Hesch et al. 2014).
+reads it), and its Jacobian at any point answers a rotation of the whole map
+about the up axis through the navigation frame's origin as it did there,
+every direction orthogonal to that with the error's own derivative (the
+observability-constrained Jacobian of OC-VINS, Hesch et al. 2014). That
+rotation's direction in a variable's tangent carries the variable's position
+(a lever arm of tens to hundreds of metres), so it is where a fixed Jacobian
+goes most wrong. Anchoring the three translations as well changed no
+accuracy figure measured and left the window's position held by the first
+prior alone, which the `cameras` scenario's Cholesky then found indeterminate
+(QR took over, at twice the cost); so did anchoring the heading apart from
+the translations.
 """
 
 from __future__ import annotations
@@ -94,12 +102,14 @@ def _local(a, b) -> np.ndarray:
 
 class AnchoredMarginal:
     """A marginal factor (`gtsam.GaussianFactor` on the tangent at `point`)
-    as a nonlinear factor whose answer to the gauge stays that at `point`.
+    as a nonlinear factor whose answer to the rotation about up stays that at
+    `point`.
 
-    error(x) = A local(point, x) - b. Its Jacobian at x is A D(x) (D: the
-    derivative of local at x, the identity but for poses) on the directions
-    orthogonal to the gauge's N(x), and A N(point) on N(x), so a window
-    relinearized around it gains no gauge information from it.
+    error(x) = A local(point, x) - b. Its Jacobian at x is A n(point) along
+    n(x), the rotation about up (`directions(...)[:, 3]`), and A D(x) (D: the
+    derivative of local at x, the identity but for poses) on every direction
+    orthogonal to n(x), so a window relinearized around it gains no heading
+    information from it.
     """
 
     def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
@@ -113,7 +123,8 @@ class AnchoredMarginal:
         self.offsets = np.cumsum([0] + dims)
         if self.offsets[-1] != self.A.shape[1]:
             raise ValueError("the marginal's columns do not match its variables' dimensions")
-        self.response = self.A @ self._directions(self.point)   # A N(point): what it knows of the gauge
+        # A N(point) for the rotation about up: what it knows of the heading, kept at every point
+        self.response = self.A @ self._directions(self.point)[:, 3]
         self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.A.shape[0]), self.keys, self._error)
 
     def _directions(self, values: list) -> np.ndarray:
@@ -141,11 +152,12 @@ class AnchoredMarginal:
             if D is not None:
                 s = slice(self.offsets[i], self.offsets[i + 1])
                 AD[:, s] = self.A[:, s] @ D
-        N = self._directions(vals)
-        G = N.T @ N
-        if np.linalg.matrix_rank(G) < 4:   # no pose, velocity or point moved by the gauge
+        n = self._directions(vals)[:, 3]
+        nn = float(n @ n)
+        if nn == 0.0:   # nothing the rotation moves (biases alone)
             return AD
-        return AD + (self.response - AD @ N) @ np.linalg.solve(G, N.T)
+        # along the rotation the response where it was made; orthogonal to it the derivative here
+        return AD + np.outer(self.response - AD @ n, n / nn)
 
 
 def anchored(factor: gtsam.GaussianFactor, point: gtsam.Values,
