@@ -99,7 +99,8 @@ def replay(est: Estimator):
     main-thread CPU it took."""
     b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
                                                 est.smoother != "full"),
-                     relinearize_threshold_vectors(est.cfg, est.motion.variables))
+                     relinearize_threshold_vectors(est.cfg, est.motion.variables),
+                     est.solver.recorded_kinds.get)   # its refreshes anchor the marginals as the run's did
     c0 = time.thread_time()
     newest = None
     for r in est.records:

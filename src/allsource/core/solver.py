@@ -100,6 +100,7 @@ class Solver:
                                              relinearize_threshold_vectors(cfg, sensors.motion.variables),
                                              graph.kind_of)
         self.records: list[Transaction] | None = [] if record else None
+        self.recorded_kinds: dict[int, str | None] = {}   # with record: each committed key's kind for the gauge
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
         self.failed_updates: list[str] = []   # backend errors the estimator went on after
@@ -143,6 +144,7 @@ class Solver:
             self._changed()
             if self.records is not None:
                 self.records.append(txn)
+                self.recorded_kinds.update((k, self.graph.kind_of(k)) for k in txn.values.keys())
             if res.marginalized:
                 for h in self.graph.forget(res.marginalized, res.edge):
                     self.ledger.count(h.sensor or h.kind, "older than the fixed-lag window", h.t)
