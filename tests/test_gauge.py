@@ -164,3 +164,22 @@ def test_a_refreshed_window_knows_no_more_of_its_heading_than_its_first_prior():
     assert plain.min() < 0.6 * plain[0], (plain.min(), plain[0])
     print(f"heading sigma: first {sig[0]:.2f}, least {sig.min():.2f} deg anchored, {plain.min():.2f} plain; "
           f"RMS {rms:.2f} / {rms_plain:.2f} m")
+
+
+def test_the_model_is_freed_with_its_factor():
+    """The factor's callback holds the model and nothing holds the factor back: once
+    no graph and no backend hold them, both are freed (a cycle through GTSAM, which
+    Python's collector cannot see, kept every refreshed marginal)."""
+    import gc
+    import weakref
+    rng = np.random.default_rng(7)
+    m = AnchoredMarginal(_marginal(rng), _values(rng), KINDS)
+    model = weakref.ref(m.model)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(m.factor)
+    del m
+    gc.collect()
+    assert model() is not None   # the graph's factor still needs it
+    del g
+    gc.collect()
+    assert model() is None

@@ -101,6 +101,21 @@ def _local(a, b) -> np.ndarray:
 
 
 class AnchoredMarginal:
+    """`factor`: the `_Anchored` model below as a `gtsam.CustomFactor`. The
+    factor's callback holds the model, not this object, so no reference cycle
+    runs through GTSAM (Python's collector cannot see into it: a cycle there
+    kept every refreshed marginal, 100 MB in 180 s of the `cameras` scenario)."""
+
+    def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
+        self.model = _Anchored(factor, point, kinds)
+        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.model.A.shape[0]), self.model.keys,
+                                         self.model.error)
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+
+class _Anchored:
     """A marginal factor (`gtsam.GaussianFactor` on the tangent at `point`)
     as a nonlinear factor whose answer to the rotation about up stays that at
     `point`.
@@ -125,7 +140,6 @@ class AnchoredMarginal:
             raise ValueError("the marginal's columns do not match its variables' dimensions")
         # A N(point) for the rotation about up: what it knows of the heading, kept at every point
         self.response = self.A @ self._directions(self.point)[:, 3]
-        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.A.shape[0]), self.keys, self._error)
 
     def _directions(self, values: list) -> np.ndarray:
         return np.vstack([directions(kind, v) for kind, v in zip(self.kinds, values)])
@@ -133,7 +147,7 @@ class AnchoredMarginal:
     def values(self, x: gtsam.Values) -> list:
         return [getattr(x, g)(k) for g, k in zip(self.getters, self.keys)]
 
-    def _error(self, this, x: gtsam.Values, H=None):
+    def error(self, this, x: gtsam.Values, H=None):
         vals = self.values(x)
         parts = [_local(a, v) for a, v in zip(self.point, vals)]
         err = self.A @ np.concatenate([p[0] for p in parts]) - self.b
