@@ -212,6 +212,12 @@ class EstimatorConfig(_Strict):
         "linearization point by more than its relinearization threshold, the window starts afresh at "
         "the current estimate (the marginals keep their Jacobians). auto: on when a sensor type of the "
         "rig keeps variables observed after their first observers leave (cameras' landmarks)")
+    anchor_heading: bool = Field(
+        True, description="fixed lag, with the refresh: each refreshed marginal keeps its answer to a "
+        "rotation of the whole map about the up axis (core/gauge.py), so the window gains no heading "
+        "information that no reading gave. false: the marginals keep their Jacobians as they are, "
+        "cheaper on a camera rig (the cameras scenario's update p99 about 0.6x), but a rig of an IMU "
+        "and relative sensors without a heading sensor can then drift unflagged (docs/cameras.md)")
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "

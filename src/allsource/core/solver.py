@@ -98,7 +98,7 @@ class Solver:
         # so a camera plugged in while running turns it on
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
                                              relinearize_threshold_vectors(cfg, sensors.motion.variables),
-                                             graph.kind_of)
+                                             graph.kind_of if cfg.anchor_heading else None)
         self.records: list[Transaction] | None = [] if record else None
         self.recorded_kinds: dict[int, str | None] = {}   # with record: each committed key's kind for the gauge
         # marginalized states' last estimates, the newest `history` of them (None: all)
