@@ -25,11 +25,11 @@ every direction orthogonal to that with the error's own derivative (the
 observability-constrained Jacobian of OC-VINS, Hesch et al. 2014). That
 rotation's direction in a variable's tangent carries the variable's position
 (a lever arm of tens to hundreds of metres), so it is where a fixed Jacobian
-goes most wrong. Anchoring the three translations as well changed no
-accuracy figure measured and left the window's position held by the first
-prior alone, which the `cameras` scenario's Cholesky then found indeterminate
-(QR took over, at twice the cost); so did anchoring the heading apart from
-the translations.
+goes most wrong. Anchoring the three translations as well is more accurate
+but leaves the window's position held by the first prior alone, which the
+`cameras` scenario's Cholesky then found indeterminate (QR took over, at
+twice the cost); so did anchoring the heading apart from the translations
+(benchmarks/results/2026-12-21-gauge-anchored-marginal.md).
 """
 
 from __future__ import annotations
