@@ -357,7 +357,7 @@ class FakeCtx:
             self.insert_value(k, self.plugins[sid].bias_block().initial)
         return k
 
-    def new_key(self, dim=3, persistent=False):
+    def new_key(self, dim=3, persistent=False, gauge=None):
         self.n += 1
         return gtsam.symbol("z", self.n)
 
