@@ -100,7 +100,7 @@ def replay(est: Estimator):
     b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
                                                 est.smoother != "full"),
                      relinearize_threshold_vectors(est.cfg, est.motion.variables),
-                     est.solver.recorded_kinds.get if est.cfg.anchor_heading else None)   # refreshes as the run's
+                     est.solver.recorded_kinds.get)   # its refreshes anchor as the run's did
     c0 = time.thread_time()
     newest = None
     for r in est.records:

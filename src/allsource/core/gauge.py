@@ -50,24 +50,24 @@ def directions(kind: str, value) -> np.ndarray:
     """The gauge's 4 directions (translation along x, y, z of the navigation
     frame, rotation about its up axis through its origin) in the tangent of
     one variable of this kind at `value`: a (dim, 4) matrix."""
+    N = np.zeros((_dim(value), 4))
     if kind == "pose":
-        R, t = value.rotation().matrix(), value.translation()
-        N = np.zeros((6, 4))
-        N[3:, :3] = R.T
-        N[:3, 3] = R.T @ UP
-        N[3:, 3] = R.T @ np.cross(UP, t)
-        return N
-    if kind == "velocity":
-        N = np.zeros((3, 4))
-        N[:, 3] = np.cross(UP, value)
-        return N
-    if kind == "point":
-        N = np.zeros((3, 4))
+        N[3:, :3] = value.rotation().matrix().T
+    elif kind == "point":
         N[:, :3] = np.eye(3)
-        N[:, 3] = np.cross(UP, value)
-        return N
+    N[:, 3] = rotation_about_up(kind, value)
+    return N
+
+
+def rotation_about_up(kind: str, value) -> np.ndarray:
+    """The last of `directions` alone, the one an `AnchoredMarginal` keeps."""
+    if kind == "pose":
+        Rt = value.rotation().matrix().T
+        return np.r_[Rt @ UP, Rt @ np.cross(UP, value.translation())]
+    if kind in ("velocity", "point"):
+        return np.cross(UP, value)
     if kind == "invariant":
-        return np.zeros((_dim(value), 4))
+        return np.zeros(_dim(value))
     raise ValueError(f"unknown variable kind {kind!r} (one of {', '.join(KINDS)})")
 
 
@@ -89,7 +89,7 @@ def _reader(kind: str, values: gtsam.Values, key: int) -> str:
     raise TypeError(f"no reader for the value of key {gtsam.DefaultKeyFormatter(key)}")
 
 
-def _local(a, b) -> np.ndarray:
+def _local(a, b) -> tuple[np.ndarray, np.ndarray | None]:
     """b - a in a's tangent (GTSAM's localCoordinates), with its derivative in b's tangent."""
     if isinstance(a, gtsam.Pose3):
         d = a.localCoordinates(b)
@@ -138,11 +138,11 @@ class _Anchored:
         self.offsets = np.cumsum([0] + dims)
         if self.offsets[-1] != self.A.shape[1]:
             raise ValueError("the marginal's columns do not match its variables' dimensions")
-        # A N(point) for the rotation about up: what it knows of the heading, kept at every point
-        self.response = self.A @ self._directions(self.point)[:, 3]
+        # A n(point) for the rotation about up: what it knows of the heading, kept at every point
+        self.response = self.A @ self._rotation(self.point)
 
-    def _directions(self, values: list) -> np.ndarray:
-        return np.vstack([directions(kind, v) for kind, v in zip(self.kinds, values)])
+    def _rotation(self, values: list) -> np.ndarray:
+        return np.concatenate([rotation_about_up(kind, v) for kind, v in zip(self.kinds, values)])
 
     def values(self, x: gtsam.Values) -> list:
         return [getattr(x, g)(k) for g, k in zip(self.getters, self.keys)]
@@ -166,7 +166,7 @@ class _Anchored:
             if D is not None:
                 s = slice(self.offsets[i], self.offsets[i + 1])
                 AD[:, s] = self.A[:, s] @ D
-        n = self._directions(vals)[:, 3]
+        n = self._rotation(vals)
         nn = float(n @ n)
         if nn == 0.0:   # nothing the rotation moves (biases alone)
             return AD

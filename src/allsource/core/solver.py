@@ -100,7 +100,9 @@ class Solver:
                                              relinearize_threshold_vectors(cfg, sensors.motion.variables),
                                              graph.kind_of if cfg.anchor_heading else None)
         self.records: list[Transaction] | None = [] if record else None
-        self.recorded_kinds: dict[int, str | None] = {}   # with record: each committed key's kind for the gauge
+        # with record and anchor_heading: each committed key's kind for the gauge (a replay's
+        # refreshes anchor as this backend's do; without them, no key's kind is known)
+        self.recorded_kinds: dict[int, str | None] = {}
         # marginalized states' last estimates, the newest `history` of them (None: all)
         self.archive: deque[tuple[float, gtsam.Pose3, np.ndarray]] = deque(maxlen=cfg.history)
         self.failed_updates: list[str] = []   # backend errors the estimator went on after
@@ -144,7 +146,8 @@ class Solver:
             self._changed()
             if self.records is not None:
                 self.records.append(txn)
-                self.recorded_kinds.update((k, self.graph.kind_of(k)) for k in txn.values.keys())
+                if self.cfg.anchor_heading:
+                    self.recorded_kinds.update((k, self.graph.kind_of(k)) for k in txn.values.keys())
             if res.marginalized:
                 for h in self.graph.forget(res.marginalized, res.edge):
                     self.ledger.count(h.sensor or h.kind, "older than the fixed-lag window", h.t)
