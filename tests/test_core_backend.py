@@ -214,3 +214,35 @@ def test_a_marginal_cholesky_cannot_take_is_read_by_qr(run):
 
     b._isam = NoCholesky(b._isam)
     np.testing.assert_array_equal(b.marginal_covariance(X(N - 1)), qr)
+
+
+@pytest.mark.parametrize("skip", [1, 2])
+def test_the_next_linearization_point_is_where_isam2_linearizes(skip):
+    """The fixed lag reads an anchored marginal again where the next update will
+    linearize its variables (FixedLagBackend._next_linearization_point): iSAM2's own
+    linearization point after that update, some variables moved past their threshold
+    and others not, at every relinearizeSkip-th update only."""
+    cfg = EstimatorConfig().resolved("fixed_lag").model_copy(update={"relinearize_skip": skip})
+    b = make_backend("fixed_lag", isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True),
+                     relinearize_threshold_vectors(cfg, ()))
+    rng = np.random.default_rng(2)
+    moved = 0
+    for i in range(N):
+        g = gtsam.NonlinearFactorGraph()
+        for f in _factors(i):
+            g.add(f)
+        v = gtsam.Values()
+        # started off the truth, some by more than the thresholds, so that some relinearize
+        v.insert(X(i), _truth(i).retract(rng.normal(size=6) * (0.05 if i % 2 else 0.002)))
+        keys = list(b.estimate().keys())
+        predicted = b._next_linearization_point(keys) if keys else None
+        before = gtsam.Values(b.linearization_point()) if keys else None
+        b.update(g, v, {X(i): float(i)}, [], cutoff=i - 6.0)
+        if predicted is None:
+            continue
+        lin = b.linearization_point()
+        for k in keys:
+            if lin.exists(k):
+                assert lin.atPose3(k).equals(predicted.atPose3(k), 1e-12), (i, gtsam.Symbol(k).index())
+                moved += not lin.atPose3(k).equals(before.atPose3(k), 1e-12)
+    assert moved >= 3   # the test saw variables relinearize, not only stay

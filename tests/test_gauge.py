@@ -1,6 +1,6 @@
-"""The gauge-anchored marginal (core/gauge.py): its Jacobian against numerical
-differences, its answer to the gauge, and what a refreshed window knows of
-its heading."""
+"""The gauge-anchored marginal (core/gauge.py): its Hessian against one made
+from numerical differences of its error, its answer to the gauge, and what a
+refreshed window knows of its heading."""
 
 from __future__ import annotations
 
@@ -56,48 +56,102 @@ def _local_tangent(values: gtsam.Values, keys, xi: np.ndarray) -> gtsam.Values:
     return out
 
 
-def _numerical(m: AnchoredMarginal, x: gtsam.Values, h=1e-6) -> np.ndarray:
-    n = int(m.offsets[-1])
-    J = np.zeros((m.A.shape[0], n))
+def _error(jf: gtsam.JacobianFactor, point: gtsam.Values, x: gtsam.Values) -> np.ndarray:
+    """The marginal's whitened error at x: A local(point, x) - b (what it is, from the test's side)."""
+    A, b = jf.jacobian()
+    keys = [int(k) for k in jf.keys()]
+    d = []
+    for k in keys:
+        ch = chr(gtsam.Symbol(k).chr())
+        if ch == "x":
+            d.append(point.atPose3(k).localCoordinates(x.atPose3(k)))
+        elif ch == "b":
+            d.append(point.atConstantBias(k).localCoordinates(x.atConstantBias(k)))
+        else:
+            d.append(x.atPoint3(k) - point.atPoint3(k))
+    return A @ np.concatenate(d) - b
+
+
+def _numerical(jf, point, x, h=1e-6) -> np.ndarray:
+    keys = [int(k) for k in jf.keys()]
+    n = jf.jacobian()[0].shape[1]
+    J = np.zeros((jf.jacobian()[0].shape[0], n))
     for i in range(n):
         e = np.zeros(n)
         e[i] = h
-        J[:, i] = (m.factor.unwhitenedError(_local_tangent(x, m.keys, e))
-                   - m.factor.unwhitenedError(_local_tangent(x, m.keys, -e))) / (2 * h)
+        J[:, i] = (_error(jf, point, _local_tangent(x, keys, e))
+                   - _error(jf, point, _local_tangent(x, keys, -e))) / (2 * h)
     return J
 
 
-def _jacobian(m: AnchoredMarginal, x: gtsam.Values) -> np.ndarray:
-    return m.factor.linearize(x).jacobian()[0]
+def _rotation(keys, vals) -> np.ndarray:
+    return np.concatenate([directions(KINDS[k], v)[:, 3] for k, v in zip(keys, vals)])
 
 
-def test_at_its_point_it_is_the_linear_factor_and_its_jacobian_is_numerical():
+def _hessian(f: gtsam.LinearContainerFactor, x: gtsam.Values, keys) -> tuple:
+    """G, g, f of the factor linearized at x, its columns in the order of keys."""
+    lf = gtsam.HessianFactor(f.linearize(x))
+    assert [int(k) for k in lf.keys()] == keys
+    aug = lf.augmentedInformation()
+    return aug[:-1, :-1], aug[:-1, -1], aug[-1, -1]
+
+
+def test_at_its_point_it_is_the_marginal():
     rng = np.random.default_rng(3)
     point = _values(rng)
     jf = _marginal(rng)
     m = AnchoredMarginal(jf, point, KINDS)
     A, b = jf.jacobian()
-    np.testing.assert_allclose(m.factor.unwhitenedError(point), -b, atol=1e-12)
-    np.testing.assert_allclose(_jacobian(m, point), A, atol=1e-9)
-    np.testing.assert_allclose(_numerical(m, point), A, atol=1e-6)
+    G, g, f = _hessian(m.at(point), point, m.keys)
+    np.testing.assert_allclose(G, A.T @ A, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(g, A.T @ b, rtol=1e-10, atol=1e-9)
+    assert f == pytest.approx(b @ b, rel=1e-10)
 
 
 def test_away_from_its_point_it_answers_the_heading_as_there_and_all_else_numerically():
-    """At another point (rotations of up to a radian, positions tens of metres
-    off): the Jacobian along the rotation about up there is A n(point), and on
-    every direction orthogonal to it the numerical derivative."""
+    """At another point (rotations of up to a radian, positions tens of metres off),
+    the anchored Jacobian J is, along the rotation about up n there, A n(point), and on
+    every direction orthogonal to n the error's numerical derivative. The factor read
+    there is the Hessian of that linearization: G = J'J, g = -J'e, f = e'e; so its
+    information along n is what the marginal had along n(point), not what A gives n."""
     rng = np.random.default_rng(4)
     point = _values(rng)
-    m = AnchoredMarginal(_marginal(rng), point, KINDS)
+    jf = _marginal(rng)
+    A = jf.jacobian()[0]
+    m = AnchoredMarginal(jf, point, KINDS)
+    n0 = _rotation(m.keys, m.point)
     for trial in range(3):
         x = _local_tangent(point, m.keys, rng.normal(size=int(m.offsets[-1])) * 0.5)
-        J, num = _jacobian(m, x), _numerical(m, x)
-        n = np.concatenate([directions(KINDS[k], v)[:, 3] for k, v in zip(m.keys, m.values(x))])
-        n0 = np.concatenate([directions(KINDS[k], v)[:, 3] for k, v in zip(m.keys, m.point)])
-        P = np.eye(len(n)) - np.outer(n, n) / (n @ n)
-        np.testing.assert_allclose(J @ P, num @ P, atol=1e-5)
-        np.testing.assert_allclose(J @ n, m.A @ n0, atol=1e-8)
-        assert np.abs((num - J) @ n).max() > 1e-3   # the error's own derivative along it differs
+        n = _rotation(m.keys, m.values(x))
+        w = n / (n @ n)
+        num = _numerical(jf, point, x)
+        J = num - np.outer(num @ n, w) + np.outer(A @ n0, w)
+        e = _error(jf, point, x)
+        G, g, f = _hessian(m.at(x), x, m.keys)
+        np.testing.assert_allclose(G, J.T @ J, rtol=0, atol=1e-7 * np.abs(J.T @ J).max())
+        np.testing.assert_allclose(g, -J.T @ e, rtol=0, atol=1e-7 * np.abs(J.T @ e).max())
+        assert f == pytest.approx(e @ e, rel=1e-9)
+        assert n @ G @ n == pytest.approx((A @ n0) @ (A @ n0), rel=1e-9)
+        assert abs((A @ n) @ (A @ n) - (A @ n0) @ (A @ n0)) > 0.05 * (A @ n0) @ (A @ n0)   # read as it is
+
+
+def test_it_moves_its_linear_term_as_any_linear_factor_away_from_where_it_was_read():
+    """Held at x, it is a LinearContainerFactor: at y it keeps its Hessian and shifts
+    its linear term (what iSAM2 reads before the factor leaves with its state)."""
+    rng = np.random.default_rng(8)
+    point = _values(rng)
+    m = AnchoredMarginal(_marginal(rng), point, KINDS)
+    x = _local_tangent(point, m.keys, rng.normal(size=int(m.offsets[-1])) * 0.3)
+    y = _local_tangent(x, m.keys, rng.normal(size=int(m.offsets[-1])) * 1e-3)
+    f = m.at(x)
+    Gx, gx, _ = _hessian(f, x, m.keys)
+    Gy, gy, _ = _hessian(f, y, m.keys)
+    d = np.concatenate([x.atPose3(k).localCoordinates(y.atPose3(k)) if chr(gtsam.Symbol(k).chr()) == "x"
+                        else x.atConstantBias(k).localCoordinates(y.atConstantBias(k))
+                        if chr(gtsam.Symbol(k).chr()) == "b" else y.atPoint3(k) - x.atPoint3(k)
+                        for k in m.keys])
+    np.testing.assert_array_equal(Gy, Gx)
+    np.testing.assert_allclose(gy, gx - Gx @ d, rtol=1e-9, atol=1e-9 * np.abs(gx).max())
 
 
 def test_the_gauge_moves_a_pose_as_a_rotation_about_up_and_a_translation():
@@ -164,22 +218,3 @@ def test_a_refreshed_window_knows_no_more_of_its_heading_than_its_first_prior():
     assert plain.min() < 0.6 * plain[0], (plain.min(), plain[0])
     print(f"heading sigma: first {sig[0]:.2f}, least {sig.min():.2f} deg anchored, {plain.min():.2f} plain; "
           f"RMS {rms:.2f} / {rms_plain:.2f} m")
-
-
-def test_the_model_is_freed_with_its_factor():
-    """The factor's callback holds the model and nothing holds the factor back: once
-    no graph and no backend hold them, both are freed (a cycle through GTSAM, which
-    Python's collector cannot see, kept every refreshed marginal)."""
-    import gc
-    import weakref
-    rng = np.random.default_rng(7)
-    m = AnchoredMarginal(_marginal(rng), _values(rng), KINDS)
-    model = weakref.ref(m.model)
-    g = gtsam.NonlinearFactorGraph()
-    g.add(m.factor)
-    del m
-    gc.collect()
-    assert model() is not None   # the graph's factor still needs it
-    del g
-    gc.collect()
-    assert model() is None

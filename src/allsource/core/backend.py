@@ -224,13 +224,15 @@ class FixedLagBackend(_Isam2Readout):
         # a key's kind for the gauge (core/gauge.py; None: unknown). Given, a refresh anchors
         # each marginal so that it answers the gauge as where it was made
         self._kind_of = kind_of
-        self._anchored: dict[int, AnchoredMarginal] = {}   # id of its factor -> the marginal
+        # id of an anchored factor -> (it, the marginal it was read from, its slot)
+        self._anchored: dict[int, tuple[gtsam.LinearContainerFactor, AnchoredMarginal, int]] = {}
         self.refreshes = 0
         self._new()
 
     def _new(self) -> None:
         self._smoother = gtsam.IncrementalFixedLagSmoother(1e9, self.params)
         self._isam = self._smoother.getISAM2()
+        self._updates = 0   # the smoother's updates (iSAM2 relinearizes at every relinearizeSkip-th)
         # our copy of the smoother's stamps: it marginalizes the keys stamped before
         # (its newest stamp - its lag), so the keys it will drop can be named here
         self._stamps: dict[int, float] = {}
@@ -258,7 +260,20 @@ class FixedLagBackend(_Isam2Readout):
     def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
         lag, edge, _ = self._lag(stamps, cutoff)
         gone = self._before(stamps, edge)
+        ours = graph.size()
+        held = self._held_anchored()
+        if held:
+            # an anchored marginal still held is read again where this update linearizes its
+            # variables, as a nonlinear factor would be: read where the refresh left them while
+            # its variables relinearize, it would gain heading information again (the update
+            # usually marginalizes it away with its state, from this reading)
+            x = self._next_linearization_point({k for _, m, _ in held for k in m.keys})
+            fresh = [(m.at(x), m) for _, m, _ in held]
+            graph, removed = gtsam.NonlinearFactorGraph(graph), list(removed) + [slot for _, _, slot in held]
+            for f, _ in fresh:
+                graph.add(f)
         self._smoother.setSmootherLag(lag)
+        self._updates += 1
         self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
         self._isam = self._smoother.getISAM2()
         self._frozen = None
@@ -267,8 +282,34 @@ class FixedLagBackend(_Isam2Readout):
         for k in gone:
             del self._stamps[k]
         res = self._smoother.getISAM2Result()
-        return UpdateResult([int(s) for s in res.getNewFactorsIndices()], gone, edge,
-                            res.getVariablesRelinearized())
+        slots = [int(s) for s in res.getNewFactorsIndices()]
+        if held:
+            self._anchored = {id(f): (f, m, slot) for (f, m), slot in zip(fresh, slots[ours:])}
+        return UpdateResult(slots[:ours], gone, edge, res.getVariablesRelinearized())
+
+    def _next_linearization_point(self, keys) -> gtsam.Values:
+        """Where the next update will linearize these keys: iSAM2 moves a variable's
+        linearization point by its delta where that passes its threshold, at every
+        relinearizeSkip-th update, before it linearizes the update's new factors."""
+        lin, delta = self._isam.getLinearizationPoint(), self._isam.getDelta()
+        now = (self._updates + 1) % max(self.params.relinearizeSkip, 1) == 0
+        moved = gtsam.VectorValues()
+        for k in keys:
+            th = None if self._stale is None else self._stale.get(chr(gtsam.Symbol(k).chr()))
+            if now and th is not None and delta.exists(k) and np.any(np.abs(delta.at(k)) > th):
+                moved.insert(k, delta.at(k))
+        return lin.retract(moved)
+
+    def _held_anchored(self) -> list[tuple]:
+        """The anchored marginals the window still holds, as (factor, marginal, slot)."""
+        if not self._anchored:
+            return []
+        g = self._smoother.getFactors()
+        held = [(f, m, slot) for f, m, slot in self._anchored.values()
+                if slot < g.size() and g.exists(slot) and g.at(slot) is f]
+        if len(held) < len(self._anchored):
+            self._anchored = {id(f): (f, m, slot) for f, m, slot in held}
+        return held
 
     def frozen(self) -> set[int]:
         if self._frozen is None:
@@ -278,42 +319,48 @@ class FixedLagBackend(_Isam2Readout):
     def refresh(self) -> dict[int, int] | None:
         # a freshly built iSAM2 has no fixed variables. iSAM2's marginal factors carry no
         # linearization point (they are read in the delta of the frozen point), so each is
-        # anchored at it first: a LinearContainerFactor with its point, linearized at the new
-        # one, keeps its Jacobian and shifts its b (the fixed-Jacobian prior of sliding-window
-        # VIO), while every factor it was made beside relinearizes again
+        # given it first: a LinearContainerFactor with its point, linearized at the new one,
+        # keeps its Jacobian and shifts its b (the fixed-Jacobian prior of sliding-window VIO),
+        # while every factor it was made beside relinearizes again. With the keys' kinds, each
+        # is read at the new point with its answer to the gauge kept instead (core/gauge.py)
         if self._stale is None or not self._drifted():
             return None
         g = self._smoother.getFactors()
         lin = self._isam.getLinearizationPoint()
+        values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
         slots = [i for i in range(g.size()) if g.exists(i)]
         graph = gtsam.NonlinearFactorGraph()
         anchored = {}
         for i in slots:
             f = g.at(i)
             if isinstance(f, gtsam.LinearContainerFactor):
-                # linearized at the point it is read at (a marginal's own, or that of one anchored
-                # before), and anchored there (the container keeps its keys' values only); with
-                # the keys' kinds, one whose Jacobian keeps its answer to the gauge
-                lf = f.linearize(lin)
-                m = None if self._kind_of is None else anchored_marginal(lf, lin, self._kind_of)
-                f = gtsam.LinearContainerFactor(lf, lin) if m is None else m.factor
-                if m is not None:
-                    anchored[id(m.factor)] = m
-            elif id(f) in self._anchored:
-                anchored[id(f)] = self._anchored[id(f)]
+                # one anchored before is read again from where it was made; any other is
+                # linearized at the point it is read at and anchored there (the container
+                # keeps its keys' values only), or, a key's kind unknown, kept as it is
+                m = self._anchored.get(id(f), (None, None, None))[1]
+                if m is None:
+                    lf = f.linearize(lin)
+                    m = None if self._kind_of is None else anchored_marginal(lf, lin, self._kind_of)
+                if m is None:
+                    f = gtsam.LinearContainerFactor(lf, lin)
+                else:
+                    f = m.at(values)
+                    anchored[i] = (f, m)
             graph.add(f)
-        values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
-        old = self._smoother, self._isam, self._stamps, self._newest, self._frozen
+        old = self._smoother, self._isam, self._stamps, self._newest, self._frozen, self._anchored
         self._new()
+        self._anchored = {}
         try:
-            new = self.update(graph, values, stamps, []).slots
+            new = dict(zip(slots, self.update(graph, values, stamps, []).slots))
         except RuntimeError:
             # the window as it was, frozen but whole: a failed refresh loses nothing
-            self._smoother, self._isam, self._stamps, self._newest, self._frozen = old
+            self._smoother, self._isam, self._stamps, self._newest, self._frozen, self._anchored = old
             raise
-        self._anchored = anchored   # those the window holds (the others left with their states)
+        # those the window holds (the others left with their states); each factor kept alive,
+        # so that the graph hands back this object and its id names it
+        self._anchored = {id(f): (f, m, new[i]) for i, (f, m) in anchored.items()}
         self.refreshes += 1
-        return dict(zip(slots, new))
+        return new
 
     def _drifted(self) -> bool:
         frozen = self.frozen()
@@ -327,11 +374,10 @@ class FixedLagBackend(_Isam2Readout):
         return False
 
     def marginal_factors(self) -> list:
-        # we add no LinearContainerFactor ourselves: each one is a marginal, as is each
-        # marginal a refresh anchored
+        # every LinearContainerFactor is a marginal: iSAM2's, or one a refresh anchored
         g = self._smoother.getFactors()
         out = [g.at(i) for i in range(g.size()) if g.exists(i)]
-        return [f for f in out if isinstance(f, gtsam.LinearContainerFactor) or id(f) in self._anchored]
+        return [f for f in out if isinstance(f, gtsam.LinearContainerFactor)]
 
     def rebuild(self, graph, values, stamps) -> list[int]:
         self._new()

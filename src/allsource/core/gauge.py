@@ -17,19 +17,27 @@ reported a heading sigma of 0.15 deg where its only heading information,
 the first state's prior, gives 1 deg, and left the truth by 30 m in 120 s
 (docs/cameras.md, "Under the fixed-lag backend").
 
-`AnchoredMarginal` holds such a factor as a nonlinear one: its error is the
-linear factor's at the point it was made (as `gtsam.LinearContainerFactor`
-reads it), and its Jacobian at any point answers a rotation of the whole map
-about the up axis through the navigation frame's origin as it did there,
-every direction orthogonal to that with the error's own derivative (the
-observability-constrained Jacobian of OC-VINS, Hesch et al. 2014). That
-rotation's direction in a variable's tangent carries the variable's position
-(a lever arm of tens to hundreds of metres), so it is where a fixed Jacobian
-goes most wrong. Anchoring the three translations as well is more accurate
-but leaves the window's position held by the first prior alone, which the
-`cameras` scenario's Cholesky then found indeterminate (QR took over, at
-twice the cost); so did anchoring the heading apart from the translations
+`AnchoredMarginal` reads such a factor at another point so that it answers a
+rotation of the whole map about the up axis through the navigation frame's
+origin as it did where it was made, and every direction orthogonal to that
+with the error's own derivative (the observability-constrained Jacobian of
+OC-VINS, Hesch et al. 2014). That rotation's direction in a variable's
+tangent carries the variable's position (a lever arm of tens to hundreds of
+metres), so it is where a fixed Jacobian goes most wrong. Anchoring the three
+translations as well is more accurate but leaves the window's position held
+by the first prior alone, which the `cameras` scenario's Cholesky then found
+indeterminate (QR took over, at twice the cost); so did anchoring the heading
+apart from the translations
 (benchmarks/results/2026-12-21-gauge-anchored-marginal.md).
+
+The anchored factor is the marginal's Hessian changed by a low-rank term,
+never a Jacobian: the marginal of a camera window spans hundreds of
+landmarks (up to 750 columns), and GTSAM eliminates a dense Jacobian that
+size ten times slower than the same Hessian (240 against 24 ms) and takes
+150 ms to turn the Hessian into one. A refresh reads it once at the window's
+new point (`AnchoredMarginal.at`); iSAM2 marginalizes it away with its state
+at the next update, and a later refresh reads what is left of it from
+where it was made.
 """
 
 from __future__ import annotations
@@ -101,45 +109,31 @@ def _local(a, b) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 class AnchoredMarginal:
-    """`factor`: the `_Anchored` model below as a `gtsam.CustomFactor`. The
-    factor's callback holds the model, not this object, so no reference cycle
-    runs through GTSAM (Python's collector cannot see into it: a cycle there
-    kept every refreshed marginal, 100 MB in 180 s of the `cameras` scenario)."""
+    """A marginal (a `gtsam.GaussianFactor` on the tangent at `point`, whitened:
+    error(x) = A local(point, x) - b, Hessian H = A'A) and what it knows of the
+    rotation about up there.
+
+    Its anchored Jacobian at x is J = A M with M = D + (n0 - D n) w', where D is
+    the derivative of local at x (the identity but for poses), n and n0 the
+    rotation about up (`rotation_about_up`) at x and at `point`, and
+    w = n / |n|^2: J n = A n0, and J v = A D v for every v orthogonal to n.
+    `at(x)` gives the Gaussian factor of that linearization, G = M'HM,
+    g = -M'(H d - eta), in Hessian form: with E = M - I of rank k (one for the
+    rotation, six for each pose), G - H is a symmetric term of rank up to 2k,
+    added to H as Jacobian rows of positive and of negative weight."""
 
     def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
-        self.model = _Anchored(factor, point, kinds)
-        self.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.model.A.shape[0]), self.model.keys,
-                                         self.model.error)
-
-    def __getattr__(self, name):
-        return getattr(self.model, name)
-
-
-class _Anchored:
-    """A marginal factor (`gtsam.GaussianFactor` on the tangent at `point`)
-    as a nonlinear factor whose answer to the rotation about up stays that at
-    `point`.
-
-    error(x) = A local(point, x) - b. Its Jacobian at x is A n(point) along
-    n(x), the rotation about up (`directions(...)[:, 3]`), and A D(x) (D: the
-    derivative of local at x, the identity but for poses) on every direction
-    orthogonal to n(x), so a window relinearized around it gains no heading
-    information from it.
-    """
-
-    def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
-        jf = gtsam.JacobianFactor(factor)
-        self.keys = [int(k) for k in jf.keys()]
-        self.A, self.b = jf.jacobian()   # whitened
+        self.hessian = factor if isinstance(factor, gtsam.HessianFactor) else gtsam.HessianFactor(factor)
+        self.keys = [int(k) for k in self.hessian.keys()]
         self.kinds = [kinds[k] for k in self.keys]
         self.getters = [_reader(kind, point, k) for kind, k in zip(self.kinds, self.keys)]
         self.point = [getattr(point, g)(k) for g, k in zip(self.getters, self.keys)]
         dims = [_dim(v) for v in self.point]
         self.offsets = np.cumsum([0] + dims)
-        if self.offsets[-1] != self.A.shape[1]:
+        if self.offsets[-1] != self.hessian.information().shape[0]:
             raise ValueError("the marginal's columns do not match its variables' dimensions")
-        # A n(point) for the rotation about up: what it knows of the heading, kept at every point
-        self.response = self.A @ self._rotation(self.point)
+        self._linear = gtsam.LinearContainerFactor(self.hessian, point)
+        self.n0 = self._rotation(self.point)
 
     def _rotation(self, values: list) -> np.ndarray:
         return np.concatenate([rotation_about_up(kind, v) for kind, v in zip(self.kinds, values)])
@@ -147,37 +141,84 @@ class _Anchored:
     def values(self, x: gtsam.Values) -> list:
         return [getattr(x, g)(k) for g, k in zip(self.getters, self.keys)]
 
-    def error(self, this, x: gtsam.Values, H=None):
+    def at(self, x: gtsam.Values) -> gtsam.LinearContainerFactor:
+        """The anchored linearization at x, held at x (a `LinearContainerFactor`
+        that linearized at x gives it, and elsewhere shifts its linear term)."""
+        base = self._linear.linearize(x)   # H, -(H d - eta), |A d - b|^2: the marginal read at x as it is
         vals = self.values(x)
         parts = [_local(a, v) for a, v in zip(self.point, vals)]
-        err = self.A @ np.concatenate([p[0] for p in parts]) - self.b
-        if H is not None:
-            J = self.jacobian(vals, parts)
-            for i in range(len(self.keys)):
-                H[i] = J[:, self.offsets[i]:self.offsets[i + 1]]
-        return err
+        U, V = self._low_rank(vals, parts)
+        if U.shape[1] == 0:
+            return gtsam.LinearContainerFactor(base, x)
+        H = self.hessian.information()
+        h = H @ np.concatenate([p[0] for p in parts]) - np.ravel(self.hessian.linearTerm())
+        # M'HM - H = V (U'HU) V' + V (HU)' + (HU) V' = B S B' with B = [V, HU]
+        Y = H @ U
+        k = U.shape[1]
+        S = np.block([[U.T @ Y, np.eye(k)], [np.eye(k), np.zeros((k, k))]])
+        Q, R = np.linalg.qr(np.hstack([V, Y]))
+        lam, W = np.linalg.eigh(R @ S @ R.T)
+        rows = (Q @ W).T * np.sqrt(np.abs(lam))[:, None]
+        top = float(np.abs(lam).max(initial=0.0))
+        pos, neg = rows[lam > 1e-12 * top], rows[lam < -1e-12 * top]
+        # -M'h = -h - V (U'h): -h is base's; the rest as one row in each set, whose Hessians cancel
+        gc = -V @ (U.T @ h)
+        size = float(np.linalg.norm(gc))
+        bpos, bneg = np.zeros(len(pos)), np.zeros(len(neg))
+        if size > 0:
+            t = np.sqrt(top) if top > 0 else 1.0   # rows of the size of the others
+            row = gc / size * t
+            pos, neg = np.vstack([pos, row]), np.vstack([neg, row])
+            bpos, bneg = np.r_[bpos, size / (2 * t)], np.r_[bneg, -size / (2 * t)]
+        g = gtsam.GaussianFactorGraph()
+        g.push_back(base)
+        if len(pos):
+            g.push_back(gtsam.HessianFactor(self._rows(pos, bpos, x)))
+        if len(neg):
+            g.push_back(gtsam.HessianFactor(self._rows(neg, bneg, x)).negate())
+        return gtsam.LinearContainerFactor(gtsam.HessianFactor(g), x)
 
-    def jacobian(self, vals: list, parts=None) -> np.ndarray:
-        """The Jacobian at the variables' values `vals` (in key order)."""
-        if parts is None:
-            parts = [_local(a, v) for a, v in zip(self.point, vals)]
-        AD = self.A.copy()
+    def _low_rank(self, vals: list, parts) -> tuple[np.ndarray, np.ndarray]:
+        """E = M - I = U V' (columns: (D - I) and the identity for each pose block, then n0 - D n and w)."""
+        N = int(self.offsets[-1])
+        us, vs = [], []
+        Dn = self._rotation(vals)
+        n = Dn.copy()
         for i, (_, D) in enumerate(parts):
             if D is not None:
                 s = slice(self.offsets[i], self.offsets[i + 1])
-                AD[:, s] = self.A[:, s] @ D
-        n = self._rotation(vals)
+                u, v = np.zeros((N, D.shape[0])), np.zeros((N, D.shape[0]))
+                u[s], v[s] = D - np.eye(D.shape[0]), np.eye(D.shape[0])
+                us.append(u)
+                vs.append(v)
+                Dn[s] = D @ n[s]
         nn = float(n @ n)
-        if nn == 0.0:   # nothing the rotation moves (biases alone)
-            return AD
-        # along the rotation the response where it was made; orthogonal to it the derivative here
-        return AD + np.outer(self.response - AD @ n, n / nn)
+        if nn > 0.0:   # something the rotation moves (not biases alone)
+            us.append((self.n0 - Dn)[:, None])
+            vs.append((n / nn)[:, None])
+        if not us:
+            return np.zeros((N, 0)), np.zeros((N, 0))
+        return np.hstack(us), np.hstack(vs)
+
+    def _rows(self, rows: np.ndarray, b: np.ndarray, x: gtsam.Values) -> gtsam.JacobianFactor:
+        """A JacobianFactor over the keys with these dense rows and right-hand side (made by
+        linearizing a CustomFactor: the wrapper builds no Jacobian of many keys otherwise)."""
+        off = self.offsets
+
+        def err(this, v, H=None):
+            if H is not None:
+                for i in range(len(self.keys)):
+                    H[i] = rows[:, off[i]:off[i + 1]]
+            return -b   # the Jacobian factor's right-hand side is minus the error
+        f = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(b)), self.keys, err)
+        return f.linearize(x)
 
 
 def anchored(factor: gtsam.GaussianFactor, point: gtsam.Values,
              kind_of: Callable[[int], str | None]) -> AnchoredMarginal | None:
-    """The factor anchored at `point`, or None when a variable's kind is not known
-    (it is then left as it is: a `LinearContainerFactor` with its fixed Jacobian)."""
+    """The factor made at `point`, to be read anchored elsewhere, or None when a variable's
+    kind is not known (it is then left as it is: a `LinearContainerFactor` with its fixed
+    Jacobian)."""
     kinds = {}
     for k in factor.keys():
         kind = kind_of(int(k))
