@@ -246,3 +246,37 @@ def test_the_next_linearization_point_is_where_isam2_linearizes(skip):
                 assert lin.atPose3(k).equals(predicted.atPose3(k), 1e-12), (i, gtsam.Symbol(k).index())
                 moved += not lin.atPose3(k).equals(before.atPose3(k), 1e-12)
     assert moved >= 3   # the test saw variables relinearize, not only stay
+
+
+def test_a_refreshed_window_reads_its_anchored_marginals_again_and_keeps_them_through_a_rebuild():
+    """A refresh anchors each marginal (core/gauge.py); the next update reads it again
+    where it linearizes (a new factor in the old one's slot), and a rebuild from the
+    window's factors keeps it anchored."""
+    cfg = EstimatorConfig().resolved("fixed_lag")
+    # refreshed as soon as a frozen pose moves by 1e-4 (rad or m) from its linearization point
+    b = make_backend("fixed_lag", isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True),
+                     {"x": np.full(6, 1e-4)}, lambda k: "pose")
+    rng = np.random.default_rng(5)
+    refreshed = reread = 0
+    for i in range(N):
+        g = gtsam.NonlinearFactorGraph()
+        for f in _factors(i):
+            g.add(f)
+        v = gtsam.Values()
+        v.insert(X(i), _truth(i).retract(rng.normal(size=6) * 0.05))
+        before = {id(f) for f, _, _ in b._held_anchored()}
+        b.update(g, v, {X(i): float(i)}, [], cutoff=i - 4.0)
+        reread += bool(before) and not before & set(b._anchored)
+        refreshed += b.refresh() is not None
+        if reread and b._held_anchored():   # a window that holds anchored marginals
+            break
+    assert refreshed >= 2 and reread >= 1
+    held = b._held_anchored()
+    assert held
+    window = _held(b)
+    graph = gtsam.NonlinearFactorGraph()   # in another order (the solver's rebuild puts the marginals last)
+    for i in reversed(range(window.size())):
+        graph.add(window.at(i))
+    ids = {id(f) for f, _, _ in held}
+    b.rebuild(graph, b.estimate(), {k: float(gtsam.Symbol(k).index()) for k in b.estimate().keys()})
+    assert {id(f) for f, _, _ in b._held_anchored()} == ids

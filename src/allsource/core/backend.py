@@ -381,7 +381,13 @@ class FixedLagBackend(_Isam2Readout):
 
     def rebuild(self, graph, values, stamps) -> list[int]:
         self._new()
-        return self.update(graph, values, stamps, []).slots
+        held, self._anchored = self._anchored, {}
+        slots = self.update(graph, values, stamps, []).slots
+        # the anchored marginals the new window holds (the graph hands back the same objects)
+        g = self._smoother.getFactors()
+        where = {id(g.at(i)): i for i in range(g.size()) if g.exists(i)}
+        self._anchored = {k: (f, m, where[k]) for k, (f, m, _) in held.items() if k in where}
+        return slots
 
     @property
     def window_keys(self) -> int:
