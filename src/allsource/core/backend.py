@@ -264,10 +264,12 @@ class FixedLagBackend(_Isam2Readout):
         held = self._held_anchored()
         if held:
             # an anchored marginal still held is read again where this update linearizes its
-            # variables, as a nonlinear factor would be: read where the refresh left them while
-            # its variables relinearize, it would gain heading information again (the update
-            # usually marginalizes it away with its state, from this reading)
+            # variables if it moves one, as a nonlinear factor would be: read where the refresh
+            # left them while its variables relinearize, it would gain heading information
+            # again (the update usually marginalizes it away with its state, from this reading)
             x = self._next_linearization_point({k for _, m, _ in held for k in m.keys})
+            held = [h for h in held if h[1].read_elsewhere(x)]
+        if held:
             fresh = [(m.at(x), m) for _, m, _ in held]
             graph, removed = gtsam.NonlinearFactorGraph(graph), list(removed) + [slot for _, _, slot in held]
             for f, _ in fresh:
@@ -284,7 +286,9 @@ class FixedLagBackend(_Isam2Readout):
         res = self._smoother.getISAM2Result()
         slots = [int(s) for s in res.getNewFactorsIndices()]
         if held:
-            self._anchored = {id(f): (f, m, slot) for (f, m), slot in zip(fresh, slots[ours:])}
+            for f, _, _ in held:
+                del self._anchored[id(f)]
+            self._anchored.update({id(f): (f, m, slot) for (f, m), slot in zip(fresh, slots[ours:])})
         return UpdateResult(slots[:ours], gone, edge, res.getVariablesRelinearized())
 
     def _next_linearization_point(self, keys) -> gtsam.Values:

@@ -34,10 +34,11 @@ The anchored factor is the marginal's Hessian changed by a low-rank term,
 never a Jacobian: the marginal of a camera window spans hundreds of
 landmarks (up to 750 columns), and GTSAM eliminates a dense Jacobian that
 size ten times slower than the same Hessian (240 against 24 ms) and takes
-150 ms to turn the Hessian into one. A refresh reads it once at the window's
-new point (`AnchoredMarginal.at`); iSAM2 marginalizes it away with its state
-at the next update, and a later refresh reads what is left of it from
-where it was made.
+150 ms to turn the Hessian into one. A refresh reads it at the window's new
+point (`AnchoredMarginal.at`), and each update while the window holds it
+reads it again where that update linearizes its variables
+(`FixedLagBackend.update`), as a nonlinear factor would be: the first
+usually marginalizes it away with its state.
 """
 
 from __future__ import annotations
@@ -71,12 +72,17 @@ def rotation_about_up(kind: str, value) -> np.ndarray:
     """The last of `directions` alone, the one an `AnchoredMarginal` keeps."""
     if kind == "pose":
         Rt = value.rotation().matrix().T
-        return np.r_[Rt @ UP, Rt @ np.cross(UP, value.translation())]
+        return np.r_[Rt @ UP, Rt @ _up_cross(value.translation())]
     if kind in ("velocity", "point"):
-        return np.cross(UP, value)
+        return _up_cross(value)
     if kind == "invariant":
         return np.zeros(_dim(value))
     raise ValueError(f"unknown variable kind {kind!r} (one of {', '.join(KINDS)})")
+
+
+def _up_cross(p) -> np.ndarray:
+    """UP x p (np.cross costs thirty times more, and a marginal has hundreds of points)."""
+    return np.array([-p[1], p[0], 0.0])
 
 
 def _dim(value) -> int:
@@ -130,10 +136,13 @@ class AnchoredMarginal:
         self.point = [getattr(point, g)(k) for g, k in zip(self.getters, self.keys)]
         dims = [_dim(v) for v in self.point]
         self.offsets = np.cumsum([0] + dims)
-        if self.offsets[-1] != self.hessian.information().shape[0]:
+        self._H = self.hessian.information()   # read once: a copy of up to 750 x 750
+        self._eta = np.ravel(self.hessian.linearTerm())
+        if self.offsets[-1] != self._H.shape[0]:
             raise ValueError("the marginal's columns do not match its variables' dimensions")
         self._linear = gtsam.LinearContainerFactor(self.hessian, point)
         self.n0 = self._rotation(self.point)
+        self._read = self.point   # where `at` last read it
 
     def _rotation(self, values: list) -> np.ndarray:
         return np.concatenate([rotation_about_up(kind, v) for kind, v in zip(self.kinds, values)])
@@ -146,12 +155,13 @@ class AnchoredMarginal:
         that linearized at x gives it, and elsewhere shifts its linear term)."""
         base = self._linear.linearize(x)   # H, -(H d - eta), |A d - b|^2: the marginal read at x as it is
         vals = self.values(x)
+        self._read = vals
         parts = [_local(a, v) for a, v in zip(self.point, vals)]
         U, V = self._low_rank(vals, parts)
         if U.shape[1] == 0:
             return gtsam.LinearContainerFactor(base, x)
-        H = self.hessian.information()
-        h = H @ np.concatenate([p[0] for p in parts]) - np.ravel(self.hessian.linearTerm())
+        H = self._H
+        h = H @ np.concatenate([p[0] for p in parts]) - self._eta
         # M'HM - H = V (U'HU) V' + V (HU)' + (HU) V' = B S B' with B = [V, HU]
         Y = H @ U
         k = U.shape[1]
@@ -177,6 +187,13 @@ class AnchoredMarginal:
         if len(neg):
             g.push_back(gtsam.HessianFactor(self._rows(neg, bneg, x)).negate())
         return gtsam.LinearContainerFactor(gtsam.HessianFactor(g), x)
+
+    def read_elsewhere(self, x: gtsam.Values) -> bool:
+        """Whether x moves a variable from where `at` last read the marginal."""
+        for a, v in zip(self._read, self.values(x)):
+            if not (a.equals(v, 0.0) if hasattr(a, "equals") else np.array_equal(a, v)):
+                return True
+        return False
 
     def _low_rank(self, vals: list, parts) -> tuple[np.ndarray, np.ndarray]:
         """E = M - I = U V' (columns: (D - I) and the identity for each pose block, then n0 - D n and w)."""
