@@ -261,14 +261,7 @@ class FixedLagBackend(_Isam2Readout):
         lag, edge, _ = self._lag(stamps, cutoff)
         gone = self._before(stamps, edge)
         ours = graph.size()
-        held = self._held_anchored()
-        if held:
-            # an anchored marginal still held is read again where this update linearizes its
-            # variables if it moves one, as a nonlinear factor would be: read where the refresh
-            # left them while its variables relinearize, it would gain heading information
-            # again (the update usually marginalizes it away with its state, from this reading)
-            x = self._next_linearization_point({k for _, m, _ in held for k in m.keys})
-            held = [h for h in held if h[1].read_elsewhere(x)]
+        held, x = self._to_read_again()
         if held:
             fresh = [(m.at(x), m) for _, m, _ in held]
             graph, removed = gtsam.NonlinearFactorGraph(graph), list(removed) + [slot for _, _, slot in held]
@@ -303,6 +296,18 @@ class FixedLagBackend(_Isam2Readout):
             if now and th is not None and delta.exists(k) and np.any(np.abs(delta.at(k)) > th):
                 moved.insert(k, delta.at(k))
         return lin.retract(moved)
+
+    def _to_read_again(self) -> tuple[list[tuple], gtsam.Values | None]:
+        """The anchored marginals held whose variables the next update relinearizes, and
+        where. Each is read again there, as a nonlinear factor would be: read where the
+        refresh left its variables while they relinearize, it would gain heading
+        information again (the next update usually marginalizes it away with its state,
+        from that reading)."""
+        held = self._held_anchored()
+        if not held:
+            return [], None
+        x = self._next_linearization_point({k for _, m, _ in held for k in m.keys})
+        return [h for h in held if h[1].read_elsewhere(x)], x
 
     def _held_anchored(self) -> list[tuple]:
         """The anchored marginals the window still holds, as (factor, marginal, slot)."""
@@ -356,13 +361,18 @@ class FixedLagBackend(_Isam2Readout):
         self._anchored = {}
         try:
             new = dict(zip(slots, self.update(graph, values, stamps, []).slots))
+            # those the window holds (the others left with their states); each factor kept
+            # alive, so that the graph hands back this object and its id names it
+            self._anchored = {id(f): (f, m, new[i]) for i, (f, m) in anchored.items()}
+            if self._to_read_again()[0]:
+                # the window's variables relinearize at the next update and its anchored
+                # marginals are read again there: done now, in an update with no data, so
+                # that the next one does not wait for it
+                self.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
         except RuntimeError:
             # the window as it was, frozen but whole: a failed refresh loses nothing
             self._smoother, self._isam, self._stamps, self._newest, self._frozen, self._anchored = old
             raise
-        # those the window holds (the others left with their states); each factor kept alive,
-        # so that the graph hands back this object and its id names it
-        self._anchored = {id(f): (f, m, new[i]) for i, (f, m) in anchored.items()}
         self.refreshes += 1
         return new
 
