@@ -56,20 +56,24 @@ def _local_tangent(values: gtsam.Values, keys, xi: np.ndarray) -> gtsam.Values:
     return out
 
 
-def _error(jf: gtsam.JacobianFactor, point: gtsam.Values, x: gtsam.Values) -> np.ndarray:
-    """The marginal's whitened error at x: A local(point, x) - b (what it is, from the test's side)."""
-    A, b = jf.jacobian()
-    keys = [int(k) for k in jf.keys()]
+def _local(a: gtsam.Values, b: gtsam.Values, keys) -> np.ndarray:
+    """b - a in a's tangent, key by key (the inverse of `_local_tangent`)."""
     d = []
     for k in keys:
         ch = chr(gtsam.Symbol(k).chr())
         if ch == "x":
-            d.append(point.atPose3(k).localCoordinates(x.atPose3(k)))
+            d.append(a.atPose3(k).localCoordinates(b.atPose3(k)))
         elif ch == "b":
-            d.append(point.atConstantBias(k).localCoordinates(x.atConstantBias(k)))
+            d.append(a.atConstantBias(k).localCoordinates(b.atConstantBias(k)))
         else:
-            d.append(x.atPoint3(k) - point.atPoint3(k))
-    return A @ np.concatenate(d) - b
+            d.append(b.atPoint3(k) - a.atPoint3(k))
+    return np.concatenate(d)
+
+
+def _error(jf: gtsam.JacobianFactor, point: gtsam.Values, x: gtsam.Values) -> np.ndarray:
+    """The marginal's whitened error at x: A local(point, x) - b (what it is, from the test's side)."""
+    A, b = jf.jacobian()
+    return A @ _local(point, x, [int(k) for k in jf.keys()]) - b
 
 
 def _numerical(jf, point, x, h=1e-6) -> np.ndarray:
@@ -146,10 +150,7 @@ def test_it_moves_its_linear_term_as_any_linear_factor_away_from_where_it_was_re
     f = m.at(x)
     Gx, gx, _ = _hessian(f, x, m.keys)
     Gy, gy, _ = _hessian(f, y, m.keys)
-    d = np.concatenate([x.atPose3(k).localCoordinates(y.atPose3(k)) if chr(gtsam.Symbol(k).chr()) == "x"
-                        else x.atConstantBias(k).localCoordinates(y.atConstantBias(k))
-                        if chr(gtsam.Symbol(k).chr()) == "b" else y.atPoint3(k) - x.atPoint3(k)
-                        for k in m.keys])
+    d = _local(x, y, m.keys)
     np.testing.assert_array_equal(Gy, Gx)
     np.testing.assert_allclose(gy, gx - Gx @ d, rtol=1e-9, atol=1e-9 * np.abs(gx).max())
 

@@ -215,9 +215,9 @@ class EstimatorConfig(_Strict):
     anchor_heading: bool = Field(
         True, description="fixed lag, with the refresh: each refreshed marginal keeps its answer to a "
         "rotation of the whole map about the up axis (core/gauge.py), so the window gains no heading "
-        "information that no reading gave. false: the marginals keep their Jacobians as they are, "
-        "cheaper on a camera rig (the cameras scenario's update p99 about 0.6x), but a rig of an IMU "
-        "and relative sensors without a heading sensor can then drift unflagged (docs/cameras.md)")
+        "information that no reading gave. false: the marginals keep their Jacobians as they are, at "
+        "about the same cost, and a rig of an IMU and relative sensors without a heading sensor can "
+        "then drift unflagged (docs/cameras.md)")
     wildfire_threshold: float = Field(0.001, ge=0, description="iSAM2 stops propagating updates smaller than this")
     solution_covariance: Literal["position", "full"] = Field(
         "position", description="covariance reported with each solution: the position block, or the full "

@@ -258,10 +258,14 @@ class FixedLagBackend(_Isam2Readout):
         return old + [k for k, t in stamps.items() if t < edge]
 
     def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+        return self._update(graph, values, stamps, removed, cutoff, self._to_read_again())
+
+    def _update(self, graph, values, stamps, removed, cutoff, again) -> UpdateResult:
+        """`update`, with the anchored marginals to read again and where (`_to_read_again`)."""
         lag, edge, _ = self._lag(stamps, cutoff)
         gone = self._before(stamps, edge)
         ours = graph.size()
-        held, x = self._to_read_again()
+        held, x = again
         if held:
             fresh = [(m.at(x), m) for _, m, _ in held]
             graph, removed = gtsam.NonlinearFactorGraph(graph), list(removed) + [slot for _, _, slot in held]
@@ -364,11 +368,12 @@ class FixedLagBackend(_Isam2Readout):
             # those the window holds (the others left with their states); each factor kept
             # alive, so that the graph hands back this object and its id names it
             self._anchored = {id(f): (f, m, new[i]) for i, (f, m) in anchored.items()}
-            if self._to_read_again()[0]:
+            again = self._to_read_again()
+            if again[0]:
                 # the window's variables relinearize at the next update and its anchored
                 # marginals are read again there: done now, in an update with no data, so
                 # that the next one does not wait for it
-                self.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], None, again)
         except RuntimeError:
             # the window as it was, frozen but whole: a failed refresh loses nothing
             self._smoother, self._isam, self._stamps, self._newest, self._frozen, self._anchored = old

@@ -129,6 +129,8 @@ class AnchoredMarginal:
     added to H as Jacobian rows of positive and of negative weight."""
 
     def __init__(self, factor: gtsam.GaussianFactor, point: gtsam.Values, kinds: dict[int, str]):
+        # held for the object's life: `_linear` reads it, and freed with only the container holding
+        # it, the `cameras` tests' runs diverged: the container does not keep it alive
         self.hessian = factor if isinstance(factor, gtsam.HessianFactor) else gtsam.HessianFactor(factor)
         self.keys = [int(k) for k in self.hessian.keys()]
         self.kinds = [kinds[k] for k in self.keys]
