@@ -6,7 +6,9 @@ position, the magnetometer fixes it, the compass the heading."""
 import json
 import math
 
+import numpy as np
 import pytest
+from scipy.stats import spearmanr
 
 from benchmarks.experiments import selection_index as si
 from benchmarks.experiments.scenario1 import build_scenario1, full_runs_batch
@@ -139,3 +141,47 @@ def test_tables_from_a_study_do_not_write_into_it(study):
     out, _ = study
     with pytest.raises(ValueError, match="read only"):
         si.tables_from_cache(out, [5], out)
+
+
+def test_rank_one_fit_recovers_each_draws_correlation():
+    """Draws whose rankings are the expected one plus noise of their own
+    correlate as c_i c_j: the fit gives back each c_i."""
+    c = np.array([0.95, 0.8, 0.6, 0.7, 0.9])
+    R = np.outer(c, c)
+    np.fill_diagonal(R, 1.0)
+    assert si.rank_one_fit(R) == pytest.approx(c, abs=1e-6)
+
+
+def test_expectation_study(study):
+    """Three draws of the tiny case: the index that knew each subset's expected
+    RMS (the other draws' geometric mean) is judged as the indices are. Where
+    the other draws order the subsets as this one does, it is an oracle: every
+    level won, regret 1 at every budget with no drift requirement in the way."""
+    _, r = study
+    rig = simulate(_tiny()).rig
+    keys = [frozenset(x["sensors"]) for x in r["subsets"]]
+    # more sensors, lower RMS, no two within the choice's 1 % tie
+    base = {k: 10.0 / (1 + 2 * len(k)) * (1 + 0.03 * i) for i, k in enumerate(keys)}
+    swap = {**base, keys[1]: base[keys[2]], keys[2]: base[keys[1]]}
+
+    def draw(rms):
+        return {"rankings": r["rankings"],
+                "subsets": [{"sensors": sorted(k), "rms_m": rms[k], "drift_mps": 0.0} for k in keys]}
+    per_seed = {1: draw(base), 2: draw({k: 2.0 * v for k, v in base.items()}), 3: draw(swap)}
+    e = si.expectation_study(per_seed, {s: rig for s in per_seed}, CFG)
+    R = np.array(e["between_draws"])
+    assert np.diag(R) == pytest.approx(1.0) and R[0, 1] == pytest.approx(1.0) and R[0, 2] < 1.0
+    # seed 1 from seeds 2 and 3: by hand
+    loo = [-0.5 * (math.log(2 * base[k]) + math.log(swap[k])) for k in keys]
+    assert e["per_seed"][1]["spearman"] == pytest.approx(
+        spearmanr(loo, [base[k] for k in keys]).statistic, rel=1e-12)
+    # seed 3 is judged by two draws of the base order, which it does not share
+    assert -e["per_seed"][3]["spearman"] < 1.0
+    t = e["per_seed"][1]["tree"]["today"]
+    assert t["n_levels"] == 4 and [p["k"] for p in t["per_budget"]] == [1, 2, 3, 4]
+    both = si.expectation_study({1: draw(base), 2: draw(base), 3: draw(base)}, {s: rig for s in (1, 2, 3)},
+                                CFG.model_copy(update={"drift_requirement_mps": None}))
+    for s in (1, 2, 3):
+        t = both["per_seed"][s]["tree"]["today"]
+        assert t["levels_won"] == t["n_levels"] and all(p["regret"] == 1.0 for p in t["per_budget"])
+    assert si.expectation_study({1: draw(base), 2: draw(base)}, {1: rig, 2: rig}, CFG) is None

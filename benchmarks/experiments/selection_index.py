@@ -74,7 +74,8 @@ def probe(est, states) -> dict:
             "pos_cov_max_eig": float(np.linalg.eigvalsh(P)[-1]),
             "pos_cov_ahead_trace_xy": float(np.trace(ahead[:2, :2])),
             "pos_cov_ahead_trace": float(np.trace(ahead)), "vel_trace": float(np.trace(V)),
-            "vel_trace_xy": float(np.trace(V[:2, :2])), "yaw_var": float(cov[2, 2]), "speed_mps": speed}
+            "vel_trace_xy": float(np.trace(V[:2, :2])), "yaw_var": float(cov[2, 2]), "speed_mps": speed,
+            "cov9": cov.tolist()}   # rotation, position, velocity (navigation frame): for indices added later
 
 
 def dead_reckoned_variance(w: dict) -> float:
@@ -240,11 +241,15 @@ def selection_config(workers: int = 1) -> SelectionConfig:
     return SelectionConfig(drift_requirement_mps=REQUIREMENT_MPS, workers=workers, replay_params=REPLAY_PARAMS)
 
 
-def run_seed(out: Path, sc, cfg: SelectionConfig, reuse: Path | None = None, echo=print) -> dict:
-    """The study on one draw `sc` (a Scenario): every subset with the motion source."""
+def run_seed(out: Path, sc, cfg: SelectionConfig, reuse: Path | None = None, echo=print,
+             rigs: dict | None = None) -> dict:
+    """The study on one draw `sc` (a Scenario): every subset with the motion source
+    (`rigs`: if given, the draw's rig is kept in it under the seed)."""
     out.mkdir(parents=True, exist_ok=True)
     seed = sc.seed
     res = simulate(sc)
+    if rigs is not None:
+        rigs[seed] = res.rig
     ids = [s.id for s in res.rig.sensors]
     subsets = all_subsets(ids[0], ids[1:], Budget(), res.rig)
     cache = out / "window.json"
@@ -306,14 +311,15 @@ def tables_from_cache(src: str | Path, seeds: list[int], out: str | Path, durati
     if Path(out).resolve() == src.resolve():
         raise ValueError(f"{src} is read only here: give another output folder")
     cfg = selection_config()
-    per_seed = {}
+    per_seed, rigs = {}, {}
     for s in seeds:
         sc = build_scenario1(duration_s, s)
         res = simulate(sc)
+        rigs[s] = res.rig
         window = json.loads((src / f"seed_{s}" / "window.json").read_text())
         runs = cached_full_runs(src / f"seed_{s}" / "full_runs", [w["sensors"] for w in window])
         per_seed[s] = seed_result(res, s, window, runs, cfg, {})
-    return write_study(out, seeds, duration_s, per_seed, echo)
+    return write_study(out, seeds, duration_s, per_seed, echo, rigs)
 
 
 def aggregate(per_seed: dict[int, dict]) -> dict:
@@ -334,6 +340,59 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
     return out
 
 
+class _Run:
+    """A full run's RMS as `tree_checks` and `best_of_size` read it."""
+    def __init__(self, sensors, rms):
+        self.sensors, self.rms = tuple(sensors), rms
+        self.stats = True if math.isfinite(rms) else None
+
+
+def rank_one_fit(R: np.ndarray, sweeps: int = 500) -> np.ndarray:
+    """c with R_ij ~ c_i c_j off the diagonal (least squares, by alternating
+    updates). If each draw's ranking of the subsets is their expected ranking
+    plus noise of its own, R_ij (the rank correlation of draws i and j) is
+    c_i c_j, and c_i is draw i's rank correlation with the expected ranking."""
+    n = len(R)
+    c = np.full(n, math.sqrt(max(float(np.mean(R[~np.eye(n, dtype=bool)])), 1e-6)))
+    for _ in range(sweeps):
+        for i in range(n):
+            j = np.arange(n) != i
+            c[i] = float(np.dot(R[i, j], c[j]) / np.dot(c[j], c[j]))
+    return c
+
+
+def expectation_study(per_seed: dict[int, dict], rigs: dict, cfg: SelectionConfig) -> dict | None:
+    """What the draw allows any index: with three seeds or more, the rank
+    correlation of the seeds' full-run RMS between draws, each seed's
+    correlation with the expected ranking (`rank_one_fit`), and, per seed, the
+    checks of an index that knew each subset's expected accuracy: 1 / the
+    geometric-mean RMS of the other seeds' full runs (leave one out; the window's
+    drift rate for the requirement). No selection can compute it; it is the
+    ceiling of a predictor of the expectation."""
+    seeds = list(per_seed)
+    if len(seeds) < 3:
+        return None
+    rms = {s: {frozenset(x["sensors"]): x["rms_m"] for x in per_seed[s]["subsets"]} for s in seeds}
+    keys = [k for k in rms[seeds[0]] if all(math.isfinite(rms[s].get(k, math.nan)) for s in seeds)]
+    R = np.array([[_spearman([rms[a][k] for k in keys], [rms[b][k] for k in keys]) for b in seeds]
+                  for a in seeds])
+    ceiling = rank_one_fit(R)
+    out = {"between_draws": R.tolist(), "expected_ranking_spearman": dict(zip(seeds, ceiling.tolist())),
+           "per_seed": {}}
+    for s in seeds:
+        others = [o for o in seeds if o != s]
+        drift = {frozenset(x["sensors"]): x["drift_mps"] for x in per_seed[s]["subsets"]}
+        ev = {k: NodeEval(tuple(sorted(k)), drift_mps=drift[k],
+                          index=1.0 / math.exp(np.mean([math.log(rms[o][k]) for o in others])))
+              for k in keys}
+        runs = {k: _Run(sorted(k), rms[s][k]) for k in keys}
+        ranks = per_seed[s]["rankings"]
+        out["per_seed"][s] = {
+            "spearman": _spearman([ev[k].index for k in keys], [rms[s][k] for k in keys]),
+            "tree": {r: tree_checks(ev, runs, ranks[r], rigs[s], cfg) for r in RANKINGS}}
+    return out
+
+
 def _median_regret(checks) -> float:
     return float(np.median([p["regret"] for c in checks for p in c["per_budget"]]))
 
@@ -342,7 +401,7 @@ def _f(x, fmt=".3f") -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, fmt)
 
 
-def format_markdown(per_seed: dict[int, dict], agg: dict) -> str:
+def format_markdown(per_seed: dict[int, dict], agg: dict, expectation: dict | None = None) -> str:
     seeds = list(per_seed)
     head = "| " + " | ".join(f"seed {s}" for s in seeds)
     lines = ["### Spearman rank correlation of the index with the full-run RMS, all subsets", "",
@@ -378,6 +437,22 @@ def format_markdown(per_seed: dict[int, dict], agg: dict) -> str:
             cells = [_f(per_seed[s]["indices"][name][m]["median_regret"]) for s in seeds]
             lines.append(f"| {name} | {m} on the window | " + " | ".join(cells)
                          + f" | {_f(agg[name][m]['median_regret'])} |")
+    if expectation:
+        lines += ["", "### What the draw allows: the expected accuracy as the index", "",
+                  "Rank correlation of the full-run RMS between two draws (seeds), over the subsets:", "",
+                  "| seed " + head + " |", "|---" * (len(seeds) + 1) + "|"]
+        for s, row in zip(seeds, expectation["between_draws"]):
+            lines.append(f"| {s} | " + " | ".join(_f(v) for v in row) + " |")
+        e = expectation["per_seed"]
+        lines += ["", "| figure " + head + " |", "|---" * (len(seeds) + 1) + "|",
+                  "| Spearman of the draw with the expected ranking (rank-one fit of the table above) | "
+                  + " | ".join(_f(expectation["expected_ranking_spearman"][s]) for s in seeds) + " |",
+                  "| Spearman of 1 / the other seeds' geometric-mean RMS with this seed's RMS | "
+                  + " | ".join(_f(-e[s]["spearman"]) for s in seeds) + " |"]
+        for m, desc in RANKINGS.items():
+            lines.append(f"| its tree, {desc}: levels won, median regret | "
+                         + " | ".join(f"{e[s]['tree'][m]['levels_won']}/{e[s]['tree'][m]['n_levels']}, "
+                                      f"{_f(e[s]['tree'][m]['median_regret'])}" for s in seeds) + " |")
     default = SelectionConfig().index
     for s in seeds:
         r = per_seed[s]
@@ -409,21 +484,26 @@ def run_selection_index(out: str | Path, seeds: list[int], duration_s: float | N
         raise ValueError("a full-runs cache to reuse belongs to one seed: give one seed with it")
     out = Path(out)
     cfg = selection_config(workers)
-    per_seed = {s: run_seed(out / f"seed_{s}", build_scenario1(duration_s, s), cfg, reuse, echo) for s in seeds}
-    return write_study(out, seeds, duration_s, per_seed, echo)
+    rigs = {}
+    per_seed = {s: run_seed(out / f"seed_{s}", build_scenario1(duration_s, s), cfg, reuse, echo, rigs)
+                for s in seeds}
+    return write_study(out, seeds, duration_s, per_seed, echo, rigs)
 
 
-def write_study(out: str | Path, seeds: list[int], duration_s: float | None, per_seed: dict, echo=print) -> dict:
-    """The seeds' aggregate and tables: <out>/selection_index.json and .md."""
+def write_study(out: str | Path, seeds: list[int], duration_s: float | None, per_seed: dict, echo=print,
+                rigs: dict | None = None) -> dict:
+    """The seeds' aggregate and tables: <out>/selection_index.json and .md
+    (`rigs`, seed -> the draw's rig: the expectation study's trees, three seeds or more)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     agg = aggregate(per_seed)
-    text = format_markdown(per_seed, agg)
+    expectation = expectation_study(per_seed, rigs, selection_config()) if rigs else None
+    text = format_markdown(per_seed, agg, expectation)
     (out / "selection_index.json").write_text(json.dumps(
         {"seeds": seeds, "duration_s": duration_s, "requirement_mps": REQUIREMENT_MPS,
-         "indices": {k: v[0] for k, v in INDICES.items()}, "aggregate": agg,
+         "indices": {k: v[0] for k, v in INDICES.items()}, "aggregate": agg, "expectation": expectation,
          "per_seed": {str(s): r for s, r in per_seed.items()}}, indent=1, default=float))
     (out / "selection_index.md").write_text(text + "\n")
     echo(text)
     echo(f"wrote {out / 'selection_index.json'}, {out / 'selection_index.md'}")
-    return {"aggregate": agg, "per_seed": per_seed}
+    return {"aggregate": agg, "per_seed": per_seed, "expectation": expectation}
