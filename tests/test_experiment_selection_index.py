@@ -49,11 +49,13 @@ def test_indices_are_the_selections_own(study):
     _, r = study
     res = simulate(_tiny())
     fig = {frozenset(x["sensors"]): x for x in r["subsets"]}
-    for index in ("sigma_min", "velocity"):
+    for index in ("sigma_min", "velocity", "velocity_3d"):
         sel = select_sensors(res.rig, res.measurements, CFG.model_copy(update={"index": index}), evaluate_all=True)
         for key, ev in sel.evals.items():
             assert ev.ok
-            assert fig[key][index] == pytest.approx(ev.index, rel=1e-9)
+            # the probe's own reading of the window end's covariance, rotated to the navigation frame
+            want = 1.0 / fig[key]["vel_trace"] if index == "velocity_3d" else fig[key][index]
+            assert want == pytest.approx(ev.index, rel=1e-7)
 
 
 def test_spearman_sign_and_checks(study):
@@ -185,3 +187,19 @@ def test_expectation_study(study):
         t = both["per_seed"][s]["tree"]["today"]
         assert t["levels_won"] == t["n_levels"] and all(p["regret"] == 1.0 for p in t["per_budget"])
     assert si.expectation_study({1: draw(base), 2: draw(base)}, {1: rig, 2: rig}, CFG) is None
+
+
+def test_adding_one_counts_by_hand():
+    """Two sensors a and b beside the IMU. Adding a: 10 -> 5 and 4 -> 4.2 on
+    seed 1 (one pair worse by over 2 %), 10 -> 6 and 4 -> 3.8 on seed 2 (none);
+    on the geometric mean 4 -> sqrt(4.2 x 3.8) = 3.995: not worse."""
+    k0, ka, kb, kab = (frozenset(x) for x in (("imu",), ("imu", "a"), ("imu", "b"), ("imu", "a", "b")))
+    rms = {1: {k0: 10.0, ka: 5.0, kb: 4.0, kab: 4.2}, 2: {k0: 10.0, ka: 6.0, kb: 4.0, kab: 3.8}}
+    a = si.adding_one(rms, [k0, ka, kb, kab], [1, 2])
+    assert set(a) == {"a", "b"} and a["a"]["pairs"] == 2
+    assert a["a"]["worse_per_seed"] == {1: 1, 2: 0} and a["a"]["worse_on_mean"] == 0
+    assert a["a"]["mean_ratio_max"] == pytest.approx(math.sqrt(4.2 * 3.8) / 4.0, rel=1e-12)
+    assert a["a"]["mean_ratio_median"] == pytest.approx(
+        0.5 * (math.sqrt(0.5 * 0.6) + math.sqrt(4.2 * 3.8) / 4.0), rel=1e-12)
+    # adding b: 10 -> 4 on both, 5 -> 4.2 and 6 -> 3.8: never worse
+    assert a["b"]["worse_per_seed"] == {1: 0, 2: 0}

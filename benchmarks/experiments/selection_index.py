@@ -390,6 +390,24 @@ def expectation_study(per_seed: dict[int, dict], rigs: dict, cfg: SelectionConfi
         out["per_seed"][s] = {
             "spearman": _spearman([ev[k].index for k in keys], [rms[s][k] for k in keys]),
             "tree": {r: tree_checks(ev, runs, ranks[r], rigs[s], cfg) for r in RANKINGS}}
+    out["adding_one"] = adding_one(rms, keys, seeds)
+    return out
+
+
+def adding_one(rms: dict, keys: list, seeds: list) -> dict:
+    """Per sensor x, over the pairs S -> S + x of the subsets: in how many the
+    RMS got more than 2 % worse on each seed, and on the seeds' geometric mean
+    (the expected effect of adding x), with that mean ratio's median and max."""
+    have = set(keys)
+    sensors = sorted(set().union(*keys) - set.intersection(*map(set, keys)))
+    out = {}
+    for x in sensors:
+        pairs = [k for k in keys if x not in k and (k | {x}) in have]
+        ratio = {s: [rms[s][k | {x}] / rms[s][k] for k in pairs] for s in seeds}
+        mean = np.exp(np.mean([np.log(ratio[s]) for s in seeds], axis=0))
+        out[x] = {"pairs": len(pairs), "worse_per_seed": {s: int(np.sum(np.array(ratio[s]) > 1.02)) for s in seeds},
+                  "worse_on_mean": int(np.sum(mean > 1.02)), "mean_ratio_median": float(np.median(mean)),
+                  "mean_ratio_max": float(np.max(mean))}
     return out
 
 
@@ -453,6 +471,14 @@ def format_markdown(per_seed: dict[int, dict], agg: dict, expectation: dict | No
             lines.append(f"| its tree, {desc}: levels won, median regret | "
                          + " | ".join(f"{e[s]['tree'][m]['levels_won']}/{e[s]['tree'][m]['n_levels']}, "
                                       f"{_f(e[s]['tree'][m]['median_regret'])}" for s in seeds) + " |")
+    if expectation:
+        lines += ["", "Adding one sensor (the pairs S -> S + x): pairs where the RMS got more than 2 % worse, "
+                  "per seed and on the seeds' geometric mean RMS; that mean ratio's median and max:", "",
+                  "| sensor " + head + " | on the mean | mean ratio: median, max |", "|---" * (len(seeds) + 3) + "|"]
+        for x, a in expectation["adding_one"].items():
+            lines.append(f"| {SHORT.get(x, x)} | " + " | ".join(f"{a['worse_per_seed'][s]}/{a['pairs']}" for s in seeds)
+                         + f" | {a['worse_on_mean']}/{a['pairs']} | x{a['mean_ratio_median']:.2f}, "
+                           f"x{a['mean_ratio_max']:.2f} |")
     default = SelectionConfig().index
     for s in seeds:
         r = per_seed[s]

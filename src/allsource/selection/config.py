@@ -41,10 +41,11 @@ class SelectionConfig(BaseModel):
     drift_requirement_mps: float | None = Field(
         10.0 / 600.0, gt=0, description="predicted drift rate must be below this (None: no requirement)")
     budget: Budget = Field(default_factory=Budget)
-    index: Literal["velocity", "sigma_min"] = Field("velocity", description=(
+    index: Literal["velocity", "velocity_3d", "sigma_min"] = Field("velocity", description=(
         "velocity: 1 / trace of the horizontal velocity covariance at the window's end (after the "
-        "window the position error grows by the velocity error times the time); sigma_min: the "
-        "paper's smallest singular value of the grid states' joint information"))
+        "window the position error grows by the velocity error times the time); velocity_3d: the same "
+        "with the vertical; sigma_min: the paper's smallest singular value of the grid states' joint "
+        "information"))
     grid_dt: float = Field(1.0, gt=0, description="spacing of the common state grid for the index")
     grid_variables: Literal["pose_velocity", "pose"] = Field(
         "pose_velocity", description="variables of sigma_min (index: sigma_min)")

@@ -91,16 +91,17 @@ def solved_grid_states(est: Estimator, grid) -> list:
 def observability_index(est: Estimator, grid, cfg: SelectionConfig) -> tuple[float, int]:
     """The configured index on the grid states, and how many of them were solved."""
     states = solved_grid_states(est, grid)
-    if cfg.index == "velocity":
-        return velocity_information(est, states[-1]), len(states)
+    if cfg.index in ("velocity", "velocity_3d"):
+        return velocity_information(est, states[-1], 3 if cfg.index == "velocity_3d" else 2), len(states)
     return sigma_min_index(est, states, cfg), len(states)
 
 
-def velocity_information(est: Estimator, state) -> float:
-    """1 / trace of the horizontal velocity's marginal covariance (the
-    velocity variable is in the navigation frame)."""
+def velocity_information(est: Estimator, state, axes: int = 2) -> float:
+    """1 / trace of the velocity's marginal covariance over its first `axes`
+    axes: 2 the horizontal, 3 with the vertical (the velocity variable is in
+    the navigation frame, z up)."""
     cov = np.linalg.inv(est.joint_marginal_information([state.vel]))
-    return float(1.0 / np.trace(cov[:2, :2]))
+    return float(1.0 / np.trace(cov[:axes, :axes]))
 
 
 def sigma_min_index(est: Estimator, states, cfg: SelectionConfig) -> float:

@@ -34,8 +34,9 @@ class Selection:
     @property
     def index_note(self) -> str:
         c = self.config
-        if c.index == "velocity":
-            return (f"index = 1 / trace of the horizontal velocity covariance, (m/s)^-2, of the state at "
+        if c.index in ("velocity", "velocity_3d"):
+            what = "horizontal velocity" if c.index == "velocity" else "velocity (3-D)"
+            return (f"index = 1 / trace of the {what} covariance, (m/s)^-2, of the state at "
                     f"{self.t0 + c.window_s:g} s (the end of the window from {self.t0:g} s)")
         what = "pose+velocity" if c.grid_variables == "pose_velocity" else "pose"
         return (f"index = sigma_min of the joint marginal information of the {what} of states on a "
