@@ -80,7 +80,7 @@ def test_aggregate_and_table(study):
     assert agg["velocity"]["mean_spearman"] == r["indices"]["velocity"]["spearman"]
     assert agg["velocity"]["tree_today"]["levels_won"] == [r["indices"]["velocity"]["tree"]["today"]["levels_won"]]
     text = si.format_markdown({5: r}, agg)
-    assert text.count("\n| {") == 8 and "| {IMU} |" in text and "picks per budget (velocity index" in text
+    assert text.count("\n| {") == 8 and "| {IMU} |" in text and "picks per budget (velocity_3d index" in text
     assert json.loads((out / "seed_5" / "selection_index.json").read_text())["seed"] == 5
 
 

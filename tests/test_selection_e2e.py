@@ -42,7 +42,7 @@ def test_selection_with_count_budget(demo):
                 assert sel.eval_of(n).index >= sel.evals[frozenset(p)].index * (1 - 1e-2)
     # IMU alone drifts fastest; GPS stops the drift (measured 1.25 vs 0.17 m/s)
     assert sel.eval_of(("imu",)).drift_mps > 1.0 > 0.3 > sel.eval_of(("imu", "gps")).drift_mps
-    assert "horizontal velocity" in sel.index_note
+    assert "velocity (3-D)" in sel.index_note
     paper = select_sensors(demo.rig, demo.measurements, cfg.model_copy(update={"index": "sigma_min"}))
     assert "common grid" in paper.index_note and "m/rad" in paper.index_note
     assert paper.eval_of(paper.chosen).index < 1.0 < ch.index   # sigma_min in metres; (m/s)^-2

@@ -491,12 +491,14 @@ def format_markdown(per_seed: dict[int, dict], agg: dict, expectation: dict | No
     for s in seeds:
         r = per_seed[s]
         lines += ["", f"#### Seed {s}: every subset (with the IMU), by {r['route_s']:.0f} s RMS", "",
-                  "| subset (+ IMU) | RMS m | sigma_min | velocity (m/s)^-2 | drift m/s |", "|---|---|---|---|---|"]
+                  "| subset (+ IMU) | RMS m | sigma_min | velocity (m/s)^-2 | velocity_3d (m/s)^-2 | drift m/s |",
+                  "|---|---|---|---|---|---|"]
         for x in sorted(r["subsets"], key=lambda x: (not math.isfinite(x["rms_m"]), x["rms_m"])):
             rest = [i for i in x["sensors"] if i != x["sensors"][0]]
             lines.append(f"| {label(rest, SHORT) if rest else label(x['sensors'][:1], SHORT)} | "
                          f"{_f(x['rms_m'], '.2f')} | "
                          f"{_f(x.get('sigma_min'), '.4g')} | {_f(x.get('velocity'), '.4g')} | "
+                         f"{_f(_inv(x.get('vel_trace', math.nan)), '.4g')} | "
                          f"{_f(x['drift_mps'])} |")
     return "\n".join(lines)
 

@@ -41,10 +41,10 @@ class SelectionConfig(BaseModel):
     drift_requirement_mps: float | None = Field(
         10.0 / 600.0, gt=0, description="predicted drift rate must be below this (None: no requirement)")
     budget: Budget = Field(default_factory=Budget)
-    index: Literal["velocity", "velocity_3d", "sigma_min"] = Field("velocity", description=(
-        "velocity: 1 / trace of the horizontal velocity covariance at the window's end (after the "
-        "window the position error grows by the velocity error times the time); velocity_3d: the same "
-        "with the vertical; sigma_min: the paper's smallest singular value of the grid states' joint "
+    index: Literal["velocity_3d", "velocity", "sigma_min"] = Field("velocity_3d", description=(
+        "velocity_3d: 1 / trace of the velocity covariance at the window's end (after the window the "
+        "position error grows by the velocity error times the time); velocity: the same over the "
+        "horizontal axes only; sigma_min: the paper's smallest singular value of the grid states' joint "
         "information"))
     grid_dt: float = Field(1.0, gt=0, description="spacing of the common state grid for the index")
     grid_variables: Literal["pose_velocity", "pose"] = Field(

@@ -8,17 +8,20 @@ figures come out:
   states at different times (one per reading), so before replaying we create
   a state at each time of a common grid (window start + k * grid_dt) in every
   candidate's estimator.
-  - velocity (default): 1 / trace of the marginal covariance of the
-    horizontal velocity of the last grid state, (m/s)^-2. After the window
-    the horizontal position error grows by the velocity error times the
-    time, so this is the inverse of the predicted position variance per
-    squared second of horizon. On Scenario 1 it follows the subsets' full-run
-    RMS more closely than sigma_min, a worst-direction figure of the whole
-    window set by the heading and the start's prior (docs/selection.md).
+  - velocity_3d (default): 1 / trace of the marginal covariance of the
+    velocity (all three axes) of the last grid state, (m/s)^-2. After the
+    window the position error grows by the velocity error times the time, so
+    this is the inverse of the predicted position variance per squared second
+    of horizon. The vertical counts: the error a subset is judged by is 3-D,
+    and a planar sensor (a 2-D lidar) holds the horizontal only.
+  - velocity: the same over the horizontal axes only.
   - sigma_min (the paper's): the smallest singular value of the joint
     marginal information (iSAM2 jointMarginalInformation: the Schur
     complement, i.e. everything else marginalised) of the grid states' pose
     and velocity, scaled to metres (config.IndexScaling).
+  On Scenario 1 the velocity indices follow the subsets' full-run RMS more
+  closely than sigma_min, a worst-direction figure of the whole window set by
+  the heading and the start's prior (docs/selection.md).
   Identical variables, identical units: the figures compare.
 A `probe` (est, grid states) -> dict may read more from the replayed graph
 (NodeEval.extra): a study of candidate indices takes them all from one replay.
