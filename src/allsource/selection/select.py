@@ -99,7 +99,7 @@ def choose(evals: list[NodeEval], requirement: float | None,
            index_rtol: float = 1e-2) -> tuple[tuple[str, ...], str, list]:
     """Argmax index among the nodes meeting the requirement (all nodes when
     none does). A sensor that does not touch what the index measures (sigma_min:
-    the worst direction; velocity: the horizontal velocity) changes it only by
+    the worst direction; velocity_3d and velocity: the velocity) changes it only by
     the linearization points it moves, so indices within `index_rtol` of the
     best are a tie, broken by the lower predicted drift rate."""
     ok = [e for e in evals if e.ok]
