@@ -167,8 +167,8 @@ def test_expectation_study(study):
     swap = {**base, keys[1]: base[keys[2]], keys[2]: base[keys[1]]}
 
     def draw(rms):
-        return {"rankings": r["rankings"],
-                "subsets": [{"sensors": sorted(k), "rms_m": rms[k], "drift_mps": 0.0} for k in keys]}
+        return {"rankings": r["rankings"], "route_s": r["route_s"],
+                "subsets": [{**x, "rms_m": rms[frozenset(x["sensors"])], "drift_mps": 0.0} for x in r["subsets"]]}
     per_seed = {1: draw(base), 2: draw({k: 2.0 * v for k, v in base.items()}), 3: draw(swap)}
     e = si.expectation_study(per_seed, {s: rig for s in per_seed}, CFG)
     R = np.array(e["between_draws"])
@@ -186,6 +186,12 @@ def test_expectation_study(study):
     for s in (1, 2, 3):
         t = both["per_seed"][s]["tree"]["today"]
         assert t["levels_won"] == t["n_levels"] and all(p["regret"] == 1.0 for p in t["per_budget"])
+        # the expected RMS is then this draw's: each index is judged as on the draw itself
+        for name in ("velocity_3d", "sigma_min"):
+            x = si.INDICES[name][1]
+            mine = [x(w, r["route_s"]) for w in r["subsets"]]
+            assert both["per_seed"][s]["on_expected"][name]["spearman"] == pytest.approx(
+                spearmanr(mine, [base[frozenset(w["sensors"])] for w in r["subsets"]]).statistic, rel=1e-12)
     assert si.expectation_study({1: draw(base), 2: draw(base)}, {1: rig, 2: rig}, CFG) is None
 
 

@@ -368,7 +368,9 @@ def expectation_study(per_seed: dict[int, dict], rigs: dict, cfg: SelectionConfi
     checks of an index that knew each subset's expected accuracy: 1 / the
     geometric-mean RMS of the other seeds' full runs (leave one out; the window's
     drift rate for the requirement). No selection can compute it; it is the
-    ceiling of a predictor of the expectation."""
+    ceiling of a predictor of the expectation. And every index of each seed's
+    window judged by that expected RMS instead of the seed's own (`on_expected`:
+    Spearman, and the tree's levels and regret under today's ranking)."""
     seeds = list(per_seed)
     if len(seeds) < 3:
         return None
@@ -387,9 +389,20 @@ def expectation_study(per_seed: dict[int, dict], rigs: dict, cfg: SelectionConfi
               for k in keys}
         runs = {k: _Run(sorted(k), rms[s][k]) for k in keys}
         ranks = per_seed[s]["rankings"]
+        # every index of this draw's window judged by the expected accuracy instead of this
+        # draw's: the other seeds' geometric-mean RMS
+        expected = {k: _Run(sorted(k), 1.0 / ev[k].index) for k in keys}
+        window = [w for w in per_seed[s]["subsets"] if frozenset(w["sensors"]) in expected]
+        on_expected = {}
+        for name in INDICES:
+            ei = _evals(window, name, per_seed[s]["route_s"])
+            on_expected[name] = {
+                "spearman": _spearman([ei[k].index for k in keys], [expected[k].rms for k in keys]),
+                "tree": tree_checks(ei, expected, ranks["today"], rigs[s], cfg)}
         out["per_seed"][s] = {
             "spearman": _spearman([ev[k].index for k in keys], [rms[s][k] for k in keys]),
-            "tree": {r: tree_checks(ev, runs, ranks[r], rigs[s], cfg) for r in RANKINGS}}
+            "tree": {r: tree_checks(ev, runs, ranks[r], rigs[s], cfg) for r in RANKINGS},
+            "on_expected": on_expected}
     out["adding_one"] = adding_one(rms, keys, seeds)
     return out
 
@@ -472,6 +485,16 @@ def format_markdown(per_seed: dict[int, dict], agg: dict, expectation: dict | No
                          + " | ".join(f"{e[s]['tree'][m]['levels_won']}/{e[s]['tree'][m]['n_levels']}, "
                                       f"{_f(e[s]['tree'][m]['median_regret'])}" for s in seeds) + " |")
     if expectation:
+        e = expectation["per_seed"]
+        lines += ["", "Every index of each seed's window judged by the expected accuracy instead of the seed's own "
+                  "RMS (the other seeds' geometric-mean RMS): Spearman, then the tree's levels won (today's "
+                  "ranking) and its median regret over the seeds x budgets:", "",
+                  "| index " + head + " | mean | levels won | median regret |", "|---" * (len(seeds) + 4) + "|"]
+        for name in INDICES:
+            sp = [e[s]["on_expected"][name]["spearman"] for s in seeds]
+            trees = [e[s]["on_expected"][name]["tree"] for s in seeds]
+            lines.append(f"| {name} | " + " | ".join(_f(-x) for x in sp) + f" | {_f(-float(np.nanmean(sp)))} | "
+                         + ", ".join(str(t["levels_won"]) for t in trees) + f" | {_f(_median_regret(trees))} |")
         lines += ["", "Adding one sensor (the pairs S -> S + x): pairs where the RMS got more than 2 % worse, "
                   "per seed and on the seeds' geometric mean RMS; that mean ratio's median and max:", "",
                   "| sensor " + head + " | on the mean | mean ratio: median, max |", "|---" * (len(seeds) + 3) + "|"]
