@@ -383,15 +383,13 @@ def expectation_study(per_seed: dict[int, dict], rigs: dict, cfg: SelectionConfi
            "per_seed": {}}
     for s in seeds:
         others = [o for o in seeds if o != s]
+        # the expected accuracy: the other seeds' geometric-mean RMS
+        expected = {k: _Run(sorted(k), math.exp(np.mean([math.log(rms[o][k]) for o in others]))) for k in keys}
         drift = {frozenset(x["sensors"]): x["drift_mps"] for x in per_seed[s]["subsets"]}
-        ev = {k: NodeEval(tuple(sorted(k)), drift_mps=drift[k],
-                          index=1.0 / math.exp(np.mean([math.log(rms[o][k]) for o in others])))
-              for k in keys}
+        ev = {k: NodeEval(tuple(sorted(k)), drift_mps=drift[k], index=1.0 / expected[k].rms) for k in keys}
         runs = {k: _Run(sorted(k), rms[s][k]) for k in keys}
         ranks = per_seed[s]["rankings"]
-        # every index of this draw's window judged by the expected accuracy instead of this
-        # draw's: the other seeds' geometric-mean RMS
-        expected = {k: _Run(sorted(k), 1.0 / ev[k].index) for k in keys}
+        # every index of this draw's window judged by the expected accuracy instead of this draw's
         window = [w for w in per_seed[s]["subsets"] if frozenset(w["sensors"]) in expected]
         on_expected = {}
         for name in INDICES:
@@ -484,8 +482,6 @@ def format_markdown(per_seed: dict[int, dict], agg: dict, expectation: dict | No
             lines.append(f"| its tree, {desc}: levels won, median regret | "
                          + " | ".join(f"{e[s]['tree'][m]['levels_won']}/{e[s]['tree'][m]['n_levels']}, "
                                       f"{_f(e[s]['tree'][m]['median_regret'])}" for s in seeds) + " |")
-    if expectation:
-        e = expectation["per_seed"]
         lines += ["", "Every index of each seed's window judged by the expected accuracy instead of the seed's own "
                   "RMS (the other seeds' geometric-mean RMS): Spearman, then the tree's levels won (today's "
                   "ranking) and its median regret over the seeds x budgets:", "",
