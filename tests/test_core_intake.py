@@ -186,9 +186,11 @@ def _junk_stream():
 def test_a_screened_reading_is_refused_for_what_the_full_checks_refuse(monkeypatch):
     """Nearly every reading reaches the assembly screened (refusal() passed on the
     same window) and skips the repeated checks; the same stream with the checks
-    repeated at attach gives the same refusals and the same estimate."""
+    repeated at attach gives the same refusals and the same estimate. (The IMU's
+    common samples go through the stages too here, not in one step.)"""
     from allsource.core.assembly import Assembly
     rig, stream = _junk_stream()
+    monkeypatch.setattr(Estimator, "_sample", lambda self, m: False)
     attach = Assembly.attach
     screened = []
 
@@ -211,3 +213,93 @@ def test_a_screened_reading_is_refused_for_what_the_full_checks_refuse(monkeypat
     assert fast == full == {("gps", "duplicate reading (same time and value)"): 4,
                             ("imu", "IMU sample not after the previous one"): 7}
     assert np.array_equal(p_fast, p_full)
+
+
+def _imu_junk_stream():
+    """The demo's IMU + GPS over 30 s with junk IMU samples among the good ones:
+    a NaN, one beyond the accelerometer's and one beyond the gyro's range, a value
+    beyond the contract's limit, a re-sent sample, one out of order, int and
+    float32 copies, one with a covariance, one of five values, one far ahead of the
+    clock and one older than max_delay_s."""
+    from dataclasses import replace
+
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("demo")
+    sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})}), ["imu", "gps"])
+    junk = [lambda m: replace(m, value=np.r_[m.value[:2], math.nan, m.value[3:]]),
+            lambda m: replace(m, value=np.r_[200.0, m.value[1:]]),
+            lambda m: replace(m, value=np.r_[m.value[:4], -40.0, m.value[5]]),
+            lambda m: replace(m, value=np.r_[m.value[:3], 1e13, m.value[4:]]),
+            lambda m: m,
+            lambda m: replace(m, t_valid=m.t_valid - 0.02),
+            lambda m: replace(m, t_valid=m.t_valid + 0.004, t_arrival=m.t_arrival + 0.004, value=m.value.astype(np.float32)),
+            lambda m: replace(m, covariance=np.full(6, 1e-4), t_valid=m.t_valid + 0.005, t_arrival=m.t_arrival + 0.005),
+            lambda m: replace(m, value=m.value[:5]),
+            lambda m: replace(m, t_valid=m.t_valid + 30.0, t_arrival=m.t_arrival + 30.0),
+            lambda m: replace(m, t_valid=m.t_valid - 20.0)]
+    out, n = [], 0
+    for m in sim.measurements:
+        out.append(m)
+        if m.sensor_id == "imu" and m.t_valid > 12.0:
+            n += 1
+            if n % 97 == 0:
+                out.append(junk[(n // 97) % len(junk)](m))
+    return sim.rig, out
+
+
+def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeypatch):
+    """Nearly every IMU sample is taken in one step (Estimator._sample); with that
+    step off, every sample going through the stages one by one, the same junk
+    samples are refused for the same reasons and the estimate is the same, bit
+    for bit."""
+    rig, stream = _imu_junk_stream()
+    sample = Estimator._sample
+    taken = []
+
+    def counted(self, m):
+        ok = sample(self, m)
+        taken.append(ok)
+        return ok
+
+    def runs():
+        est = Estimator(rig, smoother="fixed_lag")
+        for m in stream:
+            est.process(m)
+        est.finish()
+        return est.rejections, est.trajectory()[-1][1].translation(), est.trajectory()[-1][2]
+
+    monkeypatch.setattr(Estimator, "_sample", counted)
+    fast, p_fast, v_fast = runs()
+    assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
+    monkeypatch.setattr(Estimator, "_sample", lambda self, m: False)
+    full, p_full, v_full = runs()
+    assert fast == full
+    reasons = {r for _, r in fast}
+    assert sum(fast.values()) >= 10 and len(reasons) >= 7 and {"non-finite value", "older than max_delay_s",
+                                                               "IMU sample not after the previous one"} <= reasons
+    assert np.array_equal(p_fast, p_full) and np.array_equal(v_fast, v_full)
+
+
+def test_the_imus_take_sample_takes_only_what_its_checks_pass():
+    """ImuSensor.take_sample against check and the contract's value test, at and
+    past every bound, and a sample not after the last one."""
+    from allsource.core.input_gate import VALUE_LIMIT
+    rig = parse_rig({"sensors": [{"id": "imu", "type": "imu", "rate_hz": 100}]})
+    cfg = rig.estimator.resolved()
+    plugin = Plugins(rig, default_registry(), cfg, cfg.smoother).plugins["imu"]
+    ar, gr = plugin.noise.accel_range_mps2, plugin.noise.gyro_range_radps
+    t, taken = 0.0, 0
+    for x in [0.0, ar, -ar, ar * (1 + 1e-15), -ar * (1 + 1e-15), math.nan, math.inf, -math.inf, VALUE_LIMIT * 2]:
+        for axis in range(6):
+            v = np.zeros(6)
+            v[axis] = x if axis < 3 else x * gr / ar
+            for dt in (1e-3, 0.0, -1e-3):
+                m = M("imu", t + dt, t + dt, v)
+                a = v.tolist()
+                ok_before = plugin.check(m) is None and math.isfinite(sum(a)) and max(map(abs, a)) <= VALUE_LIMIT
+                took = plugin.take_sample(m.t_valid, a)
+                assert took == ok_before, (x, axis, dt)
+                if took:
+                    taken += 1
+                    t = m.t_valid
+    assert taken == 18   # 0 and the two bounds on each axis, once each (the same time again is not after)

@@ -268,3 +268,29 @@ def test_the_imu_propagation_s_jacobian_and_noise_are_those_of_its_preintegratio
     G[3:6, 3:6] = G[6:9, 6:9] = pose.rotation().matrix()
     C = m._propagated[(0.0, 0.5)][0].preintMeasCov()[:9, :9]
     np.testing.assert_allclose(Q, G @ C @ G.T, rtol=1e-12, atol=1e-15 * np.abs(Q).max())
+
+
+def test_the_sample_buffer_reads_every_sample_in_order_across_growth_and_drops():
+    """ImuSamples keeps new samples in a list until the arrays are read: reads
+    between additions, a growth past the first 1024 and drops of the oldest give
+    exactly the samples added, in order."""
+    from allsource.sensors.imu import ImuSamples
+    rng = np.random.default_rng(3)
+    buf, ts, vs, first = ImuSamples(), [], [], 0
+    for i in range(3000):
+        t, v = 0.01 * i, rng.normal(size=6)
+        if i % 3:
+            buf.append(t, v.tolist())
+        else:
+            buf.add(t, v[:3], v[3:])
+        ts.append(t)
+        vs.append(v)
+        if i % 250 == 249:
+            buf.drop_before(0.01 * (i - 100))
+            first = i - 100
+        if i % 37 == 0 or i % 250 == 249:
+            assert len(buf) == len(ts) - first
+            assert np.array_equal(buf.t, ts[first:]) and np.array_equal(buf.v, np.array(vs[first:]))
+    assert buf.last_time == ts[-1]
+    with pytest.raises(ValueError, match="not after the previous one"):
+        buf.add(ts[-1], np.zeros(3), np.zeros(3))

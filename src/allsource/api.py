@@ -30,6 +30,11 @@ FactorClass = Literal["motion", "unary", "binary", "extrinsic"]
 SIGMA_FLOOR_RATIO = 1e-3
 
 
+# no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s): a
+# larger value is a corrupt reading (the input contract refuses it), and one such factor
+# makes iSAM2's system indeterminate
+VALUE_LIMIT = 1e12
+
 class Reject(Exception):
     """A reading refused: args[0] is its counted reason (a category, no values),
     args[1] (optional) the detail with the values."""
@@ -339,6 +344,15 @@ class SensorPlugin:
     def ingest(self, m: "Measurement") -> None:
         """Feed a reading to the motion model (motion sources only)."""
         raise NotImplementedError
+
+    def take_sample(self, t: float, values: list[float]) -> bool:
+        """A motion source's common sample in one step (they come at 100-1000 Hz):
+        `t` a float time of validity, `values` the reading's value as plain floats
+        (a list of the caller's own, which may be kept). True: `check` would pass
+        it and it was fed to the motion model as `ingest` does; False: nothing was
+        done, and the reading goes through `check` and `ingest`, which name any
+        refusal. The default takes none."""
+        return False
 
     def before_update(self, ctx: FactorContext, horizon: float) -> None:
         """Called at each periodic update before the commit, for plugins that

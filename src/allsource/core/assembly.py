@@ -67,6 +67,11 @@ class Assembly:
         if self._guarded(m, self._attach_screened if screened else self._attach_own) and m.t_valid > self.last_valid:
             self.last_valid = m.t_valid
 
+    def taken(self, m: Measurement) -> None:
+        """m was fed to its plugin without attach (the motion source's common sample)."""
+        if m.t_valid > self.last_valid:
+            self.last_valid = m.t_valid
+
     def _guarded(self, m: Measurement, step) -> bool:
         """step(m); a Reject or a plugin's error is a counted rejection of m."""
         try:

@@ -15,13 +15,10 @@ from collections import deque
 import numpy as np
 
 from ..measurement import Measurement
-from ..api import Reject
+from ..api import VALUE_LIMIT, Reject
 
 UNKNOWN_SENSOR = "unknown sensor"
 NOT_ACTIVE = "sensor not active"   # the reason of a switched-off sensor's readings (not a loss)
-# no reading of any sensor is this large (ECEF coordinates ~1e7 m, Unix times ~2e9 s):
-# a larger value is a corrupt reading, and one such factor makes iSAM2's system indeterminate
-VALUE_LIMIT = 1e12
 
 
 def is_time(x) -> bool:
@@ -122,6 +119,20 @@ def passes(m: Measurement, plugin, clock: float, cfg) -> bool:
     common case (float times, a float64 value, no covariance) tested cheaply, as
     this runs for every reading, IMU samples at 100-1000 Hz among them. False
     says nothing: those checks then run and name the reason, if there is one."""
+    if not common_form(m, plugin, clock, cfg):
+        return False
+    v = m.value
+    if not v.size:
+        return True
+    a = v.tolist()
+    total = sum(a)   # a NaN or an infinity makes it one; so does an overflow (a value far out of range)
+    return total - total == 0.0 and max(a) <= VALUE_LIMIT and min(a) >= -VALUE_LIMIT
+
+
+def common_form(m: Measurement, plugin, clock: float, cfg) -> bool:
+    """passes(m) short of the values themselves: float times on the clock and
+    within max_delay_s of it, no covariance, a one-dimensional float64 value of
+    the type's size. False says nothing."""
     ta, tv = m.t_arrival, m.t_valid
     if type(ta) is not float or type(tv) is not float or m.covariance is not None:
         return False
@@ -132,13 +143,7 @@ def passes(m: Measurement, plugin, clock: float, cfg) -> bool:
     if type(v) is not np.ndarray or v.dtype is not _F64 or v.ndim != 1:
         return False
     size = plugin.value_size
-    if size is not None and v.size != size:
-        return False
-    if not v.size:
-        return True
-    a = v.tolist()
-    total = sum(a)   # a NaN or an infinity makes it one; so does an overflow (a value far out of range)
-    return total - total == 0.0 and max(a) <= VALUE_LIMIT and min(a) >= -VALUE_LIMIT
+    return size is None or v.size == size
 
 
 def check_age(m: Measurement, clock: float, cfg) -> None:

@@ -19,8 +19,8 @@ import numpy as np
 
 from ..api import Reject
 from ..measurement import Measurement
-from .input_gate import (UNKNOWN_SENSOR, Repeats, check_age, check_arrival, check_reading, finite_time, passes,
-                         unknown_covariance)
+from .input_gate import (UNKNOWN_SENSOR, Repeats, check_age, check_arrival, check_reading, common_form, finite_time,
+                         passes, unknown_covariance)
 from .ledger import Ledger, category
 from .plugins import Plugins
 
@@ -64,6 +64,18 @@ class Intake:
                 self._held.append(m)   # until another sensor, or advance(), confirms its time
             return ()
         return () if self._refused(m) else (self._pass(m),)
+
+    def on_time(self, m: Measurement, plugin) -> bool:
+        """True when admit(m) would hand m on at once as it is, short of its values
+        and its plugin's check: an active sensor's reading of the common form (no
+        covariance, float times on the clock), none held, m not ahead, and no
+        check of repeats to make. False says nothing."""
+        return (not self._held and not plugin.one_reading_per_time and m.sensor_id in self.sensors.active
+                and common_form(m, plugin, self.clock, self.cfg) and not self._ahead(m))
+
+    def moved_to(self, m: Measurement) -> None:
+        """m taken without admit (on_time, and its values checked): the clock moves as admit's would."""
+        self._pass(m)
 
     def _checked(self, m: Measurement) -> Measurement | None:
         """m as taken (float times, the rig's noise for an unknown covariance) once

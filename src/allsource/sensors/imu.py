@@ -17,7 +17,7 @@ import gtsam
 import numpy as np
 from pydantic import Field
 
-from ..api import NoiseParams, RosMapping, SensorInfo, SensorPlugin, StateKeys, StateVariable
+from ..api import VALUE_LIMIT, NoiseParams, RosMapping, SensorInfo, SensorPlugin, StateKeys, StateVariable
 from ..motion.constant_velocity import ConstantVelocityModel
 from ..sim_api import emit
 from . import ros_msgs
@@ -37,44 +37,62 @@ class ImuNoiseParams(NoiseParams):
 
 
 class ImuSamples:
-    """Raw samples in time order; the oldest can be dropped (a sliding buffer)."""
+    """Raw samples in time order; the oldest can be dropped (a sliding buffer).
+    New samples wait in a list until the arrays are read: a sample comes in at
+    100-1000 Hz, the arrays are read once per segment or prediction."""
 
     def __init__(self):
         self._t = np.empty(1024)
         self._v = np.empty((1024, 6))
         self._i0 = 0   # first live sample
-        self._n = 0    # end of the live samples
+        self._n = 0    # end of the live samples in the arrays
+        self._new_t: list[float] = []   # samples not in the arrays yet
+        self._new_v: list[list[float]] = []
         self.last_time = -math.inf   # of the newest sample (a float: every sample is checked against it)
 
     def __len__(self) -> int:
-        return self._n - self._i0
+        return self._n - self._i0 + len(self._new_t)
 
     @property
     def t(self) -> np.ndarray:
+        if self._new_t:
+            self._flush()
         return self._t[self._i0: self._n]
 
     @property
     def v(self) -> np.ndarray:
+        if self._new_t:
+            self._flush()
         return self._v[self._i0: self._n]
 
     def add(self, t: float, acc, gyr=None) -> None:
         """A sample: specific force and angular rate, or one 6-vector [acc, gyr]."""
         if t <= self.last_time:
             raise ValueError(f"IMU sample at {t:.6f} s is not after the previous one ({self.last_time:.6f} s)")
-        if self._n == len(self._t):
-            live = len(self)
-            cap = max(1024, 2 * live)
+        v = np.asarray(acc, float).ravel() if gyr is None else np.r_[np.ravel(acc), np.ravel(gyr)].astype(float)
+        if v.size != 6:
+            raise ValueError(f"IMU sample of {v.size} values (6 expected: specific force, angular rate)")
+        self.append(float(t), v.tolist())
+
+    def append(self, t: float, v: list[float]) -> None:
+        """A sample already checked: a float time after last_time, six floats of the
+        caller's own (the list is kept, not copied)."""
+        self._new_t.append(t)
+        self._new_v.append(v)
+        self.last_time = t
+
+    def _flush(self) -> None:
+        k = len(self._new_t)
+        if self._n + k > len(self._t):
+            live = self._n - self._i0
+            cap = max(1024, 2 * (live + k))
             t_new, v_new = np.empty(cap), np.empty((cap, 6))
-            t_new[:live], v_new[:live] = self.t, self.v
+            t_new[:live], v_new[:live] = self._t[self._i0: self._n], self._v[self._i0: self._n]
             self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
-        self._t[self._n] = t
-        self.last_time = float(t)
-        if gyr is None:
-            self._v[self._n] = acc
-        else:
-            self._v[self._n, :3] = acc
-            self._v[self._n, 3:] = gyr
-        self._n += 1
+        self._t[self._n: self._n + k] = self._new_t
+        self._v[self._n: self._n + k] = self._new_v
+        self._n += k
+        self._new_t, self._new_v = [], []
 
     def drop_before(self, t: float) -> None:
         """Drop samples before t, keeping the one that holds at t (zero-order hold)."""
@@ -300,6 +318,8 @@ class ImuSensor(SensorPlugin):
         self._model = ImuMotionModel(self.noise, config.extrinsic.pose3(), est.cv_accel_sigma,
                                      math.radians(est.cv_rot_sigma_deg))
         self._accel_range, self._gyro_range = self.noise.accel_range_mps2, self.noise.gyro_range_radps
+        # take_sample's ranges: a value beyond the input contract's limit goes the long way (its reason)
+        self._take_ranges = min(self._accel_range, VALUE_LIMIT), min(self._gyro_range, VALUE_LIMIT)
 
     def motion_model(self):
         return self._model
@@ -316,6 +336,16 @@ class ImuSensor(SensorPlugin):
 
     def ingest(self, m) -> None:
         self._model.add_sample(m.t_valid, m.value)
+
+    def take_sample(self, t, a) -> bool:
+        ar, gr = self._take_ranges
+        samples = self._model.samples
+        # chained comparisons: a NaN fails them, so the range test is the finiteness test too
+        if (t > samples.last_time and -ar <= a[0] <= ar and -ar <= a[1] <= ar and -ar <= a[2] <= ar
+                and -gr <= a[3] <= gr and -gr <= a[4] <= gr and -gr <= a[5] <= gr):
+            samples.append(t, a)
+            return True
+        return False
 
     @classmethod
     def simulate(cls, truth, cfg, sim, rig, rng):
