@@ -35,6 +35,7 @@ SIGMA_FLOOR_RATIO = 1e-3
 # makes iSAM2's system indeterminate
 VALUE_LIMIT = 1e12
 
+
 class Reject(Exception):
     """A reading refused: args[0] is its counted reason (a category, no values),
     args[1] (optional) the detail with the values."""
