@@ -349,7 +349,7 @@ class SensorPlugin:
     def take_sample(self, t: float, values: list[float]) -> bool:
         """A motion source's common sample in one step (they come at 100-1000 Hz):
         `t` a float time of validity, `values` the reading's value as plain floats
-        (a list of the caller's own, which may be kept). True: `check` would pass
+        (a list of the caller's own). True: `check` would pass
         it and it was fed to the motion model as `ingest` does; False: nothing was
         done, and the reading goes through `check` and `ingest`, which name any
         refusal. The default takes none."""

@@ -47,7 +47,7 @@ class ImuSamples:
         self._i0 = 0   # first live sample
         self._n = 0    # end of the live samples in the arrays
         self._new_t: list[float] = []   # samples not in the arrays yet
-        self._new_v: list[list[float]] = []
+        self._new_v: list[float] = []   # their values, six floats each, one flat list (numpy reads it fastest)
         self.last_time = -math.inf   # of the newest sample (a float: every sample is checked against it)
 
     def __len__(self) -> int:
@@ -75,10 +75,9 @@ class ImuSamples:
         self.append(float(t), v.tolist())
 
     def append(self, t: float, v: list[float]) -> None:
-        """A sample already checked: a float time after last_time, six floats of the
-        caller's own (the list is kept, not copied)."""
+        """A sample already checked: a float time after last_time, six floats."""
         self._new_t.append(t)
-        self._new_v.append(v)
+        self._new_v += v
         self.last_time = t
 
     def _flush(self) -> None:
@@ -90,7 +89,7 @@ class ImuSamples:
             t_new[:live], v_new[:live] = self._t[self._i0: self._n], self._v[self._i0: self._n]
             self._t, self._v, self._i0, self._n = t_new, v_new, 0, live
         self._t[self._n: self._n + k] = self._new_t
-        self._v[self._n: self._n + k] = self._new_v
+        self._v[self._n: self._n + k] = np.array(self._new_v).reshape(k, 6)
         self._n += k
         self._new_t, self._new_v = [], []
 
