@@ -326,8 +326,8 @@ class InnovationGate:
         key = (latest.index, tuple(anchors))
         J = self._joint_cache.get(key)
         if J is None:
-            J = self._joint_cache[key] = self.solver.backend.joint_marginal_covariance(
-                [latest.pose, latest.vel, *anchors])
+            J = self._joint_cache[key] = (self.solver.backend.joint_marginal_covariance(
+                [latest.pose, latest.vel, *anchors]) if anchors else self.solver.joint_covariance(latest))
         p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, latest.t, t)
         # M J M' + Q with M = [body(p) F body(pose)', 0; 0, I] and Q in p's body frame, on the
         # blocks that differ from the identity: a reading's prediction is a few dozen small

@@ -114,7 +114,9 @@ class Solver:
         self.rebuild_on_failure = True
         self.last_update: UpdateResult | None = None   # the backend's result (diagnostics)
         self.generation = 0   # bumped whenever the estimate changes (caches of it are stale)
-        self._joint: tuple[int, np.ndarray] | None = None   # (state index, 9x9) cached for predict
+        # (state index, its pose's and velocity's joint marginal in the tangent space) at this
+        # generation: the readout's, predict()'s and the innovation gate's, made once
+        self._joint: tuple[int, np.ndarray] | None = None
         self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
 
     # ------------------------------------------------------------------ commit
@@ -162,6 +164,8 @@ class Solver:
                 break
             if self.records is not None:
                 self.records.append(Transaction())
+        if iterations:
+            self._changed()
         return res
 
     def _params(self, factorization: str) -> gtsam.ISAM2Params:
@@ -328,7 +332,7 @@ class Solver:
             pose, vel, _ = self.read_state(s)
             if self.cfg.solution_covariance == "full":
                 T = _navigation_frame(pose)
-                full = T @ self.backend.joint_marginal_covariance([s.pose, s.vel]) @ T.T
+                full = T @ self.joint_covariance(s) @ T.T
                 cov = full[3:6, 3:6]
             else:
                 cov = self.position_covariance(s)
@@ -351,13 +355,17 @@ class Solver:
             raise ValueError(f"predict({t:.3f}) is before the latest solved state ({s.t:.3f} s): "
                              "read the solution or the trajectory instead")
         pose, vel, own = self.read_state(s)
-        if self._joint is None or self._joint[0] != s.index:
-            P = self.backend.joint_marginal_covariance([s.pose, s.vel])
-            T = _navigation_frame(pose)
-            self._joint = (s.index, T @ P @ T.T)
-        P = self._joint[1]
+        T = _navigation_frame(pose)
+        P = T @ self.joint_covariance(s) @ T.T
         p, v, F, Q = self.sensors.motion.propagate(pose, np.asarray(vel), own, s.t, t)
         return Prediction(t, p, np.asarray(v), F @ P @ F.T + Q, s.t)
+
+    def joint_covariance(self, s: StateKeys) -> np.ndarray:
+        """The 9 x 9 joint marginal covariance of a solved state's pose and velocity,
+        in the tangent space (the pose's in the body frame), once per estimate."""
+        if self._joint is None or self._joint[0] != s.index:
+            self._joint = (s.index, self.backend.joint_marginal_covariance([s.pose, s.vel]))
+        return self._joint[1]
 
     def position_covariance(self, s: StateKeys) -> np.ndarray:
         """3x3 position covariance of a solved state, in the navigation frame
@@ -374,7 +382,10 @@ class Solver:
             except RuntimeError as e:   # an indeterminate system in this order: the Bayes tree's
                 log.warning("the window's marginal of state %d failed: %s", s.index,
                             str(e).strip().splitlines()[0:1])
-        return self.backend.marginal_covariance(s.pose)
+        try:   # the joint one, which the innovation gate and predict() read next
+            return self.joint_covariance(s)[:6, :6]
+        except RuntimeError:   # the pose's alone has a fallback (QR)
+            return self.backend.marginal_covariance(s.pose)
 
     def batch_estimate(self, max_iterations: int = 100) -> gtsam.Values:
         """Converged batch (Levenberg-Marquardt) solution of the graph the
