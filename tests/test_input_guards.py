@@ -288,7 +288,7 @@ def test_a_readout_that_raises_costs_that_solution_only():
     est = Estimator(parse_rig(RIG))
     ms = _stream()
     with _quiet():
-        est.backend = _RaiseOnCall(est.backend, "marginal_covariance", 3, IndexError(
+        est.backend = _RaiseOnCall(est.backend, "joint_marginal_covariance", 3, IndexError(
             "Requested the BayesTree clique for a key that is not in the BayesTree"))
         for m in ms:
             est.process(m)
