@@ -117,6 +117,7 @@ class Solver:
         # (state index, its pose's and velocity's joint marginal in the tangent space) at this
         # generation: the readout's, predict()'s and the innovation gate's, made once
         self._joint: tuple[int, np.ndarray] | None = None
+        self._read: dict[int, tuple] = {}   # state index -> read_state's answer, at this generation
         self._indeterminate: list | None = None   # why the backend could not be solved, until rebuilt
 
     # ------------------------------------------------------------------ commit
@@ -233,6 +234,7 @@ class Solver:
 
     def _changed(self) -> None:
         self._joint = None
+        self._read = {}
         self.generation += 1
 
     def _archive(self, keys) -> None:
@@ -300,6 +302,16 @@ class Solver:
 
     # ------------------------------------------------------------------ readout
     def read_state(self, s: StateKeys):
+        """A state's pose, velocity and motion-model variables, read once per estimate
+        (the readout, the innovation gate and the new states' initial values ask for
+        the same few)."""
+        hit = self._read.get(s.index)
+        if hit is not None:
+            return hit[0], hit[1].copy(), hit[2]
+        out = self._read[s.index] = self._read_state(s)
+        return out[0], out[1].copy(), out[2]
+
+    def _read_state(self, s: StateKeys):
         b = self.backend
         try:
             pose = b.value(s.pose, "calculateEstimatePose3")
@@ -370,8 +382,7 @@ class Solver:
     def position_covariance(self, s: StateKeys) -> np.ndarray:
         """3x3 position covariance of a solved state, in the navigation frame
         (the Pose3 marginal is in the body frame)."""
-        pose = self.backend.value(s.pose, "calculateEstimatePose3")
-        R = pose.rotation().matrix()
+        R = self.read_state(s)[0].rotation().matrix()
         return R @ self._pose_marginal(s)[3:, 3:] @ R.T
 
     def _pose_marginal(self, s: StateKeys) -> np.ndarray:
