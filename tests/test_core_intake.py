@@ -190,7 +190,7 @@ def test_a_screened_reading_is_refused_for_what_the_full_checks_refuse(monkeypat
     common samples go through the stages too here, not in one step.)"""
     from allsource.core.assembly import Assembly
     rig, stream = _junk_stream()
-    monkeypatch.setattr(Estimator, "_sample", lambda self, m: False)
+    monkeypatch.setattr(Estimator, "_quick", lambda self, m: False)
     attach = Assembly.attach
     screened = []
 
@@ -248,16 +248,16 @@ def _imu_junk_stream():
 
 
 def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeypatch):
-    """Nearly every IMU sample is taken in one step (Estimator._sample); with that
+    """Nearly every IMU sample is taken in one step (Estimator._quick); with that
     step off, every sample going through the stages one by one, the same junk
     samples are refused for the same reasons and the estimate is the same, bit
     for bit."""
     rig, stream = _imu_junk_stream()
-    sample = Estimator._sample
+    quick = Estimator._quick
     taken = []
 
     def counted(self, m):
-        ok = sample(self, m)
+        ok = quick(self, m)
         taken.append(ok)
         return ok
 
@@ -268,10 +268,10 @@ def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeyp
         est.finish()
         return est.rejections, est.trajectory()[-1][1].translation(), est.trajectory()[-1][2]
 
-    monkeypatch.setattr(Estimator, "_sample", counted)
+    monkeypatch.setattr(Estimator, "_quick", counted)
     fast, p_fast, v_fast = runs()
     assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
-    monkeypatch.setattr(Estimator, "_sample", lambda self, m: False)
+    monkeypatch.setattr(Estimator, "_quick", lambda self, m: False)
     full, p_full, v_full = runs()
     assert fast == full
     reasons = {r for _, r in fast}
@@ -281,7 +281,7 @@ def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeyp
 
 
 def test_the_imus_take_sample_takes_only_what_its_checks_pass():
-    """ImuSensor.take_sample against check and the contract's value test, at and
+    """ImuSensor.take_reading against check and the contract's value test, at and
     past every bound, and a sample not after the last one."""
     from allsource.core.input_gate import VALUE_LIMIT
     rig = parse_rig({"sensors": [{"id": "imu", "type": "imu", "rate_hz": 100}]})
@@ -297,9 +297,97 @@ def test_the_imus_take_sample_takes_only_what_its_checks_pass():
                 m = M("imu", t + dt, t + dt, v)
                 a = v.tolist()
                 ok_before = plugin.check(m) is None and math.isfinite(sum(a)) and max(map(abs, a)) <= VALUE_LIMIT
-                took = plugin.take_sample(m.t_valid, a)
+                took = plugin.take_reading(m.t_valid, a)
                 assert took == ok_before, (x, axis, dt)
                 if took:
                     taken += 1
                     t = m.t_valid
     assert taken == 18   # 0 and the two bounds on each axis, once each (the same time again is not after)
+
+
+def _wheel_junk_stream():
+    """`ground_robot` over 30 s, IMU + GPS + 100 Hz planar odometry (composed), with
+    junk odometry readings among the good ones: a NaN, too fast, too fast a turn, a
+    value beyond the contract's limit, a re-sent reading, the same time with another
+    value, one with a covariance, one of two values, one far ahead of the clock and
+    one older than max_delay_s."""
+    from dataclasses import replace
+
+    from allsource.sim.scenario import load_scenario, simulate
+    sc = load_scenario("ground_robot")
+    sim = simulate(sc.model_copy(update={"route": sc.route.model_copy(update={"duration_s": 30.0})}),
+                   ["imu", "gps", "wheel100"])
+    junk = [lambda m: replace(m, value=np.r_[math.nan, m.value[1:]]),
+            lambda m: replace(m, value=np.r_[80.0, m.value[1:]]),
+            lambda m: replace(m, value=np.r_[m.value[:2], 12.0]),
+            lambda m: replace(m, value=np.r_[m.value[:2], 1e13]),
+            lambda m: m,
+            lambda m: replace(m, value=m.value + 0.01),
+            lambda m: replace(m, covariance=np.full(3, 1e-4), t_valid=m.t_valid + 0.004,
+                              t_arrival=m.t_arrival + 0.004),
+            lambda m: replace(m, value=m.value[:2]),
+            lambda m: replace(m, t_valid=m.t_valid + 30.0, t_arrival=m.t_arrival + 30.0),
+            lambda m: replace(m, t_valid=m.t_valid - 20.0)]
+    out, n = [], 0
+    for m in sim.measurements:
+        out.append(m)
+        if m.sensor_id == "wheel100" and m.t_valid > 12.0:
+            n += 1
+            if n % 53 == 0:
+                out.append(junk[(n // 53) % len(junk)](m))
+    return sim.rig, out
+
+
+def test_a_composed_sensors_common_reading_is_taken_as_the_stages_take_it(monkeypatch):
+    """Nearly every 100 Hz odometry reading is taken in one step (Estimator._quick,
+    the planar odometer's take_reading); with that step off, the same junk readings
+    are refused for the same reasons and the estimate is the same, bit for bit."""
+    rig, stream = _wheel_junk_stream()
+    quick = Estimator._quick
+    taken = []
+
+    def counted(self, m):
+        ok = quick(self, m)
+        if m.sensor_id == "wheel100":
+            taken.append(ok)
+        return ok
+
+    def runs():
+        est = Estimator(rig, smoother="fixed_lag")
+        for m in stream:
+            est.process(m)
+        est.finish()
+        return est.rejections, est.trajectory()[-1][1].translation(), est.trajectory()[-1][2]
+
+    monkeypatch.setattr(Estimator, "_quick", counted)
+    fast, p_fast, v_fast = runs()
+    assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
+    monkeypatch.setattr(Estimator, "_quick", lambda self, m: False)
+    full, p_full, v_full = runs()
+    assert fast == full
+    reasons = {r for s, r in fast if s == "wheel100"}
+    assert len(reasons) >= 6 and {"non-finite value", "older than max_delay_s",
+                                  "duplicate reading (same time and value)"} <= reasons
+    assert np.array_equal(p_fast, p_full) and np.array_equal(v_fast, v_full)
+
+
+def test_the_planar_odometers_take_reading_takes_only_what_its_checks_pass():
+    """PlanarOdometerSensor.take_reading (composed) against check and the contract's
+    value test, at and past each bound; own_state takes none."""
+    from allsource.core.input_gate import VALUE_LIMIT
+    for attach in ("composed", "own_state"):
+        rig = parse_rig({"sensors": [{"id": "odo", "type": "planar_odometer", "rate_hz": 100, "attach": attach}]})
+        cfg = rig.estimator.resolved()
+        plugin = Plugins(rig, default_registry(), cfg, cfg.smoother).plugins["odo"]
+        vmax, wmax = plugin.noise.max_speed_mps, plugin.noise.max_rate_radps
+        taken = 0
+        for v in ([0.0, 0.0, 0.0], [vmax, 0.0, 0.0], [0.0, -vmax, wmax], [vmax * 0.6, vmax * 0.8, -wmax],
+                  [vmax * 0.6, vmax * 0.81, 0.0], [vmax * (1 + 1e-15), 0.0, 0.0], [0.0, 0.0, wmax * (1 + 1e-15)],
+                  [math.nan, 0.0, 0.0], [0.0, math.inf, 0.0], [0.0, 0.0, -math.inf], [2 * VALUE_LIMIT, 0.0, 0.0]):
+            m = M("odo", 1.0 + taken, 1.0 + taken, np.array(v))
+            ok = (plugin.check(m) is None and math.isfinite(sum(v)) and max(map(abs, v)) <= VALUE_LIMIT
+                  and attach == "composed")
+            took = plugin.take_reading(m.t_valid, list(v))
+            assert took == ok, (attach, v)
+            taken += took
+        assert taken == (4 if attach == "composed" else 0)

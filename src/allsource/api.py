@@ -346,13 +346,15 @@ class SensorPlugin:
         """Feed a reading to the motion model (motion sources only)."""
         raise NotImplementedError
 
-    def take_sample(self, t: float, values: list[float]) -> bool:
-        """A motion source's common sample in one step (they come at 100-1000 Hz):
-        `t` a float time of validity, `values` the reading's value as plain floats
-        (a list of the caller's own). True: `check` would pass
-        it and it was fed to the motion model as `ingest` does; False: nothing was
-        done, and the reading goes through `check` and `ingest`, which name any
-        refusal. The default takes none."""
+    def take_reading(self, t: float, values: list[float]) -> bool:
+        """A common reading in one step, for the types whose readings come at
+        100-1000 Hz: a motion source's sample, fed to its motion model as `ingest`
+        does, or a composed sensor's reading (`attach: composed`), recorded as
+        `factors` records it. `t` is a float time of validity, `values` the
+        reading's value as plain floats (a list of the caller's own), its noise the
+        rig's. True: `check` would pass it and it was taken; False: nothing was
+        done, and the reading goes the long way (`check`, then `ingest` or
+        `factors`), which names any refusal. The default takes none."""
         return False
 
     def before_update(self, ctx: FactorContext, horizon: float) -> None:

@@ -68,28 +68,34 @@ class Estimator:
     def process(self, m: Measurement) -> list[Solution]:
         """Take one measurement (in arrival order); returns the solutions of
         the periodic updates that became due before it."""
-        if type(m.sensor_id) is str and m.sensor_id == self.sensors.motion_id and self._sample(m):
+        if type(m.sensor_id) is str and self._quick(m):
             return []
         sols: list[Solution] = []
         for x in self.intake.admit(m):   # m, and the held readings it confirms
             sols += self._take(x)
         return sols
 
-    def _sample(self, m: Measurement) -> bool:
-        """The motion source's common sample (100-1000 a second) taken in one step,
-        as the stages one by one would take it: the intake would hand it on at once,
-        no update is due before it, it is inside the window, and its plugin takes
-        its values. False: nothing was done."""
-        plugin = self.sensors.plugins[m.sensor_id]
+    def _quick(self, m: Measurement) -> bool:
+        """A common reading of the motion source or of a composed sensor (they come
+        at 100-1000 Hz) taken in one step, as the stages one by one would take it:
+        the intake would hand it on at once, no update is due before it, it is inside
+        the window and (a composed sensor's) no duplicate, and its plugin takes its
+        values (`take_reading`). False: nothing was done."""
+        sid = m.sensor_id
+        motion = sid == self.sensors.motion_id
+        if not (motion or sid in self.sensors.composed):
+            return False
+        plugin = self.sensors.plugins[sid]
         try:
             if not (m.t_arrival <= self.scheduler.next_tick and self.intake.on_time(m, plugin)
                     and m.t_valid >= self.graph.timeline.first.t - self.cfg.state_merge_s   # the window's check
-                    and plugin.take_sample(m.t_valid, m.value.tolist())):
+                    and (motion or self.assembly.new_reading(m))
+                    and plugin.take_reading(m.t_valid, m.value.tolist())):
                 return False
         except Exception:   # a plugin's error: the stages one by one count it
             return False
         self.intake.moved_to(m)
-        self.assembly.taken(m)
+        self.assembly.taken(m, motion)
         return True
 
     def advance(self, t: float) -> list[Solution]:

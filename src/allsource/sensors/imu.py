@@ -317,7 +317,7 @@ class ImuSensor(SensorPlugin):
         self._model = ImuMotionModel(self.noise, config.extrinsic.pose3(), est.cv_accel_sigma,
                                      math.radians(est.cv_rot_sigma_deg))
         self._accel_range, self._gyro_range = self.noise.accel_range_mps2, self.noise.gyro_range_radps
-        # take_sample's ranges: a value beyond the input contract's limit goes the long way (its reason)
+        # take_reading's ranges: a value beyond the input contract's limit goes the long way (its reason)
         self._take_ranges = min(self._accel_range, VALUE_LIMIT), min(self._gyro_range, VALUE_LIMIT)
 
     def motion_model(self):
@@ -336,7 +336,7 @@ class ImuSensor(SensorPlugin):
     def ingest(self, m) -> None:
         self._model.add_sample(m.t_valid, m.value)
 
-    def take_sample(self, t, a) -> bool:
+    def take_reading(self, t, a) -> bool:
         ar, gr = self._take_ranges
         samples = self._model.samples
         # chained comparisons: a NaN fails them, so the range test is the finiteness test too

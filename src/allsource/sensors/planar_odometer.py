@@ -42,7 +42,7 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..api import SIGMA_FLOOR_RATIO, NoiseParams, Reject, RosMapping, SensorInfo, SensorPlugin
+from ..api import SIGMA_FLOOR_RATIO, VALUE_LIMIT, NoiseParams, Reject, RosMapping, SensorInfo, SensorPlugin
 from ..factors.planar_increment import between_factor, compose
 from ..noise.robust import apply_robust
 from ..sim_api import emit, sample_times
@@ -105,6 +105,8 @@ class PlanarOdometerSensor(SensorPlugin):
         self._segments: dict[tuple[int, int], _Segment] = {}
         n = self.noise
         self._rig_sigmas = (n.sigma_v_mps, n.sigma_v_mps, n.sigma_wz_radps)   # of a reading without covariance
+        # take_reading's bounds: a value beyond the input contract's limit goes the long way (its reason)
+        self._take_bounds = min(n.max_speed_mps, VALUE_LIMIT), min(n.max_rate_radps, VALUE_LIMIT)
 
     def check(self, m):
         vx, vy, wz = m.value.tolist()   # plain floats: this runs for every reading, at up to 100 Hz and more
@@ -135,13 +137,28 @@ class PlanarOdometerSensor(SensorPlugin):
                          "wrong units?)", f"sigmas {np.round(own, 6)} against the rig's {sv}")
         return own
 
+    def take_reading(self, t, v) -> bool:
+        if self.attach_mode != "composed":
+            return False
+        vmax, wmax = self._take_bounds
+        vx, vy, wz = v
+        # the check's tests: a NaN fails the comparisons (hypot is NaN or infinite), so they
+        # test finiteness too
+        if not (-wmax <= wz <= wmax and math.hypot(vx, vy) <= vmax):
+            return False
+        self._record(t, v, self._rig_sigmas)
+        return True
+
+    def _record(self, t: float, v: list[float], sigmas: tuple[float, ...]) -> None:
+        entry = (t, *v, *sigmas)
+        i = bisect.bisect_right(self._readings, entry)
+        self._readings.insert(i, entry)
+        self._rt.insert(i, t)
+
     def factors(self, m, ctx):
         if self.attach_mode == "composed":   # recorded: composed at the update (before_update)
             sigmas = self._rig_sigmas if m.covariance is None else tuple(self._sigmas(m).tolist())
-            entry = (m.t_valid, *m.value.tolist(), *sigmas)
-            i = bisect.bisect_right(self._readings, entry)
-            self._readings.insert(i, entry)
-            self._rt.insert(i, m.t_valid)
+            self._record(m.t_valid, m.value.tolist(), sigmas)
             return []
         t = m.t_valid
         tp = self._prev(t)
