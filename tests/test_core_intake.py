@@ -215,6 +215,19 @@ def test_a_screened_reading_is_refused_for_what_the_full_checks_refuse(monkeypat
     assert np.array_equal(p_fast, p_full)
 
 
+def _with_junk(measurements, sensor, junk, every):
+    """After every `every`-th reading of the sensor past 12 s, a junk copy of it
+    (the junk makers in turn)."""
+    out, n = [], 0
+    for m in measurements:
+        out.append(m)
+        if m.sensor_id == sensor and m.t_valid > 12.0:
+            n += 1
+            if n % every == 0:
+                out.append(junk[(n // every) % len(junk)](m))
+    return out
+
+
 def _imu_junk_stream():
     """The demo's IMU + GPS over 30 s with junk IMU samples among the good ones:
     a NaN, one beyond the accelerometer's and one beyond the gyro's range, a value
@@ -237,31 +250,23 @@ def _imu_junk_stream():
             lambda m: replace(m, value=m.value[:5]),
             lambda m: replace(m, t_valid=m.t_valid + 30.0, t_arrival=m.t_arrival + 30.0),
             lambda m: replace(m, t_valid=m.t_valid - 20.0)]
-    out, n = [], 0
-    for m in sim.measurements:
-        out.append(m)
-        if m.sensor_id == "imu" and m.t_valid > 12.0:
-            n += 1
-            if n % 97 == 0:
-                out.append(junk[(n // 97) % len(junk)](m))
-    return sim.rig, out
+    return sim.rig, _with_junk(sim.measurements, "imu", junk, 97)
 
 
-def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeypatch):
-    """Nearly every IMU sample is taken in one step (Estimator._quick); with that
-    step off, every sample going through the stages one by one, the same junk
-    samples are refused for the same reasons and the estimate is the same, bit
-    for bit."""
-    rig, stream = _imu_junk_stream()
+def _one_step_and_the_long_way(monkeypatch, rig, stream, sensor):
+    """The stream run with Estimator._quick and with it turned off: each run's
+    refusals, final position and velocity, and which of the sensor's readings
+    the one-step path took."""
     quick = Estimator._quick
     taken = []
 
     def counted(self, m):
         ok = quick(self, m)
-        taken.append(ok)
+        if m.sensor_id == sensor:
+            taken.append(ok)
         return ok
 
-    def runs():
+    def run():
         est = Estimator(rig, smoother="fixed_lag")
         for m in stream:
             est.process(m)
@@ -269,10 +274,19 @@ def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeyp
         return est.rejections, est.trajectory()[-1][1].translation(), est.trajectory()[-1][2]
 
     monkeypatch.setattr(Estimator, "_quick", counted)
-    fast, p_fast, v_fast = runs()
-    assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
+    fast = run()
     monkeypatch.setattr(Estimator, "_quick", lambda self, m: False)
-    full, p_full, v_full = runs()
+    return fast, run(), taken
+
+
+def test_the_motion_sources_common_sample_is_taken_as_the_stages_take_it(monkeypatch):
+    """Nearly every IMU sample is taken in one step (Estimator._quick); with that
+    step off, every sample going through the stages one by one, the same junk
+    samples are refused for the same reasons and the estimate is the same, bit
+    for bit."""
+    (fast, p_fast, v_fast), (full, p_full, v_full), taken = _one_step_and_the_long_way(
+        monkeypatch, *_imu_junk_stream(), "imu")
+    assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
     assert fast == full
     reasons = {r for _, r in fast}
     assert sum(fast.values()) >= 10 and len(reasons) >= 7 and {"non-finite value", "older than max_delay_s",
@@ -328,42 +342,16 @@ def _wheel_junk_stream():
             lambda m: replace(m, value=m.value[:2]),
             lambda m: replace(m, t_valid=m.t_valid + 30.0, t_arrival=m.t_arrival + 30.0),
             lambda m: replace(m, t_valid=m.t_valid - 20.0)]
-    out, n = [], 0
-    for m in sim.measurements:
-        out.append(m)
-        if m.sensor_id == "wheel100" and m.t_valid > 12.0:
-            n += 1
-            if n % 53 == 0:
-                out.append(junk[(n // 53) % len(junk)](m))
-    return sim.rig, out
+    return sim.rig, _with_junk(sim.measurements, "wheel100", junk, 53)
 
 
 def test_a_composed_sensors_common_reading_is_taken_as_the_stages_take_it(monkeypatch):
     """Nearly every 100 Hz odometry reading is taken in one step (Estimator._quick,
     the planar odometer's take_reading); with that step off, the same junk readings
     are refused for the same reasons and the estimate is the same, bit for bit."""
-    rig, stream = _wheel_junk_stream()
-    quick = Estimator._quick
-    taken = []
-
-    def counted(self, m):
-        ok = quick(self, m)
-        if m.sensor_id == "wheel100":
-            taken.append(ok)
-        return ok
-
-    def runs():
-        est = Estimator(rig, smoother="fixed_lag")
-        for m in stream:
-            est.process(m)
-        est.finish()
-        return est.rejections, est.trajectory()[-1][1].translation(), est.trajectory()[-1][2]
-
-    monkeypatch.setattr(Estimator, "_quick", counted)
-    fast, p_fast, v_fast = runs()
+    (fast, p_fast, v_fast), (full, p_full, v_full), taken = _one_step_and_the_long_way(
+        monkeypatch, *_wheel_junk_stream(), "wheel100")
     assert sum(taken) > 0.95 * len(taken) and len(taken) > 2900
-    monkeypatch.setattr(Estimator, "_quick", lambda self, m: False)
-    full, p_full, v_full = runs()
     assert fast == full
     reasons = {r for s, r in fast if s == "wheel100"}
     assert len(reasons) >= 6 and {"non-finite value", "older than max_delay_s",
