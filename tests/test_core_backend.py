@@ -280,3 +280,21 @@ def test_a_refreshed_window_reads_its_anchored_marginals_again_and_keeps_them_th
     ids = {id(f) for f, _, _ in held}
     b.rebuild(graph, b.estimate(), {k: float(gtsam.Symbol(k).index()) for k in b.estimate().keys()})
     assert {id(f) for f, _, _ in b._held_anchored()} == ids
+
+
+def test_a_value_read_with_its_type_named_is_the_one_read_without():
+    """read_value(key, like): a double and a vector block read with the getter
+    their initial value names, the same as the getters tried in turn."""
+    from allsource.core.backend import read_value
+    cfg = EstimatorConfig().resolved("fixed_lag")
+    b = make_backend("fixed_lag", isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True))
+    h, c = gtsam.symbol("h", 0), gtsam.symbol("c", 0)
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g.add(gtsam.PriorFactorDouble(h, 1.25, gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+    g.add(gtsam.PriorFactorVector(c, np.array([2.0, -0.5]), gtsam.noiseModel.Isotropic.Sigma(2, 0.1)))
+    v.insert(h, 0.0)
+    v.insert(c, np.zeros(2))
+    b.update(g, v, {h: 0.0, c: 0.0}, [])
+    assert read_value(b, h, 0.0) == read_value(b, h) == pytest.approx(1.25)
+    assert np.array_equal(read_value(b, c, np.zeros(2)), read_value(b, c))
+    np.testing.assert_allclose(read_value(b, c, np.zeros(2)), [2.0, -0.5])

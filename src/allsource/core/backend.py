@@ -424,8 +424,14 @@ def make_backend(kind: str, params: gtsam.ISAM2Params, stale: dict[str, np.ndarr
     raise ValueError(f"unknown smoother {kind!r} (full or fixed_lag)")
 
 
-def read_value(backend: Backend, key: int):
-    """The estimate of one variable whatever its type."""
+def read_value(backend: Backend, key: int, like=None):
+    """The estimate of one variable whatever its type. `like`: a value of the
+    variable's as it was inserted (a bias block's initial value), which names the
+    getter at once: a wrong getter computes the estimate and then raises."""
+    if isinstance(like, float) or (isinstance(like, int) and not isinstance(like, bool)):
+        return backend.value(key, "calculateEstimateDouble")
+    if isinstance(like, np.ndarray):   # inserted by Values.insert's first array overload, a Vector
+        return backend.value(key, "calculateEstimateVector")
     for getter in _GETTERS:
         try:
             return backend.value(key, getter)

@@ -286,7 +286,7 @@ class InnovationGate:
             v.insert(s.vel, np.asarray(vel, float))
             order = [s.pose, s.vel, *anchors]
             for a in anchors:
-                _insert(v, a, read_value(self.solver.backend, a))
+                _insert(v, a, read_value(self.solver.backend, a, self._chain_of(a).plugin.bias_block().initial))
             for anchor, path in paths:
                 for b in path:
                     P, order = self._carried(v, P, order, anchor, b)
@@ -307,7 +307,7 @@ class InnovationGate:
         the chain's prior; the blocks after it up to key), or None when the
         chain has neither."""
         g = self.graph
-        chain = next((bc for bc in g.chains.values() if key in bc.by_state.values()), None)
+        chain = self._chain_of(key)
         if chain is None:
             return None
         nodes = [k for _, k in chain.chain.nodes]
@@ -318,6 +318,10 @@ class InnovationGate:
         if j < 0 and (chain.chain.trimmed or nodes[0] not in g.pending):
             return None
         return (nodes[j] if j >= 0 else None), nodes[j + 1:i + 1]
+
+    def _chain_of(self, key: int):
+        """The bias chain that holds the block `key` (None: none does)."""
+        return next((bc for bc in self.graph.chains.values() if key in bc.by_state.values()), None)
 
     def _propagated(self, latest: StateKeys, t: float, anchors: list[int]):
         """Pose, velocity and the joint tangent-space covariance of the state
@@ -350,8 +354,7 @@ class InnovationGate:
         prior) through the chain's factor between them: b's value goes into v,
         P gains b's rows and columns and loses a's."""
         g = self.graph
-        chain = next(bc for bc in g.chains.values() if b in bc.by_state.values())
-        spec = chain.plugin.bias_block()
+        spec = self._chain_of(b).plugin.bias_block()
         _insert(v, b, g.pending[b])
         if a is None:
             f = spec.prior(b)
