@@ -134,14 +134,14 @@ def test_a_bias_block_is_carried_through_its_chain():
     P = L @ L.T   # pose, velocity, a
     v = gtsam.Values()
     v.insert(a, 2.0)
-    out, order = gate._carried(v, P, [S.pose, S.vel, a], a, b)
+    out, order = gate._carried(v, P, [S.pose, S.vel, a], a, b, spec)
     assert order == [S.pose, S.vel, b] and out.shape == (10, 10)
     assert v.atDouble(b) == pytest.approx(2.0)
     assert out[9, 9] == pytest.approx(P[9, 9] + 0.25)
     np.testing.assert_allclose(out[:9, 9], P[:9, 9], atol=1e-12)
     np.testing.assert_allclose(out[:9, :9], P[:9, :9], atol=1e-12)
     v2 = gtsam.Values()
-    out, order = gate._carried(v2, P[:9, :9], [S.pose, S.vel], None, b)
+    out, order = gate._carried(v2, P[:9, :9], [S.pose, S.vel], None, b, spec)
     assert order == [S.pose, S.vel, b] and v2.atDouble(b) == pytest.approx(0.0)
     assert out[9, 9] == pytest.approx(9.0) and not out[:9, 9].any()
 

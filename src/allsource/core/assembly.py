@@ -67,14 +67,6 @@ class Assembly:
         if self._guarded(m, self._attach_screened if screened else self._attach_own) and m.t_valid > self.last_valid:
             self.last_valid = m.t_valid
 
-    def new_reading(self, m: Measurement) -> bool:
-        """False where the screen would refuse m as a duplicate."""
-        try:
-            self.duplicates.check(m, self.intake.clock, self.sensors.plugins[m.sensor_id].one_reading_per_time)
-        except Reject:
-            return False
-        return True
-
     def taken(self, m: Measurement, motion: bool) -> None:
         """m was taken by its plugin without attach (Estimator._quick): what attach
         does around a motion source's sample or a composed sensor's reading."""

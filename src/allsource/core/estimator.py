@@ -87,9 +87,9 @@ class Estimator:
             return False
         plugin = self.sensors.plugins[sid]
         try:
+            # no update due: the screen's cutoff is None, as the intake's would be
             if not (m.t_arrival <= self.scheduler.next_tick and self.intake.on_time(m, plugin)
-                    and m.t_valid >= self.graph.timeline.first.t - self.cfg.state_merge_s   # the window's check
-                    and (motion or self.assembly.new_reading(m))
+                    and self.assembly.refusal(m, None) is None
                     and plugin.take_reading(m.t_valid, m.value.tolist())):
                 return False
         except Exception:   # a plugin's error: the stages one by one count it

@@ -285,11 +285,12 @@ class InnovationGate:
             v.insert(s.pose, pose)
             v.insert(s.vel, np.asarray(vel, float))
             order = [s.pose, s.vel, *anchors]
-            for a in anchors:
-                _insert(v, a, read_value(self.solver.backend, a, self._chain_of(a).plugin.bias_block().initial))
-            for anchor, path in paths:
+            for a, _, spec in paths:
+                if a is not None:
+                    _insert(v, a, read_value(self.solver.backend, a, spec.initial))
+            for anchor, path, spec in paths:
                 for b in path:
-                    P, order = self._carried(v, P, order, anchor, b)
+                    P, order = self._carried(v, P, order, anchor, b, spec)
                     anchor = b
         except Exception:   # no prediction: the reading goes ungated, never lost
             log.debug("no prediction for the innovation gate at state %d", s.index, exc_info=True)
@@ -304,10 +305,10 @@ class InnovationGate:
 
     def _chain_path(self, key: int):
         """(the latest solved block of key's chain at or before it, or None for
-        the chain's prior; the blocks after it up to key), or None when the
-        chain has neither."""
+        the chain's prior; the blocks after it up to key; the chain's BiasBlock),
+        or None when the chain has neither."""
         g = self.graph
-        chain = self._chain_of(key)
+        chain = next((bc for bc in g.chains.values() if key in bc.by_state.values()), None)
         if chain is None:
             return None
         nodes = [k for _, k in chain.chain.nodes]
@@ -317,11 +318,7 @@ class InnovationGate:
             j -= 1
         if j < 0 and (chain.chain.trimmed or nodes[0] not in g.pending):
             return None
-        return (nodes[j] if j >= 0 else None), nodes[j + 1:i + 1]
-
-    def _chain_of(self, key: int):
-        """The bias chain that holds the block `key` (None: none does)."""
-        return next((bc for bc in self.graph.chains.values() if key in bc.by_state.values()), None)
+        return (nodes[j] if j >= 0 else None), nodes[j + 1:i + 1], chain.plugin.bias_block()
 
     def _propagated(self, latest: StateKeys, t: float, anchors: list[int]):
         """Pose, velocity and the joint tangent-space covariance of the state
@@ -349,12 +346,11 @@ class InnovationGate:
         P[:9, :9] += Qb
         return p, v, P
 
-    def _carried(self, v: gtsam.Values, P: np.ndarray, order: list[int], a: int | None, b: int):
+    def _carried(self, v: gtsam.Values, P: np.ndarray, order: list[int], a: int | None, b: int, spec):
         """The prediction of bias block b from block a (None: from the chain's
-        prior) through the chain's factor between them: b's value goes into v,
-        P gains b's rows and columns and loses a's."""
+        prior) through the chain's factor between them (`spec`, the chain's
+        BiasBlock): b's value goes into v, P gains b's rows and columns and loses a's."""
         g = self.graph
-        spec = self._chain_of(b).plugin.bias_block()
         _insert(v, b, g.pending[b])
         if a is None:
             f = spec.prior(b)
