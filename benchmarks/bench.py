@@ -100,7 +100,8 @@ def replay(est: Estimator):
     b = make_backend(est.smoother, isam2_params(est.cfg, relinearize_thresholds(est.cfg, est.motion.variables),
                                                 est.smoother != "full"),
                      relinearize_threshold_vectors(est.cfg, est.motion.variables),
-                     est.solver.recorded_kinds.get)   # its refreshes anchor as the run's did
+                     est.solver.recorded_kinds.get,   # its refreshes anchor as the run's did
+                     est.cfg.fixed_lag_order)
     c0 = time.thread_time()
     newest = None
     for r in est.records:
@@ -110,7 +111,7 @@ def replay(est: Estimator):
             if b.refresh() is None:
                 raise RuntimeError("the replay did not refresh its window where the run did")
             continue
-        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff)
+        b.update(r.graph, r.values, r.stamps, r.removed, r.cutoff, r.last)
         for k in r.values.keys():
             if gtsam.Symbol(k).chr() == ord("x"):
                 newest = k if newest is None or gtsam.Symbol(k).index() > gtsam.Symbol(newest).index() else newest

@@ -35,10 +35,18 @@ def _factors(i):
     return fs
 
 
-@pytest.fixture(params=["fixed_lag", "full"])
+def _backend(kind: str, cfg=None, stale=None):
+    """A backend by kind: full, fixed_lag (GTSAM's smoother), or states_last (the fixed lag
+    in its own order)."""
+    smoother = "full" if kind == "full" else "fixed_lag"
+    cfg = cfg or EstimatorConfig().resolved(smoother)
+    return make_backend(smoother, isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True),
+                        stale, None, "states_last" if kind == "states_last" else "smoother")
+
+
+@pytest.fixture(params=["fixed_lag", "full", "states_last"])
 def run(request):
-    cfg = EstimatorConfig().resolved(request.param)
-    b = make_backend(request.param, isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True))
+    b = _backend(request.param)
     everything = gtsam.NonlinearFactorGraph()
     for i in range(N):
         g = gtsam.NonlinearFactorGraph()
@@ -47,8 +55,8 @@ def run(request):
             everything.add(f)
         v = gtsam.Values()
         v.insert(X(i), _truth(i))
-        b.update(g, v, {X(i): float(i)}, [], cutoff=i - 4.0)   # states older than 4 s leave
-    return request.param, b, everything
+        b.update(g, v, {X(i): float(i)}, [], cutoff=i - 4.0, last=(X(i),))   # states older than 4 s leave
+    return ("full" if request.param == "full" else "fixed_lag"), b, everything
 
 
 def _held(b):
@@ -298,3 +306,53 @@ def test_a_value_read_with_its_type_named_is_the_one_read_without():
     assert read_value(b, h, 0.0) == read_value(b, h) == pytest.approx(1.25)
     assert np.array_equal(read_value(b, c, np.zeros(2)), read_value(b, c))
     np.testing.assert_allclose(read_value(b, c, np.zeros(2)), [2.0, -0.5])
+
+
+def _noisy_window(kind: str, seed: int = 3):
+    """A turning chain with noisy odometry, position fixes and bearing-range landmarks
+    each seen from three poses, through a 4 s window; iSAM2 checking every variable
+    for relinearization and back-substituting in full, so that what the update
+    computes does not depend on the Bayes tree's shape. Per update: the newest
+    pose's estimate and its joint covariance with the one before."""
+    cfg = EstimatorConfig().resolved("fixed_lag").model_copy(update={"wildfire_threshold": 0.0})
+    b = _backend(kind, cfg)
+    b.params.enablePartialRelinearizationCheck = False
+    b._new()   # with the parameters changed
+    rng = np.random.default_rng(seed)
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 0.1)])
+    br = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 0.1]))
+    out = []
+    for i in range(2 * N):
+        g, v, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {X(i): float(i)}
+        if i == 0:
+            g.add(gtsam.PriorFactorPose3(X(0), _truth(0), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+        else:
+            step = _truth(i - 1).between(_truth(i)).retract(rng.normal(size=6) * np.r_[np.full(3, 0.01), np.full(3, 0.1)])
+            g.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), step, odo))
+        if i % 3 == 0:
+            g.add(gtsam.GPSFactor(X(i), _truth(i).translation() + rng.normal(size=3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        for j in range(max(i - 2, 0), i + 1):   # landmark j: 5 m left of pose j, seen from j, j + 1, j + 2
+            pt = _truth(j).transformFrom(np.array([0.0, 5.0, 1.0]))
+            if j == i:
+                v.insert(L(j), pt + rng.normal(size=3) * 0.3)
+            stamps[L(j)] = float(i)   # kept while it is observed
+            bearing = _truth(i).bearing(gtsam.Point3(pt))
+            g.add(gtsam.BearingRangeFactor3D(X(i), L(j), bearing, _truth(i).range(gtsam.Point3(pt)) + rng.normal() * 0.1, br))
+        v.insert(X(i), _truth(i).retract(rng.normal(size=6) * 0.02))
+        b.update(g, v, stamps, [], cutoff=i - 4.0, last=(X(i),))
+        keys = [X(i - 1), X(i)] if i else [X(0)]
+        out.append((b.estimate().atPose3(X(i)), b.joint_marginal_covariance(keys), set(b.estimate().keys())))
+    return out
+
+
+def test_the_states_last_order_solves_what_the_smoother_solves():
+    """The fixed lag in its own elimination order (the newest state last, every window
+    key re-eliminated when states leave) against GTSAM's IncrementalFixedLagSmoother:
+    the same window, the same estimate and covariance at every update (measured: poses
+    to 3e-14, covariances to 1.4e-14 of their largest entry); only the Bayes tree differs."""
+    ours, smoother = _noisy_window("states_last"), _noisy_window("fixed_lag")
+    for (p_a, c_a, k_a), (p_b, c_b, k_b) in zip(ours, smoother):
+        assert k_a == k_b
+        assert p_a.equals(p_b, 1e-9)
+        np.testing.assert_allclose(c_a, c_b, rtol=1e-8, atol=1e-12 * np.abs(c_b).max())
+    assert len(ours[-1][2]) < 4 * N   # states and landmarks left the window

@@ -240,6 +240,12 @@ class EstimatorConfig(_Strict):
         "writes the whole trajectory), 3600 for allsource live")
     factorization: Literal["CHOLESKY", "QR"] = Field(
         "QR", description="QR is slower but stays solvable when drift makes the system ill-conditioned")
+    fixed_lag_order: Literal["smoother", "states_last"] = Field(
+        "smoother", description="the fixed lag's elimination order. smoother: GTSAM's "
+        "IncrementalFixedLagSmoother (iSAM2 puts the keys of each update's new factors last); "
+        "states_last: the newest state's keys last, so that its covariance is read from the root "
+        "clique and Cholesky holds, at the cost of re-eliminating the whole window when states leave "
+        "(docs/architecture.md)")
     def resolved(self, smoother: str | None = None, robust: bool = False) -> "EstimatorConfig":
         """A copy with the relinearization settings left at None filled in for `smoother`.
         `robust`: a sensor has a robust loss or a mixture, whose weights change with the

@@ -252,6 +252,10 @@ class Assembly:
                     v = g.pending.pop(k)
                     txn.values.insert(k, float(v) if isinstance(v, (float, int)) else v)
         txn.stamps = g.commit_stamps(txn.handles, list(txn.values.keys()))
+        newest = next((s for s in reversed(g.timeline) if s.pose in g.committed or txn.values.exists(s.pose)), None)
+        if newest is not None:
+            txn.last = tuple(k for k in (newest.pose, newest.vel, *newest.motion)
+                             if k in g.committed or txn.values.exists(k))
         return txn
 
     def hook(self, sid: str, name: str, *args) -> None:

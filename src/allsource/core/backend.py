@@ -10,6 +10,8 @@ out. Two implementations:
   Variables whose stamp falls behind the cutoff the estimator passes are
   marginalized: their factors become one linear factor on the variables
   they touched, so cost and memory stay bounded. The default for live runs.
+  With `order="states_last"` it drives `gtsam.ISAM2` itself in the smoother's
+  way, the newest state's keys eliminated last (see `_ordered_update`).
 
 The estimator, not the smoother, chooses the cutoff (see `update`), so the
 variables marginalized at an update do not depend on which readings arrived
@@ -45,9 +47,12 @@ class Backend(Protocol):
     params: gtsam.ISAM2Params
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               stamps: dict[int, float], removed: list[int], cutoff: float | None = None) -> UpdateResult:
+               stamps: dict[int, float], removed: list[int], cutoff: float | None = None,
+               last: tuple[int, ...] = ()) -> UpdateResult:
         """Add factors and values (stamps: a time per new or refreshed key),
-        remove factor slots, solve; marginalize keys stamped before `cutoff`."""
+        remove factor slots, solve; marginalize keys stamped before `cutoff`.
+        `last`: the newest state's keys, for a backend that orders its
+        elimination (eliminated last, its marginal is the root clique's)."""
 
     def leaving(self, stamps: dict[int, float], cutoff: float | None) -> tuple[float, list[int]]:
         """(edge, keys) that an update with these new stamps and this cutoff
@@ -188,7 +193,7 @@ class FullHistoryBackend(_Isam2Readout):
     def leaving(self, stamps, cutoff):
         return -np.inf, []
 
-    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+    def update(self, graph, values, stamps, removed, cutoff=None, last=()) -> UpdateResult:
         res = self._isam.update(graph, values, removed)
         return UpdateResult([int(s) for s in res.getNewFactorsIndices()], [], -np.inf,
                             res.getVariablesRelinearized())
@@ -216,8 +221,12 @@ class FixedLagBackend(_Isam2Readout):
     name = "fixed_lag"
 
     def __init__(self, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None,
-                 kind_of: Callable[[int], str | None] | None = None):
+                 kind_of: Callable[[int], str | None] | None = None, order: str = "smoother"):
         self.params = params
+        if order not in ("smoother", "states_last"):
+            raise ValueError(f"unknown fixed-lag order {order!r} (smoother or states_last)")
+        self._order = order
+        self._last: tuple[int, ...] = ()   # the newest state's keys, as the estimator last named them
         # per key character, how far a frozen variable may move from its linearization point
         # before `refresh` starts afresh (None: never)
         self._stale = stale
@@ -230,8 +239,13 @@ class FixedLagBackend(_Isam2Readout):
         self._new()
 
     def _new(self) -> None:
-        self._smoother = gtsam.IncrementalFixedLagSmoother(1e9, self.params)
-        self._isam = self._smoother.getISAM2()
+        if self._order == "smoother":
+            self._smoother = gtsam.IncrementalFixedLagSmoother(1e9, self.params)
+            self._isam = self._smoother.getISAM2()
+        else:
+            self._smoother = None
+            self._isam = gtsam.ISAM2(self.params)
+        self._result: gtsam.ISAM2Result | None = None
         self._updates = 0   # the smoother's updates (iSAM2 relinearizes at every relinearizeSkip-th)
         # our copy of the smoother's stamps: it marginalizes the keys stamped before
         # (its newest stamp - its lag), so the keys it will drop can be named here
@@ -257,7 +271,9 @@ class FixedLagBackend(_Isam2Readout):
         old = [k for k, t in self._stamps.items() if t < edge and k not in stamps]
         return old + [k for k, t in stamps.items() if t < edge]
 
-    def update(self, graph, values, stamps, removed, cutoff=None) -> UpdateResult:
+    def update(self, graph, values, stamps, removed, cutoff=None, last=()) -> UpdateResult:
+        if last:
+            self._last = tuple(last)
         return self._update(graph, values, stamps, removed, cutoff, self._to_read_again())
 
     def _update(self, graph, values, stamps, removed, cutoff, again) -> UpdateResult:
@@ -271,22 +287,57 @@ class FixedLagBackend(_Isam2Readout):
             graph, removed = gtsam.NonlinearFactorGraph(graph), list(removed) + [slot for _, _, slot in held]
             for f, _ in fresh:
                 graph.add(f)
-        self._smoother.setSmootherLag(lag)
         self._updates += 1
-        self._smoother.update(graph, values, stamps, removed)   # may raise: our copy is changed after it
-        self._isam = self._smoother.getISAM2()
+        if self._smoother is None:   # may raise: our copy is changed after it
+            self._result = self._ordered_update(graph, values, stamps, removed, gone)
+        else:
+            self._smoother.setSmootherLag(lag)
+            self._smoother.update(graph, values, stamps, removed)
+            self._isam = self._smoother.getISAM2()
+            self._result = self._smoother.getISAM2Result()
         self._frozen = None
         self._stamps.update(stamps)
         self._newest = max([self._newest, *stamps.values()])
         for k in gone:
             del self._stamps[k]
-        res = self._smoother.getISAM2Result()
+        res = self._result
         slots = [int(s) for s in res.getNewFactorsIndices()]
         if held:
             for f, _, _ in held:
                 del self._anchored[id(f)]
             self._anchored.update({id(f): (f, m, slot) for (f, m), slot in zip(fresh, slots[ours:])})
         return UpdateResult(slots[:ours], gone, edge, res.getVariablesRelinearized())
+
+    def _ordered_update(self, graph, values, stamps, removed, gone) -> gtsam.ISAM2Result:
+        """The smoother's update on iSAM2 itself, with the newest state last: what
+        leaves is eliminated first (group 0), the newest state's keys last (group 2),
+        every other window key between; then what leaves is marginalized. The newest
+        state then sits in the root clique, whose marginal is a dense read of a few
+        dozen rows, where the smoother's order leaves there the landmarks the update's
+        new factors observed (Scenario 1: 6 ms a read). The wrapper exposes no clique,
+        so an update that marginalizes re-eliminates every window key (the smoother
+        marks only the cliques below the leaving ones; Scenario 1 re-eliminated most
+        of its window either way)."""
+        window = self._stamps.keys() | stamps.keys()
+        gone_set = set(gone)
+        last = {k for k in self._last if k in window and k not in gone_set}
+        label = {k: 0 if k in gone_set else 2 if k in last else 1 for k in window}
+        # numbered 0, 1, ... without a gap: CCOLAMD's ordering drops keys past an empty group
+        rank = {g: i for i, g in enumerate(sorted(set(label.values())))}
+        groups = gtsam.KeyGroupMap()
+        for k, g in label.items():
+            groups.insert2(k, rank[g])
+        marked = gtsam.KeyList()
+        for k in (window if gone else last):
+            if self._isam.valueExists(k):   # the new keys are re-eliminated anyway
+                marked.push_back(k)
+        res = self._isam.update(graph, values, list(removed), groups, None, marked)
+        if gone:
+            leaving = gtsam.KeyList()
+            for k in gone:
+                leaving.push_back(k)
+            self._isam.marginalizeLeaves(leaving)
+        return res
 
     def _next_linearization_point(self, keys) -> gtsam.Values:
         """Where the next update will linearize these keys: iSAM2 moves a variable's
@@ -317,7 +368,7 @@ class FixedLagBackend(_Isam2Readout):
         """The anchored marginals the window still holds, as (factor, marginal, slot)."""
         if not self._anchored:
             return []
-        g = self._smoother.getFactors()
+        g = self._isam.getFactorsUnsafe()
         held = [(f, m, slot) for f, m, slot in self._anchored.values()
                 if slot < g.size() and g.exists(slot) and g.at(slot) is f]
         if len(held) < len(self._anchored):
@@ -338,7 +389,7 @@ class FixedLagBackend(_Isam2Readout):
         # is read at the new point with its answer to the gauge kept instead (core/gauge.py)
         if self._stale is None or not self._drifted():
             return None
-        g = self._smoother.getFactors()
+        g = self._isam.getFactorsUnsafe()
         lin = self._isam.getLinearizationPoint()
         values, stamps = self._isam.calculateEstimate(), dict(self._stamps)
         slots = [i for i in range(g.size()) if g.exists(i)]
@@ -394,7 +445,7 @@ class FixedLagBackend(_Isam2Readout):
 
     def marginal_factors(self) -> list:
         # every LinearContainerFactor is a marginal: iSAM2's, or one a refresh anchored
-        g = self._smoother.getFactors()
+        g = self._isam.getFactorsUnsafe()
         out = [g.at(i) for i in range(g.size()) if g.exists(i)]
         return [f for f in out if isinstance(f, gtsam.LinearContainerFactor)]
 
@@ -403,7 +454,7 @@ class FixedLagBackend(_Isam2Readout):
         held, self._anchored = self._anchored, {}
         slots = self.update(graph, values, stamps, []).slots
         # the anchored marginals the new window holds (the graph hands back the same objects)
-        g = self._smoother.getFactors()
+        g = self._isam.getFactorsUnsafe()
         where = {id(g.at(i)): i for i in range(g.size()) if g.exists(i)}
         self._anchored = {k: (f, m, where[k]) for k, (f, m, _) in held.items() if k in where}
         return slots
@@ -414,13 +465,14 @@ class FixedLagBackend(_Isam2Readout):
 
 
 def make_backend(kind: str, params: gtsam.ISAM2Params, stale: dict[str, np.ndarray] | None = None,
-                 kind_of: Callable[[int], str | None] | None = None) -> Backend:
+                 kind_of: Callable[[int], str | None] | None = None, order: str = "smoother") -> Backend:
     """`stale`: the fixed lag's thresholds of `FixedLagBackend.refresh` (None: it never refreshes);
-    `kind_of`: a key's kind for the gauge (core/gauge.py), which its refresh keeps."""
+    `kind_of`: a key's kind for the gauge (core/gauge.py), which its refresh keeps; `order`: the
+    fixed lag's elimination order (smoother or states_last)."""
     if kind == "full":
         return FullHistoryBackend(params)
     if kind == "fixed_lag":
-        return FixedLagBackend(params, stale, kind_of)
+        return FixedLagBackend(params, stale, kind_of, order)
     raise ValueError(f"unknown smoother {kind!r} (full or fixed_lag)")
 
 

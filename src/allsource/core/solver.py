@@ -98,7 +98,7 @@ class Solver:
         # so a camera plugged in while running turns it on
         self.backend: Backend = make_backend(smoother, isam2_params(cfg, thresholds, reuse_slots=smoother != "full"),
                                              relinearize_threshold_vectors(cfg, sensors.motion.variables),
-                                             graph.kind_of if cfg.anchor_heading else None)
+                                             graph.kind_of if cfg.anchor_heading else None, cfg.fixed_lag_order)
         self.records: list[Transaction] | None = [] if record else None
         # with record and anchor_heading: each committed key's kind for the gauge (a replay's
         # refreshes anchor as this backend's do; without them, no key's kind is known)
@@ -139,7 +139,7 @@ class Solver:
         if txn.graph.size() or txn.removed or leaving:
             self._archive(leaving)
             try:
-                res = self.backend.update(txn.graph, txn.values, txn.stamps, txn.removed, txn.cutoff)
+                res = self.backend.update(txn.graph, txn.values, txn.stamps, txn.removed, txn.cutoff, txn.last)
             except RuntimeError as e:
                 self._failed(txn, e)
                 return None

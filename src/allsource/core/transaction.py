@@ -19,4 +19,5 @@ class Transaction:
     stamps: dict[int, float] = field(default_factory=dict)       # window time of new or refreshed keys
     removed: list[int] = field(default_factory=list)             # backend slots of factors removed
     cutoff: float | None = None                                  # None: nothing leaves the window
+    last: tuple[int, ...] = ()   # the newest solved state's keys after it (an ordering backend eliminates them last)
     refresh: bool = False    # in a solver's records only: the backend started afresh here
