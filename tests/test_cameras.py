@@ -693,11 +693,11 @@ def test_a_cholesky_failure_falls_back_to_qr_for_one_window_only():
         b = est.backend
         update, failed = b.update, []
 
-        def failing(graph, values, stamps, removed, cutoff=None):
+        def failing(graph, values, stamps, removed, cutoff=None, last=()):
             if inject and not failed and stamps and max(stamps.values()) >= 5.0:
                 failed.append(max(stamps.values()))
                 raise RuntimeError("Indeterminant linear system detected while working near variable x20")
-            return update(graph, values, stamps, removed, cutoff)
+            return update(graph, values, stamps, removed, cutoff, last)
         b.update = failing
         sols = [s for s in est.run(sim.measurements) if s is not None]
         return est, error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref).rms_m
@@ -706,7 +706,7 @@ def test_a_cholesky_failure_falls_back_to_qr_for_one_window_only():
     clean, rms0 = run(False)
     est, rms1 = run(True)
     assert clean.factorization_fallbacks == 0 and est.factorization_fallbacks == 1
-    assert est.backend._smoother.params().getFactorization() == "CHOLESKY"
+    assert est.backend._isam.params().getFactorization() == "CHOLESKY"
     assert est.backend.refreshes > 0
     assert rms1 < 1.3 * rms0, (rms0, rms1)
 
