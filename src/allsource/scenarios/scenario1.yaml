@@ -27,10 +27,10 @@ estimator:
   # 1.07 and 1.07, at 0.1 m 1.06 and 1.06, for 1.1x and 7x the run time)
   relinearize_translation_m: 0.3
   relinearize_rotation_rad: 0.01
-  # the newest state eliminated last: its covariance is read from the root clique (6 ms a
+  # the newest state eliminated last: its covariance is read from the root clique (6-9 ms a
   # read in the smoother's order, whose root holds the landmarks the update observed), and
   # Cholesky holds (it failed twice in 420 s of seed 21 in the smoother's order). Seeds 21-23,
-  # 420 s: update p50 0.75-0.78x, the same RMS to 1 % (docs/benchmarks.md)
+  # 420 s: update p50 0.67-0.70x, the same RMS to 1 % (docs/architecture.md, "Backends")
   fixed_lag_order: states_last
   factorization: CHOLESKY
 initial:
