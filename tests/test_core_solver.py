@@ -73,6 +73,28 @@ def test_cholesky_gives_way_to_qr_and_keeps_every_reading(monkeypatch):
     assert est.factorization_fallbacks == 1 and est.rebuilds == 1
     assert est.backend.params.getFactorization() == "QR"
     assert DROPPED not in est.rejections and est.factor_count("gps", window=True) == 4
+    # QR took the update whole: a fallback, not a failed update
+    assert not est.failed_updates
+
+
+def test_a_cholesky_failure_qr_cannot_take_whole_is_a_failed_update(monkeypatch):
+    est = Estimator(_rig("CHOLESKY"))
+    for m in _fixes(0.0, 0.8):
+        est.process(m)
+    _fail_next_update(monkeypatch, est.backend)
+    real = est.backend.rebuild
+    tries = []
+
+    def rebuild(graph, values, stamps):   # the rebuild with every factor fails, the one without the fixes passes
+        tries.append(graph.size())
+        if len(tries) == 1:
+            raise RuntimeError("Indeterminate linear system detected near x3")
+        return real(graph, values, stamps)
+    monkeypatch.setattr(est.backend, "rebuild", rebuild)
+    est.advance(1.0)
+    assert est.factorization_fallbacks == 1 and len(tries) == 2 and tries[0] > tries[1]
+    assert len(est.failed_updates) == 1 and "Indeterminate" in est.failed_updates[0]
+    assert est.rejections[DROPPED] == 4
 
 
 def test_without_rebuild_the_update_is_dropped_and_counted(monkeypatch):

@@ -62,9 +62,10 @@ def _factor_signature(est, values_by_time, baro_by_time):
     return sorted(out)
 
 
-@pytest.mark.parametrize("sensors", [["imu", "gps"],
-                                     pytest.param(["imu", "gps", "baro", "compass", "odom"], marks=pytest.mark.slow)])
-def test_fixed_lag_in_order_and_delayed_agree(sensors):
+@pytest.mark.parametrize("sensors, order", [(["imu", "gps"], "smoother"), (["imu", "gps"], "states_last"),
+                                            pytest.param(["imu", "gps", "baro", "compass", "odom"], "smoother",
+                                                         marks=pytest.mark.slow)])
+def test_fixed_lag_in_order_and_delayed_agree(sensors, order):
     """The fixed-lag smoother commits nothing past the data horizon and finishes with the
     updates the latency allows, so each state leaves the window with the same data
     whatever the arrival order. What is left is iSAM2 taking another path to it: each
@@ -74,8 +75,10 @@ def test_fixed_lag_in_order_and_delayed_agree(sensors):
     2.6e-9 m, and with 5 cm 6.0e-5 m)."""
     margin = 1e-6
     sim = simulate(_short(60), sensors)
-    r_in = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=False))
-    r_d = run(*with_latency(sim.rig, sim.measurements, 2.0, seed=4, delayed=True))
+    rig = sim.rig.model_copy(update={"estimator": sim.rig.estimator.model_copy(update={"fixed_lag_order": order})})
+    r_in = run(*with_latency(rig, sim.measurements, 2.0, seed=4, delayed=False))
+    r_d = run(*with_latency(rig, sim.measurements, 2.0, seed=4, delayed=True))
+    assert r_in.estimator.cfg.fixed_lag_order == order
     assert r_in.estimator.smoother == "fixed_lag" and len(r_in.estimator.archive) > 40
     assert not r_in.rejections and not r_d.rejections
     a, b = _batch_positions(r_in), _batch_positions(r_d)

@@ -41,11 +41,13 @@ def test_the_replay_leaves_the_integrity_monitor_off_and_its_estimate_the_same(w
     np.testing.assert_array_equal([s.position_cov for s in s_off], [s.position_cov for s in s_on])
 
 
-def test_a_failed_update_stops_the_replay(window):
+def test_a_cholesky_failure_stops_the_replay(window):
+    """Cholesky fails on IMU + Mag. (QR takes that update whole: a fallback, not a
+    failed update); a window is judged with one factorization, so the replay stops."""
     rig, ms, t0 = window
     chol, _ = replay_window(replay_rig(rig, ("imu", "mag"), CFG, "CHOLESKY"), ms, CFG, t0)
     qr, _ = replay_window(replay_rig(rig, ("imu", "mag"), CFG, "QR"), ms, CFG, t0)
-    assert len(chol.failed_updates) == 1 and "Indeterminate linear system" in chol.failed_updates[0]
+    assert chol.factorization_fallbacks == 1 and not chol.failed_updates
     last = max(s.t for s in chol.solutions if s is not None)
     assert last < t0 + 15.0          # stopped at the failure (12 s), not replayed to the end
     assert not qr.failed_updates

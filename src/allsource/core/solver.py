@@ -215,22 +215,26 @@ class Solver:
         # the readings' checks should keep this from happening; if it does, no
         # exception reaches the caller, and a caller judging a run (selection
         # windows, full runs) must see that it failed
-        self.failed_updates.append(f"{type(e).__name__}: {e}")
-        log.error("backend update failed (sensors %s, new factors %s): %s", ",".join(sorted(self.sensors.active)),
-                  dict(Counter(h.kind for h in txn.handles)), str(e).strip().splitlines()[0:2])
+        first = str(e).strip().splitlines()[0:2]
         if self.backend.params.getFactorization() == "CHOLESKY":
             # Cholesky squares the condition number: what fails it, QR solves. Go on with
             # QR (rebuilt with this update's factors, so no reading is lost) until the
-            # states of this window have left (`_refresh`)
+            # states of this window have left (`_refresh`). Taken whole, the update did not
+            # fail: the fallback is counted, not listed among the failed updates
             self.backend.params = self._params("QR")   # the rebuild makes a new one with these
             self._qr_until = max(txn.stamps.values(), default=max((s.t for s in self.graph.timeline), default=0.0))
             self.factorization_fallbacks += 1
+            if self._rebuild(txn.handles, txn.values, everything=True) == 0:
+                log.warning("Cholesky failed (%s): switched the backend to QR, which took the update whole", first)
+                return
             log.warning("switched the backend from Cholesky to QR")
-            self._rebuild(txn.handles, txn.values, everything=True)
         elif self.rebuild_on_failure:
             self._rebuild(txn.handles, txn.values)
         else:
             self._drop(txn.handles)
+        self.failed_updates.append(f"{type(e).__name__}: {e}")
+        log.error("backend update failed (sensors %s, new factors %s): %s", ",".join(sorted(self.sensors.active)),
+                  dict(Counter(h.kind for h in txn.handles)), first)
 
     def _changed(self) -> None:
         self._joint = None
@@ -249,14 +253,15 @@ class Solver:
                 pose, vel, _ = self.read_state(s)
                 self.archive.append((s.t, pose, np.asarray(vel)))
 
-    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values, everything: bool = False) -> None:
+    def _rebuild(self, handles: list[FactorHandle], values: gtsam.Values, everything: bool = False) -> int:
         """After a failed update, whose Bayes tree the backend may have left
         half changed: a new backend from the factors committed before (with the
         marginals), at their linearization point, plus this update's priors,
         motion and bias factors, so its states still get solved and later ones
         chain on; the sensors' new factors are dropped and counted. If that
         fails too, only the factors committed before are kept. `everything`: try
-        with all of this update's factors first (a new backend that may take them)."""
+        with all of this update's factors first (a new backend that may take them).
+        Returns how many of this update's factors were dropped."""
         g = self.graph
         keep = [h for h in handles if h.kind in STRUCTURAL]
         old = list(self.book.live.values())
@@ -292,8 +297,9 @@ class Solver:
             self._changed()
             self.rebuilds += 1
             log.warning("backend rebuilt from %d factors; %d new factors dropped", graph.size(), len(dropped))
-            return
+            return len(dropped)
         self._drop(handles)   # nothing could be rebuilt: go on with the backend as it is
+        return len(handles)
 
     def _drop(self, handles: list[FactorHandle]) -> None:
         self.book.dropped(handles)

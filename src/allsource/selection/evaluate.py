@@ -183,7 +183,7 @@ def replay_window(sub, measurements, cfg: SelectionConfig, t0: float, registry=N
         est.state_at(float(g))
     for m in window_of(measurements, [s.id for s in sub.sensors], t0, cfg.window_s):
         est.process(m)
-        if est.failed_updates:
+        if est.failed_updates or est.factorization_fallbacks:
             break
     else:
         est.finish()
@@ -195,8 +195,10 @@ def _evaluate(rig, measurements, sensors, cfg, t0, registry, factorization, prob
     try:
         t0 = rig.initial.t if t0 is None else t0
         est, grid = replay_window(replay_rig(rig, sensors, cfg, factorization), measurements, cfg, t0, registry)
-        if est.failed_updates:   # the graph lost factors: not this subset's answer (Cholesky: retry with QR)
+        if est.failed_updates:   # the graph lost factors: not this subset's answer
             raise RuntimeError(est.failed_updates[0])
+        if est.factorization_fallbacks:   # a window judged with one factorization throughout: retry with QR
+            raise RuntimeError("Cholesky failed on the window; QR took over")
         sols = [s for s in est.solutions if s is not None]
         t = np.array([s.t for s in sols])
         b = three_sigma_bound([s.position_cov for s in sols])
