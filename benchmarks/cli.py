@@ -73,6 +73,11 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
                                            "this many hours fed at full speed (benchmarks/live_memory.py)"),
           gnss: bool = typer.Option(False, "--gnss", help="instead: raw GNSS on UrbanNav TST (WLS, Gaussian, "
                                     "adaptive mixture)"),
+          lockstep: Optional[str] = typer.Option(None, help="instead: the scenario's rig (fixed lag) and the rig "
+                                                 "with these estimator settings, a JSON object (e.g. "
+                                                 "'{\"factorization\": \"QR\"}'), fed the same stream reading by "
+                                                 "reading in one process: per-update and run CPU, RMS and their "
+                                                 "ratios, timed at the same moments (benchmarks/lockstep.py)"),
           against: Optional[str] = typer.Option(None, help="instead: figures unchanged against this git revision "
                                                 "(benchmarks/compare.py: online positions, delayed delivery, "
                                                 "contract, per-update cost); JSON under benchmarks/results/"),
@@ -142,6 +147,15 @@ def bench(out: Path = typer.Option(Path("out/bench.json"), help="JSON file to wr
         console.print(f"{rep['passed']} of {rep['subsets']} subsets pass, {rep['false_alarms']} flagged without "
                       f"leaving 3 sigma; wrote {out} and {out.with_suffix('.md')}")
         raise typer.Exit(0 if rep["passed"] == rep["subsets"] else 1)
+    if lockstep is not None:
+        from .lockstep import run_lockstep
+        try:
+            rep = run_lockstep(scenario, duration, seed, _sensor_list(sensors), json.loads(lockstep),
+                               echo=lambda s: log.print(s, soft_wrap=True, highlight=False, markup=False))
+        except (ValueError, json.JSONDecodeError) as e:   # pydantic's ValidationError is a ValueError
+            _fail(f"--lockstep: {e}")
+        _done(out, rep, print_json)
+        return
     if against:
         from .compare import main as compare_main
         raise typer.Exit(compare_main([against]))
