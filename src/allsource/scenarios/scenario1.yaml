@@ -30,7 +30,7 @@ estimator:
   # the newest state eliminated last: its covariance is read from the root clique (6-9 ms a
   # read in the smoother's order, whose root holds the landmarks the update observed), and
   # Cholesky holds (it failed twice in 420 s of seed 21 in the smoother's order). Seeds 21-23,
-  # 420 s: update p50 0.67-0.70x, the same RMS to 1 % (docs/architecture.md, "Backends")
+  # 420 s: update p50 and run CPU 0.65-0.66x, the same RMS to 1 % (docs/benchmarks.md)
   fixed_lag_order: states_last
   factorization: CHOLESKY
 initial:
