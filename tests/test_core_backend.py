@@ -105,7 +105,7 @@ def test_the_window_marginal_is_the_whole_problem_marginal(run):
 L = lambda i: gtsam.symbol("l", i)  # noqa: E731
 
 
-def _drifting(stale: bool, turn: bool):
+def _drifting(stale: bool, turn: bool, order: str = "smoother"):
     """A chain whose position fixes pull the window 0.1 m a step along y once it
     has left states behind, so that the variable next to the marginal (frozen)
     moves away from where it was linearized. `turn`: the turning chain of poses
@@ -113,7 +113,7 @@ def _drifting(stale: bool, turn: bool):
     cfg = EstimatorConfig().resolved("fixed_lag")
     th = relinearize_threshold_vectors(cfg, ())
     b = make_backend("fixed_lag", isam2_params(cfg, relinearize_thresholds(cfg, ()), reuse_slots=True),
-                     th if stale else None)
+                     th if stale else None, None, order)
     stale_seen, refreshed = [], 0
     for i in range(N):
         pull = np.array([0.0, 0.1 * max(i - 5, 0), 0.0])
@@ -137,7 +137,7 @@ def _drifting(stale: bool, turn: bool):
             g.add(gtsam.PriorFactorPoint3(L(i), i * step + pull, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
             v.insert(L(i), i * step)
             key = L(i)
-        b.update(g, v, {key: float(i)}, [], cutoff=i - 4.0)
+        b.update(g, v, {key: float(i)}, [], cutoff=i - 4.0, last=(key,))
         fg = b.factors()
         held = [s for s in range(fg.size()) if fg.exists(s)]
         moved = b.refresh()
@@ -167,14 +167,16 @@ def test_a_refreshed_window_holds_no_stale_frozen_variable():
     assert max(stale) > 2.0, stale
 
 
-def test_a_refresh_keeps_the_marginal_where_it_was_made():
+@pytest.mark.parametrize("order", ["smoother", "states_last"])
+def test_a_refresh_keeps_the_marginal_where_it_was_made(order):
     """The marginal factors are read at their own linearization point after a
     refresh (anchored there, their b shifted to the new point): on a linear
     problem the refreshed window gives the estimate of the one that never
-    refreshes. Read at the new point as they are, the marginals would move the
-    window by the drift of the frozen variable (measured: 5.6 cm here)."""
-    fresh, refreshed, _ = _drifting(True, turn=False)
-    kept, _, _ = _drifting(False, turn=False)
+    refreshes, in either elimination order. Read at the new point as they are, the
+    marginals would move the window by the drift of the frozen variable (measured:
+    5.6 cm here)."""
+    fresh, refreshed, _ = _drifting(True, turn=False, order=order)
+    kept, _, _ = _drifting(False, turn=False, order=order)
     assert refreshed >= 1, refreshed
     a, b = fresh.estimate(), kept.estimate()
     assert set(a.keys()) == set(b.keys())
