@@ -225,7 +225,8 @@ class Solver:
             self._qr_until = max(txn.stamps.values(), default=max((s.t for s in self.graph.timeline), default=0.0))
             self.factorization_fallbacks += 1
             if self._rebuild(txn.handles, txn.values, everything=True) == 0:
-                log.warning("Cholesky failed (%s): switched the backend to QR, which took the update whole", first)
+                log.warning("Cholesky failed (%s): switched the backend to QR, which took the update whole",
+                            " ".join(first))
                 return
             log.warning("switched the backend from Cholesky to QR")
         elif self.rebuild_on_failure:
