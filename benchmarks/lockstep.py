@@ -19,7 +19,7 @@ from allsource.rig import EstimatorConfig
 from allsource.runner import log_out_of_collector
 from allsource.sim.scenario import simulate
 
-from .bench import _scenario, _with_smoother
+from .bench import _scenario, _stats_ms, _with_smoother
 from .bench_raw import machine_anchor
 
 
@@ -33,10 +33,9 @@ def variant_rig(rig, overrides: dict):
 
 def _figures(est: Estimator, cpu_s: float, duration_s: float, ref: Reference) -> dict:
     sols = est.solutions
-    cpu = 1e3 * np.array([s.cpu_s for s in sols])
+    cpu = np.array([s.cpu_s for s in sols])
     st = error_stats([s.t for s in sols], [s.pose.translation() for s in sols], ref)
-    return {"update_cpu_ms": {"p50": float(np.median(cpu)), "p90": float(np.percentile(cpu, 90)),
-                              "p99": float(np.percentile(cpu, 99)), "max": float(cpu.max())},
+    return {"update_cpu_ms": _stats_ms(cpu),
             "run_cpu_s": cpu_s, "real_time_factor_cpu": duration_s / cpu_s, "updates": len(sols),
             "online_rms_m": st.rms_m, "failed_updates": len(est.failed_updates),
             "factorization_fallbacks": est.factorization_fallbacks}, cpu

@@ -253,9 +253,8 @@ class Assembly:
                     txn.values.insert(k, float(v) if isinstance(v, (float, int)) else v)
         txn.stamps = g.commit_stamps(txn.handles, list(txn.values.keys()))
         newest = next((s for s in reversed(g.timeline) if s.pose in g.committed or txn.values.exists(s.pose)), None)
-        if newest is not None:
-            txn.last = tuple(k for k in (newest.pose, newest.vel, *newest.motion)
-                             if k in g.committed or txn.values.exists(k))
+        if newest is not None:   # an ordering backend keeps those of its keys its window holds
+            txn.last = (newest.pose, newest.vel, *newest.motion)
         return txn
 
     def hook(self, sid: str, name: str, *args) -> None:

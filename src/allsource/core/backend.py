@@ -245,7 +245,6 @@ class FixedLagBackend(_Isam2Readout):
         else:
             self._smoother = None
             self._isam = gtsam.ISAM2(self.params)
-        self._result: gtsam.ISAM2Result | None = None
         self._updates = 0   # the smoother's updates (iSAM2 relinearizes at every relinearizeSkip-th)
         # our copy of the smoother's stamps: it marginalizes the keys stamped before
         # (its newest stamp - its lag), so the keys it will drop can be named here
@@ -289,18 +288,17 @@ class FixedLagBackend(_Isam2Readout):
                 graph.add(f)
         self._updates += 1
         if self._smoother is None:   # may raise: our copy is changed after it
-            self._result = self._ordered_update(graph, values, stamps, removed, gone)
+            res = self._ordered_update(graph, values, stamps, removed, gone)
         else:
             self._smoother.setSmootherLag(lag)
             self._smoother.update(graph, values, stamps, removed)
             self._isam = self._smoother.getISAM2()
-            self._result = self._smoother.getISAM2Result()
+            res = self._smoother.getISAM2Result()
         self._frozen = None
         self._stamps.update(stamps)
         self._newest = max([self._newest, *stamps.values()])
         for k in gone:
             del self._stamps[k]
-        res = self._result
         slots = [int(s) for s in res.getNewFactorsIndices()]
         if held:
             for f, _, _ in held:
